@@ -1,0 +1,86 @@
+"""Where kernels run: Warp initialised once, and the device resolved once per run."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+from .errors import InputError
+
+_kernel_cache_dir: str | None = None
+_initialised = False
+
+
+def configure(*, kernel_cache_dir: str | None = None) -> None:
+    """Choose where Warp keeps compiled kernels; call before the first reconstruction.
+
+    Blender passes its per-extension user folder here, so the add-on never writes outside it.
+    """
+    global _kernel_cache_dir
+    if _initialised and kernel_cache_dir and kernel_cache_dir != _kernel_cache_dir:
+        raise RuntimeError("Warp is already initialised; configure() must run before the first solve")
+    _kernel_cache_dir = kernel_cache_dir
+
+
+def warp():
+    """The initialised ``warp`` module."""
+    global _initialised
+    import warp as wp
+
+    if not _initialised:
+        cache = _kernel_cache_dir or os.environ.get("VOLRECON_KERNEL_CACHE")
+        if cache is None:
+            cache = os.path.join(os.path.expanduser("~"), ".cache", "volrecon", "warp")
+        os.makedirs(cache, exist_ok=True)
+        wp.config.kernel_cache_dir = cache
+        wp.config.quiet = True
+        wp.init()
+        _initialised = True
+    return wp
+
+
+@dataclass(frozen=True)
+class Device:
+    """A resolved compute device: ``name`` is what Warp takes, ``description`` what reports say."""
+
+    name: str
+    description: str
+
+    @property
+    def is_cuda(self) -> bool:
+        return self.name.startswith("cuda")
+
+
+def available_devices() -> list[str]:
+    """Warp device names present on this machine ("cpu" always, "cuda:N" per GPU)."""
+    wp = warp()
+    return [d.alias for d in wp.get_devices()]
+
+
+def resolve_device(requested: str = "auto") -> Device:
+    """Turn "auto", "cpu", "cuda" or "cuda:N" into the device that will run.
+
+    Raises
+    ------
+    InputError
+        If a CUDA device is asked for and Warp sees none (or not that one).
+    """
+    if not isinstance(requested, str):
+        raise InputError(f"device must be a string such as 'auto', 'cpu' or 'cuda:0', got {requested!r}")
+    wp = warp()
+    req = requested.strip().lower()
+    cuda = [d for d in wp.get_devices() if d.is_cuda]
+    if req == "auto":
+        req = "cuda:0" if cuda else "cpu"
+    elif req == "cuda":
+        if not cuda:
+            raise InputError("device 'cuda' was asked for, but Warp finds no CUDA GPU here: use 'cpu' or 'auto'")
+        req = "cuda:0"
+    if req == "cpu":
+        return Device("cpu", "cpu")
+    if req.startswith("cuda:"):
+        names = {d.alias: d for d in cuda}
+        if req not in names:
+            raise InputError(f"device {requested!r} is not present; CUDA devices here: {sorted(names) or 'none'}")
+        return Device(req, f"{req} {names[req].name}")
+    raise InputError(f"unknown device {requested!r}: use 'auto', 'cpu', 'cuda' or 'cuda:N'")

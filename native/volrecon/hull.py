@@ -1,0 +1,327 @@
+"""The visual hull: a smooth, clamped level set of the intersection of silhouette cones.
+
+Coarse to fine: cells of 4^k voxels are decided OUTSIDE or INSIDE by exact pixel counts under
+their footprints (a summed-area table per view), and only voxels in undecided cells project into
+every view.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from .device import Device, warp
+from .errors import InputError
+from .grid import Grid
+from .viewset import BACKGROUND, ViewSet
+
+MAX_COVERAGE_LEVEL = 12
+# Coverage texel edge in voxel footprints, at the box's nearest point to each camera.
+COVERAGE_TEXEL_VOXELS = 1.0
+
+
+@dataclass
+class DeviceViews:
+    """The view set's cameras and masks resident on one device (cached per view set)."""
+
+    device: Device
+    num_views: int
+    proj: object
+    image_size: object
+    focal: object
+    masks: object
+    mask_offset: object
+    sizes: np.ndarray  # host copy, (V, 2) width, height
+
+
+def upload_views(views: ViewSet, device: Device) -> DeviceViews:
+    """Copy cameras and masks to ``device`` once per view set."""
+    key = ("device_views", device.name)
+    if key in views._cache:
+        return views._cache[key]
+    wp = warp()
+    proj = views.projection_matrices().reshape(len(views), 12).astype(np.float32)
+    sizes = np.array(views.image_sizes, dtype=np.int32)
+    focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1]).astype(np.float32)
+    counts = sizes[:, 0].astype(np.int64) * sizes[:, 1]
+    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    flat = np.concatenate([m.ravel() for m in views.masks])
+    dv = DeviceViews(
+        device=device,
+        num_views=len(views),
+        proj=wp.array(proj, dtype=wp.float32, device=device.name),
+        image_size=wp.array(sizes, dtype=wp.int32, device=device.name),
+        focal=wp.array(focal, dtype=wp.float32, device=device.name),
+        masks=wp.array(flat, dtype=wp.uint8, device=device.name),
+        mask_offset=wp.array(offsets, dtype=wp.int64, device=device.name),
+        sizes=sizes,
+    )
+    views._cache[key] = dv
+    return dv
+
+
+def check_box_in_view(views: ViewSet, grid: Grid) -> np.ndarray:
+    """Depth range of the grid in each view; refuse a box that no camera sees.
+
+    Returns
+    -------
+    (V,) array of the nearest positive depth of the grid per view (inf if all behind).
+    """
+    corners = grid.corners()
+    E = views.world_to_cam
+    depth = np.einsum("vj,cj->vc", E[:, 2, :3], corners) + E[:, 2, 3][:, None]
+    if np.all(depth <= 0):
+        raise InputError("the reconstruction box is behind every camera: move the box in front of the views")
+    P = views.projection_matrices()
+    in_front = depth.max(axis=1) > 0
+    # A box that projects outside every image leaves nothing to reconstruct.
+    hom = np.concatenate([corners, np.ones((8, 1))], axis=1)
+    seen_any = False
+    for v in range(len(views)):
+        if not in_front[v]:
+            continue
+        pts = hom @ P[v].T
+        front = pts[:, 2] > 0
+        if not np.all(front):
+            seen_any = True  # the camera is inside or next to the box
+            break
+        uv = pts[:, :2] / pts[:, 2:3]
+        w, h = views.image_sizes[v]
+        if uv[:, 0].max() >= 0 and uv[:, 1].max() >= 0 and uv[:, 0].min() < w and uv[:, 1].min() < h:
+            seen_any = True
+            break
+    if not seen_any:
+        raise InputError("the reconstruction box lies outside every view's image: no camera sees it")
+    near = np.where(depth > 0, depth, np.inf).min(axis=1)
+    return near
+
+
+def coverage_levels(views: ViewSet, grid: Grid, near_depth: np.ndarray) -> np.ndarray:
+    """Per-view pyramid level of the coverage texels: a texel about one voxel's footprint.
+
+    The per-view level set then ramps over about a voxel either side of the silhouette edge:
+    enough for marching cubes to place vertices to a small fraction of a voxel, while the
+    coarse passes still decide cells only a few voxels from the surface.
+    """
+    focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1])
+    with np.errstate(divide="ignore"):
+        ppv = np.where(np.isfinite(near_depth), focal * grid.voxel_size / near_depth, 1.0)
+    levels = np.round(np.log2(np.maximum(ppv * COVERAGE_TEXEL_VOXELS, 1.0)))
+    return np.clip(levels, 0, MAX_COVERAGE_LEVEL).astype(np.int32)
+
+
+@dataclass
+class Pyramid:
+    """Per-view coverage texels and the summed-area table of their counts, on the device."""
+
+    cams: object  # wp.array of kernels.hull.HullView
+    coverage: object
+    table: object
+    levels_host: np.ndarray
+
+
+def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray) -> Pyramid:
+    """Coverage texels at each view's level and their summed-area table."""
+    wp = warp()
+    from .kernels import hull as k
+
+    dev = dv.device.name
+    scale = (1 << levels.astype(np.int64))
+    cov_dims = np.stack([-(-dv.sizes[:, 0] // scale), -(-dv.sizes[:, 1] // scale)], axis=1)
+    cov_counts = cov_dims[:, 0] * cov_dims[:, 1]
+    table_counts = (cov_dims[:, 0] + 1) * (cov_dims[:, 1] + 1)
+    cov_offset = np.concatenate([[0], np.cumsum(cov_counts)[:-1]])
+    table_offset = np.concatenate([[0], np.cumsum(table_counts)[:-1]])
+    proj = np.zeros((len(views), 4, 4), np.float32)
+    proj[:, :3] = views.projection_matrices()
+    focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1])
+    cams = []
+    for v in range(len(views)):
+        c = k.HullView()
+        c.proj = wp.mat44(*proj[v].ravel().tolist())
+        c.width, c.height = int(dv.sizes[v, 0]), int(dv.sizes[v, 1])
+        c.focal = float(focal[v])
+        c.level = int(levels[v])
+        c.cov_offset, c.cov_w, c.cov_h = int(cov_offset[v]), int(cov_dims[v, 0]), int(cov_dims[v, 1])
+        c.table_offset = int(table_offset[v])
+        cams.append(c)
+    pyr = Pyramid(
+        cams=wp.array(cams, dtype=k.HullView, device=dev),
+        coverage=wp.empty(int(cov_counts.sum()), dtype=wp.float32, device=dev),
+        table=wp.empty(int(table_counts.sum()), dtype=wp.int32, device=dev),
+        levels_host=levels,
+    )
+    wp.launch(k.prepare_coverage, dim=(dv.num_views, int(cov_counts.max())), device=dev,
+              inputs=[dv.masks, dv.mask_offset, pyr.cams, pyr.coverage, pyr.table])
+    wp.launch(k.scan_table_rows, dim=(dv.num_views, int(cov_dims[:, 1].max())), device=dev,
+              inputs=[pyr.cams, pyr.table])
+    wp.launch(k.scan_table_cols, dim=(dv.num_views, int(cov_dims[:, 0].max())), device=dev,
+              inputs=[pyr.cams, pyr.table])
+    return pyr
+
+
+def launch_slabs(kernel, shape, device: Device, inputs_for) -> None:
+    """Launch ``kernel`` over ``shape`` split into slabs along i, one per CPU core.
+
+    Warp runs a CPU launch on one thread and releases the GIL while it runs, so slabs on a
+    thread pool use every core; on a GPU it is one launch. ``inputs_for(i_begin)`` builds the
+    argument list of the slab that starts at row ``i_begin``.
+    """
+    wp = warp()
+    nx = shape[0]
+    workers = 1 if device.is_cuda else max(1, min(os.cpu_count() or 1, nx))
+    if workers == 1:
+        wp.launch(kernel, dim=tuple(shape), device=device.name, inputs=inputs_for(0))
+        return
+    bounds = np.linspace(0, nx, workers + 1).astype(int)
+
+    def run(b):
+        lo, hi = bounds[b], bounds[b + 1]
+        if hi > lo:
+            wp.launch(kernel, dim=(int(hi - lo), shape[1], shape[2]), device=device.name, inputs=inputs_for(int(lo)))
+
+    with ThreadPoolExecutor(workers) as pool:
+        list(pool.map(run, range(workers)))
+
+
+def cell_sizes(shape: tuple[int, int, int]) -> list[int]:
+    """Cell edge lengths, coarse to fine, each a quarter of the one before, down to 4 voxels."""
+    n = max(shape)
+    top = 4
+    while top * 4 * 8 <= n:
+        top *= 4
+    sizes = []
+    s = top
+    while s >= 4:
+        sizes.append(s)
+        s //= 4
+    return sizes
+
+
+@dataclass
+class HullField:
+    field: np.ndarray
+    occupancy: np.ndarray
+    stats: dict
+
+
+def _grid_mat44(grid: Grid):
+    wp = warp()
+    return wp.mat44(*grid.grid_to_world.astype(np.float32).ravel().tolist())
+
+
+def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = False):
+    """Run the classification passes and the final level-set pass; returns device arrays."""
+    wp = warp()
+    from .kernels import hull as k
+
+    dev = dv.device.name
+    shape = grid.shape
+    g2w = _grid_mat44(grid)
+    field = wp.empty(shape, dtype=wp.float32, device=dev)
+    view_args = [dv.num_views, pyr.cams, pyr.coverage]
+    if brute_force:
+        launch_slabs(k.brute_force_field, shape, dv.device,
+                     lambda i0: [i0, g2w, float(grid.voxel_size)] + view_args + [field])
+        return field, None, None
+    sizes = cell_sizes(shape)
+    level_shape = np.array([[-(-n // s) for n in shape] for s in sizes], np.int32)
+    counts = level_shape.prod(axis=1)
+    level_offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+    status = wp.empty(int(counts.sum()), dtype=wp.uint8, device=dev)
+    cell_size = wp.array(np.array(sizes, np.int32), dtype=wp.int32, device=dev)
+    level_offset_d = wp.array(level_offset, dtype=wp.int32, device=dev)
+    level_shape_d = wp.array(level_shape, dtype=wp.int32, device=dev)
+    for level in range(len(sizes)):
+        wp.launch(k.classify_cells, dim=tuple(int(x) for x in level_shape[level]), device=dev,
+                  inputs=[level, cell_size, level_offset_d, level_shape_d, status, wp.vec3i(*shape), g2w,
+                          dv.num_views, pyr.cams, pyr.table])
+    occupancy = wp.empty(shape, dtype=wp.uint8, device=dev)
+    launch_slabs(k.finalize_field, shape, dv.device,
+                 lambda i0: [i0, len(sizes), cell_size, level_offset_d, level_shape_d, status, g2w,
+                             float(grid.voxel_size)] + view_args + [field, occupancy])
+    return field, occupancy, (status, level_offset, level_shape)
+
+
+def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
+    """The smooth visual hull of ``views`` on ``grid``.
+
+    Returns
+    -------
+    HullField
+        ``field`` float32 level set clamped to [-1, 1] voxels (negative inside), ``occupancy``
+        bool (field < 0), and ``stats`` on how many cells the coarse passes decided.
+    """
+    near = check_box_in_view(views, grid)
+    with clock.stage("upload"):
+        dv = upload_views(views, device)
+    levels = coverage_levels(views, grid, near)
+    with clock.stage("prepare"):
+        pyr = build_pyramid(views, dv, levels)
+    with clock.stage("carve"):
+        field_d, occ_d, (status, level_offset, level_shape) = carve(dv, pyr, grid)
+    with clock.stage("download"):
+        field = field_d.numpy()
+        occupancy = occ_d.numpy().view(bool)
+    st = status.numpy()
+    finest = st[level_offset[-1]:]
+    stats = {
+        "cell_sizes": cell_sizes(grid.shape),
+        "finest_cells_mixed": int(np.count_nonzero(finest == 2)),
+        "finest_cells": int(finest.size),
+        "voxels_projected_fraction": float(np.count_nonzero(finest == 2) * (cell_sizes(grid.shape)[-1] ** 3)
+                                           / max(grid.num_voxels, 1)),
+        "coverage_levels": levels.tolist(),
+    }
+    return HullField(field=field, occupancy=occupancy, stats=stats)
+
+
+# ---------------------------------------------------------------- plain reference
+
+
+def reference_coverage(mask: np.ndarray, level: int) -> np.ndarray:
+    """Box-filtered non-background coverage at 2^level texels; pixels past the edge count as unknown."""
+    s = 1 << level
+    h, w = mask.shape
+    H, W = -(-h // s) * s, -(-w // s) * s
+    pad = np.ones((H, W), np.float64)
+    pad[:h, :w] = mask != BACKGROUND
+    return pad.reshape(H // s, s, W // s, s).mean(axis=(1, 3))
+
+
+def reference_level_set(views: ViewSet, grid: Grid, levels: np.ndarray) -> np.ndarray:
+    """Numpy twin of ``voxel_level_set`` on every voxel (small grids only)."""
+    pts = grid.voxel_centers().reshape(-1, 3)
+    P = views.projection_matrices()
+    focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1])
+    best = np.full(len(pts), -np.inf)
+    seen = np.zeros(len(pts), bool)
+    for v in range(len(views)):
+        q = pts @ P[v, :, :3].T + P[v, :, 3]
+        z = q[:, 2]
+        ok = z > 1e-6
+        u = np.where(ok, q[:, 0] / np.where(ok, z, 1), -1)
+        y = np.where(ok, q[:, 1] / np.where(ok, z, 1), -1)
+        w, h = views.image_sizes[v]
+        ok &= (u >= 0) & (y >= 0) & (u < w) & (y < h)
+        cov = reference_coverage(views.masks[v], int(levels[v]))
+        s = float(1 << int(levels[v]))
+        tx, ty = u / s - 0.5, y / s - 0.5
+        x0, y0 = np.floor(tx), np.floor(ty)
+        ax, ay = tx - x0, ty - y0
+        ch, cw = cov.shape
+        xi0 = np.clip(x0.astype(int), 0, cw - 1)
+        xi1 = np.clip(x0.astype(int) + 1, 0, cw - 1)
+        yi0 = np.clip(y0.astype(int), 0, ch - 1)
+        yi1 = np.clip(y0.astype(int) + 1, 0, ch - 1)
+        c = ((cov[yi0, xi0] * (1 - ax) + cov[yi0, xi1] * ax) * (1 - ay)
+             + (cov[yi1, xi0] * (1 - ax) + cov[yi1, xi1] * ax) * ay)
+        f = (0.5 - c) * s * z / (focal[v] * grid.voxel_size)
+        best = np.where(ok, np.maximum(best, f), best)
+        seen |= ok
+    best = np.where(seen, best, 1.0)
+    return np.clip(best, -1.0, 1.0).reshape(grid.shape).astype(np.float32)
+

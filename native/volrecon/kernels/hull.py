@@ -1,0 +1,328 @@
+"""Warp kernels of the visual hull, grouped by stage.
+
+prepare:  per-view coverage texels (a box-filtered silhouette) and a summed-area table of
+          their non-background pixel counts.
+classify: cells of the grid, coarse to fine, as OUTSIDE / INSIDE / MIXED by exact counts of
+          the texels under each cell's padded footprint; children of a decided cell inherit it.
+finalize: every voxel gets the clamped level-set value; only voxels in MIXED finest cells
+          project into the views.
+
+The per-view level-set value is f_v = (0.5 - c_v) * 2^L_v * z / (focal_v * voxel_size), where
+c_v is the bilinear coverage at the voxel's projection: zero exactly on the silhouette edge,
+about one unit per voxel across it, so marching cubes sees a smooth surface.
+"""
+
+from ..device import warp
+
+wp = warp()
+wp.set_module_options({"enable_backward": False})
+
+OUTSIDE = wp.constant(0)
+INSIDE = wp.constant(1)
+MIXED = wp.constant(2)
+
+
+# ---------------------------------------------------------------- helpers
+
+
+@wp.struct
+class HullView:
+    """One view as the hull kernels read it, in a single load."""
+
+    proj: wp.mat44  # rows 0-2: K [R | t]; row 3 unused
+    width: int
+    height: int
+    focal: float
+    level: int  # coverage texels are 2^level pixels wide
+    cov_offset: int
+    cov_w: int
+    cov_h: int
+    table_offset: int
+
+
+@wp.func
+def grid_point(g2w: wp.mat44, gx: float, gy: float, gz: float):
+    return wp.transform_point(g2w, wp.vec3(gx, gy, gz))
+
+
+@wp.func
+def project_view(cam: HullView, p: wp.vec3):
+    q = cam.proj * wp.vec4(p[0], p[1], p[2], 1.0)
+    return wp.vec3(q[0], q[1], q[2])
+
+
+@wp.func
+def count_in_rect(table: wp.array(dtype=wp.int32), cam: HullView, x0: float, y0: float, x1: float, y1: float):
+    """Pixels in the texels under [x0, x1) x [y0, y1): (all of them, the non-background ones)."""
+    scale = float(1 << cam.level)
+    a0 = wp.clamp(int(wp.floor(x0 / scale)), 0, cam.cov_w)
+    b0 = wp.clamp(int(wp.floor(y0 / scale)), 0, cam.cov_h)
+    a1 = wp.clamp(int(wp.ceil(x1 / scale)), 0, cam.cov_w)
+    b1 = wp.clamp(int(wp.ceil(y1 / scale)), 0, cam.cov_h)
+    base = cam.table_offset
+    stride = cam.cov_w + 1
+    other = (table[base + b1 * stride + a1] - table[base + b0 * stride + a1]
+             - table[base + b1 * stride + a0] + table[base + b0 * stride + a0])
+    s = 1 << cam.level
+    return wp.vec2i((a1 - a0) * (b1 - b0) * s * s, other)
+
+
+@wp.func
+def coverage_at(coverage: wp.array(dtype=wp.float32), cam: HullView, u: float, y: float):
+    scale = float(1 << cam.level)
+    w = cam.cov_w
+    h = cam.cov_h
+    tx = u / scale - 0.5
+    ty = y / scale - 0.5
+    fx0 = wp.floor(tx)
+    fy0 = wp.floor(ty)
+    ax = tx - fx0
+    ay = ty - fy0
+    x0 = wp.clamp(int(fx0), 0, w - 1)
+    x1 = wp.clamp(int(fx0) + 1, 0, w - 1)
+    y0 = wp.clamp(int(fy0), 0, h - 1)
+    y1 = wp.clamp(int(fy0) + 1, 0, h - 1)
+    base = cam.cov_offset
+    c00 = coverage[base + y0 * w + x0]
+    c10 = coverage[base + y0 * w + x1]
+    c01 = coverage[base + y1 * w + x0]
+    c11 = coverage[base + y1 * w + x1]
+    return (c00 * (1.0 - ax) + c10 * ax) * (1.0 - ay) + (c01 * (1.0 - ax) + c11 * ax) * ay
+
+
+# ---------------------------------------------------------------- prepare
+
+
+@wp.kernel
+def prepare_coverage(
+    masks: wp.array(dtype=wp.uint8),
+    mask_offset: wp.array(dtype=wp.int64),
+    cams: wp.array(dtype=HullView),
+    coverage: wp.array(dtype=wp.float32),
+    table: wp.array(dtype=wp.int32),
+):
+    v, t = wp.tid()
+    cam = cams[v]
+    w = cam.cov_w
+    if t >= w * cam.cov_h:
+        return
+    tx = t % w
+    ty = t / w
+    s = 1 << cam.level
+    base = mask_offset[v]
+    other = int(0)
+    for yy in range(ty * s, ty * s + s):
+        for xx in range(tx * s, tx * s + s):
+            # Pixels past the image edge pad the last texels as "unknown": no constraint.
+            if xx >= cam.width or yy >= cam.height:
+                other += 1
+            elif masks[base + wp.int64(yy * cam.width + xx)] != wp.uint8(0):
+                other += 1
+    coverage[cam.cov_offset + t] = float(other) / float(s * s)
+    # Summed-area table of non-background counts, (h + 1) x (w + 1), first row and column zero.
+    tb = cam.table_offset
+    table[tb + (ty + 1) * (w + 1) + tx + 1] = other
+    if tx == 0:
+        table[tb + (ty + 1) * (w + 1)] = 0
+    if ty == 0:
+        table[tb + tx + 1] = 0
+        if tx == 0:
+            table[tb] = 0
+
+
+@wp.kernel
+def scan_table_rows(cams: wp.array(dtype=HullView), table: wp.array(dtype=wp.int32)):
+    v, r = wp.tid()
+    cam = cams[v]
+    if r >= cam.cov_h:
+        return
+    row = cam.table_offset + (r + 1) * (cam.cov_w + 1)
+    acc = int(0)
+    for x in range(1, cam.cov_w + 1):
+        acc += table[row + x]
+        table[row + x] = acc
+
+
+@wp.kernel
+def scan_table_cols(cams: wp.array(dtype=HullView), table: wp.array(dtype=wp.int32)):
+    v, c = wp.tid()
+    cam = cams[v]
+    if c >= cam.cov_w:
+        return
+    acc = int(0)
+    for y in range(1, cam.cov_h + 1):
+        i = cam.table_offset + y * (cam.cov_w + 1) + c + 1
+        acc += table[i]
+        table[i] = acc
+
+
+# ---------------------------------------------------------------- classify
+
+
+@wp.kernel
+def classify_cells(
+    level: int,
+    cell_size: wp.array(dtype=wp.int32),
+    level_offset: wp.array(dtype=wp.int32),
+    level_shape: wp.array2d(dtype=wp.int32),
+    status: wp.array(dtype=wp.uint8),
+    grid_shape: wp.vec3i,
+    g2w: wp.mat44,
+    num_views: int,
+    cams: wp.array(dtype=HullView),
+    table: wp.array(dtype=wp.int32),
+):
+    a, b, c = wp.tid()
+    sy = level_shape[level, 1]
+    sz = level_shape[level, 2]
+    out = level_offset[level] + (a * sy + b) * sz + c
+    s = cell_size[level]
+    if level > 0:
+        ps = cell_size[level - 1] / s
+        py = level_shape[level - 1, 1]
+        pz = level_shape[level - 1, 2]
+        parent = status[level_offset[level - 1] + ((a / ps) * py + b / ps) * pz + c / ps]
+        if parent != wp.uint8(MIXED):
+            status[out] = parent
+            return
+    i0 = a * s
+    j0 = b * s
+    k0 = c * s
+    if i0 >= grid_shape[0] or j0 >= grid_shape[1] or k0 >= grid_shape[2]:
+        status[out] = wp.uint8(OUTSIDE)
+        return
+    # The box spanned by the voxel centres of this cell.
+    lo = wp.vec3(float(i0) + 0.5, float(j0) + 0.5, float(k0) + 0.5)
+    hi = wp.vec3(
+        float(wp.min(i0 + s, grid_shape[0])) - 0.5,
+        float(wp.min(j0 + s, grid_shape[1])) - 0.5,
+        float(wp.min(k0 + s, grid_shape[2])) - 0.5,
+    )
+    inside_ok = bool(True)
+    seen_whole = bool(False)
+    for v in range(num_views):
+        cam = cams[v]
+        umin = float(1.0e30)
+        vmin = float(1.0e30)
+        umax = float(-1.0e30)
+        vmax = float(-1.0e30)
+        behind = bool(False)
+        for corner in range(8):
+            gx = lo[0]
+            gy = lo[1]
+            gz = lo[2]
+            if corner & 1:
+                gx = hi[0]
+            if corner & 2:
+                gy = hi[1]
+            if corner & 4:
+                gz = hi[2]
+            q = project_view(cam, grid_point(g2w, gx, gy, gz))
+            if q[2] <= 1.0e-6:
+                behind = True
+            else:
+                umin = wp.min(umin, q[0] / q[2])
+                umax = wp.max(umax, q[0] / q[2])
+                vmin = wp.min(vmin, q[1] / q[2])
+                vmax = wp.max(vmax, q[1] / q[2])
+        if behind:
+            # Part of the cell is behind this camera: its projection is not the corners' hull.
+            inside_ok = False
+            continue
+        width = float(cam.width)
+        height = float(cam.height)
+        if umax < 0.0 or vmax < 0.0 or umin >= width or vmin >= height:
+            continue
+        whole = umin >= 0.0 and vmin >= 0.0 and umax < width and vmax < height
+        # Bilinear coverage at a point reads texels up to 1.5 texels away.
+        pad = 1.5 * float(1 << cam.level) + 1.0
+        counts = count_in_rect(table, cam, wp.max(umin - pad, 0.0), wp.max(vmin - pad, 0.0),
+                               wp.min(umax + pad, width), wp.min(vmax + pad, height))
+        if whole and counts[1] == 0:
+            status[out] = wp.uint8(OUTSIDE)
+            return
+        if counts[1] < counts[0]:
+            inside_ok = False
+        elif whole:
+            seen_whole = True
+    if inside_ok and seen_whole:
+        status[out] = wp.uint8(INSIDE)
+    else:
+        status[out] = wp.uint8(MIXED)
+
+
+# ---------------------------------------------------------------- finalize
+
+
+@wp.func
+def voxel_level_set(g2w: wp.mat44, gx: float, gy: float, gz: float, voxel_size: float, num_views: int,
+                    cams: wp.array(dtype=HullView), coverage: wp.array(dtype=wp.float32)):
+    p = grid_point(g2w, gx, gy, gz)
+    best = float(-1.0e30)
+    seen = bool(False)
+    for v in range(num_views):
+        cam = cams[v]
+        q = project_view(cam, p)
+        if q[2] <= 1.0e-6:
+            continue
+        u = q[0] / q[2]
+        y = q[1] / q[2]
+        if u < 0.0 or y < 0.0 or u >= float(cam.width) or y >= float(cam.height):
+            continue
+        seen = True
+        cov = coverage_at(coverage, cam, u, y)
+        f = (0.5 - cov) * float(1 << cam.level) * q[2] / (cam.focal * voxel_size)
+        best = wp.max(best, f)
+        if best >= 1.0:
+            break
+    if not seen:
+        best = 1.0
+    return wp.clamp(best, -1.0, 1.0)
+
+
+@wp.kernel
+def finalize_field(
+    i_begin: int,
+    num_levels: int,
+    cell_size: wp.array(dtype=wp.int32),
+    level_offset: wp.array(dtype=wp.int32),
+    level_shape: wp.array2d(dtype=wp.int32),
+    status: wp.array(dtype=wp.uint8),
+    g2w: wp.mat44,
+    voxel_size: float,
+    num_views: int,
+    cams: wp.array(dtype=HullView),
+    coverage: wp.array(dtype=wp.float32),
+    field: wp.array3d(dtype=wp.float32),
+    occupancy: wp.array3d(dtype=wp.uint8),
+):
+    i, j, k = wp.tid()
+    i = i + i_begin
+    for level in range(num_levels):
+        s = cell_size[level]
+        st = status[level_offset[level] + ((i / s) * level_shape[level, 1] + j / s) * level_shape[level, 2] + k / s]
+        if st == wp.uint8(INSIDE):
+            field[i, j, k] = -1.0
+            occupancy[i, j, k] = wp.uint8(1)
+            return
+        if st == wp.uint8(OUTSIDE):
+            field[i, j, k] = 1.0
+            occupancy[i, j, k] = wp.uint8(0)
+            return
+    f = voxel_level_set(g2w, float(i) + 0.5, float(j) + 0.5, float(k) + 0.5, voxel_size, num_views, cams, coverage)
+    field[i, j, k] = f
+    if f < 0.0:
+        occupancy[i, j, k] = wp.uint8(1)
+    else:
+        occupancy[i, j, k] = wp.uint8(0)
+
+
+@wp.kernel
+def brute_force_field(i_begin: int, g2w: wp.mat44, voxel_size: float, num_views: int,
+                      cams: wp.array(dtype=HullView), coverage: wp.array(dtype=wp.float32),
+                      field: wp.array3d(dtype=wp.float32)):
+    """Every voxel against every view: the bench's baseline and the classifier's check."""
+    i, j, k = wp.tid()
+    i = i + i_begin
+    field[i, j, k] = voxel_level_set(g2w, float(i) + 0.5, float(j) + 0.5, float(k) + 0.5, voxel_size,
+                                     num_views, cams, coverage)

@@ -1,0 +1,304 @@
+"""View sets from disk: our own views.json folders, Middlebury, COLMAP text models, samples."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .viewset import BACKGROUND, OBJECT, ViewSet
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr")
+
+
+def read_image(path) -> np.ndarray:
+    """An image file as float32 in [0, 1], (H, W, C) with C in 1..4 (as stored, not linearised)."""
+    from skimage import io
+
+    try:
+        img = io.imread(str(path))
+    except Exception as exc:  # imageio raises many kinds; the user needs the path
+        raise InputError(f"cannot read image {path}: {exc}") from exc
+    if img.ndim == 2:
+        img = img[..., None]
+    if img.dtype == np.uint8:
+        return img.astype(np.float32) / 255.0
+    if img.dtype == np.uint16:
+        return img.astype(np.float32) / 65535.0
+    return np.clip(img.astype(np.float32), 0.0, 1.0)
+
+
+def mask_from_image(img: np.ndarray, *, threshold: float = 0.5) -> np.ndarray:
+    """A mask image (grey or its alpha/first channel) to the 0/255/unknown convention.
+
+    Values exactly 0 or 1 are certain; a mid-grey stored value (as 128/255) stays unknown.
+    """
+    ch = img[..., 3] if img.shape[-1] == 4 else img[..., 0]
+    out = np.where(ch >= threshold, OBJECT, BACKGROUND).astype(np.uint8)
+    unknown = np.abs(ch - 128.0 / 255.0) < 0.5 / 255.0
+    out[unknown] = 128
+    return out
+
+
+def threshold_mask(img: np.ndarray, *, threshold: float, dilate: int = 0, erode: int = 0,
+                   fill_holes: bool = True) -> np.ndarray:
+    """Silhouette of an object on a dark background: brightest channel above ``threshold``,
+    then dilated and eroded by discs of the given radii (pixels)."""
+    from scipy import ndimage
+    from skimage.morphology import disk
+
+    fg = img[..., :3].max(axis=-1) > threshold
+    if dilate > 0:
+        fg = ndimage.binary_dilation(fg, structure=disk(dilate))
+    if fill_holes:
+        fg = ndimage.binary_fill_holes(fg)
+    if erode > 0:
+        fg = ndimage.binary_erosion(fg, structure=disk(erode), border_value=1)
+    return np.where(fg, OBJECT, BACKGROUND).astype(np.uint8)
+
+
+# ---------------------------------------------------------------- volrecon view-set folders
+
+
+def save_views(views: ViewSet, directory) -> Path:
+    """Write ``views`` as a view-set folder: views.json, images/*.png, masks/*.png."""
+    from skimage import io
+
+    d = Path(directory)
+    (d / "masks").mkdir(parents=True, exist_ok=True)
+    entries = []
+    for i in range(len(views)):
+        name = re.sub(r"[^A-Za-z0-9_.-]", "_", views.names[i]) or f"view{i}"
+        entry = {"name": views.names[i], "K": views.K[i].tolist(), "world_to_cam": views.world_to_cam[i].tolist(),
+                 "mask": f"masks/{name}.png"}
+        io.imsave(d / entry["mask"], views.masks[i], check_contrast=False)
+        if views.images is not None:
+            (d / "images").mkdir(exist_ok=True)
+            entry["image"] = f"images/{name}.png"
+            img8 = np.clip(np.round(views.images[i] * 255), 0, 255).astype(np.uint8)
+            io.imsave(d / entry["image"], img8, check_contrast=False)
+        entries.append(entry)
+    doc = {"format": "volrecon-views", "version": 1, "box_to_world": views.box_to_world.tolist(), "views": entries}
+    (d / "views.json").write_text(json.dumps(doc, indent=1))
+    return d
+
+
+def _load_viewset_dir(d: Path) -> ViewSet:
+    try:
+        doc = json.loads((d / "views.json").read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{d / 'views.json'} is not valid JSON: {exc}") from exc
+    entries = doc.get("views")
+    if not entries:
+        raise InputError(f"{d / 'views.json'} lists no views")
+    K, E, masks, images, names = [], [], [], [], []
+    for i, e in enumerate(entries):
+        for key in ("K", "world_to_cam", "mask"):
+            if key not in e:
+                raise InputError(f"{d / 'views.json'}: view {i} has no {key!r}")
+        K.append(e["K"])
+        E.append(e["world_to_cam"])
+        names.append(e.get("name", f"view{i}"))
+        masks.append(mask_from_image(read_image(d / e["mask"])))
+        images.append(read_image(d / e["image"])[..., :3] if "image" in e else None)
+    has_images = all(im is not None for im in images)
+    bbox = doc.get("box_to_world") or doc.get("bbox")
+    return ViewSet(K=K, world_to_cam=E, masks=masks, images=images if has_images else None, bbox=bbox, names=names)
+
+
+# ---------------------------------------------------------------- Middlebury
+
+
+def read_middlebury_par(path) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """Rows of a Middlebury ``*_par.txt``: (image name, K, world_to_cam)."""
+    rows = []
+    lines = Path(path).read_text().split("\n")
+    for n, line in enumerate(lines[1:], start=2):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != 22:
+            raise InputError(f"{path}, line {n}: expected an image name and 21 numbers, got {len(parts)} fields")
+        vals = np.array([float(x) for x in parts[1:]])
+        K = vals[:9].reshape(3, 3)
+        E = np.eye(4)
+        E[:3, :3] = vals[9:18].reshape(3, 3)
+        E[:3, 3] = vals[18:21]
+        rows.append((parts[0], K, E))
+    return rows
+
+
+def _middlebury_box(d: Path, E: np.ndarray) -> np.ndarray | tuple:
+    """The bounding box the data set's README states, grown by 5%; else one around the ring's focus."""
+    for readme in sorted(d.glob("README*")):
+        nums = re.findall(r"\(\s*(-?[\d.]+)\s+(-?[\d.]+)\s+(-?[\d.]+)\s*\)", readme.read_text(errors="replace"))
+        if len(nums) >= 2:
+            lo, hi = np.array(nums[0], float), np.array(nums[1], float)
+            pad = 0.05 * (hi - lo)
+            return (lo - pad, hi + pad)
+    # The point nearest every optical axis, and a box a third of the mean camera distance wide.
+    R, t = E[:, :3, :3], E[:, :3, 3]
+    C = -np.einsum("vji,vj->vi", R, t)
+    axes = R[:, 2, :]
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for c, a in zip(C, axes):
+        P = np.eye(3) - np.outer(a, a)
+        A += P
+        b += P @ c
+    focus = np.linalg.lstsq(A, b, rcond=None)[0]
+    half = np.linalg.norm(C - focus, axis=1).mean() / 6.0
+    return (focus - half, focus + half)
+
+
+def load_middlebury(directory, *, threshold: float = 0.19, dilate: int = 10, erode: int = 7) -> ViewSet:
+    """A Middlebury multi-view folder (``*_par.txt`` beside the photos).
+
+    Masks follow the data set's README: brightest channel above ``threshold``, dilated by
+    ``dilate`` px, holes filled, eroded by ``erode`` px. ``good_views`` on the result lists the
+    views in ``*_good_silhouette_images.txt`` when that file exists.
+    """
+    d = Path(directory)
+    pars = sorted(d.glob("*_par.txt"))
+    if not pars:
+        raise InputError(f"{d} holds no Middlebury *_par.txt file")
+    rows = read_middlebury_par(pars[0])
+    if not rows:
+        raise InputError(f"{pars[0]} lists no cameras")
+    K, E, masks, images, names = [], [], [], [], []
+    for name, k, e in rows:
+        p = d / name
+        if not p.exists():
+            raise InputError(f"{pars[0]} names {name}, which is not in {d}")
+        img = read_image(p)[..., :3]
+        if img.shape[-1] == 1:
+            img = np.repeat(img, 3, axis=-1)
+        K.append(k)
+        E.append(e)
+        names.append(name)
+        images.append(img)
+        masks.append(threshold_mask(img, threshold=threshold, dilate=dilate, erode=erode))
+    E = np.array(E)
+    views = ViewSet(K=K, world_to_cam=E, masks=masks, images=images, bbox=_middlebury_box(d, E), names=names)
+    good = sorted(d.glob("*_good_silhouette_images.txt"))
+    if good:
+        listed = set(good[0].read_text().split())
+        views.good_views = [i for i, n in enumerate(names) if n in listed or Path(n).stem in listed]
+    return views
+
+
+# ---------------------------------------------------------------- COLMAP text models
+
+
+def _quat_to_rot(qw, qx, qy, qz) -> np.ndarray:
+    q = np.array([qw, qx, qy, qz], float)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _colmap_lines(path: Path):
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            yield line
+
+
+def load_colmap(directory) -> ViewSet:
+    """A COLMAP text model: cameras.txt and images.txt at the top or in sparse/0/, photos in
+    images/, masks in masks/ as "<image name>.png". Only undistorted pinhole models are taken."""
+    d = Path(directory)
+    model = d if (d / "cameras.txt").exists() else d / "sparse" / "0"
+    if not (model / "cameras.txt").exists() or not (model / "images.txt").exists():
+        raise InputError(f"{d} has no COLMAP cameras.txt and images.txt (at the top or in sparse/0/)")
+    cams = {}
+    for line in _colmap_lines(model / "cameras.txt"):
+        p = line.split()
+        cid, kind, w, h, params = int(p[0]), p[1], int(p[2]), int(p[3]), [float(x) for x in p[4:]]
+        if kind == "SIMPLE_PINHOLE":
+            f, cx, cy = params
+            K = [[f, 0, cx], [0, f, cy], [0, 0, 1]]
+        elif kind == "PINHOLE":
+            fx, fy, cx, cy = params
+            K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
+        elif kind in ("SIMPLE_RADIAL", "RADIAL", "OPENCV") and all(abs(x) < 1e-12 for x in params[3 if kind != "OPENCV" else 4:]):
+            f = params[0]
+            fy = params[1] if kind == "OPENCV" else f
+            cx, cy = (params[2], params[3]) if kind == "OPENCV" else (params[1], params[2])
+            K = [[f, 0, cx], [0, fy, cy], [0, 0, 1]]
+        else:
+            raise InputError(f"COLMAP camera {cid} uses the {kind} model with distortion; undistort the images "
+                             f"first (colmap image_undistorter) so every camera is PINHOLE")
+        cams[cid] = (np.array(K, float), w, h)
+    lines = list(_colmap_lines(model / "images.txt"))
+    K, E, masks, images, names = [], [], [], [], []
+    for line in lines[0::2]:
+        p = line.split()
+        qw, qx, qy, qz, tx, ty, tz = (float(x) for x in p[1:8])
+        cid, name = int(p[8]), p[9]
+        if cid not in cams:
+            raise InputError(f"COLMAP image {name} refers to camera {cid}, which cameras.txt lacks")
+        k, w, h = cams[cid]
+        e = np.eye(4)
+        e[:3, :3] = _quat_to_rot(qw, qx, qy, qz)
+        e[:3, 3] = (tx, ty, tz)
+        img_path = d / "images" / name
+        if not img_path.exists():
+            raise InputError(f"COLMAP image {name} is not in {d / 'images'}")
+        img = read_image(img_path)
+        mask_path = d / "masks" / f"{name}.png"
+        if mask_path.exists():
+            mask = mask_from_image(read_image(mask_path))
+        elif img.shape[-1] == 4:
+            mask = mask_from_image(img)
+        else:
+            raise InputError(f"no mask for COLMAP image {name}: expected {mask_path} or an alpha channel")
+        rgb = img[..., :3] if img.shape[-1] >= 3 else np.repeat(img[..., :1], 3, axis=-1)
+        K.append(k); E.append(e); names.append(name); images.append(rgb); masks.append(mask)
+    bbox = None
+    pts_file = model / "points3D.txt"
+    if pts_file.exists():
+        pts = np.array([[float(x) for x in line.split()[1:4]] for line in _colmap_lines(pts_file)])
+        if len(pts) >= 8:
+            lo, hi = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
+            pad = 0.15 * (hi - lo)
+            bbox = (lo - pad, hi + pad)
+    if bbox is None:
+        bbox = _middlebury_box(Path("/nonexistent"), np.array(E))
+    return ViewSet(K=K, world_to_cam=E, masks=masks, images=images, bbox=bbox, names=names)
+
+
+# ---------------------------------------------------------------- dispatch
+
+
+def load_views(path_or_name, **options) -> ViewSet:
+    """Load views from a view-set folder, a Middlebury folder, a COLMAP model or ``sample:NAME``.
+
+    ``sample:NAME`` renders a :mod:`volrecon.synthetic` scene; options ``views`` and ``size``
+    pass through (``sample:sphere`` has 36 views of 400x300 by default).
+    """
+    s = os.fspath(path_or_name)
+    if s.startswith("sample:"):
+        from .synthetic import make_scene
+
+        return make_scene(s.split(":", 1)[1], **options)
+    d = Path(s)
+    if not d.exists():
+        raise InputError(f"{d} does not exist")
+    if d.is_file() and d.name == "views.json":
+        d = d.parent
+    if not d.is_dir():
+        raise InputError(f"{d} is not a folder of views")
+    if (d / "views.json").exists():
+        return _load_viewset_dir(d)
+    if any(d.glob("*_par.txt")):
+        return load_middlebury(d, **options)
+    if (d / "cameras.txt").exists() or (d / "sparse" / "0" / "cameras.txt").exists():
+        return load_colmap(d)
+    raise InputError(f"{d} holds neither views.json, a Middlebury *_par.txt nor a COLMAP text model")

@@ -1,0 +1,236 @@
+"""Surfaces out of level sets, their colours from the views, and PLY files."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .device import Device, warp
+from .errors import InputError
+from .grid import Grid
+from .viewset import ViewSet
+
+
+def extract_surface(field: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """Zero level of ``field`` as a closed, outward-facing triangle mesh in world coordinates.
+
+    The field is padded with an outside value so that shapes touching the box still close.
+    """
+    if not np.any(field < 0):
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
+    from skimage.measure import marching_cubes
+
+    padded = np.pad(field.astype(np.float32), 1, constant_values=1.0)
+    verts, faces, _, _ = marching_cubes(padded, level=0.0, allow_degenerate=False)
+    # Padded index p is voxel p - 1, whose centre sits at grid coordinate p - 0.5.
+    g = verts.astype(np.float64) - 0.5
+    world = g @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]
+    faces = faces.astype(np.int32)
+    if signed_volume(world, faces) < 0:
+        faces = faces[:, ::-1].copy()
+    return world.astype(np.float32), np.ascontiguousarray(faces)
+
+
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Volume enclosed by a closed mesh, positive when its normals face outward."""
+    if len(faces) == 0:
+        return 0.0
+    v = np.asarray(vertices, np.float64)
+    a, b, c = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    v = np.asarray(vertices, np.float64)
+    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    n = np.zeros_like(v)
+    for c in range(3):
+        np.add.at(n, faces[:, c], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+
+
+def depth_buffers(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, device: Device) -> list[np.ndarray]:
+    """Per view, the (H, W) depth of the nearest mesh surface (inf where the mesh is absent)."""
+    wp = warp()
+    from .hull import upload_views
+    from .kernels import raster
+
+    dv = upload_views(views, device)
+    counts = dv.sizes[:, 0].astype(np.int64) * dv.sizes[:, 1]
+    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    depth = wp.full(int(counts.sum()), np.inf, dtype=wp.float32, device=device.name)
+    if len(faces):
+        wp.launch(raster.rasterize_depth, dim=(len(views), len(faces)), device=device.name,
+                  inputs=[dv.proj, dv.image_size, wp.array(offsets, dtype=wp.int64, device=device.name),
+                          wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=device.name),
+                          wp.array(np.asarray(faces, np.int32), dtype=wp.int32, device=device.name), depth])
+    flat = depth.numpy()
+    return [flat[o:o + n].reshape(h, w) for o, n, (w, h) in zip(offsets, counts, dv.sizes)]
+
+
+def _bilinear(image: np.ndarray, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+    h, w = image.shape[:2]
+    x = np.clip(u - 0.5, 0, w - 1)
+    yy = np.clip(y - 0.5, 0, h - 1)
+    x0 = np.floor(x).astype(int)
+    y0 = np.floor(yy).astype(int)
+    x1 = np.minimum(x0 + 1, w - 1)
+    y1 = np.minimum(y0 + 1, h - 1)
+    ax = (x - x0)[:, None]
+    ay = (yy - y0)[:, None]
+    return ((image[y0, x0] * (1 - ax) + image[y0, x1] * ax) * (1 - ay)
+            + (image[y1, x0] * (1 - ax) + image[y1, x1] * ax) * ay)
+
+
+def vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depths: list[np.ndarray],
+                  *, depth_tolerance: float) -> np.ndarray | None:
+    """Colour of each vertex: the mean of the photos that see it, weighted by how squarely.
+
+    A view sees a vertex when the vertex is the nearest surface at its pixel (within
+    ``depth_tolerance``) and faces the camera. Vertices no view sees take the mean over the
+    views they project into. Colours stay sRGB-encoded, as the photos are.
+    """
+    if views.images is None or len(vertices) == 0:
+        return None
+    v = np.asarray(vertices, np.float64)
+    normals = vertex_normals(v, faces)
+    centres = views.camera_centers()
+    P = views.projection_matrices()
+    acc = np.zeros((len(v), 3))
+    weight = np.zeros(len(v))
+    fallback = np.zeros((len(v), 3))
+    fallback_n = np.zeros(len(v))
+    for i in range(len(views)):
+        q = v @ P[i, :, :3].T + P[i, :, 3]
+        z = q[:, 2]
+        front = z > 1e-9
+        u = np.where(front, q[:, 0] / np.where(front, z, 1), -1)
+        y = np.where(front, q[:, 1] / np.where(front, z, 1), -1)
+        h, w = views.masks[i].shape
+        inside = front & (u >= 0) & (y >= 0) & (u < w) & (y < h)
+        if not np.any(inside):
+            continue
+        idx = np.nonzero(inside)[0]
+        color = _bilinear(views.images[i], u[idx], y[idx])
+        fallback[idx] += color
+        fallback_n[idx] += 1
+        px = np.clip(u[idx].astype(int), 0, w - 1)
+        py = np.clip(y[idx].astype(int), 0, h - 1)
+        d = depths[i]
+        near = d[py, px]
+        for dx, dy in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            near = np.minimum(near, d[np.clip(py + dy, 0, h - 1), np.clip(px + dx, 0, w - 1)])
+        to_cam = centres[i] - v[idx]
+        to_cam /= np.linalg.norm(to_cam, axis=1, keepdims=True)
+        facing = np.einsum("ij,ij->i", normals[idx], to_cam)
+        seen = (z[idx] <= near + depth_tolerance) & (facing > 0.05)
+        wgt = np.where(seen, facing, 0.0)
+        acc[idx] += color * wgt[:, None]
+        weight[idx] += wgt
+    out = np.where(weight[:, None] > 0, acc / np.maximum(weight, 1e-12)[:, None],
+                   fallback / np.maximum(fallback_n, 1)[:, None])
+    return np.clip(out, 0, 1).astype(np.float32)
+
+
+def write_ply(path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> None:
+    """Binary little-endian PLY; colours as 8-bit sRGB."""
+    vertices = np.asarray(vertices, np.float32)
+    faces = np.asarray(faces, np.int32)
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(vertices)}",
+              "property float x", "property float y", "property float z"]
+    if colors is not None:
+        header += ["property uchar red", "property uchar green", "property uchar blue"]
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    vdtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colors is not None:
+        vdtype += [("r", "u1"), ("g", "u1"), ("b", "u1")]
+    vrec = np.empty(len(vertices), dtype=vdtype)
+    vrec["x"], vrec["y"], vrec["z"] = vertices.T
+    if colors is not None:
+        c8 = np.clip(np.round(np.asarray(colors) * 255), 0, 255).astype(np.uint8)
+        vrec["r"], vrec["g"], vrec["b"] = c8.T
+    frec = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    frec["n"] = 3
+    frec["i"] = faces
+    with open(path, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(vrec.tobytes())
+        f.write(frec.tobytes())
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def read_ply(path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and triangles of a PLY file (ASCII or binary; polygons are fanned into triangles)."""
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            raise InputError(f"{path} is not a PLY file")
+        fmt, elements = None, []
+        while True:
+            line = f.readline()
+            if not line:
+                raise InputError(f"{path}: PLY header has no end_header")
+            parts = line.decode("ascii", "replace").split()
+            if not parts:
+                continue
+            if parts[0] == "format":
+                fmt = parts[1]
+            elif parts[0] == "element":
+                elements.append((parts[1], int(parts[2]), []))
+            elif parts[0] == "property":
+                elements[-1][2].append(parts[1:])
+            elif parts[0] == "end_header":
+                break
+        body = f.read()
+    verts = faces = None
+    if fmt == "ascii":
+        tokens = body.split()
+        pos = 0
+        for name, count, props in elements:
+            rows = []
+            for _ in range(count):
+                row = []
+                for prop in props:
+                    if prop[0] == "list":
+                        n = int(tokens[pos]); pos += 1
+                        row.append([float(t) for t in tokens[pos:pos + n]]); pos += n
+                    else:
+                        row.append(float(tokens[pos])); pos += 1
+                rows.append(row)
+            if name == "vertex":
+                names = [p[-1] for p in props]
+                verts = np.array([[r[names.index(a)] for a in "xyz"] for r in rows], np.float32)
+            elif name == "face":
+                faces = _fan([np.array(r[0], np.int64) for r in rows])
+    else:
+        endian = "<" if fmt == "binary_little_endian" else ">"
+        pos = 0
+        for name, count, props in elements:
+            if all(p[0] != "list" for p in props):
+                dt = np.dtype([(p[1], endian + _PLY_TYPES[p[0]]) for p in props])
+                rec = np.frombuffer(body, dtype=dt, count=count, offset=pos)
+                pos += dt.itemsize * count
+                if name == "vertex":
+                    verts = np.stack([rec[a] for a in "xyz"], axis=1).astype(np.float32)
+                continue
+            polys = []
+            for _ in range(count):
+                for p in props:
+                    if p[0] == "list":
+                        ct, it = np.dtype(endian + _PLY_TYPES[p[1]]), np.dtype(endian + _PLY_TYPES[p[2]])
+                        n = int(np.frombuffer(body, ct, 1, pos)[0]); pos += ct.itemsize
+                        polys.append(np.frombuffer(body, it, n, pos).astype(np.int64)); pos += it.itemsize * n
+                    else:
+                        pos += np.dtype(_PLY_TYPES[p[0]]).itemsize
+            if name == "face":
+                faces = _fan(polys)
+    if verts is None or faces is None:
+        raise InputError(f"{path}: PLY needs vertex and face elements")
+    return verts, faces
+
+
+def _fan(polys) -> np.ndarray:
+    tris = [(p[0], p[i], p[i + 1]) for p in polys for i in range(1, len(p) - 1)]
+    return np.array(tris, np.int32).reshape(-1, 3)

@@ -1,0 +1,98 @@
+"""How good a reconstruction is: against the masks, and against ground truth when known."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .grid import Grid
+from .viewset import BACKGROUND, OBJECT, ViewSet
+
+
+def silhouette_iou(masks: list[np.ndarray], depths: list[np.ndarray]) -> np.ndarray:
+    """Per view, IoU of the mesh's silhouette (finite depth) with the mask's object pixels.
+
+    Unknown mask pixels are left out of both sets. A view with no object and no mesh scores 1.
+    """
+    out = np.ones(len(masks))
+    for i, (m, d) in enumerate(zip(masks, depths)):
+        known = (m == BACKGROUND) | (m == OBJECT)
+        drawn = np.isfinite(d) & known
+        obj = (m == OBJECT)
+        union = np.count_nonzero(drawn | obj)
+        if union:
+            out[i] = np.count_nonzero(drawn & obj) / union
+    return out
+
+
+def occupancy_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two boolean grids."""
+    union = np.count_nonzero(a | b)
+    return float(np.count_nonzero(a & b) / union) if union else 1.0
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, *, seed: int = 0) -> np.ndarray:
+    """``n`` points uniformly by area on a triangle mesh (deterministic for a seed)."""
+    v = np.asarray(vertices, np.float64)
+    if len(faces) == 0:
+        return np.zeros((0, 3))
+    a, b, c = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    rng = np.random.default_rng(seed)
+    tri = rng.choice(len(faces), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    return (1 - s)[:, None] * a[tri] + (s * (1 - r2))[:, None] * b[tri] + (s * r2)[:, None] * c[tri]
+
+
+def chamfer_voxels(points_a: np.ndarray, points_b: np.ndarray, voxel_size: float) -> float:
+    """Symmetric chamfer distance (mean of both directions' mean nearest distance), in voxels."""
+    from scipy.spatial import cKDTree
+
+    if len(points_a) == 0 or len(points_b) == 0:
+        return float("inf")
+    d_ab, _ = cKDTree(points_b).query(points_a)
+    d_ba, _ = cKDTree(points_a).query(points_b)
+    return float(0.5 * (d_ab.mean() + d_ba.mean()) / voxel_size)
+
+
+def occupancy_from_mesh(vertices: np.ndarray, faces: np.ndarray, grid: Grid) -> np.ndarray:
+    """Voxels whose centres lie inside a closed mesh, by crossing parity along the grid's k axis."""
+    nx, ny, nz = grid.shape
+    g = grid.to_grid(vertices)  # continuous grid coordinates
+    a, b, c = g[faces[:, 0]], g[faces[:, 1]], g[faces[:, 2]]
+    lo = np.floor(np.minimum(np.minimum(a, b), c)[:, :2] - 0.5).astype(np.int64) + 1
+    hi = np.floor(np.maximum(np.maximum(a, b), c)[:, :2] - 0.5).astype(np.int64)
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, [nx - 1, ny - 1])
+    span = np.maximum(hi - lo + 1, 0)
+    counts = span[:, 0] * span[:, 1]
+    toggles = np.zeros((nx, ny, nz + 1), np.int32)
+    tri = np.repeat(np.arange(len(faces)), counts)
+    if len(tri) == 0:
+        return np.zeros(grid.shape, bool)
+    start = np.repeat(np.cumsum(counts) - counts, counts)
+    local = np.arange(len(tri)) - start
+    ci = lo[tri, 0] + local // np.maximum(span[tri, 1], 1)
+    cj = lo[tri, 1] + local % np.maximum(span[tri, 1], 1)
+    px, py = ci + 0.5, cj + 0.5
+    A, B, C = a[tri], b[tri], c[tri]
+    d = (B[:, 0] - A[:, 0]) * (C[:, 1] - A[:, 1]) - (C[:, 0] - A[:, 0]) * (B[:, 1] - A[:, 1])
+    ok = np.abs(d) > 1e-14
+    dd = np.where(ok, d, 1.0)
+    w1 = ((px - A[:, 0]) * (C[:, 1] - A[:, 1]) - (C[:, 0] - A[:, 0]) * (py - A[:, 1])) / dd
+    w2 = ((B[:, 0] - A[:, 0]) * (py - A[:, 1]) - (px - A[:, 0]) * (B[:, 1] - A[:, 1])) / dd
+    w0 = 1 - w1 - w2
+    # Half-open tests so a column through a shared edge crosses exactly once.
+    hit = ok & (w0 >= 0) & (w1 >= 0) & (w2 >= 0) & ~((w0 == 0) & (w1 == 0)) & (w1 < 1) & (w2 < 1)
+    z = w0 * A[:, 2] + w1 * B[:, 2] + w2 * C[:, 2]
+    first = np.clip(np.ceil(z - 0.5), 0, nz).astype(np.int64)  # first voxel centre above the crossing
+    np.add.at(toggles, (ci[hit], cj[hit], first[hit]), 1)
+    return (np.cumsum(toggles, axis=2)[:, :, :nz] % 2).astype(bool)
+
+
+def surface_report(views: ViewSet, depths: list[np.ndarray], good_views=None) -> dict:
+    """Silhouette IoU min/mean over ``good_views`` (all by default), plus the per-view list."""
+    ious = silhouette_iou(views.masks, depths)
+    sel = np.arange(len(views)) if good_views is None else np.asarray(good_views, int)
+    return {"silhouette_iou_min": float(ious[sel].min()), "silhouette_iou_mean": float(ious[sel].mean()),
+            "silhouette_iou_per_view": [round(float(x), 5) for x in ious]}

@@ -1,0 +1,272 @@
+"""Analytic scenes with exact masks, shaded textured photos and ground truth; no Blender needed.
+
+Each scene is a signed distance function, ray-cast by sphere tracing in a Warp kernel (one
+source for CPU and GPU) and evaluated in numpy for ground-truth occupancy and meshes.
+
+``sphere``: a textured ball. ``torus``: a hole every silhouette shows. ``cup``: an open cup whose
+inside no silhouette shows (only stereo can), textured inside. ``relief``: a textured height field
+seen by cameras on one side only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .device import resolve_device, warp
+from .errors import InputError
+from .viewset import ViewSet
+
+wp = warp()
+wp.set_module_options({"enable_backward": False})
+
+SCENES = ("sphere", "torus", "cup", "relief")
+_KIND = {name: i for i, name in enumerate(SCENES)}
+_BOXES = {
+    "sphere": ((-0.6, -0.6, -0.6), (0.6, 0.6, 0.6)),
+    "torus": ((-0.72, -0.72, -0.3), (0.72, 0.72, 0.3)),
+    "cup": ((-0.55, -0.55, -0.45), (0.55, 0.55, 0.45)),
+    "relief": ((-0.6, -0.6, -0.35), (0.6, 0.6, 0.3)),
+}
+# Constants of the shapes, shared by the kernel and numpy.
+SPHERE_R = 0.5
+TORUS_R, TORUS_r = 0.45, 0.18
+CUP_R, CUP_WALL, CUP_Z0, CUP_Z1, CUP_FLOOR = 0.45, 0.08, -0.35, 0.35, 0.08
+RELIEF_HALF, RELIEF_BOTTOM = 0.5, -0.25
+
+
+# ---------------------------------------------------------------- shapes (Warp)
+
+
+@wp.func
+def capped_cylinder(p: wp.vec3, radius: float, z0: float, z1: float):
+    dx = wp.sqrt(p[0] * p[0] + p[1] * p[1]) - radius
+    dz = wp.max(z0 - p[2], p[2] - z1)
+    ox = wp.max(dx, 0.0)
+    oz = wp.max(dz, 0.0)
+    return wp.min(wp.max(dx, dz), 0.0) + wp.sqrt(ox * ox + oz * oz)
+
+
+@wp.func
+def relief_height(x: float, y: float):
+    return 0.1 * wp.sin(6.0 * x) * wp.cos(5.0 * y) + 0.05 * wp.sin(11.0 * x + 3.0 * y)
+
+
+@wp.func
+def scene_sdf(kind: int, p: wp.vec3):
+    if kind == 0:
+        return wp.length(p) - SPHERE_R
+    if kind == 1:
+        qx = wp.sqrt(p[0] * p[0] + p[1] * p[1]) - TORUS_R
+        return wp.sqrt(qx * qx + p[2] * p[2]) - TORUS_r
+    if kind == 2:
+        outer = capped_cylinder(p, CUP_R, CUP_Z0, CUP_Z1)
+        inner = capped_cylinder(p, CUP_R - CUP_WALL, CUP_Z0 + CUP_FLOOR, CUP_Z1 + 1.0)
+        return wp.max(outer, -inner)
+    # relief: a slab under a height field; 0.6 keeps sphere tracing safe on its slopes
+    bx = wp.max(wp.abs(p[0]) - RELIEF_HALF, wp.abs(p[1]) - RELIEF_HALF)
+    top = (p[2] - relief_height(p[0], p[1])) * 0.6
+    return wp.max(wp.max(bx, RELIEF_BOTTOM - p[2]), top)
+
+
+@wp.func
+def albedo(p: wp.vec3):
+    # Smooth, non-repeating colour texture so that patches correlate only at the right depth.
+    a = wp.sin(17.0 * p[0] + 3.0 * wp.sin(9.0 * p[2])) * wp.sin(15.0 * p[1] + 2.0 * wp.cos(11.0 * p[0]))
+    b = wp.sin(23.0 * p[2] + 5.0 * p[1]) * wp.cos(19.0 * p[0] - 7.0 * p[2])
+    return wp.vec3(0.55 + 0.35 * a, 0.5 + 0.3 * b, 0.45 + 0.25 * a * b)
+
+
+@wp.kernel
+def raycast_scene(
+    kind: int,
+    width: int,
+    height: int,
+    cam_rot: wp.array(dtype=wp.mat33),
+    cam_center: wp.array(dtype=wp.vec3),
+    k_inv: wp.array(dtype=wp.mat33),
+    light: wp.vec3,
+    masks: wp.array3d(dtype=wp.uint8),
+    images: wp.array4d(dtype=wp.float32),
+):
+    v, t = wp.tid()
+    px = t % width
+    py = t / width
+    d_cam = k_inv[v] * wp.vec3(float(px) + 0.5, float(py) + 0.5, 1.0)
+    d = wp.normalize(wp.transpose(cam_rot[v]) * d_cam)
+    o = cam_center[v]
+    # Start where the ray enters the unit ball that holds every scene.
+    b = wp.dot(o, d)
+    c = wp.dot(o, o) - 1.0
+    disc = b * b - c
+    hit = bool(False)
+    pos = o
+    if disc > 0.0:
+        tt = wp.max(-b - wp.sqrt(disc), 0.0)
+        t_end = -b + wp.sqrt(disc)
+        for step in range(400):
+            pos = o + d * tt
+            dist = scene_sdf(kind, pos)
+            if dist < 1.0e-5:
+                hit = True
+                break
+            tt = tt + dist
+            if tt > t_end:
+                break
+    if not hit:
+        masks[v, py, px] = wp.uint8(0)
+        for ch in range(3):
+            images[v, py, px, ch] = 0.0
+        return
+    e = 1.0e-4
+    n = wp.normalize(wp.vec3(
+        scene_sdf(kind, pos + wp.vec3(e, 0.0, 0.0)) - scene_sdf(kind, pos - wp.vec3(e, 0.0, 0.0)),
+        scene_sdf(kind, pos + wp.vec3(0.0, e, 0.0)) - scene_sdf(kind, pos - wp.vec3(0.0, e, 0.0)),
+        scene_sdf(kind, pos + wp.vec3(0.0, 0.0, e)) - scene_sdf(kind, pos - wp.vec3(0.0, 0.0, e))))
+    shade = 0.35 + 0.65 * wp.max(wp.dot(n, light), 0.0)
+    col = albedo(pos) * shade
+    masks[v, py, px] = wp.uint8(255)
+    for ch in range(3):
+        lin = wp.clamp(col[ch], 0.0, 1.0)
+        # sRGB encoding, as photos are stored
+        if lin <= 0.0031308:
+            images[v, py, px, ch] = 12.92 * lin
+        else:
+            images[v, py, px, ch] = 1.055 * wp.pow(lin, 1.0 / 2.4) - 0.055
+
+
+# ---------------------------------------------------------------- shapes (numpy twin)
+
+
+def _capped_cylinder_np(p, radius, z0, z1):
+    dx = np.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2) - radius
+    dz = np.maximum(z0 - p[..., 2], p[..., 2] - z1)
+    return np.minimum(np.maximum(dx, dz), 0.0) + np.hypot(np.maximum(dx, 0.0), np.maximum(dz, 0.0))
+
+
+def scene_sdf_np(name: str, p: np.ndarray) -> np.ndarray:
+    """Signed distance (negative inside) of scene ``name`` at points ``p`` (..., 3)."""
+    p = np.asarray(p, dtype=np.float64)
+    if name == "sphere":
+        return np.linalg.norm(p, axis=-1) - SPHERE_R
+    if name == "torus":
+        qx = np.hypot(p[..., 0], p[..., 1]) - TORUS_R
+        return np.hypot(qx, p[..., 2]) - TORUS_r
+    if name == "cup":
+        outer = _capped_cylinder_np(p, CUP_R, CUP_Z0, CUP_Z1)
+        inner = _capped_cylinder_np(p, CUP_R - CUP_WALL, CUP_Z0 + CUP_FLOOR, CUP_Z1 + 1.0)
+        return np.maximum(outer, -inner)
+    if name == "relief":
+        x, y, z = p[..., 0], p[..., 1], p[..., 2]
+        h = 0.1 * np.sin(6 * x) * np.cos(5 * y) + 0.05 * np.sin(11 * x + 3 * y)
+        bx = np.maximum(np.abs(x) - RELIEF_HALF, np.abs(y) - RELIEF_HALF)
+        return np.maximum(np.maximum(bx, RELIEF_BOTTOM - z), (z - h) * 0.6)
+    raise InputError(f"unknown synthetic scene {name!r}; choose one of {', '.join(SCENES)}")
+
+
+@dataclass
+class AnalyticTruth:
+    """Ground truth of an analytic scene: exact occupancy and a fine surface mesh."""
+
+    name: str
+    _mesh: tuple | None = field(default=None, repr=False)
+
+    def occupancy(self, grid) -> np.ndarray:
+        return scene_sdf_np(self.name, grid.voxel_centers()) < 0
+
+    def mesh(self, resolution: int = 192) -> tuple[np.ndarray, np.ndarray]:
+        """(vertices, faces) of the zero level at a fine sampling, outward-facing."""
+        if self._mesh is None:
+            from skimage.measure import marching_cubes
+
+            lo, hi = (np.array(b) for b in _BOXES[self.name])
+            lo, hi = lo - 0.05, hi + 0.05
+            step = (hi - lo).max() / resolution
+            axes = [np.arange(lo[i], hi[i] + step, step) for i in range(3)]
+            pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+            sdf = scene_sdf_np(self.name, pts).astype(np.float32)
+            verts, faces, _, _ = marching_cubes(sdf, level=0.0, spacing=(step, step, step))
+            self._mesh = ((verts + lo).astype(np.float32), faces[:, ::-1].astype(np.int32))
+        return self._mesh
+
+    def surface_points(self, n: int, seed: int = 0) -> np.ndarray:
+        from .metrics import sample_surface
+
+        v, f = self.mesh()
+        return sample_surface(v, f, n, seed=seed)
+
+
+# ---------------------------------------------------------------- cameras
+
+
+def look_at(center: np.ndarray, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """OpenCV world-to-camera matrix of a camera at ``center`` looking at ``target``."""
+    center = np.asarray(center, float)
+    z = np.asarray(target, float) - center
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-8:
+        x = np.cross(z, (0.0, 1.0, 0.0))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    E = np.eye(4)
+    E[:3, :3] = np.stack([x, y, z])
+    E[:3, 3] = -E[:3, :3] @ center
+    return E
+
+
+def camera_ring(num_views: int, *, one_side: bool = False, distance: float = 3.0) -> np.ndarray:
+    """Camera centres in rings around the origin: all around, or on the upper side only."""
+    elevations = np.radians([40.0, 60.0, 75.0] if one_side else [-25.0, 10.0, 40.0, 65.0])
+    per_ring = np.full(len(elevations), num_views // len(elevations))
+    per_ring[: num_views % len(elevations)] += 1
+    centres = []
+    for r, (el, count) in enumerate(zip(elevations, per_ring)):
+        for a in range(count):
+            az = 2 * np.pi * (a + 0.5 * (r % 2)) / max(count, 1)
+            centres.append(distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]))
+    return np.array(centres)
+
+
+def make_scene(name: str = "sphere", *, views: int = 36, size: tuple[int, int] = (400, 300),
+               device: str = "auto", focal_scale: float = 1.6) -> ViewSet:
+    """Render an analytic scene into a :class:`ViewSet` with ground truth.
+
+    Parameters
+    ----------
+    name : {"sphere", "torus", "cup", "relief"}
+    views : int
+        Number of cameras.
+    size : (width, height)
+        Image size in pixels.
+    device : str
+        Where to ray-cast ("auto", "cpu", "cuda:N").
+    focal_scale : float
+        Focal length in units of the image width.
+    """
+    if name not in _KIND:
+        raise InputError(f"unknown synthetic scene {name!r}; choose one of {', '.join(SCENES)}")
+    if views < 1:
+        raise InputError(f"a scene needs at least one view, got {views}")
+    width, height = int(size[0]), int(size[1])
+    dev = resolve_device(device)
+    centres = camera_ring(views, one_side=(name == "relief"))
+    E = np.stack([look_at(c) for c in centres])
+    f = focal_scale * width
+    K = np.array([[f, 0, width / 2.0], [0, f, height / 2.0], [0, 0, 1.0]])
+    Ks = np.repeat(K[None], views, axis=0)
+    masks = wp.empty((views, height, width), dtype=wp.uint8, device=dev.name)
+    images = wp.empty((views, height, width, 3), dtype=wp.float32, device=dev.name)
+    light = np.array([0.4, -0.5, 0.75])
+    light /= np.linalg.norm(light)
+    wp.launch(raycast_scene, dim=(views, width * height), device=dev.name,
+              inputs=[_KIND[name], width, height,
+                      wp.array(E[:, :3, :3].astype(np.float32), dtype=wp.mat33, device=dev.name),
+                      wp.array(centres.astype(np.float32), dtype=wp.vec3, device=dev.name),
+                      wp.array(np.linalg.inv(Ks).astype(np.float32), dtype=wp.mat33, device=dev.name),
+                      wp.vec3(*light.tolist()), masks, images])
+    m = masks.numpy()
+    im = images.numpy()
+    return ViewSet(K=Ks, world_to_cam=E, masks=list(m), images=list(im), bbox=_BOXES[name],
+                   names=[f"{name}_{i:03d}" for i in range(views)], ground_truth=AnalyticTruth(name))
