@@ -319,7 +319,7 @@ def reference_level_set(views: ViewSet, grid: Grid, levels: np.ndarray) -> np.nd
         yi1 = np.clip(y0.astype(int) + 1, 0, ch - 1)
         c = ((cov[yi0, xi0] * (1 - ax) + cov[yi0, xi1] * ax) * (1 - ay)
              + (cov[yi1, xi0] * (1 - ax) + cov[yi1, xi1] * ax) * ay)
-        f = (0.5 - c) * s * z / (focal[v] * grid.voxel_size)
+        f = (0.5 - c) * np.maximum(s * z / (focal[v] * grid.voxel_size), 2.0)
         best = np.where(ok, np.maximum(best, f), best)
         seen |= ok
     best = np.where(seen, best, 1.0)

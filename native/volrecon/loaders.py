@@ -236,9 +236,18 @@ def load_colmap(directory) -> ViewSet:
             raise InputError(f"COLMAP camera {cid} uses the {kind} model with distortion; undistort the images "
                              f"first (colmap image_undistorter) so every camera is PINHOLE")
         cams[cid] = (np.array(K, float), w, h)
-    lines = list(_colmap_lines(model / "images.txt"))
+    # Each image is a header line then a line of 2-D points, which is blank when it has none.
+    lines = [ln.strip() for ln in (model / "images.txt").read_text().splitlines() if not ln.startswith("#")]
+    headers = []
+    i = 0
+    while i < len(lines):
+        if len(lines[i].split()) >= 10:
+            headers.append(lines[i])
+            i += 2
+        else:
+            i += 1
     K, E, masks, images, names = [], [], [], [], []
-    for line in lines[0::2]:
+    for line in headers:
         p = line.split()
         qw, qx, qy, qz, tx, ty, tz = (float(x) for x in p[1:8])
         cid, name = int(p[8]), p[9]

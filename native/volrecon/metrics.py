@@ -60,8 +60,11 @@ def occupancy_from_mesh(vertices: np.ndarray, faces: np.ndarray, grid: Grid) -> 
     nx, ny, nz = grid.shape
     g = grid.to_grid(vertices)  # continuous grid coordinates
     a, b, c = g[faces[:, 0]], g[faces[:, 1]], g[faces[:, 2]]
-    lo = np.floor(np.minimum(np.minimum(a, b), c)[:, :2] - 0.5).astype(np.int64) + 1
-    hi = np.floor(np.maximum(np.maximum(a, b), c)[:, :2] - 0.5).astype(np.int64)
+    # Marching-cubes vertices sit exactly on voxel-centre columns of their own grid; a column
+    # through a vertex would cross its triangles ambiguously, so columns are nudged off them.
+    nudge = np.array([1.37e-4, 2.71e-4])
+    lo = np.floor(np.minimum(np.minimum(a, b), c)[:, :2] - 0.5 - nudge).astype(np.int64) + 1
+    hi = np.floor(np.maximum(np.maximum(a, b), c)[:, :2] - 0.5 - nudge).astype(np.int64)
     lo = np.maximum(lo, 0)
     hi = np.minimum(hi, [nx - 1, ny - 1])
     span = np.maximum(hi - lo + 1, 0)
@@ -74,7 +77,7 @@ def occupancy_from_mesh(vertices: np.ndarray, faces: np.ndarray, grid: Grid) -> 
     local = np.arange(len(tri)) - start
     ci = lo[tri, 0] + local // np.maximum(span[tri, 1], 1)
     cj = lo[tri, 1] + local % np.maximum(span[tri, 1], 1)
-    px, py = ci + 0.5, cj + 0.5
+    px, py = ci + 0.5 + nudge[0], cj + 0.5 + nudge[1]
     A, B, C = a[tri], b[tri], c[tri]
     d = (B[:, 0] - A[:, 0]) * (C[:, 1] - A[:, 1]) - (C[:, 0] - A[:, 0]) * (B[:, 1] - A[:, 1])
     ok = np.abs(d) > 1e-14

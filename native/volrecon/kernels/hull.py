@@ -7,9 +7,9 @@ classify: cells of the grid, coarse to fine, as OUTSIDE / INSIDE / MIXED by exac
 finalize: every voxel gets the clamped level-set value; only voxels in MIXED finest cells
           project into the views.
 
-The per-view level-set value is f_v = (0.5 - c_v) * 2^L_v * z / (focal_v * voxel_size), where
-c_v is the bilinear coverage at the voxel's projection: zero exactly on the silhouette edge,
-about one unit per voxel across it, so marching cubes sees a smooth surface.
+The per-view level-set value is f_v = (0.5 - c_v) * max(2^L_v * z / (focal_v * voxel_size), 2),
+where c_v is the bilinear coverage at the voxel's projection: zero exactly on the silhouette
+edge, about one unit per voxel across it, so marching cubes sees a smooth surface.
 """
 
 from ..device import warp
@@ -271,7 +271,9 @@ def voxel_level_set(g2w: wp.mat44, gx: float, gy: float, gz: float, voxel_size: 
             continue
         seen = True
         cov = coverage_at(coverage, cam, u, y)
-        f = (0.5 - cov) * float(1 << cam.level) * q[2] / (cam.focal * voxel_size)
+        # Scaled to reach +-1 before the ramp saturates, so decided cells (+-1) agree with it;
+        # scaling moves no zero crossing.
+        f = (0.5 - cov) * wp.max(float(1 << cam.level) * q[2] / (cam.focal * voxel_size), 2.0)
         best = wp.max(best, f)
         if best >= 1.0:
             break

@@ -1,0 +1,71 @@
+"""Headless runs: ``blender -b scene.blend --command volrecon ...`` and ``python -m addon ...`` (pip bpy)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import bpy
+
+import volrecon as vr
+from volrecon.mesh import write_ply
+
+from . import scene_io
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="volrecon", description="Reconstruct a mesh from a .blend's cameras")
+    p.add_argument("blend", nargs="?", help=".blend to open (default: the one Blender has open)")
+    p.add_argument("--method", default="visual_hull")
+    p.add_argument("--resolution", type=int, default=128)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--source", choices=["RENDER", "FOLDER"], default="RENDER")
+    p.add_argument("--folder", default="")
+    p.add_argument("--mask-mode", choices=["ALPHA", "MASK_FILE", "THRESHOLD"], default="ALPHA")
+    p.add_argument("--box", help="name of the box object")
+    p.add_argument("--save", help="write the .blend with the result here")
+    p.add_argument("--ply", help="write the mesh here")
+    p.add_argument("--report", help="write the report here")
+    return p
+
+
+def run(argv) -> int:
+    args = parser().parse_args(argv)
+    if args.blend:
+        bpy.ops.wm.open_mainfile(filepath=str(Path(args.blend).resolve()))
+    scene = bpy.context.scene
+    settings = getattr(scene, "volrecon", None)
+    box = args.box or (settings.box.name if settings is not None and settings.box else None)
+    options = scene_io.Options(method=args.method, resolution=args.resolution, device=args.device,
+                               source=args.source, folder=args.folder, mask_mode=args.mask_mode, box=box)
+    try:
+        obj, report = scene_io.reconstruct_scene(scene, options)
+    except vr.InputError as exc:
+        print(f"volrecon: error: {exc}", file=sys.stderr)
+        return 2
+    if args.ply:
+        me = obj.data
+        import numpy as np
+
+        co = np.empty(len(me.vertices) * 3, np.float32)
+        me.vertices.foreach_get("co", co)
+        idx = np.empty(len(me.polygons) * 3, np.int32)
+        me.polygons.foreach_get("vertices", idx)
+        write_ply(args.ply, co.reshape(-1, 3), idx.reshape(-1, 3))
+        print(f"mesh: {Path(args.ply).resolve()}")
+    if args.report:
+        Path(args.report).write_text(json.dumps(report, indent=1))
+        print(f"report: {Path(args.report).resolve()}")
+    if args.save:
+        bpy.ops.wm.save_as_mainfile(filepath=str(Path(args.save).resolve()), copy=True)
+        print(f"blend: {Path(args.save).resolve()}")
+    m = report["metrics"]
+    print(f"{obj.name}: {report['mesh']['faces']} faces, silhouette IoU min {m['silhouette_iou_min']:.4f}, "
+          f"{report['seconds']['total']:.2f} s on {report['device']}")
+    return 0
+
+
+def cli_command(argv) -> int:
+    return run(argv)

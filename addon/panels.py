@@ -1,0 +1,43 @@
+"""The Reconstruct tab of the 3D view's sidebar."""
+
+import bpy
+
+from .operators import report_of
+
+
+class VOLRECON_PT_reconstruct(bpy.types.Panel):
+    bl_label = "Reconstruct"
+    bl_idname = "VOLRECON_PT_reconstruct"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Reconstruct"
+
+    def draw(self, context):
+        s = context.scene.volrecon
+        layout = self.layout
+        layout.use_property_split = True
+        layout.prop(s, "method")
+        layout.prop(s, "resolution")
+        layout.prop(s, "box")
+        layout.prop(s, "device")
+        layout.prop(s, "source")
+        layout.prop(s, "selected_only")
+        if s.source == "FOLDER":
+            layout.prop(s, "folder")
+            layout.prop(s, "mask_mode")
+            if s.mask_mode == "THRESHOLD":
+                layout.prop(s, "threshold")
+                layout.prop(s, "dilate")
+        layout.operator("volrecon.reconstruct", icon="MESH_ICOSPHERE")
+        layout.operator("volrecon.import_middlebury", icon="OUTLINER_OB_CAMERA")
+        report = report_of(s.result)
+        if report:
+            box = layout.box()
+            box.label(text=f"{s.result.name}: {report['mesh']['faces']} faces, grid {report['grid']}")
+            m = report.get("metrics", {})
+            box.label(text=f"Silhouette IoU min {m.get('silhouette_iou_min', 0):.3f} "
+                           f"mean {m.get('silhouette_iou_mean', 0):.3f}")
+            box.label(text=f"{report['seconds']['total']:.2f} s on {report['device']}")
+
+
+CLASSES = [VOLRECON_PT_reconstruct]

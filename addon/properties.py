@@ -1,0 +1,52 @@
+"""Settings of a reconstruction, kept on the scene."""
+
+import bpy
+
+METHOD_ITEMS = [("visual_hull", "Visual Hull", "Intersection of the silhouette cones")]
+DEVICE_ITEMS = [("auto", "Auto", "CUDA when a GPU is present, else CPU"), ("cpu", "CPU", ""), ("cuda", "CUDA", "")]
+SOURCE_ITEMS = [
+    ("RENDER", "Render Cameras", "Render each camera with Cycles; the alpha channel is the mask"),
+    ("FOLDER", "Image Folder", "Photos in a folder, matched to cameras by name"),
+]
+MASK_ITEMS = [
+    ("ALPHA", "Alpha", "The photo's alpha channel"),
+    ("MASK_FILE", "Mask Image", "A mask beside each photo, named <photo>_mask.png or in masks/<photo>.png"),
+    ("THRESHOLD", "Threshold", "Bright object on a dark background: threshold, then dilate"),
+]
+
+
+def _is_mesh(self, obj):
+    return obj.type == "MESH"
+
+
+class VOLRECON_PG_settings(bpy.types.PropertyGroup):
+    method: bpy.props.EnumProperty(name="Method", items=METHOD_ITEMS, default="visual_hull")
+    resolution: bpy.props.IntProperty(name="Resolution", description="Voxels along the box's longest side",
+                                      default=128, min=8, soft_max=512)
+    box: bpy.props.PointerProperty(name="Box", type=bpy.types.Object, poll=_is_mesh,
+                                   description="A cube object bounding the object to reconstruct")
+    device: bpy.props.EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
+    source: bpy.props.EnumProperty(name="Views", items=SOURCE_ITEMS, default="RENDER")
+    selected_only: bpy.props.BoolProperty(name="Selected Cameras Only", default=False,
+                                          description="Use only the selected cameras (all cameras otherwise)")
+    folder: bpy.props.StringProperty(name="Folder", subtype="DIR_PATH")
+    mask_mode: bpy.props.EnumProperty(name="Masks", items=MASK_ITEMS, default="ALPHA")
+    threshold: bpy.props.FloatProperty(name="Threshold", default=0.19, min=0.0, max=1.0)
+    dilate: bpy.props.IntProperty(name="Dilate", default=10, min=0, soft_max=50)
+    result: bpy.props.PointerProperty(name="Result", type=bpy.types.Object,
+                                      description="The object the last run made; a new run replaces its mesh")
+
+
+CLASSES = [VOLRECON_PG_settings]
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.volrecon = bpy.props.PointerProperty(type=VOLRECON_PG_settings)
+
+
+def unregister():
+    del bpy.types.Scene.volrecon
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,280 @@
+"""Scene data to numpy and back: cameras, renders and photos in; the result mesh out.
+
+No numerics here: the camera model lives in ``volrecon.camera``, the solver in ``volrecon``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import bpy
+from mathutils import Matrix
+import numpy as np
+
+import volrecon as vr
+from volrecon.camera import (blender_from_intrinsics, intrinsics_from_blender, matrix_world_from_opencv,
+                             world_to_cam_from_blender)
+from volrecon.loaders import IMAGE_SUFFIXES, mask_from_image, read_image, read_middlebury_par, threshold_mask
+
+COLLECTION = "Reconstructions"
+REPORT_KEY = "volrecon_report"
+
+
+@dataclass
+class Options:
+    """What a run needs from the settings, as plain values (usable outside the UI)."""
+
+    method: str = "visual_hull"
+    resolution: int = 128
+    device: str = "auto"
+    source: str = "RENDER"
+    selected_only: bool = False
+    folder: str = ""
+    mask_mode: str = "ALPHA"
+    threshold: float = 0.19
+    dilate: int = 10
+    box: str | None = None
+
+    @classmethod
+    def from_settings(cls, s) -> "Options":
+        return cls(method=s.method, resolution=s.resolution, device=s.device, source=s.source,
+                   selected_only=s.selected_only, folder=bpy.path.abspath(s.folder), mask_mode=s.mask_mode,
+                   threshold=s.threshold, dilate=s.dilate, box=s.box.name if s.box else None)
+
+
+def _matrix(m) -> np.ndarray:
+    return np.array([list(row) for row in m], dtype=np.float64)
+
+
+def scene_cameras(scene, *, selected_only: bool = False) -> list:
+    cams = [o for o in scene.objects if o.type == "CAMERA" and (not selected_only or o.select_get())]
+    if not cams:
+        which = "selected cameras" if selected_only else "cameras"
+        raise vr.InputError(f"the scene {scene.name!r} has no {which}: add camera objects that see the object")
+    return sorted(cams, key=lambda o: o.name)
+
+
+def camera_model(scene, cam) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """K, world_to_cam and the render size of one camera object under the scene's render settings."""
+    d, r = cam.data, scene.render
+    K, size = intrinsics_from_blender(
+        lens=d.lens, sensor_width=d.sensor_width, sensor_height=d.sensor_height, sensor_fit=d.sensor_fit,
+        shift_x=d.shift_x, shift_y=d.shift_y, resolution_x=r.resolution_x, resolution_y=r.resolution_y,
+        percentage=r.resolution_percentage, pixel_aspect_x=r.pixel_aspect_x, pixel_aspect_y=r.pixel_aspect_y,
+        camera_type=d.type, name=cam.name)
+    return K, world_to_cam_from_blender(_matrix(cam.matrix_world)), size
+
+
+def box_matrix(scene, box_name: str | None, cameras) -> np.ndarray | tuple:
+    """The box object's matrix_world (a unit cube of +-1), or the bounds of the visible meshes."""
+    if box_name:
+        obj = scene.objects.get(box_name)
+        if obj is None:
+            raise vr.InputError(f"the box object {box_name!r} is not in the scene")
+        lo = np.array([min(c[i] for c in obj.bound_box) for i in range(3)])
+        hi = np.array([max(c[i] for c in obj.bound_box) for i in range(3)])
+        local = np.eye(4)
+        local[:3, :3] = np.diag((hi - lo) / 2)
+        local[:3, 3] = (hi + lo) / 2
+        return _matrix(obj.matrix_world) @ local
+    pts = [(_matrix(o.matrix_world) @ np.append(c, 1.0))[:3] for o in scene.objects
+           if o.type == "MESH" and o.visible_get() and not o.hide_render for c in (tuple(v) for v in o.bound_box)]
+    if not pts:
+        raise vr.InputError("no box object is set and the scene has no visible mesh to bound: set Box")
+    pts = np.array(pts)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = 0.05 * (hi - lo).max()
+    return (lo - pad, hi + pad)
+
+
+def iter_rendered_views(scene, cameras):
+    """Render each camera with Cycles on the CPU (film transparent); yields (index, image, mask).
+
+    Every render setting touched is put back afterwards, also on error or cancel.
+    """
+    r = scene.render
+    saved = dict(camera=scene.camera, engine=r.engine, film=r.film_transparent, path=r.filepath,
+                 fmt=r.image_settings.file_format, mode=r.image_settings.color_mode,
+                 depth=r.image_settings.color_depth)
+    saved_device = scene.cycles.device if hasattr(scene, "cycles") else None
+    tmp = tempfile.mkdtemp(prefix="volrecon_")
+    try:
+        r.engine = "CYCLES"
+        scene.cycles.device = "CPU"
+        r.film_transparent = True
+        r.image_settings.file_format = "PNG"
+        r.image_settings.color_mode = "RGBA"
+        r.image_settings.color_depth = "8"
+        for i, cam in enumerate(cameras):
+            scene.camera = cam
+            r.filepath = os.path.join(tmp, f"view{i:04d}.png")
+            bpy.ops.render.render(write_still=True, scene=scene.name)
+            img = read_image(r.filepath)
+            os.remove(r.filepath)
+            yield i, img[..., :3], mask_from_image(img)
+    finally:
+        scene.camera = saved["camera"]
+        r.engine, r.film_transparent, r.filepath = saved["engine"], saved["film"], saved["path"]
+        r.image_settings.file_format = saved["fmt"]
+        r.image_settings.color_mode = saved["mode"]
+        r.image_settings.color_depth = saved["depth"]
+        if saved_device is not None:
+            scene.cycles.device = saved_device
+        try:
+            os.rmdir(tmp)
+        except OSError:
+            pass
+
+
+def _find_photo(folder: Path, name: str) -> Path:
+    for suffix in IMAGE_SUFFIXES:
+        for stem in (name, name.replace(".", "_")):
+            p = folder / f"{stem}{suffix}"
+            if p.exists():
+                return p
+    raise vr.InputError(f"no photo for camera {name!r} in {folder} (expected {name}.png or .jpg)")
+
+
+def folder_view(folder: Path, cam_name: str, mask_mode: str, threshold: float, dilate: int):
+    """The photo and mask of one camera from an image folder."""
+    path = _find_photo(folder, cam_name)
+    img = read_image(path)
+    if mask_mode == "ALPHA":
+        if img.shape[-1] != 4:
+            raise vr.InputError(f"photo {path.name} has no alpha channel; choose another mask source")
+        mask = mask_from_image(img)
+    elif mask_mode == "MASK_FILE":
+        cands = [path.with_name(path.stem + "_mask.png"), folder / "masks" / f"{path.name}.png",
+                 folder / "masks" / f"{path.stem}.png"]
+        found = next((c for c in cands if c.exists()), None)
+        if found is None:
+            raise vr.InputError(f"no mask for {path.name}: looked for {', '.join(c.name for c in cands)}")
+        mask = mask_from_image(read_image(found))
+    else:
+        mask = threshold_mask(img, threshold=threshold, dilate=dilate, erode=0)
+    rgb = img[..., :3] if img.shape[-1] >= 3 else np.repeat(img[..., :1], 3, axis=-1)
+    return rgb, mask
+
+
+def iter_views(scene, options: Options):
+    """Yield progress fractions while gathering views; the last item is the ViewSet."""
+    bpy.context.view_layer.update()  # matrices of objects moved by a script are stale until then
+    cameras = scene_cameras(scene, selected_only=options.selected_only)
+    models = [camera_model(scene, c) for c in cameras]
+    box = box_matrix(scene, options.box, cameras)
+    images, masks = [None] * len(cameras), [None] * len(cameras)
+    if options.source == "RENDER":
+        for i, img, mask in iter_rendered_views(scene, cameras):
+            images[i], masks[i] = img, mask
+            yield (i + 1) / len(cameras)
+    else:
+        folder = Path(options.folder)
+        if not folder.is_dir():
+            raise vr.InputError(f"the image folder {options.folder!r} does not exist")
+        for i, cam in enumerate(cameras):
+            images[i], masks[i] = folder_view(folder, cam.name, options.mask_mode, options.threshold, options.dilate)
+            yield (i + 1) / len(cameras)
+    for i, (cam, (K, E, size)) in enumerate(zip(cameras, models)):
+        h, w = masks[i].shape
+        if (w, h) != size:
+            raise vr.InputError(f"camera {cam.name!r}: its image is {w}x{h} but the scene renders {size[0]}x{size[1]}: "
+                                f"set the output resolution to the photos' size")
+    yield vr.ViewSet(K=[m[0] for m in models], world_to_cam=[m[1] for m in models], masks=masks, images=images,
+                     bbox=box, names=[c.name for c in cameras])
+
+
+def gather_views(scene, options: Options) -> vr.ViewSet:
+    *_, views = iter_views(scene, options)
+    return views
+
+
+def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def result_to_object(scene, result: vr.Result, *, previous=None, name: str = "Reconstruction"):
+    """Put the result mesh in the scene: a new object in "Reconstructions", or a new mesh for
+    the object a previous run made (only that object is touched)."""
+    n, m = len(result.vertices), len(result.faces)
+    me = bpy.data.meshes.new(name)
+    me.vertices.add(n)
+    me.vertices.foreach_set("co", np.ascontiguousarray(result.vertices, np.float32).ravel())
+    me.loops.add(3 * m)
+    me.loops.foreach_set("vertex_index", np.ascontiguousarray(result.faces, np.int32).ravel())
+    me.polygons.add(m)
+    me.polygons.foreach_set("loop_start", np.arange(0, 3 * m, 3, dtype=np.int32))
+    if result.colors is not None:
+        attr = me.color_attributes.new("Color", "FLOAT_COLOR", "POINT")
+        rgba = np.ones((n, 4), np.float32)
+        rgba[:, :3] = _srgb_to_linear(result.colors)
+        attr.data.foreach_set("color", rgba.ravel())
+    me.update()
+    me.validate()
+    if len(me.vertices) != n or len(me.polygons) != m:
+        raise RuntimeError(f"mesh lost geometry on validation: {len(me.vertices)}/{n} vertices")
+    if previous is not None and previous.name in bpy.data.objects and previous.type == "MESH":
+        old = previous.data
+        previous.data = me
+        if old.users == 0:
+            bpy.data.meshes.remove(old)
+        obj = previous
+    else:
+        obj = bpy.data.objects.new(name, me)
+        coll = bpy.data.collections.get(COLLECTION)
+        if coll is None:
+            coll = bpy.data.collections.new(COLLECTION)
+        if coll.name not in scene.collection.children:
+            scene.collection.children.link(coll)
+        coll.objects.link(obj)
+    obj[REPORT_KEY] = json.dumps(result.report)
+    return obj
+
+
+def import_middlebury(scene, folder) -> list:
+    """Cameras of a Middlebury ``*_par.txt`` folder, each with its photo as background image."""
+    d = Path(folder)
+    pars = sorted(d.glob("*_par.txt"))
+    if not pars:
+        raise vr.InputError(f"{d} holds no Middlebury *_par.txt file")
+    rows = read_middlebury_par(pars[0])
+    coll = bpy.data.collections.get("Middlebury Cameras") or bpy.data.collections.new("Middlebury Cameras")
+    if coll.name not in scene.collection.children:
+        scene.collection.children.link(coll)
+    cams = []
+    for name, K, E in rows:
+        img = bpy.data.images.load(str(d / name), check_existing=True)
+        w, h = img.size
+        s = blender_from_intrinsics(K, (w, h))
+        data = bpy.data.cameras.new(Path(name).stem)
+        data.lens, data.sensor_width, data.sensor_fit = s["lens"], s["sensor_width"], s["sensor_fit"]
+        data.shift_x, data.shift_y = s["shift_x"], s["shift_y"]
+        data.show_background_images = True
+        bg = data.background_images.new()
+        bg.image = img
+        bg.alpha = 1.0
+        obj = bpy.data.objects.new(Path(name).stem, data)
+        M = matrix_world_from_opencv(E)
+        obj.matrix_world = Matrix(M.tolist())
+        coll.objects.link(obj)
+        cams.append(obj)
+        scene.render.resolution_x, scene.render.resolution_y = s["resolution_x"], s["resolution_y"]
+        scene.render.resolution_percentage = 100
+        scene.render.pixel_aspect_x, scene.render.pixel_aspect_y = s["pixel_aspect_x"], s["pixel_aspect_y"]
+    return cams
+
+
+def reconstruct_scene(scene, options: Options, *, progress=None, cancel=None):
+    """Scene -> views -> solver -> mesh object: the whole run, synchronously."""
+    views = gather_views(scene, options)
+    result = vr.reconstruct(views, method=options.method, resolution=options.resolution, device=options.device,
+                            progress=progress, cancel=cancel)
+    settings = getattr(scene, "volrecon", None)
+    previous = settings.result if settings is not None else None
+    obj = result_to_object(scene, result, previous=previous)
+    if settings is not None:
+        settings.result = obj
+    return obj, result.report

@@ -1,0 +1,94 @@
+"""Command line: ``python -m volrecon reconstruct ...`` and ``python -m volrecon bench ...``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _reconstruct(args) -> int:
+    import volrecon as vr
+    from volrecon import mesh, metrics
+    from volrecon.grid import make_grid
+
+    views = vr.load_views(args.input)
+    good = getattr(views, "good_views", None)
+
+    def progress(fraction, stage):
+        if not args.quiet:
+            print(f"  {fraction * 100:5.1f}%  {stage}", file=sys.stderr, flush=True)
+
+    res = vr.reconstruct(views, method=args.method, resolution=args.resolution, device=args.device,
+                         progress=progress, metrics_views=good)
+    if args.gt:
+        gv, gf = mesh.read_ply(args.gt)
+        grid = make_grid(views.box_to_world, args.resolution)
+        m = res.report["metrics"]
+        m["iou"] = metrics.occupancy_iou(res.occupancy, metrics.occupancy_from_mesh(gv, gf, grid))
+        m["chamfer_voxels"] = metrics.chamfer_voxels(metrics.sample_surface(res.vertices, res.faces, 60000, seed=1),
+                                                     metrics.sample_surface(gv, gf, 60000, seed=2), grid.voxel_size)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        mesh.write_ply(args.out, res.vertices, res.faces, res.colors)
+        print(f"mesh: {args.out}")
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(res.report, indent=1))
+        print(f"report: {args.report}")
+    m = res.report["metrics"]
+    summary = {k: m[k] for k in ("silhouette_iou_min", "silhouette_iou_mean", "iou", "chamfer_voxels") if k in m}
+    print(json.dumps({"device": res.report["device"], "grid": res.report["grid"],
+                      "seconds": round(res.report["seconds"]["total"], 3), **summary}))
+    return 0
+
+
+def _bench(args) -> int:
+    from volrecon import bench
+
+    devices = [d.strip() for d in args.device.split(",")]
+    size = tuple(int(x) for x in args.size.lower().split("x"))
+    records = bench.run(devices=devices, resolutions=[int(r) for r in args.resolutions.split(",")],
+                        views=args.views, size=size, scene=args.scene, repeats=args.repeats,
+                        baselines=not args.no_baselines)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(records, indent=1))
+        print(f"bench records: {args.json}")
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="volrecon", description="Volumetric reconstruction from calibrated views")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("reconstruct", help="reconstruct a mesh from a view set")
+    r.add_argument("input", help="view-set folder (views.json), Middlebury folder, COLMAP model or sample:NAME")
+    r.add_argument("--method", default="visual_hull")
+    r.add_argument("--resolution", type=int, default=128)
+    r.add_argument("--device", default="auto")
+    r.add_argument("--out", help="mesh .ply to write")
+    r.add_argument("--report", help="report .json to write")
+    r.add_argument("--gt", help="ground-truth mesh .ply for IoU and chamfer")
+    r.add_argument("--quiet", action="store_true")
+    b = sub.add_parser("bench", help="time the solver stages")
+    b.add_argument("--device", default="auto", help="comma-separated devices, e.g. cpu,cuda:0")
+    b.add_argument("--json", help="write the bench records here")
+    b.add_argument("--resolutions", default="128,256")
+    b.add_argument("--views", type=int, default=36)
+    b.add_argument("--size", default="1024x768")
+    b.add_argument("--scene", default="sphere")
+    b.add_argument("--repeats", type=int, default=5)
+    b.add_argument("--no-baselines", action="store_true")
+    args = p.parse_args(argv)
+    from volrecon.errors import InputError
+
+    try:
+        return _reconstruct(args) if args.command == "reconstruct" else _bench(args)
+    except InputError as exc:
+        print(f"volrecon: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,30 @@
+import sys
+
+import pytest
+
+from ..conftest import ROOT
+
+sys.path.insert(0, str(ROOT))
+bpy = pytest.importorskip("bpy", reason="the Blender tier needs pip bpy (python3.11 dev.py test installs it)")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def addon_registered():
+    import addon
+
+    addon.register()
+    yield
+    addon.unregister()
+
+
+@pytest.fixture(autouse=True)
+def empty_scene():
+    bpy.ops.wm.read_homefile(use_empty=True)
+    yield bpy.context.scene
+
+
+def snapshot(scene):
+    """What a failed or cancelled run must leave unchanged."""
+    r = scene.render
+    return (sorted(o.name for o in bpy.data.objects), sorted(m.name for m in bpy.data.meshes),
+            scene.camera.name if scene.camera else None, r.engine, r.film_transparent, r.filepath)

@@ -1,0 +1,157 @@
+"""Scene -> views -> result mesh, the operator, and bad input that must leave the scene alone."""
+
+import json
+
+import bpy
+import numpy as np
+import pytest
+
+import volrecon as vr
+from addon import scene_io
+from sample_scenes import scenes
+from volrecon import metrics
+from volrecon.grid import make_grid
+
+from ..conftest import DINO
+from .conftest import snapshot
+
+
+def _mesh_arrays(obj):
+    me = obj.data
+    me.calc_loop_triangles()
+    v = np.empty(len(me.vertices) * 3, np.float32)
+    me.vertices.foreach_get("co", v)
+    t = np.empty(len(me.loop_triangles) * 3, np.int32)
+    me.loop_triangles.foreach_get("vertices", t)
+    M = np.array(obj.matrix_world)
+    v = v.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+    return v, t.reshape(-1, 3)
+
+
+def test_blender_sphere_scene_reconstructs(empty_scene):
+    scene = scenes.build("sphere", cameras=24, size=(240, 180), samples=1)
+    obj, report = scene_io.reconstruct_scene(scene, scene_io.Options(resolution=128, box="Reconstruction Box"))
+    m = report["metrics"]
+    assert report["views"] == 24 and m["silhouette_iou_min"] >= 0.98
+    gv, gf = _mesh_arrays(scene.objects["GT"])
+    grid = make_grid(np.array(scene.objects["Reconstruction Box"].matrix_world), 128)
+    occ = metrics.occupancy_from_mesh(*_mesh_arrays(obj), grid)
+    iou = metrics.occupancy_iou(occ, metrics.occupancy_from_mesh(gv, gf, grid))
+    print(f"Blender sphere scene, 24 views 240x180, 128^3: silhouette IoU min {m['silhouette_iou_min']:.4f}, "
+          f"IoU vs GT {iou:.4f}")
+    assert iou > 0.95
+    assert obj.users_collection[0].name == "Reconstructions"
+    assert json.loads(obj[scene_io.REPORT_KEY])["grid"] == report["grid"]
+    assert "Color" in obj.data.color_attributes
+
+
+def test_running_again_replaces_only_its_own_object(empty_scene):
+    scene = scenes.build("sphere", cameras=8, size=(96, 72), samples=1)
+    bpy.ops.volrecon.reconstruct()
+    first = scene.volrecon.result
+    other = bpy.data.objects.new("UserThing", bpy.data.meshes.new("UserThing"))
+    scene.collection.objects.link(other)
+    scene.volrecon.resolution = 40
+    assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}
+    assert scene.volrecon.result == first
+    assert json.loads(first[scene_io.REPORT_KEY])["grid"] == [40, 40, 40]
+    recon = [o for o in bpy.data.objects if o.name.startswith("Reconstruction") and o.type == "MESH"
+             and o.name != "Reconstruction Box"]
+    assert recon == [first] and "UserThing" in bpy.data.objects
+
+
+def test_image_folder_source(tmp_path, empty_scene):
+    scene = scenes.build("sphere", cameras=8, size=(96, 72), samples=1)
+    views = scene_io.gather_views(scene, scene_io.Options(box="Reconstruction Box"))
+    from skimage import io
+
+    for name, img, mask in zip(views.names, views.images, views.masks):
+        rgba = np.dstack([img, mask / 255.0])
+        io.imsave(tmp_path / f"{name}.png", (rgba * 255).astype(np.uint8), check_contrast=False)
+    opts = scene_io.Options(source="FOLDER", folder=str(tmp_path), mask_mode="ALPHA", box="Reconstruction Box",
+                            resolution=48)
+    folder_views = scene_io.gather_views(scene, opts)
+    np.testing.assert_array_equal(folder_views.masks[2], views.masks[2])
+    obj, report = scene_io.reconstruct_scene(scene, opts)
+    assert report["metrics"]["silhouette_iou_min"] > 0.95
+
+
+def test_middlebury_import_reproduces_the_calibration(empty_scene):
+    cams = scene_io.import_middlebury(empty_scene, DINO)
+    assert len(cams) == 16 and cams[0].data.background_images[0].image is not None
+    ref = vr.load_views(DINO)
+    bpy.context.view_layer.update()
+    for i, cam in enumerate(cams):
+        K, E, size = scene_io.camera_model(empty_scene, cam)
+        assert size == (640, 480)
+        np.testing.assert_allclose(K, ref.K[i], rtol=1e-5, atol=1e-3)
+        np.testing.assert_allclose(E, ref.world_to_cam[i], atol=1e-5)
+
+
+# ---------------------------------------------------------------- bad input leaves the scene alone
+
+
+def _run(scene, **kw):
+    return scene_io.reconstruct_scene(scene, scene_io.Options(**kw))
+
+
+def test_no_cameras(empty_scene):
+    before = snapshot(empty_scene)
+    with pytest.raises(vr.InputError, match="no cameras"):
+        _run(empty_scene)
+    assert snapshot(empty_scene) == before
+
+
+def test_orthographic_camera_in_scene(empty_scene):
+    scene = scenes.build("sphere", cameras=4, size=(64, 48), samples=1)
+    scene.objects["Cam02"].data.type = "ORTHO"
+    before = snapshot(scene)
+    with pytest.raises(vr.InputError, match="Cam02"):
+        _run(scene, box="Reconstruction Box")
+    assert snapshot(scene) == before
+
+
+def test_wrong_size_photo(tmp_path, empty_scene):
+    scene = scenes.build("sphere", cameras=3, size=(64, 48), samples=1)
+    from skimage import io
+
+    for i in range(3):
+        w = 64 if i != 1 else 50
+        io.imsave(tmp_path / f"Cam{i:02d}.png", np.full((48, w, 4), 255, np.uint8), check_contrast=False)
+    before = snapshot(scene)
+    with pytest.raises(vr.InputError, match="Cam01.*50x48"):
+        _run(scene, source="FOLDER", folder=str(tmp_path), box="Reconstruction Box")
+    assert snapshot(scene) == before
+
+
+def test_all_masks_empty(empty_scene):
+    scene = scenes.build("sphere", cameras=3, size=(64, 48), samples=1)
+    scene.objects["GT"].hide_render = True
+    before = snapshot(scene)
+    with pytest.raises(vr.InputError, match="all masks are empty"):
+        _run(scene, box="Reconstruction Box")
+    assert snapshot(scene) == before
+
+
+def test_box_behind_every_camera_and_huge_grid(empty_scene):
+    scene = scenes.build("sphere", cameras=1, size=(64, 48), samples=1)
+    box = scene.objects["Reconstruction Box"]
+    cam = scene.objects["Cam00"]
+    box.location = cam.matrix_world.translation * 3  # beyond the camera, looking away from it
+    box.scale = (0.1, 0.1, 0.1)
+    before = snapshot(scene)
+    with pytest.raises(vr.InputError, match="behind every camera"):
+        _run(scene, box=box.name)
+    box.location = (0, 0, 0)
+    box.scale = (0.75, 0.75, 0.75)
+    with pytest.raises(vr.InputError, match="needs a 5000x5000x5000 grid"):
+        _run(scene, box=box.name, resolution=5000)
+    assert snapshot(scene)[:2] == before[:2]
+
+
+def test_cancel_leaves_nothing(empty_scene):
+    scene = scenes.build("sphere", cameras=4, size=(64, 48), samples=1)
+    before = snapshot(scene)
+    with pytest.raises(vr.Cancelled):
+        scene_io.reconstruct_scene(scene, scene_io.Options(box="Reconstruction Box"), cancel=lambda: True)
+    assert snapshot(scene) == before

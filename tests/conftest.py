@@ -1,0 +1,10 @@
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+DINO = SHARED / "data" / "middlebury" / "dinoSparseRing"
+# Tests run against the working tree's solver, installed or not.
+sys.path.insert(0, str(ROOT / "native"))
+os.environ.setdefault("VOLRECON_KERNEL_CACHE", str(Path.home() / ".cache" / "volrecon" / "warp"))

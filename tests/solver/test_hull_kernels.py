@@ -1,0 +1,71 @@
+"""Every hull kernel against its plain numpy reference, on every device present."""
+
+import numpy as np
+import pytest
+
+from volrecon import hull
+from volrecon.device import resolve_device
+from volrecon.grid import make_grid
+from volrecon.synthetic import make_scene
+from volrecon.viewset import ViewSet
+
+
+def _small_views(seed):
+    rng = np.random.default_rng(seed)
+    vs = make_scene("torus", views=7, size=(96, 72), device="cpu")
+    masks = [m.copy() for m in vs.masks]
+    # Unknown blocks and a view cut at the border exercise every branch of the kernels.
+    masks[1][10:30, 20:50] = 128
+    masks[2][:, :30] = 0
+    E = vs.world_to_cam.copy()
+    E[3, :3, 3] += rng.normal(0, 0.3, 3)
+    return ViewSet(K=vs.K, world_to_cam=E, masks=masks, images=vs.images, bbox=vs.bbox)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_coverage_and_table_match_numpy(device, seed):
+    views = _small_views(seed)
+    dev = resolve_device(device)
+    grid = make_grid(views.box_to_world, 40)
+    levels = hull.coverage_levels(views, grid, hull.check_box_in_view(views, grid))
+    levels[0] = 0  # level 0 is exact pixels: the reference must agree there too
+    pyr = hull.build_pyramid(views, hull.upload_views(views, dev), levels)
+    cov = pyr.coverage.numpy()
+    table = pyr.table.numpy()
+    cams = pyr.cams.numpy()
+    for v in range(len(views)):
+        ref = hull.reference_coverage(views.masks[v], int(levels[v]))
+        h, w = ref.shape
+        got = cov[cams["cov_offset"][v]: cams["cov_offset"][v] + h * w].reshape(h, w)
+        np.testing.assert_allclose(got, ref, atol=1e-6)
+        s = 1 << int(levels[v])
+        sat = np.zeros((h + 1, w + 1), np.int64)
+        sat[1:, 1:] = np.cumsum(np.cumsum(np.rint(ref * s * s), 0), 1)
+        got_t = table[cams["table_offset"][v]: cams["table_offset"][v] + (h + 1) * (w + 1)].reshape(h + 1, w + 1)
+        np.testing.assert_array_equal(got_t, sat)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_level_set_matches_numpy_and_coarse_to_fine_matches_brute_force(device, seed):
+    views = _small_views(seed)
+    dev = resolve_device(device)
+    grid = make_grid(views.box_to_world, 40)
+    levels = hull.coverage_levels(views, grid, hull.check_box_in_view(views, grid))
+    dv = hull.upload_views(views, dev)
+    pyr = hull.build_pyramid(views, dv, levels)
+    brute, _, _ = hull.carve(dv, pyr, grid, brute_force=True)
+    brute = brute.numpy()
+    ref = hull.reference_level_set(views, grid, levels)
+    np.testing.assert_allclose(brute, ref, atol=2e-4)
+    field, occ, _ = hull.carve(dv, pyr, grid)
+    field, occ = field.numpy(), occ.numpy().view(bool)
+    # The coarse passes may only decide cells whose every voxel the brute force saturates.
+    np.testing.assert_allclose(field, brute, atol=1e-5)
+    np.testing.assert_array_equal(occ, field < 0)
+    assert occ.any() and not occ.all()
+
+
+def test_cell_sizes_cover_grid():
+    assert hull.cell_sizes((128, 128, 128)) == [16, 4]
+    assert hull.cell_sizes((512, 300, 200)) == [64, 16, 4]
+    assert hull.cell_sizes((20, 20, 20)) == [4]

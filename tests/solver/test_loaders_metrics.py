@@ -1,0 +1,127 @@
+"""Loaders, metrics and the command line."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import volrecon as vr
+from volrecon import metrics
+from volrecon.grid import make_grid
+from volrecon.loaders import _quat_to_rot
+from volrecon.synthetic import make_scene
+
+from ..conftest import DINO, ROOT
+
+
+def test_view_set_folder_round_trip(tmp_path, sphere_views):
+    vr.save_views(sphere_views, tmp_path)
+    back = vr.load_views(tmp_path)
+    np.testing.assert_allclose(back.K, sphere_views.K)
+    np.testing.assert_allclose(back.world_to_cam, sphere_views.world_to_cam)
+    np.testing.assert_array_equal(back.masks[3], sphere_views.masks[3])
+    np.testing.assert_allclose(back.images[3], sphere_views.images[3], atol=0.5 / 255 + 1e-6)
+    np.testing.assert_allclose(back.box_to_world, sphere_views.box_to_world)
+
+
+def test_colmap_text_model(tmp_path, sphere_views):
+    from skimage import io
+
+    (tmp_path / "sparse" / "0").mkdir(parents=True)
+    (tmp_path / "images").mkdir()
+    (tmp_path / "masks").mkdir()
+    cams, imgs = ["# camera list"], ["# image list"]
+    for i in range(4):
+        K = sphere_views.K[i]
+        w, h = sphere_views.image_sizes[i]
+        cams.append(f"{i + 1} PINHOLE {w} {h} {K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}")
+        R, t = sphere_views.world_to_cam[i, :3, :3], sphere_views.world_to_cam[i, :3, 3]
+        # rotation matrix -> quaternion (w, x, y, z)
+        qw = np.sqrt(max(1 + np.trace(R), 1e-12)) / 2
+        q = [qw, (R[2, 1] - R[1, 2]) / (4 * qw), (R[0, 2] - R[2, 0]) / (4 * qw), (R[1, 0] - R[0, 1]) / (4 * qw)]
+        name = f"img{i}.png"
+        imgs.append(f"{i + 1} {' '.join(map(str, q))} {' '.join(map(str, t))} {i + 1} {name}")
+        imgs.append("")
+        io.imsave(tmp_path / "images" / name, (sphere_views.images[i] * 255).astype(np.uint8), check_contrast=False)
+        io.imsave(tmp_path / "masks" / f"{name}.png", sphere_views.masks[i], check_contrast=False)
+    (tmp_path / "sparse" / "0" / "cameras.txt").write_text("\n".join(cams) + "\n")
+    (tmp_path / "sparse" / "0" / "images.txt").write_text("\n".join(imgs) + "\n")
+    views = vr.load_views(tmp_path)
+    assert len(views) == 4 and views.names[2] == "img2.png"
+    np.testing.assert_allclose(views.world_to_cam, sphere_views.world_to_cam[:4], atol=1e-9)
+    np.testing.assert_array_equal(views.masks[1], sphere_views.masks[1])
+
+
+def test_colmap_distortion_is_refused(tmp_path):
+    (tmp_path / "cameras.txt").write_text("1 OPENCV 10 10 5 5 5 5 0.1 0 0 0\n")
+    (tmp_path / "images.txt").write_text("")
+    with pytest.raises(vr.InputError, match="distortion"):
+        vr.load_views(tmp_path)
+
+
+def test_quaternion_is_a_rotation():
+    R = _quat_to_rot(0.3, -0.2, 0.5, 0.7)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+
+
+def test_middlebury_cameras_project_the_dino_box():
+    views = vr.load_views(DINO)
+    assert views.image_sizes[0] == [640, 480]
+    lo = np.array([-0.061897, -0.018874, -0.057845])
+    hi = np.array([0.010897, 0.068227, 0.015495])
+    c = np.append((lo + hi) / 2, 1.0)
+    for v in range(len(views)):
+        q = views.projection_matrices()[v] @ c
+        u, y = q[:2] / q[2]
+        assert 0 <= u < 640 and 0 <= y < 480 and q[2] > 0
+        assert views.masks[v][int(y), int(u)] == 255
+
+
+def test_unknown_folder_is_a_clear_error(tmp_path):
+    with pytest.raises(vr.InputError, match="neither views.json"):
+        vr.load_views(tmp_path)
+    with pytest.raises(vr.InputError, match="does not exist"):
+        vr.load_views(tmp_path / "nope")
+
+
+def test_occupancy_from_mesh_matches_analytic_sphere():
+    truth = make_scene("sphere", views=1, size=(16, 12), device="cpu").ground_truth
+    v, f = truth.mesh()
+    grid = make_grid(np.diag([0.6, 0.6, 0.6, 1.0]), 48)
+    got = metrics.occupancy_from_mesh(v, f, grid)
+    assert metrics.occupancy_iou(got, truth.occupancy(grid)) > 0.99
+
+
+def test_chamfer_and_iou_basics():
+    pts = np.random.default_rng(0).random((500, 3))
+    assert metrics.chamfer_voxels(pts, pts, 0.1) == 0.0
+    assert metrics.chamfer_voxels(pts, pts + [0.05, 0, 0], 0.1) == pytest.approx(0.5, abs=0.05)
+    a = np.zeros((4, 4, 4), bool)
+    a[:2] = True
+    b = np.zeros_like(a)
+    b[1:3] = True
+    assert metrics.occupancy_iou(a, b) == pytest.approx(1 / 3)
+
+
+def test_cli_reconstruct_writes_mesh_and_report(tmp_path):
+    out, rep = tmp_path / "m.ply", tmp_path / "r.json"
+    env = {"PYTHONPATH": str(ROOT / "native")}
+    import os
+
+    env = {**os.environ, **env}
+    r = subprocess.run([sys.executable, "-m", "volrecon", "reconstruct", "sample:sphere", "--resolution", "40",
+                        "--device", "cpu", "--out", str(out), "--report", str(rep), "--quiet"],
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr
+    report = json.loads(rep.read_text())
+    assert report["method"] == "visual_hull" and report["grid"] == [40, 40, 40]
+    assert report["metrics"]["silhouette_iou_min"] > 0.95
+    from volrecon.mesh import read_ply
+
+    v, f = read_ply(out)
+    assert len(f) == report["mesh"]["faces"] and len(v) == report["mesh"]["vertices"]
+    r = subprocess.run([sys.executable, "-m", "volrecon", "reconstruct", str(tmp_path / "none")],
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 2 and "does not exist" in r.stderr

@@ -1,0 +1,47 @@
+"""The depth rasteriser against a plain numpy point-in-triangle reference."""
+
+import numpy as np
+
+from volrecon import mesh
+from volrecon.device import resolve_device
+from volrecon.synthetic import look_at
+from volrecon.viewset import ViewSet
+
+
+def _reference_depth(K, E, size, vertices, faces):
+    w, h = size
+    ys, xs = np.mgrid[0:h, 0:w] + 0.5
+    depth = np.full((h, w), np.inf)
+    q = (vertices @ E[:3, :3].T + E[:3, 3]) @ K.T
+    uv, z = q[:, :2] / q[:, 2:], q[:, 2]
+    for f in faces:
+        (ax, ay), (bx, by), (cx, cy) = uv[f]
+        area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        w0 = ((cx - bx) * (ys - by) - (cy - by) * (xs - bx)) / area
+        w1 = ((ax - cx) * (ys - cy) - (ay - cy) * (xs - cx)) / area
+        w2 = 1 - w0 - w1
+        inside = (w0 >= -1e-6) & (w1 >= -1e-6) & (w2 >= -1e-6)
+        zz = 1.0 / (w0 / z[f[0]] + w1 / z[f[1]] + w2 / z[f[2]])
+        depth = np.where(inside, np.minimum(depth, zz), depth)
+    return depth
+
+
+def test_depth_buffer_matches_numpy(device):
+    rng = np.random.default_rng(3)
+    # A cube, randomly turned, seen from two cameras.
+    c = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * 0.3
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.int32)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    verts = (c @ q.T).astype(np.float32)
+    K = np.array([[90.0, 0, 40], [0, 90.0, 30], [0, 0, 1]])
+    E = np.stack([look_at([2.0, 0.5, 0.7]), look_at([-0.4, -2.2, 1.0])])
+    views = ViewSet(K=[K, K], world_to_cam=E, masks=[np.full((60, 80), 255, np.uint8)] * 2, bbox=((-1,) * 3, (1,) * 3))
+    got = mesh.depth_buffers(views, verts, faces, resolve_device(device))
+    for i in range(2):
+        ref = _reference_depth(K, E[i], (80, 60), verts.astype(np.float64), faces)
+        # Pixel centres that sit exactly on an edge may fall either way: allow a handful.
+        assert np.count_nonzero(np.isfinite(got[i]) != np.isfinite(ref)) <= 3
+        both = np.isfinite(got[i]) & np.isfinite(ref)
+        assert both.sum() > 500
+        np.testing.assert_allclose(got[i][both], ref[both], rtol=1e-4)
