@@ -1,8 +1,9 @@
 #!/usr/bin/env python3.11
 """Project entry points that set themselves up: ``python3.11 dev.py demo`` and ``python3.11 dev.py test``.
 
-The first run makes .venv and installs requirements.txt and the solver (editable); later runs
-reuse it while requirements.txt is unchanged.
+The first run makes .venv and installs requirements.txt; later runs reuse it while that file is
+unchanged. The solver runs from native/ on PYTHONPATH, so the extension test can check that an
+installed extension brings its own copy.
 """
 
 import hashlib
@@ -20,7 +21,7 @@ PY = VENV / ("Scripts/python.exe" if os.name == "nt" else "bin/python")
 def ensure_env() -> None:
     if sys.version_info[:2] != (3, 11):
         sys.exit(f"volrecon needs Python 3.11 (Blender's), this is {sys.version.split()[0]}: run it with python3.11")
-    req = (ROOT / "requirements.txt").read_bytes() + (ROOT / "native" / "pyproject.toml").read_bytes()
+    req = (ROOT / "requirements.txt").read_bytes()
     stamp = VENV / ".volrecon-installed"
     digest = hashlib.sha256(req).hexdigest()
     if stamp.exists() and stamp.read_text() == digest and PY.exists():
@@ -31,7 +32,6 @@ def ensure_env() -> None:
     pip = [str(PY), "-m", "pip", "install", "--disable-pip-version-check", "-q"]
     print("installing requirements into .venv (first run takes a few minutes: bpy is large)", flush=True)
     subprocess.run(pip + ["-r", str(ROOT / "requirements.txt")], check=True)
-    subprocess.run(pip + ["--no-deps", "-e", str(ROOT / "native")], check=True)
     stamp.write_text(digest)
 
 

@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# On the GPU machine (no Blender, Python 3.12, numpy 2): the solver tests on every device
+# present, then the visual-hull bench. Results land in $OUT.
+set -uo pipefail
+export PYTHONPATH="native${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
+export VOLRECON_KERNEL_CACHE=/tmp/volrecon-kernels
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+python3 -c "import numpy, skimage, scipy; print('numpy', numpy.__version__, 'skimage', skimage.__version__)"
+python3 -m pytest tests/solver -q -p no:cacheprovider -x 2>&1 | tee "$OUT/tests_gpu.log" | tail -5
+python3 -m volrecon bench --device "${BENCH_DEVICES:-cuda:0}" --resolutions "${BENCH_RES:-128,256,512}" \
+    --repeats 20 --json "$OUT/bench_gpu.json" 2>&1 | grep -v "^Module\|took" | tee "$OUT/bench_gpu.log"
