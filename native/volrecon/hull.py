@@ -164,7 +164,7 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray) -> Pyrami
 
 
 def launch_slabs(kernel, shape, device: Device, inputs_for) -> None:
-    """Launch ``kernel`` over ``shape`` split into slabs along i, one per CPU core.
+    """Launch ``kernel`` over ``shape`` split into slabs along its first axis, one per CPU core.
 
     Warp runs a CPU launch on one thread and releases the GIL while it runs, so slabs on a
     thread pool use every core; on a GPU it is one launch. ``inputs_for(i_begin)`` builds the
@@ -181,7 +181,7 @@ def launch_slabs(kernel, shape, device: Device, inputs_for) -> None:
     def run(b):
         lo, hi = bounds[b], bounds[b + 1]
         if hi > lo:
-            wp.launch(kernel, dim=(int(hi - lo), shape[1], shape[2]), device=device.name, inputs=inputs_for(int(lo)))
+            wp.launch(kernel, dim=(int(hi - lo),) + tuple(shape[1:]), device=device.name, inputs=inputs_for(int(lo)))
 
     with ThreadPoolExecutor(workers) as pool:
         list(pool.map(run, range(workers)))

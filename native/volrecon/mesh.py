@@ -48,23 +48,71 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
 
 
-def depth_buffers(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, device: Device) -> list[np.ndarray]:
-    """Per view, the (H, W) depth of the nearest mesh surface (inf where the mesh is absent)."""
+def _pixel_offsets(sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    counts = sizes[:, 0].astype(np.int64) * sizes[:, 1]
+    return np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64), counts
+
+
+def depth_buffers(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, device: Device,
+                  *, keep_on_device: bool = False):
+    """Per view, the (H, W) depth of the nearest mesh surface (inf where the mesh is absent).
+
+    With ``keep_on_device`` the flat device array is returned too, for :func:`vertex_colors`.
+    """
     wp = warp()
-    from .hull import upload_views
+    from .hull import launch_slabs, upload_views
     from .kernels import raster
 
     dv = upload_views(views, device)
-    counts = dv.sizes[:, 0].astype(np.int64) * dv.sizes[:, 1]
-    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    offsets, counts = _pixel_offsets(dv.sizes)
     depth = wp.full(int(counts.sum()), np.inf, dtype=wp.float32, device=device.name)
     if len(faces):
-        wp.launch(raster.rasterize_depth, dim=(len(views), len(faces)), device=device.name,
-                  inputs=[dv.proj, dv.image_size, wp.array(offsets, dtype=wp.int64, device=device.name),
-                          wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=device.name),
-                          wp.array(np.asarray(faces, np.int32), dtype=wp.int32, device=device.name), depth])
+        offsets_d = wp.array(offsets, dtype=wp.int64, device=device.name)
+        verts_d = wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=device.name)
+        faces_d = wp.array(np.asarray(faces, np.int32), dtype=wp.int32, device=device.name)
+        launch_slabs(raster.rasterize_depth, (len(views), len(faces)), device,
+                     lambda v0: [v0, dv.proj, dv.image_size, offsets_d, verts_d, faces_d, depth])
     flat = depth.numpy()
-    return [flat[o:o + n].reshape(h, w) for o, n, (w, h) in zip(offsets, counts, dv.sizes)]
+    maps = [flat[o:o + n].reshape(h, w) for o, n, (w, h) in zip(offsets, counts, dv.sizes)]
+    return (maps, depth) if keep_on_device else maps
+
+
+def _device_images(views: ViewSet, device: Device):
+    """All photos as one flat array of RGB on ``device`` (cached per view set)."""
+    key = ("device_images", device.name)
+    if key not in views._cache:
+        wp = warp()
+        flat = np.concatenate([im.reshape(-1, 3) for im in views.images]).astype(np.float32, copy=False)
+        views._cache[key] = wp.array(flat, dtype=wp.vec3, device=device.name)
+    return views._cache[key]
+
+
+def vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depth, device: Device,
+                  *, depth_tolerance: float) -> np.ndarray | None:
+    """Colour of each vertex: the mean of the photos that see it, weighted by how squarely.
+
+    A view sees a vertex when the vertex is the nearest surface at its pixel (within
+    ``depth_tolerance``, from the flat device ``depth`` of :func:`depth_buffers`) and faces the
+    camera. Colours stay sRGB-encoded, as the photos are.
+    """
+    if views.images is None or len(vertices) == 0:
+        return None
+    wp = warp()
+    from .hull import launch_slabs, upload_views
+    from .kernels import raster
+
+    dv = upload_views(views, device)
+    offsets, _ = _pixel_offsets(dv.sizes)
+    dev = device.name
+    args = [len(views), dv.proj, dv.image_size,
+            wp.array(views.camera_centers().astype(np.float32), dtype=wp.vec3, device=dev), depth,
+            wp.array(offsets, dtype=wp.int64, device=dev), _device_images(views, device),
+            wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=dev),
+            wp.array(vertex_normals(vertices, faces).astype(np.float32), dtype=wp.vec3, device=dev),
+            float(depth_tolerance)]
+    colors = wp.empty(len(vertices), dtype=wp.vec3, device=dev)
+    launch_slabs(raster.vertex_colors, (len(vertices),), device, lambda i0: [i0] + args + [colors])
+    return np.clip(colors.numpy(), 0, 1).astype(np.float32)
 
 
 def _bilinear(image: np.ndarray, u: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -81,16 +129,9 @@ def _bilinear(image: np.ndarray, u: np.ndarray, y: np.ndarray) -> np.ndarray:
             + (image[y1, x0] * (1 - ax) + image[y1, x1] * ax) * ay)
 
 
-def vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depths: list[np.ndarray],
-                  *, depth_tolerance: float) -> np.ndarray | None:
-    """Colour of each vertex: the mean of the photos that see it, weighted by how squarely.
-
-    A view sees a vertex when the vertex is the nearest surface at its pixel (within
-    ``depth_tolerance``) and faces the camera. Vertices no view sees take the mean over the
-    views they project into. Colours stay sRGB-encoded, as the photos are.
-    """
-    if views.images is None or len(vertices) == 0:
-        return None
+def reference_vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depths: list[np.ndarray],
+                            *, depth_tolerance: float) -> np.ndarray:
+    """Numpy twin of the ``vertex_colors`` kernel (for tests)."""
     v = np.asarray(vertices, np.float64)
     normals = vertex_normals(v, faces)
     centres = views.camera_centers()
@@ -106,10 +147,7 @@ def vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depth
         u = np.where(front, q[:, 0] / np.where(front, z, 1), -1)
         y = np.where(front, q[:, 1] / np.where(front, z, 1), -1)
         h, w = views.masks[i].shape
-        inside = front & (u >= 0) & (y >= 0) & (u < w) & (y < h)
-        if not np.any(inside):
-            continue
-        idx = np.nonzero(inside)[0]
+        idx = np.nonzero(front & (u >= 0) & (y >= 0) & (u < w) & (y < h))[0]
         color = _bilinear(views.images[i], u[idx], y[idx])
         fallback[idx] += color
         fallback_n[idx] += 1
@@ -122,12 +160,11 @@ def vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depth
         to_cam = centres[i] - v[idx]
         to_cam /= np.linalg.norm(to_cam, axis=1, keepdims=True)
         facing = np.einsum("ij,ij->i", normals[idx], to_cam)
-        seen = (z[idx] <= near + depth_tolerance) & (facing > 0.05)
-        wgt = np.where(seen, facing, 0.0)
+        wgt = np.where((z[idx] <= near + depth_tolerance) & (facing > 0.05), facing, 0.0)
         acc[idx] += color * wgt[:, None]
         weight[idx] += wgt
     out = np.where(weight[:, None] > 0, acc / np.maximum(weight, 1e-12)[:, None],
-                   fallback / np.maximum(fallback_n, 1)[:, None])
+                   np.where(fallback_n[:, None] > 0, fallback / np.maximum(fallback_n, 1)[:, None], 0.5))
     return np.clip(out, 0, 1).astype(np.float32)
 
 

@@ -83,10 +83,11 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
         raise InputError("the visual hull is empty: no voxel lies inside every view's silhouette "
                          "(check that the box holds the object and the masks are not inverted)")
     with clock.stage("colors"):
-        depths = mesh.depth_buffers(views, vertices, faces, dev)
+        depths, depth_flat = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True)
         vcolors = None
         if colors:
-            vcolors = mesh.vertex_colors(views, vertices, faces, depths, depth_tolerance=1.5 * grid.voxel_size)
+            vcolors = mesh.vertex_colors(views, vertices, faces, depth_flat, dev,
+                                         depth_tolerance=1.5 * grid.voxel_size)
     with clock.stage("metrics"):
         report_metrics = metrics.surface_report(views, depths, metrics_views)
         if views.ground_truth is not None:

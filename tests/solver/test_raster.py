@@ -45,3 +45,22 @@ def test_depth_buffer_matches_numpy(device):
         both = np.isfinite(got[i]) & np.isfinite(ref)
         assert both.sum() > 500
         np.testing.assert_allclose(got[i][both], ref[both], rtol=1e-4)
+
+
+
+def test_vertex_colors_match_numpy(device):
+    from volrecon.grid import make_grid
+    from volrecon.hull import reference_level_set, coverage_levels, check_box_in_view
+    from volrecon.synthetic import make_scene
+
+    views = make_scene("cup", views=9, size=(120, 90), device="cpu")
+    grid = make_grid(views.box_to_world, 32)
+    field = reference_level_set(views, grid, coverage_levels(views, grid, check_box_in_view(views, grid)))
+    verts, faces = mesh.extract_surface(field, grid)
+    dev = resolve_device(device)
+    maps, flat = mesh.depth_buffers(views, verts, faces, dev, keep_on_device=True)
+    got = mesh.vertex_colors(views, verts, faces, flat, dev, depth_tolerance=1.5 * grid.voxel_size)
+    ref = mesh.reference_vertex_colors(views, verts, faces, maps, depth_tolerance=1.5 * grid.voxel_size)
+    # float32 kernel vs float64 numpy: a vertex exactly at the depth tolerance may flip a view.
+    close = np.abs(got - ref).max(axis=1) < 1e-3
+    assert close.mean() > 0.99

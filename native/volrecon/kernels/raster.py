@@ -17,6 +17,7 @@ def edge(ax: float, ay: float, bx: float, by: float, px: float, py: float):
 
 @wp.kernel
 def rasterize_depth(
+    v_begin: int,
     proj: wp.array2d(dtype=wp.float32),
     image_size: wp.array2d(dtype=wp.int32),
     depth_offset: wp.array(dtype=wp.int64),
@@ -25,6 +26,7 @@ def rasterize_depth(
     depth: wp.array(dtype=wp.float32),
 ):
     v, f = wp.tid()
+    v = v + v_begin
     us = wp.vec3()
     ys = wp.vec3()
     zs = wp.vec3()
@@ -61,3 +63,80 @@ def rasterize_depth(
             if w0 >= tol and w1 >= tol and w2 >= tol:
                 inv = (w0 / zs[0] + w1 / zs[1] + w2 / zs[2]) / wp.abs(area)
                 wp.atomic_min(depth, base + wp.int64(py * width + px), 1.0 / inv)
+
+
+@wp.func
+def sample_rgb(images: wp.array(dtype=wp.vec3), base: wp.int64, width: int, height: int, u: float, y: float):
+    x = wp.clamp(u - 0.5, 0.0, float(width - 1))
+    yy = wp.clamp(y - 0.5, 0.0, float(height - 1))
+    x0 = int(wp.floor(x))
+    y0 = int(wp.floor(yy))
+    x1 = wp.min(x0 + 1, width - 1)
+    y1 = wp.min(y0 + 1, height - 1)
+    ax = x - float(x0)
+    ay = yy - float(y0)
+    c00 = images[base + wp.int64(y0 * width + x0)]
+    c10 = images[base + wp.int64(y0 * width + x1)]
+    c01 = images[base + wp.int64(y1 * width + x0)]
+    c11 = images[base + wp.int64(y1 * width + x1)]
+    return (c00 * (1.0 - ax) + c10 * ax) * (1.0 - ay) + (c01 * (1.0 - ax) + c11 * ax) * ay
+
+
+@wp.kernel
+def vertex_colors(
+    i_begin: int,
+    num_views: int,
+    proj: wp.array2d(dtype=wp.float32),
+    image_size: wp.array2d(dtype=wp.int32),
+    centres: wp.array(dtype=wp.vec3),
+    depth: wp.array(dtype=wp.float32),
+    pixel_offset: wp.array(dtype=wp.int64),
+    images: wp.array(dtype=wp.vec3),
+    vertices: wp.array(dtype=wp.vec3),
+    normals: wp.array(dtype=wp.vec3),
+    depth_tolerance: float,
+    colors: wp.array(dtype=wp.vec3),
+):
+    """Mean of the photos where a vertex is the nearest surface and faces the camera, weighted
+    by how squarely; vertices no view sees take the mean over the views they project into."""
+    i = wp.tid() + i_begin
+    p = vertices[i]
+    n = normals[i]
+    acc = wp.vec3()
+    weight = float(0.0)
+    fallback = wp.vec3()
+    count = float(0.0)
+    for v in range(num_views):
+        x = proj[v, 0] * p[0] + proj[v, 1] * p[1] + proj[v, 2] * p[2] + proj[v, 3]
+        y = proj[v, 4] * p[0] + proj[v, 5] * p[1] + proj[v, 6] * p[2] + proj[v, 7]
+        z = proj[v, 8] * p[0] + proj[v, 9] * p[1] + proj[v, 10] * p[2] + proj[v, 11]
+        if z <= 1.0e-9:
+            continue
+        u = x / z
+        yy = y / z
+        w = image_size[v, 0]
+        h = image_size[v, 1]
+        if u < 0.0 or yy < 0.0 or u >= float(w) or yy >= float(h):
+            continue
+        base = pixel_offset[v]
+        c = sample_rgb(images, base, w, h, u, yy)
+        fallback = fallback + c
+        count = count + 1.0
+        px = wp.clamp(int(u), 0, w - 1)
+        py = wp.clamp(int(yy), 0, h - 1)
+        near = depth[base + wp.int64(py * w + px)]
+        # The nearest surface over a plus-shaped neighbourhood: vertices sit on silhouette edges.
+        near = wp.min(near, depth[base + wp.int64(py * w + wp.max(px - 1, 0))])
+        near = wp.min(near, depth[base + wp.int64(py * w + wp.min(px + 1, w - 1))])
+        near = wp.min(near, depth[base + wp.int64(wp.max(py - 1, 0) * w + px)])
+        near = wp.min(near, depth[base + wp.int64(wp.min(py + 1, h - 1) * w + px)])
+        facing = wp.dot(n, wp.normalize(centres[v] - p))
+        if z <= near + depth_tolerance and facing > 0.05:
+            acc = acc + c * facing
+            weight = weight + facing
+    if weight > 0.0:
+        colors[i] = acc / weight
+    elif count > 0.0:
+        colors[i] = fallback / count
+    else:
+        colors[i] = wp.vec3(0.5, 0.5, 0.5)
