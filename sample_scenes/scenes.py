@@ -21,7 +21,6 @@ def _clear():
 
 def _material(name):
     mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
     bsdf = nodes.get("Principled BSDF")
     noise = nodes.new("ShaderNodeTexNoise")

@@ -294,31 +294,20 @@ def reference_coverage(mask: np.ndarray, level: int) -> np.ndarray:
 
 def reference_level_set(views: ViewSet, grid: Grid, levels: np.ndarray) -> np.ndarray:
     """Numpy twin of ``voxel_level_set`` on every voxel (small grids only)."""
+    from .mesh import bilinear, project_points
+
     pts = grid.voxel_centers().reshape(-1, 3)
     P = views.projection_matrices()
     focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1])
     best = np.full(len(pts), -np.inf)
     seen = np.zeros(len(pts), bool)
     for v in range(len(views)):
-        q = pts @ P[v, :, :3].T + P[v, :, 3]
-        z = q[:, 2]
-        ok = z > 1e-6
-        u = np.where(ok, q[:, 0] / np.where(ok, z, 1), -1)
-        y = np.where(ok, q[:, 1] / np.where(ok, z, 1), -1)
+        u, y, z, ok = project_points(P[v], pts, z_min=1e-6)
         w, h = views.image_sizes[v]
         ok &= (u >= 0) & (y >= 0) & (u < w) & (y < h)
         cov = reference_coverage(views.masks[v], int(levels[v]))
         s = float(1 << int(levels[v]))
-        tx, ty = u / s - 0.5, y / s - 0.5
-        x0, y0 = np.floor(tx), np.floor(ty)
-        ax, ay = tx - x0, ty - y0
-        ch, cw = cov.shape
-        xi0 = np.clip(x0.astype(int), 0, cw - 1)
-        xi1 = np.clip(x0.astype(int) + 1, 0, cw - 1)
-        yi0 = np.clip(y0.astype(int), 0, ch - 1)
-        yi1 = np.clip(y0.astype(int) + 1, 0, ch - 1)
-        c = ((cov[yi0, xi0] * (1 - ax) + cov[yi0, xi1] * ax) * (1 - ay)
-             + (cov[yi1, xi0] * (1 - ax) + cov[yi1, xi1] * ax) * ay)
+        c = bilinear(cov, u / s - 0.5, y / s - 0.5)
         f = (0.5 - c) * np.maximum(s * z / (focal[v] * grid.voxel_size), 2.0)
         best = np.where(ok, np.maximum(best, f), best)
         seen |= ok

@@ -115,16 +115,28 @@ def vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depth
     return np.clip(colors.numpy(), 0, 1).astype(np.float32)
 
 
-def _bilinear(image: np.ndarray, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+def project_points(P: np.ndarray, points: np.ndarray, *, z_min: float):
+    """Pixel (u, y), depth z and an in-front flag of world points through a 3x4 matrix; points
+    behind ``z_min`` get u = y = -1 (outside every image)."""
+    q = points @ P[:, :3].T + P[:, 3]
+    z = q[:, 2]
+    front = z > z_min
+    safe = np.where(front, z, 1.0)
+    return np.where(front, q[:, 0] / safe, -1.0), np.where(front, q[:, 1] / safe, -1.0), z, front
+
+
+def bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a (H, W) or (H, W, C) array at texel coordinates (centres at integers),
+    the edge texels repeated beyond the border: the numpy twin of the kernels' sampling."""
     h, w = image.shape[:2]
-    x = np.clip(u - 0.5, 0, w - 1)
-    yy = np.clip(y - 0.5, 0, h - 1)
-    x0 = np.floor(x).astype(int)
-    y0 = np.floor(yy).astype(int)
-    x1 = np.minimum(x0 + 1, w - 1)
-    y1 = np.minimum(y0 + 1, h - 1)
-    ax = (x - x0)[:, None]
-    ay = (yy - y0)[:, None]
+    x0f, y0f = np.floor(x), np.floor(y)
+    ax, ay = x - x0f, y - y0f
+    x0 = np.clip(x0f.astype(int), 0, w - 1)
+    x1 = np.clip(x0f.astype(int) + 1, 0, w - 1)
+    y0 = np.clip(y0f.astype(int), 0, h - 1)
+    y1 = np.clip(y0f.astype(int) + 1, 0, h - 1)
+    if image.ndim == 3:
+        ax, ay = ax[:, None], ay[:, None]
     return ((image[y0, x0] * (1 - ax) + image[y0, x1] * ax) * (1 - ay)
             + (image[y1, x0] * (1 - ax) + image[y1, x1] * ax) * ay)
 
@@ -141,14 +153,10 @@ def reference_vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndar
     fallback = np.zeros((len(v), 3))
     fallback_n = np.zeros(len(v))
     for i in range(len(views)):
-        q = v @ P[i, :, :3].T + P[i, :, 3]
-        z = q[:, 2]
-        front = z > 1e-9
-        u = np.where(front, q[:, 0] / np.where(front, z, 1), -1)
-        y = np.where(front, q[:, 1] / np.where(front, z, 1), -1)
+        u, y, z, front = project_points(P[i], v, z_min=1e-9)
         h, w = views.masks[i].shape
         idx = np.nonzero(front & (u >= 0) & (y >= 0) & (u < w) & (y < h))[0]
-        color = _bilinear(views.images[i], u[idx], y[idx])
+        color = bilinear(views.images[i], np.clip(u[idx] - 0.5, 0, w - 1), np.clip(y[idx] - 0.5, 0, h - 1))
         fallback[idx] += color
         fallback_n[idx] += 1
         px = np.clip(u[idx].astype(int), 0, w - 1)

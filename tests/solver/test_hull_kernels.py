@@ -22,14 +22,20 @@ def _small_views(seed):
     return ViewSet(K=vs.K, world_to_cam=E, masks=masks, images=vs.images, bbox=vs.bbox)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_coverage_and_table_match_numpy(device, seed):
+def _prepared(seed, device, *, level_zero=False):
     views = _small_views(seed)
     dev = resolve_device(device)
     grid = make_grid(views.box_to_world, 40)
     levels = hull.coverage_levels(views, grid, hull.check_box_in_view(views, grid))
-    levels[0] = 0  # level 0 is exact pixels: the reference must agree there too
-    pyr = hull.build_pyramid(views, hull.upload_views(views, dev), levels)
+    if level_zero:
+        levels[0] = 0  # level 0 is exact pixels: the reference must agree there too
+    dv = hull.upload_views(views, dev)
+    return views, grid, levels, dv, hull.build_pyramid(views, dv, levels)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_coverage_and_table_match_numpy(device, seed):
+    views, grid, levels, dv, pyr = _prepared(seed, device, level_zero=True)
     cov = pyr.coverage.numpy()
     table = pyr.table.numpy()
     cams = pyr.cams.numpy()
@@ -47,12 +53,7 @@ def test_coverage_and_table_match_numpy(device, seed):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_level_set_matches_numpy_and_coarse_to_fine_matches_brute_force(device, seed):
-    views = _small_views(seed)
-    dev = resolve_device(device)
-    grid = make_grid(views.box_to_world, 40)
-    levels = hull.coverage_levels(views, grid, hull.check_box_in_view(views, grid))
-    dv = hull.upload_views(views, dev)
-    pyr = hull.build_pyramid(views, dv, levels)
+    views, grid, levels, dv, pyr = _prepared(seed, device)
     brute, _, _ = hull.carve(dv, pyr, grid, brute_force=True)
     brute = brute.numpy()
     ref = hull.reference_level_set(views, grid, levels)

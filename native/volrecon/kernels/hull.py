@@ -13,6 +13,7 @@ edge, about one unit per voxel across it, so marching cubes sees a smooth surfac
 """
 
 from ..device import warp
+from .common import bilerp
 
 wp = warp()
 wp.set_module_options({"enable_backward": False})
@@ -87,7 +88,7 @@ def coverage_at(coverage: wp.array(dtype=wp.float32), cam: HullView, u: float, y
     c10 = coverage[base + y0 * w + x1]
     c01 = coverage[base + y1 * w + x0]
     c11 = coverage[base + y1 * w + x1]
-    return (c00 * (1.0 - ax) + c10 * ax) * (1.0 - ay) + (c01 * (1.0 - ax) + c11 * ax) * ay
+    return bilerp(c00, c10, c01, c11, ax, ay)
 
 
 # ---------------------------------------------------------------- prepare

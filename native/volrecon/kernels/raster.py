@@ -5,6 +5,7 @@ vertex (for vertex colours).
 """
 
 from ..device import warp
+from .common import bilerp, project_row_major
 
 wp = warp()
 wp.set_module_options({"enable_backward": False})
@@ -31,15 +32,12 @@ def rasterize_depth(
     ys = wp.vec3()
     zs = wp.vec3()
     for c in range(3):
-        p = vertices[faces[f, c]]
-        x = proj[v, 0] * p[0] + proj[v, 1] * p[1] + proj[v, 2] * p[2] + proj[v, 3]
-        y = proj[v, 4] * p[0] + proj[v, 5] * p[1] + proj[v, 6] * p[2] + proj[v, 7]
-        z = proj[v, 8] * p[0] + proj[v, 9] * p[1] + proj[v, 10] * p[2] + proj[v, 11]
-        if z <= 1.0e-6:
+        q = project_row_major(proj, v, vertices[faces[f, c]])
+        if q[2] <= 1.0e-6:
             return
-        us[c] = x / z
-        ys[c] = y / z
-        zs[c] = z
+        us[c] = q[0] / q[2]
+        ys[c] = q[1] / q[2]
+        zs[c] = q[2]
     width = image_size[v, 0]
     height = image_size[v, 1]
     x0 = wp.max(int(wp.floor(wp.min(us[0], wp.min(us[1], us[2])) - 0.5)), 0)
@@ -79,7 +77,7 @@ def sample_rgb(images: wp.array(dtype=wp.vec3), base: wp.int64, width: int, heig
     c10 = images[base + wp.int64(y0 * width + x1)]
     c01 = images[base + wp.int64(y1 * width + x0)]
     c11 = images[base + wp.int64(y1 * width + x1)]
-    return (c00 * (1.0 - ax) + c10 * ax) * (1.0 - ay) + (c01 * (1.0 - ax) + c11 * ax) * ay
+    return bilerp(c00, c10, c01, c11, ax, ay)
 
 
 @wp.kernel
@@ -107,13 +105,12 @@ def vertex_colors(
     fallback = wp.vec3()
     count = float(0.0)
     for v in range(num_views):
-        x = proj[v, 0] * p[0] + proj[v, 1] * p[1] + proj[v, 2] * p[2] + proj[v, 3]
-        y = proj[v, 4] * p[0] + proj[v, 5] * p[1] + proj[v, 6] * p[2] + proj[v, 7]
-        z = proj[v, 8] * p[0] + proj[v, 9] * p[1] + proj[v, 10] * p[2] + proj[v, 11]
+        q = project_row_major(proj, v, p)
+        z = q[2]
         if z <= 1.0e-9:
             continue
-        u = x / z
-        yy = y / z
+        u = q[0] / z
+        yy = q[1] / z
         w = image_size[v, 0]
         h = image_size[v, 1]
         if u < 0.0 or yy < 0.0 or u >= float(w) or yy >= float(h):

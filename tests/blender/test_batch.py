@@ -1,0 +1,39 @@
+"""The headless entries: ``python -m addon scene.blend ...`` and the register_cli_command handler."""
+
+import json
+import os
+import subprocess
+import sys
+
+import bpy
+
+from addon import cli
+from sample_scenes import scenes
+
+from ..conftest import ROOT
+
+
+def test_python_m_addon_on_a_blend(tmp_path, empty_scene):
+    scenes.build("sphere", cameras=8, size=(96, 72), samples=1)
+    scene_file = tmp_path / "in.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(scene_file))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "native")])}
+    r = subprocess.run([sys.executable, "-m", "addon", str(scene_file), "--resolution", "40",
+                        "--save", str(tmp_path / "out.blend"), "--ply", str(tmp_path / "out.ply"),
+                        "--report", str(tmp_path / "r.json")], capture_output=True, text=True, env=env,
+                       cwd=ROOT, timeout=900)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["grid"] == [40, 40, 40] and report["metrics"]["silhouette_iou_min"] > 0.95
+    assert (tmp_path / "out.ply").stat().st_size > 1000
+    # The saved file holds the result, and the input .blend is untouched.
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "out.blend"))
+    assert "Reconstructions" in bpy.data.collections and bpy.data.collections["Reconstructions"].objects
+    bpy.ops.wm.open_mainfile(filepath=str(scene_file))
+    assert "Reconstructions" not in bpy.data.collections
+
+
+def test_cli_command_handler_reports_bad_input(empty_scene, capsys):
+    # What `blender -b x.blend --command volrecon ...` calls: an empty scene has no cameras.
+    assert cli.cli_command(["--resolution", "32"]) == 2
+    assert "no cameras" in capsys.readouterr().err
