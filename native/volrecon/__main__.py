@@ -47,7 +47,12 @@ def _reconstruct(args) -> int:
 def _bench(args) -> int:
     from volrecon import bench
 
-    devices = [d.strip() for d in args.device.split(",")]
+    if args.device == "all":
+        from volrecon.device import available_devices
+
+        devices = available_devices()
+    else:
+        devices = [d.strip() for d in args.device.split(",")]
     size = tuple(int(x) for x in args.size.lower().split("x"))
     records = bench.run(devices=devices, resolutions=[int(r) for r in args.resolutions.split(",")],
                         views=args.views, size=size, scene=args.scene, repeats=args.repeats,
@@ -72,7 +77,7 @@ def main(argv=None) -> int:
     r.add_argument("--gt", help="ground-truth mesh .ply for IoU and chamfer")
     r.add_argument("--quiet", action="store_true")
     b = sub.add_parser("bench", help="time the solver stages")
-    b.add_argument("--device", default="auto", help="comma-separated devices, e.g. cpu,cuda:0")
+    b.add_argument("--device", default="all", help="'all' (every device present) or a list, e.g. cpu,cuda:0")
     b.add_argument("--json", help="write the bench records here")
     b.add_argument("--resolutions", default="128,256")
     b.add_argument("--views", type=int, default=36)

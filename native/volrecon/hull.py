@@ -138,16 +138,14 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray) -> Pyrami
     proj = np.zeros((len(views), 4, 4), np.float32)
     proj[:, :3] = views.projection_matrices()
     focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1])
-    cams = []
-    for v in range(len(views)):
-        c = k.HullView()
-        c.proj = wp.mat44(*proj[v].ravel().tolist())
-        c.width, c.height = int(dv.sizes[v, 0]), int(dv.sizes[v, 1])
-        c.focal = float(focal[v])
-        c.level = int(levels[v])
-        c.cov_offset, c.cov_w, c.cov_h = int(cov_offset[v]), int(cov_dims[v, 0]), int(cov_dims[v, 1])
-        c.table_offset = int(table_offset[v])
-        cams.append(c)
+    # One structured array and one copy: building Warp structs field by field costs ~1 ms.
+    cams = np.zeros(len(views), dtype=np.dtype(k.HullView.numpy_dtype()))
+    cams["proj"] = proj
+    cams["width"], cams["height"] = dv.sizes[:, 0], dv.sizes[:, 1]
+    cams["focal"] = focal
+    cams["level"] = levels
+    cams["cov_offset"], cams["cov_w"], cams["cov_h"] = cov_offset, cov_dims[:, 0], cov_dims[:, 1]
+    cams["table_offset"] = table_offset
     pyr = Pyramid(
         cams=wp.array(cams, dtype=k.HullView, device=dev),
         coverage=wp.empty(int(cov_counts.sum()), dtype=wp.float32, device=dev),
@@ -208,6 +206,24 @@ class HullField:
     stats: dict
 
 
+_LEVEL_TABLES: dict = {}
+
+
+def _cell_levels(shape, device: Device):
+    """Cell sizes, per-level offsets and shapes for a grid, with their device copies (cached)."""
+    key = (tuple(shape), device.name)
+    if key not in _LEVEL_TABLES:
+        wp = warp()
+        sizes = cell_sizes(shape)
+        level_shape = np.array([[-(-n // s) for n in shape] for s in sizes], np.int32)
+        counts = level_shape.prod(axis=1)
+        level_offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+        on_device = tuple(wp.array(a, dtype=wp.int32, device=device.name)
+                          for a in (np.array(sizes, np.int32), level_offset, level_shape))
+        _LEVEL_TABLES[key] = (sizes, level_offset, level_shape, on_device)
+    return _LEVEL_TABLES[key]
+
+
 def _grid_mat44(grid: Grid):
     wp = warp()
     return wp.mat44(*grid.grid_to_world.astype(np.float32).ravel().tolist())
@@ -227,14 +243,8 @@ def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = Fals
         launch_slabs(k.brute_force_field, shape, dv.device,
                      lambda i0: [i0, g2w, float(grid.voxel_size)] + view_args + [field])
         return field, None, None
-    sizes = cell_sizes(shape)
-    level_shape = np.array([[-(-n // s) for n in shape] for s in sizes], np.int32)
-    counts = level_shape.prod(axis=1)
-    level_offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
-    status = wp.empty(int(counts.sum()), dtype=wp.uint8, device=dev)
-    cell_size = wp.array(np.array(sizes, np.int32), dtype=wp.int32, device=dev)
-    level_offset_d = wp.array(level_offset, dtype=wp.int32, device=dev)
-    level_shape_d = wp.array(level_shape, dtype=wp.int32, device=dev)
+    sizes, level_offset, level_shape, (cell_size, level_offset_d, level_shape_d) = _cell_levels(shape, dv.device)
+    status = wp.empty(int(level_shape.prod(axis=1).sum()), dtype=wp.uint8, device=dev)
     for level in range(len(sizes)):
         wp.launch(k.classify_cells, dim=tuple(int(x) for x in level_shape[level]), device=dev,
                   inputs=[level, cell_size, level_offset_d, level_shape_d, status, wp.vec3i(*shape), g2w,
