@@ -6,7 +6,6 @@ from __future__ import annotations
 import sys
 
 import bpy
-import numpy as np
 from mathutils import Matrix
 
 from volrecon.camera import matrix_world_from_opencv

@@ -12,6 +12,7 @@ import numpy as np
 from . import hull
 from .device import resolve_device, warp
 from .grid import make_grid
+from .resident import upload_views
 from .timing import StageClock, device_peak_bytes, host_peak_bytes
 
 
@@ -81,7 +82,7 @@ def bench_visual_hull(views, resolution: int, device: str, *, repeats: int = 5, 
     hull.visual_hull(views, grid, dev, cold)
     near = hull.check_box_in_view(views, grid)
     levels = hull.coverage_levels(views, grid, near)
-    dv = hull.upload_views(views, dev)
+    dv = upload_views(views, dev)
     holder = {}
 
     def prepare():

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+
+import numpy as np
 
 from .errors import InputError
 
@@ -84,3 +87,27 @@ def resolve_device(requested: str = "auto") -> Device:
             raise InputError(f"device {requested!r} is not present; CUDA devices here: {sorted(names) or 'none'}")
         return Device(req, f"{req} {names[req].name}")
     raise InputError(f"unknown device {requested!r}: use 'auto', 'cpu', 'cuda' or 'cuda:N'")
+
+
+def launch_slabs(kernel, shape, device: Device, inputs_for) -> None:
+    """Launch ``kernel`` over ``shape`` split into slabs along its first axis, one per CPU core.
+
+    Warp runs a CPU launch on one thread and releases the GIL while it runs, so slabs on a
+    thread pool use every core; on a GPU it is one launch. ``inputs_for(i_begin)`` builds the
+    argument list of the slab that starts at row ``i_begin``.
+    """
+    wp = warp()
+    nx = shape[0]
+    workers = 1 if device.is_cuda else max(1, min(os.cpu_count() or 1, nx))
+    if workers == 1:
+        wp.launch(kernel, dim=tuple(shape), device=device.name, inputs=inputs_for(0))
+        return
+    bounds = np.linspace(0, nx, workers + 1).astype(int)
+
+    def run(b):
+        lo, hi = bounds[b], bounds[b + 1]
+        if hi > lo:
+            wp.launch(kernel, dim=(int(hi - lo),) + tuple(shape[1:]), device=device.name, inputs=inputs_for(int(lo)))
+
+    with ThreadPoolExecutor(workers) as pool:
+        list(pool.map(run, range(workers)))

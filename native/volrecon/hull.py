@@ -7,60 +7,20 @@ every view.
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
-from .device import Device, warp
+from .device import Device, launch_slabs, warp
 from .errors import InputError
 from .grid import Grid
+from .resident import DeviceViews, upload_views
+from .sampling import bilinear, project_points
 from .viewset import BACKGROUND, ViewSet
 
 MAX_COVERAGE_LEVEL = 12
 # Coverage texel edge in voxel footprints, at the box's nearest point to each camera.
 COVERAGE_TEXEL_VOXELS = 1.0
-
-
-@dataclass
-class DeviceViews:
-    """The view set's cameras and masks resident on one device (cached per view set)."""
-
-    device: Device
-    num_views: int
-    proj: object
-    image_size: object
-    focal: object
-    masks: object
-    mask_offset: object
-    sizes: np.ndarray  # host copy, (V, 2) width, height
-
-
-def upload_views(views: ViewSet, device: Device) -> DeviceViews:
-    """Copy cameras and masks to ``device`` once per view set."""
-    key = ("device_views", device.name)
-    if key in views._cache:
-        return views._cache[key]
-    wp = warp()
-    proj = views.projection_matrices().reshape(len(views), 12).astype(np.float32)
-    sizes = np.array(views.image_sizes, dtype=np.int32)
-    focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1]).astype(np.float32)
-    counts = sizes[:, 0].astype(np.int64) * sizes[:, 1]
-    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-    flat = np.concatenate([m.ravel() for m in views.masks])
-    dv = DeviceViews(
-        device=device,
-        num_views=len(views),
-        proj=wp.array(proj, dtype=wp.float32, device=device.name),
-        image_size=wp.array(sizes, dtype=wp.int32, device=device.name),
-        focal=wp.array(focal, dtype=wp.float32, device=device.name),
-        masks=wp.array(flat, dtype=wp.uint8, device=device.name),
-        mask_offset=wp.array(offsets, dtype=wp.int64, device=device.name),
-        sizes=sizes,
-    )
-    views._cache[key] = dv
-    return dv
 
 
 def check_box_in_view(views: ViewSet, grid: Grid) -> np.ndarray:
@@ -159,30 +119,6 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray) -> Pyrami
     wp.launch(k.scan_table_cols, dim=(dv.num_views, int(cov_dims[:, 0].max())), device=dev,
               inputs=[pyr.cams, pyr.table])
     return pyr
-
-
-def launch_slabs(kernel, shape, device: Device, inputs_for) -> None:
-    """Launch ``kernel`` over ``shape`` split into slabs along its first axis, one per CPU core.
-
-    Warp runs a CPU launch on one thread and releases the GIL while it runs, so slabs on a
-    thread pool use every core; on a GPU it is one launch. ``inputs_for(i_begin)`` builds the
-    argument list of the slab that starts at row ``i_begin``.
-    """
-    wp = warp()
-    nx = shape[0]
-    workers = 1 if device.is_cuda else max(1, min(os.cpu_count() or 1, nx))
-    if workers == 1:
-        wp.launch(kernel, dim=tuple(shape), device=device.name, inputs=inputs_for(0))
-        return
-    bounds = np.linspace(0, nx, workers + 1).astype(int)
-
-    def run(b):
-        lo, hi = bounds[b], bounds[b + 1]
-        if hi > lo:
-            wp.launch(kernel, dim=(int(hi - lo),) + tuple(shape[1:]), device=device.name, inputs=inputs_for(int(lo)))
-
-    with ThreadPoolExecutor(workers) as pool:
-        list(pool.map(run, range(workers)))
 
 
 def cell_sizes(shape: tuple[int, int, int]) -> list[int]:
@@ -304,7 +240,6 @@ def reference_coverage(mask: np.ndarray, level: int) -> np.ndarray:
 
 def reference_level_set(views: ViewSet, grid: Grid, levels: np.ndarray) -> np.ndarray:
     """Numpy twin of ``voxel_level_set`` on every voxel (small grids only)."""
-    from .mesh import bilinear, project_points
 
     pts = grid.voxel_centers().reshape(-1, 3)
     P = views.projection_matrices()

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .device import Device, warp
+from .device import Device, launch_slabs, warp
 from .errors import InputError
 from .grid import Grid
+from .resident import upload_views
+from .sampling import bilinear, project_points
 from .viewset import ViewSet
 
 
@@ -60,7 +62,6 @@ def depth_buffers(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, devic
     With ``keep_on_device`` the flat device array is returned too, for :func:`vertex_colors`.
     """
     wp = warp()
-    from .hull import launch_slabs, upload_views
     from .kernels import raster
 
     dv = upload_views(views, device)
@@ -98,7 +99,6 @@ def vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depth
     if views.images is None or len(vertices) == 0:
         return None
     wp = warp()
-    from .hull import launch_slabs, upload_views
     from .kernels import raster
 
     dv = upload_views(views, device)
@@ -113,32 +113,6 @@ def vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depth
     colors = wp.empty(len(vertices), dtype=wp.vec3, device=dev)
     launch_slabs(raster.vertex_colors, (len(vertices),), device, lambda i0: [i0] + args + [colors])
     return np.clip(colors.numpy(), 0, 1).astype(np.float32)
-
-
-def project_points(P: np.ndarray, points: np.ndarray, *, z_min: float):
-    """Pixel (u, y), depth z and an in-front flag of world points through a 3x4 matrix; points
-    behind ``z_min`` get u = y = -1 (outside every image)."""
-    q = points @ P[:, :3].T + P[:, 3]
-    z = q[:, 2]
-    front = z > z_min
-    safe = np.where(front, z, 1.0)
-    return np.where(front, q[:, 0] / safe, -1.0), np.where(front, q[:, 1] / safe, -1.0), z, front
-
-
-def bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of a (H, W) or (H, W, C) array at texel coordinates (centres at integers),
-    the edge texels repeated beyond the border: the numpy twin of the kernels' sampling."""
-    h, w = image.shape[:2]
-    x0f, y0f = np.floor(x), np.floor(y)
-    ax, ay = x - x0f, y - y0f
-    x0 = np.clip(x0f.astype(int), 0, w - 1)
-    x1 = np.clip(x0f.astype(int) + 1, 0, w - 1)
-    y0 = np.clip(y0f.astype(int), 0, h - 1)
-    y1 = np.clip(y0f.astype(int) + 1, 0, h - 1)
-    if image.ndim == 3:
-        ax, ay = ax[:, None], ay[:, None]
-    return ((image[y0, x0] * (1 - ax) + image[y0, x1] * ax) * (1 - ay)
-            + (image[y1, x0] * (1 - ax) + image[y1, x1] * ax) * ay)
 
 
 def reference_vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depths: list[np.ndarray],

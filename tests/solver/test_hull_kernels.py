@@ -6,6 +6,7 @@ import pytest
 from volrecon import hull
 from volrecon.device import resolve_device
 from volrecon.grid import make_grid
+from volrecon.resident import upload_views
 from volrecon.synthetic import make_scene
 from volrecon.viewset import ViewSet
 
@@ -29,7 +30,7 @@ def _prepared(seed, device, *, level_zero=False):
     levels = hull.coverage_levels(views, grid, hull.check_box_in_view(views, grid))
     if level_zero:
         levels[0] = 0  # level 0 is exact pixels: the reference must agree there too
-    dv = hull.upload_views(views, dev)
+    dv = upload_views(views, dev)
     return views, grid, levels, dv, hull.build_pyramid(views, dv, levels)
 
 
