@@ -27,8 +27,7 @@ def _reconstruct(args) -> int:
         grid = make_grid(views.box_to_world, args.resolution)
         m = res.report["metrics"]
         m["iou"] = metrics.occupancy_iou(res.occupancy, metrics.occupancy_from_mesh(gv, gf, grid))
-        m["chamfer_voxels"] = metrics.chamfer_voxels(metrics.sample_surface(res.vertices, res.faces, 60000, seed=1),
-                                                     metrics.sample_surface(gv, gf, 60000, seed=2), grid.voxel_size)
+        m["chamfer_voxels"] = metrics.chamfer_voxels(res.vertices, res.faces, gv, gf, grid.voxel_size)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         mesh.write_ply(args.out, res.vertices, res.faces, res.colors)

@@ -60,7 +60,7 @@ def check_box_in_view(views: ViewSet, grid: Grid) -> np.ndarray:
 
 
 def coverage_levels(views: ViewSet, grid: Grid, near_depth: np.ndarray) -> np.ndarray:
-    """Per-view pyramid level of the coverage texels: a texel about one voxel's footprint.
+    """Per-view level L of the coverage boxes (2^L pixels, at least 2): about one voxel's footprint.
 
     The per-view level set then ramps over about a voxel either side of the silhouette edge:
     enough for marching cubes to place vertices to a small fraction of a voxel, while the
@@ -70,7 +70,7 @@ def coverage_levels(views: ViewSet, grid: Grid, near_depth: np.ndarray) -> np.nd
     with np.errstate(divide="ignore"):
         ppv = np.where(np.isfinite(near_depth), focal * grid.voxel_size / near_depth, 1.0)
     levels = np.round(np.log2(np.maximum(ppv * COVERAGE_TEXEL_VOXELS, 1.0)))
-    return np.clip(levels, 0, MAX_COVERAGE_LEVEL).astype(np.int32)
+    return np.clip(levels, 1, MAX_COVERAGE_LEVEL).astype(np.int32)
 
 
 @dataclass
@@ -84,12 +84,12 @@ class Pyramid:
 
 
 def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray) -> Pyramid:
-    """Coverage texels at each view's level and their summed-area table."""
+    """Block counts, their summed-area table and the coverage texels at each view's level."""
     wp = warp()
     from .kernels import hull as k
 
     dev = dv.device.name
-    scale = (1 << levels.astype(np.int64))
+    scale = (1 << (levels.astype(np.int64) - 1))
     cov_dims = np.stack([-(-dv.sizes[:, 0] // scale), -(-dv.sizes[:, 1] // scale)], axis=1)
     cov_counts = cov_dims[:, 0] * cov_dims[:, 1]
     table_counts = (cov_dims[:, 0] + 1) * (cov_dims[:, 1] + 1)
@@ -112,12 +112,14 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray) -> Pyrami
         table=wp.empty(int(table_counts.sum()), dtype=wp.int32, device=dev),
         levels_host=levels,
     )
-    wp.launch(k.prepare_coverage, dim=(dv.num_views, int(cov_counts.max())), device=dev,
-              inputs=[dv.masks, dv.mask_offset, pyr.cams, pyr.coverage, pyr.table])
+    wp.launch(k.count_blocks, dim=(dv.num_views, int(cov_counts.max())), device=dev,
+              inputs=[dv.masks, dv.mask_offset, pyr.cams, pyr.table])
     wp.launch(k.scan_table_rows, dim=(dv.num_views, int(cov_dims[:, 1].max())), device=dev,
               inputs=[pyr.cams, pyr.table])
     wp.launch(k.scan_table_cols, dim=(dv.num_views, int(cov_dims[:, 0].max())), device=dev,
               inputs=[pyr.cams, pyr.table])
+    wp.launch(k.coverage_from_table, dim=(dv.num_views, int(cov_counts.max())), device=dev,
+              inputs=[pyr.cams, pyr.table, pyr.coverage])
     return pyr
 
 
@@ -228,14 +230,22 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
 # ---------------------------------------------------------------- plain reference
 
 
-def reference_coverage(mask: np.ndarray, level: int) -> np.ndarray:
-    """Box-filtered non-background coverage at 2^level texels; pixels past the edge count as unknown."""
-    s = 1 << level
+def reference_blocks(mask: np.ndarray, level: int) -> np.ndarray:
+    """Non-background pixel counts in blocks of 2^(level-1) pixels; pixels past the edge count as unknown."""
+    s = 1 << (level - 1)
     h, w = mask.shape
     H, W = -(-h // s) * s, -(-w // s) * s
-    pad = np.ones((H, W), np.float64)
+    pad = np.ones((H, W), np.int64)
     pad[:h, :w] = mask != BACKGROUND
-    return pad.reshape(H // s, s, W // s, s).mean(axis=(1, 3))
+    return pad.reshape(H // s, s, W // s, s).sum(axis=(1, 3))
+
+
+def reference_coverage(mask: np.ndarray, level: int) -> np.ndarray:
+    """Coverage texel j: the mean over blocks j and j + 1 per axis (blocks past the edge unknown)."""
+    blocks = reference_blocks(mask, level)
+    s = 1 << (level - 1)
+    padded = np.pad(blocks, ((0, 1), (0, 1)), constant_values=s * s)
+    return (padded[:-1, :-1] + padded[1:, :-1] + padded[:-1, 1:] + padded[1:, 1:]) / (4.0 * s * s)
 
 
 def reference_level_set(views: ViewSet, grid: Grid, levels: np.ndarray) -> np.ndarray:
@@ -252,7 +262,7 @@ def reference_level_set(views: ViewSet, grid: Grid, levels: np.ndarray) -> np.nd
         ok &= (u >= 0) & (y >= 0) & (u < w) & (y < h)
         cov = reference_coverage(views.masks[v], int(levels[v]))
         s = float(1 << int(levels[v]))
-        c = bilinear(cov, u / s - 0.5, y / s - 0.5)
+        c = bilinear(cov, u / (s / 2) - 1.0, y / (s / 2) - 1.0)
         f = (0.5 - c) * np.maximum(s * z / (focal[v] * grid.voxel_size), 2.0)
         best = np.where(ok, np.maximum(best, f), best)
         seen |= ok

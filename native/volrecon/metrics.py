@@ -44,14 +44,71 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, *, seed: int
     return (1 - s)[:, None] * a[tri] + (s * (1 - r2))[:, None] * b[tri] + (s * r2)[:, None] * c[tri]
 
 
-def chamfer_voxels(points_a: np.ndarray, points_b: np.ndarray, voxel_size: float) -> float:
-    """Symmetric chamfer distance (mean of both directions' mean nearest distance), in voxels."""
+def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest points on triangles (a, b, c) to points p, all (n, 3): Ericson's region tests."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    denom = va + vb + vc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = vb / denom
+        w = vc / denom
+    out = a + ab * v[:, None] + ac * w[:, None]  # inside the face
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # Edge regions, then vertex regions (later assignments win, as in the sequential tests).
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        m = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
+        out[m] = (b + (c - b) * t_bc[:, None])[m]
+        t_ac = d2 / (d2 - d6)
+        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        out[m] = (a + ac * t_ac[:, None])[m]
+        t_ab = d1 / (d1 - d3)
+        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        out[m] = (a + ab * t_ab[:, None])[m]
+    m = (d6 >= 0) & (d5 <= d6)
+    out[m] = c[m]
+    m = (d3 >= 0) & (d4 <= d3)
+    out[m] = b[m]
+    m = (d1 <= 0) & (d2 <= 0)
+    out[m] = a[m]
+    bad = ~np.isfinite(out).all(axis=1)  # degenerate triangles: their nearest vertex
+    if np.any(bad):
+        cand = np.stack([a[bad], b[bad], c[bad]], axis=1)
+        k = np.argmin(np.linalg.norm(cand - p[bad][:, None], axis=2), axis=1)
+        out[bad] = cand[np.arange(len(k)), k]
+    return out
+
+
+def point_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, *, k: int = 8) -> np.ndarray:
+    """Distance from each point to a triangle mesh: exact to the nearest of the ``k`` triangles
+    whose centroids are closest (enough for meshes of even triangle size, as ours are)."""
     from scipy.spatial import cKDTree
 
-    if len(points_a) == 0 or len(points_b) == 0:
+    v = np.asarray(vertices, np.float64)
+    a, b, c = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
+    k = min(k, len(faces))
+    _, idx = cKDTree((a + b + c) / 3.0).query(points, k=k)
+    idx = idx.reshape(len(points), k)
+    p = np.repeat(np.asarray(points, np.float64), k, axis=0)
+    t = idx.ravel()
+    d = np.linalg.norm(_closest_on_triangles(p, a[t], b[t], c[t]) - p, axis=1).reshape(len(points), k)
+    return d.min(axis=1)
+
+
+def chamfer_voxels(vertices_a, faces_a, vertices_b, faces_b, voxel_size: float, *, samples: int = 60000,
+                   seed: int = 0) -> float:
+    """Symmetric chamfer distance between two meshes, in voxels: the mean of both directions'
+    mean distance from points sampled on one surface to the other surface."""
+    if len(faces_a) == 0 or len(faces_b) == 0:
         return float("inf")
-    d_ab, _ = cKDTree(points_b).query(points_a)
-    d_ba, _ = cKDTree(points_a).query(points_b)
+    pa = sample_surface(vertices_a, faces_a, samples, seed=seed)
+    pb = sample_surface(vertices_b, faces_b, samples, seed=seed + 1)
+    d_ab = point_mesh_distance(pa, vertices_b, faces_b)
+    d_ba = point_mesh_distance(pb, vertices_a, faces_a)
     return float(0.5 * (d_ab.mean() + d_ba.mean()) / voxel_size)
 
 

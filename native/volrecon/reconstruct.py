@@ -93,9 +93,7 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
         if views.ground_truth is not None:
             truth = views.ground_truth
             report_metrics["iou"] = metrics.occupancy_iou(solved.occupancy, truth.occupancy(grid))
-            n = 60000
-            ours = metrics.sample_surface(vertices, faces, n, seed=1)
-            report_metrics["chamfer_voxels"] = metrics.chamfer_voxels(ours, truth.surface_points(n), grid.voxel_size)
+            report_metrics["chamfer_voxels"] = metrics.chamfer_voxels(vertices, faces, *truth.mesh(), grid.voxel_size)
     clock.check_cancel()
     clock.tell("done", 1.0)
     seconds = dict(clock.seconds)

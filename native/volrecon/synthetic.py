@@ -190,12 +190,6 @@ class AnalyticTruth:
             self._mesh = ((verts + lo).astype(np.float32), faces[:, ::-1].astype(np.int32))
         return self._mesh
 
-    def surface_points(self, n: int, seed: int = 0) -> np.ndarray:
-        from .metrics import sample_surface
-
-        v, f = self.mesh()
-        return sample_surface(v, f, n, seed=seed)
-
 
 # ---------------------------------------------------------------- cameras
 

@@ -80,7 +80,7 @@ class ViewSet:
     names : sequence of str, optional
         A name per view, used in messages and reports.
     ground_truth : object, optional
-        Anything with ``occupancy(grid)`` and ``surface_points(n)``; enables IoU and chamfer.
+        Anything with ``occupancy(grid)`` and ``mesh()`` (vertices, faces); enables IoU and chamfer.
     """
 
     K: Any

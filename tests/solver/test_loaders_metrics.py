@@ -94,10 +94,31 @@ def test_occupancy_from_mesh_matches_analytic_sphere():
     assert metrics.occupancy_iou(got, truth.occupancy(grid)) > 0.99
 
 
+def test_point_mesh_distance_matches_brute_force():
+    rng = np.random.default_rng(4)
+    v = rng.normal(size=(30, 3))
+    f = rng.integers(0, 30, size=(40, 3)).astype(np.int32)
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    p = rng.normal(size=(200, 3)) * 1.5
+    got = metrics.point_mesh_distance(p, v, f, k=len(f))
+    # Reference: dense samples on every triangle bound the distance from above, closely.
+    s = rng.random((4000, 2))
+    s = np.where(s.sum(1, keepdims=True) > 1, 1 - s, s)
+    tri = v[f]
+    dense = (tri[:, None, 0] + s[None, :, :1] * (tri[:, None, 1] - tri[:, None, 0])
+             + s[None, :, 1:] * (tri[:, None, 2] - tri[:, None, 0])).reshape(-1, 3)
+    from scipy.spatial import cKDTree
+
+    ref, _ = cKDTree(dense).query(p)
+    assert np.all(got <= ref + 1e-9) and np.all(ref - got < 0.05)
+
+
 def test_chamfer_and_iou_basics():
-    pts = np.random.default_rng(0).random((500, 3))
-    assert metrics.chamfer_voxels(pts, pts, 0.1) == 0.0
-    assert metrics.chamfer_voxels(pts, pts + [0.05, 0, 0], 0.1) == pytest.approx(0.5, abs=0.05)
+    truth = make_scene("sphere", views=1, size=(16, 12), device="cpu").ground_truth
+    v, f = truth.mesh()
+    assert metrics.chamfer_voxels(v, f, v, f, 0.01) < 1e-4  # float32 vertices
+    # A sphere grown by 0.02 is 2 voxels of 0.01 away everywhere.
+    assert metrics.chamfer_voxels(v * (0.52 / 0.5), f, v, f, 0.01) == pytest.approx(2.0, abs=0.05)
     a = np.zeros((4, 4, 4), bool)
     a[:2] = True
     b = np.zeros_like(a)

@@ -1,15 +1,18 @@
 """Warp kernels of the visual hull, grouped by stage.
 
-prepare:  per-view coverage texels (a box-filtered silhouette) and a summed-area table of
-          their non-background pixel counts.
+prepare:  per-view non-background counts in blocks of 2^(L-1) pixels, their summed-area
+          table, and coverage texels: boxes of 2^L pixels laid every block (a box-filtered
+          silhouette sampled at half its width, so bilinear reconstruction stays accurate on
+          slanted edges).
 classify: cells of the grid, coarse to fine, as OUTSIDE / INSIDE / MIXED by exact counts of
           the texels under each cell's padded footprint; children of a decided cell inherit it.
 finalize: every voxel gets the clamped level-set value; only voxels in MIXED finest cells
           project into the views.
 
 The per-view level-set value is f_v = (0.5 - c_v) * max(2^L_v * z / (focal_v * voxel_size), 2),
-where c_v is the bilinear coverage at the voxel's projection: zero exactly on the silhouette
-edge, about one unit per voxel across it, so marching cubes sees a smooth surface.
+where c_v is the bilinear coverage at the voxel's projection: zero on the silhouette edge,
+one unit per voxel across it (the signed distance in voxels near the edge), so marching cubes
+sees a smooth surface.
 """
 
 from ..device import warp
@@ -34,9 +37,9 @@ class HullView:
     width: int
     height: int
     focal: float
-    level: int  # coverage texels are 2^level pixels wide
+    level: int  # coverage boxes are 2^level pixels wide, laid every 2^(level-1) pixels
     cov_offset: int
-    cov_w: int
+    cov_w: int  # blocks of 2^(level-1) pixels across; as many coverage texels
     cov_h: int
     table_offset: int
 
@@ -54,8 +57,8 @@ def project_view(cam: HullView, p: wp.vec3):
 
 @wp.func
 def count_in_rect(table: wp.array(dtype=wp.int32), cam: HullView, x0: float, y0: float, x1: float, y1: float):
-    """Pixels in the texels under [x0, x1) x [y0, y1): (all of them, the non-background ones)."""
-    scale = float(1 << cam.level)
+    """Pixels in the blocks under [x0, x1) x [y0, y1): (all of them, the non-background ones)."""
+    scale = float(1 << (cam.level - 1))
     a0 = wp.clamp(int(wp.floor(x0 / scale)), 0, cam.cov_w)
     b0 = wp.clamp(int(wp.floor(y0 / scale)), 0, cam.cov_h)
     a1 = wp.clamp(int(wp.ceil(x1 / scale)), 0, cam.cov_w)
@@ -64,17 +67,18 @@ def count_in_rect(table: wp.array(dtype=wp.int32), cam: HullView, x0: float, y0:
     stride = cam.cov_w + 1
     other = (table[base + b1 * stride + a1] - table[base + b0 * stride + a1]
              - table[base + b1 * stride + a0] + table[base + b0 * stride + a0])
-    s = 1 << cam.level
+    s = 1 << (cam.level - 1)
     return wp.vec2i((a1 - a0) * (b1 - b0) * s * s, other)
 
 
 @wp.func
 def coverage_at(coverage: wp.array(dtype=wp.float32), cam: HullView, u: float, y: float):
-    scale = float(1 << cam.level)
+    # Texel j is the box over blocks j and j + 1: its centre is at (j + 1) blocks.
+    block = float(1 << (cam.level - 1))
     w = cam.cov_w
     h = cam.cov_h
-    tx = u / scale - 0.5
-    ty = y / scale - 0.5
+    tx = u / block - 1.0
+    ty = y / block - 1.0
     fx0 = wp.floor(tx)
     fy0 = wp.floor(ty)
     ax = tx - fx0
@@ -95,13 +99,13 @@ def coverage_at(coverage: wp.array(dtype=wp.float32), cam: HullView, u: float, y
 
 
 @wp.kernel
-def prepare_coverage(
+def count_blocks(
     masks: wp.array(dtype=wp.uint8),
     mask_offset: wp.array(dtype=wp.int64),
     cams: wp.array(dtype=HullView),
-    coverage: wp.array(dtype=wp.float32),
     table: wp.array(dtype=wp.int32),
 ):
+    """Non-background pixels per block, into the summed-area table before its scans."""
     v, t = wp.tid()
     cam = cams[v]
     w = cam.cov_w
@@ -109,18 +113,17 @@ def prepare_coverage(
         return
     tx = t % w
     ty = t / w
-    s = 1 << cam.level
+    s = 1 << (cam.level - 1)
     base = mask_offset[v]
     other = int(0)
     for yy in range(ty * s, ty * s + s):
         for xx in range(tx * s, tx * s + s):
-            # Pixels past the image edge pad the last texels as "unknown": no constraint.
+            # Pixels past the image edge pad the last blocks as "unknown": no constraint.
             if xx >= cam.width or yy >= cam.height:
                 other += 1
             elif masks[base + wp.int64(yy * cam.width + xx)] != wp.uint8(0):
                 other += 1
-    coverage[cam.cov_offset + t] = float(other) / float(s * s)
-    # Summed-area table of non-background counts, (h + 1) x (w + 1), first row and column zero.
+    # Summed-area table, (h + 1) x (w + 1), first row and column zero.
     tb = cam.table_offset
     table[tb + (ty + 1) * (w + 1) + tx + 1] = other
     if tx == 0:
@@ -129,6 +132,29 @@ def prepare_coverage(
         table[tb + tx + 1] = 0
         if tx == 0:
             table[tb] = 0
+
+
+@wp.kernel
+def coverage_from_table(cams: wp.array(dtype=HullView), table: wp.array(dtype=wp.int32),
+                        coverage: wp.array(dtype=wp.float32)):
+    """Coverage of the box over blocks [j, j + 2) per axis; blocks past the edge are unknown."""
+    v, t = wp.tid()
+    cam = cams[v]
+    w = cam.cov_w
+    h = cam.cov_h
+    if t >= w * h:
+        return
+    tx = t % w
+    ty = t / w
+    a1 = wp.min(tx + 2, w)
+    b1 = wp.min(ty + 2, h)
+    stride = w + 1
+    tb = cam.table_offset
+    inside = (table[tb + b1 * stride + a1] - table[tb + ty * stride + a1]
+              - table[tb + b1 * stride + tx] + table[tb + ty * stride + tx])
+    s = 1 << (cam.level - 1)
+    missing = 4 - (a1 - tx) * (b1 - ty)
+    coverage[cam.cov_offset + t] = float(inside + missing * s * s) / float(4 * s * s)
 
 
 @wp.kernel
@@ -235,8 +261,8 @@ def classify_cells(
         if umax < 0.0 or vmax < 0.0 or umin >= width or vmin >= height:
             continue
         whole = umin >= 0.0 and vmin >= 0.0 and umax < width and vmax < height
-        # Bilinear coverage at a point reads texels up to 1.5 texels away.
-        pad = 1.5 * float(1 << cam.level) + 1.0
+        # Bilinear coverage at a point reads boxes reaching one box width (2^level px) away.
+        pad = float(1 << cam.level) + 1.0
         counts = count_in_rect(table, cam, wp.max(umin - pad, 0.0), wp.max(vmin - pad, 0.0),
                                wp.min(umax + pad, width), wp.min(vmax + pad, height))
         if whole and counts[1] == 0:
