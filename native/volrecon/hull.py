@@ -112,14 +112,13 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray) -> Pyrami
         table=wp.empty(int(table_counts.sum()), dtype=wp.int32, device=dev),
         levels_host=levels,
     )
-    wp.launch(k.count_blocks, dim=(dv.num_views, int(cov_counts.max())), device=dev,
-              inputs=[dv.masks, dv.mask_offset, pyr.cams, pyr.table])
-    wp.launch(k.scan_table_rows, dim=(dv.num_views, int(cov_dims[:, 1].max())), device=dev,
-              inputs=[pyr.cams, pyr.table])
-    wp.launch(k.scan_table_cols, dim=(dv.num_views, int(cov_dims[:, 0].max())), device=dev,
-              inputs=[pyr.cams, pyr.table])
-    wp.launch(k.coverage_from_table, dim=(dv.num_views, int(cov_counts.max())), device=dev,
-              inputs=[pyr.cams, pyr.table, pyr.coverage])
+    V = dv.num_views
+    launch_slabs(k.count_blocks, (V, int(cov_counts.max())), dv.device,
+                 lambda v0: [v0, dv.masks, dv.mask_offset, pyr.cams, pyr.table])
+    launch_slabs(k.scan_table_rows, (V, int(cov_dims[:, 1].max())), dv.device, lambda v0: [v0, pyr.cams, pyr.table])
+    launch_slabs(k.scan_table_cols, (V, int(cov_dims[:, 0].max())), dv.device, lambda v0: [v0, pyr.cams, pyr.table])
+    launch_slabs(k.coverage_from_table, (V, int(cov_counts.max())), dv.device,
+                 lambda v0: [v0, pyr.cams, pyr.table, pyr.coverage])
     return pyr
 
 

@@ -100,6 +100,7 @@ def coverage_at(coverage: wp.array(dtype=wp.float32), cam: HullView, u: float, y
 
 @wp.kernel
 def count_blocks(
+    v_begin: int,
     masks: wp.array(dtype=wp.uint8),
     mask_offset: wp.array(dtype=wp.int64),
     cams: wp.array(dtype=HullView),
@@ -107,6 +108,7 @@ def count_blocks(
 ):
     """Non-background pixels per block, into the summed-area table before its scans."""
     v, t = wp.tid()
+    v = v + v_begin
     cam = cams[v]
     w = cam.cov_w
     if t >= w * cam.cov_h:
@@ -135,10 +137,11 @@ def count_blocks(
 
 
 @wp.kernel
-def coverage_from_table(cams: wp.array(dtype=HullView), table: wp.array(dtype=wp.int32),
+def coverage_from_table(v_begin: int, cams: wp.array(dtype=HullView), table: wp.array(dtype=wp.int32),
                         coverage: wp.array(dtype=wp.float32)):
     """Coverage of the box over blocks [j, j + 2) per axis; blocks past the edge are unknown."""
     v, t = wp.tid()
+    v = v + v_begin
     cam = cams[v]
     w = cam.cov_w
     h = cam.cov_h
@@ -158,8 +161,9 @@ def coverage_from_table(cams: wp.array(dtype=HullView), table: wp.array(dtype=wp
 
 
 @wp.kernel
-def scan_table_rows(cams: wp.array(dtype=HullView), table: wp.array(dtype=wp.int32)):
+def scan_table_rows(v_begin: int, cams: wp.array(dtype=HullView), table: wp.array(dtype=wp.int32)):
     v, r = wp.tid()
+    v = v + v_begin
     cam = cams[v]
     if r >= cam.cov_h:
         return
@@ -171,8 +175,9 @@ def scan_table_rows(cams: wp.array(dtype=HullView), table: wp.array(dtype=wp.int
 
 
 @wp.kernel
-def scan_table_cols(cams: wp.array(dtype=HullView), table: wp.array(dtype=wp.int32)):
+def scan_table_cols(v_begin: int, cams: wp.array(dtype=HullView), table: wp.array(dtype=wp.int32)):
     v, c = wp.tid()
+    v = v + v_begin
     cam = cams[v]
     if c >= cam.cov_w:
         return
