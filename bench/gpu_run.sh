@@ -3,7 +3,7 @@
 # present, then the visual-hull bench. Results land in $OUT.
 set -uo pipefail
 export PYTHONPATH="native${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
-export VOLRECON_KERNEL_CACHE=/tmp/volrecon-kernels
+export VOLRECON_KERNEL_CACHE=/tmp/volrecon-kernels VOLRECON_DINO="$PWD/.device/dino"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import numpy, skimage, scipy; print('numpy', numpy.__version__, 'skimage', skimage.__version__)"
 python3 -m pytest tests/solver -q -p no:cacheprovider -x 2>&1 | tee "$OUT/tests_gpu.log" | tail -5

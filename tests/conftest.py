@@ -4,7 +4,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
-DINO = SHARED / "data" / "middlebury" / "dinoSparseRing"
+# The GPU machine gets no ../shared: a carried copy of the dino views is named by VOLRECON_DINO.
+DINO = Path(os.environ.get("VOLRECON_DINO", SHARED / "data" / "middlebury" / "dinoSparseRing"))
 # Tests run against the working tree's solver, installed or not.
 sys.path.insert(0, str(ROOT / "native"))
 os.environ.setdefault("VOLRECON_KERNEL_CACHE", str(Path.home() / ".cache" / "volrecon" / "warp"))

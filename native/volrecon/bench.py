@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import os
 import subprocess
 import time
 from pathlib import Path
@@ -17,6 +18,8 @@ from .timing import StageClock, device_peak_bytes, host_peak_bytes
 
 
 def _commit() -> str:
+    if os.environ.get("VOLRECON_COMMIT"):  # the GPU machine's copy of the tree has no .git
+        return os.environ["VOLRECON_COMMIT"]
     try:
         root = Path(__file__).resolve().parents[2]
         return subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,

@@ -128,10 +128,10 @@ def test_chamfer_and_iou_basics():
 
 def test_cli_reconstruct_writes_mesh_and_report(tmp_path):
     out, rep = tmp_path / "m.ply", tmp_path / "r.json"
-    env = {"PYTHONPATH": str(ROOT / "native")}
     import os
 
-    env = {**os.environ, **env}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT / "native"),
+                                                                     os.environ.get("PYTHONPATH")]))}
     r = subprocess.run([sys.executable, "-m", "volrecon", "reconstruct", "sample:sphere", "--resolution", "40",
                         "--device", "cpu", "--out", str(out), "--report", str(rep), "--quiet"],
                        capture_output=True, text=True, env=env, timeout=600)
