@@ -113,12 +113,18 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray) -> Pyrami
         levels_host=levels,
     )
     V = dv.num_views
-    launch_slabs(k.count_blocks, (V, int(cov_counts.max())), dv.device,
-                 lambda v0: [v0, dv.masks, dv.mask_offset, pyr.cams, pyr.table])
-    launch_slabs(k.scan_table_rows, (V, int(cov_dims[:, 1].max())), dv.device, lambda v0: [v0, pyr.cams, pyr.table])
-    launch_slabs(k.scan_table_cols, (V, int(cov_dims[:, 0].max())), dv.device, lambda v0: [v0, pyr.cams, pyr.table])
-    launch_slabs(k.coverage_from_table, (V, int(cov_counts.max())), dv.device,
-                 lambda v0: [v0, pyr.cams, pyr.table, pyr.coverage])
+    n_blocks = int(cov_counts.sum())
+    if int((cov_counts * (scale * scale)).sum()) >= 2**31:
+        raise InputError("the views hold more than 2^31 pixels in all: use fewer or smaller images")
+    counts, scanned = (wp.empty(n_blocks, dtype=wp.int32, device=dev) for _ in range(2))
+    widest = int(cov_counts.max())
+    launch_slabs(k.count_blocks, (V, widest), dv.device, lambda v0: [v0, dv.masks, dv.mask_offset, pyr.cams, counts])
+    # The table from two device-wide scans: rows of every view in one, then columns in another.
+    wp.utils.array_scan(counts, scanned, inclusive=True)
+    launch_slabs(k.row_sums_transposed, (V, widest), dv.device, lambda v0: [v0, pyr.cams, scanned, counts])
+    wp.utils.array_scan(counts, scanned, inclusive=True)
+    launch_slabs(k.table_from_columns, (V, widest), dv.device, lambda v0: [v0, pyr.cams, scanned, pyr.table])
+    launch_slabs(k.coverage_from_table, (V, widest), dv.device, lambda v0: [v0, pyr.cams, pyr.table, pyr.coverage])
     return pyr
 
 
@@ -176,21 +182,26 @@ def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = Fals
     g2w = _grid_mat44(grid)
     field = wp.empty(shape, dtype=wp.float32, device=dev)
     view_args = [dv.num_views, pyr.cams, pyr.coverage]
+    words = (dv.num_views + 31) // 32
     if brute_force:
+        no_views = wp.zeros((1, words), dtype=wp.uint32, device=dev)
         launch_slabs(k.brute_force_field, shape, dv.device,
-                     lambda i0: [i0, g2w, float(grid.voxel_size)] + view_args + [field])
+                     lambda i0: [i0, g2w, float(grid.voxel_size)] + view_args + [no_views, field])
         return field, None, None
     sizes, level_offset, level_shape, (cell_size, level_offset_d, level_shape_d) = _cell_levels(shape, dv.device)
     status = wp.empty(int(level_shape.prod(axis=1).sum()), dtype=wp.uint8, device=dev)
+    # Per finest cell, the views that may matter there; the coarser passes need none.
+    edge_views = wp.empty((int(level_shape[-1].prod()), words), dtype=wp.uint32, device=dev)
     for level in range(len(sizes)):
+        finest = int(level == len(sizes) - 1)
         wp.launch(k.classify_cells, dim=tuple(int(x) for x in level_shape[level]), device=dev,
                   inputs=[level, cell_size, level_offset_d, level_shape_d, status, wp.vec3i(*shape), g2w,
-                          dv.num_views, pyr.cams, pyr.table])
+                          dv.num_views, pyr.cams, pyr.table, finest, edge_views])
     occupancy = wp.empty(shape, dtype=wp.uint8, device=dev)
     launch_slabs(k.finalize_field, shape, dv.device,
                  lambda i0: [i0, len(sizes), cell_size, level_offset_d, level_shape_d, status, g2w,
-                             float(grid.voxel_size)] + view_args + [field, occupancy])
-    return field, occupancy, (status, level_offset, level_shape)
+                             float(grid.voxel_size)] + view_args + [edge_views, field, occupancy])
+    return field, occupancy, (status, level_offset, level_shape, edge_views)
 
 
 def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
@@ -209,7 +220,7 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
     with clock.stage("prepare"):
         pyr = build_pyramid(views, dv, levels)
     with clock.stage("carve"):
-        field_d, occ_d, (status, level_offset, level_shape) = carve(dv, pyr, grid)
+        field_d, occ_d, (status, level_offset, level_shape, edge_views) = carve(dv, pyr, grid)
     with clock.stage("download"):
         field = field_d.numpy()
         occupancy = occ_d.numpy().view(bool)
@@ -217,11 +228,14 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
     finest = st[level_offset[-1]:]
     stats = {
         "cell_sizes": cell_sizes(grid.shape),
-        "finest_cells_mixed": int(np.count_nonzero(finest == 2)),
+        "finest_cells_mixed": int(np.count_nonzero(finest >= 2)),
         "finest_cells": int(finest.size),
-        "voxels_projected_fraction": float(np.count_nonzero(finest == 2) * (cell_sizes(grid.shape)[-1] ** 3)
+        "voxels_projected_fraction": float(np.count_nonzero(finest >= 2) * (cell_sizes(grid.shape)[-1] ** 3)
                                            / max(grid.num_voxels, 1)),
         "coverage_levels": levels.tolist(),
+        # Views each undecided finest cell still projects into, out of all of them.
+        "edge_views_mean": float(np.unpackbits(edge_views.numpy()[finest >= 2].view(np.uint8), axis=1).sum(axis=1).mean())
+        if np.any(finest >= 2) else 0.0,
     }
     return HullField(field=field, occupancy=occupancy, stats=stats)
 

@@ -24,6 +24,8 @@ wp.set_module_options({"enable_backward": False})
 OUTSIDE = wp.constant(0)
 INSIDE = wp.constant(1)
 MIXED = wp.constant(2)
+# Finest cells only: MIXED, and some view that decides nothing sees every voxel of the cell.
+MIXED_SEEN = wp.constant(3)
 
 
 # ---------------------------------------------------------------- helpers
@@ -104,9 +106,9 @@ def count_blocks(
     masks: wp.array(dtype=wp.uint8),
     mask_offset: wp.array(dtype=wp.int64),
     cams: wp.array(dtype=HullView),
-    table: wp.array(dtype=wp.int32),
+    counts: wp.array(dtype=wp.int32),
 ):
-    """Non-background pixels per block, into the summed-area table before its scans."""
+    """Non-background pixels per block, row-major per view."""
     v, t = wp.tid()
     v = v + v_begin
     cam = cams[v]
@@ -125,14 +127,57 @@ def count_blocks(
                 other += 1
             elif masks[base + wp.int64(yy * cam.width + xx)] != wp.uint8(0):
                 other += 1
-    # Summed-area table, (h + 1) x (w + 1), first row and column zero.
+    counts[cam.cov_offset + t] = other
+
+
+@wp.func
+def run_before(scan: wp.array(dtype=wp.int32), start: int):
+    """Sum of everything before ``start`` in an inclusive scan."""
+    total = int(0)
+    if start > 0:
+        total = scan[start - 1]
+    return total
+
+
+@wp.kernel
+def row_sums_transposed(v_begin: int, cams: wp.array(dtype=HullView), scanned: wp.array(dtype=wp.int32),
+                        out: wp.array(dtype=wp.int32)):
+    """Prefix sums along each row (from one scan of all rows), written column-major per view."""
+    v, t = wp.tid()
+    v = v + v_begin
+    cam = cams[v]
+    w = cam.cov_w
+    h = cam.cov_h
+    if t >= w * h:
+        return
+    x = t % w
+    y = t / w
+    row = cam.cov_offset + y * w
+    out[cam.cov_offset + x * h + y] = scanned[cam.cov_offset + t] - run_before(scanned, row)
+
+
+@wp.kernel
+def table_from_columns(v_begin: int, cams: wp.array(dtype=HullView), scanned: wp.array(dtype=wp.int32),
+                       table: wp.array(dtype=wp.int32)):
+    """Summed-area table (h + 1) x (w + 1), first row and column zero, from one scan of the
+    column-major row sums."""
+    v, t = wp.tid()
+    v = v + v_begin
+    cam = cams[v]
+    w = cam.cov_w
+    h = cam.cov_h
+    if t >= w * h:
+        return
+    x = t % w
+    y = t / w
+    col = cam.cov_offset + x * h
     tb = cam.table_offset
-    table[tb + (ty + 1) * (w + 1) + tx + 1] = other
-    if tx == 0:
-        table[tb + (ty + 1) * (w + 1)] = 0
-    if ty == 0:
-        table[tb + tx + 1] = 0
-        if tx == 0:
+    table[tb + (y + 1) * (w + 1) + x + 1] = scanned[col + y] - run_before(scanned, col)
+    if x == 0:
+        table[tb + (y + 1) * (w + 1)] = 0
+    if y == 0:
+        table[tb + x + 1] = 0
+        if x == 0:
             table[tb] = 0
 
 
@@ -160,34 +205,6 @@ def coverage_from_table(v_begin: int, cams: wp.array(dtype=HullView), table: wp.
     coverage[cam.cov_offset + t] = float(inside + missing * s * s) / float(4 * s * s)
 
 
-@wp.kernel
-def scan_table_rows(v_begin: int, cams: wp.array(dtype=HullView), table: wp.array(dtype=wp.int32)):
-    v, r = wp.tid()
-    v = v + v_begin
-    cam = cams[v]
-    if r >= cam.cov_h:
-        return
-    row = cam.table_offset + (r + 1) * (cam.cov_w + 1)
-    acc = int(0)
-    for x in range(1, cam.cov_w + 1):
-        acc += table[row + x]
-        table[row + x] = acc
-
-
-@wp.kernel
-def scan_table_cols(v_begin: int, cams: wp.array(dtype=HullView), table: wp.array(dtype=wp.int32)):
-    v, c = wp.tid()
-    v = v + v_begin
-    cam = cams[v]
-    if c >= cam.cov_w:
-        return
-    acc = int(0)
-    for y in range(1, cam.cov_h + 1):
-        i = cam.table_offset + y * (cam.cov_w + 1) + c + 1
-        acc += table[i]
-        table[i] = acc
-
-
 # ---------------------------------------------------------------- classify
 
 
@@ -203,6 +220,8 @@ def classify_cells(
     num_views: int,
     cams: wp.array(dtype=HullView),
     table: wp.array(dtype=wp.int32),
+    finest: int,
+    edge_views: wp.array2d(dtype=wp.uint32),
 ):
     a, b, c = wp.tid()
     sy = level_shape[level, 1]
@@ -232,6 +251,10 @@ def classify_cells(
     )
     inside_ok = bool(True)
     seen_whole = bool(False)
+    cell = (a * sy + b) * sz + c
+    if finest != 0:
+        for word in range(edge_views.shape[1]):
+            edge_views[cell, word] = wp.uint32(0)
     for v in range(num_views):
         cam = cams[v]
         umin = float(1.0e30)
@@ -257,28 +280,35 @@ def classify_cells(
                 umax = wp.max(umax, q[0] / q[2])
                 vmin = wp.min(vmin, q[1] / q[2])
                 vmax = wp.max(vmax, q[1] / q[2])
+        edge = bool(False)
         if behind:
             # Part of the cell is behind this camera: its projection is not the corners' hull.
             inside_ok = False
-            continue
+            edge = True
         width = float(cam.width)
         height = float(cam.height)
-        if umax < 0.0 or vmax < 0.0 or umin >= width or vmin >= height:
-            continue
-        whole = umin >= 0.0 and vmin >= 0.0 and umax < width and vmax < height
-        # Bilinear coverage at a point reads boxes reaching one box width (2^level px) away.
-        pad = float(1 << cam.level) + 1.0
-        counts = count_in_rect(table, cam, wp.max(umin - pad, 0.0), wp.max(vmin - pad, 0.0),
-                               wp.min(umax + pad, width), wp.min(vmax + pad, height))
-        if whole and counts[1] == 0:
-            status[out] = wp.uint8(OUTSIDE)
-            return
-        if counts[1] < counts[0]:
-            inside_ok = False
-        elif whole:
-            seen_whole = True
+        if not behind and not (umax < 0.0 or vmax < 0.0 or umin >= width or vmin >= height):
+            whole = umin >= 0.0 and vmin >= 0.0 and umax < width and vmax < height
+            # Bilinear coverage at a point reads boxes reaching one box width (2^level px) away.
+            pad = float(1 << cam.level) + 1.0
+            counts = count_in_rect(table, cam, wp.max(umin - pad, 0.0), wp.max(vmin - pad, 0.0),
+                                   wp.min(umax + pad, width), wp.min(vmax + pad, height))
+            if whole and counts[1] == 0:
+                status[out] = wp.uint8(OUTSIDE)
+                return
+            if counts[1] < counts[0]:
+                inside_ok = False
+                edge = True
+            elif whole:
+                seen_whole = True  # f <= -1 at every voxel here: this view cannot raise the max
+            else:
+                edge = True  # it alone may see some voxels of the cell
+        if edge and finest != 0:
+            edge_views[cell, v / 32] = edge_views[cell, v / 32] | (wp.uint32(1) << wp.uint32(v % 32))
     if inside_ok and seen_whole:
         status[out] = wp.uint8(INSIDE)
+    elif seen_whole and finest != 0:
+        status[out] = wp.uint8(MIXED_SEEN)
     else:
         status[out] = wp.uint8(MIXED)
 
@@ -288,11 +318,17 @@ def classify_cells(
 
 @wp.func
 def voxel_level_set(g2w: wp.mat44, gx: float, gy: float, gz: float, voxel_size: float, num_views: int,
-                    cams: wp.array(dtype=HullView), coverage: wp.array(dtype=wp.float32)):
+                    cams: wp.array(dtype=HullView), coverage: wp.array(dtype=wp.float32),
+                    edge_views: wp.array2d(dtype=wp.uint32), cell: int, seen_already: bool):
+    """Clamped max over views of the per-view level set; with ``cell`` >= 0 only the views
+    flagged in ``edge_views[cell]`` (the others give <= -1 there, or see nothing)."""
     p = grid_point(g2w, gx, gy, gz)
     best = float(-1.0e30)
-    seen = bool(False)
+    seen = seen_already
     for v in range(num_views):
+        if cell >= 0:
+            if (edge_views[cell, v / 32] & (wp.uint32(1) << wp.uint32(v % 32))) == wp.uint32(0):
+                continue
         cam = cams[v]
         q = project_view(cam, p)
         if q[2] <= 1.0e-6:
@@ -327,14 +363,18 @@ def finalize_field(
     num_views: int,
     cams: wp.array(dtype=HullView),
     coverage: wp.array(dtype=wp.float32),
+    edge_views: wp.array2d(dtype=wp.uint32),
     field: wp.array3d(dtype=wp.float32),
     occupancy: wp.array3d(dtype=wp.uint8),
 ):
     i, j, k = wp.tid()
     i = i + i_begin
+    cell = int(0)
+    st = wp.uint8(MIXED)
     for level in range(num_levels):
         s = cell_size[level]
-        st = status[level_offset[level] + ((i / s) * level_shape[level, 1] + j / s) * level_shape[level, 2] + k / s]
+        cell = ((i / s) * level_shape[level, 1] + j / s) * level_shape[level, 2] + k / s
+        st = status[level_offset[level] + cell]
         if st == wp.uint8(INSIDE):
             field[i, j, k] = -1.0
             occupancy[i, j, k] = wp.uint8(1)
@@ -343,7 +383,8 @@ def finalize_field(
             field[i, j, k] = 1.0
             occupancy[i, j, k] = wp.uint8(0)
             return
-    f = voxel_level_set(g2w, float(i) + 0.5, float(j) + 0.5, float(k) + 0.5, voxel_size, num_views, cams, coverage)
+    f = voxel_level_set(g2w, float(i) + 0.5, float(j) + 0.5, float(k) + 0.5, voxel_size, num_views, cams, coverage,
+                        edge_views, cell, st == wp.uint8(MIXED_SEEN))
     field[i, j, k] = f
     if f < 0.0:
         occupancy[i, j, k] = wp.uint8(1)
@@ -354,9 +395,9 @@ def finalize_field(
 @wp.kernel
 def brute_force_field(i_begin: int, g2w: wp.mat44, voxel_size: float, num_views: int,
                       cams: wp.array(dtype=HullView), coverage: wp.array(dtype=wp.float32),
-                      field: wp.array3d(dtype=wp.float32)):
+                      no_views: wp.array2d(dtype=wp.uint32), field: wp.array3d(dtype=wp.float32)):
     """Every voxel against every view: the bench's baseline and the classifier's check."""
     i, j, k = wp.tid()
     i = i + i_begin
     field[i, j, k] = voxel_level_set(g2w, float(i) + 0.5, float(j) + 0.5, float(k) + 0.5, voxel_size,
-                                     num_views, cams, coverage)
+                                     num_views, cams, coverage, no_views, -1, False)
