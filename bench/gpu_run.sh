@@ -4,6 +4,8 @@
 set -uo pipefail
 export PYTHONPATH="native${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 export VOLRECON_KERNEL_CACHE=/tmp/volrecon-kernels VOLRECON_DINO="$PWD/.device/dino"
+# The staged Warp has no CPU compiler: tests run their kernels and scenes on the GPU alone.
+export VOLRECON_TEST_DEVICES=cuda:0 VOLRECON_TEST_HOST_DEVICE=cuda:0
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import numpy, skimage, scipy; print('numpy', numpy.__version__, 'skimage', skimage.__version__)"
 python3 -m pytest tests/solver -q -p no:cacheprovider -x 2>&1 | tee "$OUT/tests_gpu.log" | tail -5

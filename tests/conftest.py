@@ -8,4 +8,7 @@ SHARED = ROOT.parent / "shared"
 DINO = Path(os.environ.get("VOLRECON_DINO", SHARED / "data" / "middlebury" / "dinoSparseRing"))
 # Tests run against the working tree's solver, installed or not.
 sys.path.insert(0, str(ROOT / "native"))
+# Where tests build scenes and run plain solves. The GPU machine's staged Warp has no CPU
+# compiler, so it sets this (and VOLRECON_TEST_DEVICES) to cuda:0.
+HOST = os.environ.get("VOLRECON_TEST_HOST_DEVICE", "cpu")
 os.environ.setdefault("VOLRECON_KERNEL_CACHE", str(Path.home() / ".cache" / "volrecon" / "warp"))

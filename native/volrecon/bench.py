@@ -109,6 +109,13 @@ def bench_visual_hull(views, resolution: int, device: str, *, repeats: int = 5, 
         "cold_download": cold.seconds.get("download", 0.0),
     }
     seconds["total"] = seconds["hull"]
+    # Per launch, device synchronised around each: where the time goes (sums exceed "hull").
+    runs = []
+    for _ in range(repeats):
+        kt = hull.KernelTimes(dev)
+        hull.carve(dv, hull.build_pyramid(views, dv, levels, times=kt), grid, times=kt)
+        runs.append(kt.seconds)
+    seconds["kernels"] = {name: float(np.median([r[name] for r in runs])) for name in runs[0]}
     baseline = {}
     if baselines:
         seconds_bf = _median_seconds(lambda: hull.carve(dv, holder["pyr"], grid, brute_force=True), repeats, dev)
@@ -157,4 +164,5 @@ def run(devices=("auto",), resolutions=(128, 256), views: int = 36, size=(1024, 
             if "open3d_carve_silhouette_seconds" in b:
                 line += f" | Open3D {b['open3d_carve_silhouette_seconds'] * 1e3:.0f} ms ({b['open3d_ratio']:.1f}x)"
             print(line, flush=True)
+            print("    per launch (ms): " + ", ".join(f"{k} {v * 1e3:.3f}" for k, v in s["kernels"].items()), flush=True)
     return records

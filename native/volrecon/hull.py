@@ -7,6 +7,8 @@ every view.
 
 from __future__ import annotations
 
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,7 +85,29 @@ class Pyramid:
     levels_host: np.ndarray
 
 
-def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray) -> Pyramid:
+class KernelTimes:
+    """Seconds per named launch, with the device synchronised around each (profiling only)."""
+
+    def __init__(self, device: Device | None):
+        self.device = device
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, name: str):
+        wp = warp()
+        wp.synchronize_device(self.device.name)
+        t0 = time.perf_counter()
+        yield
+        wp.synchronize_device(self.device.name)
+        self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+
+
+@contextmanager
+def _untimed(name: str):
+    yield
+
+
+def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray, *, times: KernelTimes | None = None) -> Pyramid:
     """Block counts, their summed-area table and the coverage texels at each view's level."""
     wp = warp()
     from .kernels import hull as k
@@ -118,13 +142,20 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray) -> Pyrami
         raise InputError("the views hold more than 2^31 pixels in all: use fewer or smaller images")
     counts, scanned = (wp.empty(n_blocks, dtype=wp.int32, device=dev) for _ in range(2))
     widest = int(cov_counts.max())
-    launch_slabs(k.count_blocks, (V, widest), dv.device, lambda v0: [v0, dv.masks, dv.mask_offset, pyr.cams, counts])
+    step = times or _untimed
+    with step("count_blocks"):
+        launch_slabs(k.count_blocks, (V, widest), dv.device,
+                     lambda v0: [v0, dv.masks, dv.mask_offset, pyr.cams, counts])
     # The table from two device-wide scans: rows of every view in one, then columns in another.
-    wp.utils.array_scan(counts, scanned, inclusive=True)
-    launch_slabs(k.row_sums_transposed, (V, widest), dv.device, lambda v0: [v0, pyr.cams, scanned, counts])
-    wp.utils.array_scan(counts, scanned, inclusive=True)
-    launch_slabs(k.table_from_columns, (V, widest), dv.device, lambda v0: [v0, pyr.cams, scanned, pyr.table])
-    launch_slabs(k.coverage_from_table, (V, widest), dv.device, lambda v0: [v0, pyr.cams, pyr.table, pyr.coverage])
+    with step("scan_rows"):
+        wp.utils.array_scan(counts, scanned, inclusive=True)
+        launch_slabs(k.row_sums_transposed, (V, widest), dv.device, lambda v0: [v0, pyr.cams, scanned, counts])
+    with step("scan_columns"):
+        wp.utils.array_scan(counts, scanned, inclusive=True)
+        launch_slabs(k.table_from_columns, (V, widest), dv.device, lambda v0: [v0, pyr.cams, scanned, pyr.table])
+    with step("coverage"):
+        launch_slabs(k.coverage_from_table, (V, widest), dv.device,
+                     lambda v0: [v0, pyr.cams, pyr.table, pyr.coverage])
     return pyr
 
 
@@ -172,7 +203,7 @@ def _grid_mat44(grid: Grid):
     return wp.mat44(*grid.grid_to_world.astype(np.float32).ravel().tolist())
 
 
-def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = False):
+def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = False, times: KernelTimes | None = None):
     """Run the classification passes and the final level-set pass; returns device arrays."""
     wp = warp()
     from .kernels import hull as k
@@ -192,15 +223,18 @@ def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = Fals
     status = wp.empty(int(level_shape.prod(axis=1).sum()), dtype=wp.uint8, device=dev)
     # Per finest cell, the views that may matter there; the coarser passes need none.
     edge_views = wp.empty((int(level_shape[-1].prod()), words), dtype=wp.uint32, device=dev)
+    step = times or _untimed
     for level in range(len(sizes)):
         finest = int(level == len(sizes) - 1)
-        wp.launch(k.classify_cells, dim=tuple(int(x) for x in level_shape[level]), device=dev,
-                  inputs=[level, cell_size, level_offset_d, level_shape_d, status, wp.vec3i(*shape), g2w,
-                          dv.num_views, pyr.cams, pyr.table, finest, edge_views])
+        with step(f"classify_{sizes[level]}"):
+            wp.launch(k.classify_cells, dim=tuple(int(x) for x in level_shape[level]), device=dev,
+                      inputs=[level, cell_size, level_offset_d, level_shape_d, status, wp.vec3i(*shape), g2w,
+                              dv.num_views, pyr.cams, pyr.table, finest, edge_views])
     occupancy = wp.empty(shape, dtype=wp.uint8, device=dev)
-    launch_slabs(k.finalize_field, shape, dv.device,
-                 lambda i0: [i0, len(sizes), cell_size, level_offset_d, level_shape_d, status, g2w,
-                             float(grid.voxel_size)] + view_args + [edge_views, field, occupancy])
+    with step("finalize"):
+        launch_slabs(k.finalize_field, shape, dv.device,
+                     lambda i0: [i0, len(sizes), cell_size, level_offset_d, level_shape_d, status, g2w,
+                                 float(grid.voxel_size)] + view_args + [edge_views, field, occupancy])
     return field, occupancy, (status, level_offset, level_shape, edge_views)
 
 

@@ -10,10 +10,12 @@ from volrecon.resident import upload_views
 from volrecon.synthetic import make_scene
 from volrecon.viewset import ViewSet
 
+from ..conftest import HOST
+
 
 def _small_views(seed):
     rng = np.random.default_rng(seed)
-    vs = make_scene("torus", views=7, size=(96, 72), device="cpu")
+    vs = make_scene("torus", views=7, size=(96, 72), device=HOST)
     masks = [m.copy() for m in vs.masks]
     # Unknown blocks and a view cut at the border exercise every branch of the kernels.
     masks[1][10:30, 20:50] = 128

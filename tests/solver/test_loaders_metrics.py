@@ -13,7 +13,7 @@ from volrecon.grid import make_grid
 from volrecon.loaders import _quat_to_rot
 from volrecon.synthetic import make_scene
 
-from ..conftest import DINO, ROOT
+from ..conftest import DINO, HOST, ROOT
 
 
 def test_view_set_folder_round_trip(tmp_path, sphere_views):
@@ -87,7 +87,7 @@ def test_unknown_folder_is_a_clear_error(tmp_path):
 
 
 def test_occupancy_from_mesh_matches_analytic_sphere():
-    truth = make_scene("sphere", views=1, size=(16, 12), device="cpu").ground_truth
+    truth = make_scene("sphere", views=1, size=(16, 12), device=HOST).ground_truth
     v, f = truth.mesh()
     grid = make_grid(np.diag([0.6, 0.6, 0.6, 1.0]), 48)
     got = metrics.occupancy_from_mesh(v, f, grid)
@@ -114,7 +114,7 @@ def test_point_mesh_distance_matches_brute_force():
 
 
 def test_chamfer_and_iou_basics():
-    truth = make_scene("sphere", views=1, size=(16, 12), device="cpu").ground_truth
+    truth = make_scene("sphere", views=1, size=(16, 12), device=HOST).ground_truth
     v, f = truth.mesh()
     assert metrics.chamfer_voxels(v, f, v, f, 0.01) < 1e-4  # float32 vertices
     # A sphere grown by 0.02 is 2 voxels of 0.01 away everywhere.
@@ -133,7 +133,7 @@ def test_cli_reconstruct_writes_mesh_and_report(tmp_path):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT / "native"),
                                                                      os.environ.get("PYTHONPATH")]))}
     r = subprocess.run([sys.executable, "-m", "volrecon", "reconstruct", "sample:sphere", "--resolution", "40",
-                        "--device", "cpu", "--out", str(out), "--report", str(rep), "--quiet"],
+                        "--device", HOST, "--out", str(out), "--report", str(rep), "--quiet"],
                        capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr
     report = json.loads(rep.read_text())

@@ -7,6 +7,8 @@ from volrecon.device import resolve_device
 from volrecon.synthetic import look_at
 from volrecon.viewset import ViewSet
 
+from ..conftest import HOST
+
 
 def _reference_depth(K, E, size, vertices, faces):
     w, h = size
@@ -53,7 +55,7 @@ def test_vertex_colors_match_numpy(device):
     from volrecon.hull import reference_level_set, coverage_levels, check_box_in_view
     from volrecon.synthetic import make_scene
 
-    views = make_scene("cup", views=9, size=(120, 90), device="cpu")
+    views = make_scene("cup", views=9, size=(120, 90), device=HOST)
     grid = make_grid(views.box_to_world, 32)
     field = reference_level_set(views, grid, coverage_levels(views, grid, check_box_in_view(views, grid)))
     verts, faces = mesh.extract_surface(field, grid)

@@ -7,7 +7,7 @@ import volrecon as vr
 from volrecon.mesh import signed_volume
 from volrecon.synthetic import make_scene
 
-from ..conftest import DINO
+from ..conftest import DINO, HOST
 
 
 def test_sphere_silhouettes_and_truth(device):
@@ -24,7 +24,7 @@ def test_sphere_silhouettes_and_truth(device):
 
 
 def test_result_contract(sphere_views):
-    res = vr.reconstruct(sphere_views, resolution=48, device="cpu")
+    res = vr.reconstruct(sphere_views, resolution=48, device=HOST)
     assert res.vertices.dtype == np.float32 and res.faces.dtype == np.int32
     assert res.colors is not None and res.colors.shape == res.vertices.shape
     # Voxel centres map through grid_to_world; the field is negative exactly where occupied.
@@ -39,7 +39,7 @@ def test_result_contract(sphere_views):
 
 
 def test_smooth_surface_has_no_voxel_stairs(sphere_views):
-    res = vr.reconstruct(sphere_views, resolution=48, device="cpu", colors=False)
+    res = vr.reconstruct(sphere_views, resolution=48, device=HOST, colors=False)
     r = np.linalg.norm(res.vertices, axis=1)
     voxel = res.report["voxel_size"]
     # A binary-occupancy mesh scatters radii by ~0.3 voxels; the level set keeps them tight.
@@ -47,7 +47,7 @@ def test_smooth_surface_has_no_voxel_stairs(sphere_views):
 
 
 def test_colors_follow_the_photos(sphere_views):
-    res = vr.reconstruct(sphere_views, resolution=64, device="cpu")
+    res = vr.reconstruct(sphere_views, resolution=64, device=HOST)
     # Each vertex colour must be close to what the photos show at its projection in a view that sees it.
     P = sphere_views.projection_matrices()[0]
     q = res.vertices @ P[:, :3].T + P[:, 3]
@@ -62,8 +62,8 @@ def test_colors_follow_the_photos(sphere_views):
 
 
 def test_torus_hole_is_open():
-    views = make_scene("torus", views=24, size=(320, 240), device="cpu")
-    res = vr.reconstruct(views, resolution=64, device="cpu", colors=False)
+    views = make_scene("torus", views=24, size=(320, 240), device=HOST)
+    res = vr.reconstruct(views, resolution=64, device=HOST, colors=False)
     g = np.linalg.inv(res.grid_to_world) @ np.array([0.0, 0.0, 0.0, 1.0])
     i, j, k = np.floor(g[:3]).astype(int)
     assert not res.occupancy[i, j, k]
@@ -79,8 +79,8 @@ def test_unknown_pixels_constrain_nothing(sphere_views):
     keep = [i for i in range(len(sphere_views)) if i != 5]
     dropped = vr.ViewSet(K=sphere_views.K[keep], world_to_cam=sphere_views.world_to_cam[keep],
                          masks=[sphere_views.masks[i] for i in keep], bbox=sphere_views.bbox)
-    a = vr.reconstruct(marked, resolution=40, device="cpu", colors=False)
-    b = vr.reconstruct(dropped, resolution=40, device="cpu", colors=False)
+    a = vr.reconstruct(marked, resolution=40, device=HOST, colors=False)
+    b = vr.reconstruct(dropped, resolution=40, device=HOST, colors=False)
     np.testing.assert_allclose(a.field, b.field, atol=1e-6)
 
 
@@ -92,14 +92,14 @@ def test_oriented_box_from_matrix(sphere_views):
     M[:3, :3] = R @ np.diag([0.7, 0.6, 0.55])
     views = vr.ViewSet(K=sphere_views.K, world_to_cam=sphere_views.world_to_cam, masks=sphere_views.masks,
                        bbox=M, ground_truth=sphere_views.ground_truth)
-    res = vr.reconstruct(views, resolution=56, device="cpu", colors=False)
+    res = vr.reconstruct(views, resolution=56, device=HOST, colors=False)
     assert res.report["grid"] == [56, 48, 44]
     assert res.report["metrics"]["iou"] > 0.93
 
 
 def test_progress_and_cancel_leave_no_output(sphere_views):
     seen = []
-    vr.reconstruct(sphere_views, resolution=32, device="cpu", progress=lambda f, s: seen.append((f, s)))
+    vr.reconstruct(sphere_views, resolution=32, device=HOST, progress=lambda f, s: seen.append((f, s)))
     stages = [s for _, s in seen]
     assert "carve" in stages and "mesh" in stages and seen[-1][0] == 1.0
     assert all(0.0 <= f <= 1.0 for f, _ in seen)
@@ -110,13 +110,13 @@ def test_progress_and_cancel_leave_no_output(sphere_views):
         return len(calls) > 2
 
     with pytest.raises(vr.Cancelled):
-        vr.reconstruct(sphere_views, resolution=32, device="cpu", cancel=cancel)
+        vr.reconstruct(sphere_views, resolution=32, device=HOST, cancel=cancel)
 
 
 def test_dino_whole_silhouettes():
     views = vr.load_views(DINO)
     assert len(views) == 16 and len(views.good_views) == 15
-    res = vr.reconstruct(views, resolution=96, device="cpu", metrics_views=views.good_views)
+    res = vr.reconstruct(views, resolution=96, device=HOST, metrics_views=views.good_views)
     m = res.report["metrics"]
     assert m["silhouette_iou_mean"] >= 0.95
     assert m["silhouette_iou_min"] >= 0.9
@@ -150,12 +150,12 @@ def test_box_behind_every_camera(sphere_views):
                      bbox=None if False else (sphere_views.camera_centers()[0] * 2 - 0.1,
                                               sphere_views.camera_centers()[0] * 2 + 0.1))
     with pytest.raises(vr.InputError, match="behind every camera"):
-        vr.reconstruct(far, resolution=16, device="cpu")
+        vr.reconstruct(far, resolution=16, device=HOST)
 
 
 def test_resolution_too_large_is_refused_with_the_number(sphere_views):
     with pytest.raises(vr.InputError, match=r"needs a 4096x4096x4096 grid, about [\d.]+ TB"):
-        vr.reconstruct(sphere_views, resolution=4096, device="cpu")
+        vr.reconstruct(sphere_views, resolution=4096, device=HOST)
 
 
 def test_bad_method_device_and_resolution(sphere_views):
@@ -172,6 +172,6 @@ def test_bad_method_device_and_resolution(sphere_views):
 def test_inputs_are_not_changed(sphere_views):
     before = [m.copy() for m in sphere_views.masks]
     K = sphere_views.K.copy()
-    vr.reconstruct(sphere_views, resolution=24, device="cpu", colors=False)
+    vr.reconstruct(sphere_views, resolution=24, device=HOST, colors=False)
     assert all(np.array_equal(a, b) for a, b in zip(before, sphere_views.masks))
     np.testing.assert_array_equal(K, sphere_views.K)
