@@ -7,7 +7,9 @@ every view.
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -107,8 +109,13 @@ def _untimed(name: str):
     yield
 
 
-def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray, *, times: KernelTimes | None = None) -> Pyramid:
-    """Block counts, their summed-area table and the coverage texels at each view's level."""
+def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray, *, times: KernelTimes | None = None,
+                  kernels: bool | None = None) -> Pyramid:
+    """Block counts, their summed-area table and the coverage texels at each view's level.
+
+    On the CPU numpy does this about twice as fast as Warp's one-thread launches (measured in
+    the bench), so ``kernels=None`` takes numpy there and the kernels on a GPU; tests force both.
+    """
     wp = warp()
     from .kernels import hull as k
 
@@ -136,6 +143,14 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray, *, times:
         table=wp.empty(int(table_counts.sum()), dtype=wp.int32, device=dev),
         levels_host=levels,
     )
+    if kernels is None:
+        kernels = dv.device.is_cuda
+    if not kernels:
+        if dv.device.is_cuda:
+            raise ValueError("the numpy prepare writes through zero-copy views of CPU arrays only")
+        with (times or _untimed)("prepare_numpy"):
+            _fill_pyramid_on_host(views, pyr, levels)
+        return pyr
     V = dv.num_views
     n_blocks = int(cov_counts.sum())
     if int((cov_counts * (scale * scale)).sum()) >= 2**31:
@@ -178,6 +193,23 @@ class HullField:
     field: np.ndarray
     occupancy: np.ndarray
     stats: dict
+
+
+def _fill_pyramid_on_host(views: ViewSet, pyr: Pyramid, levels: np.ndarray) -> None:
+    """The CPU twin of the prepare kernels, written into the same flat layout."""
+    cams = pyr.cams.numpy()
+    coverage = pyr.coverage.numpy()
+    table = pyr.table.numpy()
+
+    def one(v):
+        blocks = reference_blocks(views.masks[v], int(levels[v]))
+        h, w = blocks.shape
+        c0, t0 = cams["cov_offset"][v], cams["table_offset"][v]
+        coverage[c0:c0 + h * w] = reference_coverage(None, int(levels[v]), blocks).ravel()
+        table[t0:t0 + (h + 1) * (w + 1)] = reference_table(blocks).ravel()
+
+    with ThreadPoolExecutor(max(1, min(os.cpu_count() or 1, len(views)))) as pool:
+        list(pool.map(one, range(len(views))))
 
 
 _LEVEL_TABLES: dict = {}
@@ -282,14 +314,24 @@ def reference_blocks(mask: np.ndarray, level: int) -> np.ndarray:
     s = 1 << (level - 1)
     h, w = mask.shape
     H, W = -(-h // s) * s, -(-w // s) * s
-    pad = np.ones((H, W), np.int64)
-    pad[:h, :w] = mask != BACKGROUND
-    return pad.reshape(H // s, s, W // s, s).sum(axis=(1, 3))
+    b = np.ones((H, W), np.uint16)
+    b[:h, :w] = mask != BACKGROUND
+    while s > 1:  # halving by strided adds beats a reshape-sum over short axes several times
+        b = b[0::2, 0::2] + b[1::2, 0::2] + b[0::2, 1::2] + b[1::2, 1::2]
+        s //= 2
+    return b.astype(np.int64)
 
 
-def reference_coverage(mask: np.ndarray, level: int) -> np.ndarray:
+def reference_table(blocks: np.ndarray) -> np.ndarray:
+    """Summed-area table of block counts, (h + 1) x (w + 1) with a zero first row and column."""
+    table = np.zeros((blocks.shape[0] + 1, blocks.shape[1] + 1), np.int64)
+    np.cumsum(np.cumsum(blocks, axis=0), axis=1, out=table[1:, 1:])
+    return table
+
+
+def reference_coverage(mask: np.ndarray, level: int, blocks: np.ndarray | None = None) -> np.ndarray:
     """Coverage texel j: the mean over blocks j and j + 1 per axis (blocks past the edge unknown)."""
-    blocks = reference_blocks(mask, level)
+    blocks = reference_blocks(mask, level) if blocks is None else blocks
     s = 1 << (level - 1)
     padded = np.pad(blocks, ((0, 1), (0, 1)), constant_values=s * s)
     return (padded[:-1, :-1] + padded[1:, :-1] + padded[:-1, 1:] + padded[1:, 1:]) / (4.0 * s * s)

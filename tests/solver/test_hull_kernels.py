@@ -25,7 +25,7 @@ def _small_views(seed):
     return ViewSet(K=vs.K, world_to_cam=E, masks=masks, images=vs.images, bbox=vs.bbox)
 
 
-def _prepared(seed, device, *, level_zero=False):
+def _prepared(seed, device, *, level_zero=False, kernels=None):
     views = _small_views(seed)
     dev = resolve_device(device)
     grid = make_grid(views.box_to_world, 40)
@@ -33,12 +33,17 @@ def _prepared(seed, device, *, level_zero=False):
     if level_zero:
         levels[0] = 1  # level 1 has single-pixel blocks: the reference must agree there too
     dv = upload_views(views, dev)
-    return views, grid, levels, dv, hull.build_pyramid(views, dv, levels)
+    return views, grid, levels, dv, hull.build_pyramid(views, dv, levels, kernels=kernels)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_coverage_and_table_match_numpy(device, seed):
-    views, grid, levels, dv, pyr = _prepared(seed, device, level_zero=True)
+    # The Warp kernels on every device; on the CPU also the numpy path that runs there by default.
+    for kernels in ([True, False] if device == "cpu" else [True]):
+        _check_pyramid(*_prepared(seed, device, level_zero=True, kernels=kernels))
+
+
+def _check_pyramid(views, grid, levels, dv, pyr):
     cov = pyr.coverage.numpy()
     table = pyr.table.numpy()
     cams = pyr.cams.numpy()
@@ -47,15 +52,22 @@ def test_coverage_and_table_match_numpy(device, seed):
         h, w = ref.shape
         got = cov[cams["cov_offset"][v]: cams["cov_offset"][v] + h * w].reshape(h, w)
         np.testing.assert_allclose(got, ref, atol=1e-6)
+        blocks = hull.reference_blocks(views.masks[v], int(levels[v]))
+        # An independent count: a reshape-sum rather than the halving adds.
+        s = 1 << (int(levels[v]) - 1)
+        m = views.masks[v]
+        padded = np.ones((-(-m.shape[0] // s) * s, -(-m.shape[1] // s) * s))
+        padded[:m.shape[0], :m.shape[1]] = m != 0
+        np.testing.assert_array_equal(blocks, padded.reshape(h, s, w, s).sum(axis=(1, 3)))
         sat = np.zeros((h + 1, w + 1), np.int64)
-        sat[1:, 1:] = np.cumsum(np.cumsum(hull.reference_blocks(views.masks[v], int(levels[v])), 0), 1)
+        sat[1:, 1:] = np.cumsum(np.cumsum(blocks, 0), 1)
         got_t = table[cams["table_offset"][v]: cams["table_offset"][v] + (h + 1) * (w + 1)].reshape(h + 1, w + 1)
         np.testing.assert_array_equal(got_t, sat)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_level_set_matches_numpy_and_coarse_to_fine_matches_brute_force(device, seed):
-    views, grid, levels, dv, pyr = _prepared(seed, device)
+    views, grid, levels, dv, pyr = _prepared(seed, device, kernels=True)
     brute, _, _ = hull.carve(dv, pyr, grid, brute_force=True)
     brute = brute.numpy()
     ref = hull.reference_level_set(views, grid, levels)
