@@ -58,6 +58,15 @@ def project_view(cam: HullView, p: wp.vec3):
 
 
 @wp.func
+def table_sum(table: wp.array(dtype=wp.int32), cam: HullView, a0: int, b0: int, a1: int, b1: int):
+    """Non-background pixels in blocks [a0, a1) x [b0, b1), from the view's summed-area table."""
+    base = cam.table_offset
+    stride = cam.cov_w + 1
+    return (table[base + b1 * stride + a1] - table[base + b0 * stride + a1]
+            - table[base + b1 * stride + a0] + table[base + b0 * stride + a0])
+
+
+@wp.func
 def count_in_rect(table: wp.array(dtype=wp.int32), cam: HullView, x0: float, y0: float, x1: float, y1: float):
     """Pixels in the blocks under [x0, x1) x [y0, y1): (all of them, the non-background ones)."""
     scale = float(1 << (cam.level - 1))
@@ -65,12 +74,8 @@ def count_in_rect(table: wp.array(dtype=wp.int32), cam: HullView, x0: float, y0:
     b0 = wp.clamp(int(wp.floor(y0 / scale)), 0, cam.cov_h)
     a1 = wp.clamp(int(wp.ceil(x1 / scale)), 0, cam.cov_w)
     b1 = wp.clamp(int(wp.ceil(y1 / scale)), 0, cam.cov_h)
-    base = cam.table_offset
-    stride = cam.cov_w + 1
-    other = (table[base + b1 * stride + a1] - table[base + b0 * stride + a1]
-             - table[base + b1 * stride + a0] + table[base + b0 * stride + a0])
     s = 1 << (cam.level - 1)
-    return wp.vec2i((a1 - a0) * (b1 - b0) * s * s, other)
+    return wp.vec2i((a1 - a0) * (b1 - b0) * s * s, table_sum(table, cam, a0, b0, a1, b1))
 
 
 @wp.func
@@ -196,10 +201,7 @@ def coverage_from_table(v_begin: int, cams: wp.array(dtype=HullView), table: wp.
     ty = t / w
     a1 = wp.min(tx + 2, w)
     b1 = wp.min(ty + 2, h)
-    stride = w + 1
-    tb = cam.table_offset
-    inside = (table[tb + b1 * stride + a1] - table[tb + ty * stride + a1]
-              - table[tb + b1 * stride + tx] + table[tb + ty * stride + tx])
+    inside = table_sum(table, cam, tx, ty, a1, b1)
     s = 1 << (cam.level - 1)
     missing = 4 - (a1 - tx) * (b1 - ty)
     coverage[cam.cov_offset + t] = float(inside + missing * s * s) / float(4 * s * s)
