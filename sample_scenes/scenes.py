@@ -57,11 +57,11 @@ def build(name: str = "suzanne", *, cameras: int = 24, size=(320, 240), samples:
     box.hide_render = True
     box.scale = (0.75, 0.75, 0.75) if name == "sphere" else (0.8, 0.7, 0.6)
     sun = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN"))
-    sun.data.energy = 3.0
+    sun.data.energy = 5.0
     sun.rotation_euler = (0.6, 0.2, 0.8)
     scene.collection.objects.link(sun)
     world = bpy.data.worlds.new("World")
-    world.color = (0.3, 0.3, 0.3)
+    world.color = (0.6, 0.6, 0.6)
     scene.world = world
     r = scene.render
     r.engine = "CYCLES"
