@@ -76,6 +76,28 @@ def test_image_folder_source(tmp_path, empty_scene):
     assert report["metrics"]["silhouette_iou_min"] > 0.95
 
 
+def test_image_folder_mask_files_and_threshold(tmp_path, empty_scene):
+    scene = scenes.build("sphere", cameras=6, size=(96, 72), samples=1)
+    views = scene_io.gather_views(scene, scene_io.Options(box="Reconstruction Box"))
+    from skimage import io
+
+    (tmp_path / "masks").mkdir()
+    for name, img, mask in zip(views.names, views.images, views.masks):
+        # A photo on black, its mask in masks/: both other sources must recover the same mask.
+        io.imsave(tmp_path / f"{name}.png", (img * (mask[..., None] > 0) * 255).astype(np.uint8), check_contrast=False)
+        io.imsave(tmp_path / "masks" / f"{name}.png", mask, check_contrast=False)
+    from_files = scene_io.gather_views(scene, scene_io.Options(source="FOLDER", folder=str(tmp_path),
+                                                               mask_mode="MASK_FILE", box="Reconstruction Box"))
+    for a, b in zip(from_files.masks, views.masks):
+        np.testing.assert_array_equal(a, b)
+    thresholded = scene_io.gather_views(scene, scene_io.Options(source="FOLDER", folder=str(tmp_path), dilate=0,
+                                                                mask_mode="THRESHOLD", threshold=0.02,
+                                                                box="Reconstruction Box"))
+    for a, b in zip(thresholded.masks, views.masks):
+        # Dark shading near the rim may fall under the threshold: nearly all pixels agree.
+        assert np.mean(a == b) > 0.98
+
+
 def test_middlebury_import_reproduces_the_calibration(empty_scene):
     cams = scene_io.import_middlebury(empty_scene, DINO)
     assert len(cams) == 16 and cams[0].data.background_images[0].image is not None
