@@ -107,6 +107,11 @@ class VOLRECON_OT_reconstruct(bpy.types.Operator):
             self._finish(context)
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        except BaseException:
+            # Anything else is a bug: take the timer and progress bar down, then let it raise.
+            self._steps.close()
+            self._finish(context)
+            raise
         frac = st["fraction"] if self._thread is None else 0.3 + 0.7 * st["fraction"]
         context.window_manager.progress_update(int(100 * frac))
         context.workspace.status_text_set(f"volrecon: {st['stage']} {100 * frac:.0f}%  (Esc to cancel)")
