@@ -54,6 +54,23 @@ class Device:
         return self.name.startswith("cuda")
 
 
+# Device memory a pool may keep between solves. A 512^3 solve allocates ~0.7 GB of field and
+# occupancy; with CUDA's default threshold (0) the pool hands it back at every synchronisation
+# and maps it afresh on the next solve. (A lead from the first H100 bench, not yet measured.)
+POOL_KEEP_FRACTION = 0.25
+
+
+def _keep_pool_memory(wp, device) -> None:
+    try:
+        if not wp.is_mempool_enabled(device):
+            return
+        keep = int(POOL_KEEP_FRACTION * device.total_memory)
+        if wp.get_mempool_release_threshold(device) < keep:
+            wp.set_mempool_release_threshold(device, keep)
+    except (RuntimeError, ValueError, AttributeError):  # pools unsupported: allocate as before
+        pass
+
+
 def available_devices() -> list[str]:
     """Warp device names present on this machine ("cpu" always, "cuda:N" per GPU)."""
     wp = warp()
@@ -85,6 +102,7 @@ def resolve_device(requested: str = "auto") -> Device:
         names = {d.alias: d for d in cuda}
         if req not in names:
             raise InputError(f"device {requested!r} is not present; CUDA devices here: {sorted(names) or 'none'}")
+        _keep_pool_memory(wp, names[req])
         return Device(req, f"{req} {names[req].name}")
     raise InputError(f"unknown device {requested!r}: use 'auto', 'cpu', 'cuda' or 'cuda:N'")
 
