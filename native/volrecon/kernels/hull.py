@@ -105,6 +105,14 @@ def coverage_at(coverage: wp.array(dtype=wp.float32), cam: HullView, u: float, y
 # ---------------------------------------------------------------- prepare
 
 
+@wp.func
+def block_of(cam: HullView, t: int):
+    """(x, y) of block ``t`` of a view, or (-1, -1) past its last block."""
+    if t >= cam.cov_w * cam.cov_h:
+        return wp.vec2i(-1, -1)
+    return wp.vec2i(t % cam.cov_w, t / cam.cov_w)
+
+
 @wp.kernel
 def count_blocks(
     v_begin: int,
@@ -117,11 +125,11 @@ def count_blocks(
     v, t = wp.tid()
     v = v + v_begin
     cam = cams[v]
-    w = cam.cov_w
-    if t >= w * cam.cov_h:
+    xy = block_of(cam, t)
+    if xy[0] < 0:
         return
-    tx = t % w
-    ty = t / w
+    tx = xy[0]
+    ty = xy[1]
     s = 1 << (cam.level - 1)
     base = mask_offset[v]
     other = int(0)
@@ -153,10 +161,11 @@ def row_sums_transposed(v_begin: int, cams: wp.array(dtype=HullView), scanned: w
     cam = cams[v]
     w = cam.cov_w
     h = cam.cov_h
-    if t >= w * h:
+    xy = block_of(cam, t)
+    if xy[0] < 0:
         return
-    x = t % w
-    y = t / w
+    x = xy[0]
+    y = xy[1]
     row = cam.cov_offset + y * w
     out[cam.cov_offset + x * h + y] = scanned[cam.cov_offset + t] - run_before(scanned, row)
 
@@ -171,10 +180,11 @@ def table_from_columns(v_begin: int, cams: wp.array(dtype=HullView), scanned: wp
     cam = cams[v]
     w = cam.cov_w
     h = cam.cov_h
-    if t >= w * h:
+    xy = block_of(cam, t)
+    if xy[0] < 0:
         return
-    x = t % w
-    y = t / w
+    x = xy[0]
+    y = xy[1]
     col = cam.cov_offset + x * h
     tb = cam.table_offset
     table[tb + (y + 1) * (w + 1) + x + 1] = scanned[col + y] - run_before(scanned, col)
@@ -195,10 +205,11 @@ def coverage_from_table(v_begin: int, cams: wp.array(dtype=HullView), table: wp.
     cam = cams[v]
     w = cam.cov_w
     h = cam.cov_h
-    if t >= w * h:
+    xy = block_of(cam, t)
+    if xy[0] < 0:
         return
-    tx = t % w
-    ty = t / w
+    tx = xy[0]
+    ty = xy[1]
     a1 = wp.min(tx + 2, w)
     b1 = wp.min(ty + 2, h)
     inside = table_sum(table, cam, tx, ty, a1, b1)
