@@ -41,19 +41,13 @@ def run(argv) -> int:
     options = scene_io.Options(method=args.method, resolution=args.resolution, device=args.device,
                                source=args.source, folder=args.folder, mask_mode=args.mask_mode, box=box)
     try:
-        obj, report = scene_io.reconstruct_scene(scene, options)
+        result = scene_io.solve_scene(scene, options)
     except vr.InputError as exc:
         print(f"volrecon: error: {exc}", file=sys.stderr)
         return 2
+    obj, report = scene_io.place_result(scene, result), result.report
     if args.ply:
-        me = obj.data
-        import numpy as np
-
-        co = np.empty(len(me.vertices) * 3, np.float32)
-        me.vertices.foreach_get("co", co)
-        idx = np.empty(len(me.polygons) * 3, np.int32)
-        me.polygons.foreach_get("vertices", idx)
-        write_ply(args.ply, co.reshape(-1, 3), idx.reshape(-1, 3))
+        write_ply(args.ply, result.vertices, result.faces, result.colors)
         print(f"mesh: {Path(args.ply).resolve()}")
     if args.report:
         Path(args.report).write_text(json.dumps(report, indent=1))

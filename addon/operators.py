@@ -55,9 +55,8 @@ class VOLRECON_OT_reconstruct(bpy.types.Operator):
     def _solve(self, views):
         st = self._state
         try:
-            st["result"] = vr.reconstruct(views, method=st["options"].method, resolution=st["options"].resolution,
-                                          device=st["options"].device, progress=self._progress,
-                                          cancel=lambda: st["cancel"])
+            st["result"] = scene_io.solve_views(views, st["options"], progress=self._progress,
+                                                cancel=lambda: st["cancel"])
         except BaseException as exc:  # handed to the main thread, which reports or re-raises it
             st["error"] = exc
 
@@ -89,9 +88,7 @@ class VOLRECON_OT_reconstruct(bpy.types.Operator):
             elif not self._thread.is_alive():
                 if "error" in st:
                     raise st["error"]
-                settings = context.scene.volrecon
-                obj = scene_io.result_to_object(context.scene, st["result"], previous=settings.result)
-                settings.result = obj
+                scene_io.place_result(context.scene, st["result"])
                 self._finish(context)
                 self.report({"INFO"}, _summary(st["result"].report))
                 return {"FINISHED"}

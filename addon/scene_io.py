@@ -69,7 +69,7 @@ def camera_model(scene, cam) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     return K, world_to_cam_from_blender(_matrix(cam.matrix_world)), size
 
 
-def box_matrix(scene, box_name: str | None, cameras) -> np.ndarray | tuple:
+def box_matrix(scene, box_name: str | None) -> np.ndarray | tuple:
     """The box object's matrix_world (a unit cube of +-1), or the bounds of the visible meshes."""
     if box_name:
         obj = scene.objects.get(box_name)
@@ -165,7 +165,7 @@ def iter_views(scene, options: Options):
     bpy.context.view_layer.update()  # matrices of objects moved by a script are stale until then
     cameras = scene_cameras(scene, selected_only=options.selected_only)
     models = [camera_model(scene, c) for c in cameras]
-    box = box_matrix(scene, options.box, cameras)
+    box = box_matrix(scene, options.box)
     images, masks = [None] * len(cameras), [None] * len(cameras)
     if options.source == "RENDER":
         for i, img, mask in iter_rendered_views(scene, cameras):
@@ -267,14 +267,26 @@ def import_middlebury(scene, folder) -> list:
     return cams
 
 
-def reconstruct_scene(scene, options: Options, *, progress=None, cancel=None):
-    """Scene -> views -> solver -> mesh object: the whole run, synchronously."""
-    views = gather_views(scene, options)
-    result = vr.reconstruct(views, method=options.method, resolution=options.resolution, device=options.device,
-                            progress=progress, cancel=cancel)
+def solve_views(views: vr.ViewSet, options: Options, *, progress=None, cancel=None) -> vr.Result:
+    return vr.reconstruct(views, method=options.method, resolution=options.resolution, device=options.device,
+                          progress=progress, cancel=cancel)
+
+
+def place_result(scene, result: vr.Result):
+    """The result as the scene's reconstruction object, replacing the one the last run made."""
     settings = getattr(scene, "volrecon", None)
-    previous = settings.result if settings is not None else None
-    obj = result_to_object(scene, result, previous=previous)
+    obj = result_to_object(scene, result, previous=settings.result if settings is not None else None)
     if settings is not None:
         settings.result = obj
-    return obj, result.report
+    return obj
+
+
+def solve_scene(scene, options: Options, *, progress=None, cancel=None) -> vr.Result:
+    """Scene -> views -> solver, synchronously; the scene is not changed."""
+    return solve_views(gather_views(scene, options), options, progress=progress, cancel=cancel)
+
+
+def reconstruct_scene(scene, options: Options, *, progress=None, cancel=None):
+    """Scene -> views -> solver -> mesh object: the whole run, synchronously."""
+    result = solve_scene(scene, options, progress=progress, cancel=cancel)
+    return place_result(scene, result), result.report

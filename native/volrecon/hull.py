@@ -84,7 +84,6 @@ class Pyramid:
     cams: object  # wp.array of kernels.hull.HullView
     coverage: object
     table: object
-    levels_host: np.ndarray
 
 
 class KernelTimes:
@@ -141,7 +140,6 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray, *, times:
         cams=wp.array(cams, dtype=k.HullView, device=dev),
         coverage=wp.empty(int(cov_counts.sum()), dtype=wp.float32, device=dev),
         table=wp.empty(int(table_counts.sum()), dtype=wp.int32, device=dev),
-        levels_host=levels,
     )
     if kernels is None:
         kernels = dv.device.is_cuda
@@ -292,11 +290,12 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
         occupancy = occ_d.numpy().view(bool)
     st = status.numpy()
     finest = st[level_offset[-1]:]
+    sizes = cell_sizes(grid.shape)
     stats = {
-        "cell_sizes": cell_sizes(grid.shape),
+        "cell_sizes": sizes,
         "finest_cells_mixed": int(np.count_nonzero(finest >= 2)),
         "finest_cells": int(finest.size),
-        "voxels_projected_fraction": float(np.count_nonzero(finest >= 2) * (cell_sizes(grid.shape)[-1] ** 3)
+        "voxels_projected_fraction": float(np.count_nonzero(finest >= 2) * (sizes[-1] ** 3)
                                            / max(grid.num_voxels, 1)),
         "coverage_levels": levels.tolist(),
         # Views each undecided finest cell still projects into, out of all of them.

@@ -132,15 +132,19 @@ def read_middlebury_par(path) -> list[tuple[str, np.ndarray, np.ndarray]]:
     return rows
 
 
-def _middlebury_box(d: Path, E: np.ndarray) -> np.ndarray | tuple:
-    """The bounding box the data set's README states, grown by 5%; else one around the ring's focus."""
+def _readme_box(d: Path) -> tuple | None:
+    """The bounding box a data set's README states, grown by 5%, if it states one."""
     for readme in sorted(d.glob("README*")):
         nums = re.findall(r"\(\s*(-?[\d.]+)\s+(-?[\d.]+)\s+(-?[\d.]+)\s*\)", readme.read_text(errors="replace"))
         if len(nums) >= 2:
             lo, hi = np.array(nums[0], float), np.array(nums[1], float)
             pad = 0.05 * (hi - lo)
             return (lo - pad, hi + pad)
-    # The point nearest every optical axis, and a box a third of the mean camera distance wide.
+    return None
+
+
+def _box_around_focus(E: np.ndarray) -> tuple:
+    """The point nearest every optical axis, and a box a third of the mean camera distance wide."""
     R, t = E[:, :3, :3], E[:, :3, 3]
     C = -np.einsum("vji,vj->vi", R, t)
     axes = R[:, 2, :]
@@ -183,7 +187,7 @@ def load_middlebury(directory, *, threshold: float = 0.19, dilate: int = 10, ero
         images.append(img)
         masks.append(threshold_mask(img, threshold=threshold, dilate=dilate, erode=erode))
     E = np.array(E)
-    views = ViewSet(K=K, world_to_cam=E, masks=masks, images=images, bbox=_middlebury_box(d, E), names=names)
+    views = ViewSet(K=K, world_to_cam=E, masks=masks, images=images, bbox=_readme_box(d) or _box_around_focus(E), names=names)
     good = sorted(d.glob("*_good_silhouette_images.txt"))
     if good:
         listed = set(good[0].read_text().split())
@@ -279,7 +283,7 @@ def load_colmap(directory) -> ViewSet:
             pad = 0.15 * (hi - lo)
             bbox = (lo - pad, hi + pad)
     if bbox is None:
-        bbox = _middlebury_box(Path("/nonexistent"), np.array(E))
+        bbox = _box_around_focus(np.array(E))
     return ViewSet(K=K, world_to_cam=E, masks=masks, images=images, bbox=bbox, names=names)
 
 

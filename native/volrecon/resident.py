@@ -18,7 +18,6 @@ class DeviceViews:
     num_views: int
     proj: object
     image_size: object
-    focal: object
     masks: object
     mask_offset: object
     sizes: np.ndarray  # host copy, (V, 2) width, height
@@ -32,7 +31,6 @@ def upload_views(views: ViewSet, device: Device) -> DeviceViews:
     wp = warp()
     proj = views.projection_matrices().reshape(len(views), 12).astype(np.float32)
     sizes = np.array(views.image_sizes, dtype=np.int32)
-    focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1]).astype(np.float32)
     counts = sizes[:, 0].astype(np.int64) * sizes[:, 1]
     offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     flat = np.concatenate([m.ravel() for m in views.masks])
@@ -41,7 +39,6 @@ def upload_views(views: ViewSet, device: Device) -> DeviceViews:
         num_views=len(views),
         proj=wp.array(proj, dtype=wp.float32, device=device.name),
         image_size=wp.array(sizes, dtype=wp.int32, device=device.name),
-        focal=wp.array(focal, dtype=wp.float32, device=device.name),
         masks=wp.array(flat, dtype=wp.uint8, device=device.name),
         mask_offset=wp.array(offsets, dtype=wp.int64, device=device.name),
         sizes=sizes,
