@@ -63,6 +63,13 @@ def check_box_in_view(views: ViewSet, grid: Grid) -> np.ndarray:
     return near
 
 
+def pixels_per_voxel(views: ViewSet, grid: Grid, near_depth: np.ndarray) -> np.ndarray:
+    """Per view, a voxel's footprint in pixels at the box's nearest point (1 if all behind)."""
+    focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1])
+    with np.errstate(divide="ignore"):
+        return np.where(np.isfinite(near_depth), focal * grid.voxel_size / near_depth, 1.0)
+
+
 def coverage_levels(views: ViewSet, grid: Grid, near_depth: np.ndarray) -> np.ndarray:
     """Per-view level L of the coverage boxes (2^L pixels, at least 2): about one voxel's footprint.
 
@@ -70,9 +77,7 @@ def coverage_levels(views: ViewSet, grid: Grid, near_depth: np.ndarray) -> np.nd
     enough for marching cubes to place vertices to a small fraction of a voxel, while the
     coarse passes still decide cells only a few voxels from the surface.
     """
-    focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1])
-    with np.errstate(divide="ignore"):
-        ppv = np.where(np.isfinite(near_depth), focal * grid.voxel_size / near_depth, 1.0)
+    ppv = pixels_per_voxel(views, grid, near_depth)
     levels = np.round(np.log2(np.maximum(ppv * COVERAGE_TEXEL_VOXELS, 1.0)))
     return np.clip(levels, 1, MAX_COVERAGE_LEVEL).astype(np.int32)
 

@@ -7,16 +7,41 @@ from typing import Callable
 
 import numpy as np
 
-from . import hull, mesh, metrics
+from . import convex, hull, mesh, metrics, photo
 from .device import resolve_device
 from .errors import InputError
 from .grid import make_grid
 from .timing import StageClock, device_peak_bytes, host_peak_bytes
 from .viewset import ViewSet
 
-METHODS = ("visual_hull",)
-PLANNED_METHODS = ("space_carving", "graph_cut", "convex")
+METHODS = ("visual_hull", "convex")
+PLANNED_METHODS = ("space_carving", "graph_cut")
 STAGES = ("upload", "prepare", "carve", "download", "mesh", "colors", "metrics")
+CONVEX_STAGES = ("upload", "prepare", "carve", "download", "photo", "constraints", "optimize", "mesh", "colors",
+                 "metrics")
+# reconstruct(..., method="convex") options: which dataclass field each one sets.
+PHOTO_OPTION_NAMES = {"patch_radius": "patch_radius", "neighbours": "neighbours", "photo_mu": "mu",
+                      "ncc_threshold": "ncc_threshold", "ray_stride": "ray_stride",
+                      "min_angle_deg": "min_angle_deg", "max_angle_deg": "max_angle_deg",
+                      "spread_voxels": "spread_voxels"}
+CONVEX_OPTION_NAMES = {f: f for f in convex.ConvexOptions.__dataclass_fields__}
+
+
+def _method_options(method: str, options: dict):
+    """Split ``reconstruct``'s method options into the photo and convex settings (and rho)."""
+    if method != "convex":
+        if options:
+            raise InputError(f"unknown option(s) for {method}: {', '.join(sorted(options))}")
+        return None, None, None
+    options = dict(options)
+    rho = options.pop("rho", None)
+    unknown = set(options) - set(PHOTO_OPTION_NAMES) - set(CONVEX_OPTION_NAMES)
+    if unknown:
+        known = ", ".join(sorted(set(PHOTO_OPTION_NAMES) | set(CONVEX_OPTION_NAMES) | {"rho"}))
+        raise InputError(f"unknown option(s) for convex: {', '.join(sorted(unknown))}; known: {known}")
+    popts = photo.PhotoOptions(**{PHOTO_OPTION_NAMES[k]: v for k, v in options.items() if k in PHOTO_OPTION_NAMES})
+    copts = convex.ConvexOptions(**{k: v for k, v in options.items() if k in CONVEX_OPTION_NAMES}).validated()
+    return popts, copts, rho
 
 
 @dataclass
@@ -42,7 +67,7 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     ----------
     views : ViewSet
     method : str
-        "visual_hull" (the others are announced in :data:`PLANNED_METHODS`).
+        "visual_hull" or "convex" (the others are announced in :data:`PLANNED_METHODS`).
     resolution : int
         Voxels along the longest box axis.
     device : str
@@ -56,6 +81,12 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
         Views whose silhouette IoU enters the min/mean (default all), e.g. whole silhouettes only.
     memory_limit : int, optional
         Bytes the grid may take (default: host memory available now).
+    **method_options
+        For "convex": the fields of :class:`~volrecon.convex.ConvexOptions` (``projection``
+        "euclidean" or "iterative", ``constraint_fraction``, ``max_iterations``, ...), the
+        photo-consistency settings ``patch_radius``, ``neighbours``, ``photo_mu``,
+        ``ncc_threshold``, ``ray_stride``, ``min_angle_deg``, ``max_angle_deg``, and ``rho``: a
+        precomputed photo-consistency map on this grid (skips the photo stage).
 
     Raises
     ------
@@ -70,18 +101,24 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
         raise InputError(f"method {method!r} is not built yet; available: {', '.join(METHODS)}")
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    if method_options:
-        raise InputError(f"unknown option(s) for {method}: {', '.join(sorted(method_options))}")
+    popts, copts, rho = _method_options(method, method_options)
+    if method == "convex" and views.images is None and rho is None:
+        raise InputError("method 'convex' needs the views' photos for its photo-consistency map; "
+                         "this view set has masks only")
     dev = resolve_device(device)
     grid = make_grid(views.box_to_world, resolution, memory_limit=memory_limit)
-    clock = StageClock(dev, progress, cancel, plan=STAGES)
+    clock = StageClock(dev, progress, cancel, plan=CONVEX_STAGES if method == "convex" else STAGES)
 
     solved = hull.visual_hull(views, grid, dev, clock)
+    extra = {"hull": solved.stats}
+    if method == "convex":
+        solved, extra = _convex(views, grid, dev, clock, solved, popts, copts, rho)
     with clock.stage("mesh"):
         vertices, faces = mesh.extract_surface(solved.field, grid)
     if len(faces) == 0:
-        raise InputError("the visual hull is empty: no voxel lies inside every view's silhouette "
-                         "(check that the box holds the object and the masks are not inverted)")
+        raise InputError(f"the {'visual hull' if method == 'visual_hull' else 'result'} is empty: no voxel "
+                         "lies inside every view's silhouette (check that the box holds the object and the "
+                         "masks are not inverted)")
     with clock.stage("colors"):
         depths, depth_flat = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True)
         vcolors = None
@@ -109,7 +146,32 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
         "peak_memory_bytes": {"host": host_peak_bytes(), "device": device_peak_bytes(dev)},
         "mesh": {"vertices": int(len(vertices)), "faces": int(len(faces))},
         "metrics": report_metrics,
-        "hull": solved.stats,
+        **extra,
     }
     return Result(occupancy=solved.occupancy, field=solved.field, grid_to_world=grid.grid_to_world.copy(),
                   vertices=vertices, faces=faces, colors=vcolors, report=report)
+
+
+def _convex(views, grid, dev, clock, hull_field, popts, copts, rho):
+    """The convex fusion on top of the visual hull: photo-consistency, constraints, optimisation."""
+    near = hull.check_box_in_view(views, grid)
+    photo_stats = None
+    if rho is None:
+        with clock.stage("photo"):
+            pm = photo.photo_consistency(views, grid, hull_field.occupancy, dev, near, options=popts)
+        rho, photo_stats = pm.rho, pm.stats
+    else:
+        rho = np.asarray(rho, dtype=np.float32)
+        if rho.shape != tuple(grid.shape):
+            raise InputError(f"rho has shape {rho.shape} but resolution {max(grid.shape)} gives a "
+                             f"{'x'.join(map(str, grid.shape))} grid")
+        if not np.all((rho > 0) & (rho <= 1)):
+            raise InputError("rho must lie in (0, 1] everywhere")
+    with clock.stage("constraints"):
+        cons = convex.build_constraints(views, grid, hull_field.occupancy, dev, near, options=copts)
+    start = len([s for s in clock.plan if s in clock.seconds]) / len(clock.plan)
+    with clock.stage("optimize"):
+        sol = convex.solve(cons, rho, options=copts, clock=clock,
+                           progress_span=(start, start + 1.0 / len(clock.plan)))
+    solved = hull.HullField(field=sol.field, occupancy=sol.occupancy, stats={})
+    return solved, {"hull": hull_field.stats, "energy": sol.report, "photo": photo_stats}

@@ -1,0 +1,472 @@
+"""Convex silhouette and stereo fusion (Kolev & Cremers, PAMI 2011).
+
+Minimise E(u) = sum rho |grad u| over u: V -> [0, 1] subject to the silhouette constraints (9):
+rays through certain-background pixels integrate to 0 (u is held at 0 off the domain: the
+visual hull less every voxel that projects into a certain-background block), rays through
+certain-object pixels integrate to at least 1, unknown pixels constrain nothing.
+
+A constraint ray is the set of domain voxels whose centres project into one block of pixels
+(about a voxel's footprint, the paper's "subsampling the input silhouettes" when voxels are
+coarser than pixels), so the rays of one view hold disjoint voxels and a whole view projects in
+parallel. The solver is section 5.2's lagged-diffusivity fixed point with red-black SOR, started
+from the visual hull; after every diffusivity update the iterate is projected onto the
+constraints, either by section 4.2's simple sequential projection or by Dykstra's algorithm (17)
+cycling over the views and the box [0, 1] with one increment per ray. The binary solution is the
+threshold mu of (12), which makes every object ray meet an occupied voxel (Proposition 3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .device import Device, launch_slabs, warp
+from .errors import InputError
+from .grid import Grid
+from .hull import pixels_per_voxel
+from .viewset import BACKGROUND, OBJECT, ViewSet
+
+PROJECTIONS = ("euclidean", "iterative")
+# Block status values, as the kernels read them.
+BLOCK_BACKGROUND, BLOCK_OBJECT, BLOCK_FREE = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class ConvexOptions:
+    """Settings of the optimisation (defaults from the paper where it gives them)."""
+
+    projection: str = "euclidean"
+    constraint_fraction: float = 1.0  # share of object constraints kept (section 6.6)
+    seed: int = 0  # which object constraints are dropped when constraint_fraction < 1
+    omega: float = 1.3
+    epsilon: float = 1e-3
+    sweeps_per_update: int = 10
+    max_iterations: int = 150
+    tolerance: float = 1e-4  # relative energy decay that ends the optimisation
+    dykstra_cycles: int = 3
+    thickness_voxels: float = 1.0  # delta of (7): material along a ray below which an object is see-through
+    block_pixels: int | None = None  # constraint block edge; default about a voxel's footprint
+
+    def validated(self) -> "ConvexOptions":
+        if self.projection not in PROJECTIONS:
+            raise InputError(f"projection must be one of {', '.join(PROJECTIONS)}, got {self.projection!r}")
+        if not 0.0 <= float(self.constraint_fraction) <= 1.0:
+            raise InputError(f"constraint_fraction must lie in [0, 1], got {self.constraint_fraction}")
+        if not 0.0 < float(self.omega) < 2.0:
+            raise InputError(f"omega must lie in (0, 2) for SOR to converge, got {self.omega}")
+        for name in ("sweeps_per_update", "max_iterations", "dykstra_cycles"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if float(self.thickness_voxels) <= 0:
+            raise InputError(f"thickness_voxels must be positive, got {self.thickness_voxels}")
+        if float(self.epsilon) <= 0 or float(self.tolerance) < 0:
+            raise InputError("epsilon must be positive and tolerance non-negative")
+        if self.block_pixels is not None and int(self.block_pixels) < 1:
+            raise InputError(f"block_pixels must be at least 1, got {self.block_pixels}")
+        return self
+
+
+def block_status(mask: np.ndarray, block: int) -> np.ndarray:
+    """(blocks_h, blocks_w) status of a mask's blocks: background when every pixel is, object
+    when every pixel is, free otherwise (also partial blocks at the border)."""
+    h, w = mask.shape
+    bh, bw = -(-h // block), -(-w // block)
+    padded = np.full((bh * block, bw * block), 128, np.uint8)
+    padded[:h, :w] = mask
+    tiles = padded.reshape(bh, block, bw, block)
+    lo, hi = tiles.min(axis=(1, 3)), tiles.max(axis=(1, 3))
+    status = np.full((bh, bw), BLOCK_FREE, np.uint8)
+    status[hi == BACKGROUND] = BLOCK_BACKGROUND
+    status[lo == OBJECT] = BLOCK_OBJECT
+    return status
+
+
+@dataclass
+class Constraints:
+    """The silhouette constraints of a view set on a grid, resident on a device."""
+
+    device: Device
+    grid: Grid
+    block: np.ndarray  # (V,) block edge in pixels
+    blocks_shape: np.ndarray  # (V, 2) blocks_w, blocks_h
+    block_offset: np.ndarray  # (V,)
+    status: np.ndarray  # flat over all views' blocks
+    domain: np.ndarray  # (nx, ny, nz) bool
+    dom: object  # device int32 flat indices of domain voxels
+    ray_of: object  # device (V, n_dom) int32 block per view, -1 for no constraint
+    counts: object  # device float32 domain voxels per block
+    cams: object
+    stats: dict
+
+    @property
+    def num_views(self) -> int:
+        return len(self.block)
+
+    @property
+    def num_domain(self) -> int:
+        return int(self.dom.shape[0])
+
+    def view_blocks(self, v: int) -> tuple[int, int]:
+        return int(self.block_offset[v]), int(self.blocks_shape[v].prod())
+
+
+def _block_views(views: ViewSet, block: np.ndarray, blocks_shape: np.ndarray, block_offset: np.ndarray, device):
+    wp = warp()
+    from .kernels.convex import BlockView
+
+    P = views.projection_matrices()
+    out = []
+    for v in range(len(views)):
+        cam = BlockView()
+        m = np.eye(4, dtype=np.float32)
+        m[:3] = P[v]
+        cam.proj = wp.mat44(*m.ravel().tolist())
+        cam.width, cam.height = (int(x) for x in views.image_sizes[v])
+        cam.block = int(block[v])
+        cam.blocks_w, cam.blocks_h = int(blocks_shape[v, 0]), int(blocks_shape[v, 1])
+        cam.block_offset = int(block_offset[v])
+        out.append(cam)
+    return wp.array(out, dtype=BlockView, device=device.name)
+
+
+def _mat44(m: np.ndarray):
+    return warp().mat44(*np.asarray(m, np.float32).ravel().tolist())
+
+
+def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, device: Device,
+                      near_depth: np.ndarray, *, options: ConvexOptions) -> Constraints:
+    """Blocks, domain and per-view constraint rays of every domain voxel."""
+    wp = warp()
+    from .kernels import convex as k
+
+    dev = device.name
+    if options.block_pixels is not None:
+        block = np.full(len(views), int(options.block_pixels), np.int64)
+    else:
+        block = np.maximum(1, np.floor(pixels_per_voxel(views, grid, near_depth))).astype(np.int64)
+    per_view = [block_status(m, int(b)) for m, b in zip(views.masks, block)]
+    blocks_shape = np.array([[s.shape[1], s.shape[0]] for s in per_view], np.int64)
+    counts_v = blocks_shape.prod(axis=1)
+    block_offset = np.concatenate([[0], np.cumsum(counts_v)[:-1]]).astype(np.int64)
+    status = np.concatenate([s.ravel() for s in per_view])
+    object_blocks = np.flatnonzero(status == BLOCK_OBJECT)
+    dropped = 0
+    if options.constraint_fraction < 1.0:
+        rng = np.random.default_rng(options.seed)
+        keep = int(round(options.constraint_fraction * len(object_blocks)))
+        drop = rng.permutation(object_blocks)[keep:]
+        status[drop] = BLOCK_FREE
+        dropped = len(drop)
+    cams = _block_views(views, block, blocks_shape, block_offset, device)
+    g2w = _mat44(grid.grid_to_world)
+    dims = wp.vec3i(*grid.shape)
+    status_d = wp.array(status, dtype=wp.uint8, device=dev)
+    hull_d = wp.array(np.ascontiguousarray(hull_occupancy, np.uint8).ravel(), dtype=wp.uint8, device=dev)
+    domain_d = wp.empty(grid.num_voxels, dtype=wp.uint8, device=dev)
+    launch_slabs(k.domain_mask, (grid.num_voxels,), device,
+                 lambda n0: [n0, hull_d, dims, g2w, len(views), cams, status_d, domain_d])
+    domain = domain_d.numpy().reshape(grid.shape).astype(bool)
+    dom_h = np.flatnonzero(domain.ravel()).astype(np.int32)
+    if len(dom_h) == 0:
+        raise InputError("the convex domain is empty: no visual-hull voxel avoids every view's certain "
+                         "background (check the masks and the box)")
+    dom = wp.array(dom_h, dtype=wp.int32, device=dev)
+    ray_of = wp.empty((len(views), len(dom_h)), dtype=wp.int32, device=dev)
+    for v in range(len(views)):
+        launch_slabs(k.assign_rays, (len(dom_h),), device,
+                     lambda n0, v=v: [n0, v, dom, dims, g2w, cams, status_d, ray_of])
+    counts = wp.zeros(len(status), dtype=wp.float32, device=dev)
+    ones = wp.full(grid.num_voxels, 1.0, dtype=wp.float32, device=dev)
+    for v in range(len(views)):
+        wp.launch(k.ray_sums, dim=len(dom_h), device=dev, inputs=[v, ones, dom, ray_of, counts])
+    del ones
+    counts_h = counts.numpy()
+    kept = status == BLOCK_OBJECT
+    stats = {
+        "block_pixels": block.tolist(),
+        "domain_voxels": int(len(dom_h)),
+        "object_rays": int(np.count_nonzero(kept & (counts_h > 0))),
+        # Object blocks no domain voxel projects into: no voxel can satisfy them.
+        "object_rays_empty": int(np.count_nonzero(kept & (counts_h == 0))),
+        "object_rays_dropped": int(dropped),
+        "background_rays": int(np.count_nonzero(status == BLOCK_BACKGROUND)),
+        "voxels_per_ray_mean": float(counts_h[kept & (counts_h > 0)].mean()) if np.any(kept & (counts_h > 0)) else 0.0,
+    }
+    return Constraints(device=device, grid=grid, block=block, blocks_shape=blocks_shape, block_offset=block_offset,
+                       status=status, domain=domain, dom=dom, ray_of=ray_of, counts=counts, cams=cams, stats=stats)
+
+
+class Projector:
+    """Projection of u onto the silhouette constraints, on the constraints' device."""
+
+    def __init__(self, cons: Constraints, projection: str, *, cycles: int, thickness: float = 1.0):
+        wp = warp()
+        dev = cons.device.name
+        self.cons = cons
+        self.projection = projection
+        self.cycles = cycles
+        self.thickness = float(thickness)
+        total = len(cons.status)
+        self.sums = wp.zeros(total, dtype=wp.float32, device=dev)
+        self.delta = wp.zeros(total, dtype=wp.float32, device=dev)
+        self.ray_kept = wp.zeros(total, dtype=wp.float32, device=dev)
+        self.box_kept = wp.zeros(cons.num_domain, dtype=wp.float32, device=dev)
+
+    def _views(self, u, dykstra: int) -> None:
+        wp = warp()
+        from .kernels import convex as k
+
+        c = self.cons
+        dev = c.device.name
+        for v in range(c.num_views):
+            r0, nr = c.view_blocks(v)
+            wp.launch(k.ray_sums, dim=c.num_domain, device=dev, inputs=[v, u, c.dom, c.ray_of, self.sums])
+            wp.launch(k.ray_increments, dim=nr, device=dev,
+                      inputs=[r0, self.sums, c.counts, self.ray_kept, dykstra, self.thickness, self.delta])
+            launch_slabs(k.ray_apply, (c.num_domain,), c.device,
+                         lambda n0, v=v: [n0, v, u, c.dom, c.ray_of, self.delta])
+
+    def _box(self, u, dykstra: int) -> None:
+        from .kernels import convex as k
+
+        c = self.cons
+        launch_slabs(k.box_project, (c.num_domain,), c.device, lambda n0: [n0, u, c.dom, self.box_kept, dykstra])
+
+    def __call__(self, u) -> None:
+        if self.projection == "iterative":
+            self._views(u, 0)
+            self._box(u, 0)
+            return
+        self.ray_kept.zero_()
+        self.box_kept.zero_()
+        for _ in range(self.cycles):
+            self._box(u, 1)
+            self._views(u, 1)
+
+
+def energy(u, rho, grid: Grid, device: Device) -> float:
+    """sum rho |grad u| (mean of forward and backward differences, zero beyond the grid) of flat
+    device fields."""
+    wp = warp()
+    from .kernels import convex as k
+
+    out = wp.empty(grid.shape[:2], dtype=wp.float64, device=device.name)
+    dims = wp.vec3i(*grid.shape)
+    launch_slabs(k.energy_columns, grid.shape[:2], device, lambda i0: [i0, u, rho, dims, out])
+    return float(out.numpy().sum())
+
+
+@dataclass
+class ConvexSolution:
+    u: np.ndarray  # (nx, ny, nz) relaxed minimiser
+    occupancy: np.ndarray  # thresholded at mu
+    field: np.ndarray  # mu - u: negative inside
+    mu: float
+    report: dict
+
+
+def sor_sweeps(u, g, domain_d, grid: Grid, device: Device, *, omega: float, sweeps: int) -> None:
+    """Red-black SOR sweeps of (18) on flat device fields, clipped to [0, 1]."""
+    wp = warp()
+    from .kernels import convex as k
+
+    dims = wp.vec3i(*grid.shape)
+    for _ in range(sweeps):
+        for colour in (0, 1):
+            launch_slabs(k.sor_half_sweep, grid.shape, device,
+                         lambda i0, colour=colour: [i0, colour, u, g, domain_d, dims, float(omega)])
+
+
+def update_diffusivity(u, rho, g, grid: Grid, device: Device, *, epsilon: float) -> None:
+    wp = warp()
+    from .kernels import convex as k
+
+    dims = wp.vec3i(*grid.shape)
+    launch_slabs(k.diffusivity, grid.shape, device, lambda i0: [i0, u, rho, dims, float(epsilon), g])
+
+
+def ray_maxima(cons: Constraints, u) -> np.ndarray:
+    """Per block, the largest u over its domain voxels (-1 for blocks without constraint)."""
+    wp = warp()
+    from .kernels import convex as k
+
+    dev = cons.device.name
+    maxima = wp.full(len(cons.status), -1.0, dtype=wp.float32, device=dev)
+    for v in range(cons.num_views):
+        wp.launch(k.ray_max, dim=cons.num_domain, device=dev, inputs=[v, u, cons.dom, cons.ray_of, maxima])
+    return maxima.numpy()
+
+
+def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, clock=None,
+          progress_span: tuple[float, float] = (0.0, 1.0)) -> ConvexSolution:
+    """Minimise the weighted TV energy over the silhouette-consistent set, then threshold.
+
+    Parameters
+    ----------
+    cons : Constraints
+    rho : (nx, ny, nz) float array in (0, 1]
+        The photo-consistency map.
+    options : ConvexOptions
+    clock : StageClock, optional
+        Asked for cancellation and told the progress every outer iteration.
+    progress_span : (start, end)
+        The share of the whole run's progress bar this optimisation fills.
+    """
+    wp = warp()
+    grid, device = cons.grid, cons.device
+    dev = device.name
+    rho = np.asarray(rho, np.float32)
+    if rho.shape != tuple(grid.shape):
+        raise InputError(f"rho has shape {rho.shape}, the grid {tuple(grid.shape)}")
+    rho_d = wp.array(rho.ravel(), dtype=wp.float32, device=dev)
+    u = wp.array(cons.domain.ravel().astype(np.float32), dtype=wp.float32, device=dev)  # the visual hull
+    g = wp.empty(grid.num_voxels, dtype=wp.float32, device=dev)
+    domain_d = wp.array(cons.domain.ravel().astype(np.uint8), dtype=wp.uint8, device=dev)
+    project = Projector(cons, options.projection, cycles=int(options.dykstra_cycles),
+                        thickness=float(options.thickness_voxels))
+    trace = [energy(u, rho_d, grid, device)]
+    converged = False
+    for it in range(int(options.max_iterations)):
+        if clock is not None:
+            clock.check_cancel()
+            a, b = progress_span
+            clock.tell("optimize", a + (b - a) * it / options.max_iterations)
+        update_diffusivity(u, rho_d, g, grid, device, epsilon=options.epsilon)
+        sor_sweeps(u, g, domain_d, grid, device, omega=options.omega, sweeps=int(options.sweeps_per_update))
+        project(u)
+        trace.append(energy(u, rho_d, grid, device))
+        if abs(trace[-2] - trace[-1]) <= options.tolerance * max(abs(trace[-2]), 1e-30):
+            converged = True
+            break
+    maxima = ray_maxima(cons, u)
+    constrained = (cons.status == BLOCK_OBJECT) & (cons.counts.numpy() > 0)
+    mu = float(min(maxima[constrained].min(), 0.5)) if np.any(constrained) else 0.5
+    u_h = u.numpy().reshape(grid.shape)
+    occupancy = cons.domain & (u_h >= mu)
+    binary = wp.array(occupancy.ravel().astype(np.float32), dtype=wp.float32, device=dev)
+    e_before = trace[-1]
+    e_after = energy(binary, rho_d, grid, device)
+    report = {
+        "projection": options.projection,
+        "trace": trace,
+        "iterations": len(trace) - 1,
+        "converged": converged,
+        "before_threshold": e_before,
+        "after_threshold": e_after,
+        "gap": e_after / e_before if e_before > 0 else float("inf"),
+        "mu": mu,
+        "constraint_fraction": float(options.constraint_fraction),
+        **cons.stats,
+    }
+    field = (mu - u_h).astype(np.float32)
+    return ConvexSolution(u=u_h, occupancy=occupancy, field=field, mu=mu, report=report)
+
+
+# ---------------------------------------------------------------- plain reference
+
+
+def _shifted(u: np.ndarray, axis: int, step: int) -> np.ndarray:
+    """u at (index + step) along axis, zero beyond the grid."""
+    out = np.zeros_like(u)
+    src = [slice(None)] * 3
+    dst = [slice(None)] * 3
+    if step > 0:
+        src[axis], dst[axis] = slice(step, None), slice(None, -step)
+    else:
+        src[axis], dst[axis] = slice(None, step), slice(-step, None)
+    out[tuple(dst)] = u[tuple(src)]
+    return out
+
+
+def reference_diffusivity(u: np.ndarray, rho: np.ndarray, epsilon: float) -> np.ndarray:
+    grad2 = sum((0.5 * (_shifted(u, a, 1) - _shifted(u, a, -1))) ** 2 for a in range(3))
+    return rho / np.sqrt(grad2 + epsilon ** 2)
+
+
+def reference_sor_half_sweep(u: np.ndarray, g: np.ndarray, domain: np.ndarray, colour: int, omega: float) -> np.ndarray:
+    """One colour of the red-black SOR update (18) with the kernels' boundary rule."""
+    idx = np.indices(u.shape).sum(axis=0) % 2 == colour
+    num = np.zeros_like(u, dtype=np.float64)
+    den = np.zeros_like(u, dtype=np.float64)
+    for a in range(3):
+        for step in (1, -1):
+            valid = _shifted(np.ones_like(u), a, step) > 0
+            gj = np.where(valid, _shifted(g, a, step), g)
+            w = 0.5 * (g + gj)
+            num += w * _shifted(u, a, step)
+            den += w
+    new = (1 - omega) * u + omega * np.where(den > 0, num / np.where(den > 0, den, 1), 0)
+    out = u.astype(np.float64).copy()
+    sel = idx & domain
+    out[sel] = np.clip(new[sel], 0, 1)
+    return out
+
+
+def reference_energy(u: np.ndarray, rho: np.ndarray) -> float:
+    forward = np.sqrt(sum((_shifted(u, a, 1) - u) ** 2 for a in range(3)))
+    backward = np.sqrt(sum((u - _shifted(u, a, -1)) ** 2 for a in range(3)))
+    return float((0.5 * rho * (forward + backward)).sum())
+
+
+def reference_rays(views: ViewSet, grid: Grid, cons: Constraints) -> np.ndarray:
+    """(V, n_dom) block of each domain voxel per view (-1: no constraint), projected in numpy."""
+    dom = np.flatnonzero(cons.domain.ravel())
+    centres = grid.voxel_centers(np.stack(np.unravel_index(dom, grid.shape), axis=1))
+    P = views.projection_matrices()
+    out = np.full((len(views), len(dom)), -1, np.int64)
+    for v in range(len(views)):
+        q = centres @ P[v, :, :3].T + P[v, :, 3]
+        z = q[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x, y = q[:, 0] / z, q[:, 1] / z
+        w, h = views.image_sizes[v]
+        ok = (z > 1e-9) & (x >= 0) & (y >= 0) & (x < w) & (y < h)
+        b = int(cons.block[v])
+        bw, bh = cons.blocks_shape[v]
+        bx = np.minimum(np.where(ok, x, 0).astype(int) // b, bw - 1)
+        by = np.minimum(np.where(ok, y, 0).astype(int) // b, bh - 1)
+        flat = cons.block_offset[v] + by * bw + bx
+        ok &= cons.status[flat] == BLOCK_OBJECT
+        out[v, ok] = flat[ok]
+    return out
+
+
+def reference_project(u_dom: np.ndarray, rays: np.ndarray, projection: str, *, cycles: int,
+                      thickness: float = 1.0) -> np.ndarray:
+    """Numpy twin of :class:`Projector` on the compact domain values ``u_dom``."""
+    u = u_dom.astype(np.float64).copy()
+    total = int(rays.max(initial=-1)) + 1
+    counts = np.zeros(total)
+    for v in range(rays.shape[0]):
+        ok = rays[v] >= 0
+        counts += np.bincount(rays[v, ok], minlength=total)
+
+    def views(kept):
+        for v in range(rays.shape[0]):
+            ok = rays[v] >= 0
+            r = rays[v, ok]
+            sums = np.bincount(r, weights=u[ok], minlength=total)
+            q = kept if kept is not None else np.zeros(total)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                a = np.where(counts > 0, np.maximum(0.0, (thickness - (sums - counts * q)) / counts), 0.0)
+            present = np.zeros(total, bool)
+            present[r] = True
+            d = np.where(present & (counts > 0), a - q, 0.0)
+            if kept is not None:
+                kept[present & (counts > 0)] = a[present & (counts > 0)]
+            u[ok] += d[r]
+
+    if projection == "iterative":
+        views(None)
+        np.clip(u, 0, 1, out=u)
+        return u
+    ray_kept = np.zeros(total)
+    box_kept = np.zeros_like(u)
+    for _ in range(cycles):
+        y = u - box_kept
+        c = np.clip(y, 0, 1)
+        box_kept = c - y
+        u[:] = c
+        views(ray_kept)
+    return u

@@ -1,0 +1,249 @@
+"""Warp kernels of the convex silhouette and stereo fusion, grouped by stage.
+
+Fields are flat float32 arrays over the grid, voxel (i, j, k) at (i * ny + j) * nz + k; voxels
+outside the grid count as empty (u = 0). The domain is the visual hull less every voxel that
+projects into a certain-background block: u stays 0 off it, which is constraint (13).
+
+setup:     each domain voxel's constraint ray per view (the certain-object block its centre
+           projects into), so one view's rays hold disjoint voxels.
+optimize:  diffusivities g = rho / sqrt(|grad u|^2 + eps^2) (central differences), red-black
+           SOR sweeps of (18) with g_{i~j} = (g_i + g_j) / 2, clipped to [0, 1].
+project:   per view and ray, the sum of u over the ray's voxels, then one increment per ray
+           spread over its voxels (halfspace sum >= 1; Dykstra keeps the increment per ray), and
+           the box [0, 1] with a per-voxel Dykstra increment.
+energy:    sum of rho |grad u| (mean of forward and backward differences), one partial sum
+           per (i, j) column.
+"""
+
+from ..device import warp
+
+wp = warp()
+wp.set_module_options({"enable_backward": False})
+
+NO_RAY = wp.constant(-1)
+BLOCK_BACKGROUND = wp.constant(0)
+BLOCK_OBJECT = wp.constant(1)
+BLOCK_FREE = wp.constant(2)  # unknown, mixed, dropped: no constraint
+
+
+@wp.struct
+class BlockView:
+    """A view as the constraint kernels read it: projection and its grid of constraint blocks."""
+
+    proj: wp.mat44
+    width: int
+    height: int
+    block: int  # pixels per block edge
+    blocks_w: int
+    blocks_h: int
+    block_offset: int  # into the flat per-block arrays of all views
+
+
+# ---------------------------------------------------------------- helpers
+
+
+@wp.func
+def voxel_ijk(n: int, dims: wp.vec3i):
+    k = n % dims[2]
+    ij = n / dims[2]
+    return wp.vec3i(ij / dims[1], ij % dims[1], k)
+
+
+@wp.func
+def value_at(u: wp.array(dtype=wp.float32), dims: wp.vec3i, i: int, j: int, k: int):
+    if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
+        return 0.0
+    return u[(i * dims[1] + j) * dims[2] + k]
+
+
+@wp.func
+def block_of_voxel(cam: BlockView, g2w: wp.mat44, ijk: wp.vec3i):
+    """Flat block index (over all views) that voxel ``ijk``'s centre projects into, or -1."""
+    p = wp.transform_point(g2w, wp.vec3(float(ijk[0]) + 0.5, float(ijk[1]) + 0.5, float(ijk[2]) + 0.5))
+    q = cam.proj * wp.vec4(p[0], p[1], p[2], 1.0)
+    if q[2] <= 1.0e-9:
+        return -1
+    x = q[0] / q[2]
+    y = q[1] / q[2]
+    if x < 0.0 or y < 0.0 or x >= float(cam.width) or y >= float(cam.height):
+        return -1
+    bx = wp.min(int(x) / cam.block, cam.blocks_w - 1)
+    by = wp.min(int(y) / cam.block, cam.blocks_h - 1)
+    return cam.block_offset + by * cam.blocks_w + bx
+
+
+# ---------------------------------------------------------------- setup
+
+
+@wp.kernel
+def domain_mask(i_begin: int, hull: wp.array(dtype=wp.uint8), dims: wp.vec3i, g2w: wp.mat44, num_views: int,
+                cams: wp.array(dtype=BlockView), block_status: wp.array(dtype=wp.uint8),
+                domain: wp.array(dtype=wp.uint8)):
+    n = wp.tid() + i_begin
+    inside = hull[n] != wp.uint8(0)
+    if inside:
+        ijk = voxel_ijk(n, dims)
+        for v in range(num_views):
+            b = block_of_voxel(cams[v], g2w, ijk)
+            if b >= 0 and block_status[b] == wp.uint8(BLOCK_BACKGROUND):
+                inside = False
+                break
+    if inside:
+        domain[n] = wp.uint8(1)
+    else:
+        domain[n] = wp.uint8(0)
+
+
+@wp.kernel
+def assign_rays(n_begin: int, view: int, dom: wp.array(dtype=wp.int32), dims: wp.vec3i, g2w: wp.mat44,
+                cams: wp.array(dtype=BlockView), block_status: wp.array(dtype=wp.uint8),
+                ray_of: wp.array2d(dtype=wp.int32)):
+    t = wp.tid() + n_begin
+    b = block_of_voxel(cams[view], g2w, voxel_ijk(dom[t], dims))
+    r = NO_RAY
+    if b >= 0 and block_status[b] == wp.uint8(BLOCK_OBJECT):
+        r = b
+    ray_of[view, t] = r
+
+
+# ---------------------------------------------------------------- optimize
+
+
+@wp.kernel
+def diffusivity(i_begin: int, u: wp.array(dtype=wp.float32), rho: wp.array(dtype=wp.float32), dims: wp.vec3i,
+                eps: float, g: wp.array(dtype=wp.float32)):
+    i, j, k = wp.tid()
+    i += i_begin
+    gx = 0.5 * (value_at(u, dims, i + 1, j, k) - value_at(u, dims, i - 1, j, k))
+    gy = 0.5 * (value_at(u, dims, i, j + 1, k) - value_at(u, dims, i, j - 1, k))
+    gz = 0.5 * (value_at(u, dims, i, j, k + 1) - value_at(u, dims, i, j, k - 1))
+    n = (i * dims[1] + j) * dims[2] + k
+    g[n] = rho[n] / wp.sqrt(gx * gx + gy * gy + gz * gz + eps * eps)
+
+
+@wp.func
+def neighbour_pull(u: wp.array(dtype=wp.float32), g: wp.array(dtype=wp.float32), dims: wp.vec3i, gi: float,
+                   i: int, j: int, k: int):
+    """(g_{i~j} u_j, g_{i~j}) of one neighbour; beyond the grid u = 0 and g_j = g_i."""
+    if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
+        return wp.vec2(0.0, gi)
+    n = (i * dims[1] + j) * dims[2] + k
+    w = 0.5 * (gi + g[n])
+    return wp.vec2(w * u[n], w)
+
+
+@wp.kernel
+def sor_half_sweep(i_begin: int, colour: int, u: wp.array(dtype=wp.float32), g: wp.array(dtype=wp.float32),
+                   domain: wp.array(dtype=wp.uint8), dims: wp.vec3i, omega: float):
+    i, j, k = wp.tid()
+    i += i_begin
+    if (i + j + k) % 2 != colour:
+        return
+    n = (i * dims[1] + j) * dims[2] + k
+    if domain[n] == wp.uint8(0):
+        return
+    gi = g[n]
+    acc = neighbour_pull(u, g, dims, gi, i - 1, j, k)
+    acc += neighbour_pull(u, g, dims, gi, i + 1, j, k)
+    acc += neighbour_pull(u, g, dims, gi, i, j - 1, k)
+    acc += neighbour_pull(u, g, dims, gi, i, j + 1, k)
+    acc += neighbour_pull(u, g, dims, gi, i, j, k - 1)
+    acc += neighbour_pull(u, g, dims, gi, i, j, k + 1)
+    new = (1.0 - omega) * u[n]
+    if acc[1] > 0.0:
+        new += omega * acc[0] / acc[1]
+    u[n] = wp.clamp(new, 0.0, 1.0)
+
+
+# ---------------------------------------------------------------- project
+
+
+@wp.kernel
+def ray_sums(view: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
+             ray_of: wp.array2d(dtype=wp.int32), sums: wp.array(dtype=wp.float32)):
+    t = wp.tid()
+    r = ray_of[view, t]
+    if r >= 0:
+        wp.atomic_add(sums, r, u[dom[t]])
+
+
+@wp.kernel
+def ray_increments(r_begin: int, sums: wp.array(dtype=wp.float32), counts: wp.array(dtype=wp.float32),
+                   kept: wp.array(dtype=wp.float32), dykstra: int, thickness: float,
+                   delta: wp.array(dtype=wp.float32)):
+    """Halfspace sum >= thickness (the paper's delta, in voxels) per ray, as one increment spread evenly over the ray's voxels. With
+    ``dykstra`` the ray's previous increment is taken out first and the new one kept (17);
+    ``delta`` is the net change per voxel. Sums are zeroed for the next view."""
+    r = wp.tid() + r_begin
+    n = counts[r]
+    d = float(0.0)
+    if n > 0.0:
+        q = float(0.0)
+        if dykstra != 0:
+            q = kept[r]
+        a = wp.max(0.0, (thickness - (sums[r] - n * q)) / n)
+        d = a - q
+        if dykstra != 0:
+            kept[r] = a
+    delta[r] = d
+    sums[r] = 0.0
+
+
+@wp.kernel
+def ray_apply(n_begin: int, view: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
+              ray_of: wp.array2d(dtype=wp.int32), delta: wp.array(dtype=wp.float32)):
+    t = wp.tid() + n_begin
+    r = ray_of[view, t]
+    if r >= 0:
+        d = delta[r]
+        if d != 0.0:
+            n = dom[t]
+            u[n] = u[n] + d
+
+
+@wp.kernel
+def box_project(n_begin: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
+                kept: wp.array(dtype=wp.float32), dykstra: int):
+    t = wp.tid() + n_begin
+    n = dom[t]
+    y = u[n]
+    if dykstra != 0:
+        y = y - kept[t]
+    c = wp.clamp(y, 0.0, 1.0)
+    if dykstra != 0:
+        kept[t] = c - y
+    u[n] = c
+
+
+@wp.kernel
+def ray_max(view: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
+            ray_of: wp.array2d(dtype=wp.int32), maxima: wp.array(dtype=wp.float32)):
+    t = wp.tid()
+    r = ray_of[view, t]
+    if r >= 0:
+        wp.atomic_max(maxima, r, u[dom[t]])
+
+
+# ---------------------------------------------------------------- energy
+
+
+@wp.kernel
+def energy_columns(i_begin: int, u: wp.array(dtype=wp.float32), rho: wp.array(dtype=wp.float32), dims: wp.vec3i,
+                   out: wp.array2d(dtype=wp.float64)):
+    """Column sums of rho |grad u|, the mean of the forward- and backward-difference norms: a
+    jump between two voxels costs the mean of their rho, whichever side holds the low value."""
+    i, j = wp.tid()
+    i += i_begin
+    acc = wp.float64(0.0)
+    for k in range(dims[2]):
+        n = (i * dims[1] + j) * dims[2] + k
+        c = u[n]
+        fx = value_at(u, dims, i + 1, j, k) - c
+        fy = value_at(u, dims, i, j + 1, k) - c
+        fz = value_at(u, dims, i, j, k + 1) - c
+        bx = c - value_at(u, dims, i - 1, j, k)
+        by = c - value_at(u, dims, i, j - 1, k)
+        bz = c - value_at(u, dims, i, j, k - 1)
+        norm = wp.sqrt(fx * fx + fy * fy + fz * fz) + wp.sqrt(bx * bx + by * by + bz * bz)
+        acc += wp.float64(0.5 * rho[n] * norm)
+    out[i, j] = acc

@@ -1,0 +1,332 @@
+"""Warp kernels of the photo-consistency map, grouped by stage.
+
+segments: per view, along the ray of each (strided) pixel, the depths where it first enters and
+          first leaves the visual hull. The object lies inside the hull, so the first surface a
+          ray meets lies in that first segment; a point deeper along a neighbour's ray than the
+          neighbour's first exit sits behind some other part of the hull and counts as hidden.
+votes:    per reference ray, depths sampled a voxel apart through its first hull segment; at
+          each depth the fronto-parallel patch around the pixel is warped into each neighbour
+          view and scored by normalised cross-correlation. Each neighbour's local NCC maxima
+          (above a threshold) are summed with a Parzen window of one sample; the ray votes for
+          the depth of the global maximum, with that score.
+scatter:  votes land in the voxel at the winning depth.
+"""
+
+from ..device import warp
+
+wp = warp()
+wp.set_module_options({"enable_backward": False})
+
+MAX_NEIGHBOURS = 6
+vec_neighbours = wp.types.vector(length=MAX_NEIGHBOURS, dtype=wp.float32)
+NO_SCORE = wp.constant(-1.0)
+# Parzen window of one depth sample: weight of the samples either side of a local maximum.
+PARZEN_SIDE = wp.constant(0.60653066)  # exp(-1/2)
+
+
+@wp.struct
+class RefView:
+    """A view's pinhole as the photo kernels read it: depth z along ray(u, y) from the centre."""
+
+    centre: wp.vec3
+    cam_to_world_rays: wp.mat33  # R^T K^-1: world direction of pixel (u, y) per unit depth
+    width: int
+    height: int
+    grey_offset: wp.int64
+    stride: int  # rays every stride pixels, at the stride block's centre pixel
+    rays_w: int
+    rays_h: int
+    segment_offset: int
+    focal: float
+
+
+# ---------------------------------------------------------------- helpers
+
+
+@wp.func
+def grey_at(grey: wp.array(dtype=wp.float32), cam: RefView, px: int, py: int):
+    x = wp.clamp(px, 0, cam.width - 1)
+    y = wp.clamp(py, 0, cam.height - 1)
+    return grey[cam.grey_offset + wp.int64(y * cam.width + x)]
+
+
+@wp.func
+def grey_bilinear(grey: wp.array(dtype=wp.float32), cam: RefView, u: float, y: float):
+    """Bilinear grey at pixel coordinates (centres at +0.5), edge pixels repeated."""
+    x = wp.clamp(u - 0.5, 0.0, float(cam.width - 1))
+    yy = wp.clamp(y - 0.5, 0.0, float(cam.height - 1))
+    x0 = int(wp.floor(x))
+    y0 = int(wp.floor(yy))
+    ax = x - float(x0)
+    ay = yy - float(y0)
+    c00 = grey_at(grey, cam, x0, y0)
+    c10 = grey_at(grey, cam, x0 + 1, y0)
+    c01 = grey_at(grey, cam, x0, y0 + 1)
+    c11 = grey_at(grey, cam, x0 + 1, y0 + 1)
+    return (c00 * (1.0 - ax) + c10 * ax) * (1.0 - ay) + (c01 * (1.0 - ax) + c11 * ax) * ay
+
+
+@wp.func
+def box_entry_exit(origin: wp.vec3, direction: wp.vec3, dims: wp.vec3i, z_min: float):
+    """Depth range (z0, z1) of a grid-coordinate ray inside the grid box [0, dims]; z0 >= z1 if none."""
+    z0 = z_min
+    z1 = float(1.0e30)
+    for a in range(3):
+        o = origin[a]
+        d = direction[a]
+        hi = float(dims[a])
+        if wp.abs(d) < 1.0e-12:
+            if o < 0.0 or o > hi:
+                z1 = -1.0
+        else:
+            ta = (0.0 - o) / d
+            tb = (hi - o) / d
+            z0 = wp.max(z0, wp.min(ta, tb))
+            z1 = wp.min(z1, wp.max(ta, tb))
+    return wp.vec2(z0, z1)
+
+
+@wp.func
+def occupied_at(occupancy: wp.array3d(dtype=wp.uint8), g: wp.vec3, dims: wp.vec3i):
+    i = int(wp.floor(g[0]))
+    j = int(wp.floor(g[1]))
+    k = int(wp.floor(g[2]))
+    if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
+        return False
+    return occupancy[i, j, k] != wp.uint8(0)
+
+
+@wp.func
+def first_segment(occupancy: wp.array3d(dtype=wp.uint8), w2g: wp.mat44, dims: wp.vec3i, cam: RefView,
+                  u: float, y: float, step_z: float):
+    """(z_in, z_out) of the first run of hull voxels along the ray of pixel (u, y), sampled
+    every ``step_z`` of depth at the centres of the steps; z_in >= z_out when the ray misses."""
+    d_world = cam.cam_to_world_rays * wp.vec3(u, y, 1.0)
+    origin = wp.transform_point(w2g, cam.centre)
+    direction = wp.transform_vector(w2g, d_world)
+    span = box_entry_exit(origin, direction, dims, 1.0e-6)
+    z_in = float(0.0)
+    z_out = float(0.0)
+    if span[0] >= span[1]:
+        return wp.vec2(z_in, z_out)
+    steps = int(wp.ceil((span[1] - span[0]) / step_z))
+    inside = int(0)
+    for s in range(steps):
+        z = span[0] + (float(s) + 0.5) * step_z
+        occ = occupied_at(occupancy, origin + direction * z, dims)
+        if inside == 0 and occ:
+            inside = 1
+            z_in = z - 0.5 * step_z
+        elif inside == 1 and not occ:
+            z_out = z - 0.5 * step_z
+            return wp.vec2(z_in, z_out)
+    if inside == 1:
+        z_out = span[1]
+    return wp.vec2(z_in, z_out)
+
+
+@wp.func
+def ray_pixel(cam: RefView, r: int):
+    """Pixel coordinates of the centre pixel of ray ``r``'s stride block."""
+    bx = r % cam.rays_w
+    by = r / cam.rays_w
+    px = wp.min(bx * cam.stride + cam.stride / 2, cam.width - 1)
+    py = wp.min(by * cam.stride + cam.stride / 2, cam.height - 1)
+    return wp.vec2i(px, py)
+
+
+# ---------------------------------------------------------------- segments
+
+
+@wp.kernel
+def first_segments(
+    cams: wp.array(dtype=RefView),
+    ray_view: wp.array(dtype=wp.int32),
+    ray_index: wp.array(dtype=wp.int32),
+    occupancy: wp.array3d(dtype=wp.uint8),
+    w2g: wp.mat44,
+    dims: wp.vec3i,
+    voxel_size: float,
+    segments: wp.array(dtype=wp.vec2),
+):
+    t = wp.tid()
+    cam = cams[ray_view[t]]
+    pix = ray_pixel(cam, ray_index[t])
+    u = float(pix[0]) + 0.5
+    y = float(pix[1]) + 0.5
+    step_z = voxel_size / wp.length(cam.cam_to_world_rays * wp.vec3(u, y, 1.0))
+    segments[cam.segment_offset + ray_index[t]] = first_segment(occupancy, w2g, dims, cam, u, y, step_z)
+
+
+# ---------------------------------------------------------------- votes
+
+
+@wp.func
+def patch_ncc(grey: wp.array(dtype=wp.float32), ref: RefView, nb: RefView, px: int, py: int, radius: int,
+              ref_mean: float, ref_var: float, b: wp.vec3, q0: wp.vec3, qx: wp.vec3, qy: wp.vec3, z: float):
+    """NCC of the reference patch around (px, py) with its fronto-parallel warp at depth z into
+    the neighbour; the neighbour pixel of offset (dx, dy) is the projection b + z (q0 + dx qx + dy qy)."""
+    n = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    rs = float(0.0)
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            q = b + (q0 + qx * float(dx) + qy * float(dy)) * z
+            if q[2] <= 1.0e-9:
+                return NO_SCORE
+            s = grey_bilinear(grey, nb, q[0] / q[2], q[1] / q[2])
+            r = grey_at(grey, ref, px + dx, py + dy)
+            n += 1.0
+            s1 += s
+            s2 += s * s
+            rs += r * s
+    mean = s1 / n
+    var = s2 / n - mean * mean
+    if var < 1.0e-8:
+        return NO_SCORE
+    return (rs / n - ref_mean * mean) / wp.sqrt(ref_var * var)
+
+
+@wp.kernel
+def vote_rays(
+    cams: wp.array(dtype=RefView),
+    ray_view: wp.array(dtype=wp.int32),
+    ray_index: wp.array(dtype=wp.int32),
+    r_begin: int,
+    neighbours: wp.array2d(dtype=wp.int32),
+    pair_a: wp.array2d(dtype=wp.mat33),
+    pair_b: wp.array2d(dtype=wp.vec3),
+    grey: wp.array(dtype=wp.float32),
+    segments: wp.array(dtype=wp.vec2),
+    w2g: wp.mat44,
+    dims: wp.vec3i,
+    voxel_size: float,
+    radius: int,
+    min_ref_std: float,
+    ncc_threshold: float,
+    visibility_slack: float,
+    best_depth: wp.array(dtype=wp.float32),
+    best_score: wp.array(dtype=wp.float32),
+    vote_point: wp.array(dtype=wp.vec3),
+    vote_weight: wp.array(dtype=wp.float32),
+):
+    t = wp.tid() + r_begin
+    v = ray_view[t]
+    ref = cams[v]
+    pix = ray_pixel(ref, ray_index[t])
+    px = pix[0]
+    py = pix[1]
+    best_depth[t] = 0.0
+    best_score[t] = 0.0
+    vote_point[t] = wp.vec3(0.0, 0.0, 0.0)
+    vote_weight[t] = 0.0
+    seg = segments[ref.segment_offset + ray_index[t]]
+    if seg[0] >= seg[1]:
+        return
+    # The reference patch's statistics, once per ray.
+    n = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            r = grey_at(grey, ref, px + dx, py + dy)
+            n += 1.0
+            s1 += r
+            s2 += r * r
+    ref_mean = s1 / n
+    ref_var = s2 / n - ref_mean * ref_mean
+    if ref_var < min_ref_std * min_ref_std:
+        return
+    u = float(px) + 0.5
+    y = float(py) + 0.5
+    ray = ref.cam_to_world_rays * wp.vec3(u, y, 1.0)
+    step_z = voxel_size / wp.length(ray)
+    origin = wp.transform_point(w2g, ref.centre)
+    direction = wp.transform_vector(w2g, ray)
+    steps = int(wp.ceil((seg[1] - seg[0]) / step_z))
+    num_nb = int(0)
+    for j in range(MAX_NEIGHBOURS):
+        if neighbours[v, j] >= 0:
+            num_nb += 1
+    prev2 = vec_neighbours()
+    prev1 = vec_neighbours()
+    for j in range(MAX_NEIGHBOURS):
+        prev2[j] = NO_SCORE
+        prev1[j] = NO_SCORE
+    acc_m2 = float(0.0)  # Parzen sums at samples s-2, s-1, s
+    acc_m1 = float(0.0)
+    acc_0 = float(0.0)
+    best = float(0.0)
+    best_s = int(-1)
+    # Two virtual samples past the end let the last real samples be maxima and be finalised.
+    for s in range(steps + 2):
+        z = seg[0] + (float(s) + 0.5) * step_z
+        for j in range(num_nb):
+            c = NO_SCORE
+            if s < steps:
+                nb = cams[neighbours[v, j]]
+                a = pair_a[v, j]
+                b = pair_b[v, j]
+                q0 = a * wp.vec3(u, y, 1.0)
+                qx = wp.vec3(a[0, 0], a[1, 0], a[2, 0])
+                qy = wp.vec3(a[0, 1], a[1, 1], a[2, 1])
+                centre = b + q0 * z
+                if centre[2] > 1.0e-9:
+                    cu = centre[0] / centre[2]
+                    cy = centre[1] / centre[2]
+                    if cu >= 0.0 and cy >= 0.0 and cu < float(nb.width) and cy < float(nb.height):
+                        bx = wp.min(int(cu) / nb.stride, nb.rays_w - 1)
+                        by = wp.min(int(cy) / nb.stride, nb.rays_h - 1)
+                        exit_z = segments[nb.segment_offset + by * nb.rays_w + bx][1]
+                        if centre[2] <= exit_z + visibility_slack:
+                            c = patch_ncc(grey, ref, nb, px, py, radius, ref_mean, ref_var, b, q0, qx, qy, z)
+            m = prev1[j]
+            if m > ncc_threshold and m > prev2[j] and m >= c:
+                acc_m2 += PARZEN_SIDE * m
+                acc_m1 += m
+                acc_0 += PARZEN_SIDE * m
+            prev2[j] = prev1[j]
+            prev1[j] = c
+        # Sample s-2 has all its contributions now.
+        if s >= 2 and acc_m2 > best:
+            best = acc_m2
+            best_s = s - 2
+        acc_m2 = acc_m1
+        acc_m1 = acc_0
+        acc_0 = 0.0
+    if best_s < 0:
+        return
+    z_best = seg[0] + (float(best_s) + 0.5) * step_z
+    best_depth[t] = z_best
+    best_score[t] = best
+    vote_point[t] = origin + direction * z_best
+    # About (focal * voxel / z / stride)^2 rays of this view cross a voxel at this depth: each
+    # view gives a voxel one vote's worth, as in the per-voxel formulation.
+    per_voxel = ref.focal * voxel_size / (z_best * float(ref.stride))
+    vote_weight[t] = best / wp.max(per_voxel * per_voxel, 1.0)
+
+
+@wp.kernel
+def scatter_votes(vote_point: wp.array(dtype=wp.vec3), vote_weight: wp.array(dtype=wp.float32), dims: wp.vec3i,
+                  votes: wp.array(dtype=wp.float32)):
+    """Each vote spread trilinearly over the 8 voxels whose centres surround its point: a ray's
+    depth is continuous, and nearest-voxel votes alias into holes in the surface."""
+    t = wp.tid()
+    w = vote_weight[t]
+    if w <= 0.0:
+        return
+    g = vote_point[t] - wp.vec3(0.5, 0.5, 0.5)
+    i0 = int(wp.floor(g[0]))
+    j0 = int(wp.floor(g[1]))
+    k0 = int(wp.floor(g[2]))
+    f = g - wp.vec3(float(i0), float(j0), float(k0))
+    for c in range(8):
+        i = i0 + c / 4
+        j = j0 + (c / 2) % 2
+        k = k0 + c % 2
+        if i >= 0 and j >= 0 and k >= 0 and i < dims[0] and j < dims[1] and k < dims[2]:
+            wi = wp.where(c / 4 == 1, f[0], 1.0 - f[0])
+            wj = wp.where((c / 2) % 2 == 1, f[1], 1.0 - f[1])
+            wk = wp.where(c % 2 == 1, f[2], 1.0 - f[2])
+            wp.atomic_add(votes, (i * dims[1] + j) * dims[2] + k, w * wi * wj * wk)

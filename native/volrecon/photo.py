@@ -1,0 +1,439 @@
+"""Photo-consistency map rho: V -> (0, 1] by multi-view NCC depth voting.
+
+Each view's (strided) pixels cast rays through the first segment of the visual hull along
+them; at depths a voxel apart, the patch around the pixel is warped (fronto-parallel) into the
+view's nearest neighbours and scored by normalised cross-correlation. The local NCC maxima of
+every neighbour, summed with a one-sample Parzen window, pick the ray's best depth; the ray
+votes that score into the voxel there. rho = exp(-mu * votes): 1 where nobody votes, small
+where many views agree on a surface. The scheme of Vogiatzis et al. / Hernandez & Schmitt as
+../shared/notes/photoconsistency.md sums it up, voting per ray instead of per voxel: a voxel
+gets a view's vote exactly when it holds that view's best depth.
+
+Visibility comes from the visual hull: a neighbour is asked about a point only when the point
+lies in the first hull segment along the neighbour's own ray (deeper means hidden behind some
+other part of the hull).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .device import Device, launch_slabs, warp
+from .errors import InputError
+from .grid import Grid
+from .hull import pixels_per_voxel
+from .sampling import bilinear
+from .viewset import BACKGROUND, ViewSet
+
+LUMA = np.array([0.299, 0.587, 0.114], np.float32)
+
+
+@dataclass(frozen=True)
+class PhotoOptions:
+    """Settings of the voting scheme (defaults from the notes: 7x7 patches, 4 neighbours)."""
+
+    patch_radius: int = 3
+    neighbours: int = 4
+    min_angle_deg: float = 5.0
+    max_angle_deg: float = 45.0
+    ncc_threshold: float = 0.70710678  # weaker local maxima are mostly noise
+    min_ref_std: float = 0.01  # rays through textureless patches do not vote
+    mu: float = 0.05
+    ray_stride: int | None = None  # pixels between rays; default about one voxel's footprint
+    visibility_slack_voxels: float = 2.0
+    # Votes spread to the voxels within this many voxels (a grey dilation): a ray's best depth
+    # marks one voxel, but the surface passes between voxel centres, so the faces on either
+    # side of it should both be cheap for the weighted surface.
+    spread_voxels: int = 1
+
+
+@dataclass
+class RayPlan:
+    """Host description of every ray: per-view pinholes, strides, neighbours, warps."""
+
+    cams: np.ndarray  # structured copy of the RefView fields (host side)
+    strides: np.ndarray  # (V,)
+    rays_shape: np.ndarray  # (V, 2) rays_w, rays_h
+    segment_offset: np.ndarray  # (V,)
+    neighbours: np.ndarray  # (V, MAX_NEIGHBOURS) int32, -1 padded
+    pair_a: np.ndarray  # (V, MAX_NEIGHBOURS, 3, 3)
+    pair_b: np.ndarray  # (V, MAX_NEIGHBOURS, 3)
+    vote_view: np.ndarray  # (R,) rays that vote: their view
+    vote_index: np.ndarray  # (R,) and block index in that view
+    grey: list[np.ndarray]
+
+
+@dataclass
+class PhotoMap:
+    rho: np.ndarray  # (nx, ny, nz) float32 in (0, 1]
+    votes: np.ndarray  # (nx, ny, nz) float32
+    best_depth: np.ndarray  # (R,) per voting ray, 0 where it did not vote
+    best_score: np.ndarray
+    vote_points: np.ndarray  # (R, 3) grid coordinates of each ray's best depth
+    stats: dict
+
+
+def grey_images(views: ViewSet) -> list[np.ndarray]:
+    if views.images is None:
+        raise InputError("photo-consistency needs the views' photos, but the view set has none")
+    return [np.ascontiguousarray(im @ LUMA, dtype=np.float32) for im in views.images]
+
+
+def neighbour_views(views: ViewSet, grid: Grid, *, count: int, min_angle_deg: float, max_angle_deg: float):
+    """Per view, up to ``count`` other views whose directions to the box centre are between the
+    two angles apart, nearest first; -1 pads."""
+    from .kernels.photo import MAX_NEIGHBOURS
+
+    if not 1 <= count <= MAX_NEIGHBOURS:
+        raise InputError(f"neighbours must be between 1 and {MAX_NEIGHBOURS}, got {count}")
+    centre = grid.grid_to_world[:3, :3] @ (np.array(grid.shape) / 2.0) + grid.grid_to_world[:3, 3]
+    dirs = centre - views.camera_centers()
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    angles = np.degrees(np.arccos(np.clip(dirs @ dirs.T, -1.0, 1.0)))
+    table = np.full((len(views), MAX_NEIGHBOURS), -1, np.int32)
+    for v in range(len(views)):
+        ok = np.flatnonzero((angles[v] >= min_angle_deg) & (angles[v] <= max_angle_deg))
+        ok = ok[np.argsort(angles[v, ok], kind="stable")][:count]
+        table[v, :len(ok)] = ok
+    return table
+
+
+def ray_strides(views: ViewSet, grid: Grid, near_depth: np.ndarray) -> np.ndarray:
+    """Pixels between rays per view: about one voxel's footprint at the box's nearest point."""
+    return np.maximum(1, np.floor(pixels_per_voxel(views, grid, near_depth))).astype(np.int32)
+
+
+def plan_rays(views: ViewSet, grid: Grid, near_depth: np.ndarray, options: PhotoOptions) -> RayPlan:
+    from .kernels.photo import MAX_NEIGHBOURS
+
+    grey = grey_images(views)
+    if options.ray_stride is not None:
+        if int(options.ray_stride) < 1:
+            raise InputError(f"ray_stride must be at least 1 pixel, got {options.ray_stride}")
+        strides = np.full(len(views), int(options.ray_stride), np.int32)
+    else:
+        strides = ray_strides(views, grid, near_depth)
+    sizes = np.array(views.image_sizes, np.int64)
+    rays_shape = -(-sizes // strides[:, None])
+    counts = rays_shape.prod(axis=1)
+    segment_offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    grey_offset = np.concatenate([[0], np.cumsum(sizes.prod(axis=1))[:-1]]).astype(np.int64)
+    neighbours = neighbour_views(views, grid, count=options.neighbours, min_angle_deg=options.min_angle_deg,
+                                 max_angle_deg=options.max_angle_deg)
+    K, E = views.K, views.world_to_cam
+    R, t = E[:, :3, :3], E[:, :3, 3]
+    centres = views.camera_centers()
+    rays = np.einsum("vji,vjk->vik", R, np.linalg.inv(K))  # R^T K^-1
+    pair_a = np.zeros((len(views), MAX_NEIGHBOURS, 3, 3))
+    pair_b = np.zeros((len(views), MAX_NEIGHBOURS, 3))
+    for v in range(len(views)):
+        for s, j in enumerate(neighbours[v]):
+            if j >= 0:
+                pair_a[v, s] = K[j] @ R[j] @ rays[v]
+                pair_b[v, s] = K[j] @ (R[j] @ centres[v] + t[j])
+    vote_view, vote_index = [], []
+    for v in range(len(views)):
+        w, h = sizes[v]
+        st = int(strides[v])
+        rw, rh = rays_shape[v]
+        px = np.minimum(np.arange(rw) * st + st // 2, w - 1)
+        py = np.minimum(np.arange(rh) * st + st // 2, h - 1)
+        centre_mask = views.masks[v][py[:, None], px[None, :]]
+        idx = np.flatnonzero((centre_mask != BACKGROUND).ravel()) if neighbours[v, 0] >= 0 else np.zeros(0, int)
+        vote_view.append(np.full(len(idx), v, np.int32))
+        vote_index.append(idx.astype(np.int32))
+    cams = {
+        "centre": centres, "rays": rays, "width": sizes[:, 0], "height": sizes[:, 1], "grey_offset": grey_offset,
+        "stride": strides, "rays_w": rays_shape[:, 0], "rays_h": rays_shape[:, 1],
+        "segment_offset": segment_offset, "focal": np.sqrt(K[:, 0, 0] * K[:, 1, 1]),
+    }
+    return RayPlan(cams=cams, strides=strides, rays_shape=rays_shape, segment_offset=segment_offset,
+                   neighbours=neighbours, pair_a=pair_a, pair_b=pair_b, vote_view=np.concatenate(vote_view),
+                   vote_index=np.concatenate(vote_index), grey=grey)
+
+
+def _device_cams(plan: RayPlan, device: Device):
+    wp = warp()
+    from .kernels.photo import RefView
+
+    c = plan.cams
+    out = []
+    for v in range(len(c["stride"])):
+        cam = RefView()
+        cam.centre = wp.vec3(*c["centre"][v].astype(np.float32).tolist())
+        cam.cam_to_world_rays = wp.mat33(*c["rays"][v].astype(np.float32).ravel().tolist())
+        cam.width = int(c["width"][v])
+        cam.height = int(c["height"][v])
+        cam.grey_offset = wp.int64(int(c["grey_offset"][v]))
+        cam.stride = int(c["stride"][v])
+        cam.rays_w = int(c["rays_w"][v])
+        cam.rays_h = int(c["rays_h"][v])
+        cam.segment_offset = int(c["segment_offset"][v])
+        cam.focal = float(c["focal"][v])
+        out.append(cam)
+    return wp.array(out, dtype=RefView, device=device.name)
+
+
+def _mat44(m: np.ndarray):
+    wp = warp()
+    return wp.mat44(*np.asarray(m, np.float32).ravel().tolist())
+
+
+def ray_segments(plan: RayPlan, grid: Grid, occ_d, cams, device: Device):
+    """Device (z_in, z_out) of the first hull segment for every block of every view."""
+    wp = warp()
+    from .kernels import photo as k
+
+    dev = device.name
+    per_view = plan.rays_shape.prod(axis=1)
+    seg_view = np.repeat(np.arange(len(per_view), dtype=np.int32), per_view)
+    seg_index = np.concatenate([np.arange(n, dtype=np.int32) for n in per_view])
+    segments = wp.empty(len(seg_view), dtype=wp.vec2, device=dev)
+    launch_slabs(k.first_segments, (len(seg_view),), device,
+                 lambda r0: [cams, wp.array(seg_view[r0:], dtype=wp.int32, device=dev),
+                             wp.array(seg_index[r0:], dtype=wp.int32, device=dev), occ_d,
+                             _mat44(np.linalg.inv(grid.grid_to_world)), wp.vec3i(*grid.shape),
+                             float(grid.voxel_size), segments])
+    return segments
+
+
+def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, device: Device,
+                      near_depth: np.ndarray, *, options: PhotoOptions = PhotoOptions()) -> PhotoMap:
+    """The photo-consistency map of ``views`` on ``grid``, inside ``hull_occupancy``.
+
+    Parameters
+    ----------
+    hull_occupancy : (nx, ny, nz) bool
+        The visual hull: rays sample only its first segment; visibility comes from it too.
+    near_depth : (V,) array
+        Nearest depth of the grid per view (sets the default ray stride).
+    options : PhotoOptions
+
+    Returns
+    -------
+    PhotoMap
+    """
+    wp = warp()
+    from .kernels import photo as k
+
+    if options.patch_radius < 1:
+        raise InputError(f"patch_radius must be at least 1, got {options.patch_radius}")
+    if options.mu <= 0:
+        raise InputError(f"photo-consistency mu must be positive, got {options.mu}")
+    occ = np.ascontiguousarray(hull_occupancy, dtype=np.uint8)
+    if occ.shape != tuple(grid.shape):
+        raise InputError(f"hull occupancy has shape {occ.shape}, the grid {tuple(grid.shape)}")
+    plan = plan_rays(views, grid, near_depth, options)
+    dev = device.name
+    cams = _device_cams(plan, device)
+    occ_d = wp.array(occ, dtype=wp.uint8, device=dev)
+    w2g = _mat44(np.linalg.inv(grid.grid_to_world))
+    dims = wp.vec3i(*grid.shape)
+    segments = ray_segments(plan, grid, occ_d, cams, device)
+    grey_d = wp.array(np.concatenate([g.ravel() for g in plan.grey]), dtype=wp.float32, device=dev)
+    num_rays = len(plan.vote_view)
+    outs = [wp.zeros(num_rays, dtype=t, device=dev) for t in (wp.float32, wp.float32, wp.vec3, wp.float32)]
+    votes = wp.zeros(grid.num_voxels, dtype=wp.float32, device=dev)
+    if num_rays:
+        args = [cams, wp.array(plan.vote_view, dtype=wp.int32, device=dev),
+                wp.array(plan.vote_index, dtype=wp.int32, device=dev)]
+        tail = [wp.array(plan.neighbours, dtype=wp.int32, device=dev),
+                wp.array(plan.pair_a.astype(np.float32), dtype=wp.mat33, device=dev),
+                wp.array(plan.pair_b.astype(np.float32), dtype=wp.vec3, device=dev),
+                grey_d, segments, w2g, dims, float(grid.voxel_size), int(options.patch_radius),
+                float(options.min_ref_std), float(options.ncc_threshold),
+                float(options.visibility_slack_voxels * grid.voxel_size)] + outs
+        launch_slabs(k.vote_rays, (num_rays,), device, lambda r0: args + [r0] + tail)
+        # One launch: atomics on CPU are only safe on one thread.
+        wp.launch(k.scatter_votes, dim=num_rays, device=dev, inputs=[outs[2], outs[3], wp.vec3i(*grid.shape), votes])
+    votes_h = votes.numpy().reshape(grid.shape)
+    rho = rho_from_votes(votes_h, mu=options.mu, spread_voxels=options.spread_voxels)
+    best_depth, best_score = outs[0].numpy(), outs[1].numpy()
+    voted = np.count_nonzero(outs[3].numpy() > 0)
+    stats = {
+        "rays": int(num_rays),
+        "rays_voted": int(voted),
+        "ray_strides": plan.strides.tolist(),
+        "neighbours_mean": float((plan.neighbours >= 0).sum(axis=1).mean()),
+        "voxels_voted": int(np.count_nonzero(votes_h)),
+        "rho_min": float(rho.min()),
+    }
+    return PhotoMap(rho=rho, votes=votes_h, best_depth=best_depth, best_score=best_score,
+                    vote_points=outs[2].numpy(), stats=stats)
+
+
+def rho_from_votes(votes: np.ndarray, *, mu: float, spread_voxels: int) -> np.ndarray:
+    """rho = exp(-mu * votes), votes first spread by a grey dilation of ``spread_voxels``."""
+    if spread_voxels > 0:
+        from scipy.ndimage import maximum_filter
+
+        votes = maximum_filter(votes, size=2 * int(spread_voxels) + 1, mode="constant", cval=0.0)
+    return np.exp(-mu * votes).astype(np.float32)
+
+
+# ---------------------------------------------------------------- plain reference
+
+
+def _first_segments_np(occ: np.ndarray, grid: Grid, origin_g: np.ndarray, dir_g: np.ndarray, step_z: np.ndarray):
+    """Numpy twin of ``first_segment`` for many rays (grid-coordinate origins and directions)."""
+    dims = np.array(occ.shape, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta = (0.0 - origin_g) / dir_g
+        tb = (dims - origin_g) / dir_g
+    lo = np.where(np.abs(dir_g) < 1e-12, np.where((origin_g < 0) | (origin_g > dims), np.inf, -np.inf),
+                  np.minimum(ta, tb))
+    hi = np.where(np.abs(dir_g) < 1e-12, np.where((origin_g < 0) | (origin_g > dims), -np.inf, np.inf),
+                  np.maximum(ta, tb))
+    z0 = np.maximum(lo.max(axis=1), 1e-6)
+    z1 = hi.min(axis=1)
+    n = len(z0)
+    z_in = np.zeros(n)
+    z_out = np.zeros(n)
+    state = np.zeros(n, int)  # 0 before, 1 inside, 2 done
+    steps = np.where(z0 < z1, np.ceil((z1 - z0) / step_z), 0).astype(int)
+    for s in range(int(steps.max(initial=0))):
+        live = (s < steps) & (state < 2)
+        if not live.any():
+            break
+        z = z0 + (s + 0.5) * step_z
+        g = np.floor(origin_g + dir_g * z[:, None]).astype(int)
+        inside = np.all((g >= 0) & (g < np.array(occ.shape)), axis=1)
+        gi = np.where(inside[:, None], g, 0)
+        o = inside & (occ[gi[:, 0], gi[:, 1], gi[:, 2]] != 0)
+        enter = live & (state == 0) & o
+        z_in[enter] = z[enter] - 0.5 * step_z[enter]
+        leave = live & (state == 1) & ~o
+        z_out[leave] = z[leave] - 0.5 * step_z[leave]
+        state[enter] = 1
+        state[leave] = 2
+    still = state == 1
+    z_out[still] = z1[still]
+    return z_in, z_out
+
+
+def _ray_geometry(plan: RayPlan, grid: Grid):
+    """(px, py, world direction per unit depth, grid origin, grid direction, depth step) of rays."""
+    c = plan.cams
+    w2g = np.linalg.inv(grid.grid_to_world)
+
+    def rays_of(view, index):
+        st, rw = c["stride"][view], c["rays_w"][view]
+        px = np.minimum((index % rw) * st + st // 2, c["width"][view] - 1)
+        py = np.minimum((index // rw) * st + st // 2, c["height"][view] - 1)
+        d = np.einsum("rij,rj->ri", c["rays"][view], np.stack([px + 0.5, py + 0.5, np.ones(len(px))], 1))
+        origin_g = c["centre"][view] @ w2g[:3, :3].T + w2g[:3, 3]
+        dir_g = d @ w2g[:3, :3].T
+        return px, py, d, origin_g, dir_g, grid.voxel_size / np.linalg.norm(d, axis=1)
+
+    return rays_of
+
+
+def reference_segments(plan: RayPlan, grid: Grid, occupancy: np.ndarray):
+    """Numpy twin of ``first_segments``: (z_in, z_out) of every block of every view."""
+    per_view = plan.rays_shape.prod(axis=1)
+    all_v = np.repeat(np.arange(len(per_view)), per_view)
+    all_i = np.concatenate([np.arange(n) for n in per_view])
+    _, _, _, og, dg, sz = _ray_geometry(plan, grid)(all_v, all_i)
+    return _first_segments_np(np.asarray(occupancy, np.uint8), grid, og, dg, sz)
+
+
+def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near_depth: np.ndarray,
+                    *, options: PhotoOptions = PhotoOptions()):
+    """Numpy twin of the segment and vote kernels (small sizes): per voting ray, the best depth
+    and score, and the votes grid."""
+    plan = plan_rays(views, grid, near_depth, options)
+    c = plan.cams
+    occ = np.asarray(hull_occupancy, np.uint8)
+    rays_of = _ray_geometry(plan, grid)
+    seg_in, seg_out = reference_segments(plan, grid, occ)
+    rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
+    n_r = len(rv)
+    px, py, d, og, dg, step_z = rays_of(rv, ri)
+    z_in = seg_in[plan.segment_offset[rv] + ri]
+    z_out = seg_out[plan.segment_offset[rv] + ri]
+    r = options.patch_radius
+    offs = np.arange(-r, r + 1)
+    dxx, dyy = np.meshgrid(offs, offs)
+    dxx, dyy = dxx.ravel(), dyy.ravel()
+    ref = np.stack([plan.grey[v][np.clip(py[k] + dyy, 0, c["height"][v] - 1),
+                                 np.clip(px[k] + dxx, 0, c["width"][v] - 1)] for k, v in enumerate(rv)]) \
+        if n_r else np.zeros((0, len(dxx)))
+    ref = ref.astype(np.float64)
+    ref_mean = ref.mean(axis=1)
+    ref_var = (ref * ref).mean(axis=1) - ref_mean ** 2
+    active = (z_in < z_out) & (ref_var >= options.min_ref_std ** 2)
+    steps = np.where(active, np.ceil((z_out - z_in) / step_z), 0).astype(int)
+    nbs = plan.neighbours[rv]
+    num_nb = (nbs >= 0).sum(axis=1)
+    prev2 = np.full((n_r, nbs.shape[1]), -1.0)
+    prev1 = np.full((n_r, nbs.shape[1]), -1.0)
+    acc = np.zeros((n_r, 3))
+    best = np.zeros(n_r)
+    best_s = np.full(n_r, -1)
+    uv1 = np.stack([px + 0.5, py + 0.5, np.ones(n_r)], 1)
+    for s in range(int(steps.max(initial=0)) + 2):
+        z = z_in + (s + 0.5) * step_z
+        for slot in range(nbs.shape[1]):
+            cval = np.full(n_r, -1.0)
+            todo = np.flatnonzero(active & (s < steps) & (slot < num_nb))
+            for view_j in np.unique(nbs[todo, slot]):
+                sel = todo[nbs[todo, slot] == view_j]
+                a = plan.pair_a[rv[sel], slot]
+                b = plan.pair_b[rv[sel], slot]
+                q0 = np.einsum("rij,rj->ri", a, uv1[sel])
+                centre = b + q0 * z[sel, None]
+                cu, cy = centre[:, 0] / centre[:, 2], centre[:, 1] / centre[:, 2]
+                w, h = c["width"][view_j], c["height"][view_j]
+                st = c["stride"][view_j]
+                inside = (centre[:, 2] > 1e-9) & (cu >= 0) & (cy >= 0) & (cu < w) & (cy < h)
+                bx = np.minimum(np.clip(cu, 0, w - 1).astype(int) // st, c["rays_w"][view_j] - 1)
+                by = np.minimum(np.clip(cy, 0, h - 1).astype(int) // st, c["rays_h"][view_j] - 1)
+                exit_z = seg_out[plan.segment_offset[view_j] + by * c["rays_w"][view_j] + bx]
+                ok = inside & (centre[:, 2] <= exit_z + options.visibility_slack_voxels * grid.voxel_size)
+                q = (b[:, None, :] + (q0[:, None, :] + a[:, None, :, 0] * dxx[None, :, None]
+                                      + a[:, None, :, 1] * dyy[None, :, None]) * z[sel, None, None])
+                front = np.all(q[..., 2] > 1e-9, axis=1)
+                safe = np.where(q[..., 2] > 1e-9, q[..., 2], 1.0)
+                smp = bilinear(plan.grey[view_j], (q[..., 0] / safe - 0.5).ravel(),
+                               (q[..., 1] / safe - 0.5).ravel()).reshape(q.shape[:2]).astype(np.float64)
+                mean = smp.mean(axis=1)
+                var = (smp * smp).mean(axis=1) - mean ** 2
+                ncc = ((ref[sel] * smp).mean(axis=1) - ref_mean[sel] * mean) / np.sqrt(
+                    np.maximum(ref_var[sel] * var, 1e-30))
+                good = ok & front & (var >= 1e-8)
+                cval[sel[good]] = ncc[good]
+            m = prev1[:, slot]
+            peak = (m > options.ncc_threshold) & (m > prev2[:, slot]) & (m >= cval)
+            acc[peak, 0] += 0.60653066 * m[peak]
+            acc[peak, 1] += m[peak]
+            acc[peak, 2] += 0.60653066 * m[peak]
+            prev2[:, slot] = prev1[:, slot]
+            prev1[:, slot] = cval
+        if s >= 2:
+            better = acc[:, 0] > best
+            best[better] = acc[better, 0]
+            best_s[better] = s - 2
+        acc = np.concatenate([acc[:, 1:], np.zeros((n_r, 1))], axis=1)
+    voted = best_s >= 0
+    best_depth = np.where(voted, z_in + (best_s + 0.5) * step_z, 0.0)
+    best_score = np.where(voted, best, 0.0)
+    per_voxel = c["focal"][rv] * grid.voxel_size / (np.where(voted, best_depth, 1.0) * c["stride"][rv])
+    weight = np.where(voted, best_score / np.maximum(per_voxel ** 2, 1.0), 0.0)
+    return best_depth, best_score, splat_trilinear(og + dg * best_depth[:, None], weight, grid.shape)
+
+
+def splat_trilinear(points: np.ndarray, weights: np.ndarray, shape) -> np.ndarray:
+    """Numpy twin of ``scatter_votes``: weights spread over the 8 voxels around grid points."""
+    out = np.zeros(shape)
+    g = np.asarray(points, np.float64) - 0.5
+    base = np.floor(g).astype(int)
+    f = g - base
+    for c in range(8):
+        off = np.array([c // 4, (c // 2) % 2, c % 2])
+        idx = base + off
+        w = weights * np.prod(np.where(off == 1, f, 1.0 - f), axis=1)
+        ok = (w > 0) & np.all((idx >= 0) & (idx < np.array(shape)), axis=1)
+        np.add.at(out, tuple(idx[ok].T), w[ok])
+    return out

@@ -1,0 +1,80 @@
+"""The convex-fusion kernels against their numpy twins, on every device present."""
+
+import numpy as np
+import pytest
+
+from volrecon import convex, hull
+from volrecon.device import resolve_device, warp
+from volrecon.grid import make_grid
+from volrecon.synthetic import make_scene
+from volrecon.timing import StageClock
+
+from ..conftest import HOST
+
+
+def _fields(shape, seed):
+    rng = np.random.default_rng(seed)
+    u = rng.random(shape).astype(np.float32)
+    u[rng.random(shape) < 0.3] = 1.0  # plateaus, where g is largest
+    rho = rng.uniform(0.01, 1.0, shape).astype(np.float32)
+    domain = rng.random(shape) < 0.8
+    u[~domain] = 0.0
+    return u, rho, domain
+
+
+def test_diffusivity_sor_and_energy_match_numpy(device):
+    wp = warp()
+    dev = resolve_device(device)
+    shape = (9, 10, 11)
+    grid = make_grid(np.diag([4.5, 5.0, 5.5, 1.0]), 11)
+    assert grid.shape == shape
+    u, rho, domain = _fields(shape, 0)
+    u_d = wp.array(u.ravel(), dtype=wp.float32, device=dev.name)
+    rho_d = wp.array(rho.ravel(), dtype=wp.float32, device=dev.name)
+    g_d = wp.empty(u.size, dtype=wp.float32, device=dev.name)
+    convex.update_diffusivity(u_d, rho_d, g_d, grid, dev, epsilon=1e-3)
+    g_ref = convex.reference_diffusivity(u.astype(np.float64), rho, 1e-3)
+    np.testing.assert_allclose(g_d.numpy().reshape(shape), g_ref, rtol=1e-4)
+    assert convex.energy(u_d, rho_d, grid, dev) == pytest.approx(convex.reference_energy(u.astype(np.float64), rho), rel=1e-5)
+    dom_d = wp.array(domain.ravel().astype(np.uint8), dtype=wp.uint8, device=dev.name)
+    convex.sor_sweeps(u_d, g_d, dom_d, grid, dev, omega=1.3, sweeps=1)
+    ref = convex.reference_sor_half_sweep(u, g_ref, domain, 0, 1.3)
+    ref = convex.reference_sor_half_sweep(ref, g_ref, domain, 1, 1.3)
+    np.testing.assert_allclose(u_d.numpy().reshape(shape), ref, atol=2e-5)
+    assert np.all(u_d.numpy().reshape(shape)[~domain] == 0)
+
+
+@pytest.fixture(scope="module")
+def sphere_constraints_setup():
+    views = make_scene("sphere", views=8, size=(64, 48), device=HOST)
+    grid = make_grid(views.box_to_world, 20)
+    dev = resolve_device(HOST)
+    occ = hull.visual_hull(views, grid, dev, StageClock(dev)).occupancy
+    return views, grid, occ, hull.check_box_in_view(views, grid)
+
+
+@pytest.mark.parametrize("projection", ["iterative", "euclidean"])
+def test_rays_and_projection_match_numpy(device, sphere_constraints_setup, projection):
+    wp = warp()
+    views, grid, occ, near = sphere_constraints_setup
+    dev = resolve_device(device)
+    opts = convex.ConvexOptions(projection=projection, dykstra_cycles=3)
+    cons = convex.build_constraints(views, grid, occ, dev, near, options=opts)
+    rays = cons.ray_of.numpy()
+    ref_rays = convex.reference_rays(views, grid, cons)
+    assert (rays >= 0).sum() > 1000
+    assert np.mean(rays == ref_rays) > 0.999  # float32 projection may tip a centre over a block edge
+    rng = np.random.default_rng(1)
+    u = np.zeros(grid.shape, np.float32)
+    u[cons.domain] = rng.random(cons.num_domain).astype(np.float32) * 0.2
+    u_d = wp.array(u.ravel(), dtype=wp.float32, device=dev.name)
+    convex.Projector(cons, projection, cycles=3)(u_d)
+    got = u_d.numpy().reshape(grid.shape)[cons.domain]
+    want = convex.reference_project(u[cons.domain], rays, projection, cycles=3)
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    # The simple projection ends inside the box; every object ray of the last view is met.
+    assert got.min() >= 0
+    last = rays[-1]
+    sums = np.bincount(last[last >= 0], weights=got[last >= 0])
+    if projection == "euclidean":
+        assert sums[np.unique(last[last >= 0])].min() >= 1 - 1e-4

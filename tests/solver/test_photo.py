@@ -1,0 +1,78 @@
+"""The photo-consistency kernels against their numpy twins, on every device present."""
+
+import numpy as np
+import pytest
+
+from volrecon import hull, photo
+from volrecon.device import resolve_device, warp
+from volrecon.errors import InputError
+from volrecon.grid import make_grid
+from volrecon.synthetic import make_scene, scene_sdf_np
+from volrecon.timing import StageClock
+
+from ..conftest import HOST
+
+
+@pytest.fixture(scope="module")
+def cup_small():
+    views = make_scene("cup", views=12, size=(80, 60), device=HOST)
+    grid = make_grid(views.box_to_world, 24)
+    dev = resolve_device(HOST)
+    occupancy = hull.visual_hull(views, grid, dev, StageClock(dev)).occupancy
+    return views, grid, occupancy, hull.check_box_in_view(views, grid)
+
+
+def test_segments_match_numpy(device, cup_small):
+    views, grid, occupancy, near = cup_small
+    dev = resolve_device(device)
+    plan = photo.plan_rays(views, grid, near, photo.PhotoOptions())
+    wp = warp()
+    occ_d = wp.array(occupancy.astype(np.uint8), dtype=wp.uint8, device=dev.name)
+    got = photo.ray_segments(plan, grid, occ_d, photo._device_cams(plan, dev), dev).numpy()
+    z_in, z_out = photo.reference_segments(plan, grid, occupancy)
+    hit = z_in < z_out
+    assert hit.sum() > 1000 and (~hit).sum() > 1000  # rays that meet the hull and rays that miss it
+    np.testing.assert_allclose(got[:, 0], z_in, atol=1e-4)
+    np.testing.assert_allclose(got[:, 1], z_out, atol=1e-4)
+
+
+def test_votes_match_numpy(device, cup_small):
+    views, grid, occupancy, near = cup_small
+    dev = resolve_device(device)
+    pm = photo.photo_consistency(views, grid, occupancy, dev, near)
+    depth, score, votes = photo.reference_votes(views, grid, occupancy, near)
+    assert np.count_nonzero(depth) > 1000
+    # float32 against float64 NCC: near-ties between two local maxima may pick another depth.
+    same = np.abs(pm.best_depth - depth) < 1e-3
+    assert same.mean() > 0.95
+    # ... or count one neighbour's maximum that sits on the threshold on one side only.
+    assert np.mean(np.abs(pm.best_score[same] - score[same]) < 1e-3) > 0.98
+    assert abs(pm.votes.sum() - votes.sum()) < 0.03 * votes.sum()
+    np.testing.assert_allclose(pm.rho, photo.rho_from_votes(pm.votes, mu=0.05, spread_voxels=1))
+
+
+def test_votes_land_on_the_surface(cup_small):
+    views, grid, occupancy, near = cup_small
+    pm = photo.photo_consistency(views, grid, occupancy, resolve_device(HOST), near)
+    dist = np.abs(scene_sdf_np("cup", grid.voxel_centers())) / grid.voxel_size
+    assert pm.votes[dist < 1.5].sum() > 0.9 * pm.votes.sum()
+    assert pm.rho.max() == 1.0 and np.all(pm.rho > 0)
+    assert pm.rho[dist < 1].mean() < pm.rho[dist > 3].mean() - 0.05
+
+
+def test_textureless_rays_do_not_vote(cup_small):
+    views, grid, occupancy, near = cup_small
+    flat = type(views)(K=views.K, world_to_cam=views.world_to_cam, masks=views.masks,
+                       images=[np.full_like(im, 0.5) for im in views.images], bbox=views.bbox)
+    pm = photo.photo_consistency(flat, grid, occupancy, resolve_device(HOST), near)
+    assert pm.stats["rays"] > 0 and pm.stats["rays_voted"] == 0 and np.all(pm.rho == 1.0)
+
+
+def test_photo_needs_images(cup_small):
+    views, grid, occupancy, near = cup_small
+    bare = type(views)(K=views.K, world_to_cam=views.world_to_cam, masks=views.masks, bbox=views.bbox)
+    with pytest.raises(InputError, match="photos"):
+        photo.photo_consistency(bare, grid, occupancy, resolve_device(HOST), near)
+    with pytest.raises(InputError, match="neighbours"):
+        photo.photo_consistency(views, grid, occupancy, resolve_device(HOST), near,
+                                options=photo.PhotoOptions(neighbours=9))
