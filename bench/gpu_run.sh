@@ -1,15 +1,23 @@
 #!/usr/bin/env bash
-# On the GPU machine (no Blender, Python 3.12, numpy 2): the visual-hull bench, then the solver
-# tests with the GPU as their only device. Results land in $OUT.
+# On the GPU machine (no Blender, Python 3.12, numpy 2). Results land in $OUT.
+#   bash bench/gpu_run.sh bench   visual-hull bench, then the convex bench at 256^3
+#   bash bench/gpu_run.sh tests   solver tests with the GPU as their only device, then Fig. 10
 set -uo pipefail
 export PYTHONPATH="native${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 export VOLRECON_KERNEL_CACHE=/tmp/volrecon-kernels VOLRECON_DINO="$PWD/.device/dino"
 # The staged Warp has no CPU compiler: tests run their kernels and scenes on the GPU alone.
 export VOLRECON_TEST_DEVICES=cuda:0 VOLRECON_TEST_HOST_DEVICE=cuda:0
+quiet() { grep -v "^Module\|took"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import numpy, skimage, scipy; print('numpy', numpy.__version__, 'skimage', skimage.__version__)"
-timeout "${BENCH_SECONDS:-300}" python3 -m volrecon bench --device "${BENCH_DEVICES:-cuda:0}" \
-    --resolutions "${BENCH_RES:-128,256,512}" --repeats 20 --json "$OUT/bench_gpu.json" 2>&1 \
-    | grep -v "^Module\|took" | tee "$OUT/bench_gpu.log"
-timeout "${TEST_SECONDS:-240}" python3 -m pytest tests/solver -q -p no:cacheprovider 2>&1 > "$OUT/tests_gpu.log"
-tail -15 "$OUT/tests_gpu.log"
+if [ "${1:-bench}" = bench ]; then
+  timeout "${BENCH_SECONDS:-200}" python3 -m volrecon bench --device cuda:0 \
+      --resolutions "${BENCH_RES:-128,256,512}" --repeats 20 --json "$OUT/bench_gpu.json" 2>&1 | quiet | tee "$OUT/bench_gpu.log"
+  timeout "${CONVEX_SECONDS:-300}" python3 -m volrecon bench --method convex --device cuda:0 \
+      --resolutions "${CONVEX_RES:-128,256}" --json "$OUT/bench_convex_gpu.json" 2>&1 | quiet | tee "$OUT/bench_convex_gpu.log"
+else
+  timeout "${TEST_SECONDS:-360}" python3 -m pytest tests/solver -q -p no:cacheprovider 2>&1 > "$OUT/tests_gpu.log"
+  tail -15 "$OUT/tests_gpu.log"
+  timeout "${FIG10_SECONDS:-200}" python3 -m volrecon bench --method fig10 --device cuda:0 \
+      --resolutions "${FIG10_RES:-128}" --size 1024x768 --json "$OUT/bench_fig10_gpu.json" 2>&1 | quiet | tee "$OUT/bench_fig10_gpu.log"
+fi

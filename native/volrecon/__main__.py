@@ -53,9 +53,15 @@ def _bench(args) -> int:
     else:
         devices = [d.strip() for d in args.device.split(",")]
     size = tuple(int(x) for x in args.size.lower().split("x"))
-    records = bench.run(devices=devices, resolutions=[int(r) for r in args.resolutions.split(",")],
-                        views=args.views, size=size, scene=args.scene, repeats=args.repeats,
-                        baselines=not args.no_baselines)
+    resolutions = [int(r) for r in args.resolutions.split(",")]
+    if args.method == "visual_hull":
+        records = bench.run(devices=devices, resolutions=resolutions, views=args.views, size=size,
+                            scene=args.scene or "sphere", repeats=args.repeats, baselines=not args.no_baselines)
+    elif args.method in ("convex", "fig10"):
+        records = bench.run_convex(devices=devices, resolutions=resolutions, views=args.views, size=size,
+                                   scene=args.scene or "cup", fig10=args.method == "fig10")
+    else:
+        raise SystemExit(f"bench --method must be visual_hull, convex or fig10, got {args.method!r}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(records, indent=1))
@@ -81,7 +87,8 @@ def main(argv=None) -> int:
     b.add_argument("--resolutions", default="128,256")
     b.add_argument("--views", type=int, default=36)
     b.add_argument("--size", default="1024x768")
-    b.add_argument("--scene", default="sphere")
+    b.add_argument("--scene", default=None, help="synthetic scene (default: sphere; cup for convex)")
+    b.add_argument("--method", default="visual_hull", help="visual_hull, convex, or fig10 (epsilon_p vs p)")
     b.add_argument("--repeats", type=int, default=5)
     b.add_argument("--no-baselines", action="store_true")
     args = p.parse_args(argv)

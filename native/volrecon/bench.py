@@ -166,3 +166,132 @@ def run(devices=("auto",), resolutions=(128, 256), views: int = 36, size=(1024, 
             print(line, flush=True)
             print("    per launch (ms): " + ", ".join(f"{k} {v * 1e3:.3f}" for k, v in s["kernels"].items()), flush=True)
     return records
+
+
+def _convex_setup(views, resolution: int, device: str, photo_options=None):
+    """Hull, photo-consistency and constraints of a convex run, each timed (device synchronised)."""
+    from . import convex, photo
+
+    dev = resolve_device(device)
+    grid = make_grid(views.box_to_world, resolution)
+    clock = StageClock(dev)
+    hf = hull.visual_hull(views, grid, dev, clock)
+    near = hull.check_box_in_view(views, grid)
+    with clock.stage("photo"):
+        pm = photo.photo_consistency(views, grid, hf.occupancy, dev, near, options=photo_options or photo.PhotoOptions())
+    return dev, grid, hf, near, pm, clock
+
+
+def bench_convex(views, resolution: int, device: str, *, projections=("euclidean", "iterative"),
+                 photo_options=None, convex_options=None) -> dict:
+    """Time the convex fusion's stages: photo-consistency on its own, constraints, and the
+    optimisation with each projection from the same map; kernels are compiled beforehand."""
+    from . import convex
+
+    base = convex_options or convex.ConvexOptions()
+    # Compile every kernel on a small grid first: the timed runs measure work, not the compiler.
+    _, g16, hf16, near16, pm16, _ = _convex_setup(views, 16, device, photo_options)
+    convex.solve(convex.build_constraints(views, g16, hf16.occupancy, resolve_device(device), near16, options=base),
+                 pm16.rho, options=convex.ConvexOptions(max_iterations=2))
+    dev, grid, hf, near, pm, clock = _convex_setup(views, resolution, device, photo_options)
+    seconds = {"hull": sum(clock.seconds[s] for s in ("upload", "prepare", "carve", "download")),
+               "photo": clock.seconds["photo"]}
+    runs = {}
+    for projection in projections:
+        opts = convex.ConvexOptions(**{**base.__dict__, "projection": projection})
+        with clock.stage(f"constraints_{projection}"):
+            cons = convex.build_constraints(views, grid, hf.occupancy, dev, near, options=opts)
+        with clock.stage(f"optimize_{projection}"):
+            sol = convex.solve(cons, pm.rho, options=opts)
+        seconds[f"constraints_{projection}"] = clock.seconds[f"constraints_{projection}"]
+        seconds[f"optimize_{projection}"] = clock.seconds[f"optimize_{projection}"]
+        rep = sol.report
+        runs[projection] = {k: rep[k] for k in ("iterations", "converged", "before_threshold", "after_threshold",
+                                                "gap", "mu", "object_rays", "domain_voxels")}
+        runs[projection]["seconds_per_iteration"] = seconds[f"optimize_{projection}"] / max(rep["iterations"], 1)
+        if views.ground_truth is not None:
+            from . import metrics
+
+            truth = views.ground_truth.occupancy(grid)
+            runs[projection]["iou"] = metrics.occupancy_iou(sol.occupancy, truth)
+            runs[projection]["hull_iou"] = metrics.occupancy_iou(hf.occupancy, truth)
+        del cons
+    first = projections[0]
+    seconds["total"] = seconds["hull"] + seconds["photo"] + seconds[f"constraints_{first}"] + seconds[f"optimize_{first}"]
+    seconds["share"] = {k: seconds[k] / seconds["total"] for k in
+                        ("hull", "photo", f"constraints_{first}", f"optimize_{first}")}
+    return {
+        "method": "convex",
+        "device": dev.description,
+        "grid": list(grid.shape),
+        "views": len(views),
+        "image_size": views.image_sizes[0],
+        "seconds": seconds,
+        "peak_memory_bytes": {"host": host_peak_bytes(), "device": device_peak_bytes(dev)},
+        "commit": _commit(),
+        "date": datetime.date.today().isoformat(),
+        "runs": runs,
+        "photo": pm.stats | {"ray_strides": sorted(set(pm.stats["ray_strides"]))},
+        "baseline": {"paper_table1_seconds": {"iterative": [7, 125], "euclidean": [20, 492],
+                                              "note": "Tesla C1060, 15-20 M voxels, photo-consistency excluded"}},
+    }
+
+
+def epsilon_p(full: np.ndarray, part: np.ndarray) -> float:
+    """(20): the relative deviation of a reconstruction from the one with every constraint."""
+    full, part = np.asarray(full, bool), np.asarray(part, bool)
+    return float(np.count_nonzero(full ^ part) / max(np.count_nonzero(full) + np.count_nonzero(part), 1))
+
+
+def bench_fig10(views, resolution: int, device: str, *, fractions=(1.0, 0.5, 0.2, 0.04), seeds=(0, 1, 2),
+                photo_options=None, convex_options=None) -> dict:
+    """Fig. 10: epsilon_p against the fraction p of object constraints kept (random subsets),
+    averaged over ``seeds``; every run shares one photo-consistency map."""
+    from . import convex
+
+    base = convex_options or convex.ConvexOptions()
+    dev, grid, hf, near, pm, _ = _convex_setup(views, resolution, device, photo_options)
+
+    def occupancy(p, seed):
+        opts = convex.ConvexOptions(**{**base.__dict__, "constraint_fraction": p, "seed": seed})
+        return convex.solve(convex.build_constraints(views, grid, hf.occupancy, dev, near, options=opts),
+                            pm.rho, options=opts).occupancy
+
+    full = occupancy(1.0, 0)
+    eps = {}
+    for p in fractions:
+        runs = [epsilon_p(full, occupancy(p, s)) for s in (seeds if p < 1.0 else (0,))]
+        eps[str(p)] = {"mean": float(np.mean(runs)), "runs": runs}
+    return {"method": "convex_fig10", "device": dev.description, "grid": list(grid.shape), "views": len(views),
+            "image_size": views.image_sizes[0], "projection": base.projection, "epsilon_p": eps,
+            "commit": _commit(), "date": datetime.date.today().isoformat(),
+            "baseline": {"paper": "epsilon below 0.02 with 4% of the constraints (sow, Fig. 10)"}}
+
+
+def run_convex(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024, 768), scene: str = "cup",
+               fig10: bool = False) -> list[dict]:
+    """The convex fusion's bench (``fig10``: the epsilon_p experiment instead) per device and resolution."""
+    from .synthetic import make_scene
+
+    records = []
+    for device in devices:
+        vs = make_scene(scene, views=views, size=size, device=device)
+        for res in resolutions:
+            if fig10:
+                rec = bench_fig10(vs, res, device)
+                print(f"{rec['device']:<32} {res:>4}^3 {scene}: epsilon_p "
+                      + ", ".join(f"p={p} {e['mean']:.4f}" for p, e in rec["epsilon_p"].items()), flush=True)
+            else:
+                rec = bench_convex(vs, res, device)
+                s = rec["seconds"]
+                line = (f"{rec['device']:<32} {res:>4}^3 {len(vs)} views {size[0]}x{size[1]}: photo {s['photo']:.2f} s"
+                        f" | hull {s['hull']:.3f} s")
+                for proj, r in rec["runs"].items():
+                    line += (f" | {proj}: constraints {s[f'constraints_{proj}']:.2f} s, optimize "
+                             f"{s[f'optimize_{proj}']:.2f} s ({r['iterations']} it), gap {r['gap']:.2f}")
+                    if "iou" in r:
+                        line += f", IoU {r['iou']:.3f} (hull {r['hull_iou']:.3f})"
+                print(line, flush=True)
+            rec["scene"] = scene
+            records.append(rec)
+    return records

@@ -40,7 +40,7 @@ class PhotoOptions:
     max_angle_deg: float = 45.0
     ncc_threshold: float = 0.70710678  # weaker local maxima are mostly noise
     min_ref_std: float = 0.01  # rays through textureless patches do not vote
-    mu: float = 0.05
+    mu: float = 1.0  # the notes suggest 0.05 for per-voxel votes; measured on sample:cup for ours
     ray_stride: int | None = None  # pixels between rays; default about one voxel's footprint
     visibility_slack_voxels: float = 2.0
     # Votes spread to the voxels within this many voxels (a grey dilation): a ray's best depth

@@ -162,7 +162,7 @@ def test_bad_method_device_and_resolution(sphere_views):
     with pytest.raises(vr.InputError, match="unknown method"):
         vr.reconstruct(sphere_views, method="nerf")
     with pytest.raises(vr.InputError, match="not built yet"):
-        vr.reconstruct(sphere_views, method="convex")
+        vr.reconstruct(sphere_views, method="graph_cut")
     with pytest.raises(vr.InputError, match="unknown device"):
         vr.reconstruct(sphere_views, device="tpu")
     with pytest.raises(vr.InputError, match="resolution"):
