@@ -18,7 +18,9 @@ from . import scene_io
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="volrecon", description="Reconstruct a mesh from a .blend's cameras")
     p.add_argument("blend", nargs="?", help=".blend to open (default: the one Blender has open)")
-    p.add_argument("--method", default="visual_hull")
+    p.add_argument("--method", default="visual_hull", choices=["visual_hull", "convex"])
+    p.add_argument("--projection", default="euclidean", choices=["euclidean", "iterative"],
+                   help="convex: how the silhouette constraints are kept")
     p.add_argument("--resolution", type=int, default=128)
     p.add_argument("--device", default="auto")
     p.add_argument("--source", choices=["RENDER", "FOLDER"], default="RENDER")
@@ -38,7 +40,7 @@ def run(argv) -> int:
     scene = bpy.context.scene
     settings = getattr(scene, "volrecon", None)
     box = args.box or (settings.box.name if settings is not None and settings.box else None)
-    options = scene_io.Options(method=args.method, resolution=args.resolution, device=args.device,
+    options = scene_io.Options(method=args.method, projection=args.projection, resolution=args.resolution, device=args.device,
                                source=args.source, folder=args.folder, mask_mode=args.mask_mode, box=box)
     try:
         result = scene_io.solve_scene(scene, options)

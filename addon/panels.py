@@ -17,6 +17,8 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
         layout = self.layout
         layout.use_property_split = True
         layout.prop(s, "method")
+        if s.method == "convex":
+            layout.prop(s, "projection")
         layout.prop(s, "resolution")
         layout.prop(s, "box")
         layout.prop(s, "device")
@@ -37,6 +39,9 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
             m = report.get("metrics", {})
             box.label(text=f"Silhouette IoU min {m.get('silhouette_iou_min', 0):.3f} "
                            f"mean {m.get('silhouette_iou_mean', 0):.3f}")
+            energy = report.get("energy")
+            if energy:
+                box.label(text=f"Energy gap {energy['gap']:.2f} after {energy['iterations']} iterations")
             box.label(text=f"{report['seconds']['total']:.2f} s on {report['device']}")
 
 

@@ -2,7 +2,15 @@
 
 import bpy
 
-METHOD_ITEMS = [("visual_hull", "Visual Hull", "Intersection of the silhouette cones")]
+METHOD_ITEMS = [
+    ("visual_hull", "Visual Hull", "Intersection of the silhouette cones"),
+    ("convex", "Convex", "Silhouette-consistent minimal surface weighted by photo-consistency (Kolev & Cremers): "
+     "recovers concavities the silhouettes miss"),
+]
+PROJECTION_ITEMS = [
+    ("euclidean", "Euclidean", "Exact projection onto the silhouette constraints (Dykstra)"),
+    ("iterative", "Iterative", "Faster sequential projection, one view after another"),
+]
 DEVICE_ITEMS = [("auto", "Auto", "CUDA when a GPU is present, else CPU"), ("cpu", "CPU", ""), ("cuda", "CUDA", "")]
 SOURCE_ITEMS = [
     ("RENDER", "Render Cameras", "Render each camera with Cycles; the alpha channel is the mask"),
@@ -21,6 +29,8 @@ def _is_mesh(self, obj):
 
 class VOLRECON_PG_settings(bpy.types.PropertyGroup):
     method: bpy.props.EnumProperty(name="Method", items=METHOD_ITEMS, default="visual_hull")
+    projection: bpy.props.EnumProperty(name="Projection", items=PROJECTION_ITEMS, default="euclidean",
+                                       description="How the convex method keeps every silhouette")
     resolution: bpy.props.IntProperty(name="Resolution", description="Voxels along the box's longest side",
                                       default=128, min=8, soft_max=512)
     box: bpy.props.PointerProperty(name="Box", type=bpy.types.Object, poll=_is_mesh,

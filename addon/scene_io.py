@@ -29,6 +29,7 @@ class Options:
     """What a run needs from the settings, as plain values (usable outside the UI)."""
 
     method: str = "visual_hull"
+    projection: str = "euclidean"  # convex only
     resolution: int = 128
     device: str = "auto"
     source: str = "RENDER"
@@ -41,7 +42,7 @@ class Options:
 
     @classmethod
     def from_settings(cls, s) -> "Options":
-        return cls(method=s.method, resolution=s.resolution, device=s.device, source=s.source,
+        return cls(method=s.method, projection=s.projection, resolution=s.resolution, device=s.device, source=s.source,
                    selected_only=s.selected_only, folder=bpy.path.abspath(s.folder), mask_mode=s.mask_mode,
                    threshold=s.threshold, dilate=s.dilate, box=s.box.name if s.box else None)
 
@@ -268,8 +269,9 @@ def import_middlebury(scene, folder) -> list:
 
 
 def solve_views(views: vr.ViewSet, options: Options, *, progress=None, cancel=None) -> vr.Result:
+    method_options = {"projection": options.projection} if options.method == "convex" else {}
     return vr.reconstruct(views, method=options.method, resolution=options.resolution, device=options.device,
-                          progress=progress, cancel=cancel)
+                          progress=progress, cancel=cancel, **method_options)
 
 
 def place_result(scene, result: vr.Result):

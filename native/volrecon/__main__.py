@@ -20,8 +20,9 @@ def _reconstruct(args) -> int:
         if not args.quiet:
             print(f"  {fraction * 100:5.1f}%  {stage}", file=sys.stderr, flush=True)
 
+    options = {"projection": args.projection} if args.method == "convex" else {}
     res = vr.reconstruct(views, method=args.method, resolution=args.resolution, device=args.device,
-                         progress=progress, metrics_views=good)
+                         progress=progress, metrics_views=good, **options)
     if args.gt:
         gv, gf = mesh.read_ply(args.gt)
         grid = make_grid(views.box_to_world, args.resolution)
@@ -75,6 +76,8 @@ def main(argv=None) -> int:
     r = sub.add_parser("reconstruct", help="reconstruct a mesh from a view set")
     r.add_argument("input", help="view-set folder (views.json), Middlebury folder, COLMAP model or sample:NAME")
     r.add_argument("--method", default="visual_hull")
+    r.add_argument("--projection", default="euclidean", choices=["euclidean", "iterative"],
+                   help="convex: how the silhouette constraints are kept")
     r.add_argument("--resolution", type=int, default=128)
     r.add_argument("--device", default="auto")
     r.add_argument("--out", help="mesh .ply to write")

@@ -263,6 +263,7 @@ class ConvexSolution:
     occupancy: np.ndarray  # thresholded at mu
     field: np.ndarray  # mu - u: negative inside
     mu: float
+    rho: np.ndarray
     report: dict
 
 
@@ -360,7 +361,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, clock=N
         **cons.stats,
     }
     field = (mu - u_h).astype(np.float32)
-    return ConvexSolution(u=u_h, occupancy=occupancy, field=field, mu=mu, report=report)
+    return ConvexSolution(u=u_h, occupancy=occupancy, field=field, mu=mu, rho=rho, report=report)
 
 
 # ---------------------------------------------------------------- plain reference

@@ -177,3 +177,31 @@ def test_cancel_leaves_nothing(empty_scene):
     with pytest.raises(vr.Cancelled):
         scene_io.reconstruct_scene(scene, scene_io.Options(box="Reconstruction Box"), cancel=lambda: True)
     assert snapshot(scene) == before
+
+
+def test_convex_from_the_panel_lands_like_the_hull(empty_scene):
+    scene = scenes.build("sphere", cameras=12, size=(120, 90), samples=1)
+    scene.volrecon.method = "convex"
+    scene.volrecon.projection = "iterative"
+    scene.volrecon.resolution = 32
+    assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}
+    obj = scene.volrecon.result
+    report = json.loads(obj[scene_io.REPORT_KEY])
+    assert report["method"] == "convex" and report["energy"]["projection"] == "iterative"
+    assert obj.users_collection[0].name == "Reconstructions" and len(obj.data.polygons) > 100
+    assert report["metrics"]["silhouette_iou_min"] > 0.85
+
+
+def test_cancel_during_the_convex_optimisation_leaves_nothing(empty_scene):
+    scene = scenes.build("sphere", cameras=6, size=(96, 72), samples=1)
+    before = snapshot(scene)
+    asked, stages = [], []
+
+    def cancel():
+        asked.append(1)
+        return bool(stages) and stages[-1] == "optimize" and len(asked) > 10
+
+    with pytest.raises(vr.Cancelled):
+        scene_io.reconstruct_scene(scene, scene_io.Options(method="convex", resolution=24, box="Reconstruction Box"),
+                                   cancel=cancel, progress=lambda f, s: stages.append(s))
+    assert stages[-1] == "optimize" and snapshot(scene) == before

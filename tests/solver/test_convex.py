@@ -1,0 +1,113 @@
+"""Convex silhouette and stereo fusion: the paper's guarantees on synthetic scenes and the dino."""
+
+import numpy as np
+import pytest
+
+import volrecon as vr
+from volrecon import convex, hull, loaders, photo
+from volrecon.device import resolve_device
+from volrecon.grid import make_grid
+from volrecon.synthetic import make_scene
+from volrecon.timing import StageClock
+
+from ..conftest import DINO, HOST
+
+
+def _solve(views, resolution, projection, **options):
+    dev = resolve_device(HOST)
+    grid = make_grid(views.box_to_world, resolution)
+    occ = hull.visual_hull(views, grid, dev, StageClock(dev)).occupancy
+    near = hull.check_box_in_view(views, grid)
+    rho = photo.photo_consistency(views, grid, occ, dev, near).rho
+    opts = convex.ConvexOptions(projection=projection, **options).validated()
+    cons = convex.build_constraints(views, grid, occ, dev, near, options=opts)
+    return grid, cons, convex.solve(cons, rho, options=opts)
+
+
+def _block_hits(views, grid, cons, voxels: np.ndarray) -> np.ndarray:
+    """How many of ``voxels`` (bool grid) project into each block, by numpy projection."""
+    idx = np.argwhere(voxels)
+    centres = grid.voxel_centers(idx)
+    hits = np.zeros(len(cons.status), np.int64)
+    P = views.projection_matrices()
+    for v in range(len(views)):
+        q = centres @ P[v, :, :3].T + P[v, :, 3]
+        z = q[:, 2]
+        ok = z > 1e-9
+        x = q[ok, 0] / z[ok]
+        y = q[ok, 1] / z[ok]
+        w, h = views.image_sizes[v]
+        inside = (x >= 0) & (y >= 0) & (x < w) & (y < h)
+        b = int(cons.block[v])
+        bw = cons.blocks_shape[v, 0]
+        flat = cons.block_offset[v] + (y[inside].astype(int) // b) * bw + x[inside].astype(int) // b
+        hits += np.bincount(flat, minlength=len(cons.status))
+    return hits
+
+
+def check_proposition_3(views, grid, cons, occupancy):
+    """Every certain-object block some domain voxel projects into meets an occupied voxel; no
+    certain-background block meets one. Returns the number of object blocks checked."""
+    assert not np.any(occupancy & ~cons.domain)
+    reachable = _block_hits(views, grid, cons, cons.domain) > 0
+    met = _block_hits(views, grid, cons, occupancy)
+    objects = (cons.status == convex.BLOCK_OBJECT) & reachable
+    assert objects.sum() > 100
+    assert np.all(met[objects] > 0), f"{np.count_nonzero(met[objects] == 0)} object rays meet no voxel"
+    assert np.all(met[cons.status == convex.BLOCK_BACKGROUND] == 0)
+    return int(objects.sum())
+
+
+@pytest.fixture(scope="module")
+def cup_views():
+    return make_scene("cup", views=24, size=(160, 120), device=HOST)
+
+
+@pytest.mark.parametrize("projection", ["euclidean", "iterative"])
+def test_proposition_3_and_energy_trace_on_the_cup(cup_views, projection):
+    grid, cons, sol = _solve(cup_views, 32, projection)
+    check_proposition_3(cup_views, grid, cons, sol.occupancy)
+    trace = np.array(sol.report["trace"])
+    assert trace[-1] < trace[0]
+    assert np.all(np.diff(trace) <= 0.01 * trace[:-1]), "the energy rose by more than 1% in an outer iteration"
+    assert 0 < sol.mu <= 0.5
+    assert sol.report["gap"] >= 1.0 - 1e-6  # the relaxed minimum is a lower bound of the binary one
+    assert sol.report["after_threshold"] == pytest.approx(
+        convex.reference_energy(sol.occupancy.astype(np.float64), sol.rho), rel=1e-4)
+
+
+def test_proposition_3_on_the_dino():
+    views = loaders.load_views(str(DINO))
+    grid, cons, sol = _solve(views, 40, "euclidean", max_iterations=30)
+    assert check_proposition_3(views, grid, cons, sol.occupancy) > 1000
+
+
+def test_fewer_constraints_still_hold_the_kept_ones(cup_views):
+    grid, cons, sol = _solve(cup_views, 32, "iterative", constraint_fraction=0.2, seed=3)
+    assert cons.stats["object_rays_dropped"] > 4 * cons.stats["object_rays"] - 1000
+    check_proposition_3(cup_views, grid, cons, sol.occupancy)
+
+
+def test_reconstruct_convex_reports_energy(cup_views):
+    res = vr.reconstruct(cup_views, method="convex", resolution=24, device=HOST, colors=False,
+                         projection="iterative", max_iterations=20)
+    e = res.report["energy"]
+    assert res.report["method"] == "convex" and e["projection"] == "iterative"
+    assert len(e["trace"]) == e["iterations"] + 1 and e["gap"] == pytest.approx(e["after_threshold"] / e["before_threshold"])
+    assert {"photo", "constraints", "optimize"} <= set(res.report["seconds"])
+    assert res.report["photo"]["rays_voted"] > 0
+    assert len(res.faces) > 0 and res.occupancy.shape == tuple(res.report["grid"])
+
+
+def test_convex_rejects_bad_options(cup_views):
+    with pytest.raises(vr.InputError, match="projection"):
+        vr.reconstruct(cup_views, method="convex", resolution=16, device=HOST, projection="dykstra")
+    with pytest.raises(vr.InputError, match="constraint_fraction"):
+        vr.reconstruct(cup_views, method="convex", resolution=16, device=HOST, constraint_fraction=1.5)
+    with pytest.raises(vr.InputError, match="unknown option"):
+        vr.reconstruct(cup_views, method="convex", resolution=16, device=HOST, lambda_=2)
+    with pytest.raises(vr.InputError, match="rho"):
+        vr.reconstruct(cup_views, method="convex", resolution=16, device=HOST, rho=np.ones((3, 3, 3)))
+    bare = vr.ViewSet(K=cup_views.K, world_to_cam=cup_views.world_to_cam, masks=cup_views.masks, bbox=cup_views.bbox)
+    with pytest.raises(vr.InputError, match="photos"):
+        vr.reconstruct(bare, method="convex", resolution=16, device=HOST)
