@@ -41,8 +41,13 @@ class ConvexOptions:
     seed: int = 0  # which object constraints are dropped when constraint_fraction < 1
     omega: float = 1.3
     epsilon: float = 1e-3
+    # Continuation: solve with this epsilon until the energy settles, then with a tenth of it,
+    # down to ``epsilon``. The smoothed problems move mass across the grid in far fewer
+    # iterations, and each hands a near-stationary start to the next; the end point is the
+    # paper's problem. None starts at ``epsilon`` (the paper's scheme as written).
+    epsilon_start: float | None = 0.1
     sweeps_per_update: int = 10
-    max_iterations: int = 150
+    max_iterations: int = 400
     tolerance: float = 1e-4  # relative energy decay that ends the optimisation
     dykstra_cycles: int = 3
     thickness_voxels: float = 1.0  # delta of (7): material along a ray below which an object is see-through
@@ -60,6 +65,8 @@ class ConvexOptions:
                 raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
         if float(self.thickness_voxels) <= 0:
             raise InputError(f"thickness_voxels must be positive, got {self.thickness_voxels}")
+        if self.epsilon_start is not None and float(self.epsilon_start) < float(self.epsilon):
+            raise InputError(f"epsilon_start ({self.epsilon_start}) must not be below epsilon ({self.epsilon})")
         if float(self.epsilon) <= 0 or float(self.tolerance) < 0:
             raise InputError("epsilon must be positive and tolerance non-negative")
         if self.block_pixels is not None and int(self.block_pixels) < 1:
@@ -328,18 +335,23 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, clock=N
                         thickness=float(options.thickness_voxels))
     trace = [energy(u, rho_d, grid, device)]
     converged = False
+    eps = float(options.epsilon_start or options.epsilon)
+    epsilon_steps = []  # (epsilon, outer iterations done when it settled)
     for it in range(int(options.max_iterations)):
         if clock is not None:
             clock.check_cancel()
             a, b = progress_span
             clock.tell("optimize", a + (b - a) * it / options.max_iterations)
-        update_diffusivity(u, rho_d, g, grid, device, epsilon=options.epsilon)
+        update_diffusivity(u, rho_d, g, grid, device, epsilon=eps)
         sor_sweeps(u, g, domain_d, grid, device, omega=options.omega, sweeps=int(options.sweeps_per_update))
         project(u)
         trace.append(energy(u, rho_d, grid, device))
         if abs(trace[-2] - trace[-1]) <= options.tolerance * max(abs(trace[-2]), 1e-30):
-            converged = True
-            break
+            epsilon_steps.append((eps, it + 1))
+            if eps <= options.epsilon:
+                converged = True
+                break
+            eps = max(options.epsilon, eps * 0.1)
     maxima = ray_maxima(cons, u)
     constrained = (cons.status == BLOCK_OBJECT) & (cons.counts.numpy() > 0)
     mu = float(min(maxima[constrained].min(), 0.5)) if np.any(constrained) else 0.5
@@ -353,6 +365,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, clock=N
         "trace": trace,
         "iterations": len(trace) - 1,
         "converged": converged,
+        "epsilon_settled": epsilon_steps,
         "before_threshold": e_before,
         "after_threshold": e_after,
         "gap": e_after / e_before if e_before > 0 else float("inf"),

@@ -43,10 +43,10 @@ class PhotoOptions:
     mu: float = 1.0  # the notes suggest 0.05 for per-voxel votes; measured on sample:cup for ours
     ray_stride: int | None = None  # pixels between rays; default about one voxel's footprint
     visibility_slack_voxels: float = 2.0
-    # Votes spread to the voxels within this many voxels (a grey dilation): a ray's best depth
-    # marks one voxel, but the surface passes between voxel centres, so the faces on either
-    # side of it should both be cheap for the weighted surface.
-    spread_voxels: int = 1
+    # Votes spread to the voxels within this many voxels (a grey dilation). Off by default: the
+    # solver weighs each face by the mean diffusivity of its two voxels, so a one-voxel shell of
+    # votes is already cheap from either side, and spreading widens the noise votes as much.
+    spread_voxels: int = 0
 
 
 @dataclass
