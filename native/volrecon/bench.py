@@ -182,10 +182,39 @@ def _convex_setup(views, resolution: int, device: str, photo_options=None):
     return dev, grid, hf, near, pm, clock
 
 
+def _against_truth(views, grid, field, hull_field) -> dict:
+    """IoU and chamfer (voxels) of a solution's level set and of the hull's, against the GT."""
+    from . import mesh, metrics
+
+    truth_occ = views.ground_truth.occupancy(grid)
+    truth_mesh = views.ground_truth.mesh()
+    out = {}
+    for name, f in (("", field), ("hull_", hull_field)):
+        out[f"{name}iou"] = metrics.occupancy_iou(f < 0, truth_occ)
+        v, fa = mesh.extract_surface(f, grid)
+        out[f"{name}chamfer_voxels"] = metrics.chamfer_voxels(v, fa, *truth_mesh, grid.voxel_size) if len(fa) else None
+    return out
+
+
+# The paper's scheme as written: epsilon fixed at 1e-3 from the visual hull, stopped after a fixed
+# budget (Table 1's runs do not say how many iterations); beside the default, which continues
+# epsilon from 0.1 and runs until the energy settles.
+PAPER_REGIME = {"epsilon_start": None, "max_iterations": 100}
+
+
+def _variants(base, projections):
+    out = []
+    for projection in projections:
+        out.append((projection, {**base.__dict__, "projection": projection}))
+        out.append((f"{projection}_fixed_epsilon", {**base.__dict__, "projection": projection, **PAPER_REGIME}))
+    return out
+
+
 def bench_convex(views, resolution: int, device: str, *, projections=("euclidean", "iterative"),
                  photo_options=None, convex_options=None) -> dict:
     """Time the convex fusion's stages: photo-consistency on its own, constraints, and the
-    optimisation with each projection from the same map; kernels are compiled beforehand."""
+    optimisation with each projection from the same map (converged, and the paper's fixed-epsilon
+    scheme); kernels are compiled beforehand."""
     from . import convex
 
     base = convex_options or convex.ConvexOptions()
@@ -197,25 +226,22 @@ def bench_convex(views, resolution: int, device: str, *, projections=("euclidean
     seconds = {"hull": sum(clock.seconds[s] for s in ("upload", "prepare", "carve", "download")),
                "photo": clock.seconds["photo"]}
     runs = {}
-    for projection in projections:
-        opts = convex.ConvexOptions(**{**base.__dict__, "projection": projection})
-        with clock.stage(f"constraints_{projection}"):
+    for name, fields in _variants(base, projections):
+        opts = convex.ConvexOptions(**fields)
+        with clock.stage(f"constraints_{name}"):
             cons = convex.build_constraints(views, grid, hf.occupancy, dev, near, options=opts)
-        with clock.stage(f"optimize_{projection}"):
+        with clock.stage(f"optimize_{name}"):
             sol = convex.solve(cons, pm.rho, options=opts)
-        seconds[f"constraints_{projection}"] = clock.seconds[f"constraints_{projection}"]
-        seconds[f"optimize_{projection}"] = clock.seconds[f"optimize_{projection}"]
+        seconds[f"constraints_{name}"] = clock.seconds[f"constraints_{name}"]
+        seconds[f"optimize_{name}"] = clock.seconds[f"optimize_{name}"]
         rep = sol.report
-        runs[projection] = {k: rep[k] for k in ("iterations", "converged", "before_threshold", "after_threshold",
-                                                "gap", "mu", "object_rays", "domain_voxels")}
-        runs[projection]["seconds_per_iteration"] = seconds[f"optimize_{projection}"] / max(rep["iterations"], 1)
+        runs[name] = {k: rep[k] for k in ("iterations", "converged", "before_threshold", "after_threshold",
+                                          "gap", "mu", "object_rays", "domain_voxels", "epsilon_settled")}
+        runs[name]["seconds_per_iteration"] = seconds[f"optimize_{name}"] / max(rep["iterations"], 1)
+        runs[name]["options"] = {k: fields[k] for k in ("projection", "epsilon_start", "max_iterations")}
         if views.ground_truth is not None:
-            from . import metrics
-
-            truth = views.ground_truth.occupancy(grid)
-            runs[projection]["iou"] = metrics.occupancy_iou(sol.occupancy, truth)
-            runs[projection]["hull_iou"] = metrics.occupancy_iou(hf.occupancy, truth)
-        del cons
+            runs[name].update(_against_truth(views, grid, sol.field, hf.field))
+        del cons, sol
     first = projections[0]
     seconds["total"] = seconds["hull"] + seconds["photo"] + seconds[f"constraints_{first}"] + seconds[f"optimize_{first}"]
     seconds["share"] = {k: seconds[k] / seconds["total"] for k in
@@ -246,24 +272,27 @@ def epsilon_p(full: np.ndarray, part: np.ndarray) -> float:
 def bench_fig10(views, resolution: int, device: str, *, fractions=(1.0, 0.5, 0.2, 0.04), seeds=(0, 1, 2),
                 photo_options=None, convex_options=None) -> dict:
     """Fig. 10: epsilon_p against the fraction p of object constraints kept (random subsets),
-    averaged over ``seeds``; every run shares one photo-consistency map."""
+    averaged over ``seeds``, for the converged default and the paper's fixed-epsilon scheme;
+    every run shares one photo-consistency map."""
     from . import convex
 
     base = convex_options or convex.ConvexOptions()
     dev, grid, hf, near, pm, _ = _convex_setup(views, resolution, device, photo_options)
+    out = {}
+    for name, fields in (("converged", base.__dict__), ("fixed_epsilon", {**base.__dict__, **PAPER_REGIME})):
+        def occupancy(p, seed):
+            opts = convex.ConvexOptions(**{**fields, "constraint_fraction": p, "seed": seed})
+            return convex.solve(convex.build_constraints(views, grid, hf.occupancy, dev, near, options=opts),
+                                pm.rho, options=opts).occupancy
 
-    def occupancy(p, seed):
-        opts = convex.ConvexOptions(**{**base.__dict__, "constraint_fraction": p, "seed": seed})
-        return convex.solve(convex.build_constraints(views, grid, hf.occupancy, dev, near, options=opts),
-                            pm.rho, options=opts).occupancy
-
-    full = occupancy(1.0, 0)
-    eps = {}
-    for p in fractions:
-        runs = [epsilon_p(full, occupancy(p, s)) for s in (seeds if p < 1.0 else (0,))]
-        eps[str(p)] = {"mean": float(np.mean(runs)), "runs": runs}
+        full = occupancy(1.0, 0)
+        eps = {}
+        for p in fractions:
+            runs = [epsilon_p(full, occupancy(p, s)) for s in (seeds if p < 1.0 else (0,))]
+            eps[str(p)] = {"mean": float(np.mean(runs)), "runs": runs}
+        out[name] = eps
     return {"method": "convex_fig10", "device": dev.description, "grid": list(grid.shape), "views": len(views),
-            "image_size": views.image_sizes[0], "projection": base.projection, "epsilon_p": eps,
+            "image_size": views.image_sizes[0], "projection": base.projection, "epsilon_p": out,
             "commit": _commit(), "date": datetime.date.today().isoformat(),
             "baseline": {"paper": "epsilon below 0.02 with 4% of the constraints (sow, Fig. 10)"}}
 
@@ -279,18 +308,20 @@ def run_convex(devices=("auto",), resolutions=(128,), views: int = 36, size=(102
         for res in resolutions:
             if fig10:
                 rec = bench_fig10(vs, res, device)
-                print(f"{rec['device']:<32} {res:>4}^3 {scene}: epsilon_p "
-                      + ", ".join(f"p={p} {e['mean']:.4f}" for p, e in rec["epsilon_p"].items()), flush=True)
+                for regime, eps in rec["epsilon_p"].items():
+                    print(f"{rec['device']:<32} {res:>4}^3 {scene} ({regime}): epsilon_p "
+                          + ", ".join(f"p={p} {e['mean']:.4f}" for p, e in eps.items()), flush=True)
             else:
                 rec = bench_convex(vs, res, device)
                 s = rec["seconds"]
                 line = (f"{rec['device']:<32} {res:>4}^3 {len(vs)} views {size[0]}x{size[1]}: photo {s['photo']:.2f} s"
                         f" | hull {s['hull']:.3f} s")
                 for proj, r in rec["runs"].items():
-                    line += (f" | {proj}: constraints {s[f'constraints_{proj}']:.2f} s, optimize "
+                    line += (f"\n    {proj}: constraints {s[f'constraints_{proj}']:.2f} s, optimize "
                              f"{s[f'optimize_{proj}']:.2f} s ({r['iterations']} it), gap {r['gap']:.2f}")
                     if "iou" in r:
-                        line += f", IoU {r['iou']:.3f} (hull {r['hull_iou']:.3f})"
+                        line += (f", IoU {r['iou']:.3f} (hull {r['hull_iou']:.3f}), chamfer "
+                                 f"{r['chamfer_voxels']:.2f} (hull {r['hull_chamfer_voxels']:.2f}) voxels")
                 print(line, flush=True)
             rec["scene"] = scene
             records.append(rec)

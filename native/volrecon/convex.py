@@ -52,10 +52,15 @@ class ConvexOptions:
     dykstra_cycles: int = 3
     thickness_voxels: float = 1.0  # delta of (7): material along a ray below which an object is see-through
     block_pixels: int | None = None  # constraint block edge; default about a voxel's footprint
+    # "closest": mu of (12); "lowest_energy": the level <= mu whose binary solution has the least
+    # energy (the alternative of the paper's footnote 2). Both keep every silhouette.
+    threshold: str = "closest"
 
     def validated(self) -> "ConvexOptions":
         if self.projection not in PROJECTIONS:
             raise InputError(f"projection must be one of {', '.join(PROJECTIONS)}, got {self.projection!r}")
+        if self.threshold not in ("closest", "lowest_energy"):
+            raise InputError(f"threshold must be 'closest' or 'lowest_energy', got {self.threshold!r}")
         if not 0.0 <= float(self.constraint_fraction) <= 1.0:
             raise InputError(f"constraint_fraction must lie in [0, 1], got {self.constraint_fraction}")
         if not 0.0 < float(self.omega) < 2.0:
@@ -356,10 +361,20 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, clock=N
     constrained = (cons.status == BLOCK_OBJECT) & (cons.counts.numpy() > 0)
     mu = float(min(maxima[constrained].min(), 0.5)) if np.any(constrained) else 0.5
     u_h = u.numpy().reshape(grid.shape)
-    occupancy = cons.domain & (u_h >= mu)
-    binary = wp.array(occupancy.ravel().astype(np.float32), dtype=wp.float32, device=dev)
+
+    def binary_energy(level):
+        occ = cons.domain & (u_h >= level)
+        return occ, energy(wp.array(occ.ravel().astype(np.float32), dtype=wp.float32, device=dev), rho_d, grid, device)
+
+    occupancy, e_after = binary_energy(mu)
+    closest = {"mu": mu, "after_threshold": e_after}
+    if options.threshold == "lowest_energy":
+        # Footnote 2: the silhouette-consistent thresholding of lowest energy, over levels <= mu.
+        for level in mu * np.linspace(0.05, 1.0, 20)[:-1]:
+            occ, e = binary_energy(float(level))
+            if e < e_after:
+                occupancy, e_after, mu = occ, e, float(level)
     e_before = trace[-1]
-    e_after = energy(binary, rho_d, grid, device)
     report = {
         "projection": options.projection,
         "trace": trace,
@@ -370,6 +385,8 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, clock=N
         "after_threshold": e_after,
         "gap": e_after / e_before if e_before > 0 else float("inf"),
         "mu": mu,
+        "threshold": options.threshold,
+        "closest_threshold": closest,
         "constraint_fraction": float(options.constraint_fraction),
         **cons.stats,
     }

@@ -107,6 +107,9 @@ def resolve_device(requested: str = "auto") -> Device:
     raise InputError(f"unknown device {requested!r}: use 'auto', 'cpu', 'cuda' or 'cuda:N'")
 
 
+SLAB_MIN_WORK = 1 << 18
+
+
 def launch_slabs(kernel, shape, device: Device, inputs_for) -> None:
     """Launch ``kernel`` over ``shape`` split into slabs along its first axis, one per CPU core.
 
@@ -116,7 +119,8 @@ def launch_slabs(kernel, shape, device: Device, inputs_for) -> None:
     """
     wp = warp()
     nx = shape[0]
-    workers = 1 if device.is_cuda else max(1, min(os.cpu_count() or 1, nx))
+    small = int(np.prod(shape, dtype=np.int64)) < SLAB_MIN_WORK  # a thread pool costs more than it saves
+    workers = 1 if device.is_cuda or small else max(1, min(os.cpu_count() or 1, nx))
     if workers == 1:
         wp.launch(kernel, dim=tuple(shape), device=device.name, inputs=inputs_for(0))
         return

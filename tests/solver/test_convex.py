@@ -76,6 +76,13 @@ def test_proposition_3_and_energy_trace_on_the_cup(cup_views, projection):
         convex.reference_energy(sol.occupancy.astype(np.float64), sol.rho), rel=1e-4)
 
 
+def test_lowest_energy_threshold_keeps_the_silhouettes(cup_views):
+    grid, cons, sol = _solve(cup_views, 24, "iterative", threshold="lowest_energy", max_iterations=40)
+    check_proposition_3(cup_views, grid, cons, sol.occupancy)
+    closest = sol.report["closest_threshold"]
+    assert sol.mu <= closest["mu"] and sol.report["after_threshold"] <= closest["after_threshold"]
+
+
 def test_proposition_3_on_the_dino():
     views = loaders.load_views(str(DINO))
     grid, cons, sol = _solve(views, 40, "euclidean", max_iterations=30)
