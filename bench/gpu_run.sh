@@ -11,13 +11,15 @@ quiet() { grep -v "^Module\|took"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import numpy, skimage, scipy; print('numpy', numpy.__version__, 'skimage', skimage.__version__)"
 if [ "${1:-bench}" = bench ]; then
-  timeout "${BENCH_SECONDS:-200}" python3 -m volrecon bench --device cuda:0 \
+  timeout "${BENCH_SECONDS:-150}" python3 -m volrecon bench --device cuda:0 \
       --resolutions "${BENCH_RES:-128,256,512}" --repeats 20 --json "$OUT/bench_gpu.json" 2>&1 | quiet | tee "$OUT/bench_gpu.log"
   timeout "${CONVEX_SECONDS:-300}" python3 -m volrecon bench --method convex --device cuda:0 \
-      --resolutions "${CONVEX_RES:-128,256}" --json "$OUT/bench_convex_gpu.json" 2>&1 | quiet | tee "$OUT/bench_convex_gpu.log"
+      --resolutions "${CONVEX_RES:-256}" --json "$OUT/bench_convex_gpu.json" 2>&1 | quiet | tee "$OUT/bench_convex_gpu.log"
 else
   timeout "${TEST_SECONDS:-360}" python3 -m pytest tests/solver -q -p no:cacheprovider 2>&1 > "$OUT/tests_gpu.log"
   tail -15 "$OUT/tests_gpu.log"
-  timeout "${FIG10_SECONDS:-200}" python3 -m volrecon bench --method fig10 --device cuda:0 \
-      --resolutions "${FIG10_RES:-128}" --size 1024x768 --json "$OUT/bench_fig10_gpu.json" 2>&1 | quiet | tee "$OUT/bench_fig10_gpu.log"
+  if [ -n "${FIG10_RES:-}" ]; then
+    timeout "${FIG10_SECONDS:-200}" python3 -m volrecon bench --method fig10 --device cuda:0 \
+        --resolutions "$FIG10_RES" --size 1024x768 --json "$OUT/bench_fig10_gpu.json" 2>&1 | quiet | tee "$OUT/bench_fig10_gpu.log"
+  fi
 fi

@@ -28,6 +28,14 @@ def _commit() -> str:
         return "unknown"
 
 
+def _record(method: str, dev, grid, views, seconds: dict, **extra) -> dict:
+    """A bench record in the layout DESIGN.md gives for bench/results/."""
+    return {"method": method, "device": dev.description, "grid": list(grid.shape), "views": len(views),
+            "image_size": views.image_sizes[0], "seconds": seconds,
+            "peak_memory_bytes": {"host": host_peak_bytes(), "device": device_peak_bytes(dev)},
+            "commit": _commit(), "date": datetime.date.today().isoformat(), **extra}
+
+
 def _median_seconds(fn, repeats: int, device) -> float:
     wp = warp()
     times = []
@@ -130,18 +138,7 @@ def bench_visual_hull(views, resolution: int, device: str, *, repeats: int = 5, 
                 baseline["open3d_ratio"] = o3d / ours
             else:
                 baseline["open3d"] = "not installed"
-    return {
-        "method": "visual_hull",
-        "device": dev.description,
-        "grid": list(grid.shape),
-        "views": len(views),
-        "image_size": views.image_sizes[0],
-        "seconds": seconds,
-        "peak_memory_bytes": {"host": host_peak_bytes(), "device": device_peak_bytes(dev)},
-        "commit": _commit(),
-        "date": datetime.date.today().isoformat(),
-        "baseline": baseline,
-    }
+    return _record("visual_hull", dev, grid, views, seconds, baseline=baseline)
 
 
 def run(devices=("auto",), resolutions=(128, 256), views: int = 36, size=(1024, 768), scene: str = "sphere",
@@ -246,21 +243,10 @@ def bench_convex(views, resolution: int, device: str, *, projections=("euclidean
     seconds["total"] = seconds["hull"] + seconds["photo"] + seconds[f"constraints_{first}"] + seconds[f"optimize_{first}"]
     seconds["share"] = {k: seconds[k] / seconds["total"] for k in
                         ("hull", "photo", f"constraints_{first}", f"optimize_{first}")}
-    return {
-        "method": "convex",
-        "device": dev.description,
-        "grid": list(grid.shape),
-        "views": len(views),
-        "image_size": views.image_sizes[0],
-        "seconds": seconds,
-        "peak_memory_bytes": {"host": host_peak_bytes(), "device": device_peak_bytes(dev)},
-        "commit": _commit(),
-        "date": datetime.date.today().isoformat(),
-        "runs": runs,
-        "photo": pm.stats | {"ray_strides": sorted(set(pm.stats["ray_strides"]))},
-        "baseline": {"paper_table1_seconds": {"iterative": [7, 125], "euclidean": [20, 492],
-                                              "note": "Tesla C1060, 15-20 M voxels, photo-consistency excluded"}},
-    }
+    return _record("convex", dev, grid, views, seconds, runs=runs,
+                   photo=pm.stats | {"ray_strides": sorted(set(pm.stats["ray_strides"]))},
+                   baseline={"paper_table1_seconds": {"iterative": [7, 125], "euclidean": [20, 492],
+                                                      "note": "Tesla C1060, 15-20 M voxels, photo-consistency excluded"}})
 
 
 def epsilon_p(full: np.ndarray, part: np.ndarray) -> float:
