@@ -199,16 +199,17 @@ def _against_truth(views, grid, field, hull_field) -> dict:
 PAPER_REGIME = {"epsilon_start": None, "max_iterations": 100}
 
 
-def _variants(base, projections):
+def _variants(base, projections, paper_regime: bool):
     out = []
     for projection in projections:
         out.append((projection, {**base.__dict__, "projection": projection}))
-        out.append((f"{projection}_fixed_epsilon", {**base.__dict__, "projection": projection, **PAPER_REGIME}))
+        if paper_regime:
+            out.append((f"{projection}_fixed_epsilon", {**base.__dict__, "projection": projection, **PAPER_REGIME}))
     return out
 
 
 def bench_convex(views, resolution: int, device: str, *, projections=("euclidean", "iterative"),
-                 photo_options=None, convex_options=None) -> dict:
+                 photo_options=None, convex_options=None, paper_regime: bool = True) -> dict:
     """Time the convex fusion's stages: photo-consistency on its own, constraints, and the
     optimisation with each projection from the same map (converged, and the paper's fixed-epsilon
     scheme); kernels are compiled beforehand."""
@@ -223,7 +224,7 @@ def bench_convex(views, resolution: int, device: str, *, projections=("euclidean
     seconds = {"hull": sum(clock.seconds[s] for s in ("upload", "prepare", "carve", "download")),
                "photo": clock.seconds["photo"]}
     runs = {}
-    for name, fields in _variants(base, projections):
+    for name, fields in _variants(base, projections, paper_regime):
         opts = convex.ConvexOptions(**fields)
         with clock.stage(f"constraints_{name}"):
             cons = convex.build_constraints(views, grid, hf.occupancy, dev, near, options=opts)
