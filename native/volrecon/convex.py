@@ -353,10 +353,12 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, clock=N
         trace.append(energy(u, rho_d, grid, device))
         if abs(trace[-2] - trace[-1]) <= options.tolerance * max(abs(trace[-2]), 1e-30):
             epsilon_steps.append((eps, it + 1))
-            if eps <= options.epsilon:
+            if eps <= options.epsilon * (1 + 1e-9):
                 converged = True
                 break
-            eps = max(options.epsilon, eps * 0.1)
+            eps = max(float(options.epsilon), eps * 0.1)
+            if eps < options.epsilon * 1.001:  # a tenth at a time lands a rounding error off
+                eps = float(options.epsilon)
     maxima = ray_maxima(cons, u)
     constrained = (cons.status == BLOCK_OBJECT) & (cons.counts.numpy() > 0)
     mu = float(min(maxima[constrained].min(), 0.5)) if np.any(constrained) else 0.5
