@@ -193,26 +193,25 @@ def _against_truth(views, grid, field, hull_field) -> dict:
     return out
 
 
-# The paper's scheme as written: epsilon fixed at 1e-3 from the visual hull, stopped after a fixed
-# budget (Table 1's runs do not say how many iterations); beside the default, which continues
-# epsilon from 0.1 and runs until the energy settles.
-PAPER_REGIME = {"epsilon_start": None, "max_iterations": 100}
+# Beside the default (the paper's scheme: epsilon fixed at 1e-3 from the visual hull), the run
+# that continues epsilon from 0.1 to the minimiser of the relaxed problem.
+RELAXED_MINIMUM = {"epsilon_start": 0.1}
 
 
-def _variants(base, projections, paper_regime: bool):
+def _variants(base, projections, relaxed_minimum: bool):
     out = []
     for projection in projections:
         out.append((projection, {**base.__dict__, "projection": projection}))
-        if paper_regime:
-            out.append((f"{projection}_fixed_epsilon", {**base.__dict__, "projection": projection, **PAPER_REGIME}))
+        if relaxed_minimum:
+            out.append((f"{projection}_relaxed_minimum", {**base.__dict__, "projection": projection, **RELAXED_MINIMUM}))
     return out
 
 
 def bench_convex(views, resolution: int, device: str, *, projections=("euclidean", "iterative"),
-                 photo_options=None, convex_options=None, paper_regime: bool = True) -> dict:
+                 photo_options=None, convex_options=None, relaxed_minimum: bool = True) -> dict:
     """Time the convex fusion's stages: photo-consistency on its own, constraints, and the
-    optimisation with each projection from the same map (converged, and the paper's fixed-epsilon
-    scheme); kernels are compiled beforehand."""
+    optimisation with each projection from the same map (the paper's scheme, and continued to the
+    relaxed minimum); kernels are compiled beforehand."""
     from . import convex
 
     base = convex_options or convex.ConvexOptions()
@@ -224,7 +223,7 @@ def bench_convex(views, resolution: int, device: str, *, projections=("euclidean
     seconds = {"hull": sum(clock.seconds[s] for s in ("upload", "prepare", "carve", "download")),
                "photo": clock.seconds["photo"]}
     runs = {}
-    for name, fields in _variants(base, projections, paper_regime):
+    for name, fields in _variants(base, projections, relaxed_minimum):
         opts = convex.ConvexOptions(**fields)
         with clock.stage(f"constraints_{name}"):
             cons = convex.build_constraints(views, grid, hf.occupancy, dev, near, options=opts)
@@ -259,14 +258,14 @@ def epsilon_p(full: np.ndarray, part: np.ndarray) -> float:
 def bench_fig10(views, resolution: int, device: str, *, fractions=(1.0, 0.5, 0.2, 0.04), seeds=(0, 1, 2),
                 photo_options=None, convex_options=None) -> dict:
     """Fig. 10: epsilon_p against the fraction p of object constraints kept (random subsets),
-    averaged over ``seeds``, for the converged default and the paper's fixed-epsilon scheme;
+    averaged over ``seeds``, for the default (the paper's scheme) and the relaxed minimum;
     every run shares one photo-consistency map."""
     from . import convex
 
     base = convex_options or convex.ConvexOptions()
     dev, grid, hf, near, pm, _ = _convex_setup(views, resolution, device, photo_options)
     out = {}
-    for name, fields in (("converged", base.__dict__), ("fixed_epsilon", {**base.__dict__, **PAPER_REGIME})):
+    for name, fields in (("paper_scheme", base.__dict__), ("relaxed_minimum", {**base.__dict__, **RELAXED_MINIMUM})):
         def occupancy(p, seed):
             opts = convex.ConvexOptions(**{**fields, "constraint_fraction": p, "seed": seed})
             return convex.solve(convex.build_constraints(views, grid, hf.occupancy, dev, near, options=opts),

@@ -42,10 +42,11 @@ class ConvexOptions:
     omega: float = 1.3
     epsilon: float = 1e-3
     # Continuation: solve with this epsilon until the energy settles, then with a tenth of it,
-    # down to ``epsilon``. The smoothed problems move mass across the grid in far fewer
-    # iterations, and each hands a near-stationary start to the next; the end point is the
-    # paper's problem. None starts at ``epsilon`` (the paper's scheme as written).
-    epsilon_start: float | None = 0.1
+    # down to ``epsilon``. It reaches the minimiser of the relaxed problem (8) in far fewer
+    # iterations, but on our scenes that minimiser is a faint "fog" spread along the rays, whose
+    # threshold (12) keeps little of the shape (sample:sphere IoU 0.30 at 64^3). None, the
+    # default, is the paper's scheme: epsilon fixed, from the visual hull, until the decay stops.
+    epsilon_start: float | None = None
     sweeps_per_update: int = 10
     max_iterations: int = 400
     tolerance: float = 1e-4  # relative energy decay that ends the optimisation
