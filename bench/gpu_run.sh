@@ -10,7 +10,14 @@ export VOLRECON_TEST_DEVICES=cuda:0 VOLRECON_TEST_HOST_DEVICE=cuda:0
 quiet() { grep -v "^Module\|took"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import numpy, skimage, scipy; print('numpy', numpy.__version__, 'skimage', skimage.__version__)"
-if [ "${1:-bench}" = short ]; then
+if [ "${1:-bench}" = tiny ]; then
+  # Least device time: the hull targets and the new kernels' tests on CUDA.
+  timeout 100 python3 -m volrecon bench --device cuda:0 --resolutions 256,512 --repeats 20 \
+      --json "$OUT/bench_gpu.json" 2>&1 | quiet | tee "$OUT/bench_gpu.log"
+  timeout 120 python3 -m pytest tests/solver/test_photo.py tests/solver/test_convex_kernels.py -q \
+      -p no:cacheprovider > "$OUT/tests_gpu.log" 2>&1
+  tail -8 "$OUT/tests_gpu.log"
+elif [ "${1:-bench}" = short ]; then
   # One call when device time is short: hull targets, the kernels' tests on CUDA, convex at 256^3.
   timeout 120 python3 -m volrecon bench --device cuda:0 --resolutions 256,512 --repeats 20 \
       --json "$OUT/bench_gpu.json" 2>&1 | quiet | tee "$OUT/bench_gpu.log"
