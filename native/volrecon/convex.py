@@ -192,7 +192,7 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     counts = wp.zeros(len(status), dtype=wp.float32, device=dev)
     ones = wp.full(grid.num_voxels, 1.0, dtype=wp.float32, device=dev)
     for v in range(len(views)):
-        wp.launch(k.ray_sums, dim=len(dom_h), device=dev, inputs=[v, ones, dom, ray_of, counts])
+        wp.launch(k.ray_reduce, dim=len(dom_h), device=dev, inputs=[v, ones, dom, ray_of, 0, counts])
     del ones
     counts_h = counts.numpy()
     kept = status == BLOCK_OBJECT
@@ -234,7 +234,7 @@ class Projector:
         dev = c.device.name
         for v in range(c.num_views):
             r0, nr = c.view_blocks(v)
-            wp.launch(k.ray_sums, dim=c.num_domain, device=dev, inputs=[v, u, c.dom, c.ray_of, self.sums])
+            wp.launch(k.ray_reduce, dim=c.num_domain, device=dev, inputs=[v, u, c.dom, c.ray_of, 0, self.sums])
             wp.launch(k.ray_increments, dim=nr, device=dev,
                       inputs=[r0, self.sums, c.counts, self.ray_kept, dykstra, self.thickness, self.delta])
             launch_slabs(k.ray_apply, (c.num_domain,), c.device,
@@ -308,7 +308,7 @@ def ray_maxima(cons: Constraints, u) -> np.ndarray:
     dev = cons.device.name
     maxima = wp.full(len(cons.status), -1.0, dtype=wp.float32, device=dev)
     for v in range(cons.num_views):
-        wp.launch(k.ray_max, dim=cons.num_domain, device=dev, inputs=[v, u, cons.dom, cons.ray_of, maxima])
+        wp.launch(k.ray_reduce, dim=cons.num_domain, device=dev, inputs=[v, u, cons.dom, cons.ray_of, 1, maxima])
     return maxima.numpy()
 
 

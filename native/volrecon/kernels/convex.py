@@ -159,20 +159,25 @@ def sor_half_sweep(i_begin: int, colour: int, u: wp.array(dtype=wp.float32), g: 
 
 
 @wp.kernel
-def ray_sums(view: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
-             ray_of: wp.array2d(dtype=wp.int32), sums: wp.array(dtype=wp.float32)):
+def ray_reduce(view: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
+               ray_of: wp.array2d(dtype=wp.int32), take_max: int, out: wp.array(dtype=wp.float32)):
+    """Per constraint ray of one view, the sum (or with ``take_max`` the maximum) of u over its voxels."""
     t = wp.tid()
     r = ray_of[view, t]
     if r >= 0:
-        wp.atomic_add(sums, r, u[dom[t]])
+        if take_max != 0:
+            wp.atomic_max(out, r, u[dom[t]])
+        else:
+            wp.atomic_add(out, r, u[dom[t]])
 
 
 @wp.kernel
 def ray_increments(r_begin: int, sums: wp.array(dtype=wp.float32), counts: wp.array(dtype=wp.float32),
                    kept: wp.array(dtype=wp.float32), dykstra: int, thickness: float,
                    delta: wp.array(dtype=wp.float32)):
-    """Halfspace sum >= thickness (the paper's delta, in voxels) per ray, as one increment spread evenly over the ray's voxels. With
-    ``dykstra`` the ray's previous increment is taken out first and the new one kept (17);
+    """Halfspace sum >= thickness (the paper's delta, in voxels) per ray, as one increment spread
+    evenly over the ray's voxels. With ``dykstra`` the ray's previous increment is taken out
+    first and the new one kept (17);
     ``delta`` is the net change per voxel. Sums are zeroed for the next view."""
     r = wp.tid() + r_begin
     n = counts[r]
@@ -213,15 +218,6 @@ def box_project(n_begin: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype
     if dykstra != 0:
         kept[t] = c - y
     u[n] = c
-
-
-@wp.kernel
-def ray_max(view: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
-            ray_of: wp.array2d(dtype=wp.int32), maxima: wp.array(dtype=wp.float32)):
-    t = wp.tid()
-    r = ray_of[view, t]
-    if r >= 0:
-        wp.atomic_max(maxima, r, u[dom[t]])
 
 
 # ---------------------------------------------------------------- energy
