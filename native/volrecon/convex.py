@@ -147,6 +147,22 @@ def _mat44(m: np.ndarray):
     return warp().mat44(*np.asarray(m, np.float32).ravel().tolist())
 
 
+def _check_memory(device: Device, num_views: int, num_domain: int, grid: Grid) -> None:
+    """Refuse a solve whose constraint rays and fields would not fit on the device."""
+    from .grid import _format_bytes, available_host_memory
+
+    # A ray index per view and domain voxel, four float fields, Dykstra's box increments.
+    need = 4 * num_views * num_domain + 16 * grid.num_voxels + 8 * num_domain
+    if device.is_cuda:
+        have = int(warp().get_device(device.name).free_memory)
+    else:
+        have = available_host_memory()
+    if need > have:
+        raise InputError(f"the convex solve at {'x'.join(map(str, grid.shape))} with {num_views} views needs about "
+                         f"{_format_bytes(need)} on {device.name} but {_format_bytes(have)} is free: lower the "
+                         "resolution or use fewer views")
+
+
 def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, device: Device,
                       near_depth: np.ndarray, *, options: ConvexOptions) -> Constraints:
     """Blocks, domain and per-view constraint rays of every domain voxel."""
@@ -184,6 +200,7 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     if len(dom_h) == 0:
         raise InputError("the convex domain is empty: no visual-hull voxel avoids every view's certain "
                          "background (check the masks and the box)")
+    _check_memory(device, len(views), len(dom_h), grid)
     dom = wp.array(dom_h, dtype=wp.int32, device=dev)
     ray_of = wp.empty((len(views), len(dom_h)), dtype=wp.int32, device=dev)
     for v in range(len(views)):

@@ -118,3 +118,15 @@ def test_convex_rejects_bad_options(cup_views):
     bare = vr.ViewSet(K=cup_views.K, world_to_cam=cup_views.world_to_cam, masks=cup_views.masks, bbox=cup_views.bbox)
     with pytest.raises(vr.InputError, match="photos"):
         vr.reconstruct(bare, method="convex", resolution=16, device=HOST)
+
+
+def test_convex_refuses_a_solve_that_does_not_fit(cup_views, monkeypatch):
+    import volrecon.grid
+
+    dev = resolve_device("cpu")
+    grid = make_grid(cup_views.box_to_world, 16)
+    occ = hull.visual_hull(cup_views, grid, dev, StageClock(dev)).occupancy
+    monkeypatch.setattr(volrecon.grid, "available_host_memory", lambda: 1000)
+    with pytest.raises(vr.InputError, match="needs about"):
+        convex.build_constraints(cup_views, grid, occ, dev, hull.check_box_in_view(cup_views, grid),
+                                 options=convex.ConvexOptions())
