@@ -166,8 +166,8 @@ def run(devices=("auto",), resolutions=(128, 256), views: int = 36, size=(1024, 
 
 
 def _convex_setup(views, resolution: int, device: str, photo_options=None):
-    """Hull, photo-consistency and constraints of a convex run, each timed (device synchronised)."""
-    from . import convex, photo
+    """Hull and photo-consistency of a convex run, each timed (device synchronised)."""
+    from . import photo
 
     dev = resolve_device(device)
     grid = make_grid(views.box_to_world, resolution)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .device import Device, launch_slabs, warp
+from .device import Device, launch_slabs, warp, warp_mat44
 from .errors import InputError
 from .grid import Grid
 from .hull import pixels_per_voxel
@@ -143,10 +143,6 @@ def _block_views(views: ViewSet, block: np.ndarray, blocks_shape: np.ndarray, bl
     return wp.array(out, dtype=BlockView, device=device.name)
 
 
-def _mat44(m: np.ndarray):
-    return warp().mat44(*np.asarray(m, np.float32).ravel().tolist())
-
-
 def _check_memory(device: Device, num_views: int, num_domain: int, grid: Grid) -> None:
     """Refuse a solve whose constraint rays and fields would not fit on the device."""
     from .grid import _format_bytes, available_host_memory
@@ -188,7 +184,7 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
         status[drop] = BLOCK_FREE
         dropped = len(drop)
     cams = _block_views(views, block, blocks_shape, block_offset, device)
-    g2w = _mat44(grid.grid_to_world)
+    g2w = warp_mat44(grid.grid_to_world)
     dims = wp.vec3i(*grid.shape)
     status_d = wp.array(status, dtype=wp.uint8, device=dev)
     hull_d = wp.array(np.ascontiguousarray(hull_occupancy, np.uint8).ravel(), dtype=wp.uint8, device=dev)

@@ -42,6 +42,11 @@ def warp():
     return wp
 
 
+def warp_mat44(m: np.ndarray):
+    """A 4x4 numpy matrix as a Warp mat44 kernel argument (float32)."""
+    return warp().mat44(*np.asarray(m, np.float32).ravel().tolist())
+
+
 @dataclass(frozen=True)
 class Device:
     """A resolved compute device: ``name`` is what Warp takes, ``description`` what reports say."""

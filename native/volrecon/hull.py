@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .device import Device, launch_slabs, warp
+from .device import Device, launch_slabs, warp, warp_mat44
 from .errors import InputError
 from .grid import Grid
 from .resident import DeviceViews, upload_views
@@ -233,11 +233,6 @@ def _cell_levels(shape, device: Device):
     return _LEVEL_TABLES[key]
 
 
-def _grid_mat44(grid: Grid):
-    wp = warp()
-    return wp.mat44(*grid.grid_to_world.astype(np.float32).ravel().tolist())
-
-
 def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = False, times: KernelTimes | None = None):
     """Run the classification passes and the final level-set pass; returns device arrays."""
     wp = warp()
@@ -245,7 +240,7 @@ def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = Fals
 
     dev = dv.device.name
     shape = grid.shape
-    g2w = _grid_mat44(grid)
+    g2w = warp_mat44(grid.grid_to_world)
     field = wp.empty(shape, dtype=wp.float32, device=dev)
     view_args = [dv.num_views, pyr.cams, pyr.coverage]
     words = (dv.num_views + 31) // 32

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .device import Device, launch_slabs, warp
+from .device import Device, launch_slabs, warp, warp_mat44
 from .errors import InputError
 from .grid import Grid
 from .hull import pixels_per_voxel
@@ -176,11 +176,6 @@ def _device_cams(plan: RayPlan, device: Device):
     return wp.array(out, dtype=RefView, device=device.name)
 
 
-def _mat44(m: np.ndarray):
-    wp = warp()
-    return wp.mat44(*np.asarray(m, np.float32).ravel().tolist())
-
-
 def ray_segments(plan: RayPlan, grid: Grid, occ_d, cams, device: Device):
     """Device (z_in, z_out) of the first hull segment for every block of every view."""
     wp = warp()
@@ -191,11 +186,10 @@ def ray_segments(plan: RayPlan, grid: Grid, occ_d, cams, device: Device):
     seg_view = np.repeat(np.arange(len(per_view), dtype=np.int32), per_view)
     seg_index = np.concatenate([np.arange(n, dtype=np.int32) for n in per_view])
     segments = wp.empty(len(seg_view), dtype=wp.vec2, device=dev)
-    launch_slabs(k.first_segments, (len(seg_view),), device,
-                 lambda r0: [cams, wp.array(seg_view[r0:], dtype=wp.int32, device=dev),
-                             wp.array(seg_index[r0:], dtype=wp.int32, device=dev), occ_d,
-                             _mat44(np.linalg.inv(grid.grid_to_world)), wp.vec3i(*grid.shape),
-                             float(grid.voxel_size), segments])
+    args = [cams, wp.array(seg_view, dtype=wp.int32, device=dev), wp.array(seg_index, dtype=wp.int32, device=dev)]
+    tail = [occ_d, warp_mat44(np.linalg.inv(grid.grid_to_world)), wp.vec3i(*grid.shape), float(grid.voxel_size),
+            segments]
+    launch_slabs(k.first_segments, (len(seg_view),), device, lambda r0: args + [r0] + tail)
     return segments
 
 
@@ -229,7 +223,7 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     dev = device.name
     cams = _device_cams(plan, device)
     occ_d = wp.array(occ, dtype=wp.uint8, device=dev)
-    w2g = _mat44(np.linalg.inv(grid.grid_to_world))
+    w2g = warp_mat44(np.linalg.inv(grid.grid_to_world))
     dims = wp.vec3i(*grid.shape)
     segments = ray_segments(plan, grid, occ_d, cams, device)
     grey_d = wp.array(np.concatenate([g.ravel() for g in plan.grey]), dtype=wp.float32, device=dev)
@@ -276,7 +270,7 @@ def rho_from_votes(votes: np.ndarray, *, mu: float, spread_voxels: int) -> np.nd
 # ---------------------------------------------------------------- plain reference
 
 
-def _first_segments_np(occ: np.ndarray, grid: Grid, origin_g: np.ndarray, dir_g: np.ndarray, step_z: np.ndarray):
+def _first_segments_np(occ: np.ndarray, origin_g: np.ndarray, dir_g: np.ndarray, step_z: np.ndarray):
     """Numpy twin of ``first_segment`` for many rays (grid-coordinate origins and directions)."""
     dims = np.array(occ.shape, np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -336,7 +330,7 @@ def reference_segments(plan: RayPlan, grid: Grid, occupancy: np.ndarray):
     all_v = np.repeat(np.arange(len(per_view)), per_view)
     all_i = np.concatenate([np.arange(n) for n in per_view])
     _, _, _, og, dg, sz = _ray_geometry(plan, grid)(all_v, all_i)
-    return _first_segments_np(np.asarray(occupancy, np.uint8), grid, og, dg, sz)
+    return _first_segments_np(np.asarray(occupancy, np.uint8), og, dg, sz)
 
 
 def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near_depth: np.ndarray,

@@ -1,4 +1,4 @@
-"""Warp helpers that several stages share: projecting through a 3x4 matrix, bilinear weights."""
+"""Warp helpers that several stages share: projecting through a 3x4 matrix, bilinear sampling."""
 
 from typing import Any
 
@@ -20,3 +20,22 @@ def project_row_major(proj: wp.array2d(dtype=wp.float32), v: int, p: wp.vec3):
 @wp.func
 def bilerp(c00: Any, c10: Any, c01: Any, c11: Any, ax: float, ay: float):
     return (c00 * (1.0 - ax) + c10 * ax) * (1.0 - ay) + (c01 * (1.0 - ax) + c11 * ax) * ay
+
+
+@wp.func
+def sample_bilinear(images: wp.array(dtype=Any), base: wp.int64, width: int, height: int, u: float, y: float):
+    """Bilinear sample of one image in a flat array of images, at pixel coordinates (centres at
+    +0.5), the edge pixels repeated beyond the border."""
+    x = wp.clamp(u - 0.5, 0.0, float(width - 1))
+    yy = wp.clamp(y - 0.5, 0.0, float(height - 1))
+    x0 = int(wp.floor(x))
+    y0 = int(wp.floor(yy))
+    x1 = wp.min(x0 + 1, width - 1)
+    y1 = wp.min(y0 + 1, height - 1)
+    ax = x - float(x0)
+    ay = yy - float(y0)
+    c00 = images[base + wp.int64(y0 * width + x0)]
+    c10 = images[base + wp.int64(y0 * width + x1)]
+    c01 = images[base + wp.int64(y1 * width + x0)]
+    c11 = images[base + wp.int64(y1 * width + x1)]
+    return bilerp(c00, c10, c01, c11, ax, ay)

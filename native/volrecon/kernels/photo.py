@@ -13,6 +13,7 @@ scatter:  votes land in the voxel at the winning depth.
 """
 
 from ..device import warp
+from .common import sample_bilinear
 
 wp = warp()
 wp.set_module_options({"enable_backward": False})
@@ -48,22 +49,6 @@ def grey_at(grey: wp.array(dtype=wp.float32), cam: RefView, px: int, py: int):
     x = wp.clamp(px, 0, cam.width - 1)
     y = wp.clamp(py, 0, cam.height - 1)
     return grey[cam.grey_offset + wp.int64(y * cam.width + x)]
-
-
-@wp.func
-def grey_bilinear(grey: wp.array(dtype=wp.float32), cam: RefView, u: float, y: float):
-    """Bilinear grey at pixel coordinates (centres at +0.5), edge pixels repeated."""
-    x = wp.clamp(u - 0.5, 0.0, float(cam.width - 1))
-    yy = wp.clamp(y - 0.5, 0.0, float(cam.height - 1))
-    x0 = int(wp.floor(x))
-    y0 = int(wp.floor(yy))
-    ax = x - float(x0)
-    ay = yy - float(y0)
-    c00 = grey_at(grey, cam, x0, y0)
-    c10 = grey_at(grey, cam, x0 + 1, y0)
-    c01 = grey_at(grey, cam, x0, y0 + 1)
-    c11 = grey_at(grey, cam, x0 + 1, y0 + 1)
-    return (c00 * (1.0 - ax) + c10 * ax) * (1.0 - ay) + (c01 * (1.0 - ax) + c11 * ax) * ay
 
 
 @wp.func
@@ -143,13 +128,14 @@ def first_segments(
     cams: wp.array(dtype=RefView),
     ray_view: wp.array(dtype=wp.int32),
     ray_index: wp.array(dtype=wp.int32),
+    r_begin: int,
     occupancy: wp.array3d(dtype=wp.uint8),
     w2g: wp.mat44,
     dims: wp.vec3i,
     voxel_size: float,
     segments: wp.array(dtype=wp.vec2),
 ):
-    t = wp.tid()
+    t = wp.tid() + r_begin
     cam = cams[ray_view[t]]
     pix = ray_pixel(cam, ray_index[t])
     u = float(pix[0]) + 0.5
@@ -175,7 +161,7 @@ def patch_ncc(grey: wp.array(dtype=wp.float32), ref: RefView, nb: RefView, px: i
             q = b + (q0 + qx * float(dx) + qy * float(dy)) * z
             if q[2] <= 1.0e-9:
                 return NO_SCORE
-            s = grey_bilinear(grey, nb, q[0] / q[2], q[1] / q[2])
+            s = sample_bilinear(grey, nb.grey_offset, nb.width, nb.height, q[0] / q[2], q[1] / q[2])
             r = grey_at(grey, ref, px + dx, py + dy)
             n += 1.0
             s1 += s

@@ -5,7 +5,7 @@ vertex (for vertex colours).
 """
 
 from ..device import warp
-from .common import bilerp, project_row_major
+from .common import project_row_major, sample_bilinear
 
 wp = warp()
 wp.set_module_options({"enable_backward": False})
@@ -63,23 +63,6 @@ def rasterize_depth(
                 wp.atomic_min(depth, base + wp.int64(py * width + px), 1.0 / inv)
 
 
-@wp.func
-def sample_rgb(images: wp.array(dtype=wp.vec3), base: wp.int64, width: int, height: int, u: float, y: float):
-    x = wp.clamp(u - 0.5, 0.0, float(width - 1))
-    yy = wp.clamp(y - 0.5, 0.0, float(height - 1))
-    x0 = int(wp.floor(x))
-    y0 = int(wp.floor(yy))
-    x1 = wp.min(x0 + 1, width - 1)
-    y1 = wp.min(y0 + 1, height - 1)
-    ax = x - float(x0)
-    ay = yy - float(y0)
-    c00 = images[base + wp.int64(y0 * width + x0)]
-    c10 = images[base + wp.int64(y0 * width + x1)]
-    c01 = images[base + wp.int64(y1 * width + x0)]
-    c11 = images[base + wp.int64(y1 * width + x1)]
-    return bilerp(c00, c10, c01, c11, ax, ay)
-
-
 @wp.kernel
 def vertex_colors(
     i_begin: int,
@@ -116,7 +99,7 @@ def vertex_colors(
         if u < 0.0 or yy < 0.0 or u >= float(w) or yy >= float(h):
             continue
         base = pixel_offset[v]
-        c = sample_rgb(images, base, w, h, u, yy)
+        c = sample_bilinear(images, base, w, h, u, yy)
         fallback = fallback + c
         count = count + 1.0
         px = wp.clamp(int(u), 0, w - 1)
