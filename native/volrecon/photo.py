@@ -35,6 +35,11 @@ class PhotoOptions:
     """Settings of the voting scheme (defaults from the notes: 7x7 patches, 4 neighbours)."""
 
     patch_radius: int = 3
+    # Patch width in voxel footprints: its samples are spaced so that the patch spans about this
+    # many voxels (and the photos blurred to that spacing). A 7x7 patch of single pixels is a
+    # fraction of a voxel when pixels are finer than voxels; its NCC then peaks over several depths
+    # (sample:cup at 64^3 from 1024x768: 17 % of the rays voted at 1 pixel, 92 % at 2.5 voxels).
+    patch_voxels: float = 2.5
     neighbours: int = 4
     min_angle_deg: float = 5.0
     max_angle_deg: float = 45.0
@@ -81,6 +86,15 @@ def grey_images(views: ViewSet) -> list[np.ndarray]:
     return [np.ascontiguousarray(im @ LUMA, dtype=np.float32) for im in views.images]
 
 
+def blur_to_spacing(grey: np.ndarray, spacing: int) -> np.ndarray:
+    """``grey`` low-passed for samples ``spacing`` pixels apart (unchanged at 1)."""
+    if spacing <= 1:
+        return grey
+    from scipy.ndimage import gaussian_filter
+
+    return gaussian_filter(grey, sigma=0.5 * spacing, mode="nearest").astype(np.float32)
+
+
 def neighbour_views(views: ViewSet, grid: Grid, *, count: int, min_angle_deg: float, max_angle_deg: float):
     """Per view, up to ``count`` other views whose directions to the box centre are between the
     two angles apart, nearest first; -1 pads."""
@@ -108,6 +122,8 @@ def ray_strides(views: ViewSet, grid: Grid, near_depth: np.ndarray) -> np.ndarra
 def plan_rays(views: ViewSet, grid: Grid, near_depth: np.ndarray, options: PhotoOptions) -> RayPlan:
     from .kernels.photo import MAX_NEIGHBOURS
 
+    if float(options.patch_voxels) <= 0:
+        raise InputError(f"patch_voxels must be positive, got {options.patch_voxels}")
     grey = grey_images(views)
     if options.ray_stride is not None:
         if int(options.ray_stride) < 1:
@@ -115,6 +131,9 @@ def plan_rays(views: ViewSet, grid: Grid, near_depth: np.ndarray, options: Photo
         strides = np.full(len(views), int(options.ray_stride), np.int32)
     else:
         strides = ray_strides(views, grid, near_depth)
+    patch_steps = np.maximum(1, np.round(
+        options.patch_voxels * pixels_per_voxel(views, grid, near_depth) / (2 * options.patch_radius + 1))).astype(np.int32)
+    grey = [blur_to_spacing(g, int(st)) for g, st in zip(grey, patch_steps)]
     sizes = np.array(views.image_sizes, np.int64)
     rays_shape = -(-sizes // strides[:, None])
     counts = rays_shape.prod(axis=1)
@@ -148,6 +167,7 @@ def plan_rays(views: ViewSet, grid: Grid, near_depth: np.ndarray, options: Photo
         "centre": centres, "rays": rays, "width": sizes[:, 0], "height": sizes[:, 1], "grey_offset": grey_offset,
         "stride": strides, "rays_w": rays_shape[:, 0], "rays_h": rays_shape[:, 1],
         "segment_offset": segment_offset, "focal": np.sqrt(K[:, 0, 0] * K[:, 1, 1]),
+        "patch_step": patch_steps,
     }
     return RayPlan(cams=cams, strides=strides, rays_shape=rays_shape, segment_offset=segment_offset,
                    neighbours=neighbours, pair_a=pair_a, pair_b=pair_b, vote_view=np.concatenate(vote_view),
@@ -172,6 +192,7 @@ def _device_cams(plan: RayPlan, device: Device):
         cam.rays_h = int(c["rays_h"][v])
         cam.segment_offset = int(c["segment_offset"][v])
         cam.focal = float(c["focal"][v])
+        cam.patch_step = int(c["patch_step"][v])
         out.append(cam)
     return wp.array(out, dtype=RefView, device=device.name)
 
@@ -350,10 +371,11 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
     r = options.patch_radius
     offs = np.arange(-r, r + 1)
     dxx, dyy = np.meshgrid(offs, offs)
-    dxx, dyy = dxx.ravel(), dyy.ravel()
-    ref = np.stack([plan.grey[v][np.clip(py[k] + dyy, 0, c["height"][v] - 1),
-                                 np.clip(px[k] + dxx, 0, c["width"][v] - 1)] for k, v in enumerate(rv)]) \
-        if n_r else np.zeros((0, len(dxx)))
+    dxx = dxx.ravel()[None, :] * c["patch_step"][rv][:, None]  # (rays, patch) pixel offsets
+    dyy = dyy.ravel()[None, :] * c["patch_step"][rv][:, None]
+    ref = np.stack([plan.grey[v][np.clip(py[k] + dyy[k], 0, c["height"][v] - 1),
+                                 np.clip(px[k] + dxx[k], 0, c["width"][v] - 1)] for k, v in enumerate(rv)]) \
+        if n_r else np.zeros((0, dxx.shape[1]))
     ref = ref.astype(np.float64)
     ref_mean = ref.mean(axis=1)
     ref_var = (ref * ref).mean(axis=1) - ref_mean ** 2
@@ -386,8 +408,8 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
                 by = np.minimum(np.clip(cy, 0, h - 1).astype(int) // st, c["rays_h"][view_j] - 1)
                 exit_z = seg_out[plan.segment_offset[view_j] + by * c["rays_w"][view_j] + bx]
                 ok = inside & (centre[:, 2] <= exit_z + options.visibility_slack_voxels * grid.voxel_size)
-                q = (b[:, None, :] + (q0[:, None, :] + a[:, None, :, 0] * dxx[None, :, None]
-                                      + a[:, None, :, 1] * dyy[None, :, None]) * z[sel, None, None])
+                q = (b[:, None, :] + (q0[:, None, :] + a[:, None, :, 0] * dxx[sel, :, None]
+                                      + a[:, None, :, 1] * dyy[sel, :, None]) * z[sel, None, None])
                 front = np.all(q[..., 2] > 1e-9, axis=1)
                 safe = np.where(q[..., 2] > 1e-9, q[..., 2], 1.0)
                 smp = bilinear(plan.grey[view_j], (q[..., 0] / safe - 0.5).ravel(),

@@ -23,7 +23,7 @@ CONVEX_STAGES = ("upload", "prepare", "carve", "download", "photo", "constraints
 PHOTO_OPTION_NAMES = {"patch_radius": "patch_radius", "neighbours": "neighbours", "photo_mu": "mu",
                       "ncc_threshold": "ncc_threshold", "ray_stride": "ray_stride",
                       "min_angle_deg": "min_angle_deg", "max_angle_deg": "max_angle_deg",
-                      "spread_voxels": "spread_voxels"}
+                      "spread_voxels": "spread_voxels", "patch_voxels": "patch_voxels"}
 CONVEX_OPTION_NAMES = {f: f for f in convex.ConvexOptions.__dataclass_fields__}
 
 
@@ -85,7 +85,7 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
         For "convex": the fields of :class:`~volrecon.convex.ConvexOptions` (``projection``
         "euclidean" or "iterative", ``constraint_fraction``, ``max_iterations``, ...), the
         photo-consistency settings ``patch_radius``, ``neighbours``, ``photo_mu``,
-        ``ncc_threshold``, ``ray_stride``, ``min_angle_deg``, ``max_angle_deg``, and ``rho``: a
+        ``ncc_threshold``, ``ray_stride``, ``patch_voxels``, ``min_angle_deg``, ``max_angle_deg``, and ``rho``: a
         precomputed photo-consistency map on this grid (skips the photo stage).
 
     Raises

@@ -36,15 +36,20 @@ def test_segments_match_numpy(device, cup_small):
     np.testing.assert_allclose(got[:, 1], z_out, atol=1e-4)
 
 
-def test_votes_match_numpy(device, cup_small):
+@pytest.mark.parametrize("patch_voxels", [2.5, 7.0], ids=["one-pixel-samples", "spaced-samples"])
+def test_votes_match_numpy(device, cup_small, patch_voxels):
     views, grid, occupancy, near = cup_small
     dev = resolve_device(device)
-    pm = photo.photo_consistency(views, grid, occupancy, dev, near)
-    depth, score, votes = photo.reference_votes(views, grid, occupancy, near)
+    options = photo.PhotoOptions(patch_voxels=patch_voxels)
+    plan = photo.plan_rays(views, grid, near, options)
+    assert (plan.cams["patch_step"] > 1).all() == (patch_voxels > 2.5)
+    pm = photo.photo_consistency(views, grid, occupancy, dev, near, options=options)
+    depth, score, votes = photo.reference_votes(views, grid, occupancy, near, options=options)
     assert np.count_nonzero(depth) > 1000
-    # float32 against float64 NCC: near-ties between two local maxima may pick another depth.
+    # float32 against float64 NCC: near-ties between two local maxima may pick another depth
+    # (wider patches have flatter NCC peaks: 5 % of rays differ, nearly all by one sample).
     same = np.abs(pm.best_depth - depth) < 1e-3
-    assert same.mean() > 0.95
+    assert same.mean() > 0.93
     # ... or count one neighbour's maximum that sits on the threshold on one side only.
     assert np.mean(np.abs(pm.best_score[same] - score[same]) < 1e-3) > 0.98
     assert abs(pm.votes.sum() - votes.sum()) < 0.03 * votes.sum()

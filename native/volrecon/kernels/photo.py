@@ -39,6 +39,7 @@ class RefView:
     rays_h: int
     segment_offset: int
     focal: float
+    patch_step: int  # pixels between patch samples, so a patch spans a few voxel footprints
 
 
 # ---------------------------------------------------------------- helpers
@@ -158,11 +159,13 @@ def patch_ncc(grey: wp.array(dtype=wp.float32), ref: RefView, nb: RefView, px: i
     rs = float(0.0)
     for dy in range(-radius, radius + 1):
         for dx in range(-radius, radius + 1):
-            q = b + (q0 + qx * float(dx) + qy * float(dy)) * z
+            ox = dx * ref.patch_step
+            oy = dy * ref.patch_step
+            q = b + (q0 + qx * float(ox) + qy * float(oy)) * z
             if q[2] <= 1.0e-9:
                 return NO_SCORE
             s = sample_bilinear(grey, nb.grey_offset, nb.width, nb.height, q[0] / q[2], q[1] / q[2])
-            r = grey_at(grey, ref, px + dx, py + dy)
+            r = grey_at(grey, ref, px + ox, py + oy)
             n += 1.0
             s1 += s
             s2 += s * s
@@ -216,7 +219,7 @@ def vote_rays(
     s2 = float(0.0)
     for dy in range(-radius, radius + 1):
         for dx in range(-radius, radius + 1):
-            r = grey_at(grey, ref, px + dx, py + dy)
+            r = grey_at(grey, ref, px + dx * ref.patch_step, py + dy * ref.patch_step)
             n += 1.0
             s1 += r
             s2 += r * r
