@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -17,8 +17,9 @@ from .viewset import ViewSet
 METHODS = ("visual_hull", "convex")
 PLANNED_METHODS = ("space_carving", "graph_cut")
 STAGES = ("upload", "prepare", "carve", "download", "mesh", "colors", "metrics")
-CONVEX_STAGES = ("upload", "prepare", "carve", "download", "photo", "constraints", "optimize", "mesh", "colors",
-                 "metrics")
+CONVEX_STAGES = ("upload", "prepare", "carve", "download", "coarse", "photo", "constraints", "optimize", "mesh",
+                 "colors", "metrics")
+COARSEST_RESOLUTION = 16  # no coarse-to-fine level is solved on fewer voxels along the box
 # reconstruct(..., method="convex") options: which dataclass field each one sets.
 PHOTO_OPTION_NAMES = {"patch_radius": "patch_radius", "neighbours": "neighbours", "photo_mu": "mu",
                       "ncc_threshold": "ncc_threshold", "ray_stride": "ray_stride",
@@ -112,7 +113,7 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     solved = hull.visual_hull(views, grid, dev, clock)
     extra = {"hull": solved.stats}
     if method == "convex":
-        solved, extra = _convex(views, grid, dev, clock, solved, popts, copts, rho)
+        solved, extra, _ = _convex(views, grid, dev, clock, solved, popts, copts, rho)
     with clock.stage("mesh"):
         vertices, faces = mesh.extract_surface(solved.field, grid)
     if len(faces) == 0:
@@ -155,6 +156,10 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
 def _convex(views, grid, dev, clock, hull_field, popts, copts, rho):
     """The convex fusion on top of the visual hull: photo-consistency, constraints, optimisation."""
     near = hull.check_box_in_view(views, grid)
+    start, coarse = None, None
+    if copts.coarse_levels > 0 and rho is None and max(grid.shape) // 2 >= COARSEST_RESOLUTION:
+        with clock.stage("coarse"):
+            start, coarse = _coarse_start(views, grid, dev, clock, popts, copts)
     photo_stats = None
     if rho is None:
         with clock.stage("photo"):
@@ -169,9 +174,23 @@ def _convex(views, grid, dev, clock, hull_field, popts, copts, rho):
             raise InputError("rho must lie in (0, 1] everywhere")
     with clock.stage("constraints"):
         cons = convex.build_constraints(views, grid, hull_field.occupancy, dev, near, options=copts)
-    start = len([s for s in clock.plan if s in clock.seconds]) / len(clock.plan)
+    start_progress = len([s for s in clock.plan if s in clock.seconds]) / max(len(clock.plan), 1)
     with clock.stage("optimize"):
-        sol = convex.solve(cons, rho, options=copts, clock=clock,
-                           progress_span=(start, start + 1.0 / len(clock.plan)))
+        sol = convex.solve(cons, rho, options=copts, start=start, clock=clock,
+                           progress_span=(start_progress, start_progress + 1.0 / max(len(clock.plan), 1)))
     solved = hull.HullField(field=sol.field, occupancy=sol.occupancy, stats={})
-    return solved, {"hull": hull_field.stats, "energy": sol.report, "photo": photo_stats}
+    report = dict(sol.report, coarse=coarse)
+    return solved, {"hull": hull_field.stats, "energy": report, "photo": photo_stats}, sol
+
+
+def _coarse_start(views, grid, dev, clock, popts, copts):
+    """The same problem solved on a grid half as fine, read at ``grid``'s voxels, and its report."""
+    coarse_grid = make_grid(views.box_to_world, max(grid.shape) // 2)
+    inner = StageClock(dev, None, clock.cancel, plan=())  # its stages time into "coarse"
+    coarse_hull = hull.visual_hull(views, coarse_grid, dev, inner)
+    _, extra, sol = _convex(views, coarse_grid, dev, inner, coarse_hull, popts,
+                            replace(copts, coarse_levels=copts.coarse_levels - 1), None)
+    energy = extra["energy"]
+    summary = {"grid": list(coarse_grid.shape), "iterations": energy["iterations"], "gap": energy["gap"],
+               "coarse": energy["coarse"]}
+    return convex.resample(sol.u, coarse_grid, grid, dev), summary

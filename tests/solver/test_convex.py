@@ -106,11 +106,26 @@ def test_reconstruct_convex_reports_energy(cup_views):
     assert len(res.faces) > 0 and res.occupancy.shape == tuple(res.report["grid"])
 
 
+def test_coarse_to_fine_keeps_the_silhouettes(cup_views):
+    res = vr.reconstruct(cup_views, method="convex", resolution=36, device=HOST, colors=False,
+                         coarse_levels=1, epsilon_start=0.1)
+    e = res.report["energy"]
+    assert e["coarse"]["grid"][0] == 18 and e["coarse"]["coarse"] is None  # 36 -> 18, and no level below 16
+    assert "coarse" in res.report["seconds"]
+    grid = make_grid(cup_views.box_to_world, 36)
+    occ = hull.visual_hull(cup_views, grid, resolve_device(HOST), StageClock()).occupancy
+    cons = convex.build_constraints(cup_views, grid, occ, resolve_device(HOST), hull.check_box_in_view(cup_views, grid),
+                                    options=convex.ConvexOptions())
+    check_proposition_3(cup_views, grid, cons, res.occupancy)
+
+
 def test_convex_rejects_bad_options(cup_views):
     with pytest.raises(vr.InputError, match="projection"):
         vr.reconstruct(cup_views, method="convex", resolution=16, device=HOST, projection="dykstra")
     with pytest.raises(vr.InputError, match="constraint_fraction"):
         vr.reconstruct(cup_views, method="convex", resolution=16, device=HOST, constraint_fraction=1.5)
+    with pytest.raises(vr.InputError, match="coarse_levels"):
+        vr.reconstruct(cup_views, method="convex", resolution=16, device=HOST, coarse_levels=-1)
     with pytest.raises(vr.InputError, match="unknown option"):
         vr.reconstruct(cup_views, method="convex", resolution=16, device=HOST, lambda_=2)
     with pytest.raises(vr.InputError, match="rho"):

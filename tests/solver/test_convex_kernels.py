@@ -78,3 +78,17 @@ def test_rays_and_projection_match_numpy(device, sphere_constraints_setup, proje
     sums = np.bincount(last[last >= 0], weights=got[last >= 0])
     if projection == "euclidean":
         assert sums[np.unique(last[last >= 0])].min() >= 1 - 1e-4
+
+
+def test_resample_matches_numpy(device):
+    """A coarse solution read at a finer grid's voxel centres, the start of a coarse-to-fine run."""
+    dev = resolve_device(device)
+    box = np.diag([1.0, 0.8, 0.6, 1.0])
+    box[:3, 3] = (0.2, -0.1, 0.3)
+    coarse, fine = make_grid(box, 7), make_grid(box, 15)
+    u = np.random.default_rng(3).random(coarse.shape).astype(np.float32)
+    got = convex.resample(u, coarse, fine, dev)
+    assert got.shape == fine.shape
+    np.testing.assert_allclose(got, convex.reference_resample(u, coarse, fine), atol=1e-5)
+    # The same grid reads back its own values.
+    np.testing.assert_allclose(convex.resample(u, coarse, coarse, dev), u, atol=1e-6)

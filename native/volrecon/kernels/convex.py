@@ -13,6 +13,8 @@ project:   per view and ray, the sum of u over the ray's voxels, then one increm
            the box [0, 1] with a per-voxel Dykstra increment.
 energy:    sum of rho |grad u| (mean of forward and backward differences), one partial sum
            per (i, j) column.
+resample:  a coarser grid's solution read trilinearly at this grid's voxel centres (the start of
+           a coarse-to-fine run), edge values repeated beyond the coarse grid.
 """
 
 from ..device import warp
@@ -243,3 +245,40 @@ def energy_columns(i_begin: int, u: wp.array(dtype=wp.float32), rho: wp.array(dt
         norm = wp.sqrt(fx * fx + fy * fy + fz * fz) + wp.sqrt(bx * bx + by * by + bz * bz)
         acc += wp.float64(0.5 * rho[n] * norm)
     out[i, j] = acc
+
+
+# ---------------------------------------------------------------- resample
+
+
+@wp.func
+def clamped_at(u: wp.array(dtype=wp.float32), dims: wp.vec3i, i: int, j: int, k: int):
+    ii = wp.clamp(i, 0, dims[0] - 1)
+    jj = wp.clamp(j, 0, dims[1] - 1)
+    kk = wp.clamp(k, 0, dims[2] - 1)
+    return u[(ii * dims[1] + jj) * dims[2] + kk]
+
+
+@wp.kernel
+def resample_trilinear(n_begin: int, coarse: wp.array(dtype=wp.float32), coarse_dims: wp.vec3i, dims: wp.vec3i,
+                       fine_to_coarse: wp.mat44, out: wp.array(dtype=wp.float32)):
+    n = wp.tid() + n_begin
+    ijk = voxel_ijk(n, dims)
+    centre = wp.vec3(float(ijk[0]) + 0.5, float(ijk[1]) + 0.5, float(ijk[2]) + 0.5)
+    c = wp.transform_point(fine_to_coarse, centre)
+    x = wp.clamp(c[0] - 0.5, 0.0, float(coarse_dims[0] - 1))
+    y = wp.clamp(c[1] - 0.5, 0.0, float(coarse_dims[1] - 1))
+    z = wp.clamp(c[2] - 0.5, 0.0, float(coarse_dims[2] - 1))
+    i0 = int(wp.floor(x))
+    j0 = int(wp.floor(y))
+    k0 = int(wp.floor(z))
+    fx = x - float(i0)
+    fy = y - float(j0)
+    fz = z - float(k0)
+    acc = float(0.0)
+    for corner in range(8):
+        di = corner / 4
+        dj = (corner / 2) % 2
+        dk = corner % 2
+        w = wp.where(di == 1, fx, 1.0 - fx) * wp.where(dj == 1, fy, 1.0 - fy) * wp.where(dk == 1, fz, 1.0 - fz)
+        acc += w * clamped_at(coarse, coarse_dims, i0 + di, j0 + dj, k0 + dk)
+    out[n] = acc
