@@ -39,7 +39,9 @@ class PhotoOptions:
     # many voxels (and the photos blurred to that spacing). A 7x7 patch of single pixels is a
     # fraction of a voxel when pixels are finer than voxels; its NCC then peaks over several depths
     # (sample:cup at 64^3 from 1024x768: 17 % of the rays voted at 1 pixel, 92 % at 2.5 voxels).
-    patch_voxels: float = 2.5
+    # On the cup at 128^3 and 256^3 (H100), the converged solution's IoU was 0.43 / 0.33 at 2.5,
+    # 0.49 / 0.40 at 5 and 0.48 / 0.39 at 8.
+    patch_voxels: float = 5.0
     neighbours: int = 4
     min_angle_deg: float = 5.0
     max_angle_deg: float = 45.0
