@@ -58,8 +58,10 @@ class ConvexOptions:
     threshold: str = "closest"
     # Coarse-to-fine: solve the same problem on a grid half as fine first (recursively, this many
     # times) and start from its solution read at this grid's voxels. The relaxed problem is
-    # convex, so only the run time changes: on sample:cup at 64^3 with epsilon_start=0.1, 75
-    # updates instead of 255 reached the same IoU. 0 starts from the visual hull, as the paper does.
+    # convex, so the minimiser stays; the run gets there sooner: on sample:cup at 64^3 with
+    # epsilon_start=0.1, 75 updates instead of 255 reached the same IoU (at 128^3 on an H100 the
+    # tolerance stopped it at IoU 0.46 where 1338 updates from the hull reached 0.49).
+    # 0 starts from the visual hull, as the paper does.
     coarse_levels: int = 0
 
     def validated(self) -> "ConvexOptions":
@@ -344,7 +346,8 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
     options : ConvexOptions
     start : (nx, ny, nz) float array, optional
         Where the iteration starts (default the visual hull); clipped to [0, 1] and zero off the
-        domain. The relaxed problem is convex, so the start changes the run time, not the minimiser.
+        domain. The relaxed problem is convex: the start changes how soon the run stops and where
+        an early stop lands, not the minimiser.
     clock : StageClock, optional
         Asked for cancellation and told the progress every outer iteration.
     progress_span : (start, end)
@@ -452,7 +455,6 @@ def reference_resample(u: np.ndarray, source: Grid, target: Grid) -> np.ndarray:
     g = source.to_grid(target.voxel_centers().reshape(-1, 3)) - 0.5
     g = np.clip(g, 0, np.array(source.shape) - 1)
     return map_coordinates(np.asarray(u, np.float64), g.T, order=1, mode="nearest").reshape(target.shape)
-
 
 
 def _shifted(u: np.ndarray, axis: int, step: int) -> np.ndarray:

@@ -49,7 +49,7 @@ class PhotoOptions:
     min_ref_std: float = 0.01  # rays through textureless patches do not vote
     # The notes suggest 0.05 for per-voxel votes; ours weigh each view's ray once per voxel, and on
     # sample:cup (64^3, 1024x768) surface voxels gather 1-5 votes, air 0.07; the relaxed minimum's
-    # IoU was 0.47 with mu 2 and 0.52 with mu 4.
+    # IoU was 0.47 with mu 2 and 0.52 with mu 4 (patches of 2.5 voxels).
     mu: float = 4.0
     ray_stride: int | None = None  # pixels between rays; default about one voxel's footprint
     visibility_slack_voxels: float = 2.0

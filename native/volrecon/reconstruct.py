@@ -85,9 +85,10 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     **method_options
         For "convex": the fields of :class:`~volrecon.convex.ConvexOptions` (``projection``
         "euclidean" or "iterative", ``constraint_fraction``, ``max_iterations``, ...), the
-        photo-consistency settings ``patch_radius``, ``neighbours``, ``photo_mu``,
-        ``ncc_threshold``, ``ray_stride``, ``patch_voxels``, ``min_angle_deg``, ``max_angle_deg``, and ``rho``: a
-        precomputed photo-consistency map on this grid (skips the photo stage).
+        photo-consistency settings ``patch_radius``, ``patch_voxels``, ``neighbours``,
+        ``photo_mu``, ``ncc_threshold``, ``ray_stride``, ``min_angle_deg``, ``max_angle_deg``, and
+        ``rho``: a precomputed photo-consistency map on this grid (skips the photo stage and any
+        coarse-to-fine level).
 
     Raises
     ------
