@@ -38,7 +38,8 @@ class PhotoOptions:
     # Patch width in voxel footprints: its samples are spaced so that the patch spans about this
     # many voxels (and the photos blurred to that spacing). A 7x7 patch of single pixels is a
     # fraction of a voxel when pixels are finer than voxels; its NCC then peaks over several depths
-    # (sample:cup at 64^3 from 1024x768: 17 % of the rays voted at 1 pixel, 92 % at 2.5 voxels).
+    # (sample:cup at 64^3 from 1024x768: 17 % of the rays voted with samples 1 pixel apart, 78 %
+    # with 3 and 92 % with 5, i.e. patches of 0.6, 1.7 and 2.8 voxels).
     # On the cup at 128^3 and 256^3 (H100), the converged solution's IoU was 0.43 / 0.33 at 2.5,
     # 0.49 / 0.40 at 5 and 0.48 / 0.39 at 8.
     patch_voxels: float = 5.0
