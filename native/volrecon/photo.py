@@ -285,13 +285,20 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                     vote_points=outs[2].numpy(), stats=stats)
 
 
+# rho stays in (0, 1]: with mu 4, the rim of sample:cup at 128^3 gathered enough votes for
+# exp(-mu * votes) to underflow to 0 in float32; a voxel whose neighbours and itself all have
+# rho = 0 has no diffusivity to average with, and the SOR update (1 - omega) u clips it to 0.
+RHO_FLOOR = 1e-6
+
+
 def rho_from_votes(votes: np.ndarray, *, mu: float, spread_voxels: int) -> np.ndarray:
-    """rho = exp(-mu * votes), votes first spread by a grey dilation of ``spread_voxels``."""
+    """rho = exp(-mu * votes), at least RHO_FLOOR; votes first spread by a grey dilation of
+    ``spread_voxels``."""
     if spread_voxels > 0:
         from scipy.ndimage import maximum_filter
 
         votes = maximum_filter(votes, size=2 * int(spread_voxels) + 1, mode="constant", cval=0.0)
-    return np.exp(-mu * votes).astype(np.float32)
+    return np.maximum(np.exp(-mu * votes), RHO_FLOOR).astype(np.float32)
 
 
 # ---------------------------------------------------------------- plain reference

@@ -65,6 +65,12 @@ def test_votes_land_on_the_surface(cup_small):
     assert pm.rho[dist < 1].mean() < pm.rho[dist > 3].mean() - 0.05
 
 
+def test_rho_never_reaches_zero():
+    rho = photo.rho_from_votes(np.array([[[0.0, 1.0, 50.0]]]), mu=4.0, spread_voxels=0)
+    assert rho[0, 0, 0] == 1.0 and rho[0, 0, 1] == pytest.approx(np.exp(-4.0))
+    assert rho[0, 0, 2] == pytest.approx(photo.RHO_FLOOR)  # exp(-200) would underflow to 0
+
+
 def test_textureless_rays_do_not_vote(cup_small):
     views, grid, occupancy, near = cup_small
     flat = type(views)(K=views.K, world_to_cam=views.world_to_cam, masks=views.masks,
