@@ -3,13 +3,11 @@
 import numpy as np
 import pytest
 
-from volrecon import convex, hull
+from volrecon import convex
 from volrecon.device import resolve_device, warp
 from volrecon.grid import make_grid
-from volrecon.synthetic import make_scene
-from volrecon.timing import StageClock
 
-from ..conftest import HOST
+from .conftest import scene_with_hull
 
 
 def _fields(shape, seed):
@@ -46,11 +44,7 @@ def test_diffusivity_sor_and_energy_match_numpy(device):
 
 @pytest.fixture(scope="module")
 def sphere_constraints_setup():
-    views = make_scene("sphere", views=8, size=(64, 48), device=HOST)
-    grid = make_grid(views.box_to_world, 20)
-    dev = resolve_device(HOST)
-    occ = hull.visual_hull(views, grid, dev, StageClock(dev)).occupancy
-    return views, grid, occ, hull.check_box_in_view(views, grid)
+    return scene_with_hull("sphere", views=8, size=(64, 48), resolution=20)
 
 
 @pytest.mark.parametrize("projection", ["iterative", "euclidean"])

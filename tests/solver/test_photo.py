@@ -3,23 +3,18 @@
 import numpy as np
 import pytest
 
-from volrecon import hull, photo
+from volrecon import photo
 from volrecon.device import resolve_device, warp
 from volrecon.errors import InputError
-from volrecon.grid import make_grid
-from volrecon.synthetic import make_scene, scene_sdf_np
-from volrecon.timing import StageClock
+from volrecon.synthetic import scene_sdf_np
 
 from ..conftest import HOST
+from .conftest import scene_with_hull
 
 
 @pytest.fixture(scope="module")
 def cup_small():
-    views = make_scene("cup", views=12, size=(80, 60), device=HOST)
-    grid = make_grid(views.box_to_world, 24)
-    dev = resolve_device(HOST)
-    occupancy = hull.visual_hull(views, grid, dev, StageClock(dev)).occupancy
-    return views, grid, occupancy, hull.check_box_in_view(views, grid)
+    return scene_with_hull("cup", views=12, size=(80, 60), resolution=24)
 
 
 def test_segments_match_numpy(device, cup_small):
