@@ -18,7 +18,7 @@ from . import scene_io
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="volrecon", description="Reconstruct a mesh from a .blend's cameras")
     p.add_argument("blend", nargs="?", help=".blend to open (default: the one Blender has open)")
-    p.add_argument("--method", default="visual_hull", choices=["visual_hull", "convex"])
+    p.add_argument("--method", default="visual_hull", choices=["visual_hull", "convex", "space_carving"])
     p.add_argument("--projection", default="euclidean", choices=["euclidean", "iterative"],
                    help="convex: how the silhouette constraints are kept")
     p.add_argument("--resolution", type=int, default=128)

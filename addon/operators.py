@@ -88,7 +88,7 @@ class VOLRECON_OT_reconstruct(bpy.types.Operator):
             elif not self._thread.is_alive():
                 if "error" in st:
                     raise st["error"]
-                scene_io.place_result(context.scene, st["result"])
+                scene_io.place_result(context.scene, st["result"], voxels=st["options"].voxels)
                 self._finish(context)
                 self.report({"INFO"}, _summary(st["result"].report))
                 return {"FINISHED"}

@@ -19,6 +19,10 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
         layout.prop(s, "method")
         if s.method == "convex":
             layout.prop(s, "projection")
+        elif s.method == "space_carving":
+            layout.prop(s, "carving_threshold")
+            layout.prop(s, "carving_start")
+            layout.prop(s, "voxels")
         layout.prop(s, "resolution")
         layout.prop(s, "box")
         layout.prop(s, "device")
@@ -42,6 +46,10 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
             energy = report.get("energy")
             if energy:
                 box.label(text=f"Energy gap {energy['gap']:.2f} after {energy['iterations']} iterations")
+            carved = report.get("carved")
+            if carved:
+                box.label(text=f"Carved {carved['carved_voxels']} of {carved['start_voxels']} voxels "
+                               f"in {carved['rounds']} rounds")
             box.label(text=f"{report['seconds']['total']:.2f} s on {report['device']}")
 
 

@@ -6,6 +6,18 @@ METHOD_ITEMS = [
     ("visual_hull", "Visual Hull", "Intersection of the silhouette cones"),
     ("convex", "Convex", "Silhouette-consistent minimal surface weighted by photo-consistency (Kolev & Cremers): "
      "recovers concavities the silhouettes miss"),
+    ("space_carving", "Space Carving", "The photo hull (Kutulakos & Seitz): carves every voxel whose colours "
+     "disagree between the cameras that see it; a coloured model with no smoothing"),
+]
+CARVING_START_ITEMS = [
+    ("hull", "Visual Hull", "Carve the visual hull (the masks are used)"),
+    ("box", "Box", "Carve the whole box from the photos alone: segments an object whose background changes "
+     "between photos"),
+]
+VOXEL_ITEMS = [
+    ("NONE", "None", "The surface mesh only"),
+    ("POINTS", "Points", "Also a point per surface voxel, coloured"),
+    ("CUBES", "Cubes", "Also a cube per surface voxel, coloured"),
 ]
 PROJECTION_ITEMS = [
     ("euclidean", "Euclidean", "Exact projection onto the silhouette constraints (Dykstra)"),
@@ -31,6 +43,13 @@ class VOLRECON_PG_settings(bpy.types.PropertyGroup):
     method: bpy.props.EnumProperty(name="Method", items=METHOD_ITEMS, default="visual_hull")
     projection: bpy.props.EnumProperty(name="Projection", items=PROJECTION_ITEMS, default="euclidean",
                                        description="How the convex method keeps every silhouette")
+    carving_threshold: bpy.props.FloatProperty(
+        name="Color Threshold", default=0.1, min=0.001, soft_max=0.5,
+        description="Space Carving: a voxel whose colours differ by more than this standard deviation "
+                    "(per channel, 0-1) between the cameras that see it is carved")
+    carving_start: bpy.props.EnumProperty(name="Start", items=CARVING_START_ITEMS, default="hull")
+    voxels: bpy.props.EnumProperty(name="Voxels", items=VOXEL_ITEMS, default="NONE",
+                                   description="Space Carving: also show the coloured voxels for inspection")
     resolution: bpy.props.IntProperty(name="Resolution", description="Voxels along the box's longest side",
                                       default=128, min=8, soft_max=512)
     box: bpy.props.PointerProperty(name="Box", type=bpy.types.Object, poll=_is_mesh,
@@ -45,6 +64,8 @@ class VOLRECON_PG_settings(bpy.types.PropertyGroup):
     dilate: bpy.props.IntProperty(name="Dilate", default=10, min=0, soft_max=50)
     result: bpy.props.PointerProperty(name="Result", type=bpy.types.Object,
                                       description="The object the last run made; a new run replaces its mesh")
+    voxel_result: bpy.props.PointerProperty(name="Voxels Result", type=bpy.types.Object,
+                                            description="The voxels object the last Space Carving run made")
 
 
 CLASSES = [VOLRECON_PG_settings]

@@ -21,6 +21,7 @@ from volrecon.camera import (blender_from_intrinsics, intrinsics_from_blender, m
 from volrecon.loaders import IMAGE_SUFFIXES, mask_from_image, read_image, read_middlebury_par, threshold_mask
 
 COLLECTION = "Reconstructions"
+COLOUR_MATERIAL = "Reconstruction Colors"
 REPORT_KEY = "volrecon_report"
 
 
@@ -30,6 +31,9 @@ class Options:
 
     method: str = "visual_hull"
     projection: str = "euclidean"  # convex only
+    carving_threshold: float = 0.1  # space_carving only
+    carving_start: str = "hull"  # space_carving only
+    voxels: str = "NONE"  # space_carving: also show the coloured surface voxels as POINTS or CUBES
     resolution: int = 128
     device: str = "auto"
     source: str = "RENDER"
@@ -42,7 +46,9 @@ class Options:
 
     @classmethod
     def from_settings(cls, s) -> "Options":
-        return cls(method=s.method, projection=s.projection, resolution=s.resolution, device=s.device, source=s.source,
+        return cls(method=s.method, projection=s.projection, carving_threshold=s.carving_threshold,
+                   carving_start=s.carving_start, voxels=s.voxels, resolution=s.resolution, device=s.device,
+                   source=s.source,
                    selected_only=s.selected_only, folder=bpy.path.abspath(s.folder), mask_mode=s.mask_mode,
                    threshold=s.threshold, dilate=s.dilate, box=s.box.name if s.box else None)
 
@@ -197,42 +203,97 @@ def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
-def result_to_object(scene, result: vr.Result, *, previous=None, name: str = "Reconstruction"):
-    """Put the result mesh in the scene: a new object in "Reconstructions", or a new mesh for
-    the object a previous run made (only that object is touched)."""
-    n, m = len(result.vertices), len(result.faces)
+def _mesh_from_arrays(name: str, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None):
+    """A mesh datablock from (n, 3) vertices, (m, 3) triangles and optional sRGB vertex colours."""
+    n, m = len(vertices), len(faces)
     me = bpy.data.meshes.new(name)
     me.vertices.add(n)
-    me.vertices.foreach_set("co", np.ascontiguousarray(result.vertices, np.float32).ravel())
+    me.vertices.foreach_set("co", np.ascontiguousarray(vertices, np.float32).ravel())
     me.loops.add(3 * m)
-    me.loops.foreach_set("vertex_index", np.ascontiguousarray(result.faces, np.int32).ravel())
+    me.loops.foreach_set("vertex_index", np.ascontiguousarray(faces, np.int32).ravel())
     me.polygons.add(m)
     me.polygons.foreach_set("loop_start", np.arange(0, 3 * m, 3, dtype=np.int32))
-    if result.colors is not None:
+    if colors is not None:
+        if np.shape(colors) != (n, 3):
+            raise ValueError(f"colours have shape {np.shape(colors)}, the mesh {n} vertices")
         attr = me.color_attributes.new("Color", "FLOAT_COLOR", "POINT")
         rgba = np.ones((n, 4), np.float32)
-        rgba[:, :3] = _srgb_to_linear(result.colors)
+        rgba[:, :3] = _srgb_to_linear(colors)
         attr.data.foreach_set("color", rgba.ravel())
+        me.materials.append(_colour_material())
     me.update()
     me.validate()
     if len(me.vertices) != n or len(me.polygons) != m:
         raise RuntimeError(f"mesh lost geometry on validation: {len(me.vertices)}/{n} vertices")
+    return me
+
+
+def _colour_material():
+    """One shared material whose base colour is the "Color" attribute (Material Preview shows it)."""
+    mat = bpy.data.materials.get(COLOUR_MATERIAL)
+    if mat is not None:
+        return mat
+    mat = bpy.data.materials.new(COLOUR_MATERIAL)
+    if mat.node_tree is None:
+        mat.use_nodes = True
+    nodes = mat.node_tree.nodes
+    bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
+    attr = nodes.new("ShaderNodeVertexColor")
+    attr.layer_name = "Color"
+    mat.node_tree.links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
+    return mat
+
+
+def _place_mesh(scene, me, name: str, previous):
+    """Put ``me`` in the scene: on ``previous`` (the object a previous run made), else on a new
+    object in "Reconstructions"; only that object is touched."""
     if previous is not None and previous.name in bpy.data.objects and previous.type == "MESH":
         old = previous.data
         previous.data = me
         if old.users == 0:
             bpy.data.meshes.remove(old)
-        obj = previous
-    else:
-        obj = bpy.data.objects.new(name, me)
-        coll = bpy.data.collections.get(COLLECTION)
-        if coll is None:
-            coll = bpy.data.collections.new(COLLECTION)
-        if coll.name not in scene.collection.children:
-            scene.collection.children.link(coll)
-        coll.objects.link(obj)
+        return previous
+    obj = bpy.data.objects.new(name, me)
+    coll = bpy.data.collections.get(COLLECTION)
+    if coll is None:
+        coll = bpy.data.collections.new(COLLECTION)
+    if coll.name not in scene.collection.children:
+        scene.collection.children.link(coll)
+    coll.objects.link(obj)
+    return obj
+
+
+def result_to_object(scene, result: vr.Result, *, previous=None, name: str = "Reconstruction"):
+    """Put the result mesh in the scene: a new object in "Reconstructions", or a new mesh for
+    the object a previous run made (only that object is touched)."""
+    me = _mesh_from_arrays(name, result.vertices, result.faces, result.colors)
+    obj = _place_mesh(scene, me, name, previous)
     obj[REPORT_KEY] = json.dumps(result.report)
     return obj
+
+
+# The 8 corners and 12 outward triangles of a unit cube.
+_CUBE_CORNERS = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)], np.float64)
+_CUBE_TRIANGLES = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
+                            [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]], np.int32)
+
+
+def voxels_to_object(scene, result: vr.Result, style: str, *, previous=None, name: str = "Reconstruction Voxels"):
+    """The result's coloured surface voxels as a mesh: one vertex per voxel ("POINTS") or one
+    cube per voxel ("CUBES"), for inspection beside the surface."""
+    idx = np.asarray(result.surface_voxels, np.float64)
+    g2w = np.asarray(result.grid_to_world)
+    if style == "POINTS":
+        grid_points, faces = idx + 0.5, np.zeros((0, 3), np.int32)
+        colors = result.voxel_colors
+    elif style == "CUBES":
+        grid_points = (idx[:, None, :] + _CUBE_CORNERS[None]).reshape(-1, 3)
+        faces = (_CUBE_TRIANGLES[None] + 8 * np.arange(len(idx), dtype=np.int32)[:, None, None]).reshape(-1, 3)
+        colors = np.repeat(result.voxel_colors, 8, axis=0)
+    else:
+        raise vr.InputError(f"voxels must be NONE, POINTS or CUBES, got {style!r}")
+    world = grid_points @ g2w[:3, :3].T + g2w[:3, 3]
+    return _place_mesh(scene, _mesh_from_arrays(name, world, faces, colors), name, previous)
 
 
 def import_middlebury(scene, folder) -> list:
@@ -269,17 +330,27 @@ def import_middlebury(scene, folder) -> list:
 
 
 def solve_views(views: vr.ViewSet, options: Options, *, progress=None, cancel=None) -> vr.Result:
-    method_options = {"projection": options.projection} if options.method == "convex" else {}
+    method_options = {}
+    if options.method == "convex":
+        method_options = {"projection": options.projection}
+    elif options.method == "space_carving":
+        method_options = {"threshold": options.carving_threshold, "start": options.carving_start}
     return vr.reconstruct(views, method=options.method, resolution=options.resolution, device=options.device,
                           progress=progress, cancel=cancel, **method_options)
 
 
-def place_result(scene, result: vr.Result):
-    """The result as the scene's reconstruction object, replacing the one the last run made."""
+def place_result(scene, result: vr.Result, *, voxels: str = "NONE"):
+    """The result as the scene's reconstruction object, replacing the one the last run made;
+    with ``voxels`` POINTS or CUBES (Space Carving) its coloured voxels too."""
     settings = getattr(scene, "volrecon", None)
     obj = result_to_object(scene, result, previous=settings.result if settings is not None else None)
     if settings is not None:
         settings.result = obj
+    if voxels != "NONE" and result.surface_voxels is not None:
+        vox = voxels_to_object(scene, result, voxels,
+                               previous=settings.voxel_result if settings is not None else None)
+        if settings is not None:
+            settings.voxel_result = vox
     return obj
 
 
@@ -291,4 +362,4 @@ def solve_scene(scene, options: Options, *, progress=None, cancel=None) -> vr.Re
 def reconstruct_scene(scene, options: Options, *, progress=None, cancel=None):
     """Scene -> views -> solver -> mesh object: the whole run, synchronously."""
     result = solve_scene(scene, options, progress=progress, cancel=cancel)
-    return place_result(scene, result), result.report
+    return place_result(scene, result, voxels=options.voxels), result.report

@@ -61,8 +61,12 @@ def _bench(args) -> int:
     elif args.method in ("convex", "fig10"):
         records = bench.run_convex(devices=devices, resolutions=resolutions, views=args.views, size=size,
                                    scene=args.scene or "cup", fig10=args.method == "fig10")
+    elif args.method == "space_carving":
+        options = {} if args.threshold is None else {"threshold": args.threshold}
+        records = bench.run_space_carving(devices=devices, resolutions=resolutions, views=args.views, size=size,
+                                          scene=args.scene or "cup", **options)
     else:
-        raise SystemExit(f"bench --method must be visual_hull, convex or fig10, got {args.method!r}")
+        raise SystemExit(f"bench --method must be visual_hull, convex, fig10 or space_carving, got {args.method!r}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(records, indent=1))
@@ -90,8 +94,10 @@ def main(argv=None) -> int:
     b.add_argument("--resolutions", default="128,256")
     b.add_argument("--views", type=int, default=36)
     b.add_argument("--size", default="1024x768")
-    b.add_argument("--scene", default=None, help="synthetic scene (default: sphere; cup for convex)")
-    b.add_argument("--method", default="visual_hull", help="visual_hull, convex, or fig10 (epsilon_p vs p)")
+    b.add_argument("--scene", default=None, help="synthetic scene (default: sphere; cup for convex and space_carving)")
+    b.add_argument("--method", default="visual_hull",
+                   help="visual_hull, convex, fig10 (epsilon_p vs p) or space_carving")
+    b.add_argument("--threshold", type=float, default=None, help="space_carving: the colour threshold")
     b.add_argument("--repeats", type=int, default=5)
     b.add_argument("--no-baselines", action="store_true")
     args = p.parse_args(argv)

@@ -312,3 +312,44 @@ def run_convex(devices=("auto",), resolutions=(128,), views: int = 36, size=(102
             rec["scene"] = scene
             records.append(rec)
     return records
+
+
+def bench_space_carving(views, resolution: int, device: str, **options) -> dict:
+    """One Space Carving run through ``reconstruct`` (kernels compiled beforehand on 16^3): its
+    stages, the carving report, IoU, chamfer and colour error beside the visual hull's."""
+    from .reconstruct import reconstruct
+
+    reconstruct(views, method="space_carving", resolution=16, device=device, **options)
+    hull_run = reconstruct(views, method="visual_hull", resolution=resolution, device=device, colors=False)
+    run = reconstruct(views, method="space_carving", resolution=resolution, device=device, **options)
+    r = run.report
+    dev = resolve_device(device)
+    grid = make_grid(views.box_to_world, resolution)
+    hull_metrics = {k: hull_run.report["metrics"].get(k) for k in ("iou", "chamfer_voxels", "silhouette_iou_mean")}
+    return _record("space_carving", dev, grid, views, r["seconds"], carved=r["carved"],
+                   metrics={k: v for k, v in r["metrics"].items() if not k.endswith("per_view")},
+                   options=options, baseline={"visual_hull": hull_metrics,
+                                              "paper": "gargoyle: 51 M voxels, 16 views of 486x720, 250 min on an "
+                                                       "SGI O2 R10000/175 MHz"})
+
+
+def run_space_carving(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024, 768), scene: str = "cup",
+                      **options) -> list[dict]:
+    """The Space Carving bench per device and resolution."""
+    from .synthetic import make_scene
+
+    records = []
+    for device in devices:
+        vs = make_scene(scene, views=views, size=size, device=device)
+        for res in resolutions:
+            rec = bench_space_carving(vs, res, device, **options)
+            s, c, m = rec["seconds"], rec["carved"], rec["metrics"]
+            hull_m = rec["baseline"]["visual_hull"]
+            print(f"{rec['device']:<32} {res:>4}^3 {scene} {len(vs)} views {size[0]}x{size[1]}: sweeps "
+                  f"{s['sweeps']:.2f} s, total {s['total']:.2f} s, {c['rounds']} rounds, kept {c['kept_voxels']} of "
+                  f"{c['start_voxels']}; IoU {m.get('iou', float('nan')):.3f} (hull {hull_m['iou'] or float('nan'):.3f}), "
+                  f"colour error {m['colour_error_mean']:.4f}; peak device {rec['peak_memory_bytes']['device'] / 2**30:.2f} GiB",
+                  flush=True)
+            rec["scene"] = scene
+            records.append(rec)
+    return records

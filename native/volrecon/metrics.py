@@ -156,3 +156,40 @@ def surface_report(views: ViewSet, depths: list[np.ndarray], good_views=None) ->
     sel = np.arange(len(views)) if good_views is None else np.asarray(good_views, int)
     return {"silhouette_iou_min": float(ious[sel].min()), "silhouette_iou_mean": float(ious[sel].mean()),
             "silhouette_iou_per_view": [round(float(x), 5) for x in ious]}
+
+
+def reprojection_colour_error(views: ViewSet, depths: list[np.ndarray], colour_at, *, step: float = 0.0) -> dict:
+    """The coloured result drawn into every view against the photo, inside the masks.
+
+    Each object pixel the mesh covers (finite ``depths``) is lifted to its surface point,
+    ``step`` further along its ray (into the solid), and coloured by ``colour_at(points)``.
+
+    Returns
+    -------
+    dict
+        ``colour_error_mean``: mean absolute difference per channel (sRGB, 0-1) over those
+        pixels of all views; ``colour_error_per_view``; ``colour_error_coverage``: the share of
+        object pixels the mesh covers (the others have no colour to compare).
+    """
+    if views.images is None:
+        return {}
+    errors, total, covered, counted = [], 0.0, 0, 0
+    for v, (mask, depth) in enumerate(zip(views.masks, depths)):
+        obj = mask == OBJECT
+        hit = obj & np.isfinite(depth)
+        counted += int(np.count_nonzero(obj))
+        covered += int(np.count_nonzero(hit))
+        if not hit.any():
+            errors.append(None)
+            continue
+        y, x = np.nonzero(hit)
+        rays_cam = np.stack([x + 0.5, y + 0.5, np.ones(len(x))], axis=1) @ np.linalg.inv(views.K[v]).T
+        E = views.world_to_cam[v]
+        points_cam = rays_cam * depth[y, x][:, None]
+        dirs = rays_cam / np.linalg.norm(rays_cam, axis=1, keepdims=True)
+        world = (points_cam + step * dirs - E[:3, 3]) @ E[:3, :3]
+        diff = np.abs(np.asarray(colour_at(world), np.float64) - views.images[v][y, x])
+        errors.append(round(float(diff.mean()), 5))
+        total += float(diff.mean(axis=1).sum())
+    return {"colour_error_mean": total / max(covered, 1), "colour_error_per_view": errors,
+            "colour_error_coverage": covered / max(counted, 1)}

@@ -7,18 +7,19 @@ from typing import Callable
 
 import numpy as np
 
-from . import convex, hull, mesh, metrics, photo
+from . import carving, convex, hull, mesh, metrics, photo
 from .device import resolve_device
 from .errors import InputError
 from .grid import make_grid
 from .timing import StageClock, device_peak_bytes, host_peak_bytes
 from .viewset import ViewSet
 
-METHODS = ("visual_hull", "convex")
-PLANNED_METHODS = ("space_carving", "graph_cut")
+METHODS = ("visual_hull", "convex", "space_carving")
+PLANNED_METHODS = ("graph_cut",)
 STAGES = ("upload", "prepare", "carve", "download", "mesh", "colors", "metrics")
 CONVEX_STAGES = ("upload", "prepare", "carve", "download", "coarse", "photo", "constraints", "optimize", "mesh",
                  "colors", "metrics")
+CARVING_STAGES = ("upload", "prepare", "carve", "download", "sweeps", "mesh", "colors", "metrics")
 COARSEST_RESOLUTION = 16  # no coarse-to-fine level is solved on fewer voxels along the box
 # reconstruct(..., method="convex") options: which dataclass field each one sets.
 PHOTO_OPTION_NAMES = {"patch_radius": "patch_radius", "neighbours": "neighbours", "photo_mu": "mu",
@@ -26,10 +27,18 @@ PHOTO_OPTION_NAMES = {"patch_radius": "patch_radius", "neighbours": "neighbours"
                       "min_angle_deg": "min_angle_deg", "max_angle_deg": "max_angle_deg",
                       "spread_voxels": "spread_voxels", "patch_voxels": "patch_voxels"}
 CONVEX_OPTION_NAMES = {f: f for f in convex.ConvexOptions.__dataclass_fields__}
+CARVING_OPTION_NAMES = tuple(carving.CarvingOptions.__dataclass_fields__)
 
 
 def _method_options(method: str, options: dict):
-    """Split ``reconstruct``'s method options into the photo and convex settings (and rho)."""
+    """Split ``reconstruct``'s method options into the photo and convex settings (and rho), or
+    the carving settings."""
+    if method == "space_carving":
+        unknown = set(options) - set(CARVING_OPTION_NAMES)
+        if unknown:
+            raise InputError(f"unknown option(s) for space_carving: {', '.join(sorted(unknown))}; "
+                             f"known: {', '.join(CARVING_OPTION_NAMES)}")
+        return None, carving.CarvingOptions(**options).validated(), None
     if method != "convex":
         if options:
             raise InputError(f"unknown option(s) for {method}: {', '.join(sorted(options))}")
@@ -89,6 +98,9 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
         ``photo_mu``, ``ncc_threshold``, ``ray_stride``, ``min_angle_deg``, ``max_angle_deg``, and
         ``rho``: a precomputed photo-consistency map on this grid (skips the photo stage and any
         coarse-to-fine level).
+        For "space_carving": the fields of :class:`~volrecon.carving.CarvingOptions`
+        (``consistency`` "std" or "chi2", ``threshold``, ``sigma0``, ``confidence``,
+        ``min_cameras``, ``start`` "hull" or "box", ``max_rounds``).
 
     Raises
     ------
@@ -107,14 +119,21 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     if method == "convex" and views.images is None and rho is None:
         raise InputError("method 'convex' needs the views' photos for its photo-consistency map; "
                          "this view set has masks only")
+    if method == "space_carving" and views.images is None:
+        raise InputError("method 'space_carving' needs the views' photos: it keeps the voxels whose colours "
+                         "agree; this view set has masks only")
     dev = resolve_device(device)
     grid = make_grid(views.box_to_world, resolution, memory_limit=memory_limit)
-    clock = StageClock(dev, progress, cancel, plan=CONVEX_STAGES if method == "convex" else STAGES)
+    plan = {"convex": CONVEX_STAGES, "space_carving": CARVING_STAGES}.get(method, STAGES)
+    clock = StageClock(dev, progress, cancel, plan=plan)
 
     solved = hull.visual_hull(views, grid, dev, clock)
     extra = {"hull": solved.stats}
+    voxels = None
     if method == "convex":
         solved, extra, _ = _convex(views, grid, dev, clock, solved, popts, copts, rho)
+    elif method == "space_carving":
+        solved, extra, voxels = _space_carving(views, grid, dev, clock, solved, copts)
     with clock.stage("mesh"):
         vertices, faces = mesh.extract_surface(solved.field, grid)
     if len(faces) == 0:
@@ -124,7 +143,9 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     with clock.stage("colors"):
         depths, depth_flat = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True)
         vcolors = None
-        if colors:
+        if colors and voxels is not None:
+            vcolors = carving.colours_at(vertices, grid, voxels)
+        elif colors:
             vcolors = mesh.vertex_colors(views, vertices, faces, depth_flat, dev,
                                          depth_tolerance=1.5 * grid.voxel_size)
     with clock.stage("metrics"):
@@ -133,6 +154,9 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
             truth = views.ground_truth
             report_metrics["iou"] = metrics.occupancy_iou(solved.occupancy, truth.occupancy(grid))
             report_metrics["chamfer_voxels"] = metrics.chamfer_voxels(vertices, faces, *truth.mesh(), grid.voxel_size)
+        if voxels is not None:
+            report_metrics.update(metrics.reprojection_colour_error(
+                views, depths, lambda points: carving.colours_at(points, grid, voxels), step=0.5 * grid.voxel_size))
     clock.check_cancel()
     clock.tell("done", 1.0)
     seconds = dict(clock.seconds)
@@ -150,8 +174,26 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
         "metrics": report_metrics,
         **extra,
     }
-    return Result(occupancy=solved.occupancy, field=solved.field, grid_to_world=grid.grid_to_world.copy(),
-                  vertices=vertices, faces=faces, colors=vcolors, report=report)
+    result = Result(occupancy=solved.occupancy, field=solved.field, grid_to_world=grid.grid_to_world.copy(),
+                    vertices=vertices, faces=faces, colors=vcolors, report=report)
+    if voxels is not None:
+        result.surface_voxels = carving.surface_voxels(voxels.occupancy).astype(np.int32)
+        means = voxels.colours()
+        idx = result.surface_voxels
+        result.voxel_colors = means[idx[:, 0], idx[:, 1], idx[:, 2]]
+    return result
+
+
+def _space_carving(views, grid, dev, clock, hull_field, options):
+    """Space Carving from the visual hull (or the whole box): the photo hull and its colours."""
+    start = hull_field.occupancy if options.start == "hull" else np.ones(grid.shape, bool)
+    start_progress = len([s for s in clock.plan if s in clock.seconds]) / max(len(clock.plan), 1)
+    with clock.stage("sweeps"):
+        voxels = carving.carve(views, grid, start, dev, options=options, clock=clock,
+                               progress_span=(start_progress, start_progress + 1.0 / max(len(clock.plan), 1)))
+    field_ = carving.surface_field(voxels.occupancy, hull_field.field if options.start == "hull" else None)
+    solved = hull.HullField(field=field_, occupancy=voxels.occupancy, stats={})
+    return solved, {"hull": hull_field.stats, "carved": voxels.report}, voxels
 
 
 def _convex(views, grid, dev, clock, hull_field, popts, copts, rho):

@@ -205,3 +205,33 @@ def test_cancel_during_the_convex_optimisation_leaves_nothing(empty_scene):
         scene_io.reconstruct_scene(scene, scene_io.Options(method="convex", resolution=24, box="Reconstruction Box"),
                                    cancel=cancel, progress=lambda f, s: stages.append(s))
     assert stages[-1] == "optimize" and snapshot(scene) == before
+
+
+def test_space_carving_from_the_panel_lands_coloured(empty_scene):
+    scene = scenes.build("sphere", cameras=12, size=(120, 90), samples=4)
+    s = scene.volrecon
+    s.method, s.resolution, s.carving_threshold, s.voxels = "space_carving", 32, 0.25, "CUBES"
+    assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}
+    obj = s.result
+    report = json.loads(obj[scene_io.REPORT_KEY])
+    assert report["method"] == "space_carving" and report["carved"]["converged"]
+    assert obj.users_collection[0].name == "Reconstructions" and len(obj.data.polygons) > 100
+    assert report["metrics"]["silhouette_iou_min"] > 0.8
+    # Material Preview shows the voxel colours: the material's base colour reads the "Color" attribute.
+    assert "Color" in obj.data.color_attributes
+    mat = obj.data.materials[0]
+    links = [(ln.from_node.bl_idname, ln.to_socket.name) for ln in mat.node_tree.links]
+    assert ("ShaderNodeVertexColor", "Base Color") in links
+    assert next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeVertexColor").layer_name == "Color"
+    colours = np.empty(len(obj.data.vertices) * 4, np.float32)
+    obj.data.color_attributes["Color"].data.foreach_get("color", colours)
+    assert np.ptp(colours.reshape(-1, 4)[:, :3], axis=0).max() > 0.1  # textured, not one flat grey
+    cubes = s.voxel_result
+    assert cubes is not None and cubes.users_collection[0].name == "Reconstructions"
+    n_cubes = len(cubes.data.vertices) // 8
+    assert 0 < n_cubes <= report["carved"]["kept_voxels"] and len(cubes.data.vertices) == 8 * n_cubes
+    assert len(cubes.data.polygons) == 12 * n_cubes
+    assert "Color" in cubes.data.color_attributes
+    # Running again replaces both objects' meshes rather than adding objects.
+    assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}
+    assert s.result == obj and s.voxel_result == cubes

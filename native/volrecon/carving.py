@@ -1,0 +1,411 @@
+"""Space Carving (Kutulakos & Seitz 2000, section 5): the photo hull, coloured, by multi-sweep.
+
+A round sweeps a plane through the grid along the six principal directions (+x, -x, +y, -y,
++z, -z). On each plane, every surface voxel is judged from the cameras of its pyramidal beam
+(Fig. 6) whose pixel under it no kept voxel of an earlier plane has marked; inconsistent voxels
+are carved, kept voxels mark their pixels. The beams split the cameras into six disjoint sets,
+so over one round each camera adds its colour to a voxel at most once; the running sums (sum,
+sum of squares, count: eq. 2) carry across the round's sweeps, which replaces step 3 of the
+multi-sweep algorithm (section 5.4). Rounds repeat until one carves nothing; the last round's
+sums are then the colours of every camera that sees each voxel of the final shape.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .device import Device, launch_slabs, warp, warp_mat44
+from .errors import InputError
+from .grid import Grid
+from .resident import upload_views
+from .sampling import project_points
+from .viewset import BACKGROUND, ViewSet
+
+# (axis, sign): the plane moves towards +axis (sign 1) or -axis (sign -1).
+SWEEPS = ((0, 1), (0, -1), (1, 1), (1, -1), (2, 1), (2, -1))
+CONSISTENCY = ("std", "chi2")
+STARTS = ("hull", "box")
+FOOTPRINT_SAMPLES = 8  # as kernels.carving.FOOTPRINT_SAMPLES
+UNSEEN_COLOUR = (0.5, 0.5, 0.5)  # voxels no camera saw: no colour can be known (section 6.2)
+
+
+@dataclass(frozen=True)
+class CarvingOptions:
+    """Settings of Space Carving.
+
+    ``threshold`` is the colours' standard deviation per channel (sRGB, 0-1) above which a voxel
+    is carved. The paper used 6 % on the gargoyle and the hand; on our synthetic scenes 6 %
+    carves everything (sample:sphere at 32^3 from 24 views of 320x240, sample:cup at 64^3 and
+    128^3): a voxel cut by a textured surface sees a different part of it from each camera, one
+    true voxel carved exposes the next, and the holes run through. 10 % keeps the sphere (IoU
+    0.983 against the hull's 0.998). With ``consistency="chi2"`` the
+    test is the likelihood ratio of eq. (1), lambda = (K - 1) sigma^2 / sigma_0^2 (summed over
+    the three channels), against the chi-square quantile ``confidence`` with 3 (K - 1) degrees
+    of freedom; ``sigma0`` is the sensor noise.
+
+    ``min_cameras``: a voxel seen by fewer cameras is kept. Two, because one colour is always
+    consistent with itself (the Lambertian check needs K = 2, section 2.2).
+
+    ``start``: "hull" carves the visual hull (masks used: a footprint's colour is the mean of
+    its non-background pixels); "box" carves the whole box from the photos alone, the masks
+    ignored, which segments the object from a background that changes between views
+    (section 6.1).
+    """
+
+    consistency: str = "std"
+    threshold: float = 0.1
+    sigma0: float = 0.02
+    confidence: float = 0.99
+    min_cameras: int = 2
+    start: str = "hull"
+    max_rounds: int = 50
+
+    def validated(self) -> "CarvingOptions":
+        if self.consistency not in CONSISTENCY:
+            raise InputError(f"consistency must be one of {', '.join(CONSISTENCY)}, got {self.consistency!r}")
+        if self.start not in STARTS:
+            raise InputError(f"start must be one of {', '.join(STARTS)}, got {self.start!r}")
+        if not float(self.threshold) > 0:
+            raise InputError(f"threshold must be positive, got {self.threshold}")
+        if not float(self.sigma0) > 0:
+            raise InputError(f"sigma0 must be positive, got {self.sigma0}")
+        if not 0.0 < float(self.confidence) < 1.0:
+            raise InputError(f"confidence must lie in (0, 1), got {self.confidence}")
+        if int(self.min_cameras) < 2:
+            raise InputError(f"min_cameras must be at least 2 (one colour is always consistent), got {self.min_cameras}")
+        if int(self.max_rounds) < 1:
+            raise InputError(f"max_rounds must be at least 1, got {self.max_rounds}")
+        return self
+
+    @property
+    def test_scale(self) -> float:
+        """What the kernels compare against: the threshold (std) or sigma_0 (chi2)."""
+        return float(self.threshold if self.consistency == "std" else self.sigma0)
+
+
+def chi2_limits(num_views: int, confidence: float) -> np.ndarray:
+    """chi2_limits[K]: the ``confidence`` quantile of chi-square with 3 (K - 1) degrees of freedom."""
+    from scipy.stats import chi2
+
+    limits = np.zeros(num_views + 1, np.float32)
+    k = np.arange(2, num_views + 1)
+    limits[2:] = chi2.ppf(confidence, 3 * (k - 1))
+    return limits
+
+
+@dataclass
+class CarvedVoxels:
+    """The photo hull on the grid: occupancy and each kept voxel's colour statistics."""
+
+    occupancy: np.ndarray  # (nx, ny, nz) bool
+    colour_sum: np.ndarray  # (nx, ny, nz, 3) float32, of the last round
+    colour_sq: np.ndarray
+    colour_n: np.ndarray  # (nx, ny, nz) int32: cameras that saw the voxel in the last round
+    report: dict
+
+    def colours(self) -> np.ndarray:
+        """(nx, ny, nz, 3) mean colour of each voxel (the unseen ones grey)."""
+        n = self.colour_n[..., None].astype(np.float32)
+        return np.where(n > 0, self.colour_sum / np.maximum(n, 1), np.float32(UNSEEN_COLOUR)).astype(np.float32)
+
+
+class _SweepViews:
+    """The views as the carving kernels read them, on one device."""
+
+    def __init__(self, views: ViewSet, grid: Grid, device: Device, use_masks: bool):
+        wp = warp()
+        from .mesh import _device_images, _pixel_offsets
+
+        dev = device.name
+        self.dv = upload_views(views, device)
+        self.offsets, counts = _pixel_offsets(self.dv.sizes)
+        self.num_pixels = int(counts.sum())
+        self.cam_grid = wp.array(grid.to_grid(views.camera_centers()).astype(np.float32), dtype=wp.vec3, device=dev)
+        focal = 0.5 * (views.K[:, 0, 0] + views.K[:, 1, 1])
+        self.focal = wp.array(focal.astype(np.float32), dtype=wp.float32, device=dev)
+        self.pix_offset = wp.array(self.offsets, dtype=wp.int64, device=dev)
+        self.images = _device_images(views, device)
+        self.use_masks = int(use_masks)
+
+
+def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, options: CarvingOptions,
+          clock=None, progress_span: tuple[float, float] = (0.0, 1.0)) -> CarvedVoxels:
+    """Carve ``start`` down to the photo hull of ``views``.
+
+    Parameters
+    ----------
+    views : ViewSet
+        With photos.
+    grid : Grid
+    start : (nx, ny, nz) bool array
+        The initial volume (the visual hull, or the whole box); not changed.
+    device : Device
+    options : CarvingOptions
+    clock : StageClock, optional
+        Asked for cancellation and told the progress after every sweep.
+    progress_span : (start, end)
+        The share of the whole run's progress bar the carving fills.
+
+    Returns
+    -------
+    CarvedVoxels
+    """
+    if views.images is None:
+        raise InputError("Space Carving needs the views' photos; this view set has masks only")
+    options = options.validated()
+    start = np.asarray(start)
+    if start.shape != tuple(grid.shape):
+        raise InputError(f"start has shape {start.shape}, the grid {tuple(grid.shape)}")
+    wp = warp()
+    dev = device.name
+    sv = _SweepViews(views, grid, device, use_masks=(options.start == "hull"))
+    shape = tuple(int(n) for n in grid.shape)
+    occupancy = wp.array(np.ascontiguousarray(start, dtype=bool).view(np.uint8), dtype=wp.uint8, device=dev)
+    colour_sum = wp.zeros(shape, dtype=wp.vec3, device=dev)
+    colour_sq = wp.zeros(shape, dtype=wp.vec3, device=dev)
+    colour_n = wp.zeros(shape, dtype=wp.int32, device=dev)
+    marks = wp.zeros(sv.num_pixels, dtype=wp.uint8, device=dev)
+    cells = wp.zeros(max(shape[0] * shape[1], shape[1] * shape[2], shape[0] * shape[2]), dtype=wp.uint8, device=dev)
+    carved = wp.zeros(1, dtype=wp.int32, device=dev)
+    limits = wp.array(chi2_limits(len(views), options.confidence), dtype=wp.float32, device=dev)
+    g2w = warp_mat44(grid.grid_to_world)
+    mode = CONSISTENCY.index(options.consistency)
+    common = [g2w, float(grid.voxel_size), len(views), sv.dv.proj, sv.cam_grid, sv.focal, sv.dv.image_size,
+              sv.pix_offset]
+    from .kernels import carving as k
+
+    per_round = []
+    converged = False
+    start_count = int(np.count_nonzero(start))
+    for r in range(int(options.max_rounds)):
+        colour_sum.zero_()
+        colour_sq.zero_()
+        colour_n.zero_()
+        lo, hi = _occupied_range(occupancy)
+        counts = []
+        for s, (axis, sign) in enumerate(SWEEPS):
+            if clock is not None:
+                clock.check_cancel()
+                a, b = progress_span
+                clock.tell("carve_sweeps", a + (b - a) * min(1.0, (6 * r + s) / (6.0 * 4)))
+            marks.zero_()
+            carved.zero_()
+            nb = shape[(axis + 1) % 3]
+            n_cells = nb * shape[(axis + 2) % 3]
+            planes = range(lo[axis], hi[axis]) if sign > 0 else range(hi[axis] - 1, lo[axis] - 1, -1)
+            for index in planes:
+                launch_slabs(k.test_plane, (n_cells,), device, lambda t0: [
+                    t0, axis, sign, index, nb, occupancy, *common, sv.dv.masks, sv.use_masks, sv.images, marks,
+                    mode, options.test_scale, int(options.min_cameras), limits, colour_sum, colour_sq, colour_n,
+                    cells])
+                launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
+                    t0, axis, sign, index, nb, cells, occupancy, *common, marks, carved])
+            counts.append(int(carved.numpy()[0]))
+        per_round.append(counts)
+        if sum(counts) == 0:
+            converged = True
+            break
+    occ = occupancy.numpy().view(bool).reshape(shape)
+    n = colour_n.numpy()
+    report = {
+        "start": options.start,
+        "consistency": options.consistency,
+        "threshold": float(options.threshold),
+        "sigma0": float(options.sigma0) if options.consistency == "chi2" else None,
+        "confidence": float(options.confidence) if options.consistency == "chi2" else None,
+        "min_cameras": int(options.min_cameras),
+        "start_voxels": start_count,
+        "kept_voxels": int(np.count_nonzero(occ)),
+        "carved_voxels": int(sum(map(sum, per_round))),
+        "per_sweep": per_round,  # per round: carved in the +x, -x, +y, -y, +z, -z sweeps
+        "sweep_order": ["+x", "-x", "+y", "-y", "+z", "-z"],
+        "rounds": len(per_round),
+        "converged": converged,
+        "seen_voxels": int(np.count_nonzero(occ & (n >= options.min_cameras))),
+    }
+    return CarvedVoxels(occupancy=occ, colour_sum=colour_sum.numpy(), colour_sq=colour_sq.numpy(), colour_n=n,
+                        report=report)
+
+
+def _occupied_range(occupancy) -> tuple[list[int], list[int]]:
+    """Per axis, [lo, hi): the planes that hold occupied voxels (planes outside need no sweep)."""
+    occ = occupancy.numpy()
+    lo, hi = [0, 0, 0], [0, 0, 0]
+    for axis in range(3):
+        rest = tuple(a for a in range(3) if a != axis)
+        filled = np.flatnonzero(occ.any(axis=rest))
+        if len(filled):
+            lo[axis], hi[axis] = int(filled[0]), int(filled[-1]) + 1
+    return lo, hi
+
+
+# ---------------------------------------------------------------- output
+
+
+def surface_field(occupancy: np.ndarray, hull_field: np.ndarray | None) -> np.ndarray:
+    """Level set of the kept voxels: -0.5 in, +0.5 out, and the hull's smooth field where the
+    kept voxels meet the hull's boundary, so uncarved silhouette edges stay as smooth as the hull's."""
+    field = np.where(occupancy, np.float32(-0.5), np.float32(0.5))
+    if hull_field is not None:
+        field = np.where(occupancy, np.maximum(field, hull_field), field)
+    return field.astype(np.float32)
+
+
+def colours_at(points: np.ndarray, grid: Grid, voxels: CarvedVoxels, min_cameras: int = 1) -> np.ndarray:
+    """Colour at world points: the trilinear mean of the colours of the kept, seen voxels among
+    the eight around each point (grey where none of them was seen)."""
+    g = grid.to_grid(np.asarray(points, np.float64)) - 0.5
+    base = np.floor(g).astype(np.int64)
+    frac = g - base
+    seen = voxels.occupancy & (voxels.colour_n >= min_cameras)
+    means = voxels.colours()
+    total = np.zeros((len(g), 3))
+    weight = np.zeros(len(g))
+    shape = np.array(grid.shape)
+    for corner in range(8):
+        off = np.array([(corner >> 0) & 1, (corner >> 1) & 1, (corner >> 2) & 1])
+        idx = base + off
+        w = np.prod(np.where(off, frac, 1 - frac), axis=1)
+        inside = np.all((idx >= 0) & (idx < shape), axis=1)
+        ii = np.where(inside[:, None], idx, 0)
+        ok = inside & seen[ii[:, 0], ii[:, 1], ii[:, 2]]
+        w = np.where(ok, w + 1e-6, 0.0)  # a seen voxel counts even at zero trilinear weight
+        total += w[:, None] * means[ii[:, 0], ii[:, 1], ii[:, 2]]
+        weight += w
+    out = np.where(weight[:, None] > 0, total / np.maximum(weight, 1e-12)[:, None], np.array(UNSEEN_COLOUR))
+    return np.clip(out, 0, 1).astype(np.float32)
+
+
+def surface_voxels(occupancy: np.ndarray) -> np.ndarray:
+    """(n, 3) indices of the kept voxels with an empty 6-neighbour (or on the grid's border)."""
+    occ = np.pad(occupancy, 1)
+    inner = occ[1:-1, 1:-1, 1:-1]
+    full = inner.copy()
+    for axis in range(3):
+        for step in (-1, 1):
+            full &= np.roll(occ, step, axis=axis)[1:-1, 1:-1, 1:-1]
+    return np.argwhere(inner & ~full)
+
+
+# ---------------------------------------------------------------- numpy reference
+
+
+def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: CarvingOptions) -> CarvedVoxels:
+    """Voxel by voxel, in numpy: the same multi-sweep algorithm, for tests on small grids."""
+    options = options.validated()
+    occ = np.array(start, dtype=bool)
+    shape = occ.shape
+    P = views.projection_matrices().astype(np.float32)
+    cams = grid.to_grid(views.camera_centers()).astype(np.float32)
+    focal = (0.5 * (views.K[:, 0, 0] + views.K[:, 1, 1])).astype(np.float32)
+    use_masks = options.start == "hull"
+    limits = chi2_limits(len(views), options.confidence)
+    g2w = grid.grid_to_world.astype(np.float32)
+    per_round, converged = [], False
+    s_sum = np.zeros(shape + (3,))
+    for _ in range(int(options.max_rounds)):
+        s_sum = np.zeros(shape + (3,))
+        s_sq = np.zeros(shape + (3,))
+        s_n = np.zeros(shape, np.int32)
+        counts = []
+        for axis, sign in SWEEPS:
+            marks = [np.zeros((h, w), bool) for w, h in views.image_sizes]
+            carved = 0
+            order = range(shape[axis]) if sign > 0 else range(shape[axis] - 1, -1, -1)
+            for index in order:
+                plane = [v for v in np.argwhere(occ) if v[axis] == index]
+                decisions = []
+                for v in plane:
+                    if not _reference_is_surface(occ, v):
+                        decisions.append((v, True))
+                        continue
+                    pg = v.astype(np.float32) + np.float32(0.5)
+                    pw = g2w[:3, :3] @ pg + g2w[:3, 3]
+                    for cam in range(len(views)):
+                        d = cams[cam] - pg
+                        if int(np.argmax(np.abs(d))) != axis or d[axis] * sign >= 0:
+                            continue
+                        hit = _reference_pixel(P[cam], pw, views.image_sizes[cam])
+                        if hit is None or marks[cam][int(hit[1]), int(hit[0])]:
+                            continue
+                        fp = _reference_footprint(hit, 0.5 * focal[cam] * grid.voxel_size / hit[2],
+                                                  views.image_sizes[cam])
+                        c = _reference_colour(views.images[cam], views.masks[cam], use_masks, fp)
+                        s_sum[tuple(v)] += c
+                        s_sq[tuple(v)] += c * c
+                        s_n[tuple(v)] += 1
+                    decisions.append((v, _reference_consistent(s_sum[tuple(v)], s_sq[tuple(v)], s_n[tuple(v)],
+                                                               options, limits)))
+                for v, keep in decisions:
+                    if not keep:
+                        occ[tuple(v)] = False
+                        carved += 1
+                        continue
+                    pg = v.astype(np.float32) + np.float32(0.5)
+                    pw = g2w[:3, :3] @ pg + g2w[:3, 3]
+                    for cam in range(len(views)):
+                        if (cams[cam][axis] - pg[axis]) * sign >= 0:
+                            continue
+                        hit = _reference_pixel(P[cam], pw, views.image_sizes[cam])
+                        if hit is None:
+                            continue
+                        x0, x1, y0, y1 = _reference_footprint(hit, 0.5 * focal[cam] * grid.voxel_size / hit[2],
+                                                              views.image_sizes[cam])
+                        marks[cam][y0:y1 + 1, x0:x1 + 1] = True
+            counts.append(carved)
+        per_round.append(counts)
+        if sum(counts) == 0:
+            converged = True
+            break
+    report = {"per_sweep": per_round, "rounds": len(per_round), "converged": converged,
+              "kept_voxels": int(occ.sum())}
+    return CarvedVoxels(occupancy=occ, colour_sum=s_sum.astype(np.float32), colour_sq=s_sq.astype(np.float32),
+                        colour_n=s_n, report=report)
+
+
+def _reference_is_surface(occ: np.ndarray, v: np.ndarray) -> bool:
+    for axis in range(3):
+        for step in (-1, 1):
+            w = v.copy()
+            w[axis] += step
+            if w[axis] < 0 or w[axis] >= occ.shape[axis] or not occ[tuple(w)]:
+                return True
+    return False
+
+
+def _reference_pixel(P: np.ndarray, pw: np.ndarray, size):
+    u, y, z, front = project_points(P.astype(np.float64), pw[None].astype(np.float64), z_min=0.0)
+    w, h = size
+    if not front[0] or u[0] < 0 or y[0] < 0 or u[0] >= w or y[0] >= h:
+        return None
+    return float(u[0]), float(y[0]), float(z[0])
+
+
+def _reference_footprint(hit, radius: float, size):
+    u, y, _ = hit
+    w, h = size
+    x0 = min(int(np.ceil(u - radius - 0.5)), int(u))
+    x1 = max(int(np.floor(u + radius - 0.5)), int(u))
+    y0 = min(int(np.ceil(y - radius - 0.5)), int(y))
+    y1 = max(int(np.floor(y + radius - 0.5)), int(y))
+    return (int(np.clip(x0, 0, w - 1)), int(np.clip(x1, 0, w - 1)), int(np.clip(y0, 0, h - 1)),
+            int(np.clip(y1, 0, h - 1)))
+
+
+def _reference_colour(image: np.ndarray, mask: np.ndarray, use_masks: bool, fp) -> np.ndarray:
+    x0, x1, y0, y1 = fp
+    step = -(-max(x1 - x0 + 1, y1 - y0 + 1) // FOOTPRINT_SAMPLES)
+    patch = image[y0:y1 + 1:step, x0:x1 + 1:step].reshape(-1, 3).astype(np.float64)
+    keep = (mask[y0:y1 + 1:step, x0:x1 + 1:step].ravel() != BACKGROUND) if use_masks else np.ones(len(patch), bool)
+    return patch[keep].mean(axis=0) if keep.any() else patch.mean(axis=0)
+
+
+def _reference_consistent(s, q, n, options: CarvingOptions, limits) -> bool:
+    if n < max(int(options.min_cameras), 2):
+        return True
+    var = np.maximum(q - s * s / n, 0.0) / (n - 1)
+    if options.consistency == "std":
+        return bool(var.max() <= options.threshold ** 2)
+    return bool((n - 1) * var.sum() / options.sigma0 ** 2 <= limits[n])

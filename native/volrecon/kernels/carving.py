@@ -1,0 +1,266 @@
+"""Warp kernels of Space Carving (Kutulakos & Seitz, section 5), grouped by stage.
+
+A sweep moves a plane of voxels along one grid axis. Each plane is two launches over its
+voxels, each looping over the cameras:
+
+test:  every surface voxel on the plane gathers the colours of the cameras in its pyramidal
+       beam (Fig. 6: the cameras whose direction from the voxel centre leaves through the face
+       the sweep comes from) whose pixel under the voxel is not yet marked, adds them to its
+       running sums (sum, sum of squares, count: eq. 2) and is judged consistent or not.
+       Voxels on one plane cannot occlude each other for the cameras of their beams (a ray that
+       leaves through a voxel's back face crosses no other voxel of its plane), so the whole
+       plane is judged at once from the marks of the planes before it.
+apply: inconsistent voxels are carved; the kept ones mark their footprint in every camera on
+       the swept side of the plane, for the planes after it.
+
+A voxel's footprint in a view is the square of pixels whose centres lie within half a projected
+voxel of its projected centre; its colour in that view is the mean of the footprint's object pixels.
+"""
+
+from ..device import warp
+from .common import project_row_major
+
+wp = warp()
+wp.set_module_options({"enable_backward": False})
+
+# Plane cells as the apply kernel reads them.
+CELL_EMPTY = wp.constant(0)
+CELL_KEEP = wp.constant(1)
+CELL_CARVE = wp.constant(2)
+CONSISTENCY_STD = wp.constant(0)
+CONSISTENCY_CHI2 = wp.constant(1)
+# At most this many samples per footprint axis are read for a colour (marking reads them all).
+FOOTPRINT_SAMPLES = wp.constant(8)
+
+
+# ---------------------------------------------------------------- helpers
+
+
+@wp.func
+def plane_voxel(axis: int, index: int, t: int, nb: int):
+    """Voxel (i, j, k) of cell ``t`` of the plane ``index`` across ``axis``; the plane's cells
+    run over axis (axis + 1) % 3 fastest, then (axis + 2) % 3."""
+    tb = t % nb
+    tc = t / nb
+    if axis == 0:
+        return wp.vec3i(index, tb, tc)
+    if axis == 1:
+        return wp.vec3i(tc, index, tb)
+    return wp.vec3i(tb, tc, index)
+
+
+@wp.func
+def is_occupied(occupancy: wp.array3d(dtype=wp.uint8), i: int, j: int, k: int):
+    if i < 0 or j < 0 or k < 0:
+        return False
+    if i >= occupancy.shape[0] or j >= occupancy.shape[1] or k >= occupancy.shape[2]:
+        return False
+    return occupancy[i, j, k] != wp.uint8(0)
+
+
+@wp.func
+def is_surface(occupancy: wp.array3d(dtype=wp.uint8), v: wp.vec3i):
+    """An occupied voxel with an empty (or outside-the-grid) 6-neighbour."""
+    i = v[0]
+    j = v[1]
+    k = v[2]
+    return not (is_occupied(occupancy, i - 1, j, k) and is_occupied(occupancy, i + 1, j, k)
+                and is_occupied(occupancy, i, j - 1, k) and is_occupied(occupancy, i, j + 1, k)
+                and is_occupied(occupancy, i, j, k - 1) and is_occupied(occupancy, i, j, k + 1))
+
+
+@wp.func
+def beam_axis(d: wp.vec3):
+    """The axis a direction leaves a voxel through: its largest component (ties: lowest axis)."""
+    ax = wp.abs(d[0])
+    ay = wp.abs(d[1])
+    az = wp.abs(d[2])
+    if ax >= ay and ax >= az:
+        return 0
+    if ay >= az:
+        return 1
+    return 2
+
+
+@wp.func
+def footprint(u: float, y: float, radius: float, width: int, height: int):
+    """Pixel range (x0, x1, y0, y1), inclusive: the pixels whose centres lie within ``radius``
+    of (u, y) along each axis, and always the pixel under (u, y). Centres, not edges: symmetric
+    scenes put voxel edges exactly on pixel edges, and an edge test would then hang on rounding."""
+    return wp.vec4i(wp.clamp(wp.min(int(wp.ceil(u - radius - 0.5)), int(u)), 0, width - 1),
+                    wp.clamp(wp.max(int(wp.floor(u + radius - 0.5)), int(u)), 0, width - 1),
+                    wp.clamp(wp.min(int(wp.ceil(y - radius - 0.5)), int(y)), 0, height - 1),
+                    wp.clamp(wp.max(int(wp.floor(y + radius - 0.5)), int(y)), 0, height - 1))
+
+
+@wp.func
+def footprint_colour(images: wp.array(dtype=wp.vec3), masks: wp.array(dtype=wp.uint8), use_masks: int,
+                     base: wp.int64, width: int, fp: wp.vec4i):
+    """Mean colour of the footprint's object pixels (of all of them if it has none)."""
+    span = wp.max(fp[1] - fp[0] + 1, fp[3] - fp[2] + 1)
+    step = (span + FOOTPRINT_SAMPLES - 1) / FOOTPRINT_SAMPLES
+    all_sum = wp.vec3(0.0)
+    obj_sum = wp.vec3(0.0)
+    n_all = int(0)
+    n_obj = int(0)
+    py = fp[2]
+    while py <= fp[3]:
+        px = fp[0]
+        while px <= fp[1]:
+            at = base + wp.int64(py * width + px)
+            c = images[at]
+            all_sum += c
+            n_all += 1
+            if use_masks == 0 or masks[at] != wp.uint8(0):
+                obj_sum += c
+                n_obj += 1
+            px += step
+        py += step
+    if n_obj > 0:
+        return obj_sum / float(n_obj)
+    return all_sum / float(n_all)
+
+
+@wp.func
+def is_consistent(s: wp.vec3, q: wp.vec3, count: int, mode: int, threshold: float, min_cameras: int,
+                  chi2_limit: wp.array(dtype=wp.float32)):
+    """Section 5.4: the colours' standard deviation per channel against ``threshold`` (std), or
+    lambda = (K - 1) sigma^2 / sigma_0^2 summed over channels against the chi-square quantile of
+    3 (K - 1) degrees of freedom (chi2; ``threshold`` is sigma_0). Fewer than ``min_cameras``
+    colours are always consistent."""
+    if count < min_cameras or count < 2:
+        return True
+    k = float(count)
+    var = wp.vec3(0.0)
+    for c in range(3):
+        var[c] = wp.max(q[c] - s[c] * s[c] / k, 0.0) / (k - 1.0)
+    if mode == CONSISTENCY_STD:
+        return wp.max(var[0], wp.max(var[1], var[2])) <= threshold * threshold
+    lam = (k - 1.0) * (var[0] + var[1] + var[2]) / (threshold * threshold)
+    return lam <= chi2_limit[count]
+
+
+# ---------------------------------------------------------------- sweep
+
+
+@wp.kernel
+def test_plane(
+    t0: int,
+    axis: int,
+    sign: int,
+    index: int,
+    nb: int,
+    occupancy: wp.array3d(dtype=wp.uint8),
+    g2w: wp.mat44,
+    voxel_size: float,
+    num_views: int,
+    proj: wp.array2d(dtype=wp.float32),
+    cam_grid: wp.array(dtype=wp.vec3),
+    focal: wp.array(dtype=wp.float32),
+    sizes: wp.array2d(dtype=wp.int32),
+    pix_offset: wp.array(dtype=wp.int64),
+    masks: wp.array(dtype=wp.uint8),
+    use_masks: int,
+    images: wp.array(dtype=wp.vec3),
+    marks: wp.array(dtype=wp.uint8),
+    mode: int,
+    threshold: float,
+    min_cameras: int,
+    chi2_limit: wp.array(dtype=wp.float32),
+    colour_sum: wp.array3d(dtype=wp.vec3),
+    colour_sq: wp.array3d(dtype=wp.vec3),
+    colour_n: wp.array3d(dtype=wp.int32),
+    cells: wp.array(dtype=wp.uint8),
+):
+    t = t0 + wp.tid()
+    v = plane_voxel(axis, index, t, nb)
+    if occupancy[v[0], v[1], v[2]] == wp.uint8(0):
+        cells[t] = wp.uint8(CELL_EMPTY)
+        return
+    if not is_surface(occupancy, v):
+        cells[t] = wp.uint8(CELL_KEEP)  # seen by no camera: occluded on every side
+        return
+    pg = wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5)
+    pw = wp.transform_point(g2w, pg)
+    s = colour_sum[v[0], v[1], v[2]]
+    q = colour_sq[v[0], v[1], v[2]]
+    n = colour_n[v[0], v[1], v[2]]
+    for cam in range(num_views):
+        d = cam_grid[cam] - pg
+        if beam_axis(d) != axis or d[axis] * float(sign) >= 0.0:
+            continue
+        x = project_row_major(proj, cam, pw)
+        if x[2] <= 0.0:
+            continue
+        u = x[0] / x[2]
+        y = x[1] / x[2]
+        w = sizes[cam, 0]
+        h = sizes[cam, 1]
+        if u < 0.0 or y < 0.0 or u >= float(w) or y >= float(h):
+            continue
+        base = pix_offset[cam]
+        if marks[base + wp.int64(int(y) * w + int(u))] != wp.uint8(0):
+            continue  # a kept voxel of an earlier plane hides this one
+        fp = footprint(u, y, 0.5 * focal[cam] * voxel_size / x[2], w, h)
+        c = footprint_colour(images, masks, use_masks, base, w, fp)
+        s += c
+        q += wp.cw_mul(c, c)
+        n += 1
+    colour_sum[v[0], v[1], v[2]] = s
+    colour_sq[v[0], v[1], v[2]] = q
+    colour_n[v[0], v[1], v[2]] = n
+    if is_consistent(s, q, n, mode, threshold, min_cameras, chi2_limit):
+        cells[t] = wp.uint8(CELL_KEEP)
+    else:
+        cells[t] = wp.uint8(CELL_CARVE)
+
+
+@wp.kernel
+def apply_plane(
+    t0: int,
+    axis: int,
+    sign: int,
+    index: int,
+    nb: int,
+    cells: wp.array(dtype=wp.uint8),
+    occupancy: wp.array3d(dtype=wp.uint8),
+    g2w: wp.mat44,
+    voxel_size: float,
+    num_views: int,
+    proj: wp.array2d(dtype=wp.float32),
+    cam_grid: wp.array(dtype=wp.vec3),
+    focal: wp.array(dtype=wp.float32),
+    sizes: wp.array2d(dtype=wp.int32),
+    pix_offset: wp.array(dtype=wp.int64),
+    marks: wp.array(dtype=wp.uint8),
+    carved: wp.array(dtype=wp.int32),
+):
+    t = t0 + wp.tid()
+    cell = int(cells[t])
+    if cell == CELL_EMPTY:
+        return
+    v = plane_voxel(axis, index, t, nb)
+    if cell == CELL_CARVE:
+        occupancy[v[0], v[1], v[2]] = wp.uint8(0)
+        wp.atomic_add(carved, 0, 1)
+        return
+    pg = wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5)
+    pw = wp.transform_point(g2w, pg)
+    for cam in range(num_views):
+        d = cam_grid[cam] - pg
+        if d[axis] * float(sign) >= 0.0:
+            continue  # the plane has not passed this camera's side yet
+        x = project_row_major(proj, cam, pw)
+        if x[2] <= 0.0:
+            continue
+        u = x[0] / x[2]
+        y = x[1] / x[2]
+        w = sizes[cam, 0]
+        h = sizes[cam, 1]
+        if u < 0.0 or y < 0.0 or u >= float(w) or y >= float(h):
+            continue
+        fp = footprint(u, y, 0.5 * focal[cam] * voxel_size / x[2], w, h)
+        base = pix_offset[cam]
+        for py in range(fp[2], fp[3] + 1):
+            for px in range(fp[0], fp[1] + 1):
+                marks[base + wp.int64(py * w + px)] = wp.uint8(1)

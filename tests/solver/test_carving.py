@@ -1,0 +1,174 @@
+"""Space Carving: the sweep kernels against the voxel-by-voxel reference, the photo-hull property."""
+
+import numpy as np
+import pytest
+
+import volrecon as vr
+from volrecon import carving
+from volrecon.device import resolve_device
+from volrecon.errors import InputError
+from volrecon.sampling import project_points
+
+from ..conftest import HOST
+from .conftest import scene_with_hull
+
+
+@pytest.fixture(scope="module")
+def small_cup():
+    return scene_with_hull("cup", views=8, size=(80, 60), resolution=14)
+
+
+@pytest.fixture(scope="module")
+def small_sphere():
+    return scene_with_hull("sphere", views=12, size=(120, 90), resolution=20)
+
+
+@pytest.mark.parametrize("options", [
+    dict(),  # the paper's test: std per channel, from the visual hull
+    dict(consistency="chi2", sigma0=0.03, min_cameras=3),
+    dict(threshold=0.2),  # looser: some voxels survive, with colours
+], ids=["std", "chi2", "std-loose"])
+def test_sweeps_match_reference(device, small_cup, options):
+    views, grid, hull_occ, _ = small_cup
+    opts = carving.CarvingOptions(**options)
+    got = carving.carve(views, grid, hull_occ, resolve_device(device), options=opts)
+    want = carving.reference_carve(views, grid, hull_occ, opts)
+    assert got.report["per_sweep"] == want.report["per_sweep"]
+    np.testing.assert_array_equal(got.occupancy, want.occupancy)
+    np.testing.assert_array_equal(got.colour_n, want.colour_n)
+    np.testing.assert_allclose(got.colour_sum, want.colour_sum, atol=1e-4)
+    np.testing.assert_allclose(got.colour_sq, want.colour_sq, atol=1e-4)
+    assert got.report["converged"]
+    assert hull_occ.sum() > got.occupancy.sum()  # something was carved: the comparison is not vacuous
+
+
+def test_box_start_matches_reference(device, small_sphere):
+    """From the box the masks are ignored; a background that changes per view carves away."""
+    views, grid, _, _ = small_sphere
+    views = _noisy_background(views)
+    opts = carving.CarvingOptions(start="box", threshold=0.1, min_cameras=3)
+    box = np.ones(grid.shape, bool)
+    got = carving.carve(views, grid, box, resolve_device(device), options=opts)
+    want = carving.reference_carve(views, grid, box, opts)
+    np.testing.assert_array_equal(got.occupancy, want.occupancy)
+    assert got.report["per_sweep"] == want.report["per_sweep"]
+
+
+def _noisy_background(views):
+    """The same views with a different background colour in each photo (the gargoyle's trick).
+    Flat, not per-pixel noise: a footprint's mean of noise is nearly the same grey in every view."""
+    rng = np.random.default_rng(7)
+    images = []
+    for image, mask in zip(views.images, views.masks):
+        backdrop = rng.random(3).astype(np.float32)
+        images.append(np.where((mask == 0)[..., None], backdrop, image).astype(np.float32))
+    return vr.ViewSet(K=views.K, world_to_cam=views.world_to_cam, masks=list(views.masks), images=images,
+                      bbox=views.box_to_world, ground_truth=views.ground_truth)
+
+
+def test_box_start_segments_the_object(small_sphere):
+    views, grid, hull_occ, _ = small_sphere
+    views = _noisy_background(views)
+    got = carving.carve(views, grid, np.ones(grid.shape, bool), resolve_device(HOST),
+                        options=carving.CarvingOptions(start="box", threshold=0.1, min_cameras=3))
+    truth = views.ground_truth.occupancy(grid)
+    outside_hull = got.occupancy & ~hull_occ
+    # Nearly all of the box outside the hull is carved by photo-consistency alone (2.5 % is left
+    # at 20^3 from 12 views of 120x90).
+    assert outside_hull.sum() < 0.05 * (~hull_occ).sum()
+    assert vr.metrics.occupancy_iou(got.occupancy, truth) > 0.85
+
+
+def _visibility_from_shape(views, grid, occ):
+    """For every kept voxel and camera: does the camera see it in its beam's sweep, by the marks
+    the final shape lays down. Computed from the shape alone, independently of the sweeps."""
+    P = views.projection_matrices()
+    cams = grid.to_grid(views.camera_centers())
+    focal = 0.5 * (views.K[:, 0, 0] + views.K[:, 1, 1])
+    kept = np.argwhere(occ)
+    centres_grid = kept + 0.5
+    centres = grid.voxel_centers(kept)
+    seen = np.zeros((len(kept), len(views)), bool)
+    fps = {}
+    for c in range(len(views)):
+        w, h = views.image_sizes[c]
+        u, y, z, front = project_points(P[c], centres, z_min=0.0)
+        inside = front & (u >= 0) & (y >= 0) & (u < w) & (y < h)
+        d = cams[c] - centres_grid
+        dominant = np.argmax(np.abs(d), axis=1)
+        for axis in range(3):
+            for sign in (1, -1):
+                order = kept[:, axis] if sign > 0 else grid.shape[axis] - 1 - kept[:, axis]
+                marker = inside & (d[:, axis] * sign < 0)
+                first = np.full((h, w), np.iinfo(np.int64).max)
+                for i in np.flatnonzero(marker):
+                    x0, x1, y0, y1 = carving._reference_footprint((u[i], y[i], z[i]),
+                                                                  0.5 * focal[c] * grid.voxel_size / z[i], (w, h))
+                    fps[(i, c)] = (x0, x1, y0, y1)
+                    block = first[y0:y1 + 1, x0:x1 + 1]
+                    np.minimum(block, order[i], out=block)
+                in_beam = marker & (dominant == axis)
+                px, py = u.astype(int), y.astype(int)
+                seen[:, c] |= in_beam & (first[np.clip(py, 0, h - 1), np.clip(px, 0, w - 1)] >= order)
+    return kept, seen, fps
+
+
+def test_photo_hull_property(small_sphere):
+    """No voxel of the result is photo-inconsistent from the cameras that see it, and carving the
+    result again changes nothing."""
+    views, grid, hull_occ, _ = small_sphere
+    opts = carving.CarvingOptions(threshold=0.12)
+    dev = resolve_device(HOST)
+    result = carving.carve(views, grid, hull_occ, dev, options=opts)
+    assert result.report["converged"] and result.report["carved_voxels"] > 0
+    assert result.report["kept_voxels"] > 0.8 * hull_occ.sum()
+    again = carving.carve(views, grid, result.occupancy, dev, options=opts)
+    assert again.report["carved_voxels"] == 0
+    np.testing.assert_array_equal(again.occupancy, result.occupancy)
+
+    kept, seen, fps = _visibility_from_shape(views, grid, result.occupancy)
+    surface = set(map(tuple, carving.surface_voxels(result.occupancy)))
+    checked = 0
+    for i, v in enumerate(map(tuple, kept)):
+        if v not in surface:
+            continue
+        colours = [carving._reference_colour(views.images[c], views.masks[c], True, fps[(i, c)])
+                   for c in np.flatnonzero(seen[i])]
+        assert len(colours) == result.colour_n[v], v  # the sweeps saw it from exactly these cameras
+        if len(colours) >= opts.min_cameras:
+            assert np.std(colours, axis=0, ddof=1).max() <= opts.threshold + 1e-6, v
+            np.testing.assert_allclose(np.mean(colours, axis=0), result.colours()[v], atol=1e-5)
+            checked += 1
+    assert checked > 100
+
+
+def test_reconstruct_space_carving(sphere_views):
+    res = vr.reconstruct(sphere_views, method="space_carving", resolution=32, device=HOST)
+    r = res.report
+    assert r["method"] == "space_carving"
+    carved = r["carved"]
+    assert carved["converged"] and carved["kept_voxels"] == int(res.occupancy.sum())
+    assert carved["start_voxels"] - carved["kept_voxels"] == carved["carved_voxels"]
+    assert len(carved["per_sweep"]) == carved["rounds"] and all(len(s) == 6 for s in carved["per_sweep"])
+    assert "sweeps" in r["seconds"]
+    assert res.colors is not None and res.colors.shape == res.vertices.shape
+    assert res.surface_voxels.shape[1] == 3 and res.voxel_colors.shape == res.surface_voxels.shape
+    assert res.occupancy[tuple(res.surface_voxels.T)].all()
+    assert r["metrics"]["iou"] > 0.9
+    # The coloured voxels redraw the photos: far closer than a flat grey would.
+    assert r["metrics"]["colour_error_coverage"] > 0.95
+    grey = np.mean([np.abs(im[m == 255] - 0.5).mean() for im, m in zip(sphere_views.images, sphere_views.masks)])
+    assert r["metrics"]["colour_error_mean"] < 0.25 * grey
+
+
+def test_options_are_checked(sphere_views):
+    for bad in (dict(consistency="ncc"), dict(threshold=0), dict(min_cameras=1), dict(start="sphere"),
+                dict(confidence=1.0), dict(max_rounds=0)):
+        with pytest.raises(InputError):
+            vr.reconstruct(sphere_views, method="space_carving", resolution=16, device=HOST, **bad)
+    with pytest.raises(InputError, match="unknown option"):
+        vr.reconstruct(sphere_views, method="space_carving", resolution=16, device=HOST, projection="iterative")
+    masks_only = vr.ViewSet(K=sphere_views.K, world_to_cam=sphere_views.world_to_cam, masks=sphere_views.masks,
+                            bbox=sphere_views.box_to_world)
+    with pytest.raises(InputError, match="photos"):
+        vr.reconstruct(masks_only, method="space_carving", resolution=16, device=HOST)
