@@ -172,3 +172,18 @@ def test_options_are_checked(sphere_views):
                             bbox=sphere_views.box_to_world)
     with pytest.raises(InputError, match="photos"):
         vr.reconstruct(masks_only, method="space_carving", resolution=16, device=HOST)
+
+
+def test_middlebury_dino():
+    """The real dino photos (turntable light, sensor noise) at 64^3: 15 % keeps the silhouettes
+    (10 % still carves after 50 rounds at 96^3 and loses a fifth of them)."""
+    from ..conftest import DINO
+
+    views = vr.load_views(DINO)
+    res = vr.reconstruct(views, method="space_carving", resolution=64, device=HOST, threshold=0.15)
+    r, m = res.report, res.report["metrics"]
+    print(f"dino 64^3 space carving: kept {r['carved']['kept_voxels']} of {r['carved']['start_voxels']}, "
+          f"{r['carved']['rounds']} rounds, silhouette IoU min {m['silhouette_iou_min']:.4f} mean "
+          f"{m['silhouette_iou_mean']:.4f}, colour error {m['colour_error_mean']:.4f}")
+    assert r["carved"]["converged"] and r["carved"]["carved_voxels"] > 0
+    assert m["silhouette_iou_mean"] > 0.93 and m["colour_error_mean"] < 0.07
