@@ -83,6 +83,20 @@ def beam_axis(d: wp.vec3):
 
 
 @wp.func
+def pixel_in_view(proj: wp.array2d(dtype=wp.float32), sizes: wp.array2d(dtype=wp.int32), cam: int, pw: wp.vec3):
+    """(u, y, depth) of world point ``pw`` in view ``cam``; depth -1 when it is behind the camera
+    or outside the image."""
+    x = project_row_major(proj, cam, pw)
+    if x[2] <= 0.0:
+        return wp.vec3(0.0, 0.0, -1.0)
+    u = x[0] / x[2]
+    y = x[1] / x[2]
+    if u < 0.0 or y < 0.0 or u >= float(sizes[cam, 0]) or y >= float(sizes[cam, 1]):
+        return wp.vec3(0.0, 0.0, -1.0)
+    return wp.vec3(u, y, x[2])
+
+
+@wp.func
 def footprint(u: float, y: float, radius: float, width: int, height: int):
     """Pixel range (x0, x1, y0, y1), inclusive: the pixels whose centres lie within ``radius``
     of (u, y) along each axis, and always the pixel under (u, y). Centres, not edges: symmetric
@@ -189,19 +203,14 @@ def test_plane(
         d = cam_grid[cam] - pg
         if beam_axis(d) != axis or d[axis] * float(sign) >= 0.0:
             continue
-        x = project_row_major(proj, cam, pw)
+        x = pixel_in_view(proj, sizes, cam, pw)
         if x[2] <= 0.0:
             continue
-        u = x[0] / x[2]
-        y = x[1] / x[2]
         w = sizes[cam, 0]
-        h = sizes[cam, 1]
-        if u < 0.0 or y < 0.0 or u >= float(w) or y >= float(h):
-            continue
         base = pix_offset[cam]
-        if marks[base + wp.int64(int(y) * w + int(u))] != wp.uint8(0):
+        if marks[base + wp.int64(int(x[1]) * w + int(x[0]))] != wp.uint8(0):
             continue  # a kept voxel of an earlier plane hides this one
-        fp = footprint(u, y, 0.5 * focal[cam] * voxel_size / x[2], w, h)
+        fp = footprint(x[0], x[1], 0.5 * focal[cam] * voxel_size / x[2], w, sizes[cam, 1])
         c = footprint_colour(images, masks, use_masks, base, w, fp)
         s += c
         q += wp.cw_mul(c, c)
@@ -250,16 +259,11 @@ def apply_plane(
         d = cam_grid[cam] - pg
         if d[axis] * float(sign) >= 0.0:
             continue  # the plane has not passed this camera's side yet
-        x = project_row_major(proj, cam, pw)
+        x = pixel_in_view(proj, sizes, cam, pw)
         if x[2] <= 0.0:
             continue
-        u = x[0] / x[2]
-        y = x[1] / x[2]
         w = sizes[cam, 0]
-        h = sizes[cam, 1]
-        if u < 0.0 or y < 0.0 or u >= float(w) or y >= float(h):
-            continue
-        fp = footprint(u, y, 0.5 * focal[cam] * voxel_size / x[2], w, h)
+        fp = footprint(x[0], x[1], 0.5 * focal[cam] * voxel_size / x[2], w, sizes[cam, 1])
         base = pix_offset[cam]
         for py in range(fp[2], fp[3] + 1):
             for px in range(fp[0], fp[1] + 1):
