@@ -189,7 +189,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
             if clock is not None:
                 clock.check_cancel()
                 a, b = progress_span
-                clock.tell("carve_sweeps", a + (b - a) * min(1.0, (6 * r + s) / (6.0 * 4)))
+                clock.tell("sweeps", a + (b - a) * min(1.0, (6 * r + s) / (6.0 * 4)))  # as if 4 rounds
             marks.zero_()
             carved.zero_()
             nb = shape[(axis + 1) % 3]
