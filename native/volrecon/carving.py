@@ -170,11 +170,15 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     cells = wp.zeros(max(shape[0] * shape[1], shape[1] * shape[2], shape[0] * shape[2]), dtype=wp.uint8, device=dev)
     carved = wp.zeros(1, dtype=wp.int32, device=dev)
     limits = wp.array(chi2_limits(len(views), options.confidence), dtype=wp.float32, device=dev)
-    g2w = warp_mat44(grid.grid_to_world)
-    mode = CONSISTENCY.index(options.consistency)
-    common = [g2w, float(grid.voxel_size), len(views), sv.dv.proj, sv.cam_grid, sv.focal, sv.dv.image_size,
-              sv.pix_offset]
     from .kernels import carving as k
+
+    cams = k.SweepCameras()
+    cams.g2w = warp_mat44(grid.grid_to_world)
+    cams.voxel_size = float(grid.voxel_size)
+    cams.num_views = len(views)
+    cams.proj, cams.cam_grid, cams.focal = sv.dv.proj, sv.cam_grid, sv.focal
+    cams.sizes, cams.pix_offset = sv.dv.image_size, sv.pix_offset
+    mode = CONSISTENCY.index(options.consistency)
 
     per_round = []
     converged = False
@@ -196,12 +200,13 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
             n_cells = nb * shape[(axis + 2) % 3]
             planes = range(lo[axis], hi[axis]) if sign > 0 else range(hi[axis] - 1, lo[axis] - 1, -1)
             for index in planes:
+                plane = k.SweepPlane()
+                plane.axis, plane.sign, plane.index, plane.nb = axis, sign, index, nb
                 launch_slabs(k.test_plane, (n_cells,), device, lambda t0: [
-                    t0, axis, sign, index, nb, occupancy, *common, sv.dv.masks, sv.use_masks, sv.images, marks,
-                    mode, options.test_scale, int(options.min_cameras), limits, colour_sum, colour_sq, colour_n,
-                    cells])
+                    t0, plane, cams, occupancy, sv.dv.masks, sv.use_masks, sv.images, marks, mode,
+                    options.test_scale, int(options.min_cameras), limits, colour_sum, colour_sq, colour_n, cells])
                 launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
-                    t0, axis, sign, index, nb, cells, occupancy, *common, marks, carved])
+                    t0, plane, cams, cells, occupancy, marks, carved])
             counts.append(int(carved.numpy()[0]))
         per_round.append(counts)
         if sum(counts) == 0:

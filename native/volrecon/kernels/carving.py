@@ -36,6 +36,28 @@ FOOTPRINT_SAMPLES = wp.constant(8)
 # ---------------------------------------------------------------- helpers
 
 
+@wp.struct
+class SweepCameras:
+    """The grid and the views as both plane launches read them."""
+
+    g2w: wp.mat44
+    voxel_size: float
+    num_views: int
+    proj: wp.array2d(dtype=wp.float32)  # K [R | t] per view, 12 row-major floats
+    cam_grid: wp.array(dtype=wp.vec3)  # camera centres in grid coordinates
+    focal: wp.array(dtype=wp.float32)
+    sizes: wp.array2d(dtype=wp.int32)
+    pix_offset: wp.array(dtype=wp.int64)  # first pixel of each view in the flat pixel arrays
+
+
+@wp.struct
+class SweepPlane:
+    axis: int
+    sign: int  # 1: the plane moves towards +axis, the cameras below it are on the swept side
+    index: int
+    nb: int  # cells along axis (axis + 1) % 3
+
+
 @wp.func
 def plane_voxel(axis: int, index: int, t: int, nb: int):
     """Voxel (i, j, k) of cell ``t`` of the plane ``index`` across ``axis``; the plane's cells
@@ -160,19 +182,9 @@ def is_consistent(s: wp.vec3, q: wp.vec3, count: int, mode: int, threshold: floa
 @wp.kernel
 def test_plane(
     t0: int,
-    axis: int,
-    sign: int,
-    index: int,
-    nb: int,
+    plane: SweepPlane,
+    cams: SweepCameras,
     occupancy: wp.array3d(dtype=wp.uint8),
-    g2w: wp.mat44,
-    voxel_size: float,
-    num_views: int,
-    proj: wp.array2d(dtype=wp.float32),
-    cam_grid: wp.array(dtype=wp.vec3),
-    focal: wp.array(dtype=wp.float32),
-    sizes: wp.array2d(dtype=wp.int32),
-    pix_offset: wp.array(dtype=wp.int64),
     masks: wp.array(dtype=wp.uint8),
     use_masks: int,
     images: wp.array(dtype=wp.vec3),
@@ -187,7 +199,7 @@ def test_plane(
     cells: wp.array(dtype=wp.uint8),
 ):
     t = t0 + wp.tid()
-    v = plane_voxel(axis, index, t, nb)
+    v = plane_voxel(plane.axis, plane.index, t, plane.nb)
     if occupancy[v[0], v[1], v[2]] == wp.uint8(0):
         cells[t] = wp.uint8(CELL_EMPTY)
         return
@@ -195,22 +207,22 @@ def test_plane(
         cells[t] = wp.uint8(CELL_KEEP)  # seen by no camera: occluded on every side
         return
     pg = wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5)
-    pw = wp.transform_point(g2w, pg)
+    pw = wp.transform_point(cams.g2w, pg)
     s = colour_sum[v[0], v[1], v[2]]
     q = colour_sq[v[0], v[1], v[2]]
     n = colour_n[v[0], v[1], v[2]]
-    for cam in range(num_views):
-        d = cam_grid[cam] - pg
-        if beam_axis(d) != axis or d[axis] * float(sign) >= 0.0:
+    for cam in range(cams.num_views):
+        d = cams.cam_grid[cam] - pg
+        if beam_axis(d) != plane.axis or d[plane.axis] * float(plane.sign) >= 0.0:
             continue
-        x = pixel_in_view(proj, sizes, cam, pw)
+        x = pixel_in_view(cams.proj, cams.sizes, cam, pw)
         if x[2] <= 0.0:
             continue
-        w = sizes[cam, 0]
-        base = pix_offset[cam]
+        w = cams.sizes[cam, 0]
+        base = cams.pix_offset[cam]
         if marks[base + wp.int64(int(x[1]) * w + int(x[0]))] != wp.uint8(0):
             continue  # a kept voxel of an earlier plane hides this one
-        fp = footprint(x[0], x[1], 0.5 * focal[cam] * voxel_size / x[2], w, sizes[cam, 1])
+        fp = footprint(x[0], x[1], 0.5 * cams.focal[cam] * cams.voxel_size / x[2], w, cams.sizes[cam, 1])
         c = footprint_colour(images, masks, use_masks, base, w, fp)
         s += c
         q += wp.cw_mul(c, c)
@@ -227,20 +239,10 @@ def test_plane(
 @wp.kernel
 def apply_plane(
     t0: int,
-    axis: int,
-    sign: int,
-    index: int,
-    nb: int,
+    plane: SweepPlane,
+    cams: SweepCameras,
     cells: wp.array(dtype=wp.uint8),
     occupancy: wp.array3d(dtype=wp.uint8),
-    g2w: wp.mat44,
-    voxel_size: float,
-    num_views: int,
-    proj: wp.array2d(dtype=wp.float32),
-    cam_grid: wp.array(dtype=wp.vec3),
-    focal: wp.array(dtype=wp.float32),
-    sizes: wp.array2d(dtype=wp.int32),
-    pix_offset: wp.array(dtype=wp.int64),
     marks: wp.array(dtype=wp.uint8),
     carved: wp.array(dtype=wp.int32),
 ):
@@ -248,23 +250,23 @@ def apply_plane(
     cell = int(cells[t])
     if cell == CELL_EMPTY:
         return
-    v = plane_voxel(axis, index, t, nb)
+    v = plane_voxel(plane.axis, plane.index, t, plane.nb)
     if cell == CELL_CARVE:
         occupancy[v[0], v[1], v[2]] = wp.uint8(0)
         wp.atomic_add(carved, 0, 1)
         return
     pg = wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5)
-    pw = wp.transform_point(g2w, pg)
-    for cam in range(num_views):
-        d = cam_grid[cam] - pg
-        if d[axis] * float(sign) >= 0.0:
+    pw = wp.transform_point(cams.g2w, pg)
+    for cam in range(cams.num_views):
+        d = cams.cam_grid[cam] - pg
+        if d[plane.axis] * float(plane.sign) >= 0.0:
             continue  # the plane has not passed this camera's side yet
-        x = pixel_in_view(proj, sizes, cam, pw)
+        x = pixel_in_view(cams.proj, cams.sizes, cam, pw)
         if x[2] <= 0.0:
             continue
-        w = sizes[cam, 0]
-        fp = footprint(x[0], x[1], 0.5 * focal[cam] * voxel_size / x[2], w, sizes[cam, 1])
-        base = pix_offset[cam]
+        w = cams.sizes[cam, 0]
+        fp = footprint(x[0], x[1], 0.5 * cams.focal[cam] * cams.voxel_size / x[2], w, cams.sizes[cam, 1])
+        base = cams.pix_offset[cam]
         for py in range(fp[2], fp[3] + 1):
             for px in range(fp[0], fp[1] + 1):
                 marks[base + wp.int64(py * w + px)] = wp.uint8(1)
