@@ -337,7 +337,8 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
                             continue
                         fp = _reference_footprint(hit, 0.5 * focal[cam] * grid.voxel_size / hit[2],
                                                   views.image_sizes[cam])
-                        c = _reference_colour(views.images[cam], views.masks[cam], use_masks, fp)
+                        c = _reference_colour(views.images[cam], views.masks[cam], use_masks, fp, marks[cam],
+                                              (int(hit[0]), int(hit[1])))
                         s_sum[tuple(v)] += c
                         s_sq[tuple(v)] += c * c
                         s_n[tuple(v)] += 1
@@ -399,12 +400,20 @@ def _reference_footprint(hit, radius: float, size):
             int(np.clip(y1, 0, h - 1)))
 
 
-def _reference_colour(image: np.ndarray, mask: np.ndarray, use_masks: bool, fp) -> np.ndarray:
+def _reference_colour(image: np.ndarray, mask: np.ndarray, use_masks: bool, fp, hidden: np.ndarray,
+                      centre: tuple[int, int]) -> np.ndarray:
+    """The kernel's footprint colour: unmarked object pixels, else unmarked ones, else the centre.
+    ``hidden`` (H, W) bool: the pixels kept voxels of earlier planes have marked."""
     x0, x1, y0, y1 = fp
     step = -(-max(x1 - x0 + 1, y1 - y0 + 1) // FOOTPRINT_SAMPLES)
     patch = image[y0:y1 + 1:step, x0:x1 + 1:step].reshape(-1, 3).astype(np.float64)
-    keep = (mask[y0:y1 + 1:step, x0:x1 + 1:step].ravel() != BACKGROUND) if use_masks else np.ones(len(patch), bool)
-    return patch[keep].mean(axis=0) if keep.any() else patch.mean(axis=0)
+    open_ = ~hidden[y0:y1 + 1:step, x0:x1 + 1:step].ravel()
+    obj = open_ & ((mask[y0:y1 + 1:step, x0:x1 + 1:step].ravel() != BACKGROUND) if use_masks else True)
+    if obj.any():
+        return patch[obj].mean(axis=0)
+    if open_.any():
+        return patch[open_].mean(axis=0)
+    return image[centre[1], centre[0]].astype(np.float64)
 
 
 def _reference_consistent(s, q, n, options: CarvingOptions, limits) -> bool:

@@ -79,9 +79,10 @@ def test_box_start_segments_the_object(small_sphere):
     assert vr.metrics.occupancy_iou(got.occupancy, truth) > 0.85
 
 
-def _visibility_from_shape(views, grid, occ):
+def _visibility_from_shape(views, grid, occ, use_masks=True):
     """For every kept voxel and camera: does the camera see it in its beam's sweep, by the marks
-    the final shape lays down. Computed from the shape alone, independently of the sweeps."""
+    the final shape lays down, and with what footprint colour. Computed from the shape alone,
+    independently of the sweeps."""
     P = views.projection_matrices()
     cams = grid.to_grid(views.camera_centers())
     focal = 0.5 * (views.K[:, 0, 0] + views.K[:, 1, 1])
@@ -89,13 +90,14 @@ def _visibility_from_shape(views, grid, occ):
     centres_grid = kept + 0.5
     centres = grid.voxel_centers(kept)
     seen = np.zeros((len(kept), len(views)), bool)
-    fps = {}
+    colours = {}
     for c in range(len(views)):
         w, h = views.image_sizes[c]
         u, y, z, front = project_points(P[c], centres, z_min=0.0)
         inside = front & (u >= 0) & (y >= 0) & (u < w) & (y < h)
         d = cams[c] - centres_grid
         dominant = np.argmax(np.abs(d), axis=1)
+        fps = {}
         for axis in range(3):
             for sign in (1, -1):
                 order = kept[:, axis] if sign > 0 else grid.shape[axis] - 1 - kept[:, axis]
@@ -104,13 +106,17 @@ def _visibility_from_shape(views, grid, occ):
                 for i in np.flatnonzero(marker):
                     x0, x1, y0, y1 = carving._reference_footprint((u[i], y[i], z[i]),
                                                                   0.5 * focal[c] * grid.voxel_size / z[i], (w, h))
-                    fps[(i, c)] = (x0, x1, y0, y1)
+                    fps[i] = (x0, x1, y0, y1)
                     block = first[y0:y1 + 1, x0:x1 + 1]
                     np.minimum(block, order[i], out=block)
                 in_beam = marker & (dominant == axis)
                 px, py = u.astype(int), y.astype(int)
-                seen[:, c] |= in_beam & (first[np.clip(py, 0, h - 1), np.clip(px, 0, w - 1)] >= order)
-    return kept, seen, fps
+                visible = in_beam & (first[np.clip(py, 0, h - 1), np.clip(px, 0, w - 1)] >= order)
+                seen[:, c] |= visible
+                for i in np.flatnonzero(visible):
+                    colours[(i, c)] = carving._reference_colour(views.images[c], views.masks[c], use_masks, fps[i],
+                                                                first < order[i], (px[i], py[i]))
+    return kept, seen, colours
 
 
 def test_photo_hull_property(small_sphere):
@@ -126,14 +132,13 @@ def test_photo_hull_property(small_sphere):
     assert again.report["carved_voxels"] == 0
     np.testing.assert_array_equal(again.occupancy, result.occupancy)
 
-    kept, seen, fps = _visibility_from_shape(views, grid, result.occupancy)
+    kept, seen, footprint_colours = _visibility_from_shape(views, grid, result.occupancy)
     surface = set(map(tuple, carving.surface_voxels(result.occupancy)))
     checked = 0
     for i, v in enumerate(map(tuple, kept)):
         if v not in surface:
             continue
-        colours = [carving._reference_colour(views.images[c], views.masks[c], True, fps[(i, c)])
-                   for c in np.flatnonzero(seen[i])]
+        colours = [footprint_colours[(i, c)] for c in np.flatnonzero(seen[i])]
         assert len(colours) == result.colour_n[v], v  # the sweeps saw it from exactly these cameras
         if len(colours) >= opts.min_cameras:
             assert np.std(colours, axis=0, ddof=1).max() <= opts.threshold + 1e-6, v

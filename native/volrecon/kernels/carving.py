@@ -14,7 +14,7 @@ apply: inconsistent voxels are carved; the kept ones mark their footprint in eve
        the swept side of the plane, for the planes after it.
 
 A voxel's footprint in a view is the square of pixels whose centres lie within half a projected
-voxel of its projected centre; its colour in that view is the mean of the footprint's object pixels.
+voxel of its projected centre; its colour in that view is the mean of the footprint's unmarked object pixels.
 """
 
 from ..device import warp
@@ -131,30 +131,35 @@ def footprint(u: float, y: float, radius: float, width: int, height: int):
 
 @wp.func
 def footprint_colour(images: wp.array(dtype=wp.vec3), masks: wp.array(dtype=wp.uint8), use_masks: int,
-                     base: wp.int64, width: int, fp: wp.vec4i):
-    """Mean colour of the footprint's object pixels (of all of them if it has none)."""
+                     marks: wp.array(dtype=wp.uint8), base: wp.int64, width: int, fp: wp.vec4i, centre: wp.int64):
+    """Mean colour of the footprint's unmarked object pixels: a kept voxel of an earlier plane
+    that hides part of the footprint must not tint it. Without such pixels, the unmarked ones;
+    without those, the (unmarked) pixel under the centre."""
     span = wp.max(fp[1] - fp[0] + 1, fp[3] - fp[2] + 1)
     step = (span + FOOTPRINT_SAMPLES - 1) / FOOTPRINT_SAMPLES
-    all_sum = wp.vec3(0.0)
+    open_sum = wp.vec3(0.0)
     obj_sum = wp.vec3(0.0)
-    n_all = int(0)
+    n_open = int(0)
     n_obj = int(0)
     py = fp[2]
     while py <= fp[3]:
         px = fp[0]
         while px <= fp[1]:
             at = base + wp.int64(py * width + px)
-            c = images[at]
-            all_sum += c
-            n_all += 1
-            if use_masks == 0 or masks[at] != wp.uint8(0):
-                obj_sum += c
-                n_obj += 1
+            if marks[at] == wp.uint8(0):
+                c = images[at]
+                open_sum += c
+                n_open += 1
+                if use_masks == 0 or masks[at] != wp.uint8(0):
+                    obj_sum += c
+                    n_obj += 1
             px += step
         py += step
     if n_obj > 0:
         return obj_sum / float(n_obj)
-    return all_sum / float(n_all)
+    if n_open > 0:
+        return open_sum / float(n_open)
+    return images[centre]
 
 
 @wp.func
@@ -220,10 +225,11 @@ def test_plane(
             continue
         w = cams.sizes[cam, 0]
         base = cams.pix_offset[cam]
-        if marks[base + wp.int64(int(x[1]) * w + int(x[0]))] != wp.uint8(0):
+        centre = base + wp.int64(int(x[1]) * w + int(x[0]))
+        if marks[centre] != wp.uint8(0):
             continue  # a kept voxel of an earlier plane hides this one
         fp = footprint(x[0], x[1], 0.5 * cams.focal[cam] * cams.voxel_size / x[2], w, cams.sizes[cam, 1])
-        c = footprint_colour(images, masks, use_masks, base, w, fp)
+        c = footprint_colour(images, masks, use_masks, marks, base, w, fp, centre)
         s += c
         q += wp.cw_mul(c, c)
         n += 1
