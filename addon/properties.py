@@ -44,7 +44,7 @@ class VOLRECON_PG_settings(bpy.types.PropertyGroup):
     projection: bpy.props.EnumProperty(name="Projection", items=PROJECTION_ITEMS, default="euclidean",
                                        description="How the convex method keeps every silhouette")
     carving_threshold: bpy.props.FloatProperty(
-        name="Color Threshold", default=0.1, min=0.001, soft_max=0.5,
+        name="Color Threshold", default=0.15, min=0.001, soft_max=0.5,
         description="Space Carving: a voxel whose colours differ by more than this standard deviation "
                     "(per channel, 0-1) between the cameras that see it is carved")
     carving_start: bpy.props.EnumProperty(name="Start", items=CARVING_START_ITEMS, default="hull")

@@ -31,7 +31,7 @@ class Options:
 
     method: str = "visual_hull"
     projection: str = "euclidean"  # convex only
-    carving_threshold: float = 0.1  # space_carving only
+    carving_threshold: float = 0.15  # space_carving only
     carving_start: str = "hull"  # space_carving only
     voxels: str = "NONE"  # space_carving: also show the coloured surface voxels as POINTS or CUBES
     resolution: int = 128

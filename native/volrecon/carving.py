@@ -38,24 +38,28 @@ class CarvingOptions:
     ``threshold`` is the colours' standard deviation per channel (sRGB, 0-1) above which a voxel
     is carved. The paper used 6 % on the gargoyle and the hand; on our synthetic scenes 6 %
     carves everything (sample:sphere at 32^3 from 24 views of 320x240, sample:cup at 64^3 and
-    128^3): a voxel cut by a textured surface sees a different part of it from each camera, one
-    true voxel carved exposes the next, and the holes run through. 10 % keeps the sphere (IoU
-    0.983 against the hull's 0.998). With ``consistency="chi2"`` the
-    test is the likelihood ratio of eq. (1), lambda = (K - 1) sigma^2 / sigma_0^2 (summed over
-    the three channels), against the chi-square quantile ``confidence`` with 3 (K - 1) degrees
-    of freedom; ``sigma0`` is the sensor noise.
+    128^3): a voxel cut by an edge holds two differently lit faces and each camera sees a
+    different mix, one true voxel carved exposes the next, and the holes run through. Inside the
+    cup, air voxels' colours differ about as much (std 0.10 at 64^3). sample:cup at 128^3 from
+    36 views of 1024x768: 0.15 gives IoU 0.380 (hull 0.370) and loses no true voxel; 0.14 gives
+    0.388 and loses 3 % of them, 0.13 gives 0.417 and loses 24 %; 0.1 carves the walls away
+    (IoU 0.002), as 0.12 does at 96^3. 0.15 keeps the Middlebury dino's silhouettes (IoU mean
+    0.948 at 96^3; 0.42 with 0.1). With ``consistency="chi2"`` the test is the likelihood
+    ratio of eq. (1), lambda = (K - 1) sigma^2 / sigma_0^2 (summed over the three channels),
+    against the chi-square quantile ``confidence`` with 3 (K - 1) degrees of freedom;
+    ``sigma0`` is the sensor noise.
 
     ``min_cameras``: a voxel seen by fewer cameras is kept. Two, because one colour is always
     consistent with itself (the Lambertian check needs K = 2, section 2.2).
 
     ``start``: "hull" carves the visual hull (masks used: a footprint's colour is the mean of
-    its non-background pixels); "box" carves the whole box from the photos alone, the masks
+    its unmarked non-background pixels); "box" carves the whole box from the photos alone, the masks
     ignored, which segments the object from a background that changes between views
     (section 6.1).
     """
 
     consistency: str = "std"
-    threshold: float = 0.1
+    threshold: float = 0.15
     sigma0: float = 0.02
     confidence: float = 0.99
     min_cameras: int = 2
