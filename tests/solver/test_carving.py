@@ -7,6 +7,7 @@ import volrecon as vr
 from volrecon import carving
 from volrecon.device import resolve_device
 from volrecon.errors import InputError
+from volrecon.grid import make_grid
 from volrecon.sampling import project_points
 
 from ..conftest import HOST
@@ -192,3 +193,18 @@ def test_middlebury_dino():
           f"{m['silhouette_iou_mean']:.4f}, colour error {m['colour_error_mean']:.4f}")
     assert r["carved"]["converged"] and r["carved"]["carved_voxels"] > 0
     assert m["silhouette_iou_mean"] > 0.93 and m["colour_error_mean"] < 0.07
+
+
+def test_cup_concavity_is_carved():
+    """sample:cup: the cap the hull puts over the cavity is partly carved, the walls kept
+    (64^3 from 36 views of 400x300: IoU 0.364 against the hull's 0.354, 1.6 % of true voxels lost)."""
+    from volrecon.synthetic import make_scene
+
+    views = make_scene("cup", views=36, size=(400, 300), device=HOST)
+    hull_run = vr.reconstruct(views, method="visual_hull", resolution=64, device=HOST, colors=False)
+    run = vr.reconstruct(views, method="space_carving", resolution=64, device=HOST)
+    truth = views.ground_truth.occupancy(make_grid(views.box_to_world, 64))
+    print(f"cup 64^3: IoU {run.report['metrics']['iou']:.4f} (hull {hull_run.report['metrics']['iou']:.4f})")
+    assert run.report["metrics"]["iou"] > hull_run.report["metrics"]["iou"] + 0.005
+    assert (truth & ~run.occupancy).sum() < 0.03 * truth.sum()
+    assert (hull_run.occupancy & ~run.occupancy & ~truth).sum() > 0.04 * (hull_run.occupancy & ~truth).sum()
