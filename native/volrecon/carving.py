@@ -208,9 +208,10 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
                 plane.axis, plane.sign, plane.index, plane.nb = axis, sign, index, nb
                 launch_slabs(k.test_plane, (n_cells,), device, lambda t0: [
                     t0, plane, cams, occupancy, sv.dv.masks, sv.use_masks, sv.images, marks, mode,
-                    options.test_scale, int(options.min_cameras), limits, colour_sum, colour_sq, colour_n, cells])
+                    options.test_scale, int(options.min_cameras), limits, colour_sum, colour_sq, colour_n, cells],
+                    cost_per_item=len(views))
                 launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
-                    t0, plane, cams, cells, occupancy, marks, carved])
+                    t0, plane, cams, cells, occupancy, marks, carved], cost_per_item=len(views))
             counts.append(int(carved.numpy()[0]))
         per_round.append(counts)
         if sum(counts) == 0:

@@ -115,16 +115,19 @@ def resolve_device(requested: str = "auto") -> Device:
 SLAB_MIN_WORK = 1 << 18
 
 
-def launch_slabs(kernel, shape, device: Device, inputs_for) -> None:
+def launch_slabs(kernel, shape, device: Device, inputs_for, *, cost_per_item: int = 1) -> None:
     """Launch ``kernel`` over ``shape`` split into slabs along its first axis, one per CPU core.
 
     Warp runs a CPU launch on one thread and releases the GIL while it runs, so slabs on a
     thread pool use every core; on a GPU it is one launch. ``inputs_for(i_begin)`` builds the
-    argument list of the slab that starts at row ``i_begin``.
+    argument list of the slab that starts at row ``i_begin``. ``cost_per_item``: how many units
+    of work one item does (e.g. the views it loops over), so that small launches of heavy items
+    still spread over the cores.
     """
     wp = warp()
     nx = shape[0]
-    small = int(np.prod(shape, dtype=np.int64)) < SLAB_MIN_WORK  # a thread pool costs more than it saves
+    # A thread pool costs more than it saves on little work.
+    small = int(np.prod(shape, dtype=np.int64)) * int(cost_per_item) < SLAB_MIN_WORK
     workers = 1 if device.is_cuda or small else max(1, min(os.cpu_count() or 1, nx))
     if workers == 1:
         wp.launch(kernel, dim=tuple(shape), device=device.name, inputs=inputs_for(0))
@@ -136,5 +139,15 @@ def launch_slabs(kernel, shape, device: Device, inputs_for) -> None:
         if hi > lo:
             wp.launch(kernel, dim=(int(hi - lo),) + tuple(shape[1:]), device=device.name, inputs=inputs_for(int(lo)))
 
-    with ThreadPoolExecutor(workers) as pool:
-        list(pool.map(run, range(workers)))
+    list(_pool(workers).map(run, range(workers)))
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """One thread pool per size, kept: launches in a loop (a plane sweep) would otherwise start
+    and join threads every time."""
+    if workers not in _POOLS:
+        _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix="volrecon-slab")
+    return _POOLS[workers]
