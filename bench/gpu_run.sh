@@ -35,11 +35,13 @@ elif [ "${1:-bench}" = carving ]; then
   # Space Carving: its tests on CUDA, the paper's gargoyle size (368^3, 16 views of 640x480), 256^3 from 36 views.
   timeout 200 python3 -m pytest tests/solver/test_carving.py -q -p no:cacheprovider -x > "$OUT/tests_carving_gpu.log" 2>&1
   tail -4 "$OUT/tests_carving_gpu.log"
-  for th in ${CARVING_THRESHOLDS:-0.1}; do
+  for th in ${CARVING_THRESHOLDS:-0.15}; do
     timeout 150 python3 -m volrecon bench --method space_carving --device cuda:0 --resolutions 368 --views 16 \
-        --size 640x480 --threshold "$th" --json "$OUT/bench_carving_368_$th.json" 2>&1 | quiet
+        --size 640x480 --cube --threshold "$th" --json "$OUT/bench_carving_368cube_$th.json" 2>&1 | quiet
     timeout 150 python3 -m volrecon bench --method space_carving --device cuda:0 --resolutions 256 --views 36 \
         --size 1024x768 --threshold "$th" --json "$OUT/bench_carving_256_$th.json" 2>&1 | quiet
+    timeout 120 python3 -m volrecon bench --method space_carving --device cuda:0 --resolutions 368 --views 16 \
+        --size 640x480 --threshold "$th" --json "$OUT/bench_carving_368_$th.json" 2>&1 | quiet
   done
 else
   timeout "${TEST_SECONDS:-360}" python3 -m pytest tests/solver -q -p no:cacheprovider 2>&1 > "$OUT/tests_gpu.log"

@@ -64,7 +64,7 @@ def _bench(args) -> int:
     elif args.method == "space_carving":
         options = {} if args.threshold is None else {"threshold": args.threshold}
         records = bench.run_space_carving(devices=devices, resolutions=resolutions, views=args.views, size=size,
-                                          scene=args.scene or "cup", **options)
+                                          scene=args.scene or "cup", cube=args.cube, **options)
     else:
         raise SystemExit(f"bench --method must be visual_hull, convex, fig10 or space_carving, got {args.method!r}")
     if args.json:
@@ -97,6 +97,8 @@ def main(argv=None) -> int:
     b.add_argument("--scene", default=None, help="synthetic scene (default: sphere; cup for convex and space_carving)")
     b.add_argument("--method", default="visual_hull",
                    help="visual_hull, convex, fig10 (epsilon_p vs p) or space_carving")
+    b.add_argument("--cube", action="store_true",
+                   help="space_carving: grow the box to a cube, so --resolutions N lays N^3 voxels")
     b.add_argument("--threshold", type=float, default=None, help="space_carving: the colour threshold")
     b.add_argument("--repeats", type=int, default=5)
     b.add_argument("--no-baselines", action="store_true")

@@ -333,14 +333,27 @@ def bench_space_carving(views, resolution: int, device: str, **options) -> dict:
                                                        "SGI O2 R10000/175 MHz"})
 
 
+def cubic_box(views):
+    """``views`` with its box grown to a cube about its centre (its longest side), so that a
+    resolution of N lays N^3 voxels, as the paper's gargoyle grid is."""
+    import dataclasses
+
+    m = views.box_to_world
+    half = np.linalg.norm(m[:3, :3], axis=0).max()
+    centre = m[:3, 3]
+    return dataclasses.replace(views, bbox=(centre - half, centre + half), _cache={})
+
+
 def run_space_carving(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024, 768), scene: str = "cup",
-                      **options) -> list[dict]:
-    """The Space Carving bench per device and resolution."""
+                      cube: bool = False, **options) -> list[dict]:
+    """The Space Carving bench per device and resolution (``cube``: on a cubic box)."""
     from .synthetic import make_scene
 
     records = []
     for device in devices:
         vs = make_scene(scene, views=views, size=size, device=device)
+        if cube:
+            vs = cubic_box(vs)
         for res in resolutions:
             rec = bench_space_carving(vs, res, device, **options)
             s, c, m = rec["seconds"], rec["carved"], rec["metrics"]

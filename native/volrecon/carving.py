@@ -172,7 +172,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     colour_n = wp.zeros(shape, dtype=wp.int32, device=dev)
     marks = wp.zeros(sv.num_pixels, dtype=wp.uint8, device=dev)
     cells = wp.zeros(max(shape[0] * shape[1], shape[1] * shape[2], shape[0] * shape[2]), dtype=wp.uint8, device=dev)
-    carved = wp.zeros(1, dtype=wp.int32, device=dev)
+    carved = wp.zeros(len(SWEEPS), dtype=wp.int32, device=dev)  # per sweep of a round
     limits = wp.array(chi2_limits(len(views), options.confidence), dtype=wp.float32, device=dev)
     from .kernels import carving as k
 
@@ -184,6 +184,34 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     cams.sizes, cams.pix_offset = sv.dv.image_size, sv.pix_offset
     mode = CONSISTENCY.index(options.consistency)
 
+    def sweep(s: int, axis: int, sign: int, lo, hi) -> None:
+        marks.zero_()
+        nb = shape[(axis + 1) % 3]
+        n_cells = nb * shape[(axis + 2) % 3]
+        counter = carved[s:s + 1]
+        planes = range(lo[axis], hi[axis]) if sign > 0 else range(hi[axis] - 1, lo[axis] - 1, -1)
+        for index in planes:
+            plane = k.SweepPlane()
+            plane.axis, plane.sign, plane.index, plane.nb = axis, sign, index, nb
+            launch_slabs(k.test_plane, (n_cells,), device, lambda t0: [
+                t0, plane, cams, occupancy, sv.dv.masks, sv.use_masks, sv.images, marks, mode,
+                options.test_scale, int(options.min_cameras), limits, colour_sum, colour_sq, colour_n, cells],
+                cost_per_item=len(views))
+            launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
+                t0, plane, cams, cells, occupancy, marks, counter], cost_per_item=len(views))
+
+    # A sweep is hundreds of small launches; on a GPU their Python cost outweighs their work, so
+    # each sweep is captured once as a CUDA graph (over the planes the start occupies: carving
+    # only shrinks that range) and replayed every round.
+    graphs = None
+    if device.is_cuda:
+        lo, hi = _occupied_range(occupancy)
+        graphs = []
+        for s, (axis, sign) in enumerate(SWEEPS):
+            with wp.ScopedCapture(device=dev, force_module_load=True) as capture:
+                sweep(s, axis, sign, lo, hi)
+            graphs.append(capture.graph)
+
     per_round = []
     converged = False
     start_count = int(np.count_nonzero(start))
@@ -191,28 +219,19 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
         colour_sum.zero_()
         colour_sq.zero_()
         colour_n.zero_()
-        lo, hi = _occupied_range(occupancy)
-        counts = []
+        carved.zero_()
+        if graphs is None:
+            lo, hi = _occupied_range(occupancy)
         for s, (axis, sign) in enumerate(SWEEPS):
             if clock is not None:
                 clock.check_cancel()
                 a, b = progress_span
                 clock.tell("sweeps", a + (b - a) * min(1.0, (6 * r + s) / (6.0 * 4)))  # as if 4 rounds
-            marks.zero_()
-            carved.zero_()
-            nb = shape[(axis + 1) % 3]
-            n_cells = nb * shape[(axis + 2) % 3]
-            planes = range(lo[axis], hi[axis]) if sign > 0 else range(hi[axis] - 1, lo[axis] - 1, -1)
-            for index in planes:
-                plane = k.SweepPlane()
-                plane.axis, plane.sign, plane.index, plane.nb = axis, sign, index, nb
-                launch_slabs(k.test_plane, (n_cells,), device, lambda t0: [
-                    t0, plane, cams, occupancy, sv.dv.masks, sv.use_masks, sv.images, marks, mode,
-                    options.test_scale, int(options.min_cameras), limits, colour_sum, colour_sq, colour_n, cells],
-                    cost_per_item=len(views))
-                launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
-                    t0, plane, cams, cells, occupancy, marks, carved], cost_per_item=len(views))
-            counts.append(int(carved.numpy()[0]))
+            if graphs is None:
+                sweep(s, axis, sign, lo, hi)
+            else:
+                wp.capture_launch(graphs[s])
+        counts = [int(c) for c in carved.numpy()]
         per_round.append(counts)
         if sum(counts) == 0:
             converged = True
