@@ -19,7 +19,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 # What the solver imports at run time; numpy stays Blender's own.
-RUNTIME = ["warp-lang==1.19.0", "scikit-image==0.26.0"]
+RUNTIME = ["warp-lang==1.19.0", "scikit-image==0.26.0", "PyMaxflow==1.3.2"]
 SKIP = {"numpy"}
 PIP_PLATFORMS = {
     "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_24_x86_64",

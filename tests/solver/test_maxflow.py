@@ -1,0 +1,97 @@
+"""The max-flow engines against SciPy's maximum_flow on random grid graphs, and their cuts priced."""
+
+import numpy as np
+import pytest
+
+from volrecon.errors import InputError
+from volrecon.maxflow import GridGraph, cut_capacity, min_cut, reference_max_flow
+
+OFFSETS = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 0, 0), (1, 1, 0), (0, -1, 1), (-2, 0, 1)]
+
+
+def random_graph(seed: int) -> GridGraph:
+    """Integer capacities on a random grid with 1-3 channels and a random stencil."""
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(s) for s in rng.integers(2, 7, 3))
+    channels = int(rng.integers(1, 4))
+    full = (channels,) + shape
+    src = rng.integers(0, 12, full) * (rng.random(full) < 0.25)
+    snk = rng.integers(0, 12, full) * (rng.random(full) < 0.25)
+    g = GridGraph(shape, channels, src.astype(float), snk.astype(float))
+    for a in range(channels):
+        for b in range(channels):
+            for o in OFFSETS:
+                if (a == b and o == (0, 0, 0)) or rng.random() < 0.4:
+                    continue
+                g.add_edges(a, b, o, rng.integers(0, 9, shape), rng.integers(0, 9, shape))
+    return g
+
+
+def engines(device):
+    return [("bk", "cpu"), ("push_relabel", device)]
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_engines_match_scipy(device, seed):
+    g = random_graph(seed)
+    want = reference_max_flow(g)
+    assert want > 0  # the random graphs do carry flow, so the comparison means something
+    for engine, dev in engines(device):
+        cut = min_cut(g, engine=engine, device=dev)
+        assert cut.engine == engine
+        assert cut.flow == pytest.approx(want, rel=1e-6), engine
+        # A cut of capacity equal to the maximum flow is a minimum cut.
+        assert cut_capacity(g, cut.source_side) == pytest.approx(want, rel=1e-9), engine
+
+
+def test_fractional_and_infinite_capacities(device):
+    """Float capacities, infinite terminal links and one-way (constraint) edges: both engines
+    give the same flow, within the push-relabel quantisation, and finite cuts of that capacity."""
+    rng = np.random.default_rng(7)
+    shape = (6, 5, 9)
+    src, snk = np.zeros((1,) + shape), np.zeros((1,) + shape)
+    src[0, :, :, 0] = np.inf
+    snk[0, :, :, -1] = np.inf
+    g = GridGraph(shape, 1, src, snk)
+    g.add_edges(0, 0, (0, 0, 1), rng.random(shape) + 0.01, np.full(shape, np.inf))
+    g.add_edges(0, 0, (1, 0, 0), 0.3 * rng.random(shape))
+    g.add_edges(0, 0, (0, 1, 0), 0.3 * rng.random(shape))
+    flows = []
+    for engine, dev in engines(device):
+        cut = min_cut(g, engine=engine, device=dev)
+        capacity = cut_capacity(g, cut.source_side)
+        assert np.isfinite(capacity)
+        assert capacity == pytest.approx(cut.flow, rel=1e-6), engine
+        # The cut crosses every column once: source side is a prefix of each column.
+        side = cut.source_side[0]
+        assert np.all(side[..., 0]) and not np.any(side[..., -1])
+        assert np.all(np.diff(side.astype(int), axis=-1) <= 0), engine
+        flows.append(cut.flow)
+    assert flows[0] == pytest.approx(flows[1], rel=1e-6)
+
+
+def test_infinite_cut_is_refused():
+    src, snk = np.zeros((1, 2, 2, 2)), np.zeros((1, 2, 2, 2))
+    src[0, 0, 0, 0] = np.inf
+    snk[0, 0, 0, 1] = np.inf
+    g = GridGraph((2, 2, 2), 1, src, snk)
+    g.add_edges(0, 0, (0, 0, 1), np.inf)
+    for engine in ("bk", "push_relabel"):
+        with pytest.raises(InputError, match="infinite"):
+            min_cut(g, engine=engine, device="cpu")
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda g: g.source.__setitem__((0, 0, 0, 0), -1.0), "non-negative"),
+    (lambda g: g.sink.__setitem__((0, 0, 0, 0), np.nan), "NaN"),
+    (lambda g: setattr(g, "source", np.zeros((2, 2, 2))), "shape"),
+    (lambda g: g.add_edges(0, 3, (1, 0, 0), 1.0), "channels"),
+    (lambda g: g.add_edges(0, 0, (0, 0, 0), 1.0), "itself"),
+], ids=["negative", "nan", "shape", "channel", "self-loop"])
+def test_bad_graphs_are_refused(mutate, message):
+    g = GridGraph((2, 2, 2), 1, np.zeros((1, 2, 2, 2)), np.zeros((1, 2, 2, 2)))
+    mutate(g)
+    with pytest.raises(InputError, match=message):
+        min_cut(g, engine="bk")
+    with pytest.raises(InputError, match="engine"):
+        min_cut(GridGraph((2, 2, 2), 1, np.zeros((1, 2, 2, 2)), np.zeros((1, 2, 2, 2))), engine="magic")
