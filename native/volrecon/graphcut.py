@@ -1,198 +1,469 @@
-"""Graph-cut surfaces of Paris, Sillion & Quan (2006): the embedded graphs of section III.
+"""Graph-cut surface reconstruction (Paris, Sillion & Quan 2006, section IV): the open-surface
+pipeline for cameras on one side of the object.
 
-The surface is a height field z = f(x, y) over the grid's columns. A column of ``nz`` voxels has
-``nz + 1`` levels of main nodes (level k is the front face of voxel k); the source is tied to
-level 0, the sink to level nz, and the cut through voxel k of a column means f = k. The source
-side of a column is therefore the levels 0..f.
+One pass (Fig. 7):
 
-``smoothing="linear"`` is the first graph (Fig. 3): z-edges c dx dy, x-edges alpha_x dy dz,
-y-edges alpha_y dx dz, so the cut capacity is C + S of (3)-(4). Its z-edges get the constraint
-edges too (infinite from sink to source side): the paper argues a minimal cut crosses a column
-once; with them it must, and no cut that does changes its capacity. ``smoothing="convex"`` is the
-second (Fig. 5): each z-edge split into four chains of two sub-edges c/4 dx dy through four
-intermediate nodes (one per side, +x -x +y -y), beta edges joining facing intermediate nodes of
-neighbouring columns, and the sub-edges' reverse directions infinite (the constraint edges), so
-the capacity is C + S + A of (5) and a cut crosses each column once.
+1. consistency: photo-consistency in HSV of every voxel of the surface layout (planes of
+   constant depth from a scaling centre between two reference cameras, each plane a scaled copy
+   of the first: the constant-footprint layout of section IV-A); thresholded, robustified by a
+   closing then an opening, and reduced per column to the consistent run nearest the cameras.
+   The domain D is, in each epipolar row (the rows of constant t contain the reference
+   baseline), the columns between the left-most and right-most consistent ones (the extended
+   vertex coordinate property).
+2. discontinuities: each column's colour is the mean of its consistent voxels' colours;
+   D_x, D_y of (6) and chi = [1 - D^2]^+ of (7) weight the smoothing, alpha = A chi, beta = B chi.
+3. graph cut: the globally minimal height field of C + S + A on the convex graph
+   (``surface_graph``), the cut kept inside the consistent run of each column.
+4. visibility: the pass's surface is drawn into every view and the pixels it covers are
+   flagged occluded, so the next pass reconstructs what lies behind it.
+
+Passes repeat, front to back, until no domain is left; then each surface is smoothed by the
+curvature PDE (8), which does not diffuse across the located discontinuities.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from .device import Device, launch_slabs, warp, warp_mat44
 from .errors import InputError
-from .maxflow import GridGraph
+from .resident import upload_views
+from .surface_graph import HeightFieldTerms, solve_height_field
+from .viewset import ViewSet
 
-SMOOTHING = ("convex", "linear")
-# Channels of the convex graph: the main node, then the intermediate node on each side.
-MAIN, PLUS_X, MINUS_X, PLUS_Y, MINUS_Y = range(5)
+FORMULATIONS = ("auto", "height_field", "volumetric")
 
 
 @dataclass(frozen=True)
-class HeightFieldTerms:
-    """The functional's terms on an (nx, ny, nz) voxel grid.
+class GraphCutOptions:
+    """Settings of the graph-cut surface (defaults tuned on sample:relief, see the bench)."""
 
-    consistency : (nx, ny, nz)  c per voxel
-    alpha_x, alpha_y : (nx, ny)  smoothing between column (i, j) and (i + 1, j) / (i, j + 1)
-    beta_x, beta_y : (nx, ny)  the convex term's weights (B chi in section IV-B)
-    spacing : (dx, dy, dz)
-    """
+    formulation: str = "auto"  # "height_field" (section IV), "volumetric" (closed objects), or by the cameras
+    reference_cameras: tuple[int, int] | None = None  # the pair that sets the layout; default the farthest apart
+    smoothing: str = "convex"  # "convex" (Fig. 5) or "linear" (Fig. 3)
+    smoothing_strength: float = 0.02  # A: alpha where no discontinuity is detected
+    convex_weight: float = 0.1  # B / A: only needs to be small (section III-D)
+    consistency_threshold: float = 0.08  # voxels whose HSV spread is below it are consistent
+    discontinuities: bool = True  # chi from the column colours; False: chi = 1 everywhere
+    discontinuity_floor: float = 0.02  # Gamma of (6): neighbourhoods with less colour spread show none
+    min_views: int = 2
+    max_passes: int = 3
+    min_domain_fraction: float = 0.02  # a pass whose domain has fewer columns than this share ends the loop
+    smoothing_iterations: int = 30  # PDE (8) steps; 0 keeps the staircase of the discrete cut
+    engine: str = "auto"
 
-    consistency: np.ndarray
-    alpha_x: np.ndarray
-    alpha_y: np.ndarray
-    beta_x: np.ndarray
-    beta_y: np.ndarray
-    spacing: tuple[float, float, float] = (1.0, 1.0, 1.0)
-
-    def validated(self) -> "HeightFieldTerms":
-        c = np.asarray(self.consistency)
-        if c.ndim != 3 or min(c.shape) < 1:
-            raise InputError(f"consistency must be an (nx, ny, nz) array, got shape {c.shape}")
-        for name in ("alpha_x", "alpha_y", "beta_x", "beta_y"):
-            a = np.asarray(getattr(self, name))
-            if a.shape != c.shape[:2]:
-                raise InputError(f"{name} has shape {a.shape}, the columns {c.shape[:2]}")
-        for name in ("consistency", "alpha_x", "alpha_y", "beta_x", "beta_y"):
-            a = np.asarray(getattr(self, name), dtype=np.float64)
-            if not np.all(np.isfinite(a)) or (a < 0).any():
-                raise InputError(f"{name} must be finite and non-negative")
-        if len(self.spacing) != 3 or min(self.spacing) <= 0:
-            raise InputError(f"spacing must be three positive lengths, got {self.spacing}")
+    def validated(self) -> "GraphCutOptions":
+        if self.formulation not in FORMULATIONS:
+            raise InputError(f"formulation must be one of {', '.join(FORMULATIONS)}, got {self.formulation!r}")
+        if self.smoothing not in ("convex", "linear"):
+            raise InputError(f"smoothing must be 'convex' or 'linear', got {self.smoothing!r}")
+        for name in ("smoothing_strength", "convex_weight", "discontinuity_floor"):
+            if not float(getattr(self, name)) >= 0:
+                raise InputError(f"{name} must be non-negative, got {getattr(self, name)}")
+        if not float(self.consistency_threshold) > 0:
+            raise InputError(f"consistency_threshold must be positive, got {self.consistency_threshold}")
+        for name in ("min_views", "max_passes"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if int(self.smoothing_iterations) < 0:
+            raise InputError(f"smoothing_iterations must be 0 or more, got {self.smoothing_iterations}")
         return self
 
 
-def height_field_graph(terms: HeightFieldTerms, *, smoothing: str = "convex") -> GridGraph:
-    """The graph whose cut capacity is the functional of the height field it defines.
+# ---------------------------------------------------------------- the voxel layout (IV-A)
 
-    Parameters
-    ----------
-    terms : HeightFieldTerms
-    smoothing : {"convex", "linear"}
-        The graph of Fig. 5 (C + S + A) or of Fig. 3 (C + S).
 
-    Returns
-    -------
-    GridGraph
-        On (nx, ny, nz + 1) levels; 5 channels for "convex", 1 for "linear".
-    """
-    if smoothing not in SMOOTHING:
-        raise InputError(f"smoothing must be one of {', '.join(SMOOTHING)}, got {smoothing!r}")
-    t = terms.validated()
-    dx, dy, dz = (float(s) for s in t.spacing)
-    nx, ny, nz = np.shape(t.consistency)
-    levels = (nx, ny, nz + 1)
-    channels = 5 if smoothing == "convex" else 1
-    source, sink = np.zeros((channels,) + levels), np.zeros((channels,) + levels)
-    source[MAIN, :, :, 0] = np.inf
-    sink[MAIN, :, :, nz] = np.inf
-    g = GridGraph(levels, channels, source, sink)
+@dataclass(frozen=True)
+class SurfaceLayout:
+    """Voxel (i, j, k) sits at ``origin + d (s x_axis + t y_axis + z_axis)``: planes of constant
+    depth d from the scaling centre, each a scaled copy of the first, so every voxel has the same
+    footprint seen from the centre."""
 
-    def per_level(a2d, scale):  # an (nx, ny) weight on every level
-        return np.broadcast_to((np.asarray(a2d, np.float64) * scale)[:, :, None], levels)
+    origin: np.ndarray
+    axes: np.ndarray  # rows: x (along the reference baseline), y = z cross x, z (into the scene)
+    s0: float
+    t0: float
+    d0: float
+    ds: float
+    dt: float
+    dd: float
+    shape: tuple[int, int, int]
+    reference_cameras: tuple[int, int]
 
-    # The z capacity of voxel k sits on the level-k node; the last level has no voxel below it.
-    z_cap = np.zeros(levels)
-    z_cap[:, :, :nz] = np.asarray(t.consistency, np.float64) * dx * dy
-    g.add_edges(MAIN, MAIN, (1, 0, 0), per_level(t.alpha_x, dy * dz))
-    g.add_edges(MAIN, MAIN, (0, 1, 0), per_level(t.alpha_y, dx * dz))
-    forbidden = np.zeros(levels)
-    forbidden[:, :, :nz] = np.inf  # the constraint edges: a z-edge is never cut sink -> source
-    if smoothing == "linear":
-        g.add_edges(MAIN, MAIN, (0, 0, 1), z_cap, forbidden)
+    def points(self, i, j, k) -> np.ndarray:
+        """World positions at (continuous) voxel indices; integers give voxel centres."""
+        i, j, k = (np.asarray(a, np.float64) for a in (i, j, k))
+        d = self.d0 + k * self.dd
+        s = self.s0 + i * self.ds
+        t = self.t0 + j * self.dt
+        x, y, z = self.axes
+        return self.origin + d[..., None] * (s[..., None] * x + t[..., None] * y + z)
+
+    def indices(self, points: np.ndarray) -> np.ndarray:
+        """Continuous (i, j, k) of world points (the inverse of :meth:`points`)."""
+        local = (np.asarray(points, np.float64) - self.origin) @ self.axes.T
+        d = local[..., 2]
+        return np.stack([(local[..., 0] / d - self.s0) / self.ds, (local[..., 1] / d - self.t0) / self.dt,
+                         (d - self.d0) / self.dd], axis=-1)
+
+    def kernel_struct(self, box_to_world: np.ndarray):
+        from .kernels import graphcut as k
+
+        wp = warp()
+        g = k.SurfaceLayout()
+        g.origin, g.x_axis, g.y_axis, g.z_axis = (wp.vec3(*np.asarray(v, np.float32).tolist())
+                                                  for v in (self.origin, *self.axes))
+        g.s0, g.t0, g.d0, g.ds, g.dt, g.dd = (float(v) for v in (self.s0, self.t0, self.d0, self.ds, self.dt, self.dd))
+        g.dims = wp.vec3i(*self.shape)
+        g.world_to_box = warp_mat44(np.linalg.inv(box_to_world))
         return g
-    for side in (PLUS_X, MINUS_X, PLUS_Y, MINUS_Y):
-        g.add_edges(MAIN, side, (0, 0, 0), z_cap / 4, forbidden)
-        g.add_edges(side, MAIN, (0, 0, 1), z_cap / 4, forbidden)
-    beta_x = per_level(t.beta_x, dy * dz).copy()
-    beta_y = per_level(t.beta_y, dx * dz).copy()
-    beta_x[:, :, nz] = beta_y[:, :, nz] = 0.0  # no intermediate nodes below the last level
-    g.add_edges(PLUS_X, MINUS_X, (1, 0, 0), beta_x)
-    g.add_edges(PLUS_Y, MINUS_Y, (0, 1, 0), beta_y)
-    return g
 
 
-def height_of_cut(source_side: np.ndarray) -> np.ndarray:
-    """The height field f (voxel index per column) of a cut that crosses each column once."""
-    main = np.asarray(source_side, bool)[MAIN]
-    f = np.count_nonzero(main, axis=-1).astype(np.int64) - 1
-    prefix = np.arange(main.shape[-1])[None, None, :] <= f[:, :, None]
-    if f.min() < 0 or not np.array_equal(prefix, main):
-        raise RuntimeError("the cut does not cross every column exactly once")
+def separating_frame(views: ViewSet, reference: tuple[int, int] | None = None):
+    """Scaling centre, axes and reference pair: x along the pair's baseline, z the cameras' mean
+    viewing direction made orthogonal to x, y = z cross x. ``None`` when no plane of constant z
+    separates every camera from the box (cameras all around: use the volumetric formulation)."""
+    centres = views.camera_centers()
+    if reference is None:
+        dist = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+        a, b = np.unravel_index(int(np.argmax(dist)), dist.shape)
+        reference = (int(min(a, b)), int(max(a, b)))
+    a, b = (int(r) for r in reference)
+    if not (0 <= a < len(views) and 0 <= b < len(views)) or a == b:
+        raise InputError(f"reference_cameras must be two different views in [0, {len(views)}), got {reference}")
+    baseline = centres[b] - centres[a]
+    if np.linalg.norm(baseline) < 1e-9:
+        raise InputError(f"reference cameras {views.view_name(a)} and {views.view_name(b)} share one centre")
+    x = baseline / np.linalg.norm(baseline)
+    look = views.world_to_cam[:, 2, :3].mean(axis=0)
+    z = look - (look @ x) * x
+    if np.linalg.norm(z) < 1e-6:
+        return None
+    z /= np.linalg.norm(z)
+    y = np.cross(z, x)
+    origin = 0.5 * (centres[a] + centres[b])
+    corners = np.array([[sx, sy, sz, 1.0] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) @ views.box_to_world.T
+    box_depth = (corners[:, :3] - origin) @ z
+    camera_depth = (centres - origin) @ z
+    if camera_depth.max() >= box_depth.min() or box_depth.min() <= 0:
+        return None
+    return origin, np.stack([x, y, z]), (a, b)
+
+
+def surface_layout(views: ViewSet, resolution: int, *, reference: tuple[int, int] | None = None) -> SurfaceLayout:
+    """The constant-footprint layout over the box, ``resolution`` voxels along its longest side."""
+    frame = separating_frame(views, reference)
+    if frame is None:
+        raise InputError("no plane separates the cameras from the box (they surround it): the height-field "
+                         "formulation needs every camera on one side; use formulation='volumetric'")
+    origin, axes, pair = frame
+    corners = np.array([[sx, sy, sz, 1.0] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) @ views.box_to_world.T
+    local = (corners[:, :3] - origin) @ axes.T
+    d = local[:, 2]
+    s, t = local[:, 0] / d, local[:, 1] / d
+    d_mid = 0.5 * (d.min() + d.max())
+    extents = np.array([np.ptp(s) * d_mid, np.ptp(t) * d_mid, np.ptp(d)])
+    h = extents.max() / int(resolution)
+    shape = tuple(int(max(1, np.ceil(e / h))) for e in extents)
+    ds, dt, dd = np.ptp(s) / shape[0], np.ptp(t) / shape[1], np.ptp(d) / shape[2]
+    return SurfaceLayout(origin=origin, axes=axes, s0=s.min() + 0.5 * ds, t0=t.min() + 0.5 * dt,
+                         d0=d.min() + 0.5 * dd, ds=ds, dt=dt, dd=dd, shape=shape, reference_cameras=pair)
+
+
+# ---------------------------------------------------------------- step 1: consistency
+
+
+@dataclass
+class LayoutConsistency:
+    c: np.ndarray  # (nx, ny, nz) float32 HSV spread; INCONSISTENT where ruled out or seen too little
+    colour: np.ndarray  # (nx, ny, nz, 3) mean RGB of the views that see the voxel
+    views: np.ndarray  # (nx, ny, nz) int32 views whose colour entered
+
+
+def layout_consistency(views: ViewSet, layout: SurfaceLayout, device: Device, *, occluded: np.ndarray | None = None,
+                       min_views: int = 2) -> LayoutConsistency:
+    """Photo-consistency of every layout voxel (kernel ``consistency``).
+
+    ``occluded``: flat uint8 per pixel of every view (the masks' layout), non-zero where an
+    earlier pass's surface covers the pixel.
+    """
+    from .kernels import graphcut as k
+    from .mesh import _device_images
+
+    wp = warp()
+    dev = device.name
+    dv = upload_views(views, device)
+    if occluded is None:
+        occluded = np.zeros(int(np.sum(dv.sizes[:, 0].astype(np.int64) * dv.sizes[:, 1])), np.uint8)
+    occ = wp.array(np.ascontiguousarray(occluded, np.uint8), dtype=wp.uint8, device=dev)
+    c = wp.empty(layout.shape, dtype=wp.float32, device=dev)
+    colour = wp.empty(layout.shape, dtype=wp.vec3, device=dev)
+    seen = wp.empty(layout.shape, dtype=wp.int32, device=dev)
+    images = _device_images(views, device)
+
+    def inputs(i0):
+        # A slab starts at column i0: shift the layout so its index 0 is column i0.
+        gs = layout.kernel_struct(views.box_to_world)
+        gs.s0 = float(layout.s0 + i0 * layout.ds)
+        return [gs, len(views), dv.proj, dv.image_size, dv.mask_offset, dv.masks, occ, images, int(min_views),
+                c[i0:], colour[i0:], seen[i0:]]
+
+    launch_slabs(k.consistency, layout.shape, device, inputs, cost_per_item=len(views))
+    return LayoutConsistency(c=c.numpy(), colour=colour.numpy(), views=seen.numpy())
+
+
+def reference_layout_consistency(views: ViewSet, layout: SurfaceLayout, *, occluded=None, min_views: int = 2):
+    """Numpy twin of the ``consistency`` kernel, HSV by ``skimage.color.rgb2hsv`` (for tests)."""
+    from skimage.color import rgb2hsv
+
+    from .sampling import bilinear, project_points
+
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in layout.shape], indexing="ij"), axis=-1).reshape(-1, 3)
+    pts = layout.points(idx[:, 0], idx[:, 1], idx[:, 2])
+    box = np.c_[pts, np.ones(len(pts))] @ np.linalg.inv(views.box_to_world).T
+    inside = np.all(np.abs(box[:, :3]) <= 1.0, axis=1)
+    n = np.zeros(len(pts), np.int32)
+    q_sum = np.zeros((len(pts), 3))
+    q_sq = np.zeros(len(pts))
+    rgb_sum = np.zeros((len(pts), 3))
+    ruled_out = ~inside
+    offset = 0
+    P = views.projection_matrices()
+    for v in range(len(views)):
+        mask = views.masks[v]
+        h, w = mask.shape
+        occ = np.zeros((h, w), bool) if occluded is None else np.asarray(occluded[offset:offset + h * w]).reshape(h, w) != 0
+        offset += h * w
+        u, y, _, front = project_points(P[v], pts, z_min=1e-6)
+        hit = front & (u >= 0) & (y >= 0) & (u < w) & (y < h)
+        px, py = np.clip(u.astype(int), 0, w - 1), np.clip(y.astype(int), 0, h - 1)
+        ruled_out |= hit & (mask[py, px] == 0)
+        use = hit & ~occ[py, px] & ~ruled_out
+        rgb = bilinear(np.asarray(views.images[v], np.float64), u[use] - 0.5, y[use] - 0.5)
+        hsv = rgb2hsv(rgb.reshape(-1, 1, 3)).reshape(-1, 3)
+        q = np.stack([hsv[:, 1] * hsv[:, 2] * np.cos(2 * np.pi * hsv[:, 0]),
+                      hsv[:, 1] * hsv[:, 2] * np.sin(2 * np.pi * hsv[:, 0]), hsv[:, 2]], axis=1)
+        q_sum[use] += q
+        q_sq[use] += np.sum(q * q, axis=1)
+        rgb_sum[use] += rgb
+        n[use] += 1
+    n = np.where(ruled_out, 0, n)
+    ok = n >= min_views
+    safe = np.maximum(n, 1)[:, None]
+    mean = q_sum / safe
+    spread = np.sqrt(np.maximum(q_sq / safe[:, 0] - np.sum(mean * mean, axis=1), 0.0))
+    c = np.where(ok, spread, 1e30).astype(np.float32)
+    colour = np.where(ok[:, None], rgb_sum / safe, 0.0).astype(np.float32)
+    return LayoutConsistency(c=c.reshape(layout.shape), colour=colour.reshape(layout.shape + (3,)),
+                             views=n.reshape(layout.shape))
+
+
+def nearest_consistent_run(c: np.ndarray, threshold: float) -> np.ndarray:
+    """Consistent voxels (c below ``threshold``), robustified by a closing (fills holes) then an
+    opening (drops isolated voxels), and of those, per column, the run nearest the cameras."""
+    from skimage.morphology import ball, closing, opening
+
+    consistent = np.asarray(c) < threshold
+    consistent = opening(closing(consistent, ball(1)), ball(1))
+    k = np.arange(consistent.shape[2])
+    first = np.where(consistent.any(axis=2), np.argmax(consistent, axis=2), consistent.shape[2])
+    after = k[None, None, :] >= first[:, :, None]
+    broken = np.cumsum(after & ~consistent, axis=2) > 0
+    return after & ~broken
+
+
+def epipolar_domain(has_run: np.ndarray) -> np.ndarray:
+    """Columns between the left-most and right-most consistent column of each epipolar row
+    (rows of constant j: the planes through the reference baseline)."""
+    nx, ny = has_run.shape
+    i = np.arange(nx)[:, None]
+    any_row = has_run.any(axis=0)
+    left = np.where(any_row, np.argmax(has_run, axis=0), nx)
+    right = np.where(any_row, nx - 1 - np.argmax(has_run[::-1], axis=0), -1)
+    return (i >= left[None, :]) & (i <= right[None, :])
+
+
+def discontinuity_factors(colour: np.ndarray, domain: np.ndarray, floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """chi_x, chi_y of (7) from the column colours: D of (6) is the colour distance to the next
+    column over the colour spread gamma of the 6x5 (x) or 5x6 (y) columns around the pair, 0
+    where gamma < ``floor``; chi = [1 - D^2]^+, and 0 where a pair leaves the domain."""
+    from scipy.ndimage import uniform_filter
+
+    col = np.where(domain[..., None], colour, 0.0).astype(np.float64)
+    w = domain.astype(np.float64)
+    chis = []
+    for axis, size in ((0, (6, 5)), (1, (5, 6))):
+        # Even windows centred between column i and i + 1: origin -1 on the even axis.
+        origin = (-1, 0) if axis == 0 else (0, -1)
+
+        def box(a):
+            return uniform_filter(a, size=size, origin=origin, mode="constant")
+
+        n = box(w)
+        safe = np.maximum(n, 1e-12)
+        mean = np.stack([box(col[..., ch]) for ch in range(3)], axis=-1) / safe[..., None]
+        sq = box(np.sum(col * col, axis=-1)) / safe
+        gamma = np.sqrt(np.maximum(sq - np.sum(mean * mean, axis=-1), 0.0))
+        nxt = np.roll(col, -1, axis=axis)
+        dist = np.linalg.norm(nxt - col, axis=-1)
+        d = np.where(gamma < floor, 0.0, dist / np.maximum(gamma, 1e-12))
+        chi = np.maximum(1.0 - d * d, 0.0)
+        both = domain & np.roll(domain, -1, axis=axis)
+        if axis == 0:
+            both[-1, :] = False
+        else:
+            both[:, -1] = False
+        chis.append(np.where(both, chi, 0.0))
+    return chis[0], chis[1]
+
+
+def column_terms(cons: LayoutConsistency, options: GraphCutOptions):
+    """Step 1-2 of a pass: the functional's terms on the layout, its domain and the column colours."""
+    run = nearest_consistent_run(cons.c, float(options.consistency_threshold))
+    has_run = run.any(axis=2)
+    domain = epipolar_domain(has_run)
+    counts = np.maximum(run.sum(axis=2), 1)[..., None]
+    colour = np.sum(np.where(run[..., None], cons.colour, 0.0), axis=2) / counts
+    # A domain column without a consistent run (a hole the closing left) may be crossed anywhere,
+    # at the threshold's cost, so the smoothing places it; outside the domain the cut is free.
+    # Voxels the closing added count as just consistent.
+    z_cap = np.where(run, np.minimum(cons.c.astype(np.float64), float(options.consistency_threshold)), np.inf)
+    z_cap = np.where((domain & ~has_run)[..., None], float(options.consistency_threshold), z_cap)
+    z_cap = np.where(domain[..., None], z_cap, 0.0)
+    if options.discontinuities:
+        chi_x, chi_y = discontinuity_factors(colour, domain, float(options.discontinuity_floor))
+    else:
+        chi_x = (domain & np.roll(domain, -1, axis=0)).astype(np.float64)
+        chi_y = (domain & np.roll(domain, -1, axis=1)).astype(np.float64)
+        chi_x[-1, :] = chi_y[:, -1] = 0.0
+    a, b = float(options.smoothing_strength), float(options.smoothing_strength) * float(options.convex_weight)
+    terms = HeightFieldTerms(consistency=z_cap, alpha_x=a * chi_x, alpha_y=a * chi_y, beta_x=b * chi_x,
+                             beta_y=b * chi_y)
+    return terms, domain, colour, (chi_x, chi_y)
+
+
+# ---------------------------------------------------------------- post-process: the PDE (8)
+
+
+def smooth_height(f: np.ndarray, domain: np.ndarray, chi_x: np.ndarray, chi_y: np.ndarray, *, iterations: int,
+                  step: float = 0.2, sigma: float = 1.0, curvature_scale: float = 0.5) -> np.ndarray:
+    """Evolve the height field by (8): df/dt = sum over the principal directions theta_i of
+    chi_theta_i g(kappa~_i) kappa_i, with kappa_i the second derivative of f along theta_i, the
+    directions and kappa~ from the Gaussian-filtered surface, g(k) = 1 / (1 + (k / K)^2) the
+    stopping function that keeps real curvature, and chi_theta = cos^2 chi^_x + sin^2 chi^_y
+    the column-centred discontinuity factors, so nothing diffuses across a located edge."""
+    from scipy.ndimage import distance_transform_edt, gaussian_filter
+
+    f = np.asarray(f, np.float64).copy()
+    if iterations == 0 or not domain.any():
+        return f
+    # Columns outside the domain copy their nearest domain column, so differences at its border are one-sided.
+    nearest = distance_transform_edt(~domain, return_distances=False, return_indices=True)
+    chi_hat_x = 0.5 * (chi_x + np.roll(chi_x, 1, axis=0))
+    chi_hat_y = 0.5 * (chi_y + np.roll(chi_y, 1, axis=1))
+    chi_hat_x[0, :] = chi_x[0, :]
+    chi_hat_y[:, 0] = chi_y[:, 0]
+
+    def hessian(a):
+        ax = np.gradient(a, axis=0)
+        ay = np.gradient(a, axis=1)
+        return ax, ay, np.gradient(ax, axis=0), np.gradient(ay, axis=1), np.gradient(ax, axis=1)
+
+    for _ in range(int(iterations)):
+        f = f[nearest[0], nearest[1]]
+        _, _, fxx, fyy, fxy = hessian(f)
+        gx, gy, gxx, gyy, gxy = hessian(gaussian_filter(f, sigma))
+        norm = (1.0 + gx * gx + gy * gy) ** 1.5
+        # Principal directions of the filtered surface: the eigenvectors of its Hessian.
+        theta1 = 0.5 * np.arctan2(2.0 * gxy, gxx - gyy)
+        update = np.zeros_like(f)
+        for theta in (theta1, theta1 + 0.5 * np.pi):
+            c, s = np.cos(theta), np.sin(theta)
+            kappa_smooth = (c * c * gxx + 2 * c * s * gxy + s * s * gyy) / norm
+            kappa = (c * c * fxx + 2 * c * s * fxy + s * s * fyy)
+            g = 1.0 / (1.0 + (kappa_smooth / curvature_scale) ** 2)
+            update += (c * c * chi_hat_x + s * s * chi_hat_y) * g * kappa
+        f = np.where(domain, f + step * update, f)
     return f
 
 
-def solve_height_field(terms: HeightFieldTerms, *, smoothing: str = "convex", engine: str = "auto",
-                       device="auto"):
-    """The globally minimal height field of the functional (up to the discretisation).
-
-    Returns
-    -------
-    f : (nx, ny) int array
-        Voxel index of the surface per column.
-    cut : MinCut
-        Its flow equals the functional of f.
-    """
-    from .maxflow import min_cut
-
-    cut = min_cut(height_field_graph(terms, smoothing=smoothing), engine=engine, device=device)
-    return height_of_cut(cut.source_side), cut
+# ---------------------------------------------------------------- the surface mesh
 
 
-def cut_of_height(f: np.ndarray, terms: HeightFieldTerms, *, smoothing: str = "convex") -> np.ndarray:
-    """The source side of the cheapest cut that crosses each column at f (voxel indices).
-
-    The main nodes are fixed by f; an intermediate node is fixed by its chain unless its chain
-    is the one cut (level f), where it joins its beta neighbour's side when that one is fixed.
-    """
-    nx, ny, nz = np.shape(terms.consistency)
-    f = np.asarray(f, np.int64)
-    if f.shape != (nx, ny) or f.min() < 0 or f.max() >= nz:
-        raise InputError(f"f must be an ({nx}, {ny}) array of voxel indices in [0, {nz})")
-    k = np.arange(nz + 1)
-    below = k[None, None, :] <= f[:, :, None]  # main nodes on the source side
-    if smoothing == "linear":
-        return below[None]
-    side = np.zeros((5, nx, ny, nz + 1), bool)
-    side[MAIN] = below
-    # Intermediate nodes of level k lie between main levels k and k + 1: source above the cut level.
-    fixed = k[None, None, :] < f[:, :, None]
-    for ch in (PLUS_X, MINUS_X, PLUS_Y, MINUS_Y):
-        side[ch] = fixed
-    at_cut = k[None, None, :] == f[:, :, None]
-    # The free node at the cut level takes its neighbour's side across its beta edge (a free
-    # neighbour at the same level is free too: both go to the source).
-    for ch, other, axis, step in ((PLUS_X, MINUS_X, 0, 1), (MINUS_X, PLUS_X, 0, -1),
-                                  (PLUS_Y, MINUS_Y, 1, 1), (MINUS_Y, PLUS_Y, 1, -1)):
-        neighbour_f = np.roll(f, -step, axis=axis)
-        edge = np.ones((nx, ny), bool)
-        if step > 0:
-            (edge[-1, :] if axis == 0 else edge[:, -1]).fill(False)
-        else:
-            (edge[0, :] if axis == 0 else edge[:, 0]).fill(False)
-        # The neighbour's node at level f is on the source side when f < neighbour's f.
-        side[ch] |= at_cut & (edge & (f <= neighbour_f))[:, :, None]
-    return side
+def height_field_mesh(layout: SurfaceLayout, f: np.ndarray, domain: np.ndarray, chi_x: np.ndarray,
+                      chi_y: np.ndarray, *, jump_voxels: float = 2.0):
+    """Triangles over the domain's columns, vertices at depth f, facing the cameras; quads that
+    straddle a located discontinuity (chi = 0) with a depth jump above ``jump_voxels`` are left
+    open, so the surface breaks where the object does."""
+    nx, ny = f.shape
+    ids = -np.ones((nx, ny), np.int64)
+    ii, jj = np.nonzero(domain)
+    ids[ii, jj] = np.arange(len(ii))
+    vertices = layout.points(ii, jj, f[ii, jj]).astype(np.float32)
+    if nx < 2 or ny < 2:
+        return vertices, np.zeros((0, 3), np.int32)
+    a, b, c, d = ids[:-1, :-1], ids[1:, :-1], ids[1:, 1:], ids[:-1, 1:]
+    quad = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
+    for (p, q, chi) in ((f[:-1, :-1], f[1:, :-1], chi_x[:-1, :-1]), (f[:-1, 1:], f[1:, 1:], chi_x[:-1, 1:]),
+                        (f[:-1, :-1], f[:-1, 1:], chi_y[:-1, :-1]), (f[1:, :-1], f[1:, 1:], chi_y[1:, :-1])):
+        quad &= ~((chi <= 0) & (np.abs(p - q) > jump_voxels))
+    a, b, c, d = a[quad], b[quad], c[quad], d[quad]
+    # x cross y points into the scene, so (a, d, c) turns towards the cameras.
+    faces = np.concatenate([np.stack([a, d, c], 1), np.stack([a, c, b], 1)]).astype(np.int32)
+    return vertices, faces
 
 
-def functional(terms: HeightFieldTerms, f: np.ndarray, *, smoothing: str = "convex") -> dict:
-    """C, S and A of (3)-(5) for the height field f (voxel indices), computed directly."""
-    t = terms.validated()
-    dx, dy, dz = (float(s) for s in t.spacing)
-    f = np.asarray(f, np.int64)
-    c = np.take_along_axis(np.asarray(t.consistency, np.float64), f[:, :, None], axis=2)[:, :, 0]
-    depth = f * dz
-    jump_x = np.abs(np.diff(depth, axis=0))
-    jump_y = np.abs(np.diff(depth, axis=1))
-    ax, ay = np.asarray(t.alpha_x, np.float64)[:-1, :], np.asarray(t.alpha_y, np.float64)[:, :-1]
-    bx, by = np.asarray(t.beta_x, np.float64)[:-1, :], np.asarray(t.beta_y, np.float64)[:, :-1]
-    terms_out = {
-        "C": float(np.sum(c) * dx * dy),
-        "S": float(np.sum(ax * jump_x) * dy + np.sum(ay * jump_y) * dx),
-        "A": 0.0,
-    }
-    if smoothing == "convex":
-        terms_out["A"] = float(np.sum(bx * np.maximum(jump_x - dz, 0)) * dy + np.sum(by * np.maximum(jump_y - dz, 0)) * dx)
-    terms_out["total"] = terms_out["C"] + terms_out["S"] + terms_out["A"]
-    return terms_out
+# ---------------------------------------------------------------- the passes
+
+
+@dataclass
+class SurfacePass:
+    """One pass: the height field over its domain and what the cut cost."""
+
+    height: np.ndarray  # (nx, ny) voxel depth index, smoothed (float)
+    cut_height: np.ndarray  # (nx, ny) int: the cut's, before smoothing
+    domain: np.ndarray  # (nx, ny) bool
+    chi: tuple[np.ndarray, np.ndarray]
+    vertices: np.ndarray
+    faces: np.ndarray
+    report: dict = field(default_factory=dict)
+
+
+def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device, *, options: GraphCutOptions,
+                          clock=None) -> list[SurfacePass]:
+    """Passes front to back (Fig. 7) until no domain is left or ``max_passes`` ran."""
+    from .mesh import depth_buffers
+    from .surface_graph import functional
+
+    if views.images is None:
+        raise InputError("graph_cut needs the views' photos: its consistency compares their colours")
+    options = options.validated()
+    dv = upload_views(views, device)
+    occluded = np.zeros(int(np.sum(dv.sizes[:, 0].astype(np.int64) * dv.sizes[:, 1])), np.uint8)
+    columns = layout.shape[0] * layout.shape[1]
+    passes = []
+    for p in range(int(options.max_passes)):
+        if clock is not None:
+            clock.check_cancel()
+        cons = layout_consistency(views, layout, device, occluded=occluded, min_views=options.min_views)
+        terms, domain, _, chi = column_terms(cons, options)
+        if domain.sum() < max(1, options.min_domain_fraction * columns):
+            break
+        f, cut = solve_height_field(terms, smoothing=options.smoothing, engine=options.engine, device=device)
+        energy = functional(terms, f, smoothing=options.smoothing)
+        smooth = smooth_height(f, domain, *chi, iterations=options.smoothing_iterations)
+        vertices, faces = height_field_mesh(layout, smooth, domain, *chi)
+        passes.append(SurfacePass(height=smooth, cut_height=f, domain=domain, chi=chi, vertices=vertices, faces=faces,
+                                  report={"domain_columns": int(domain.sum()), "flow": cut.flow, "engine": cut.engine,
+                                          "energy": energy, "cut_seconds": cut.seconds,
+                                          "consistent_voxels": int(np.count_nonzero(cons.c < options.consistency_threshold)),
+                                          "discontinuity_pairs": int(np.count_nonzero(domain) * 2
+                                                                     - np.count_nonzero(chi[0]) - np.count_nonzero(chi[1]))}))
+        if len(faces) == 0:
+            break
+        # Step 4: what this surface covers is occluded for the passes behind it.
+        maps = depth_buffers(views, vertices, faces, device)
+        occluded |= np.concatenate([np.isfinite(m).ravel() for m in maps]).astype(np.uint8)
+    return passes

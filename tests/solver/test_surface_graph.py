@@ -5,7 +5,7 @@ import itertools
 import numpy as np
 import pytest
 
-from volrecon.graphcut import (HeightFieldTerms, cut_of_height, functional, height_field_graph, height_of_cut,
+from volrecon.surface_graph import (HeightFieldTerms, cut_of_height, functional, height_field_graph, height_of_cut,
                                solve_height_field)
 from volrecon.maxflow import cut_capacity
 
