@@ -70,15 +70,15 @@ def test_fractional_and_infinite_capacities(device):
     assert flows[0] == pytest.approx(flows[1], rel=1e-6)
 
 
-def test_infinite_cut_is_refused():
+def test_infinite_cut_is_refused(device):
     src, snk = np.zeros((1, 2, 2, 2)), np.zeros((1, 2, 2, 2))
     src[0, 0, 0, 0] = np.inf
     snk[0, 0, 0, 1] = np.inf
     g = GridGraph((2, 2, 2), 1, src, snk)
     g.add_edges(0, 0, (0, 0, 1), np.inf)
-    for engine in ("bk", "push_relabel"):
+    for engine, dev in engines(device):
         with pytest.raises(InputError, match="infinite"):
-            min_cut(g, engine=engine, device="cpu")
+            min_cut(g, engine=engine, device=dev)
 
 
 @pytest.mark.parametrize("mutate, message", [
