@@ -45,14 +45,20 @@ class GraphCutOptions:
     smoothing: str = "convex"  # "convex" (Fig. 5) or "linear" (Fig. 3)
     smoothing_strength: float = 0.02  # A: alpha where no discontinuity is detected
     convex_weight: float = 0.1  # B / A: only needs to be small (section III-D)
-    consistency_threshold: float = 0.08  # voxels whose HSV spread is below it are consistent
+    consistency_threshold: float = 0.12  # voxels whose HSV spread is below it are consistent
     discontinuities: bool = True  # chi from the column colours; False: chi = 1 everywhere
     discontinuity_floor: float = 0.02  # Gamma of (6): neighbourhoods with less colour spread show none
     min_views: int = 2
     max_passes: int = 3
     min_domain_fraction: float = 0.02  # a pass whose domain has fewer columns than this share ends the loop
-    smoothing_iterations: int = 30  # PDE (8) steps; 0 keeps the staircase of the discrete cut
+    smoothing_iterations: int = 15  # PDE (8) steps; 0 keeps the staircase of the discrete cut
     engine: str = "auto"
+    # The volumetric formulation (cameras all around): n-links rho dA, outside the visual hull
+    # tied to the sink, and towards the source either a ballooning term (``balloon`` per voxel
+    # inside the hull) or a core (hull voxels deeper than ``core_voxels`` inside it).
+    volumetric_source: str = "balloon"
+    balloon: float = 0.05
+    core_voxels: float = 4.0
 
     def validated(self) -> "GraphCutOptions":
         if self.formulation not in FORMULATIONS:
@@ -67,6 +73,10 @@ class GraphCutOptions:
         for name in ("min_views", "max_passes"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.volumetric_source not in ("balloon", "core"):
+            raise InputError(f"volumetric_source must be 'balloon' or 'core', got {self.volumetric_source!r}")
+        if not float(self.balloon) >= 0 or not float(self.core_voxels) > 0:
+            raise InputError(f"balloon must be non-negative and core_voxels positive, got {self.balloon}, {self.core_voxels}")
         if int(self.smoothing_iterations) < 0:
             raise InputError(f"smoothing_iterations must be 0 or more, got {self.smoothing_iterations}")
         return self
@@ -260,18 +270,38 @@ def reference_layout_consistency(views: ViewSet, layout: SurfaceLayout, *, occlu
                              views=n.reshape(layout.shape))
 
 
-def nearest_consistent_run(c: np.ndarray, threshold: float) -> np.ndarray:
-    """Consistent voxels (c below ``threshold``), robustified by a closing (fills holes) then an
-    opening (drops isolated voxels), and of those, per column, the run nearest the cameras."""
+def nearest_consistent_run(c: np.ndarray, threshold: float, low: float | None = None, *,
+                           min_share: float = 0.05) -> np.ndarray:
+    """The consistent set nearest the cameras, as one run per column.
+
+    Consistent: c below ``threshold``; a closing fills holes and an opening drops isolated
+    voxels, as section IV-B does. The set: of the connected regions holding at least
+    ``min_share`` of the largest one's voxels, the nearest (least mean depth), so one object is
+    reconstructed per pass. A column's run is its nearest run in that set that holds a voxel
+    below ``low`` (default threshold / 2), so air voxels in front of the surface that only just
+    pass the threshold do not stand for the object; a column with no such voxel keeps its
+    nearest run.
+    """
+    from skimage.measure import label
     from skimage.morphology import ball, closing, opening
 
-    consistent = np.asarray(c) < threshold
-    consistent = opening(closing(consistent, ball(1)), ball(1))
-    k = np.arange(consistent.shape[2])
-    first = np.where(consistent.any(axis=2), np.argmax(consistent, axis=2), consistent.shape[2])
-    after = k[None, None, :] >= first[:, :, None]
-    broken = np.cumsum(after & ~consistent, axis=2) > 0
-    return after & ~broken
+    c = np.asarray(c, np.float64)
+    low = 0.5 * threshold if low is None else low
+    consistent = opening(closing(c < threshold, ball(1)), ball(1))
+    labels, count = label(consistent, connectivity=1, return_num=True)
+    if count > 1:
+        sizes = np.bincount(labels.ravel(), minlength=count + 1)[1:]
+        k_sum = np.bincount(labels.ravel(), weights=np.broadcast_to(np.arange(c.shape[2]), c.shape).ravel(),
+                            minlength=count + 1)[1:]
+        big = sizes >= min_share * sizes.max()
+        mean_depth = np.where(big, k_sum / np.maximum(sizes, 1), np.inf)
+        consistent = labels == (int(np.argmin(mean_depth)) + 1)
+    starts = consistent & ~np.concatenate([np.zeros_like(consistent[..., :1]), consistent[..., :-1]], axis=2)
+    run_id = np.cumsum(starts, axis=2) * consistent
+    clear = consistent & (c < low)
+    first = np.where(clear.any(axis=2), np.argmax(clear, axis=2), np.argmax(consistent, axis=2))
+    chosen = np.take_along_axis(run_id, first[..., None], axis=2)
+    return (run_id == chosen) & consistent
 
 
 def epipolar_domain(has_run: np.ndarray) -> np.ndarray:
@@ -348,7 +378,7 @@ def column_terms(cons: LayoutConsistency, options: GraphCutOptions):
 
 
 def smooth_height(f: np.ndarray, domain: np.ndarray, chi_x: np.ndarray, chi_y: np.ndarray, *, iterations: int,
-                  step: float = 0.2, sigma: float = 1.0, curvature_scale: float = 0.5) -> np.ndarray:
+                  step: float = 0.2, sigma: float = 1.0, curvature_scale: float = 0.05) -> np.ndarray:
     """Evolve the height field by (8): df/dt = sum over the principal directions theta_i of
     chi_theta_i g(kappa~_i) kappa_i, with kappa_i the second derivative of f along theta_i, the
     directions and kappa~ from the Gaussian-filtered surface, g(k) = 1 / (1 + (k / K)^2) the
@@ -393,10 +423,10 @@ def smooth_height(f: np.ndarray, domain: np.ndarray, chi_x: np.ndarray, chi_y: n
 
 
 def height_field_mesh(layout: SurfaceLayout, f: np.ndarray, domain: np.ndarray, chi_x: np.ndarray,
-                      chi_y: np.ndarray, *, jump_voxels: float = 2.0):
+                      chi_y: np.ndarray, *, jump_voxels: float | None = 2.0):
     """Triangles over the domain's columns, vertices at depth f, facing the cameras; quads that
     straddle a located discontinuity (chi = 0) with a depth jump above ``jump_voxels`` are left
-    open, so the surface breaks where the object does."""
+    open, so the surface breaks where the object does (None keeps them: the occluder's extent)."""
     nx, ny = f.shape
     ids = -np.ones((nx, ny), np.int64)
     ii, jj = np.nonzero(domain)
@@ -408,7 +438,8 @@ def height_field_mesh(layout: SurfaceLayout, f: np.ndarray, domain: np.ndarray, 
     quad = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
     for (p, q, chi) in ((f[:-1, :-1], f[1:, :-1], chi_x[:-1, :-1]), (f[:-1, 1:], f[1:, 1:], chi_x[:-1, 1:]),
                         (f[:-1, :-1], f[:-1, 1:], chi_y[:-1, :-1]), (f[1:, :-1], f[1:, 1:], chi_y[1:, :-1])):
-        quad &= ~((chi <= 0) & (np.abs(p - q) > jump_voxels))
+        if jump_voxels is not None:
+            quad &= ~((chi <= 0) & (np.abs(p - q) > jump_voxels))
     a, b, c, d = a[quad], b[quad], c[quad], d[quad]
     # x cross y points into the scene, so (a, d, c) turns towards the cameras.
     faces = np.concatenate([np.stack([a, d, c], 1), np.stack([a, c, b], 1)]).astype(np.int32)
@@ -434,6 +465,8 @@ class SurfacePass:
 def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device, *, options: GraphCutOptions,
                           clock=None) -> list[SurfacePass]:
     """Passes front to back (Fig. 7) until no domain is left or ``max_passes`` ran."""
+    from scipy.ndimage import binary_dilation
+
     from .mesh import depth_buffers
     from .surface_graph import functional
 
@@ -453,17 +486,99 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
             break
         f, cut = solve_height_field(terms, smoothing=options.smoothing, engine=options.engine, device=device)
         energy = functional(terms, f, smoothing=options.smoothing)
+        # A surface is an object when its voxels agree clearly (the hysteresis level of the runs);
+        # what later passes find with a poorer mean is what was seen only at grazing angles
+        # (the sides of the objects in front), not an object behind them.
+        mean_c = energy["C"] / max(int(domain.sum()), 1)
+        if p > 0 and mean_c > 0.5 * float(options.consistency_threshold):
+            break
         smooth = smooth_height(f, domain, *chi, iterations=options.smoothing_iterations)
         vertices, faces = height_field_mesh(layout, smooth, domain, *chi)
         passes.append(SurfacePass(height=smooth, cut_height=f, domain=domain, chi=chi, vertices=vertices, faces=faces,
                                   report={"domain_columns": int(domain.sum()), "flow": cut.flow, "engine": cut.engine,
+                                          "mean_consistency": mean_c,
                                           "energy": energy, "cut_seconds": cut.seconds,
                                           "consistent_voxels": int(np.count_nonzero(cons.c < options.consistency_threshold)),
                                           "discontinuity_pairs": int(np.count_nonzero(domain) * 2
                                                                      - np.count_nonzero(chi[0]) - np.count_nonzero(chi[1]))}))
         if len(faces) == 0:
             break
-        # Step 4: what this surface covers is occluded for the passes behind it.
-        maps = depth_buffers(views, vertices, faces, device)
-        occluded |= np.concatenate([np.isfinite(m).ravel() for m in maps]).astype(np.uint8)
+        # Step 4: what this surface covers is occluded for the passes behind it: the whole
+        # surface, its breaks at discontinuities closed, and a pixel more around its outline
+        # (the pixels it only partly covers).
+        blocker = height_field_mesh(layout, smooth, domain, *chi, jump_voxels=None)
+        maps = depth_buffers(views, *blocker, device)
+        occluded |= np.concatenate([binary_dilation(np.isfinite(m)).ravel() for m in maps]).astype(np.uint8)
     return passes
+
+
+# ---------------------------------------------------------------- closed objects: the volumetric graph
+
+
+def volumetric_cut(rho: np.ndarray, hull_occupancy: np.ndarray, *, options: GraphCutOptions, device: Device):
+    """The minimal rho-weighted surface around the object, for cameras all around it.
+
+    Nodes are voxels; each 6-neighbour pair is joined by the mean rho of its two voxels (the
+    face's area is one voxel face), so the cut runs where the photos agree. Voxels outside the
+    visual hull are tied to the sink. Towards the source, ``balloon`` ties every hull voxel with
+    that capacity (an inflating pressure against the surface's cost), or ``core`` ties the hull
+    voxels deeper than ``core_voxels`` inside it.
+
+    Returns
+    -------
+    occupancy : (nx, ny, nz) bool
+        The source side.
+    report : dict
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    from .maxflow import GridGraph, min_cut
+
+    hull_occ = np.asarray(hull_occupancy, bool)
+    rho = np.asarray(rho, np.float64)
+    shape = hull_occ.shape
+    source = np.zeros((1,) + shape)
+    sink = np.where(hull_occ, 0.0, np.inf)[None]
+    if options.volumetric_source == "balloon":
+        source[0] = np.where(hull_occ, float(options.balloon), 0.0)
+    else:
+        depth = distance_transform_edt(hull_occ)
+        core = depth > float(options.core_voxels)
+        if not core.any():
+            raise InputError(f"no hull voxel lies deeper than core_voxels={options.core_voxels}: lower it or "
+                             "raise the resolution")
+        source[0] = np.where(core, np.inf, 0.0)
+    g = GridGraph(shape, 1, source, sink)
+    for axis in range(3):
+        offset = tuple(int(a == axis) for a in range(3))
+        g.add_edges(0, 0, offset, 0.5 * (rho + np.roll(rho, -1, axis=axis)))
+    cut = min_cut(g, engine=options.engine, device=device)
+    occupancy = cut.source_side[0] & hull_occ
+    report = {"formulation": "volumetric", "source": options.volumetric_source, "flow": cut.flow,
+              "engine": cut.engine, "cut_seconds": cut.seconds, "kept_voxels": int(occupancy.sum()),
+              "hull_voxels": int(hull_occ.sum())}
+    if options.volumetric_source == "balloon":
+        report["balloon"] = float(options.balloon)
+    else:
+        report["core_voxels"] = float(options.core_voxels)
+    return occupancy, report
+
+
+# ---------------------------------------------------------------- the regular grid's view of a height field
+
+
+def occupancy_behind(grid, layout: SurfaceLayout, passes: list[SurfacePass]) -> np.ndarray:
+    """Regular-grid voxels behind a pass's surface (farther from the cameras, inside its domain):
+    the solid the open surface bounds, as the Result's occupancy."""
+    occ = np.zeros(grid.shape, bool)
+    if not passes:
+        return occ
+    centres = grid.voxel_centers().reshape(-1, 3)
+    ijk = layout.indices(centres)
+    i, j = np.rint(ijk[:, 0]).astype(np.int64), np.rint(ijk[:, 1]).astype(np.int64)
+    inside = (i >= 0) & (j >= 0) & (i < layout.shape[0]) & (j < layout.shape[1])
+    flat = np.zeros(len(centres), bool)
+    for p in passes:
+        ii, jj = np.clip(i, 0, layout.shape[0] - 1), np.clip(j, 0, layout.shape[1] - 1)
+        flat |= inside & p.domain[ii, jj] & (ijk[:, 2] >= p.height[ii, jj])
+    return flat.reshape(grid.shape)

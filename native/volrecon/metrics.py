@@ -193,3 +193,38 @@ def reprojection_colour_error(views: ViewSet, depths: list[np.ndarray], colour_a
         total += float(diff.mean(axis=1).sum())
     return {"colour_error_mean": total / max(covered, 1), "colour_error_per_view": errors,
             "colour_error_coverage": covered / max(counted, 1)}
+
+
+def reference_depth_error(views: ViewSet, reference: int, vertices: np.ndarray, faces: np.ndarray, device) -> dict:
+    """Depth error of a surface against the ground truth in the reference view, in pixels.
+
+    Both meshes are drawn into view ``reference``; at every object pixel that both cover, the
+    depth difference is divided by the width of one pixel at the true depth (depth / focal), so
+    1.0 means the surface is off by one pixel's footprint: the paper's "1/10 pixel" measure.
+
+    Returns
+    -------
+    dict
+        ``depth_rms_pixels``, ``depth_median_pixels``, ``depth_rms_world``, ``depth_coverage``
+        (share of the view's object pixels the surface covers); empty without ground truth.
+    """
+    from .mesh import depth_buffers
+
+    if views.ground_truth is None or len(faces) == 0:
+        return {}
+    one = ViewSet(K=views.K[reference:reference + 1], world_to_cam=views.world_to_cam[reference:reference + 1],
+                  masks=[views.masks[reference]], bbox=views.box_to_world)
+    got = depth_buffers(one, vertices, faces, device)[0]
+    want = depth_buffers(one, *views.ground_truth.mesh(), device)[0]
+    obj = (views.masks[reference] == OBJECT) & np.isfinite(want)
+    both = obj & np.isfinite(got)
+    if not both.any():
+        return {"depth_coverage": 0.0}
+    focal = 0.5 * (views.K[reference, 0, 0] + views.K[reference, 1, 1])
+    diff = got[both] - want[both]
+    pixels = np.abs(diff) * focal / want[both]
+    return {"depth_rms_pixels": float(np.sqrt(np.mean(pixels ** 2))),
+            "depth_median_pixels": float(np.median(pixels)),
+            "depth_rms_world": float(np.sqrt(np.mean(diff ** 2))),
+            "depth_coverage": float(both.sum() / max(obj.sum(), 1)),
+            "depth_reference_view": views.view_name(reference)}

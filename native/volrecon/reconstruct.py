@@ -7,19 +7,20 @@ from typing import Callable
 
 import numpy as np
 
-from . import carving, convex, hull, mesh, metrics, photo
+from . import carving, convex, graphcut, hull, mesh, metrics, photo
 from .device import resolve_device
 from .errors import InputError
 from .grid import make_grid
 from .timing import StageClock, device_peak_bytes, host_peak_bytes
 from .viewset import ViewSet
 
-METHODS = ("visual_hull", "convex", "space_carving")
-PLANNED_METHODS = ("graph_cut",)
+METHODS = ("visual_hull", "convex", "space_carving", "graph_cut")
+PLANNED_METHODS = ()
 STAGES = ("upload", "prepare", "carve", "download", "mesh", "colors", "metrics")
 CONVEX_STAGES = ("upload", "prepare", "carve", "download", "coarse", "photo", "constraints", "optimize", "mesh",
                  "colors", "metrics")
 CARVING_STAGES = ("upload", "prepare", "carve", "download", "sweeps", "mesh", "colors", "metrics")
+GRAPHCUT_STAGES = ("upload", "prepare", "carve", "download", "photo", "cut", "mesh", "colors", "metrics")
 COARSEST_RESOLUTION = 16  # no coarse-to-fine level is solved on fewer voxels along the box
 # reconstruct(..., method="convex") options: which dataclass field each one sets.
 PHOTO_OPTION_NAMES = {"patch_radius": "patch_radius", "neighbours": "neighbours", "photo_mu": "mu",
@@ -28,6 +29,7 @@ PHOTO_OPTION_NAMES = {"patch_radius": "patch_radius", "neighbours": "neighbours"
                       "spread_voxels": "spread_voxels", "patch_voxels": "patch_voxels"}
 CONVEX_OPTION_NAMES = {f: f for f in convex.ConvexOptions.__dataclass_fields__}
 CARVING_OPTION_NAMES = tuple(carving.CarvingOptions.__dataclass_fields__)
+GRAPHCUT_OPTION_NAMES = tuple(graphcut.GraphCutOptions.__dataclass_fields__)
 
 
 def _method_options(method: str, options: dict):
@@ -39,6 +41,15 @@ def _method_options(method: str, options: dict):
             raise InputError(f"unknown option(s) for space_carving: {', '.join(sorted(unknown))}; "
                              f"known: {', '.join(CARVING_OPTION_NAMES)}")
         return None, carving.CarvingOptions(**options).validated(), None
+    if method == "graph_cut":
+        unknown = set(options) - set(GRAPHCUT_OPTION_NAMES)
+        if unknown:
+            raise InputError(f"unknown option(s) for graph_cut: {', '.join(sorted(unknown))}; "
+                             f"known: {', '.join(GRAPHCUT_OPTION_NAMES)}")
+        opts = dict(options)
+        if opts.get("reference_cameras") is not None:
+            opts["reference_cameras"] = tuple(int(c) for c in opts["reference_cameras"])
+        return None, graphcut.GraphCutOptions(**opts).validated(), None
     if method != "convex":
         if options:
             raise InputError(f"unknown option(s) for {method}: {', '.join(sorted(options))}")
@@ -77,7 +88,7 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     ----------
     views : ViewSet
     method : str
-        "visual_hull" or "convex" (the others are announced in :data:`PLANNED_METHODS`).
+        "visual_hull", "convex", "space_carving" or "graph_cut".
     resolution : int
         Voxels along the longest box axis.
     device : str
@@ -101,6 +112,10 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
         For "space_carving": the fields of :class:`~volrecon.carving.CarvingOptions`
         (``consistency`` "std" or "chi2", ``threshold``, ``sigma0``, ``confidence``,
         ``min_cameras``, ``start`` "hull" or "box", ``max_rounds``).
+        For "graph_cut": the fields of :class:`~volrecon.graphcut.GraphCutOptions`
+        (``formulation`` "auto", "height_field" or "volumetric"; ``reference_cameras``,
+        ``smoothing`` "convex" or "linear", ``smoothing_strength``, ``consistency_threshold``,
+        ``max_passes``, ``volumetric_source`` "balloon" or "core", ``balloon``, ``engine``, ...).
 
     Raises
     ------
@@ -119,23 +134,31 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     if method == "convex" and views.images is None and rho is None:
         raise InputError("method 'convex' needs the views' photos for its photo-consistency map; "
                          "this view set has masks only")
+    if method == "graph_cut" and views.images is None:
+        raise InputError("method 'graph_cut' needs the views' photos: its surface runs where their colours "
+                         "agree; this view set has masks only")
     if method == "space_carving" and views.images is None:
         raise InputError("method 'space_carving' needs the views' photos: it keeps the voxels whose colours "
                          "agree; this view set has masks only")
     dev = resolve_device(device)
     grid = make_grid(views.box_to_world, resolution, memory_limit=memory_limit)
-    plan = {"convex": CONVEX_STAGES, "space_carving": CARVING_STAGES}.get(method, STAGES)
+    plan = {"convex": CONVEX_STAGES, "space_carving": CARVING_STAGES, "graph_cut": GRAPHCUT_STAGES}.get(method, STAGES)
     clock = StageClock(dev, progress, cancel, plan=plan)
 
     solved = hull.visual_hull(views, grid, dev, clock)
     extra = {"hull": solved.stats}
-    voxels = None
+    voxels = surface = None
     if method == "convex":
         solved, extra, _ = _convex(views, grid, dev, clock, solved, popts, copts, rho)
     elif method == "space_carving":
         solved, extra, voxels = _space_carving(views, grid, dev, clock, solved, copts)
+    elif method == "graph_cut":
+        solved, extra, surface = _graph_cut(views, grid, dev, clock, solved, copts)
     with clock.stage("mesh"):
-        vertices, faces = mesh.extract_surface(solved.field, grid)
+        if surface is not None:  # the open surface of the height-field passes
+            vertices, faces = surface
+        else:
+            vertices, faces = mesh.extract_surface(solved.field, grid)
     if len(faces) == 0:
         raise InputError(f"the {'visual hull' if method == 'visual_hull' else 'result'} is empty: no voxel "
                          "lies inside every view's silhouette (check that the box holds the object and the "
@@ -154,6 +177,9 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
             truth = views.ground_truth
             report_metrics["iou"] = metrics.occupancy_iou(solved.occupancy, truth.occupancy(grid))
             report_metrics["chamfer_voxels"] = metrics.chamfer_voxels(vertices, faces, *truth.mesh(), grid.voxel_size)
+        if extra.get("flow", {}).get("formulation") == "height_field":
+            report_metrics.update(metrics.reference_depth_error(views, extra["flow"]["reference_cameras"][0],
+                                                                vertices, faces, dev))
         if voxels is not None:
             report_metrics.update(metrics.reprojection_colour_error(
                 views, depths, lambda points: carving.colours_at(points, grid, voxels), step=0.5 * grid.voxel_size))
@@ -194,6 +220,43 @@ def _space_carving(views, grid, dev, clock, hull_field, options):
     field_ = carving.surface_field(voxels.occupancy, hull_field.field if options.start == "hull" else None)
     solved = hull.HullField(field=field_, occupancy=voxels.occupancy, stats={})
     return solved, {"hull": hull_field.stats, "carved": voxels.report}, voxels
+
+
+def _graph_cut(views, grid, dev, clock, hull_field, options):
+    """Graph cut: the height-field passes of section IV when a plane separates the cameras from
+    the box (or when asked), else the volumetric graph around the visual hull."""
+    formulation = options.formulation
+    if formulation == "auto":
+        frame = graphcut.separating_frame(views, options.reference_cameras)
+        formulation = "volumetric" if frame is None else "height_field"
+    if formulation == "volumetric":
+        near = hull.check_box_in_view(views, grid)
+        with clock.stage("photo"):
+            pm = photo.photo_consistency(views, grid, hull_field.occupancy, dev, near)
+        with clock.stage("cut"):
+            occupancy, report = graphcut.volumetric_cut(pm.rho, hull_field.occupancy, options=options, device=dev)
+        field_ = carving.surface_field(occupancy, hull_field.field)
+        solved = hull.HullField(field=field_, occupancy=occupancy, stats={})
+        return solved, {"hull": hull_field.stats, "flow": report, "photo": pm.stats}, None
+    with clock.stage("photo"):
+        layout = graphcut.surface_layout(views, max(grid.shape), reference=options.reference_cameras)
+    with clock.stage("cut"):
+        passes = graphcut.height_field_surfaces(views, layout, dev, options=options, clock=clock)
+    if not passes:
+        raise InputError("graph_cut found no photo-consistent surface: no voxel's colours agree below "
+                         f"consistency_threshold={options.consistency_threshold} in {options.min_views}+ views")
+    occupancy = graphcut.occupancy_behind(grid, layout, passes)
+    solved = hull.HullField(field=np.where(occupancy, np.float32(-0.5), np.float32(0.5)), occupancy=occupancy,
+                            stats={})
+    vertices, faces, base = [], [], 0
+    for p in passes:
+        vertices.append(p.vertices)
+        faces.append(p.faces + base)
+        base += len(p.vertices)
+    report = {"formulation": "height_field", "reference_cameras": list(layout.reference_cameras),
+              "layout": list(layout.shape), "smoothing": options.smoothing, "passes": [p.report for p in passes]}
+    surface = (np.concatenate(vertices).astype(np.float32), np.concatenate(faces).astype(np.int32))
+    return solved, {"hull": hull_field.stats, "flow": report}, surface
 
 
 def _convex(views, grid, dev, clock, hull_field, popts, copts, rho):

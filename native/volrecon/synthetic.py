@@ -21,19 +21,22 @@ from .viewset import ViewSet
 wp = warp()
 wp.set_module_options({"enable_backward": False})
 
-SCENES = ("sphere", "torus", "cup", "relief")
+SCENES = ("sphere", "torus", "cup", "relief", "relief_occluded")
 _KIND = {name: i for i, name in enumerate(SCENES)}
 _BOXES = {
     "sphere": ((-0.6, -0.6, -0.6), (0.6, 0.6, 0.6)),
     "torus": ((-0.72, -0.72, -0.3), (0.72, 0.72, 0.3)),
     "cup": ((-0.55, -0.55, -0.45), (0.55, 0.55, 0.45)),
     "relief": ((-0.6, -0.6, -0.35), (0.6, 0.6, 0.3)),
+    "relief_occluded": ((-0.6, -0.6, -0.35), (0.6, 0.6, 0.6)),
 }
 # Constants of the shapes, shared by the kernel and numpy.
 SPHERE_R = 0.5
 TORUS_R, TORUS_r = 0.45, 0.18
 CUP_R, CUP_WALL, CUP_Z0, CUP_Z1, CUP_FLOOR = 0.45, 0.08, -0.35, 0.35, 0.08
 RELIEF_HALF, RELIEF_BOTTOM = 0.5, -0.25
+# relief_occluded: a bar floating over the relief, across x, hiding a strip of it from each camera.
+BAR_HX, BAR_HY, BAR_HZ, BAR_Z = 0.55, 0.07, 0.05, 0.5
 
 
 # ---------------------------------------------------------------- shapes (Warp)
@@ -67,7 +70,13 @@ def scene_sdf(kind: int, p: wp.vec3):
     # relief: a slab under a height field; 0.6 keeps sphere tracing safe on its slopes
     bx = wp.max(wp.abs(p[0]) - RELIEF_HALF, wp.abs(p[1]) - RELIEF_HALF)
     top = (p[2] - relief_height(p[0], p[1])) * 0.6
-    return wp.max(wp.max(bx, RELIEF_BOTTOM - p[2]), top)
+    slab = wp.max(wp.max(bx, RELIEF_BOTTOM - p[2]), top)
+    if kind == 3:
+        return slab
+    q = wp.vec3(wp.abs(p[0]) - BAR_HX, wp.abs(p[1]) - BAR_HY, wp.abs(p[2] - BAR_Z) - BAR_HZ)
+    outside = wp.length(wp.vec3(wp.max(q[0], 0.0), wp.max(q[1], 0.0), wp.max(q[2], 0.0)))
+    bar = outside + wp.min(wp.max(q[0], wp.max(q[1], q[2])), 0.0)
+    return wp.min(slab, bar)
 
 
 @wp.func
@@ -105,7 +114,7 @@ def raycast_scene(
     if disc > 0.0:
         tt = wp.max(-b - wp.sqrt(disc), 0.0)
         t_end = -b + wp.sqrt(disc)
-        for step in range(400):
+        for step in range(1000):  # grazing rays over the relief need many short steps
             pos = o + d * tt
             dist = scene_sdf(kind, pos)
             if dist < 1.0e-5:
@@ -157,11 +166,16 @@ def scene_sdf_np(name: str, p: np.ndarray) -> np.ndarray:
         outer = _capped_cylinder_np(p, CUP_R, CUP_Z0, CUP_Z1)
         inner = _capped_cylinder_np(p, CUP_R - CUP_WALL, CUP_Z0 + CUP_FLOOR, CUP_Z1 + 1.0)
         return np.maximum(outer, -inner)
-    if name == "relief":
+    if name in ("relief", "relief_occluded"):
         x, y, z = p[..., 0], p[..., 1], p[..., 2]
         h = 0.1 * np.sin(6 * x) * np.cos(5 * y) + 0.05 * np.sin(11 * x + 3 * y)
         bx = np.maximum(np.abs(x) - RELIEF_HALF, np.abs(y) - RELIEF_HALF)
-        return np.maximum(np.maximum(bx, RELIEF_BOTTOM - z), (z - h) * 0.6)
+        slab = np.maximum(np.maximum(bx, RELIEF_BOTTOM - z), (z - h) * 0.6)
+        if name == "relief":
+            return slab
+        q = np.stack([np.abs(x) - BAR_HX, np.abs(y) - BAR_HY, np.abs(z - BAR_Z) - BAR_HZ], axis=-1)
+        bar = np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0)
+        return np.minimum(slab, bar)
     raise InputError(f"unknown synthetic scene {name!r}; choose one of {', '.join(SCENES)}")
 
 
@@ -229,7 +243,7 @@ def make_scene(name: str = "sphere", *, views: int = 36, size: tuple[int, int] =
 
     Parameters
     ----------
-    name : {"sphere", "torus", "cup", "relief"}
+    name : {"sphere", "torus", "cup", "relief", "relief_occluded"}
     views : int
         Number of cameras.
     size : (width, height)
@@ -245,7 +259,7 @@ def make_scene(name: str = "sphere", *, views: int = 36, size: tuple[int, int] =
         raise InputError(f"a scene needs at least one view, got {views}")
     width, height = int(size[0]), int(size[1])
     dev = resolve_device(device)
-    centres = camera_ring(views, one_side=(name == "relief"))
+    centres = camera_ring(views, one_side=name.startswith("relief"))
     E = np.stack([look_at(c) for c in centres])
     f = focal_scale * width
     K = np.array([[f, 0, width / 2.0], [0, f, height / 2.0], [0, 0, 1.0]])
