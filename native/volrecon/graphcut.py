@@ -57,7 +57,7 @@ class GraphCutOptions:
     # tied to the sink, and towards the source either a ballooning term (``balloon`` per voxel
     # inside the hull) or a core (hull voxels deeper than ``core_voxels`` inside it).
     volumetric_source: str = "balloon"
-    balloon: float = 0.05
+    balloon: float = 0.3
     core_voxels: float = 4.0
 
     def validated(self) -> "GraphCutOptions":

@@ -161,8 +161,9 @@ def test_resolution_too_large_is_refused_with_the_number(sphere_views):
 def test_bad_method_device_and_resolution(sphere_views):
     with pytest.raises(vr.InputError, match="unknown method"):
         vr.reconstruct(sphere_views, method="nerf")
-    with pytest.raises(vr.InputError, match="not built yet"):
-        vr.reconstruct(sphere_views, method="graph_cut")
+    with pytest.raises(vr.InputError, match="needs the views' photos"):
+        vr.reconstruct(vr.ViewSet(K=sphere_views.K, world_to_cam=sphere_views.world_to_cam, masks=sphere_views.masks,
+                                  bbox=sphere_views.box_to_world), method="graph_cut")
     with pytest.raises(vr.InputError, match="unknown device"):
         vr.reconstruct(sphere_views, device="tpu")
     with pytest.raises(vr.InputError, match="resolution"):
