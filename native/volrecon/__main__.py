@@ -65,8 +65,14 @@ def _bench(args) -> int:
         options = {} if args.threshold is None else {"threshold": args.threshold}
         records = bench.run_space_carving(devices=devices, resolutions=resolutions, views=args.views, size=size,
                                           scene=args.scene or "cup", cube=args.cube, **options)
+    elif args.method == "graph_cut":
+        counts = [int(c) for c in args.camera_counts.split(",")] if args.camera_counts else []
+        records = bench.run_graph_cut(devices=devices, resolutions=resolutions, views=args.views, size=size,
+                                      scene=args.scene or "relief", camera_counts=counts,
+                                      maxflow_resolution=args.maxflow_resolution)
     else:
-        raise SystemExit(f"bench --method must be visual_hull, convex, fig10 or space_carving, got {args.method!r}")
+        raise SystemExit(f"bench --method must be visual_hull, convex, fig10, space_carving or graph_cut, "
+                         f"got {args.method!r}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(records, indent=1))
@@ -96,7 +102,10 @@ def main(argv=None) -> int:
     b.add_argument("--size", default="1024x768")
     b.add_argument("--scene", default=None, help="synthetic scene (default: sphere; cup for convex and space_carving)")
     b.add_argument("--method", default="visual_hull",
-                   help="visual_hull, convex, fig10 (epsilon_p vs p) or space_carving")
+                   help="visual_hull, convex, fig10 (epsilon_p vs p), space_carving or graph_cut")
+    b.add_argument("--camera-counts", default=None, help="graph_cut: view counts to compare, e.g. 5,10,20 (Fig. 15)")
+    b.add_argument("--maxflow-resolution", type=int, default=None,
+                   help="graph_cut: also cut one relief graph at this layout resolution with each engine")
     b.add_argument("--cube", action="store_true",
                    help="space_carving: grow the box to a cube, so --resolutions N lays N^3 voxels")
     b.add_argument("--threshold", type=float, default=None, help="space_carving: the colour threshold")

@@ -366,3 +366,91 @@ def run_space_carving(devices=("auto",), resolutions=(128,), views: int = 36, si
             rec["scene"] = scene
             records.append(rec)
     return records
+
+
+def bench_maxflow(views, resolution: int, device: str, *, engines=("bk", "push_relabel")) -> dict:
+    """The convex height-field graph of one relief pass (the layout at ``resolution``), cut by each
+    engine on the same graph: graph build, the engine's own build and the cut, and the flows."""
+    from . import graphcut as gc
+    from .maxflow import min_cut
+    from .surface_graph import height_field_graph
+
+    dev = resolve_device(device)
+    layout = gc.surface_layout(views, resolution)
+    t0 = time.perf_counter()
+    cons = gc.layout_consistency(views, layout, dev)
+    terms, domain, _, _ = gc.column_terms(cons, gc.GraphCutOptions())
+    consistency_s = time.perf_counter() - t0
+    engines_out = {}
+    for engine in engines:
+        before = host_peak_bytes()
+        t0 = time.perf_counter()
+        graph = height_field_graph(terms)
+        graph_s = time.perf_counter() - t0
+        cut = min_cut(graph, engine=engine, device=dev)
+        engines_out[engine] = {"graph_seconds": graph_s, **{f"{k}_seconds": v for k, v in cut.seconds.items()},
+                               "build_and_cut_seconds": graph_s + sum(cut.seconds.values()), "flow": cut.flow,
+                               "host_peak_bytes": host_peak_bytes(), "host_peak_rise_bytes": host_peak_bytes() - before,
+                               "device_peak_bytes": device_peak_bytes(dev) if engine == "push_relabel" else 0,
+                               "report": cut.report}
+        del graph, cut
+    nodes = 5 * layout.shape[0] * layout.shape[1] * (layout.shape[2] + 1)
+    return {"method": "graph_cut_maxflow", "device": dev.description, "grid": list(layout.shape), "views": len(views),
+            "image_size": views.image_sizes[0], "seconds": {"consistency": consistency_s,
+                                                            **{e: r["build_and_cut_seconds"] for e, r in engines_out.items()}},
+            "voxels": int(np.prod(layout.shape)), "nodes": nodes, "domain_columns": int(domain.sum()),
+            "engines": engines_out, "commit": _commit(), "date": datetime.date.today().isoformat(),
+            "peak_memory_bytes": {"host": host_peak_bytes(), "device": device_peak_bytes(dev)},
+            "baseline": {"paper": "1-10 M voxels: about 15 min for the cut plus 5 min for consistency, 300-700 MB, "
+                                  "Xeon 2.4 GHz"}}
+
+
+def bench_graph_cut(views, resolution: int, device: str, **options) -> dict:
+    """One graph_cut run through ``reconstruct`` (kernels compiled beforehand on 16 voxels)."""
+    from .reconstruct import reconstruct
+
+    reconstruct(views, method="graph_cut", resolution=16, device=device, **options)
+    run = reconstruct(views, method="graph_cut", resolution=resolution, device=device, **options)
+    r = run.report
+    extra = {}
+    if r["flow"]["formulation"] == "volumetric":
+        hull_run = reconstruct(views, method="visual_hull", resolution=resolution, device=device, colors=False)
+        extra["baseline"] = {"visual_hull": {k: hull_run.report["metrics"].get(k) for k in ("iou", "chamfer_voxels")}}
+    flow = {k: v for k, v in r["flow"].items() if k != "passes"}
+    flow["passes"] = [{k: v for k, v in p.items() if k != "cut_seconds"} for p in r["flow"].get("passes", [])]
+    return _record("graph_cut", resolve_device(device), make_grid(views.box_to_world, resolution), views, r["seconds"],
+                   flow=flow, metrics={k: v for k, v in r["metrics"].items() if not k.endswith("per_view")},
+                   options=options, **extra)
+
+
+def run_graph_cut(devices=("auto",), resolutions=(64,), views: int = 12, size=(320, 240), scene: str = "relief",
+                  camera_counts=(), maxflow_resolution: int | None = None) -> list[dict]:
+    """The graph-cut bench: quality per resolution, the camera-count study (Fig. 15), and both
+    max-flow engines on one relief graph."""
+    from .synthetic import make_scene
+
+    records = []
+    for device in devices:
+        counts = list(camera_counts) or [views]
+        for n in counts:
+            vs = make_scene(scene, views=n, size=size, device=device)
+            for res in resolutions:
+                rec = bench_graph_cut(vs, res, device)
+                m, s = rec["metrics"], rec["seconds"]
+                quality = (f"depth error at {m.get('depth_reference_view')}: median {m.get('depth_median_pixels', float('nan')):.3f} px, "
+                           f"RMS {m.get('depth_rms_pixels', float('nan')):.2f} px, coverage {m.get('depth_coverage', 0):.2f}"
+                           if "depth_rms_pixels" in m else
+                           f"IoU {m.get('iou', float('nan')):.3f} (hull {rec.get('baseline', {}).get('visual_hull', {}).get('iou') or float('nan'):.3f})")
+                print(f"{rec['device']:<32} {res:>4} {scene} {n} views {size[0]}x{size[1]}: cut stage {s.get('cut', 0):.2f} s, "
+                      f"total {s['total']:.2f} s; {quality}", flush=True)
+                rec["scene"] = scene
+                records.append(rec)
+        if maxflow_resolution:
+            vs = make_scene(scene, views=views, size=size, device=device)
+            rec = bench_maxflow(vs, maxflow_resolution, device,
+                                engines=("bk", "push_relabel") if resolve_device(device).is_cuda else ("bk",))
+            line = ", ".join(f"{e} {r['build_and_cut_seconds']:.2f} s (flow {r['flow']:.6g})" for e, r in rec["engines"].items())
+            print(f"{rec['device']:<32} maxflow on {rec['grid']} ({rec['voxels'] / 1e6:.1f} M voxels, {rec['nodes'] / 1e6:.1f} M "
+                  f"nodes): consistency {rec['seconds']['consistency']:.2f} s; build + cut: {line}", flush=True)
+            records.append(rec)
+    return records
