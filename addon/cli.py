@@ -18,7 +18,11 @@ from . import scene_io
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="volrecon", description="Reconstruct a mesh from a .blend's cameras")
     p.add_argument("blend", nargs="?", help=".blend to open (default: the one Blender has open)")
-    p.add_argument("--method", default="visual_hull", choices=["visual_hull", "convex", "space_carving"])
+    p.add_argument("--method", default="visual_hull", choices=["visual_hull", "convex", "space_carving", "graph_cut"])
+    p.add_argument("--formulation", default="auto", choices=["auto", "height_field", "volumetric"],
+                   help="graph_cut: open height field (cameras on one side) or closed volumetric surface")
+    p.add_argument("--reference-cameras", default=None,
+                   help="graph_cut: two camera names, comma-separated, that set the layout (default: the farthest pair)")
     p.add_argument("--projection", default="euclidean", choices=["euclidean", "iterative"],
                    help="convex: how the silhouette constraints are kept")
     p.add_argument("--resolution", type=int, default=128)
@@ -40,8 +44,16 @@ def run(argv) -> int:
     scene = bpy.context.scene
     settings = getattr(scene, "volrecon", None)
     box = args.box or (settings.box.name if settings is not None and settings.box else None)
+    reference = None
+    if args.reference_cameras:
+        reference = tuple(n.strip() for n in args.reference_cameras.split(","))
+        if len(reference) != 2:
+            print(f"volrecon: error: --reference-cameras needs two camera names, got {args.reference_cameras!r}",
+                  file=sys.stderr)
+            return 2
     options = scene_io.Options(method=args.method, projection=args.projection, resolution=args.resolution, device=args.device,
-                               source=args.source, folder=args.folder, mask_mode=args.mask_mode, box=box)
+                               source=args.source, folder=args.folder, mask_mode=args.mask_mode, box=box,
+                               graph_cut_formulation=args.formulation, reference_cameras=reference)
     try:
         result = scene_io.solve_scene(scene, options)
     except vr.InputError as exc:

@@ -23,6 +23,11 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
             layout.prop(s, "carving_threshold")
             layout.prop(s, "carving_start")
             layout.prop(s, "voxels")
+        elif s.method == "graph_cut":
+            layout.prop(s, "graph_cut_formulation")
+            layout.prop(s, "graph_cut_smoothing")
+            layout.prop(s, "reference_a")
+            layout.prop(s, "reference_b")
         layout.prop(s, "resolution")
         layout.prop(s, "box")
         layout.prop(s, "device")

@@ -8,6 +8,17 @@ METHOD_ITEMS = [
      "recovers concavities the silhouettes miss"),
     ("space_carving", "Space Carving", "The photo hull (Kutulakos & Seitz): carves every voxel whose colours "
      "disagree between the cameras that see it; a coloured model with no smoothing"),
+    ("graph_cut", "Graph Cut", "Globally minimal surface by an exact min-cut (Paris, Sillion & Quan): for cameras "
+     "on one side (a wall, a face, a short sweep), or around the object through a volumetric graph"),
+]
+FORMULATION_ITEMS = [
+    ("auto", "Auto", "Height field when every camera is on one side of the box, volumetric otherwise"),
+    ("height_field", "Height Field", "Open surface seen from one side, reconstructed front to back in passes"),
+    ("volumetric", "Volumetric", "Closed surface around the object, inside its visual hull"),
+]
+SMOOTHING_ITEMS = [
+    ("convex", "Convex", "Smooth slopes without spurious steps (the paper's convex term)"),
+    ("linear", "Linear", "The plain first graph: slopes may come out as staircases"),
 ]
 CARVING_START_ITEMS = [
     ("hull", "Visual Hull", "Carve the visual hull (the masks are used)"),
@@ -39,6 +50,10 @@ def _is_mesh(self, obj):
     return obj.type == "MESH"
 
 
+def _is_camera(self, obj):
+    return obj.type == "CAMERA"
+
+
 class VOLRECON_PG_settings(bpy.types.PropertyGroup):
     method: bpy.props.EnumProperty(name="Method", items=METHOD_ITEMS, default="visual_hull")
     projection: bpy.props.EnumProperty(name="Projection", items=PROJECTION_ITEMS, default="euclidean",
@@ -48,6 +63,14 @@ class VOLRECON_PG_settings(bpy.types.PropertyGroup):
         description="Space Carving: a voxel whose colours differ by more than this standard deviation "
                     "(per channel, 0-1) between the cameras that see it is carved")
     carving_start: bpy.props.EnumProperty(name="Start", items=CARVING_START_ITEMS, default="hull")
+    graph_cut_formulation: bpy.props.EnumProperty(name="Formulation", items=FORMULATION_ITEMS, default="auto")
+    graph_cut_smoothing: bpy.props.EnumProperty(name="Smoothing", items=SMOOTHING_ITEMS, default="convex")
+    reference_a: bpy.props.PointerProperty(
+        name="Reference A", type=bpy.types.Object, poll=_is_camera,
+        description="Graph Cut: one of the two cameras that set the voxel layout (empty: the two farthest apart)")
+    reference_b: bpy.props.PointerProperty(
+        name="Reference B", type=bpy.types.Object, poll=_is_camera,
+        description="Graph Cut: the other reference camera (empty: the two farthest apart)")
     voxels: bpy.props.EnumProperty(name="Voxels", items=VOXEL_ITEMS, default="NONE",
                                    description="Space Carving: also show the coloured voxels for inspection")
     resolution: bpy.props.IntProperty(name="Resolution", description="Voxels along the box's longest side",

@@ -34,6 +34,9 @@ class Options:
     carving_threshold: float = 0.15  # space_carving only
     carving_start: str = "hull"  # space_carving only
     voxels: str = "NONE"  # space_carving: also show the coloured surface voxels as POINTS or CUBES
+    graph_cut_formulation: str = "auto"  # graph_cut only
+    graph_cut_smoothing: str = "convex"  # graph_cut only
+    reference_cameras: tuple[str, str] | None = None  # graph_cut: camera names; None chooses the farthest pair
     resolution: int = 128
     device: str = "auto"
     source: str = "RENDER"
@@ -46,8 +49,11 @@ class Options:
 
     @classmethod
     def from_settings(cls, s) -> "Options":
+        reference = (s.reference_a.name, s.reference_b.name) if s.reference_a and s.reference_b else None
         return cls(method=s.method, projection=s.projection, carving_threshold=s.carving_threshold,
-                   carving_start=s.carving_start, voxels=s.voxels, resolution=s.resolution, device=s.device,
+                   carving_start=s.carving_start, voxels=s.voxels, graph_cut_formulation=s.graph_cut_formulation,
+                   graph_cut_smoothing=s.graph_cut_smoothing, reference_cameras=reference,
+                   resolution=s.resolution, device=s.device,
                    source=s.source,
                    selected_only=s.selected_only, folder=bpy.path.abspath(s.folder), mask_mode=s.mask_mode,
                    threshold=s.threshold, dilate=s.dilate, box=s.box.name if s.box else None)
@@ -335,6 +341,14 @@ def solve_views(views: vr.ViewSet, options: Options, *, progress=None, cancel=No
         method_options = {"projection": options.projection}
     elif options.method == "space_carving":
         method_options = {"threshold": options.carving_threshold, "start": options.carving_start}
+    elif options.method == "graph_cut":
+        method_options = {"formulation": options.graph_cut_formulation, "smoothing": options.graph_cut_smoothing}
+        if options.reference_cameras is not None:
+            names = list(views.names)
+            missing = [n for n in options.reference_cameras if n not in names]
+            if missing:
+                raise vr.InputError(f"reference camera {missing[0]!r} is not among the views ({', '.join(names)})")
+            method_options["reference_cameras"] = tuple(names.index(n) for n in options.reference_cameras)
     return vr.reconstruct(views, method=options.method, resolution=options.resolution, device=options.device,
                           progress=progress, cancel=cancel, **method_options)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+from dataclasses import replace
 import os
 import subprocess
 import time
@@ -379,7 +380,9 @@ def bench_maxflow(views, resolution: int, device: str, *, engines=("bk", "push_r
     layout = gc.surface_layout(views, resolution)
     t0 = time.perf_counter()
     cons = gc.layout_consistency(views, layout, dev)
-    terms, domain, _, _ = gc.column_terms(cons, gc.GraphCutOptions())
+    terms, domain, _, _, run = gc.column_terms(cons, gc.GraphCutOptions())
+    depths = np.flatnonzero(run.any(axis=(0, 1)))  # the crop a pass makes: the runs' depths
+    terms = replace(terms, consistency=terms.consistency[:, :, depths[0]:depths[-1] + 1])
     consistency_s = time.perf_counter() - t0
     engines_out = {}
     for engine in engines:
@@ -394,11 +397,13 @@ def bench_maxflow(views, resolution: int, device: str, *, engines=("bk", "push_r
                                "device_peak_bytes": device_peak_bytes(dev) if engine == "push_relabel" else 0,
                                "report": cut.report}
         del graph, cut
-    nodes = 5 * layout.shape[0] * layout.shape[1] * (layout.shape[2] + 1)
-    return {"method": "graph_cut_maxflow", "device": dev.description, "grid": list(layout.shape), "views": len(views),
+    shape = np.shape(terms.consistency)
+    nodes = 5 * shape[0] * shape[1] * (shape[2] + 1)
+    return {"method": "graph_cut_maxflow", "device": dev.description, "grid": list(shape), "layout": list(layout.shape),
+            "views": len(views),
             "image_size": views.image_sizes[0], "seconds": {"consistency": consistency_s,
                                                             **{e: r["build_and_cut_seconds"] for e, r in engines_out.items()}},
-            "voxels": int(np.prod(layout.shape)), "nodes": nodes, "domain_columns": int(domain.sum()),
+            "voxels": int(np.prod(shape)), "nodes": nodes, "domain_columns": int(domain.sum()),
             "engines": engines_out, "commit": _commit(), "date": datetime.date.today().isoformat(),
             "peak_memory_bytes": {"host": host_peak_bytes(), "device": device_peak_bytes(dev)},
             "baseline": {"paper": "1-10 M voxels: about 15 min for the cut plus 5 min for consistency, 300-700 MB, "

@@ -23,7 +23,7 @@ curvature PDE (8), which does not diffuse across the located discontinuities.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -54,10 +54,12 @@ class GraphCutOptions:
     smoothing_iterations: int = 15  # PDE (8) steps; 0 keeps the staircase of the discrete cut
     engine: str = "auto"
     # The volumetric formulation (cameras all around): n-links rho dA, outside the visual hull
-    # tied to the sink, and towards the source either a ballooning term (``balloon`` per voxel
-    # inside the hull) or a core (hull voxels deeper than ``core_voxels`` inside it).
+    # tied to the sink, and towards the source either a ballooning term or a core (hull voxels
+    # deeper than ``core_voxels`` inside it). ``balloon`` is relative to the hull: each hull voxel
+    # gets balloon * (hull faces / hull voxels), so emptying the hull saves balloon times its
+    # area, whatever the resolution; above 1 the result is never empty (rho <= 1).
     volumetric_source: str = "balloon"
-    balloon: float = 0.3
+    balloon: float = 1.5
     core_voxels: float = 4.0
 
     def validated(self) -> "GraphCutOptions":
@@ -371,7 +373,7 @@ def column_terms(cons: LayoutConsistency, options: GraphCutOptions):
     a, b = float(options.smoothing_strength), float(options.smoothing_strength) * float(options.convex_weight)
     terms = HeightFieldTerms(consistency=z_cap, alpha_x=a * chi_x, alpha_y=a * chi_y, beta_x=b * chi_x,
                              beta_y=b * chi_y)
-    return terms, domain, colour, (chi_x, chi_y)
+    return terms, domain, colour, (chi_x, chi_y), run
 
 
 # ---------------------------------------------------------------- post-process: the PDE (8)
@@ -481,11 +483,17 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
         if clock is not None:
             clock.check_cancel()
         cons = layout_consistency(views, layout, device, occluded=occluded, min_views=options.min_views)
-        terms, domain, _, chi = column_terms(cons, options)
+        terms, domain, _, chi, run = column_terms(cons, options)
         if domain.sum() < max(1, options.min_domain_fraction * columns):
             break
-        f, cut = solve_height_field(terms, smoothing=options.smoothing, engine=options.engine, device=device)
-        energy = functional(terms, f, smoothing=options.smoothing)
+        # The cut stays in the consistent runs (condition 1 of III-B): the graph needs only the
+        # depths they span.
+        depths = np.flatnonzero(run.any(axis=(0, 1)))
+        k_lo, k_hi = (int(depths[0]), int(depths[-1]) + 1) if len(depths) else (0, layout.shape[2])
+        cropped = replace(terms, consistency=terms.consistency[:, :, k_lo:k_hi])
+        f, cut = solve_height_field(cropped, smoothing=options.smoothing, engine=options.engine, device=device)
+        energy = functional(cropped, f, smoothing=options.smoothing)
+        f = f + k_lo
         # A surface is an object when its voxels agree clearly (the hysteresis level of the runs);
         # what later passes find with a poorer mean is what was seen only at grazing angles
         # (the sides of the objects in front), not an object behind them.
@@ -496,7 +504,7 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
         vertices, faces = height_field_mesh(layout, smooth, domain, *chi)
         passes.append(SurfacePass(height=smooth, cut_height=f, domain=domain, chi=chi, vertices=vertices, faces=faces,
                                   report={"domain_columns": int(domain.sum()), "flow": cut.flow, "engine": cut.engine,
-                                          "mean_consistency": mean_c,
+                                          "mean_consistency": mean_c, "depth_range": [k_lo, k_hi],
                                           "energy": energy, "cut_seconds": cut.seconds,
                                           "consistent_voxels": int(np.count_nonzero(cons.c < options.consistency_threshold)),
                                           "discontinuity_pairs": int(np.count_nonzero(domain) * 2
@@ -520,9 +528,9 @@ def volumetric_cut(rho: np.ndarray, hull_occupancy: np.ndarray, *, options: Grap
 
     Nodes are voxels; each 6-neighbour pair is joined by the mean rho of its two voxels (the
     face's area is one voxel face), so the cut runs where the photos agree. Voxels outside the
-    visual hull are tied to the sink. Towards the source, ``balloon`` ties every hull voxel with
-    that capacity (an inflating pressure against the surface's cost), or ``core`` ties the hull
-    voxels deeper than ``core_voxels`` inside it.
+    visual hull are tied to the sink. Towards the source, ``balloon`` ties every hull voxel (an
+    inflating pressure against the surface's cost, relative to the hull's area per voxel), or
+    ``core`` ties the hull voxels deeper than ``core_voxels`` inside it.
 
     Returns
     -------
@@ -540,7 +548,9 @@ def volumetric_cut(rho: np.ndarray, hull_occupancy: np.ndarray, *, options: Grap
     source = np.zeros((1,) + shape)
     sink = np.where(hull_occ, 0.0, np.inf)[None]
     if options.volumetric_source == "balloon":
-        source[0] = np.where(hull_occ, float(options.balloon), 0.0)
+        faces = sum(int(np.count_nonzero(np.diff(hull_occ, axis=a, prepend=False, append=False))) for a in range(3))
+        per_voxel = float(options.balloon) * faces / max(int(hull_occ.sum()), 1)
+        source[0] = np.where(hull_occ, per_voxel, 0.0)
     else:
         depth = distance_transform_edt(hull_occ)
         core = depth > float(options.core_voxels)
@@ -559,6 +569,7 @@ def volumetric_cut(rho: np.ndarray, hull_occupancy: np.ndarray, *, options: Grap
               "hull_voxels": int(hull_occ.sum())}
     if options.volumetric_source == "balloon":
         report["balloon"] = float(options.balloon)
+        report["balloon_per_voxel"] = per_voxel
     else:
         report["core_voxels"] = float(options.core_voxels)
     return occupancy, report

@@ -236,14 +236,22 @@ def _bk(graph: GridGraph) -> MinCut:
 
     t0 = time.perf_counter()
     infinite = _finite_total(graph) * 2 + 1  # larger than any finite cut
-    tails, heads, caps = _arc_list(graph)
-    caps = np.where(np.isfinite(caps), caps, infinite)
     n = graph.num_nodes
-    terminal = tails >= n
-    terminal |= heads >= n
-    g = pymaxflow.Graph[float](n, int(np.count_nonzero(~terminal)))
+    ids = np.arange(n, dtype=np.int64).reshape((graph.channels,) + tuple(graph.grid_shape))
+    g = pymaxflow.Graph[float](n, sum(int(np.prod(graph.grid_shape)) for _ in graph.edges))
     nodes = g.add_nodes(n)
-    g.add_edges(tails[~terminal], heads[~terminal], caps[~terminal], np.zeros(np.count_nonzero(~terminal)))
+    arcs = 0
+    # One edge set at a time, zero pairs left out: the arrays of all of them at once would
+    # outweigh the graph itself.
+    for e in graph.edges:
+        tail_sl, head_sl = _overlap(e.offset, graph.grid_shape)
+        cap, rev = e.capacity[tail_sl].ravel(), e.reverse[tail_sl].ravel()
+        keep = (cap > 0) | (rev > 0)
+        if not keep.any():
+            continue
+        g.add_edges(ids[e.tail][tail_sl].ravel()[keep], ids[e.head][head_sl].ravel()[keep],
+                    np.where(np.isfinite(cap[keep]), cap[keep], infinite), np.where(np.isfinite(rev[keep]), rev[keep], infinite))
+        arcs += 2 * int(keep.sum())
     src = np.where(np.isfinite(graph.source), graph.source, infinite).ravel()
     snk = np.where(np.isfinite(graph.sink), graph.sink, infinite).ravel()
     g.add_grid_tedges(nodes, src, snk)
@@ -253,7 +261,7 @@ def _bk(graph: GridGraph) -> MinCut:
     sink_side = g.get_grid_segments(nodes)
     source_side = ~np.asarray(sink_side, dtype=bool).reshape((graph.channels,) + tuple(graph.grid_shape))
     return MinCut(flow=flow, source_side=source_side, engine="bk",
-                  seconds={"build": t1 - t0, "cut": t2 - t1}, report={"arcs": int(len(caps))})
+                  seconds={"build": t1 - t0, "cut": t2 - t1}, report={"arcs": arcs})
 
 
 # ---------------------------------------------------------------- push-relabel

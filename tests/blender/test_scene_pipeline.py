@@ -235,3 +235,38 @@ def test_space_carving_from_the_panel_lands_coloured(empty_scene):
     # Running again replaces both objects' meshes rather than adding objects.
     assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}
     assert s.result == obj and s.voxel_result == cubes
+
+
+def test_graph_cut_from_the_panel_chooses_and_takes_reference_cameras(empty_scene):
+    """Cameras on the upper side only: Graph Cut lays its height field from the two farthest
+    cameras by itself, takes the two the user names instead, and lands its mesh like the others."""
+    scene = scenes.build("sphere", cameras=16, size=(160, 120), samples=4)
+    upper = [o for o in scene.objects if o.type == "CAMERA" and o.matrix_world.translation.z > 1.5]
+    assert len(upper) >= 6
+    for o in scene.objects:
+        o.select_set(o in upper)
+    s = scene.volrecon
+    s.method, s.resolution, s.selected_only = "graph_cut", 40, True
+    assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}
+    obj = s.result
+    report = json.loads(obj[scene_io.REPORT_KEY])
+    flow = report["flow"]
+    assert report["method"] == "graph_cut" and flow["formulation"] == "height_field"
+    names = [c.name for c in sorted(upper, key=lambda c: c.name)]
+    auto = flow["reference_cameras"]
+    assert len(set(auto)) == 2 and obj.users_collection[0].name == "Reconstructions" and len(obj.data.polygons) > 100
+    s.reference_a, s.reference_b = scene.objects[names[0]], scene.objects[names[1]]
+    assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}
+    chosen = json.loads(s.result[scene_io.REPORT_KEY])["flow"]["reference_cameras"]
+    assert chosen == [0, 1] and chosen != auto and s.result == obj
+
+
+def test_graph_cut_height_field_around_the_object_is_refused(empty_scene):
+    scene = scenes.build("sphere", cameras=8, size=(96, 72), samples=1)
+    before = snapshot(scene)
+    with pytest.raises(vr.InputError, match="no plane separates"):
+        _run(scene, box="Reconstruction Box", method="graph_cut", graph_cut_formulation="height_field", resolution=24)
+    assert snapshot(scene) == before
+    obj, report = scene_io.reconstruct_scene(scene, scene_io.Options(method="graph_cut", resolution=24,
+                                                                     box="Reconstruction Box"))
+    assert report["flow"]["formulation"] == "volumetric"
