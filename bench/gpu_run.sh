@@ -43,6 +43,18 @@ elif [ "${1:-bench}" = carving ]; then
     timeout 120 python3 -m volrecon bench --method space_carving --device cuda:0 --resolutions 368 --views 16 \
         --size 640x480 --threshold "$th" --json "$OUT/bench_carving_368_$th.json" 2>&1 | quiet
   done
+elif [ "${1:-bench}" = graphcut ]; then
+  # Graph cut: max-flow, graph and pipeline tests on CUDA, the relief's depth error, the camera study,
+  # both engines on one ~8 M-voxel relief graph, the cup through the volumetric graph.
+  timeout 200 python3 -m pytest tests/solver/test_maxflow.py tests/solver/test_surface_graph.py tests/solver/test_graphcut.py \
+      -q -p no:cacheprovider > "$OUT/tests_graphcut_gpu.log" 2>&1
+  tail -4 "$OUT/tests_graphcut_gpu.log"
+  timeout 200 python3 -m volrecon bench --method graph_cut --device cuda:0 --resolutions 128,256 --views 12 --size 640x480 \
+      --maxflow-resolution "${MAXFLOW_RES:-284}" --json "$OUT/bench_graphcut.json" 2>&1 | quiet
+  timeout 120 python3 -m volrecon bench --method graph_cut --device cuda:0 --resolutions 128 --camera-counts 5,10,20 \
+      --size 640x480 --json "$OUT/bench_graphcut_cameras.json" 2>&1 | quiet
+  timeout 100 python3 -m volrecon bench --method graph_cut --scene cup --device cuda:0 --resolutions 128 --views 36 \
+      --size 1024x768 --json "$OUT/bench_graphcut_cup.json" 2>&1 | quiet
 else
   timeout "${TEST_SECONDS:-360}" python3 -m pytest tests/solver -q -p no:cacheprovider 2>&1 > "$OUT/tests_gpu.log"
   tail -15 "$OUT/tests_gpu.log"
