@@ -205,8 +205,10 @@ def reference_depth_error(views: ViewSet, reference: int, vertices: np.ndarray, 
     Returns
     -------
     dict
-        ``depth_rms_pixels``, ``depth_median_pixels``, ``depth_rms_world``, ``depth_coverage``
-        (share of the view's object pixels the surface covers); empty without ground truth.
+        ``depth_rms_pixels``, ``depth_median_pixels``, ``depth_p90_pixels``, ``depth_within_1px``
+        (share of the compared pixels off by less than one), ``depth_rms_world``,
+        ``depth_coverage`` (share of the view's object pixels the surface covers); empty
+        without ground truth.
     """
     from .mesh import depth_buffers
 
@@ -225,6 +227,8 @@ def reference_depth_error(views: ViewSet, reference: int, vertices: np.ndarray, 
     pixels = np.abs(diff) * focal / want[both]
     return {"depth_rms_pixels": float(np.sqrt(np.mean(pixels ** 2))),
             "depth_median_pixels": float(np.median(pixels)),
+            "depth_p90_pixels": float(np.percentile(pixels, 90)),
+            "depth_within_1px": float(np.mean(pixels < 1.0)),
             "depth_rms_world": float(np.sqrt(np.mean(diff ** 2))),
             "depth_coverage": float(both.sum() / max(obj.sum(), 1)),
             "depth_reference_view": views.view_name(reference)}
