@@ -78,6 +78,20 @@ def lowest_residual_neighbour(g: FlowGraph, n: int, height: wp.array(dtype=wp.in
 # ---------------------------------------------------------------- push and relabel
 
 
+@wp.func
+def push_along(residual: wp.array2d(dtype=wp.int64), reverse: wp.array2d(dtype=wp.int64), e: int, at: int,
+               head: int, h: int, left: wp.int64, height: wp.array(dtype=wp.int32), excess: wp.array(dtype=wp.int64)):
+    """Push what the arc (edge set e, stored at voxel ``at``) admits towards ``head``; returns the amount."""
+    r = residual[e, at]
+    if r > wp.int64(0) and height[head] == h - 1:
+        d = wp.min(left, r)
+        residual[e, at] = r - d
+        reverse[e, at] = reverse[e, at] + d
+        wp.atomic_add(excess, head, d)
+        return d
+    return wp.int64(0)
+
+
 @wp.kernel
 def push(g: FlowGraph, height: wp.array(dtype=wp.int32), excess: wp.array(dtype=wp.int64),
          sink_flow: wp.array(dtype=wp.int64)):
@@ -98,25 +112,13 @@ def push(g: FlowGraph, height: wp.array(dtype=wp.int32), excess: wp.array(dtype=
         if left > wp.int64(0) and g.tail[e] == c:
             w = shifted_voxel(v, g.offset[e], g.dims)
             if w >= 0:
-                m = g.head[e] * g.num_voxels + w
-                r = g.forward[e, v]
-                if r > wp.int64(0) and height[m] == h - 1:
-                    d = wp.min(left, r)
-                    g.forward[e, v] = r - d
-                    g.backward[e, v] = g.backward[e, v] + d
-                    wp.atomic_add(excess, m, d)
-                    left = left - d
+                left = left - push_along(g.forward, g.backward, e, v, g.head[e] * g.num_voxels + w, h, left,
+                                         height, excess)
         if left > wp.int64(0) and g.head[e] == c:
             w = shifted_voxel(v, -g.offset[e], g.dims)
             if w >= 0:
-                m = g.tail[e] * g.num_voxels + w
-                r = g.backward[e, w]
-                if r > wp.int64(0) and height[m] == h - 1:
-                    d = wp.min(left, r)
-                    g.backward[e, w] = r - d
-                    g.forward[e, w] = g.forward[e, w] + d
-                    wp.atomic_add(excess, m, d)
-                    left = left - d
+                left = left - push_along(g.backward, g.forward, e, w, g.tail[e] * g.num_voxels + w, h, left,
+                                         height, excess)
     if left != held:
         wp.atomic_add(excess, n, left - held)
 
