@@ -491,7 +491,8 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
         depths = np.flatnonzero(run.any(axis=(0, 1)))
         k_lo, k_hi = (int(depths[0]), int(depths[-1]) + 1) if len(depths) else (0, layout.shape[2])
         cropped = replace(terms, consistency=terms.consistency[:, :, k_lo:k_hi])
-        f, cut = solve_height_field(cropped, smoothing=options.smoothing, engine=options.engine, device=device)
+        f, cut = solve_height_field(cropped, smoothing=options.smoothing, engine=options.engine, device=device,
+                                    check_cancel=clock.check_cancel if clock is not None else None)
         energy = functional(cropped, f, smoothing=options.smoothing)
         f = f + k_lo
         # A surface is an object when its voxels agree clearly (the hysteresis level of the runs);
@@ -523,7 +524,8 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
 # ---------------------------------------------------------------- closed objects: the volumetric graph
 
 
-def volumetric_cut(rho: np.ndarray, hull_occupancy: np.ndarray, *, options: GraphCutOptions, device: Device):
+def volumetric_cut(rho: np.ndarray, hull_occupancy: np.ndarray, *, options: GraphCutOptions, device: Device,
+                   clock=None):
     """The minimal rho-weighted surface around the object, for cameras all around it.
 
     Nodes are voxels; each 6-neighbour pair is joined by the mean rho of its two voxels (the
@@ -562,7 +564,8 @@ def volumetric_cut(rho: np.ndarray, hull_occupancy: np.ndarray, *, options: Grap
     for axis in range(3):
         offset = tuple(int(a == axis) for a in range(3))
         g.add_edges(0, 0, offset, 0.5 * (rho + np.roll(rho, -1, axis=axis)))
-    cut = min_cut(g, engine=options.engine, device=device)
+    cut = min_cut(g, engine=options.engine, device=device,
+                  check_cancel=clock.check_cancel if clock is not None else None)
     occupancy = cut.source_side[0] & hull_occ
     report = {"formulation": "volumetric", "source": options.volumetric_source, "flow": cut.flow,
               "engine": cut.engine, "cut_seconds": cut.seconds, "kept_voxels": int(occupancy.sum()),

@@ -131,7 +131,7 @@ class MinCut:
 # ---------------------------------------------------------------- the public entry
 
 
-def min_cut(graph: GridGraph, *, engine: str = "auto", device: str | Device = "auto") -> MinCut:
+def min_cut(graph: GridGraph, *, engine: str = "auto", device: str | Device = "auto", check_cancel=None) -> MinCut:
     """Maximum flow and minimum cut of ``graph``.
 
     Parameters
@@ -142,6 +142,9 @@ def min_cut(graph: GridGraph, *, engine: str = "auto", device: str | Device = "a
         "auto": push-relabel on a GPU, Boykov-Kolmogorov on the CPU (what measured faster).
     device : str or Device
         Where push-relabel runs ("auto", "cpu", "cuda:0").
+    check_cancel : callable, optional
+        Called between push-relabel's global relabels; it raises to stop the run (BK runs
+        uninterrupted in C++).
 
     Returns
     -------
@@ -158,7 +161,7 @@ def min_cut(graph: GridGraph, *, engine: str = "auto", device: str | Device = "a
     dev = device if isinstance(device, Device) else resolve_device(device)
     if engine == "auto":
         engine = "push_relabel" if dev.is_cuda else "bk"
-    cut = _bk(graph) if engine == "bk" else _push_relabel(graph, dev)
+    cut = _bk(graph) if engine == "bk" else _push_relabel(graph, dev, check_cancel)
     # Any finite cut costs at most the sum of the finite capacities; an infinite one, as either
     # engine prices it, at least twice that.
     if not np.isfinite(cut.flow) or cut.flow > 1.5 * _finite_total(graph) + 1e-9:
@@ -272,7 +275,7 @@ def _quantised(a: np.ndarray, scale: float) -> np.ndarray:
     return q.astype(np.int64)
 
 
-def _push_relabel(graph: GridGraph, device: Device) -> MinCut:
+def _push_relabel(graph: GridGraph, device: Device, check_cancel=None) -> MinCut:
     from .kernels import maxflow as k
 
     wp = warp()
@@ -333,6 +336,8 @@ def _push_relabel(graph: GridGraph, device: Device) -> MinCut:
     wp.launch(k.count_active, dim=n, inputs=[excess, height, flag], device=dev)
     active = int(flag.numpy()[0])
     while active:
+        if check_cancel is not None:
+            check_cancel()
         for _ in range(ROUNDS_PER_RELABEL):
             wp.launch(k.push, dim=n, inputs=[g, height, excess, sink_flow], device=dev)
             flag.zero_()

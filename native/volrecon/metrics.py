@@ -207,8 +207,11 @@ def reference_depth_error(views: ViewSet, reference: int, vertices: np.ndarray, 
     dict
         ``depth_rms_pixels``, ``depth_median_pixels``, ``depth_p90_pixels``, ``depth_within_1px``
         (share of the compared pixels off by less than one), ``depth_rms_world``,
-        ``depth_coverage`` (share of the view's object pixels the surface covers); empty
-        without ground truth.
+        ``depth_coverage`` (share of the view's object pixels the surface covers);
+        ``surface_rms_pixels`` and ``surface_median_pixels``: points sampled on the surface, their
+        distance to the true surface over one pixel's footprint at their depth (the accuracy
+        measure of multi-view stereo benchmarks; unlike the depth maps it does not blow up where a
+        ridge's occluding edge shifts sideways by a fraction of a pixel). Empty without ground truth.
     """
     from .mesh import depth_buffers
 
@@ -223,6 +226,10 @@ def reference_depth_error(views: ViewSet, reference: int, vertices: np.ndarray, 
     if not both.any():
         return {"depth_coverage": 0.0}
     focal = 0.5 * (views.K[reference, 0, 0] + views.K[reference, 1, 1])
+    points = sample_surface(vertices, faces, 60000, seed=0)
+    depth_at = points @ views.world_to_cam[reference, 2, :3] + views.world_to_cam[reference, 2, 3]
+    in_front = depth_at > 0
+    accuracy = point_mesh_distance(points[in_front], *views.ground_truth.mesh()) * focal / depth_at[in_front]
     diff = got[both] - want[both]
     pixels = np.abs(diff) * focal / want[both]
     return {"depth_rms_pixels": float(np.sqrt(np.mean(pixels ** 2))),
@@ -231,4 +238,6 @@ def reference_depth_error(views: ViewSet, reference: int, vertices: np.ndarray, 
             "depth_within_1px": float(np.mean(pixels < 1.0)),
             "depth_rms_world": float(np.sqrt(np.mean(diff ** 2))),
             "depth_coverage": float(both.sum() / max(obj.sum(), 1)),
+            "surface_rms_pixels": float(np.sqrt(np.mean(accuracy ** 2))),
+            "surface_median_pixels": float(np.median(accuracy)),
             "depth_reference_view": views.view_name(reference)}

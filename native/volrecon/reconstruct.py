@@ -234,7 +234,8 @@ def _graph_cut(views, grid, dev, clock, hull_field, options):
         with clock.stage("photo"):
             pm = photo.photo_consistency(views, grid, hull_field.occupancy, dev, near)
         with clock.stage("cut"):
-            occupancy, report = graphcut.volumetric_cut(pm.rho, hull_field.occupancy, options=options, device=dev)
+            occupancy, report = graphcut.volumetric_cut(pm.rho, hull_field.occupancy, options=options, device=dev,
+                                                        clock=clock)
         field_ = carving.surface_field(occupancy, hull_field.field)
         solved = hull.HullField(field=field_, occupancy=occupancy, stats={})
         return solved, {"hull": hull_field.stats, "flow": report, "photo": pm.stats}, None

@@ -125,7 +125,7 @@ def height_of_cut(source_side: np.ndarray) -> np.ndarray:
 
 
 def solve_height_field(terms: HeightFieldTerms, *, smoothing: str = "convex", engine: str = "auto",
-                       device="auto"):
+                       device="auto", check_cancel=None):
     """The globally minimal height field of the functional (up to the discretisation).
 
     Returns
@@ -137,7 +137,8 @@ def solve_height_field(terms: HeightFieldTerms, *, smoothing: str = "convex", en
     """
     from .maxflow import min_cut
 
-    cut = min_cut(height_field_graph(terms, smoothing=smoothing), engine=engine, device=device)
+    cut = min_cut(height_field_graph(terms, smoothing=smoothing), engine=engine, device=device,
+                  check_cancel=check_cancel)
     return height_of_cut(cut.source_side), cut
 
 

@@ -157,3 +157,11 @@ def test_closed_object_uses_the_volumetric_graph():
 def test_bad_options_are_refused(relief, options, message):
     with pytest.raises(InputError, match=message):
         vr.reconstruct(relief, method="graph_cut", resolution=16, device=HOST, **options)
+
+
+def test_cancel_during_the_cut(relief, device):
+    stages = []
+    with pytest.raises(vr.Cancelled):
+        vr.reconstruct(relief, method="graph_cut", resolution=32, device=device, progress=lambda f, s: stages.append(s),
+                       cancel=lambda: bool(stages) and stages[-1] == "cut")
+    assert stages[-1] == "cut"

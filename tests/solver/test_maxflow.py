@@ -95,3 +95,13 @@ def test_bad_graphs_are_refused(mutate, message):
         min_cut(g, engine="bk")
     with pytest.raises(InputError, match="engine"):
         min_cut(GridGraph((2, 2, 2), 1, np.zeros((1, 2, 2, 2)), np.zeros((1, 2, 2, 2))), engine="magic")
+
+
+def test_push_relabel_can_be_cancelled(device):
+    from volrecon.errors import Cancelled
+
+    def stop():
+        raise Cancelled("stopped")
+
+    with pytest.raises(Cancelled):
+        min_cut(random_graph(1), engine="push_relabel", device=device, check_cancel=stop)
