@@ -115,18 +115,44 @@ def _load_viewset_dir(d: Path) -> ViewSet:
 
 def read_middlebury_par(path) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """Rows of a Middlebury ``*_par.txt``: (image name, K, world_to_cam)."""
+    return parse_middlebury_par(Path(path).read_text(errors="replace"), source=str(path))
+
+
+def _numbers(fields, where: str) -> np.ndarray:
+    """Fields as finite floats, or an InputError naming ``where``."""
+    try:
+        vals = np.array([float(x) for x in fields], dtype=np.float64)
+    except ValueError as exc:
+        raise InputError(f"{where}: {exc}") from None
+    if not np.all(np.isfinite(vals)):
+        raise InputError(f"{where}: numbers must be finite, got {' '.join(fields)}")
+    return vals
+
+
+def _check_intrinsics(K: np.ndarray, where: str) -> None:
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2]) < 1e-12 or abs(np.linalg.det(K)) < 1e-12:
+        raise InputError(f"{where}: the intrinsics are degenerate (focal lengths must be positive), K = {K.tolist()}")
+
+
+def parse_middlebury_par(text: str, *, source: str = "*_par.txt") -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The rows of a Middlebury camera file's text: a count, then per image its name, K (9), R (9), t (3)."""
     rows = []
-    lines = Path(path).read_text().split("\n")
+    lines = text.split("\n")
     for n, line in enumerate(lines[1:], start=2):
         parts = line.split()
         if not parts:
             continue
+        where = f"{source}, line {n}"
         if len(parts) != 22:
-            raise InputError(f"{path}, line {n}: expected an image name and 21 numbers, got {len(parts)} fields")
-        vals = np.array([float(x) for x in parts[1:]])
+            raise InputError(f"{where}: expected an image name and 21 numbers, got {len(parts)} fields")
+        vals = _numbers(parts[1:], where)
         K = vals[:9].reshape(3, 3)
+        _check_intrinsics(K, where)
+        R = vals[9:18].reshape(3, 3)
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+            raise InputError(f"{where}: R is not a rotation")
         E = np.eye(4)
-        E[:3, :3] = vals[9:18].reshape(3, 3)
+        E[:3, :3] = R
         E[:3, 3] = vals[18:21]
         rows.append((parts[0], K, E))
     return rows
@@ -200,15 +226,88 @@ def load_middlebury(directory, *, threshold: float = 0.19, dilate: int = 10, ero
 
 def _quat_to_rot(qw, qx, qy, qz) -> np.ndarray:
     q = np.array([qw, qx, qy, qz], float)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
+    norm = np.linalg.norm(q)
+    if not np.isfinite(norm) or norm < 1e-12:
+        raise InputError(f"the rotation quaternion ({qw}, {qx}, {qy}, {qz}) has no direction")
+    w, x, y, z = q / norm
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
+# Parameters per camera model, and where the distortion terms start.
+COLMAP_MODELS = {"SIMPLE_PINHOLE": (3, 3), "PINHOLE": (4, 4), "SIMPLE_RADIAL": (4, 3), "RADIAL": (5, 3),
+                 "OPENCV": (8, 4)}
+
+
+def parse_colmap_cameras(text: str, *, source: str = "cameras.txt") -> dict:
+    """camera id -> (K, width, height) from a COLMAP cameras.txt's text; distortion is refused."""
+    cams = {}
+    for n, line in enumerate(text.splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        where = f"{source}, line {n}"
+        p = line.split()
+        if len(p) < 4:
+            raise InputError(f"{where}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS..., got {line[:80]!r}")
+        kind = p[1]
+        if kind not in COLMAP_MODELS:
+            raise InputError(f"{where}: camera model {kind[:40]!r} is not one of {', '.join(COLMAP_MODELS)}")
+        count, distortion_from = COLMAP_MODELS[kind]
+        head = _numbers([p[0], p[2], p[3]], where)
+        if np.any(head != np.round(head)) or head[0] < 0 or head[1] < 1 or head[2] < 1 or head.max() > 2 ** 31:
+            raise InputError(f"{where}: the camera id, width and height must be whole numbers (size at least 1)")
+        params = _numbers(p[4:], where)
+        if len(params) != count:
+            raise InputError(f"{where}: the {kind} model takes {count} parameters, got {len(params)}")
+        if np.any(np.abs(params[distortion_from:]) > 1e-12):
+            raise InputError(f"{where}: camera {int(head[0])} uses the {kind} model with distortion; undistort the "
+                             f"images first (colmap image_undistorter) so every camera is PINHOLE")
+        if kind in ("PINHOLE", "OPENCV"):
+            fx, fy, cx, cy = params[:4]
+        else:
+            fx, cx, cy = params[:3]
+            fy = fx
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], float)
+        _check_intrinsics(K, where)
+        cams[int(head[0])] = (K, int(head[1]), int(head[2]))
+    return cams
+
+
+def parse_colmap_images(text: str, *, source: str = "images.txt") -> list[tuple[str, int, np.ndarray]]:
+    """(image name, camera id, world_to_cam) per image of a COLMAP images.txt's text.
+
+    Each image is a header line (IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME) followed by a line
+    of 2-D points, which is blank when it has none.
+    """
+    rows = []
+    lines = [(n, ln.strip()) for n, ln in enumerate(text.splitlines(), start=1) if not ln.lstrip().startswith("#")]
+    i = 0
+    while i < len(lines):
+        n, line = lines[i]
+        p = line.split()
+        if len(p) < 10:
+            i += 1
+            continue
+        where = f"{source}, line {n}"
+        vals = _numbers(p[:9], where)
+        if vals[8] != round(vals[8]):
+            raise InputError(f"{where}: the camera id must be a whole number, got {p[8]}")
+        try:
+            R = _quat_to_rot(*vals[1:5])
+        except InputError as exc:
+            raise InputError(f"{where}: {exc}") from None
+        e = np.eye(4)
+        e[:3, :3] = R
+        e[:3, 3] = vals[5:8]
+        rows.append((" ".join(p[9:]), int(vals[8]), e))
+        i += 2
+    return rows
+
+
 def _colmap_lines(path: Path):
-    for line in path.read_text().splitlines():
+    for line in path.read_text(errors="replace").splitlines():
         line = line.strip()
         if line and not line.startswith("#"):
             yield line
@@ -221,46 +320,13 @@ def load_colmap(directory) -> ViewSet:
     model = d if (d / "cameras.txt").exists() else d / "sparse" / "0"
     if not (model / "cameras.txt").exists() or not (model / "images.txt").exists():
         raise InputError(f"{d} has no COLMAP cameras.txt and images.txt (at the top or in sparse/0/)")
-    cams = {}
-    for line in _colmap_lines(model / "cameras.txt"):
-        p = line.split()
-        cid, kind, w, h, params = int(p[0]), p[1], int(p[2]), int(p[3]), [float(x) for x in p[4:]]
-        if kind == "SIMPLE_PINHOLE":
-            f, cx, cy = params
-            K = [[f, 0, cx], [0, f, cy], [0, 0, 1]]
-        elif kind == "PINHOLE":
-            fx, fy, cx, cy = params
-            K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
-        elif kind in ("SIMPLE_RADIAL", "RADIAL", "OPENCV") and all(abs(x) < 1e-12 for x in params[3 if kind != "OPENCV" else 4:]):
-            f = params[0]
-            fy = params[1] if kind == "OPENCV" else f
-            cx, cy = (params[2], params[3]) if kind == "OPENCV" else (params[1], params[2])
-            K = [[f, 0, cx], [0, fy, cy], [0, 0, 1]]
-        else:
-            raise InputError(f"COLMAP camera {cid} uses the {kind} model with distortion; undistort the images "
-                             f"first (colmap image_undistorter) so every camera is PINHOLE")
-        cams[cid] = (np.array(K, float), w, h)
-    # Each image is a header line then a line of 2-D points, which is blank when it has none.
-    lines = [ln.strip() for ln in (model / "images.txt").read_text().splitlines() if not ln.startswith("#")]
-    headers = []
-    i = 0
-    while i < len(lines):
-        if len(lines[i].split()) >= 10:
-            headers.append(lines[i])
-            i += 2
-        else:
-            i += 1
+    cams = parse_colmap_cameras((model / "cameras.txt").read_text(errors="replace"), source=str(model / "cameras.txt"))
     K, E, masks, images, names = [], [], [], [], []
-    for line in headers:
-        p = line.split()
-        qw, qx, qy, qz, tx, ty, tz = (float(x) for x in p[1:8])
-        cid, name = int(p[8]), p[9]
+    for name, cid, e in parse_colmap_images((model / "images.txt").read_text(errors="replace"),
+                                            source=str(model / "images.txt")):
         if cid not in cams:
             raise InputError(f"COLMAP image {name} refers to camera {cid}, which cameras.txt lacks")
         k, w, h = cams[cid]
-        e = np.eye(4)
-        e[:3, :3] = _quat_to_rot(qw, qx, qy, qz)
-        e[:3, 3] = (tx, ty, tz)
         img_path = d / "images" / name
         if not img_path.exists():
             raise InputError(f"COLMAP image {name} is not in {d / 'images'}")
@@ -274,10 +340,15 @@ def load_colmap(directory) -> ViewSet:
             raise InputError(f"no mask for COLMAP image {name}: expected {mask_path} or an alpha channel")
         rgb = img[..., :3] if img.shape[-1] >= 3 else np.repeat(img[..., :1], 3, axis=-1)
         K.append(k); E.append(e); names.append(name); images.append(rgb); masks.append(mask)
+    if not names:
+        raise InputError(f"{model / 'images.txt'} lists no images")
     bbox = None
     pts_file = model / "points3D.txt"
     if pts_file.exists():
-        pts = np.array([[float(x) for x in line.split()[1:4]] for line in _colmap_lines(pts_file)])
+        rows = [line.split()[1:4] for line in _colmap_lines(pts_file)]
+        if any(len(r) != 3 for r in rows):
+            raise InputError(f"{pts_file}: every point needs POINT3D_ID X Y Z ...")
+        pts = _numbers([x for r in rows for x in r], str(pts_file)).reshape(-1, 3)
         if len(pts) >= 8:
             lo, hi = np.percentile(pts, 2, axis=0), np.percentile(pts, 98, axis=0)
             pad = 0.15 * (hi - lo)
