@@ -146,7 +146,11 @@ class ViewSet:
                 if img.shape[:2] != masks[i].shape:
                     raise InputError(f"{who}: image is {img.shape[1]}x{img.shape[0]} but its mask is "
                                      f"{masks[i].shape[1]}x{masks[i].shape[0]}")
-                images.append(np.ascontiguousarray(img[..., :3], dtype=np.float32))
+                rgb = np.ascontiguousarray(img[..., :3], dtype=np.float32)
+                bad = int(np.count_nonzero(~np.isfinite(rgb).all(axis=2)))
+                if bad:
+                    raise InputError(f"{who}: {bad} pixel(s) of the image are NaN or infinite")
+                images.append(rgb)
         self.K, self.world_to_cam, self.masks, self.images = K, E, masks, images
         self.box_to_world = box_to_world_matrix(self.bbox)
 
