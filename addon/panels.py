@@ -33,12 +33,16 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
         layout.prop(s, "device")
         layout.prop(s, "source")
         layout.prop(s, "selected_only")
-        if s.source == "FOLDER":
-            layout.prop(s, "folder")
+        if s.source in ("FOLDER", "BACKGROUND"):
+            if s.source == "FOLDER":
+                layout.prop(s, "folder")
             layout.prop(s, "mask_mode")
             if s.mask_mode == "THRESHOLD":
                 layout.prop(s, "threshold")
                 layout.prop(s, "dilate")
+            elif s.mask_mode == "CHROMA":
+                layout.prop(s, "key_color")
+                layout.prop(s, "key_tolerance")
         layout.operator("volrecon.reconstruct", icon="MESH_ICOSPHERE")
         layout.operator("volrecon.import_middlebury", icon="OUTLINER_OB_CAMERA")
         report = report_of(s.result)

@@ -38,11 +38,14 @@ DEVICE_ITEMS = [("auto", "Auto", "CUDA when a GPU is present, else CPU"), ("cpu"
 SOURCE_ITEMS = [
     ("RENDER", "Render Cameras", "Render each camera with Cycles; the alpha channel is the mask"),
     ("FOLDER", "Image Folder", "Photos in a folder, matched to cameras by name"),
+    ("BACKGROUND", "Camera Backgrounds", "Each camera's background image, as photogrammetry importers set them up"),
 ]
 MASK_ITEMS = [
     ("ALPHA", "Alpha", "The photo's alpha channel"),
     ("MASK_FILE", "Mask Image", "A mask beside each photo, named <photo>_mask.png or in masks/<photo>.png"),
     ("THRESHOLD", "Threshold", "Bright object on a dark background: threshold, then dilate"),
+    ("CHROMA", "Chroma Key", "Object before a coloured screen: keyed in HSV, the largest region kept, "
+     "its outline left unknown"),
 ]
 
 
@@ -85,6 +88,11 @@ class VOLRECON_PG_settings(bpy.types.PropertyGroup):
     mask_mode: bpy.props.EnumProperty(name="Masks", items=MASK_ITEMS, default="ALPHA")
     threshold: bpy.props.FloatProperty(name="Threshold", default=0.19, min=0.0, max=1.0)
     dilate: bpy.props.IntProperty(name="Dilate", default=10, min=0, soft_max=50)
+    key_color: bpy.props.FloatVectorProperty(name="Screen Color", subtype="COLOR", size=3, min=0.0, max=1.0,
+                                             default=(0.1, 0.75, 0.15),
+                                             description="Chroma key: the colour of the screen behind the object")
+    key_tolerance: bpy.props.FloatProperty(name="Hue Tolerance", default=0.08, min=0.005, max=0.5,
+                                           description="Chroma key: how far from the screen's hue still counts as screen")
     result: bpy.props.PointerProperty(name="Result", type=bpy.types.Object,
                                       description="The object the last run made; a new run replaces its mesh")
     voxel_result: bpy.props.PointerProperty(name="Voxels Result", type=bpy.types.Object,

@@ -18,7 +18,8 @@ import numpy as np
 import volrecon as vr
 from volrecon.camera import (blender_from_intrinsics, intrinsics_from_blender, matrix_world_from_opencv,
                              world_to_cam_from_blender)
-from volrecon.loaders import IMAGE_SUFFIXES, mask_from_image, read_image, read_middlebury_par, threshold_mask
+from volrecon.loaders import (IMAGE_SUFFIXES, chroma_key_mask, mask_from_image, read_image, read_middlebury_par,
+                              threshold_mask)
 
 COLLECTION = "Reconstructions"
 COLOUR_MATERIAL = "Reconstruction Colors"
@@ -45,6 +46,8 @@ class Options:
     mask_mode: str = "ALPHA"
     threshold: float = 0.19
     dilate: int = 10
+    key_color: tuple[float, float, float] = (0.1, 0.75, 0.15)  # CHROMA masks: the screen's colour
+    key_tolerance: float = 0.08
     box: str | None = None
 
     @classmethod
@@ -56,7 +59,8 @@ class Options:
                    resolution=s.resolution, device=s.device,
                    source=s.source,
                    selected_only=s.selected_only, folder=bpy.path.abspath(s.folder), mask_mode=s.mask_mode,
-                   threshold=s.threshold, dilate=s.dilate, box=s.box.name if s.box else None)
+                   threshold=s.threshold, dilate=s.dilate, key_color=tuple(s.key_color), key_tolerance=s.key_tolerance,
+                   box=s.box.name if s.box else None)
 
 
 def _matrix(m) -> np.ndarray:
@@ -152,25 +156,61 @@ def _find_photo(folder: Path, name: str) -> Path:
     raise vr.InputError(f"no photo for camera {name!r} in {folder} (expected {name}.png or .jpg)")
 
 
-def folder_view(folder: Path, cam_name: str, mask_mode: str, threshold: float, dilate: int):
-    """The photo and mask of one camera from an image folder."""
-    path = _find_photo(folder, cam_name)
-    img = read_image(path)
-    if mask_mode == "ALPHA":
+def photo_mask(img: np.ndarray, path: Path, options: Options) -> np.ndarray:
+    """The mask of one photo (``path``: where it lives, for mask files beside it) by the chosen mode."""
+    mode = options.mask_mode
+    if mode == "ALPHA":
         if img.shape[-1] != 4:
             raise vr.InputError(f"photo {path.name} has no alpha channel; choose another mask source")
-        mask = mask_from_image(img)
-    elif mask_mode == "MASK_FILE":
+        return mask_from_image(img)
+    if mode == "MASK_FILE":
+        folder = path.parent
         cands = [path.with_name(path.stem + "_mask.png"), folder / "masks" / f"{path.name}.png",
                  folder / "masks" / f"{path.stem}.png"]
         found = next((c for c in cands if c.exists()), None)
         if found is None:
             raise vr.InputError(f"no mask for {path.name}: looked for {', '.join(c.name for c in cands)}")
-        mask = mask_from_image(read_image(found))
-    else:
-        mask = threshold_mask(img, threshold=threshold, dilate=dilate, erode=0)
-    rgb = img[..., :3] if img.shape[-1] >= 3 else np.repeat(img[..., :1], 3, axis=-1)
-    return rgb, mask
+        return mask_from_image(read_image(found))
+    if mode == "CHROMA":
+        from skimage.color import rgb2hsv
+
+        hue = float(rgb2hsv(np.array([[options.key_color]], np.float64))[0, 0, 0])
+        return chroma_key_mask(img, key_hue=hue, hue_tolerance=options.key_tolerance)
+    return threshold_mask(img, threshold=options.threshold, dilate=options.dilate, erode=0)
+
+
+def _rgb(img: np.ndarray) -> np.ndarray:
+    return img[..., :3] if img.shape[-1] >= 3 else np.repeat(img[..., :1], 3, axis=-1)
+
+
+def folder_view(folder: Path, cam_name: str, options: Options):
+    """The photo and mask of one camera from an image folder."""
+    path = _find_photo(folder, cam_name)
+    img = read_image(path)
+    return _rgb(img), photo_mask(img, path, options)
+
+
+def background_view(cam, options: Options):
+    """The photo and mask of one camera from its first background image (sRGB-encoded, top row first)."""
+    entries = list(cam.data.background_images)
+    images = [b for b in entries if b.source == "IMAGE" and b.image is not None]
+    if not images:
+        if any(b.source == "MOVIE_CLIP" for b in entries):
+            raise vr.InputError(f"camera {cam.name!r}: its background is a movie clip; only still images are read "
+                                f"as views so far (export the clip's frames to a folder and use Image Folder)")
+        raise vr.InputError(f"camera {cam.name!r} has no background image")
+    image = images[0].image
+    w, h = image.size
+    if w == 0 or h == 0:
+        raise vr.InputError(f"camera {cam.name!r}: its background image {image.name!r} has no pixels "
+                            f"(missing file {image.filepath!r}?)")
+    px = np.empty(w * h * 4, np.float32)
+    image.pixels.foreach_get(px)
+    img = px.reshape(h, w, 4)[::-1].copy()
+    if image.is_float:  # float images hold linear light; photos are compared sRGB-encoded
+        img[..., :3] = _linear_to_srgb(np.clip(img[..., :3], 0.0, 1.0))
+    path = Path(bpy.path.abspath(image.filepath)) if image.filepath else Path(image.name)
+    return _rgb(img), photo_mask(img, path, options)
 
 
 def iter_views(scene, options: Options):
@@ -184,12 +224,16 @@ def iter_views(scene, options: Options):
         for i, img, mask in iter_rendered_views(scene, cameras):
             images[i], masks[i] = img, mask
             yield (i + 1) / len(cameras)
+    elif options.source == "BACKGROUND":
+        for i, cam in enumerate(cameras):
+            images[i], masks[i] = background_view(cam, options)
+            yield (i + 1) / len(cameras)
     else:
         folder = Path(options.folder)
         if not folder.is_dir():
             raise vr.InputError(f"the image folder {options.folder!r} does not exist")
         for i, cam in enumerate(cameras):
-            images[i], masks[i] = folder_view(folder, cam.name, options.mask_mode, options.threshold, options.dilate)
+            images[i], masks[i] = folder_view(folder, cam.name, options)
             yield (i + 1) / len(cameras)
     for i, (cam, (K, E, size)) in enumerate(zip(cameras, models)):
         h, w = masks[i].shape
@@ -207,6 +251,10 @@ def gather_views(scene, options: Options) -> vr.ViewSet:
 
 def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def _linear_to_srgb(c: np.ndarray) -> np.ndarray:
+    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1.0 / 2.4) - 0.055)
 
 
 def _mesh_from_arrays(name: str, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None):

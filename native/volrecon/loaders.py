@@ -61,6 +61,53 @@ def threshold_mask(img: np.ndarray, *, threshold: float, dilate: int = 0, erode:
     return np.where(fg, OBJECT, BACKGROUND).astype(np.uint8)
 
 
+def chroma_key_mask(img: np.ndarray, *, key_hue: float = 1.0 / 3.0, hue_tolerance: float = 0.08,
+                    min_saturation: float = 0.3, min_value: float = 0.15, edge: int = 2,
+                    largest_only: bool = True) -> np.ndarray:
+    """Silhouette of an object before a coloured screen, keyed in HSV (skimage.color).
+
+    Parameters
+    ----------
+    img : (H, W, 3+) float array in [0, 1]
+    key_hue : float
+        The screen's hue in [0, 1) (green 1/3, blue 2/3).
+    hue_tolerance, min_saturation, min_value : float
+        A pixel is screen when its hue is within the tolerance of the key (on the hue circle)
+        and it is saturated and bright enough to have a hue at all.
+    edge : int
+        Pixels within this many of the silhouette's outline are marked unknown (128): spill
+        and blur make them neither, and an unknown pixel constrains nothing.
+    largest_only : bool
+        Keep only the largest object region (drops specks the keying left).
+
+    Returns
+    -------
+    (H, W) uint8 mask: 0 background, 255 object, 128 unknown.
+    """
+    from scipy import ndimage
+    from skimage.color import rgb2hsv
+    from skimage.measure import label
+    from skimage.morphology import disk
+
+    rgb = np.clip(np.asarray(img, np.float64)[..., :3], 0.0, 1.0)
+    hsv = rgb2hsv(rgb)
+    dh = np.abs(hsv[..., 0] - key_hue % 1.0)
+    dh = np.minimum(dh, 1.0 - dh)
+    screen = (dh <= hue_tolerance) & (hsv[..., 1] >= min_saturation) & (hsv[..., 2] >= min_value)
+    obj = ndimage.binary_fill_holes(~screen)
+    if largest_only and obj.any():
+        labels = label(obj, connectivity=2)
+        sizes = np.bincount(labels.ravel())
+        sizes[0] = 0
+        obj = labels == int(np.argmax(sizes))
+    out = np.where(obj, OBJECT, BACKGROUND).astype(np.uint8)
+    if edge > 0:
+        fp = disk(edge)
+        band = ndimage.binary_dilation(obj, structure=fp) & ~ndimage.binary_erosion(obj, structure=fp, border_value=1)
+        out[band] = 128
+    return out
+
+
 # ---------------------------------------------------------------- volrecon view-set folders
 
 

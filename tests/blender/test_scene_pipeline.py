@@ -270,3 +270,35 @@ def test_graph_cut_height_field_around_the_object_is_refused(empty_scene):
     obj, report = scene_io.reconstruct_scene(scene, scene_io.Options(method="graph_cut", resolution=24,
                                                                      box="Reconstruction Box"))
     assert report["flow"]["formulation"] == "volumetric"
+
+
+def test_camera_background_images_are_views(tmp_path, empty_scene):
+    """Photos set as the cameras' background images (as photogrammetry importers do), in a folder
+    whose names hold spaces and non-ASCII letters, read back exactly and reconstruct."""
+    from skimage import io
+
+    scene = scenes.build("sphere", cameras=8, size=(120, 90), samples=1)
+    rendered = scene_io.gather_views(scene, scene_io.Options(box="Reconstruction Box"))
+    folder = tmp_path / "prises de vue é"
+    folder.mkdir()
+    for i, name in enumerate(rendered.names):
+        rgba = np.dstack([rendered.images[i], rendered.masks[i] / 255.0])
+        path = folder / f"photo {i} ü.png"
+        io.imsave(path, np.round(rgba * 255).astype(np.uint8), check_contrast=False)
+        cam = scene.objects[name]
+        cam.data.background_images.new().image = bpy.data.images.load(str(path))
+        cam.data.show_background_images = True
+    options = scene_io.Options(source="BACKGROUND", mask_mode="ALPHA", resolution=48, box="Reconstruction Box")
+    views = scene_io.gather_views(scene, options)
+    for i in range(len(views)):
+        np.testing.assert_allclose(views.images[i], rendered.images[i], atol=0.5 / 255 + 1e-6)
+        np.testing.assert_array_equal(views.masks[i], rendered.masks[i])
+    obj, report = scene_io.reconstruct_scene(scene, options)
+    assert report["views"] == 8 and report["metrics"]["silhouette_iou_min"] > 0.95
+    cam = scene.objects[rendered.names[2]]
+    cam.data.background_images.clear()
+    cam.data.background_images.new().source = "MOVIE_CLIP"
+    before = snapshot(scene)
+    with pytest.raises(vr.InputError, match=f"camera '{cam.name}': its background is a movie clip"):
+        scene_io.reconstruct_scene(scene, options)
+    assert snapshot(scene) == before

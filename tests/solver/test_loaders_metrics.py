@@ -146,3 +146,21 @@ def test_cli_reconstruct_writes_mesh_and_report(tmp_path):
     r = subprocess.run([sys.executable, "-m", "volrecon", "reconstruct", str(tmp_path / "none")],
                        capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 2 and "does not exist" in r.stderr
+
+
+def test_chroma_key_mask_on_a_green_screen(sphere_views):
+    """The sphere (its photo in grey, so no part of it shares the screen's hue) composited on a green
+    screen with a stray speck of colour: the key gives back the true silhouette, its outline unknown."""
+    from volrecon.loaders import chroma_key_mask
+
+    truth = sphere_views.masks[0] == 255
+    grey = np.repeat(sphere_views.images[0].mean(axis=2, keepdims=True), 3, axis=2)
+    img = np.where(truth[..., None], grey, np.array([0.1, 0.75, 0.15], np.float32))
+    img[5:8, 5:8] = [0.8, 0.2, 0.2]  # a speck that is not green: dropped as not the largest region
+    mask = chroma_key_mask(img, edge=2)
+    certain = mask != 128
+    assert np.all((mask[certain] == 255) == truth[certain])
+    assert mask[5:8, 5:8].max() == 0
+    unknown = mask == 128
+    assert 0 < unknown.sum() < 0.2 * truth.sum()
+    assert np.array_equal(chroma_key_mask(img, edge=0) == 255, truth)
