@@ -277,7 +277,7 @@ def nearest_consistent_run(c: np.ndarray, threshold: float, low: float | None = 
     """The consistent set nearest the cameras, as one run per column.
 
     Consistent: c below ``threshold``; a closing fills holes and an opening drops isolated
-    voxels, as section IV-B does. The set: of the connected regions holding at least
+    voxels, as section IV-B does (voxels below ``low`` are kept through it). The set: of the connected regions holding at least
     ``min_share`` of the largest one's voxels, the nearest (least mean depth), so one object is
     reconstructed per pass. A column's run is its nearest run in that set that holds a voxel
     below ``low`` (default threshold / 2), so air voxels in front of the surface that only just
@@ -289,7 +289,10 @@ def nearest_consistent_run(c: np.ndarray, threshold: float, low: float | None = 
 
     c = np.asarray(c, np.float64)
     low = 0.5 * threshold if low is None else low
-    consistent = opening(closing(c < threshold, ball(1)), ball(1))
+    # The opening also shaves the thin edge of a surface's sheet; voxels that agree clearly
+    # (below ``low``) stay, or a column at the object's border loses its surface to the side
+    # wall below it.
+    consistent = opening(closing(c < threshold, ball(1)), ball(1)) | (c < low)
     labels, count = label(consistent, connectivity=1, return_num=True)
     if count > 1:
         sizes = np.bincount(labels.ravel(), minlength=count + 1)[1:]
