@@ -470,7 +470,7 @@ class SurfacePass:
 def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device, *, options: GraphCutOptions,
                           clock=None) -> list[SurfacePass]:
     """Passes front to back (Fig. 7) until no domain is left or ``max_passes`` ran."""
-    from scipy.ndimage import binary_dilation
+    from scipy.ndimage import binary_closing, binary_dilation
 
     from .mesh import depth_buffers
     from .surface_graph import functional
@@ -505,7 +505,11 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
         if p > 0 and mean_c > 0.5 * float(options.consistency_threshold):
             break
         smooth = smooth_height(f, domain, *chi, iterations=options.smoothing_iterations)
-        vertices, faces = height_field_mesh(layout, smooth, domain, *chi)
+        # The mesh covers the columns whose run was seen (small holes among them closed): a
+        # domain column with no consistent voxel only carries the smoothing across, and at the
+        # object's border it would hang a curtain where nothing was seen.
+        seen = domain & binary_closing(run.any(axis=2), iterations=2)
+        vertices, faces = height_field_mesh(layout, smooth, seen, *chi)
         passes.append(SurfacePass(height=smooth, cut_height=f, domain=domain, chi=chi, vertices=vertices, faces=faces,
                                   report={"domain_columns": int(domain.sum()), "flow": cut.flow, "engine": cut.engine,
                                           "mean_consistency": mean_c, "depth_range": [k_lo, k_hi],
