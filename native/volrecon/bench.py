@@ -13,6 +13,7 @@ import numpy as np
 
 from . import hull
 from .device import resolve_device, warp
+from .errors import InputError
 from .grid import make_grid
 from .resident import upload_views
 from .timing import StageClock, device_peak_bytes, host_peak_bytes
@@ -414,7 +415,10 @@ def bench_graph_cut(views, resolution: int, device: str, **options) -> dict:
     """One graph_cut run through ``reconstruct`` (kernels compiled beforehand on 16 voxels)."""
     from .reconstruct import reconstruct
 
-    reconstruct(views, method="graph_cut", resolution=16, device=device, **options)
+    try:  # compiles the kernels; so coarse a grid may find no consistent surface, which is fine here
+        reconstruct(views, method="graph_cut", resolution=16, device=device, **options)
+    except InputError:
+        pass
     run = reconstruct(views, method="graph_cut", resolution=resolution, device=device, **options)
     r = run.report
     extra = {}

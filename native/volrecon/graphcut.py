@@ -48,7 +48,7 @@ class GraphCutOptions:
     consistency_threshold: float = 0.12  # voxels whose HSV spread is below it are consistent
     discontinuities: bool = True  # chi from the column colours; False: chi = 1 everywhere
     discontinuity_floor: float = 0.02  # Gamma of (6): neighbourhoods with less colour spread show none
-    min_views: int = 2
+    min_views: int = 3  # colours of fewer views agree by chance too often (inside a slab seen through its sides)
     max_passes: int = 3
     min_domain_fraction: float = 0.02  # a pass whose domain has fewer columns than this share ends the loop
     smoothing_iterations: int = 15  # PDE (8) steps; 0 keeps the staircase of the discrete cut
@@ -502,7 +502,11 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
         # what later passes find with a poorer mean is what was seen only at grazing angles
         # (the sides of the objects in front), not an object behind them.
         mean_c = energy["C"] / max(int(domain.sum()), 1)
-        if p > 0 and mean_c > 0.5 * float(options.consistency_threshold):
+        seen_by = np.take_along_axis(cons.views, np.clip(f, 0, layout.shape[2] - 1)[..., None], axis=2)[..., 0]
+        mean_views = float(seen_by[domain].mean()) if domain.any() else 0.0
+        # An object behind the first is seen by most views past its occluders; what later passes
+        # find through a few views only (inside a solid, through its sides) agrees by chance.
+        if p > 0 and (mean_c > 0.5 * float(options.consistency_threshold) or mean_views < 0.5 * len(views)):
             break
         smooth = smooth_height(f, domain, *chi, iterations=options.smoothing_iterations)
         # The mesh covers the columns whose run was seen (small holes among them closed): a
@@ -512,7 +516,8 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
         vertices, faces = height_field_mesh(layout, smooth, seen, *chi)
         passes.append(SurfacePass(height=smooth, cut_height=f, domain=domain, chi=chi, vertices=vertices, faces=faces,
                                   report={"domain_columns": int(domain.sum()), "flow": cut.flow, "engine": cut.engine,
-                                          "mean_consistency": mean_c, "depth_range": [k_lo, k_hi],
+                                          "mean_consistency": mean_c, "mean_views": mean_views,
+                                          "depth_range": [k_lo, k_hi],
                                           "energy": energy, "cut_seconds": cut.seconds,
                                           "consistent_voxels": int(np.count_nonzero(cons.c < options.consistency_threshold)),
                                           "discontinuity_pairs": int(np.count_nonzero(domain) * 2
