@@ -172,6 +172,7 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                       near_depth: np.ndarray, *, options: ConvexOptions) -> Constraints:
     """Blocks, domain and per-view constraint rays of every domain voxel."""
     wp = warp()
+    from .kernels import common
     from .kernels import convex as k
 
     dev = device.name
@@ -211,11 +212,13 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     for v in range(len(views)):
         launch_slabs(k.assign_rays, (len(dom_h),), device,
                      lambda n0, v=v: [n0, v, dom, dims, g2w, cams, status_d, ray_of])
-    counts = wp.zeros(len(status), dtype=wp.float32, device=dev)
+    counts_fixed = wp.zeros(len(status), dtype=wp.int64, device=dev)
     ones = wp.full(grid.num_voxels, 1.0, dtype=wp.float32, device=dev)
     for v in range(len(views)):
-        wp.launch(k.ray_reduce, dim=len(dom_h), device=dev, inputs=[v, ones, dom, ray_of, 0, counts])
+        wp.launch(k.ray_sum, dim=len(dom_h), device=dev, inputs=[v, ones, dom, ray_of, counts_fixed])
     del ones
+    counts = wp.empty(len(status), dtype=wp.float32, device=dev)
+    wp.launch(common.fixed_to_float, dim=len(status), device=dev, inputs=[counts_fixed, counts])
     counts_h = counts.numpy()
     kept = status == BLOCK_OBJECT
     stats = {
@@ -243,7 +246,7 @@ class Projector:
         self.cycles = cycles
         self.thickness = float(thickness)
         total = len(cons.status)
-        self.sums = wp.zeros(total, dtype=wp.float32, device=dev)
+        self.sums = wp.zeros(total, dtype=wp.int64, device=dev)  # fixed point, zeroed by ray_increments
         self.delta = wp.zeros(total, dtype=wp.float32, device=dev)
         self.ray_kept = wp.zeros(total, dtype=wp.float32, device=dev)
         self.box_kept = wp.zeros(cons.num_domain, dtype=wp.float32, device=dev)
@@ -256,7 +259,7 @@ class Projector:
         dev = c.device.name
         for v in range(c.num_views):
             r0, nr = c.view_blocks(v)
-            wp.launch(k.ray_reduce, dim=c.num_domain, device=dev, inputs=[v, u, c.dom, c.ray_of, 0, self.sums])
+            wp.launch(k.ray_sum, dim=c.num_domain, device=dev, inputs=[v, u, c.dom, c.ray_of, self.sums])
             wp.launch(k.ray_increments, dim=nr, device=dev,
                       inputs=[r0, self.sums, c.counts, self.ray_kept, dykstra, self.thickness, self.delta])
             launch_slabs(k.ray_apply, (c.num_domain,), c.device,
@@ -330,7 +333,7 @@ def ray_maxima(cons: Constraints, u) -> np.ndarray:
     dev = cons.device.name
     maxima = wp.full(len(cons.status), -1.0, dtype=wp.float32, device=dev)
     for v in range(cons.num_views):
-        wp.launch(k.ray_reduce, dim=cons.num_domain, device=dev, inputs=[v, u, cons.dom, cons.ray_of, 1, maxima])
+        wp.launch(k.ray_max, dim=cons.num_domain, device=dev, inputs=[v, u, cons.dom, cons.ray_of, maxima])
     return maxima.numpy()
 
 

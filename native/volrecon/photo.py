@@ -237,6 +237,7 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     PhotoMap
     """
     wp = warp()
+    from .kernels import common
     from .kernels import photo as k
 
     if options.patch_radius < 1:
@@ -256,7 +257,7 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     grey_d = wp.array(np.concatenate([g.ravel() for g in plan.grey]), dtype=wp.float32, device=dev)
     num_rays = len(plan.vote_view)
     outs = [wp.zeros(num_rays, dtype=t, device=dev) for t in (wp.float32, wp.float32, wp.vec3, wp.float32)]
-    votes = wp.zeros(grid.num_voxels, dtype=wp.float32, device=dev)
+    votes = wp.zeros(grid.num_voxels, dtype=wp.int64, device=dev)
     if num_rays:
         args = [cams, wp.array(plan.vote_view, dtype=wp.int32, device=dev),
                 wp.array(plan.vote_index, dtype=wp.int32, device=dev)]
@@ -269,7 +270,9 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
         launch_slabs(k.vote_rays, (num_rays,), device, lambda r0: args + [r0] + tail)
         # One launch: atomics on CPU are only safe on one thread.
         wp.launch(k.scatter_votes, dim=num_rays, device=dev, inputs=[outs[2], outs[3], wp.vec3i(*grid.shape), votes])
-    votes_h = votes.numpy().reshape(grid.shape)
+    votes_f = wp.empty(grid.num_voxels, dtype=wp.float32, device=dev)
+    wp.launch(common.fixed_to_float, dim=grid.num_voxels, device=dev, inputs=[votes, votes_f])
+    votes_h = votes_f.numpy().reshape(grid.shape)
     rho = rho_from_votes(votes_h, mu=options.mu, spread_voxels=options.spread_voxels)
     best_depth, best_score = outs[0].numpy(), outs[1].numpy()
     voted = np.count_nonzero(outs[3].numpy() > 0)

@@ -39,3 +39,19 @@ def sample_bilinear(images: wp.array(dtype=Any), base: wp.int64, width: int, hei
     c01 = images[base + wp.int64(y1 * width + x0)]
     c11 = images[base + wp.int64(y1 * width + x1)]
     return bilerp(c00, c10, c01, c11, ax, ay)
+
+
+# Sums that many threads add into use 32.32 fixed point: integer additions give the same total in
+# any order, so a run repeats bit for bit on a GPU (float atomics do not).
+FIXED_ONE = wp.constant(4294967296.0)
+
+
+@wp.func
+def to_fixed(x: float):
+    return wp.int64(wp.round(wp.float64(x) * wp.float64(FIXED_ONE)))
+
+
+@wp.kernel
+def fixed_to_float(src: wp.array(dtype=wp.int64), dst: wp.array(dtype=wp.float32)):
+    t = wp.tid()
+    dst[t] = wp.float32(wp.float64(src[t]) / wp.float64(FIXED_ONE))

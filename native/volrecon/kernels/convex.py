@@ -18,6 +18,7 @@ resample:  a coarser grid's solution read trilinearly at this grid's voxel centr
 """
 
 from ..device import warp
+from .common import FIXED_ONE, to_fixed
 
 wp = warp()
 wp.set_module_options({"enable_backward": False})
@@ -161,20 +162,27 @@ def sor_half_sweep(i_begin: int, colour: int, u: wp.array(dtype=wp.float32), g: 
 
 
 @wp.kernel
-def ray_reduce(view: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
-               ray_of: wp.array2d(dtype=wp.int32), take_max: int, out: wp.array(dtype=wp.float32)):
-    """Per constraint ray of one view, the sum (or with ``take_max`` the maximum) of u over its voxels."""
+def ray_sum(view: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
+            ray_of: wp.array2d(dtype=wp.int32), out: wp.array(dtype=wp.int64)):
+    """Per constraint ray of one view, the sum of u over its voxels (fixed point: see to_fixed)."""
     t = wp.tid()
     r = ray_of[view, t]
     if r >= 0:
-        if take_max != 0:
-            wp.atomic_max(out, r, u[dom[t]])
-        else:
-            wp.atomic_add(out, r, u[dom[t]])
+        wp.atomic_add(out, r, to_fixed(u[dom[t]]))
 
 
 @wp.kernel
-def ray_increments(r_begin: int, sums: wp.array(dtype=wp.float32), counts: wp.array(dtype=wp.float32),
+def ray_max(view: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
+            ray_of: wp.array2d(dtype=wp.int32), out: wp.array(dtype=wp.float32)):
+    """Per constraint ray of one view, the maximum of u over its voxels."""
+    t = wp.tid()
+    r = ray_of[view, t]
+    if r >= 0:
+        wp.atomic_max(out, r, u[dom[t]])
+
+
+@wp.kernel
+def ray_increments(r_begin: int, sums: wp.array(dtype=wp.int64), counts: wp.array(dtype=wp.float32),
                    kept: wp.array(dtype=wp.float32), dykstra: int, thickness: float,
                    delta: wp.array(dtype=wp.float32)):
     """Halfspace sum >= thickness (the paper's delta, in voxels) per ray, as one increment spread
@@ -188,12 +196,13 @@ def ray_increments(r_begin: int, sums: wp.array(dtype=wp.float32), counts: wp.ar
         q = float(0.0)
         if dykstra != 0:
             q = kept[r]
-        a = wp.max(0.0, (thickness - (sums[r] - n * q)) / n)
+        total = wp.float32(wp.float64(sums[r]) / wp.float64(FIXED_ONE))
+        a = wp.max(0.0, (thickness - (total - n * q)) / n)
         d = a - q
         if dykstra != 0:
             kept[r] = a
     delta[r] = d
-    sums[r] = 0.0
+    sums[r] = wp.int64(0)
 
 
 @wp.kernel

@@ -13,7 +13,7 @@ scatter:  votes land in the voxel at the winning depth.
 """
 
 from ..device import warp
-from .common import sample_bilinear
+from .common import sample_bilinear, to_fixed
 
 wp = warp()
 wp.set_module_options({"enable_backward": False})
@@ -298,9 +298,10 @@ def vote_rays(
 
 @wp.kernel
 def scatter_votes(vote_point: wp.array(dtype=wp.vec3), vote_weight: wp.array(dtype=wp.float32), dims: wp.vec3i,
-                  votes: wp.array(dtype=wp.float32)):
+                  votes: wp.array(dtype=wp.int64)):
     """Each vote spread trilinearly over the 8 voxels whose centres surround its point: a ray's
-    depth is continuous, and nearest-voxel votes alias into holes in the surface."""
+    depth is continuous, and nearest-voxel votes alias into holes in the surface. The sums are
+    fixed point (see to_fixed), so they do not depend on the order the threads add in."""
     t = wp.tid()
     w = vote_weight[t]
     if w <= 0.0:
@@ -318,4 +319,4 @@ def scatter_votes(vote_point: wp.array(dtype=wp.vec3), vote_weight: wp.array(dty
             wi = wp.where(c / 4 == 1, f[0], 1.0 - f[0])
             wj = wp.where((c / 2) % 2 == 1, f[1], 1.0 - f[1])
             wk = wp.where(c % 2 == 1, f[2], 1.0 - f[2])
-            wp.atomic_add(votes, (i * dims[1] + j) * dims[2] + k, w * wi * wj * wk)
+            wp.atomic_add(votes, (i * dims[1] + j) * dims[2] + k, to_fixed(w * wi * wj * wk))
