@@ -239,9 +239,8 @@ def _graph_cut(views, grid, dev, clock, hull_field, options):
         field_ = carving.surface_field(occupancy, hull_field.field)
         solved = hull.HullField(field=field_, occupancy=occupancy, stats={})
         return solved, {"hull": hull_field.stats, "flow": report, "photo": pm.stats}, None
-    with clock.stage("photo"):
+    with clock.stage("cut"):  # the consistency of each pass is part of it
         layout = graphcut.surface_layout(views, max(grid.shape), reference=options.reference_cameras)
-    with clock.stage("cut"):
         passes = graphcut.height_field_surfaces(views, layout, dev, options=options, clock=clock)
     if not passes:
         raise InputError("graph_cut found no photo-consistent surface: no voxel's colours agree below "
