@@ -96,15 +96,23 @@ def make_grid(box_to_world: np.ndarray, resolution: int, *, memory_limit: int | 
         raise InputError(f"resolution must be at least 2, got {resolution}")
     axes = box_to_world[:3, :3]
     lengths = 2.0 * np.linalg.norm(axes, axis=0)
-    voxel_size = float(lengths.max() / resolution)
-    shape = tuple(int(max(1, round(L / voxel_size))) for L in lengths)
-    need = float(np.prod(shape, dtype=np.float64)) * BYTES_PER_VOXEL
+    def layout(r: int):
+        size = float(lengths.max() / r)
+        dims = tuple(int(max(1, round(L / size))) for L in lengths)
+        return size, dims, float(np.prod(dims, dtype=np.float64)) * BYTES_PER_VOXEL
+
+    voxel_size, shape, need = layout(resolution)
     limit = available_host_memory() if memory_limit is None else int(memory_limit)
     if need > limit:
+        fits = max(1, int(resolution * (limit / need) ** (1.0 / 3.0)) + 1)
+        while fits > 1 and layout(fits)[2] > limit:
+            fits -= 1
+        offer = (f"the largest resolution that fits is {fits}" if fits >= 2
+                 else "not even resolution 2 fits")
         raise InputError(
             f"resolution {resolution} needs a {shape[0]}x{shape[1]}x{shape[2]} grid, about "
             f"{_format_bytes(need)} of memory, but only {_format_bytes(limit)} is available: "
-            f"lower the resolution")
+            f"lower the resolution ({offer})")
     rotation = axes / (lengths / 2.0)
     g2w = np.eye(4)
     g2w[:3, :3] = rotation * voxel_size

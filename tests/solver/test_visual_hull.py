@@ -176,3 +176,15 @@ def test_inputs_are_not_changed(sphere_views):
     vr.reconstruct(sphere_views, resolution=24, device=HOST, colors=False)
     assert all(np.array_equal(a, b) for a, b in zip(before, sphere_views.masks))
     np.testing.assert_array_equal(K, sphere_views.K)
+
+
+def test_too_large_grid_offers_the_largest_that_fits(sphere_views):
+    from volrecon.grid import BYTES_PER_VOXEL, make_grid
+
+    limit = 200 ** 3 * BYTES_PER_VOXEL
+    with pytest.raises(vr.InputError, match=r"the largest resolution that fits is (\d+)") as info:
+        make_grid(sphere_views.box_to_world, 512, memory_limit=limit)
+    fits = int(info.value.args[0].rsplit(" ", 1)[-1].rstrip(")"))
+    assert make_grid(sphere_views.box_to_world, fits, memory_limit=limit).num_voxels * BYTES_PER_VOXEL <= limit
+    with pytest.raises(vr.InputError):
+        make_grid(sphere_views.box_to_world, fits + 1, memory_limit=limit)
