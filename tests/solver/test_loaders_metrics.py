@@ -164,3 +164,19 @@ def test_chroma_key_mask_on_a_green_screen(sphere_views):
     unknown = mask == 128
     assert 0 < unknown.sum() < 0.2 * truth.sum()
     assert np.array_equal(chroma_key_mask(img, edge=0) == 255, truth)
+
+
+def test_cli_refuses_an_unwritable_output_before_working(tmp_path, capsys):
+    """An output under a file (no folder can be made there) or onto a folder: a clear error and
+    exit 2 before any work (the views path does not even exist, and that is not what is reported)."""
+    from volrecon.__main__ import main
+
+    blocker = tmp_path / "a file"
+    blocker.write_text("x")
+    cases = [(["--out", str(blocker / "mesh.ply")], "cannot write the mesh to"),
+             (["--out", str(tmp_path)], "it is a folder"),
+             (["--report", str(blocker / "r.json")], "cannot write the report to")]
+    for extra, message in cases:
+        assert main(["reconstruct", str(tmp_path / "no such views"), *extra]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "does not exist" not in err
