@@ -138,9 +138,27 @@ class VOLRECON_OT_import_middlebury(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
 
+class VOLRECON_OT_auto_box(bpy.types.Operator):
+    """Find the reconstruction box from a coarse visual hull of the views, as a wire cube to edit"""
+
+    bl_idname = "volrecon.auto_box"
+    bl_label = "Auto Box"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        try:
+            obj, (lo, hi) = scene_io.auto_box_object(context.scene, scene_io.Options.from_settings(context.scene.volrecon))
+        except vr.InputError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        size = " x ".join(f"{v:.3g}" for v in hi - lo)
+        self.report({"INFO"}, f"{obj.name}: {size}")
+        return {"FINISHED"}
+
+
 def report_of(obj) -> dict | None:
     raw = obj.get(scene_io.REPORT_KEY) if obj is not None else None
     return json.loads(raw) if raw else None
 
 
-CLASSES = [VOLRECON_OT_reconstruct, VOLRECON_OT_import_middlebury]
+CLASSES = [VOLRECON_OT_reconstruct, VOLRECON_OT_import_middlebury, VOLRECON_OT_auto_box]

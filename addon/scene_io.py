@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import bpy
-from mathutils import Matrix
+from mathutils import Matrix, Vector
 import numpy as np
 
 import volrecon as vr
@@ -213,12 +213,13 @@ def background_view(cam, options: Options):
     return _rgb(img), photo_mask(img, path, options)
 
 
-def iter_views(scene, options: Options):
-    """Yield progress fractions while gathering views; the last item is the ViewSet."""
+def iter_views(scene, options: Options, *, bbox=None):
+    """Yield progress fractions while gathering views; the last item is the ViewSet (its box
+    ``bbox`` when given, else the box object's or the visible meshes')."""
     bpy.context.view_layer.update()  # matrices of objects moved by a script are stale until then
     cameras = scene_cameras(scene, selected_only=options.selected_only)
     models = [camera_model(scene, c) for c in cameras]
-    box = box_matrix(scene, options.box)
+    box = box_matrix(scene, options.box) if bbox is None else bbox
     images, masks = [None] * len(cameras), [None] * len(cameras)
     if options.source == "RENDER":
         for i, img, mask in iter_rendered_views(scene, cameras):
@@ -244,9 +245,41 @@ def iter_views(scene, options: Options):
                      bbox=box, names=[c.name for c in cameras])
 
 
-def gather_views(scene, options: Options) -> vr.ViewSet:
-    *_, views = iter_views(scene, options)
+def gather_views(scene, options: Options, *, bbox=None) -> vr.ViewSet:
+    *_, views = iter_views(scene, options, bbox=bbox)
     return views
+
+
+AUTO_BOX_NAME = "Reconstruction Box"
+
+
+def auto_box_object(scene, options: Options):
+    """Find the box from a coarse visual hull of the views and show it as a wire cube the user can
+    edit: the box object set in the settings, or a new one. The search starts from that object, or
+    from the point the cameras look at."""
+    from volrecon.loaders import box_around_focus
+
+    if options.box:
+        region = box_matrix(scene, options.box)
+    else:
+        cameras = scene_cameras(scene, selected_only=options.selected_only)
+        region = box_around_focus(np.array([camera_model(scene, c)[1] for c in cameras]))
+    lo, hi = vr.auto_box(gather_views(scene, options, bbox=region), device=options.device)
+    obj = scene.objects.get(options.box) if options.box else None
+    if obj is None:
+        me = bpy.data.meshes.new(AUTO_BOX_NAME)
+        corners = [(x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]
+        quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+        me.from_pydata(corners, [], quads)
+        obj = bpy.data.objects.new(AUTO_BOX_NAME, me)
+        scene.collection.objects.link(obj)
+    obj.matrix_world = Matrix.LocRotScale(Vector(((lo + hi) / 2).tolist()), None, Vector(((hi - lo) / 2).tolist()))
+    obj.display_type = "WIRE"
+    obj.hide_render = True
+    settings = getattr(scene, "volrecon", None)
+    if settings is not None:
+        settings.box = obj
+    return obj, (lo, hi)
 
 
 def _srgb_to_linear(c: np.ndarray) -> np.ndarray:

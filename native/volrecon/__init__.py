@@ -6,10 +6,11 @@
 """
 
 from .errors import Cancelled, InputError
+from .hull import auto_box
 from .loaders import load_views, save_views
 from .reconstruct import METHODS, Result, reconstruct
 from .viewset import ViewSet
 
 __version__ = "0.1.0"
-__all__ = ["Cancelled", "InputError", "METHODS", "Result", "ViewSet", "load_views", "reconstruct",
+__all__ = ["Cancelled", "InputError", "METHODS", "Result", "ViewSet", "auto_box", "load_views", "reconstruct",
            "save_views", "__version__"]

@@ -357,3 +357,72 @@ def reference_level_set(views: ViewSet, grid: Grid, levels: np.ndarray) -> np.nd
     best = np.where(seen, best, 1.0)
     return np.clip(best, -1.0, 1.0).reshape(grid.shape).astype(np.float32)
 
+
+
+def auto_box(views: ViewSet, *, resolution: int = 48, margin: float = 0.05, device: str = "auto",
+             max_rounds: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """A world box around the object, from a coarse visual hull of ``views``.
+
+    The views' own box is the search region. The coarse hull's bounds, padded by ``margin`` of
+    their size and a voxel, become the next region until they settle; a hull that touches the
+    region's side means the object may reach past it, and the region doubles there.
+
+    Returns
+    -------
+    (lo, hi) : world corners of an axis-aligned box.
+
+    Raises
+    ------
+    InputError
+        When the silhouettes share no voxel in the region, even grown.
+    """
+    import dataclasses
+
+    from .device import resolve_device
+    from .grid import make_grid
+    from .timing import StageClock
+
+    dev = resolve_device(device)
+    corners = np.array([[sx, sy, sz, 1.0] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) @ views.box_to_world.T
+    lo, hi = corners[:, :3].min(axis=0), corners[:, :3].max(axis=0)
+    for _ in range(int(max_rounds)):
+        region = dataclasses.replace(views, bbox=(lo, hi), _cache={})
+        grid = make_grid(region.box_to_world, int(resolution))
+        occ = visual_hull(region, grid, dev, StageClock(dev)).occupancy
+        # A voxel no view sees is not constrained by any silhouette; only what most views see
+        # and keep counts (the space around and behind the cameras would grow the box forever).
+        occ &= _views_seeing(region, grid) >= max(2, (len(region) + 1) // 2)
+        if not occ.any():
+            raise InputError("the silhouettes share no voxel in the box: no box can be found from these views "
+                             "(check the masks, or place the box by hand)")
+        idx = np.argwhere(occ)
+        first, last = idx.min(axis=0), idx.max(axis=0)
+        pts = np.array([[x, y, z] for x in (first[0], last[0] + 1) for y in (first[1], last[1] + 1)
+                        for z in (first[2], last[2] + 1)], dtype=np.float64)
+        world = pts @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]
+        new_lo, new_hi = world.min(axis=0), world.max(axis=0)
+        pad = margin * (new_hi - new_lo).max() + grid.voxel_size
+        new_lo, new_hi = new_lo - pad, new_hi + pad
+        # Where the hull reaches the region's side, the object may go on past it: grow that side.
+        size = hi - lo
+        touch_lo = first == 0
+        touch_hi = last == np.array(grid.shape) - 1
+        new_lo = np.where(touch_lo, lo - size, new_lo)
+        new_hi = np.where(touch_hi, hi + size, new_hi)
+        settled = not (touch_lo.any() or touch_hi.any()) and np.abs(np.r_[new_lo - lo, new_hi - hi]).max() < grid.voxel_size
+        lo, hi = new_lo, new_hi
+        if settled:
+            break
+    return lo, hi
+
+
+def _views_seeing(views: ViewSet, grid: Grid) -> np.ndarray:
+    """Per voxel, how many views have its centre in front of them and inside their image."""
+    from .sampling import project_points
+
+    centres = grid.voxel_centers().reshape(-1, 3)
+    count = np.zeros(len(centres), np.int32)
+    for P, (w, h) in zip(views.projection_matrices(), views.image_sizes):
+        u, y, _, front = project_points(P, centres, z_min=1e-6)
+        count += front & (u >= 0) & (y >= 0) & (u < w) & (y < h)
+    return count.reshape(grid.shape)

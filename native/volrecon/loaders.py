@@ -216,7 +216,7 @@ def _readme_box(d: Path) -> tuple | None:
     return None
 
 
-def _box_around_focus(E: np.ndarray) -> tuple:
+def box_around_focus(E: np.ndarray) -> tuple:
     """The point nearest every optical axis, and a box a third of the mean camera distance wide."""
     R, t = E[:, :3, :3], E[:, :3, 3]
     C = -np.einsum("vji,vj->vi", R, t)
@@ -260,7 +260,7 @@ def load_middlebury(directory, *, threshold: float = 0.19, dilate: int = 10, ero
         images.append(img)
         masks.append(threshold_mask(img, threshold=threshold, dilate=dilate, erode=erode))
     E = np.array(E)
-    views = ViewSet(K=K, world_to_cam=E, masks=masks, images=images, bbox=_readme_box(d) or _box_around_focus(E), names=names)
+    views = ViewSet(K=K, world_to_cam=E, masks=masks, images=images, bbox=_readme_box(d) or box_around_focus(E), names=names)
     good = sorted(d.glob("*_good_silhouette_images.txt"))
     if good:
         listed = set(good[0].read_text().split())
@@ -401,7 +401,7 @@ def load_colmap(directory) -> ViewSet:
             pad = 0.15 * (hi - lo)
             bbox = (lo - pad, hi + pad)
     if bbox is None:
-        bbox = _box_around_focus(np.array(E))
+        bbox = box_around_focus(np.array(E))
     return ViewSet(K=K, world_to_cam=E, masks=masks, images=images, bbox=bbox, names=names)
 
 

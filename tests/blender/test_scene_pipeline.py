@@ -3,6 +3,7 @@
 import json
 
 import bpy
+from mathutils import Vector
 import numpy as np
 import pytest
 
@@ -302,3 +303,19 @@ def test_camera_background_images_are_views(tmp_path, empty_scene):
     with pytest.raises(vr.InputError, match=f"camera '{cam.name}': its background is a movie clip"):
         scene_io.reconstruct_scene(scene, options)
     assert snapshot(scene) == before
+
+
+def test_auto_box_makes_a_wire_cube_around_the_object(empty_scene):
+    scene = scenes.build("sphere", cameras=8, size=(96, 72), samples=1)
+    bpy.data.objects.remove(scene.objects["Reconstruction Box"])
+    s = scene.volrecon
+    s.box = None
+    assert bpy.ops.volrecon.auto_box() == {"FINISHED"}
+    box = s.box
+    assert box is not None and box.display_type == "WIRE" and box.hide_render
+    lo = np.array([min((box.matrix_world @ Vector(c))[i] for c in box.bound_box) for i in range(3)])
+    hi = np.array([max((box.matrix_world @ Vector(c))[i] for c in box.bound_box) for i in range(3)])
+    assert np.all(lo < -0.5) and np.all(hi > 0.5) and np.all(lo > -0.8) and np.all(hi < 0.8), (lo, hi)
+    assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}  # the run takes the new box
+    report = json.loads(s.result[scene_io.REPORT_KEY])
+    assert report["metrics"]["silhouette_iou_min"] > 0.9

@@ -188,3 +188,17 @@ def test_too_large_grid_offers_the_largest_that_fits(sphere_views):
     assert make_grid(sphere_views.box_to_world, fits, memory_limit=limit).num_voxels * BYTES_PER_VOXEL <= limit
     with pytest.raises(vr.InputError):
         make_grid(sphere_views.box_to_world, fits + 1, memory_limit=limit)
+
+
+def test_auto_box_finds_the_object(sphere_views):
+    """From a box far too large, and from one too small, the coarse hull settles on a box that
+    holds the sphere (radius 0.5) with a little margin."""
+    import dataclasses
+
+    from volrecon.hull import auto_box
+
+    for region in (((-3, -3, -3), (3, 3, 3)), ((-0.3, -0.3, -0.3), (0.3, 0.3, 0.3))):
+        views = dataclasses.replace(sphere_views, bbox=region, _cache={})
+        lo, hi = auto_box(views, device=HOST)
+        assert np.all(lo < -0.5) and np.all(hi > 0.5), (region, lo, hi)
+        assert np.all(lo > -0.75) and np.all(hi < 0.75), (region, lo, hi)
