@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime
-from dataclasses import replace
 import os
 import subprocess
 import time
@@ -338,12 +337,10 @@ def bench_space_carving(views, resolution: int, device: str, **options) -> dict:
 def cubic_box(views):
     """``views`` with its box grown to a cube about its centre (its longest side), so that a
     resolution of N lays N^3 voxels, as the paper's gargoyle grid is."""
-    import dataclasses
-
     m = views.box_to_world
     half = np.linalg.norm(m[:3, :3], axis=0).max()
     centre = m[:3, 3]
-    return dataclasses.replace(views, bbox=(centre - half, centre + half), _cache={})
+    return views.with_box((centre - half, centre + half))
 
 
 def run_space_carving(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024, 768), scene: str = "cup",
@@ -382,8 +379,7 @@ def bench_maxflow(views, resolution: int, device: str, *, engines=("bk", "push_r
     t0 = time.perf_counter()
     cons = gc.layout_consistency(views, layout, dev)
     terms, domain, _, _, run = gc.column_terms(cons, gc.GraphCutOptions())
-    depths = np.flatnonzero(run.any(axis=(0, 1)))  # the crop a pass makes: the runs' depths
-    terms = replace(terms, consistency=terms.consistency[:, :, depths[0]:depths[-1] + 1])
+    terms, _ = gc.crop_to_runs(terms, run)  # the graph a pass cuts
     consistency_s = time.perf_counter() - t0
     engines_out = {}
     for engine in engines:

@@ -156,8 +156,7 @@ def separating_frame(views: ViewSet, reference: tuple[int, int] | None = None):
     z /= np.linalg.norm(z)
     y = np.cross(z, x)
     origin = 0.5 * (centres[a] + centres[b])
-    corners = np.array([[sx, sy, sz, 1.0] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) @ views.box_to_world.T
-    box_depth = (corners[:, :3] - origin) @ z
+    box_depth = (views.box_corners() - origin) @ z
     camera_depth = (centres - origin) @ z
     if camera_depth.max() >= box_depth.min() or box_depth.min() <= 0:
         return None
@@ -171,8 +170,7 @@ def surface_layout(views: ViewSet, resolution: int, *, reference: tuple[int, int
         raise InputError("no plane separates the cameras from the box (they surround it): the height-field "
                          "formulation needs every camera on one side; use formulation='volumetric'")
     origin, axes, pair = frame
-    corners = np.array([[sx, sy, sz, 1.0] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) @ views.box_to_world.T
-    local = (corners[:, :3] - origin) @ axes.T
+    local = (views.box_corners() - origin) @ axes.T
     d = local[:, 2]
     s, t = local[:, 0] / d, local[:, 1] / d
     d_mid = 0.5 * (d.min() + d.max())
@@ -379,6 +377,14 @@ def column_terms(cons: LayoutConsistency, options: GraphCutOptions):
     return terms, domain, colour, (chi_x, chi_y), run
 
 
+def crop_to_runs(terms: HeightFieldTerms, run: np.ndarray):
+    """The terms on the depths the consistent runs span, and that range [k_lo, k_hi): the cut
+    stays in the runs (condition 1 of III-B), so the graph needs no other depth."""
+    depths = np.flatnonzero(run.any(axis=(0, 1)))
+    k_lo, k_hi = (int(depths[0]), int(depths[-1]) + 1) if len(depths) else (0, run.shape[2])
+    return replace(terms, consistency=terms.consistency[:, :, k_lo:k_hi]), (k_lo, k_hi)
+
+
 # ---------------------------------------------------------------- post-process: the PDE (8)
 
 
@@ -489,11 +495,7 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
         terms, domain, _, chi, run = column_terms(cons, options)
         if domain.sum() < max(1, options.min_domain_fraction * columns):
             break
-        # The cut stays in the consistent runs (condition 1 of III-B): the graph needs only the
-        # depths they span.
-        depths = np.flatnonzero(run.any(axis=(0, 1)))
-        k_lo, k_hi = (int(depths[0]), int(depths[-1]) + 1) if len(depths) else (0, layout.shape[2])
-        cropped = replace(terms, consistency=terms.consistency[:, :, k_lo:k_hi])
+        cropped, (k_lo, k_hi) = crop_to_runs(terms, run)
         f, cut = solve_height_field(cropped, smoothing=options.smoothing, engine=options.engine, device=device,
                                     check_cancel=clock.check_cancel if clock is not None else None)
         energy = functional(cropped, f, smoothing=options.smoothing)

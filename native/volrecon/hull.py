@@ -376,17 +376,15 @@ def auto_box(views: ViewSet, *, resolution: int = 48, margin: float = 0.05, devi
     InputError
         When the silhouettes share no voxel in the region, even grown.
     """
-    import dataclasses
-
     from .device import resolve_device
     from .grid import make_grid
     from .timing import StageClock
 
     dev = resolve_device(device)
-    corners = np.array([[sx, sy, sz, 1.0] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) @ views.box_to_world.T
-    lo, hi = corners[:, :3].min(axis=0), corners[:, :3].max(axis=0)
+    corners = views.box_corners()
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
     for _ in range(int(max_rounds)):
-        region = dataclasses.replace(views, bbox=(lo, hi), _cache={})
+        region = views.with_box((lo, hi))
         grid = make_grid(region.box_to_world, int(resolution))
         occ = visual_hull(region, grid, dev, StageClock(dev)).occupancy
         # A voxel no view sees is not constrained by any silhouette; only what most views see

@@ -157,6 +157,17 @@ class ViewSet:
     def __len__(self) -> int:
         return self.K.shape[0]
 
+    def box_corners(self) -> np.ndarray:
+        """(8, 3) world corners of the reconstruction box."""
+        unit = np.array([[sx, sy, sz, 1.0] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+        return (unit @ self.box_to_world.T)[:, :3]
+
+    def with_box(self, bbox) -> "ViewSet":
+        """The same views with another reconstruction box (nothing copied, no cache carried over)."""
+        import dataclasses
+
+        return dataclasses.replace(self, bbox=bbox, _cache={})
+
     @property
     def image_sizes(self) -> list[list[int]]:
         """[width, height] per view."""
