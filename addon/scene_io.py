@@ -19,7 +19,7 @@ import volrecon as vr
 from volrecon.camera import (blender_from_intrinsics, intrinsics_from_blender, matrix_world_from_opencv,
                              world_to_cam_from_blender)
 from volrecon.loaders import (IMAGE_SUFFIXES, chroma_key_mask, mask_from_image, read_image, read_middlebury_par,
-                              threshold_mask)
+                              rgb_of, threshold_mask)
 
 COLLECTION = "Reconstructions"
 COLOUR_MATERIAL = "Reconstruction Colors"
@@ -179,15 +179,11 @@ def photo_mask(img: np.ndarray, path: Path, options: Options) -> np.ndarray:
     return threshold_mask(img, threshold=options.threshold, dilate=options.dilate, erode=0)
 
 
-def _rgb(img: np.ndarray) -> np.ndarray:
-    return img[..., :3] if img.shape[-1] >= 3 else np.repeat(img[..., :1], 3, axis=-1)
-
-
 def folder_view(folder: Path, cam_name: str, options: Options):
     """The photo and mask of one camera from an image folder."""
     path = _find_photo(folder, cam_name)
     img = read_image(path)
-    return _rgb(img), photo_mask(img, path, options)
+    return rgb_of(img), photo_mask(img, path, options)
 
 
 def background_view(cam, options: Options):
@@ -210,7 +206,7 @@ def background_view(cam, options: Options):
     if image.is_float:  # float images hold linear light; photos are compared sRGB-encoded
         img[..., :3] = _linear_to_srgb(np.clip(img[..., :3], 0.0, 1.0))
     path = Path(bpy.path.abspath(image.filepath)) if image.filepath else Path(image.name)
-    return _rgb(img), photo_mask(img, path, options)
+    return rgb_of(img), photo_mask(img, path, options)
 
 
 def iter_views(scene, options: Options, *, bbox=None):

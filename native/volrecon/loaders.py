@@ -32,6 +32,11 @@ def read_image(path) -> np.ndarray:
     return np.clip(img.astype(np.float32), 0.0, 1.0)
 
 
+def rgb_of(img: np.ndarray) -> np.ndarray:
+    """The colour channels of a read image: its first three, or a grey one repeated."""
+    return img[..., :3] if img.shape[-1] >= 3 else np.repeat(img[..., :1], 3, axis=-1)
+
+
 def mask_from_image(img: np.ndarray, *, threshold: float = 0.5) -> np.ndarray:
     """A mask image (grey or its alpha/first channel) to the 0/255/unknown convention.
 
@@ -385,7 +390,7 @@ def load_colmap(directory) -> ViewSet:
             mask = mask_from_image(img)
         else:
             raise InputError(f"no mask for COLMAP image {name}: expected {mask_path} or an alpha channel")
-        rgb = img[..., :3] if img.shape[-1] >= 3 else np.repeat(img[..., :1], 3, axis=-1)
+        rgb = rgb_of(img)
         K.append(k); E.append(e); names.append(name); images.append(rgb); masks.append(mask)
     if not names:
         raise InputError(f"{model / 'images.txt'} lists no images")
