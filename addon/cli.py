@@ -27,9 +27,11 @@ def parser() -> argparse.ArgumentParser:
                    help="convex: how the silhouette constraints are kept")
     p.add_argument("--resolution", type=int, default=128)
     p.add_argument("--device", default="auto")
-    p.add_argument("--source", choices=["RENDER", "FOLDER", "BACKGROUND"], default="RENDER")
+    p.add_argument("--source", choices=["RENDER", "FOLDER", "BACKGROUND", "FOOTAGE"], default="RENDER")
     p.add_argument("--folder", default="")
-    p.add_argument("--mask-mode", choices=["ALPHA", "MASK_FILE", "THRESHOLD", "CHROMA"], default="ALPHA")
+    p.add_argument("--frame-step", type=int, default=1, help="FOOTAGE: every k-th frame of the scene's range is a view")
+    p.add_argument("--mask-mode", choices=["ALPHA", "MASK_FILE", "THRESHOLD", "CHROMA", "DATABLOCK"], default="ALPHA")
+    p.add_argument("--mask", help="DATABLOCK masks: the Mask datablock's name")
     p.add_argument("--box", help="name of the box object")
     p.add_argument("--save", help="write the .blend with the result here")
     p.add_argument("--ply", help="write the mesh here")
@@ -53,7 +55,8 @@ def run(argv) -> int:
             return 2
     options = scene_io.Options(method=args.method, projection=args.projection, resolution=args.resolution, device=args.device,
                                source=args.source, folder=args.folder, mask_mode=args.mask_mode, box=box,
-                               graph_cut_formulation=args.formulation, reference_cameras=reference)
+                               graph_cut_formulation=args.formulation, reference_cameras=reference,
+                               frame_step=args.frame_step, mask_datablock=args.mask)
     try:
         result = scene_io.solve_scene(scene, options)
     except vr.InputError as exc:

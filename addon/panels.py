@@ -35,9 +35,11 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
         layout.prop(s, "device")
         layout.prop(s, "source")
         layout.prop(s, "selected_only")
-        if s.source in ("FOLDER", "BACKGROUND"):
+        if s.source in ("FOLDER", "BACKGROUND", "FOOTAGE"):
             if s.source == "FOLDER":
                 layout.prop(s, "folder")
+            elif s.source == "FOOTAGE":
+                layout.prop(s, "frame_step")
             layout.prop(s, "mask_mode")
             if s.mask_mode == "THRESHOLD":
                 layout.prop(s, "threshold")
@@ -45,6 +47,9 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
             elif s.mask_mode == "CHROMA":
                 layout.prop(s, "key_color")
                 layout.prop(s, "key_tolerance")
+            elif s.mask_mode == "DATABLOCK":
+                layout.prop(s, "mask_datablock")
+            layout.operator("volrecon.preview_mask", icon="MOD_MASK")
         layout.operator("volrecon.reconstruct", icon="MESH_ICOSPHERE")
         layout.operator("volrecon.import_middlebury", icon="OUTLINER_OB_CAMERA")
         report = report_of(s.result)

@@ -39,6 +39,8 @@ SOURCE_ITEMS = [
     ("RENDER", "Render Cameras", "Render each camera with Cycles; the alpha channel is the mask"),
     ("FOLDER", "Image Folder", "Photos in a folder, matched to cameras by name"),
     ("BACKGROUND", "Camera Backgrounds", "Each camera's background image, as photogrammetry importers set them up"),
+    ("FOOTAGE", "Footage", "The active camera over the frame range (keyframed or solved by the Movie Clip "
+     "tracker), its background Movie Clip or image sequence as the frames: every k-th frame is a view"),
 ]
 MASK_ITEMS = [
     ("ALPHA", "Alpha", "The photo's alpha channel"),
@@ -46,6 +48,8 @@ MASK_ITEMS = [
     ("THRESHOLD", "Threshold", "Bright object on a dark background: threshold, then dilate"),
     ("CHROMA", "Chroma Key", "Object before a coloured screen: keyed in HSV, the largest region kept, "
      "its outline left unknown"),
+    ("DATABLOCK", "Mask Datablock", "A rotoscoped Mask (Movie Clip editor) drawn at each footage frame; "
+     "its feather is left unknown"),
 ]
 
 
@@ -93,6 +97,10 @@ class VOLRECON_PG_settings(bpy.types.PropertyGroup):
                                              description="Chroma key: the colour of the screen behind the object")
     key_tolerance: bpy.props.FloatProperty(name="Hue Tolerance", default=0.08, min=0.005, max=0.5,
                                            description="Chroma key: how far from the screen's hue still counts as screen")
+    frame_step: bpy.props.IntProperty(name="Frame Step", default=1, min=1, soft_max=50,
+                                      description="Footage: every k-th frame of the scene's frame range is a view")
+    mask_datablock: bpy.props.PointerProperty(name="Mask", type=bpy.types.Mask,
+                                              description="The rotoscoped mask of the footage")
     result: bpy.props.PointerProperty(name="Result", type=bpy.types.Object,
                                       description="The object the last run made; a new run replaces its mesh")
     voxel_result: bpy.props.PointerProperty(name="Voxels Result", type=bpy.types.Object,

@@ -48,6 +48,8 @@ class Options:
     dilate: int = 10
     key_color: tuple[float, float, float] = (0.1, 0.75, 0.15)  # CHROMA masks: the screen's colour
     key_tolerance: float = 0.08
+    frame_step: int = 1  # FOOTAGE: every k-th frame of the scene's range is a view
+    mask_datablock: str | None = None  # DATABLOCK masks: the Mask datablock's name
     box: str | None = None
 
     @classmethod
@@ -60,6 +62,7 @@ class Options:
                    source=s.source,
                    selected_only=s.selected_only, folder=bpy.path.abspath(s.folder), mask_mode=s.mask_mode,
                    threshold=s.threshold, dilate=s.dilate, key_color=tuple(s.key_color), key_tolerance=s.key_tolerance,
+                   frame_step=s.frame_step, mask_datablock=s.mask_datablock.name if s.mask_datablock else None,
                    box=s.box.name if s.box else None)
 
 
@@ -213,9 +216,23 @@ def iter_views(scene, options: Options, *, bbox=None):
     """Yield progress fractions while gathering views; the last item is the ViewSet (its box
     ``bbox`` when given, else the box object's or the visible meshes')."""
     bpy.context.view_layer.update()  # matrices of objects moved by a script are stale until then
+    if options.source != "FOOTAGE":
+        scene_cameras(scene, selected_only=options.selected_only)  # no cameras: say so before anything else
+    box = box_matrix(scene, options.box) if bbox is None else bbox
+    if options.mask_mode == "DATABLOCK" and options.source != "FOOTAGE":
+        raise vr.InputError("mask datablocks are drawn per frame of footage: choose the Footage view source, "
+                            "or another mask source for still views")
+    if options.source == "FOOTAGE":
+        from . import footage
+
+        for step in footage.iter_footage_views(scene, options):
+            if isinstance(step, float):
+                yield step
+        Ks, Es, images, masks, names = step
+        yield vr.ViewSet(K=Ks, world_to_cam=Es, masks=masks, images=images, bbox=box, names=names)
+        return
     cameras = scene_cameras(scene, selected_only=options.selected_only)
     models = [camera_model(scene, c) for c in cameras]
-    box = box_matrix(scene, options.box) if bbox is None else bbox
     images, masks = [None] * len(cameras), [None] * len(cameras)
     if options.source == "RENDER":
         for i, img, mask in iter_rendered_views(scene, cameras):

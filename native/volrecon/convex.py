@@ -154,14 +154,12 @@ def _block_views(views: ViewSet, block: np.ndarray, blocks_shape: np.ndarray, bl
 
 def _check_memory(device: Device, num_views: int, num_domain: int, grid: Grid) -> None:
     """Refuse a solve whose constraint rays and fields would not fit on the device."""
-    from .grid import _format_bytes, available_host_memory
+    from .device import free_memory
+    from .grid import _format_bytes
 
     # A ray index per view and domain voxel, four float fields, Dykstra's box increments.
     need = 4 * num_views * num_domain + 16 * grid.num_voxels + 8 * num_domain
-    if device.is_cuda:
-        have = int(warp().get_device(device.name).free_memory)
-    else:
-        have = available_host_memory()
+    have = free_memory(device)
     if need > have:
         raise InputError(f"the convex solve at {'x'.join(map(str, grid.shape))} with {num_views} views needs about "
                          f"{_format_bytes(need)} on {device.name} but {_format_bytes(have)} is free: lower the "

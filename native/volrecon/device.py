@@ -11,18 +11,42 @@ import numpy as np
 from .errors import InputError
 
 _kernel_cache_dir: str | None = None
+_gpu_memory_cap: int | None = None
 _initialised = False
 
 
-def configure(*, kernel_cache_dir: str | None = None) -> None:
-    """Choose where Warp keeps compiled kernels; call before the first reconstruction.
+def configure(*, kernel_cache_dir: str | None = None, gpu_memory_cap: int | None = None) -> None:
+    """Choose where Warp keeps compiled kernels (before the first reconstruction) and how many
+    bytes of GPU memory a run may plan to take (None: all that is free).
 
-    Blender passes its per-extension user folder here, so the add-on never writes outside it.
+    Blender passes its per-extension user folder and the user's preferences here, so the add-on
+    never writes outside it.
     """
-    global _kernel_cache_dir
-    if _initialised and kernel_cache_dir and kernel_cache_dir != _kernel_cache_dir:
+    global _kernel_cache_dir, _gpu_memory_cap
+    if gpu_memory_cap is not None and (isinstance(gpu_memory_cap, bool) or int(gpu_memory_cap) <= 0):
+        raise InputError(f"the GPU memory cap must be a positive number of bytes, got {gpu_memory_cap!r}")
+    _gpu_memory_cap = None if gpu_memory_cap is None else int(gpu_memory_cap)
+    if kernel_cache_dir is None:
+        return
+    if _initialised and kernel_cache_dir != _kernel_cache_dir:
         raise RuntimeError("Warp is already initialised; configure() must run before the first solve")
     _kernel_cache_dir = kernel_cache_dir
+
+
+def free_memory(device: "Device") -> int:
+    """Bytes a run may still plan to take on ``device``: the GPU's free memory under the cap, or
+    the host memory available now."""
+    from .grid import available_host_memory
+
+    if not device.is_cuda:
+        return available_host_memory()
+    free = int(warp().get_device(device.name).free_memory)
+    return free if _gpu_memory_cap is None else min(free, _gpu_memory_cap)
+
+
+def is_out_of_memory(exc: BaseException) -> bool:
+    """Whether ``exc`` is Warp failing to allocate device memory."""
+    return isinstance(exc, RuntimeError) and str(exc).startswith("Failed to allocate")
 
 
 def warp():
@@ -82,6 +106,11 @@ def available_devices() -> list[str]:
     return [d.alias for d in wp.get_devices()]
 
 
+def cuda_devices() -> list:
+    """The CUDA devices Warp sees."""
+    return [d for d in warp().get_devices() if d.is_cuda]
+
+
 def resolve_device(requested: str = "auto") -> Device:
     """Turn "auto", "cpu", "cuda" or "cuda:N" into the device that will run.
 
@@ -94,7 +123,7 @@ def resolve_device(requested: str = "auto") -> Device:
         raise InputError(f"device must be a string such as 'auto', 'cpu' or 'cuda:0', got {requested!r}")
     wp = warp()
     req = requested.strip().lower()
-    cuda = [d for d in wp.get_devices() if d.is_cuda]
+    cuda = cuda_devices()
     if req == "auto":
         req = "cuda:0" if cuda else "cpu"
     elif req == "cuda":

@@ -8,9 +8,9 @@ from typing import Callable
 import numpy as np
 
 from . import carving, convex, graphcut, hull, mesh, metrics, photo
-from .device import resolve_device
+from .device import cuda_devices, free_memory, is_out_of_memory, resolve_device
 from .errors import InputError
-from .grid import make_grid
+from .grid import BYTES_PER_VOXEL, make_grid
 from .timing import StageClock, device_peak_bytes, host_peak_bytes
 from .viewset import ViewSet
 
@@ -140,8 +140,39 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     if method == "space_carving" and views.images is None:
         raise InputError("method 'space_carving' needs the views' photos: it keeps the voxels whose colours "
                          "agree; this view set has masks only")
-    dev = resolve_device(device)
     grid = make_grid(views.box_to_world, resolution, memory_limit=memory_limit)
+    dev, warnings = _device_for_run(device, grid)
+    run = dict(views=views, method=method, grid=grid, progress=progress, cancel=cancel, colors=colors,
+               metrics_views=metrics_views, popts=popts, copts=copts, rho=rho)
+    try:
+        return _reconstruct_on(dev, warnings=warnings, **run)
+    except RuntimeError as exc:
+        if not (dev.is_cuda and is_out_of_memory(exc)):
+            raise
+        warnings = warnings + [f"{dev.description} ran out of memory mid-run ({exc}); ran again on the CPU"]
+    return _reconstruct_on(resolve_device("cpu"), warnings=warnings, **run)
+
+
+def _device_for_run(requested, grid):
+    """The device a run takes, and what the user should be warned of: a missing GPU, or a grid
+    that would not fit in the GPU memory under the cap, sends the run to the CPU."""
+    if isinstance(requested, str) and requested.strip().lower().startswith("cuda") and not cuda_devices():
+        return resolve_device("cpu"), [f"device {requested!r} was asked for, but Warp finds no CUDA GPU here; "
+                                       "ran on the CPU"]
+    dev = resolve_device(requested)
+    need = grid.num_voxels * BYTES_PER_VOXEL
+    if dev.is_cuda and need > free_memory(dev):
+        from .grid import _format_bytes
+
+        return resolve_device("cpu"), [f"the {'x'.join(map(str, grid.shape))} grid needs about {_format_bytes(need)} "
+                                       f"but {_format_bytes(free_memory(dev))} of {dev.description} may be used; "
+                                       "ran on the CPU"]
+    return dev, []
+
+
+def _reconstruct_on(dev, *, views, method, grid, progress, cancel, colors, metrics_views, popts, copts, rho,
+                    warnings):
+    """One whole run on ``dev``."""
     plan = {"convex": CONVEX_STAGES, "space_carving": CARVING_STAGES, "graph_cut": GRAPHCUT_STAGES}.get(method, STAGES)
     clock = StageClock(dev, progress, cancel, plan=plan)
 
@@ -200,6 +231,8 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
         "metrics": report_metrics,
         **extra,
     }
+    if warnings:
+        report["warnings"] = list(warnings)
     result = Result(occupancy=solved.occupancy, field=solved.field, grid_to_world=grid.grid_to_world.copy(),
                     vertices=vertices, faces=faces, colors=vcolors, report=report)
     if voxels is not None:

@@ -136,12 +136,12 @@ def test_convex_rejects_bad_options(cup_views):
 
 
 def test_convex_refuses_a_solve_that_does_not_fit(cup_views, monkeypatch):
-    import volrecon.grid
+    import volrecon.device
 
-    dev = resolve_device("cpu")
+    dev = resolve_device(HOST)
     grid = make_grid(cup_views.box_to_world, 16)
     occ = hull.visual_hull(cup_views, grid, dev, StageClock(dev)).occupancy
-    monkeypatch.setattr(volrecon.grid, "available_host_memory", lambda: 1000)
+    monkeypatch.setattr(volrecon.device, "free_memory", lambda device: 1000)
     with pytest.raises(vr.InputError, match="needs about"):
         convex.build_constraints(cup_views, grid, occ, dev, hull.check_box_in_view(cup_views, grid),
                                  options=convex.ConvexOptions())

@@ -1,0 +1,194 @@
+"""Footage as views: a camera that moves over the frame range (keyframes, or the Camera Solver
+constraint of a solved Movie Clip), with a Movie Clip or an image sequence as its frames, and
+masks from the frames or from a Blender Mask datablock rasterised at each frame."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+import volrecon as vr
+from volrecon import spline_mask
+
+# The coefficients of each lens-distortion model of Blender's tracking camera.
+DISTORTION_COEFFICIENTS = {
+    "POLYNOMIAL": ("k1", "k2", "k3"),
+    "DIVISION": ("division_k1", "division_k2"),
+    "NUKE": ("nuke_k1", "nuke_k2"),
+    "BROWN": ("brown_k1", "brown_k2", "brown_k3", "brown_k4", "brown_p1", "brown_p2"),
+}
+
+
+def footage_camera(scene, options):
+    """The camera that films the footage: the scene's active camera."""
+    cam = scene.camera
+    if cam is None or cam.type != "CAMERA":
+        raise vr.InputError(f"the scene {scene.name!r} has no active camera to read the footage through: "
+                            "set the tracked camera as the scene camera")
+    return cam
+
+
+def footage_of(scene, cam):
+    """The camera's footage: its background Movie Clip (or the scene's active clip) or image
+    sequence."""
+    for bg in cam.data.background_images:
+        if bg.source == "MOVIE_CLIP":
+            clip = scene.active_clip if bg.use_camera_clip else bg.clip
+            if clip is not None:
+                return clip
+        elif bg.image is not None and bg.image.source in ("SEQUENCE", "MOVIE"):
+            return bg.image
+    if scene.active_clip is not None:
+        return scene.active_clip
+    raise vr.InputError(f"camera {cam.name!r} has no footage: give it a Movie Clip or an image sequence as "
+                        "background image, or set the scene's active clip")
+
+
+def solved_clip(scene, cam):
+    """The solved Movie Clip of the camera's Camera Solver constraint, if any."""
+    for con in cam.constraints:
+        if con.type == "CAMERA_SOLVER" and con.enabled and not con.mute:
+            clip = scene.active_clip if con.use_active_clip else con.clip
+            if clip is not None and clip.tracking.reconstruction.is_valid:
+                return clip
+    return None
+
+
+def check_undistorted(footage) -> None:
+    """Refuse footage whose tracking camera says the lens distorts: its frames would not fit a
+    pinhole camera."""
+    if not isinstance(footage, bpy.types.MovieClip):
+        return
+    tc = footage.tracking.camera
+    names = DISTORTION_COEFFICIENTS.get(tc.distortion_model, ())
+    nonzero = {n: getattr(tc, n) for n in names if abs(getattr(tc, n)) > 1e-9}
+    if nonzero:
+        values = ", ".join(f"{n}={v:g}" for n, v in nonzero.items())
+        raise vr.InputError(
+            f"footage {footage.name!r}: its tracking camera has {tc.distortion_model.lower()} lens distortion "
+            f"({values}); volrecon reads undistorted frames only: render the clip undistorted to an image "
+            "sequence (compositor: Movie Distortion node, Undistort) and use that, or set the coefficients to 0 "
+            "if the frames are already undistorted")
+
+
+def _numbered(path: Path) -> tuple[str, int, int, str]:
+    """A sequence file name split into its head, number, digits and tail."""
+    m = re.match(r"^(.*?)(\d+)(\D*)$", path.name)
+    if m is None:
+        raise vr.InputError(f"footage file {path.name!r} has no frame number in its name")
+    return m.group(1), int(m.group(2)), len(m.group(2)), m.group(3)
+
+
+def frame_file(footage, frame: int) -> Path:
+    """The file that holds scene frame ``frame`` of an image-sequence clip or image."""
+    first = Path(bpy.path.abspath(footage.filepath))
+    if footage.source == "MOVIE":
+        raise vr.InputError(f"footage {footage.name!r} is a movie file ({first.name}); volrecon reads image "
+                            "sequences: render the clip to PNG frames (or extract them with ffmpeg) and load those")
+    head, number, digits, tail = _numbered(first)
+    if isinstance(footage, bpy.types.MovieClip):
+        n = number + frame - footage.frame_start + footage.frame_offset
+    else:
+        n = frame  # an image sequence's files carry the scene frame, as Blender reads them
+    path = first.with_name(f"{head}{n:0{digits}d}{tail}")
+    if not path.exists():
+        raise vr.InputError(f"footage {footage.name!r}: frame {frame} should be {path}, which does not exist")
+    return path
+
+
+def footage_intrinsics(scene, cam, clip, size) -> np.ndarray:
+    """K at the current frame: from the solved clip's tracking camera, else from the camera."""
+    if clip is not None:
+        tc = clip.tracking.camera
+        w, h = size
+        f = tc.focal_length_pixels
+        ppx, ppy = tc.principal_point_pixels
+        # Clip coordinates grow upwards from the bottom-left corner; image rows grow downwards.
+        return np.array([[f, 0.0, ppx], [0.0, f * tc.pixel_aspect, h - ppy], [0.0, 0.0, 1.0]])
+    from . import scene_io
+
+    K, _, render_size = scene_io.camera_model(scene, cam)
+    if tuple(render_size) != tuple(size):
+        raise vr.InputError(f"camera {cam.name!r}: the footage is {size[0]}x{size[1]} but the scene renders "
+                            f"{render_size[0]}x{render_size[1]}: set the output resolution to the footage's size")
+    return K
+
+
+def mask_layers(mask) -> list:
+    """A Mask datablock's visible layers as plain arrays, at the current frame."""
+    layers = []
+    for layer in mask.layers:
+        if layer.hide_render:
+            continue
+        splines = []
+        for s in layer.splines:
+            pts = list(s.points)
+            splines.append(spline_mask.Spline(
+                co=np.array([p.co[:] for p in pts]), handle_left=np.array([p.handle_left[:] for p in pts]),
+                handle_right=np.array([p.handle_right[:] for p in pts]), feather=np.array([p.weight for p in pts]),
+                cyclic=s.use_cyclic, fill=s.use_fill))
+        layers.append(spline_mask.Layer(splines=splines, alpha=layer.alpha, blend=layer.blend, invert=layer.invert,
+                                        falloff=layer.falloff, fill_holes=layer.use_fill_holes))
+    return layers
+
+
+def datablock_mask(mask_name: str, size) -> np.ndarray:
+    """The named Mask datablock rasterised at the current frame as a view's mask."""
+    mask = bpy.data.masks.get(mask_name)
+    if mask is None:
+        raise vr.InputError(f"there is no mask datablock named {mask_name!r}")
+    evaluated = mask.evaluated_get(bpy.context.evaluated_depsgraph_get())  # animation and tracking parents
+    return spline_mask.silhouette(spline_mask.rasterize(mask_layers(evaluated), size))
+
+
+def footage_frames(scene, options) -> list[int]:
+    step = int(options.frame_step)
+    if step < 1:
+        raise vr.InputError(f"frame step must be at least 1, got {step}")
+    frames = list(range(scene.frame_start, scene.frame_end + 1, step))
+    if len(frames) < 2:
+        raise vr.InputError(f"frames {scene.frame_start}-{scene.frame_end} every {step} give {len(frames)} view; "
+                            "a reconstruction needs at least 2")
+    return frames
+
+
+def iter_footage_views(scene, options):
+    """Yield progress fractions, then (K, world_to_cam, images, masks, names): one view per frame.
+
+    The scene's current frame is put back afterwards."""
+    from volrecon.camera import world_to_cam_from_blender
+    from volrecon.loaders import read_image, rgb_of
+
+    from . import scene_io
+
+    cam = footage_camera(scene, options)
+    footage = footage_of(scene, cam)
+    check_undistorted(footage)
+    clip = solved_clip(scene, cam)
+    if clip is not None:
+        check_undistorted(clip)
+    frames = footage_frames(scene, options)
+    saved = scene.frame_current
+    Ks, Es, images, masks, names = [], [], [], [], []
+    try:
+        for i, frame in enumerate(frames):
+            scene.frame_set(frame)
+            path = frame_file(footage, frame)
+            img = read_image(path)
+            h, w = img.shape[:2]
+            Ks.append(footage_intrinsics(scene, cam, clip, (w, h)))
+            Es.append(world_to_cam_from_blender(scene_io._matrix(cam.matrix_world)))
+            images.append(rgb_of(img))
+            if options.mask_mode == "DATABLOCK":
+                masks.append(datablock_mask(options.mask_datablock or "", (w, h)))
+            else:
+                masks.append(scene_io.photo_mask(img, path, options))
+            names.append(f"{cam.name} frame {frame}")
+            yield (i + 1) / len(frames)
+    finally:
+        scene.frame_set(saved)
+    yield Ks, Es, images, masks, names
+

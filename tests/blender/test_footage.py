@@ -1,0 +1,205 @@
+"""Footage and rotoscoped masks: a camera that moves over the frame range, its frames in a Movie
+Clip, and Mask datablocks drawn per frame."""
+
+import bpy
+from mathutils import Matrix
+import numpy as np
+import pytest
+
+import volrecon as vr
+from addon import footage, scene_io
+from sample_scenes import scenes
+from volrecon import spline_mask
+from volrecon.camera import matrix_world_from_opencv
+from volrecon.synthetic import camera_ring, look_at
+
+from .conftest import snapshot
+
+FRAMES = 24
+
+
+def _tracked_shot(tmp_path, *, size=(160, 120)):
+    """An orbiting keyframed camera over frames 1-24 around a textured object, rendered to an
+    image sequence in a folder whose name has a space and non-ASCII letters, loaded back as a
+    Movie Clip and set as the camera's footage."""
+    scene = scenes.build("suzanne", cameras=1, size=size, samples=1)
+    cam = scene.camera
+    cam.name = "Tracked Camera"
+    for frame, centre in enumerate(camera_ring(FRAMES, distance=3.2), start=1):
+        cam.matrix_world = Matrix(matrix_world_from_opencv(look_at(centre)).tolist())
+        cam.keyframe_insert("location", frame=frame)
+        cam.keyframe_insert("rotation_euler", frame=frame)
+    scene.frame_start, scene.frame_end = 1, FRAMES
+    folder = tmp_path / "Aufnahme ü"
+    folder.mkdir()
+    r = scene.render
+    r.image_settings.file_format, r.image_settings.color_mode = "PNG", "RGBA"
+    r.filepath = str(folder / "shot_")
+    bpy.ops.render.render(animation=True, scene=scene.name)
+    clip = bpy.data.movieclips.load(str(folder / "shot_0001.png"))
+    bg = cam.data.background_images.new()
+    bg.source, bg.clip = "MOVIE_CLIP", clip
+    scene.frame_set(7)
+    return scene, cam, clip
+
+
+def test_tracked_footage_reconstructs(tmp_path, empty_scene):
+    scene, cam, clip = _tracked_shot(tmp_path)
+    assert clip.source == "SEQUENCE" and clip.frame_duration == FRAMES
+    opts = scene_io.Options(source="FOOTAGE", mask_mode="ALPHA", box="Reconstruction Box", resolution=96)
+    views = scene_io.gather_views(scene, opts)
+    assert len(views) == FRAMES and views.names[4] == "Tracked Camera frame 5"
+    assert scene.frame_current == 7  # the user's frame is put back
+    # Each view is the camera where it was at its frame, read back from the keyframes.
+    ring = camera_ring(FRAMES, distance=3.2)
+    for i in (0, 9, 23):
+        centre = -views.world_to_cam[i][:3, :3].T @ views.world_to_cam[i][:3, 3]
+        np.testing.assert_allclose(centre, ring[i], atol=1e-4)
+    obj, report = scene_io.reconstruct_scene(scene, opts)
+    iou = report["metrics"]["silhouette_iou_min"]
+    print(f"footage: {FRAMES} frames 160x120 from a Movie Clip, 96^3 hull: silhouette IoU min {iou:.4f} "
+          f"mean {report['metrics']['silhouette_iou_mean']:.4f}")
+    assert iou >= 0.98
+    every_third = scene_io.gather_views(scene, scene_io.Options(source="FOOTAGE", frame_step=3,
+                                                                box="Reconstruction Box"))
+    assert every_third.names == [f"Tracked Camera frame {f}" for f in range(1, FRAMES + 1, 3)]
+
+
+def test_distorted_footage_is_refused(tmp_path, empty_scene):
+    scene, cam, clip = _tracked_shot(tmp_path, size=(32, 24))
+    clip.tracking.camera.distortion_model = "POLYNOMIAL"
+    clip.tracking.camera.k1 = -0.05
+    before = snapshot(scene)
+    with pytest.raises(vr.InputError, match=r"'shot_0001.png'.*polynomial lens distortion \(k1=-0.05\)"):
+        scene_io.reconstruct_scene(scene, scene_io.Options(source="FOOTAGE", box="Reconstruction Box"))
+    assert snapshot(scene) == before and scene.frame_current == 7
+
+
+def test_missing_footage_frame_names_the_file(tmp_path, empty_scene):
+    scene, cam, clip = _tracked_shot(tmp_path, size=(32, 24))
+    scene.frame_end = FRAMES + 2
+    with pytest.raises(vr.InputError, match=r"frame 25 should be .*shot_0025.png"):
+        scene_io.gather_views(scene, scene_io.Options(source="FOOTAGE", box="Reconstruction Box"))
+    assert scene.frame_current == 7
+
+
+def test_camera_without_footage(empty_scene):
+    scene = scenes.build("sphere", cameras=1, size=(32, 24), samples=1)
+    with pytest.raises(vr.InputError, match="Cam00.*has no footage"):
+        scene_io.gather_views(scene, scene_io.Options(source="FOOTAGE", box="Reconstruction Box"))
+
+
+# ---------------------------------------------------------------- Mask datablocks
+
+
+def _polygon_reference(polygon_px: np.ndarray, shape) -> np.ndarray:
+    """Pixels whose centres lie inside the polygon, by the even-odd rule (plain numpy)."""
+    h, w = shape
+    y, x = np.mgrid[0:h, 0:w] + 0.5
+    inside = np.zeros(shape, bool)
+    n = len(polygon_px)
+    for i in range(n):
+        (x0, y0), (x1, y1) = polygon_px[i], polygon_px[(i + 1) % n]
+        crosses = (y0 > y) != (y1 > y)
+        at = x0 + (y - y0) * (x1 - x0) / np.where(y1 != y0, y1 - y0, 1.0)
+        inside ^= crosses & (x < at)
+    return inside
+
+
+def _spline(layer, points, handles="straight"):
+    s = layer.splines.new()
+    s.points.add(len(points) - 1)
+    s.use_cyclic = True
+    n = len(points)
+    for i, p in enumerate(s.points):
+        here, prev, nxt = (np.array(points[k]) for k in (i, (i - 1) % n, (i + 1) % n))
+        p.handle_type = "FREE"
+        p.co = here
+        # Handles a third of the way along each edge make every Bezier segment that straight edge.
+        p.handle_left, p.handle_right = here + (prev - here) / 3, here + (nxt - here) / 3
+    return s
+
+
+def _mask_value(mask, size):
+    return spline_mask.rasterize(footage.mask_layers(mask), size)
+
+
+def test_mask_datablock_matches_a_polygon_fill(empty_scene):
+    size = (200, 120)
+    mask = bpy.data.masks.new("Roto")
+    layer = mask.layers.new(name="Outline")
+    star = [(0.5 + 0.35 * np.cos(a) * r, 0.5 + 0.35 * np.sin(a) * r)
+            for a, r in zip(np.linspace(0, 2 * np.pi, 14, endpoint=False), [1.0, 0.45] * 7)]
+    _spline(layer, star)
+    ours = _mask_value(mask, size) >= 0.5
+    reference = _polygon_reference(spline_mask.mask_to_pixels(np.array(star), size), size[::-1])
+    iou = (ours & reference).sum() / (ours | reference).sum()
+    print(f"mask datablock, 14-point star at 200x120: IoU {iou:.4f} against a numpy polygon fill")
+    assert iou >= 0.99
+    # A second layer that subtracts a square, then inverted: the blend and invert of each layer count.
+    hole = mask.layers.new(name="Hole")
+    square = [(0.45, 0.45), (0.55, 0.45), (0.55, 0.55), (0.45, 0.55)]
+    _spline(hole, square)
+    hole.blend = "MERGE_SUBTRACT"
+    square_px = _polygon_reference(spline_mask.mask_to_pixels(np.array(square), size), size[::-1])
+    ours = _mask_value(mask, size) >= 0.5
+    expected = reference & ~square_px
+    assert (ours & expected).sum() / (ours | expected).sum() >= 0.99
+    hole.invert = True  # the inverted square removes everything outside it
+    ours = _mask_value(mask, size) >= 0.5
+    expected = reference & square_px
+    assert (ours & expected).sum() / (ours | expected).sum() >= 0.98
+
+
+def test_mask_datablock_matches_blenders_compositor(tmp_path, empty_scene):
+    """Curved (automatic) handles: our rasterisation against Blender's own Mask node."""
+    scene = empty_scene
+    size = (160, 100)
+    mask = bpy.data.masks.new("Roto")
+    layer = mask.layers.new(name="Blob")
+    s = layer.splines.new()
+    s.points.add(3)
+    s.use_cyclic = True
+    for p, co in zip(s.points, [(0.2, 0.3), (0.8, 0.25), (0.75, 0.75), (0.3, 0.7)]):
+        p.co, p.handle_type = co, "AUTO"
+    bpy.context.view_layer.update()
+    ours = footage.datablock_mask("Roto", size)
+    tree = bpy.data.node_groups.new("Mask Reference", "CompositorNodeTree")
+    scene.compositing_node_group = tree
+    node = tree.nodes.new("CompositorNodeMask")
+    node.mask = mask
+    tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+    tree.links.new(node.outputs[0], tree.nodes.new("NodeGroupOutput").inputs[0])
+    r = scene.render
+    r.resolution_x, r.resolution_y, r.resolution_percentage = *size, 100
+    r.engine = "BLENDER_WORKBENCH"
+    scene.view_settings.view_transform = "Standard"
+    r.image_settings.file_format = "OPEN_EXR"
+    r.filepath = str(tmp_path / "reference.exr")
+    scene.camera = bpy.data.objects.new("C", bpy.data.cameras.new("C"))
+    scene.collection.objects.link(scene.camera)
+    bpy.ops.render.render(write_still=True, scene=scene.name)
+    img = bpy.data.images.load(r.filepath)
+    reference = np.array(img.pixels[:], np.float32).reshape(size[1], size[0], 4)[::-1, :, 0] >= 0.5
+    ours = ours >= 128
+    iou = (ours & reference).sum() / (ours | reference).sum()
+    print(f"mask datablock with automatic handles at 160x100: IoU {iou:.4f} against Blender's compositor")
+    assert iou >= 0.99
+
+
+def test_footage_with_a_mask_datablock(tmp_path, empty_scene):
+    """The rotoscoped mask replaces the frames' own alpha: a mask that covers the frame's left
+    half gives the left half, at every frame."""
+    scene, cam, clip = _tracked_shot(tmp_path, size=(48, 36))
+    mask = bpy.data.masks.new("Left Half")
+    _spline(mask.layers.new(name="L"), [(0.0, -0.5), (0.5, -0.5), (0.5, 1.5), (0.0, 1.5)])
+    views = scene_io.gather_views(scene, scene_io.Options(source="FOOTAGE", mask_mode="DATABLOCK",
+                                                          mask_datablock="Left Half", box="Reconstruction Box"))
+    for m in views.masks:
+        assert m[:, :24].min() == 255 and m[:, 24:].max() == 0
+    with pytest.raises(vr.InputError, match="no mask datablock named 'Nope'"):
+        scene_io.gather_views(scene, scene_io.Options(source="FOOTAGE", mask_mode="DATABLOCK", mask_datablock="Nope",
+                                                      box="Reconstruction Box"))
+    with pytest.raises(vr.InputError, match="choose the Footage view source"):
+        scene_io.gather_views(scene, scene_io.Options(mask_mode="DATABLOCK", mask_datablock="Left Half",
+                                                      box="Reconstruction Box"))
