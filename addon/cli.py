@@ -33,6 +33,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--mask-mode", choices=["ALPHA", "MASK_FILE", "THRESHOLD", "CHROMA", "DATABLOCK"], default="ALPHA")
     p.add_argument("--mask", help="DATABLOCK masks: the Mask datablock's name")
     p.add_argument("--box", help="name of the box object")
+    p.add_argument("--import-colmap", metavar="DIR",
+                   help="first import this COLMAP text model's cameras with their photos (use --source BACKGROUND)")
     p.add_argument("--save", help="write the .blend with the result here")
     p.add_argument("--ply", help="write the mesh here")
     p.add_argument("--report", help="write the report here")
@@ -44,6 +46,12 @@ def run(argv) -> int:
     if args.blend:
         bpy.ops.wm.open_mainfile(filepath=str(Path(args.blend).resolve()))
     scene = bpy.context.scene
+    if args.import_colmap:
+        try:
+            scene_io.import_colmap(scene, args.import_colmap)
+        except vr.InputError as exc:
+            print(f"volrecon: error: {exc}", file=sys.stderr)
+            return 2
     settings = getattr(scene, "volrecon", None)
     box = args.box or (settings.box.name if settings is not None and settings.box else None)
     reference = None

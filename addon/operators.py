@@ -115,18 +115,16 @@ class VOLRECON_OT_reconstruct(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
 
-class VOLRECON_OT_import_middlebury(bpy.types.Operator):
-    """Import the cameras of a Middlebury *_par.txt folder, each with its photo as background"""
+class _ImportCameras:
+    """Import the cameras of a calibration folder, each with its photo as background image."""
 
-    bl_idname = "volrecon.import_middlebury"
-    bl_label = "Import Middlebury Cameras"
     bl_options = {"REGISTER", "UNDO"}
 
     directory: bpy.props.StringProperty(subtype="DIR_PATH")
 
     def execute(self, context):
         try:
-            cams = scene_io.import_middlebury(context.scene, bpy.path.abspath(self.directory))
+            cams = self.importer(context.scene, bpy.path.abspath(self.directory))
         except vr.InputError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -136,6 +134,23 @@ class VOLRECON_OT_import_middlebury(bpy.types.Operator):
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
+
+
+class VOLRECON_OT_import_middlebury(_ImportCameras, bpy.types.Operator):
+    """Import the cameras of a Middlebury *_par.txt folder, each with its photo as background"""
+
+    bl_idname = "volrecon.import_middlebury"
+    bl_label = "Import Middlebury Cameras"
+    importer = staticmethod(scene_io.import_middlebury)
+
+
+class VOLRECON_OT_import_colmap(_ImportCameras, bpy.types.Operator):
+    """Import the cameras of a COLMAP text model (cameras.txt, images.txt; photos in images/), each with
+    its photo as background"""
+
+    bl_idname = "volrecon.import_colmap"
+    bl_label = "Import COLMAP Cameras"
+    importer = staticmethod(scene_io.import_colmap)
 
 
 class VOLRECON_OT_auto_box(bpy.types.Operator):
@@ -161,4 +176,4 @@ def report_of(obj) -> dict | None:
     return json.loads(raw) if raw else None
 
 
-CLASSES = [VOLRECON_OT_reconstruct, VOLRECON_OT_import_middlebury, VOLRECON_OT_auto_box]
+CLASSES = [VOLRECON_OT_reconstruct, VOLRECON_OT_import_middlebury, VOLRECON_OT_import_colmap, VOLRECON_OT_auto_box]

@@ -51,7 +51,9 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
                 layout.prop(s, "mask_datablock")
             layout.operator("volrecon.preview_mask", icon="MOD_MASK")
         layout.operator("volrecon.reconstruct", icon="MESH_ICOSPHERE")
-        layout.operator("volrecon.import_middlebury", icon="OUTLINER_OB_CAMERA")
+        row = layout.row(align=True)
+        row.operator("volrecon.import_colmap", text="Import COLMAP", icon="OUTLINER_OB_CAMERA")
+        row.operator("volrecon.import_middlebury", text="Import Middlebury", icon="OUTLINER_OB_CAMERA")
         report = report_of(s.result)
         if report:
             box = layout.box()

@@ -169,7 +169,7 @@ def photo_mask(img: np.ndarray, path: Path, options: Options) -> np.ndarray:
     if mode == "MASK_FILE":
         folder = path.parent
         cands = [path.with_name(path.stem + "_mask.png"), folder / "masks" / f"{path.name}.png",
-                 folder / "masks" / f"{path.stem}.png"]
+                 folder / "masks" / f"{path.stem}.png", folder.parent / "masks" / f"{path.name}.png"]
         found = next((c for c in cands if c.exists()), None)
         if found is None:
             raise vr.InputError(f"no mask for {path.name}: looked for {', '.join(c.name for c in cands)}")
@@ -396,19 +396,27 @@ def voxels_to_object(scene, result: vr.Result, style: str, *, previous=None, nam
     return _place_mesh(scene, _mesh_from_arrays(name, world, faces, colors), name, previous)
 
 
-def import_middlebury(scene, folder) -> list:
-    """Cameras of a Middlebury ``*_par.txt`` folder, each with its photo as background image."""
-    d = Path(folder)
-    pars = sorted(d.glob("*_par.txt"))
-    if not pars:
-        raise vr.InputError(f"{d} holds no Middlebury *_par.txt file")
-    rows = read_middlebury_par(pars[0])
-    coll = bpy.data.collections.get("Middlebury Cameras") or bpy.data.collections.new("Middlebury Cameras")
+def import_cameras(scene, rows, collection: str) -> list:
+    """Camera objects in ``collection`` for rows of (name, K, world_to_cam, photo path), each with
+    its photo as background image; the scene's output size becomes the photos'."""
+    sizes = {}
+    images = []
+    for name, K, E, path in rows:
+        try:
+            img = bpy.data.images.load(str(path), check_existing=True)
+        except RuntimeError as exc:
+            raise vr.InputError(f"camera {name!r}: its photo {path} cannot be read ({exc})") from None
+        images.append(img)
+        sizes.setdefault(tuple(img.size), []).append(name)
+    if len(sizes) > 1:
+        listed = "; ".join(f"{w}x{h}: {', '.join(names[:3])}" for (w, h), names in sizes.items())
+        raise vr.InputError(f"the photos differ in size ({listed}); Blender's cameras share the scene's output size: "
+                            "import photos of one size")
+    coll = bpy.data.collections.get(collection) or bpy.data.collections.new(collection)
     if coll.name not in scene.collection.children:
         scene.collection.children.link(coll)
     cams = []
-    for name, K, E in rows:
-        img = bpy.data.images.load(str(d / name), check_existing=True)
+    for (name, K, E, _), img in zip(rows, images):
         w, h = img.size
         s = blender_from_intrinsics(K, (w, h))
         data = bpy.data.cameras.new(Path(name).stem)
@@ -419,14 +427,32 @@ def import_middlebury(scene, folder) -> list:
         bg.image = img
         bg.alpha = 1.0
         obj = bpy.data.objects.new(Path(name).stem, data)
-        M = matrix_world_from_opencv(E)
-        obj.matrix_world = Matrix(M.tolist())
+        obj.matrix_world = Matrix(matrix_world_from_opencv(E).tolist())
         coll.objects.link(obj)
         cams.append(obj)
         scene.render.resolution_x, scene.render.resolution_y = s["resolution_x"], s["resolution_y"]
         scene.render.resolution_percentage = 100
         scene.render.pixel_aspect_x, scene.render.pixel_aspect_y = s["pixel_aspect_x"], s["pixel_aspect_y"]
     return cams
+
+
+def import_middlebury(scene, folder) -> list:
+    """Cameras of a Middlebury ``*_par.txt`` folder, each with its photo as background image."""
+    d = Path(folder)
+    pars = sorted(d.glob("*_par.txt"))
+    if not pars:
+        raise vr.InputError(f"{d} holds no Middlebury *_par.txt file")
+    rows = [(name, K, E, d / name) for name, K, E in read_middlebury_par(pars[0])]
+    return import_cameras(scene, rows, "Middlebury Cameras")
+
+
+def import_colmap(scene, folder) -> list:
+    """Cameras of a COLMAP text model (cameras.txt and images.txt at the top or in sparse/0/,
+    photos in images/), each with its photo as background image."""
+    from volrecon.loaders import colmap_rows
+
+    _, rows = colmap_rows(folder)
+    return import_cameras(scene, rows, "COLMAP Cameras")
 
 
 def solve_views(views: vr.ViewSet, options: Options, *, progress=None, cancel=None) -> vr.Result:

@@ -287,6 +287,56 @@ def _quat_to_rot(qw, qx, qy, qz) -> np.ndarray:
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
+def _rot_to_quat(R: np.ndarray) -> np.ndarray:
+    """The unit quaternion (w, x, y, z) of a rotation matrix, w >= 0 (Shepperd's method: the
+    largest of the four squares first, so no division by a small number)."""
+    R = np.asarray(R, np.float64)
+    squares = np.array([1 + np.trace(R), 1 + R[0, 0] - R[1, 1] - R[2, 2], 1 - R[0, 0] + R[1, 1] - R[2, 2],
+                        1 - R[0, 0] - R[1, 1] + R[2, 2]])
+    k = int(np.argmax(squares))
+    r = np.sqrt(squares[k]) / 2
+    d = 4 * r
+    if k == 0:
+        q = [r, (R[2, 1] - R[1, 2]) / d, (R[0, 2] - R[2, 0]) / d, (R[1, 0] - R[0, 1]) / d]
+    elif k == 1:
+        q = [(R[2, 1] - R[1, 2]) / d, r, (R[0, 1] + R[1, 0]) / d, (R[0, 2] + R[2, 0]) / d]
+    elif k == 2:
+        q = [(R[0, 2] - R[2, 0]) / d, (R[0, 1] + R[1, 0]) / d, r, (R[1, 2] + R[2, 1]) / d]
+    else:
+        q = [(R[1, 0] - R[0, 1]) / d, (R[0, 2] + R[2, 0]) / d, (R[1, 2] + R[2, 1]) / d, r]
+    q = np.array(q)
+    return -q if q[0] < 0 else q
+
+
+def save_colmap(views: ViewSet, directory) -> Path:
+    """Write ``views`` as a COLMAP text model: sparse/0/cameras.txt (one PINHOLE camera per view)
+    and images.txt, photos in images/, masks in masks/ as "<image name>.png"."""
+    from skimage import io
+
+    d = Path(directory)
+    model = d / "sparse" / "0"
+    for sub in (model, d / "images", d / "masks"):
+        sub.mkdir(parents=True, exist_ok=True)
+    cams = ["# Camera list: CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[] (written by volrecon)"]
+    imgs = ["# Image list: IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME; then POINTS2D[] (none here)"]
+    for i in range(len(views)):
+        K, E = views.K[i], views.world_to_cam[i]
+        w, h = views.image_sizes[i]
+        name = (re.sub(r"[^A-Za-z0-9_.-]", "_", views.names[i]) or f"view{i}") + ".png"
+        cams.append(f"{i + 1} PINHOLE {w} {h} {K[0, 0]!r} {K[1, 1]!r} {K[0, 2]!r} {K[1, 2]!r}")
+        q = _rot_to_quat(E[:3, :3])
+        imgs.append(f"{i + 1} {' '.join(repr(float(v)) for v in q)} {' '.join(repr(float(v)) for v in E[:3, 3])} "
+                    f"{i + 1} {name}")
+        imgs.append("")
+        if views.images is not None:
+            img8 = np.clip(np.round(views.images[i] * 255), 0, 255).astype(np.uint8)
+            io.imsave(d / "images" / name, img8, check_contrast=False)
+        io.imsave(d / "masks" / f"{name}.png", views.masks[i], check_contrast=False)
+    (model / "cameras.txt").write_text("\n".join(cams) + "\n")
+    (model / "images.txt").write_text("\n".join(imgs) + "\n")
+    return d
+
+
 # Parameters per camera model, and where the distortion terms start.
 COLMAP_MODELS = {"SIMPLE_PINHOLE": (3, 3), "PINHOLE": (4, 4), "SIMPLE_RADIAL": (4, 3), "RADIAL": (5, 3),
                  "OPENCV": (8, 4)}
@@ -365,23 +415,35 @@ def _colmap_lines(path: Path):
             yield line
 
 
-def load_colmap(directory) -> ViewSet:
-    """A COLMAP text model: cameras.txt and images.txt at the top or in sparse/0/, photos in
-    images/, masks in masks/ as "<image name>.png". Only undistorted pinhole models are taken."""
+def colmap_rows(directory) -> tuple[Path, list[tuple[str, np.ndarray, np.ndarray, Path]]]:
+    """The model folder of a COLMAP text model (cameras.txt and images.txt at the top or in
+    sparse/0/) and its images as (name, K, world_to_cam, photo path), photos in images/."""
     d = Path(directory)
     model = d if (d / "cameras.txt").exists() else d / "sparse" / "0"
     if not (model / "cameras.txt").exists() or not (model / "images.txt").exists():
         raise InputError(f"{d} has no COLMAP cameras.txt and images.txt (at the top or in sparse/0/)")
     cams = parse_colmap_cameras((model / "cameras.txt").read_text(errors="replace"), source=str(model / "cameras.txt"))
-    K, E, masks, images, names = [], [], [], [], []
+    rows = []
     for name, cid, e in parse_colmap_images((model / "images.txt").read_text(errors="replace"),
                                             source=str(model / "images.txt")):
         if cid not in cams:
             raise InputError(f"COLMAP image {name} refers to camera {cid}, which cameras.txt lacks")
-        k, w, h = cams[cid]
         img_path = d / "images" / name
         if not img_path.exists():
             raise InputError(f"COLMAP image {name} is not in {d / 'images'}")
+        rows.append((name, cams[cid][0], e, img_path))
+    if not rows:
+        raise InputError(f"{model / 'images.txt'} lists no images")
+    return model, rows
+
+
+def load_colmap(directory) -> ViewSet:
+    """A COLMAP text model: cameras.txt and images.txt at the top or in sparse/0/, photos in
+    images/, masks in masks/ as "<image name>.png". Only undistorted pinhole models are taken."""
+    d = Path(directory)
+    model, rows = colmap_rows(d)
+    K, E, masks, images, names = [], [], [], [], []
+    for name, k, e, img_path in rows:
         img = read_image(img_path)
         mask_path = d / "masks" / f"{name}.png"
         if mask_path.exists():
@@ -392,8 +454,6 @@ def load_colmap(directory) -> ViewSet:
             raise InputError(f"no mask for COLMAP image {name}: expected {mask_path} or an alpha channel")
         rgb = rgb_of(img)
         K.append(k); E.append(e); names.append(name); images.append(rgb); masks.append(mask)
-    if not names:
-        raise InputError(f"{model / 'images.txt'} lists no images")
     bbox = None
     pts_file = model / "points3D.txt"
     if pts_file.exists():

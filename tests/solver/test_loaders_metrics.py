@@ -27,31 +27,27 @@ def test_view_set_folder_round_trip(tmp_path, sphere_views):
 
 
 def test_colmap_text_model(tmp_path, sphere_views):
-    from skimage import io
+    from volrecon.loaders import save_colmap
 
-    (tmp_path / "sparse" / "0").mkdir(parents=True)
-    (tmp_path / "images").mkdir()
-    (tmp_path / "masks").mkdir()
-    cams, imgs = ["# camera list"], ["# image list"]
-    for i in range(4):
-        K = sphere_views.K[i]
-        w, h = sphere_views.image_sizes[i]
-        cams.append(f"{i + 1} PINHOLE {w} {h} {K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}")
-        R, t = sphere_views.world_to_cam[i, :3, :3], sphere_views.world_to_cam[i, :3, 3]
-        # rotation matrix -> quaternion (w, x, y, z)
-        qw = np.sqrt(max(1 + np.trace(R), 1e-12)) / 2
-        q = [qw, (R[2, 1] - R[1, 2]) / (4 * qw), (R[0, 2] - R[2, 0]) / (4 * qw), (R[1, 0] - R[0, 1]) / (4 * qw)]
-        name = f"img{i}.png"
-        imgs.append(f"{i + 1} {' '.join(map(str, q))} {' '.join(map(str, t))} {i + 1} {name}")
-        imgs.append("")
-        io.imsave(tmp_path / "images" / name, (sphere_views.images[i] * 255).astype(np.uint8), check_contrast=False)
-        io.imsave(tmp_path / "masks" / f"{name}.png", sphere_views.masks[i], check_contrast=False)
-    (tmp_path / "sparse" / "0" / "cameras.txt").write_text("\n".join(cams) + "\n")
-    (tmp_path / "sparse" / "0" / "images.txt").write_text("\n".join(imgs) + "\n")
+    save_colmap(sphere_views, tmp_path)
+    assert (tmp_path / "sparse" / "0" / "cameras.txt").read_text().splitlines()[1].split()[1] == "PINHOLE"
     views = vr.load_views(tmp_path)
-    assert len(views) == 4 and views.names[2] == "img2.png"
-    np.testing.assert_allclose(views.world_to_cam, sphere_views.world_to_cam[:4], atol=1e-9)
+    assert len(views) == len(sphere_views) and views.names[2] == f"{sphere_views.names[2]}.png"
+    np.testing.assert_allclose(views.world_to_cam, sphere_views.world_to_cam, atol=1e-12)
+    np.testing.assert_allclose(views.K, sphere_views.K, rtol=1e-15)
     np.testing.assert_array_equal(views.masks[1], sphere_views.masks[1])
+
+
+def test_rotation_to_quaternion_and_back():
+    from volrecon.loaders import _rot_to_quat
+
+    rng = np.random.default_rng(4)
+    # Random rotations and the half-turns where the trace is -1 and w vanishes.
+    rotations = [np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(50)] + [np.diag([1, -1, -1.0]),
+                                                                                  np.diag([-1, 1, -1.0])]
+    for R in rotations:
+        R = R * np.sign(np.linalg.det(R))
+        np.testing.assert_allclose(_quat_to_rot(*_rot_to_quat(R)), R, atol=1e-12)
 
 
 def test_colmap_distortion_is_refused(tmp_path):
