@@ -2,28 +2,39 @@
 
 import bpy
 
-from . import operators, panels, properties
+from . import operators, panels, preferences, properties
 
-CLASSES = operators.CLASSES + panels.CLASSES
+CLASSES = preferences.CLASSES + operators.CLASSES + panels.CLASSES
 _cli_handle = None
 
 
-def _kernel_cache() -> str | None:
-    try:
-        return bpy.utils.extension_path_user(__package__, path="warp_cache", create=True)
-    except (ValueError, AttributeError):  # loaded as a plain module, not as an extension
-        return None
+def _kernel_cache(prefs) -> str | None:
+    chosen = bpy.path.abspath(prefs.kernel_cache) if prefs is not None and prefs.kernel_cache else None
+    if chosen is None:
+        try:
+            chosen = bpy.utils.extension_path_user(__package__, path="warp_cache", create=True)
+        except (ValueError, AttributeError, OSError):  # a plain module, not an extension, or read-only
+            return None
+    folder, warning = preferences.writable_folder(chosen, "volrecon-warp-cache")
+    if warning:
+        print(warning)
+    return folder
 
 
 def register():
     import volrecon.device
 
-    cache = _kernel_cache()
-    if cache:
-        volrecon.device.configure(kernel_cache_dir=cache)
     properties.register()
     for cls in CLASSES:
         bpy.utils.register_class(cls)
+    prefs = preferences.preferences()
+    cache = _kernel_cache(prefs)
+    try:
+        volrecon.device.configure(kernel_cache_dir=cache)
+    except RuntimeError:  # re-registered after a solve: Warp keeps the folder it started with
+        pass
+    if prefs is not None:
+        preferences._apply_cap(prefs, bpy.context)
     global _cli_handle
     from . import cli
 

@@ -155,40 +155,50 @@ def footage_frames(scene, options) -> list[int]:
     return frames
 
 
+class Footage:
+    """The footage camera, its frames and its solved clip, checked once."""
+
+    def __init__(self, scene, options):
+        self.scene, self.options = scene, options
+        self.camera = footage_camera(scene, options)
+        self.frames_of = footage_of(scene, self.camera)
+        check_undistorted(self.frames_of)
+        self.clip = solved_clip(scene, self.camera)
+        if self.clip is not None:
+            check_undistorted(self.clip)
+
+    def view_at(self, frame: int):
+        """(K, world_to_cam, image, mask, name) of the view at ``frame``; leaves the scene there."""
+        from volrecon.camera import world_to_cam_from_blender
+        from volrecon.loaders import read_image, rgb_of
+
+        from . import scene_io
+
+        self.scene.frame_set(frame)
+        path = frame_file(self.frames_of, frame)
+        img = read_image(path)
+        h, w = img.shape[:2]
+        K = footage_intrinsics(self.scene, self.camera, self.clip, (w, h))
+        E = world_to_cam_from_blender(scene_io._matrix(self.camera.matrix_world))
+        if self.options.mask_mode == "DATABLOCK":
+            mask = datablock_mask(self.options.mask_datablock or "", (w, h))
+        else:
+            mask = scene_io.photo_mask(img, path, self.options)
+        return K, E, rgb_of(img), mask, f"{self.camera.name} frame {frame}"
+
+
 def iter_footage_views(scene, options):
     """Yield progress fractions, then (K, world_to_cam, images, masks, names): one view per frame.
 
     The scene's current frame is put back afterwards."""
-    from volrecon.camera import world_to_cam_from_blender
-    from volrecon.loaders import read_image, rgb_of
-
-    from . import scene_io
-
-    cam = footage_camera(scene, options)
-    footage = footage_of(scene, cam)
-    check_undistorted(footage)
-    clip = solved_clip(scene, cam)
-    if clip is not None:
-        check_undistorted(clip)
+    shot = Footage(scene, options)
     frames = footage_frames(scene, options)
     saved = scene.frame_current
-    Ks, Es, images, masks, names = [], [], [], [], []
+    rows = []
     try:
         for i, frame in enumerate(frames):
-            scene.frame_set(frame)
-            path = frame_file(footage, frame)
-            img = read_image(path)
-            h, w = img.shape[:2]
-            Ks.append(footage_intrinsics(scene, cam, clip, (w, h)))
-            Es.append(world_to_cam_from_blender(scene_io._matrix(cam.matrix_world)))
-            images.append(rgb_of(img))
-            if options.mask_mode == "DATABLOCK":
-                masks.append(datablock_mask(options.mask_datablock or "", (w, h)))
-            else:
-                masks.append(scene_io.photo_mask(img, path, options))
-            names.append(f"{cam.name} frame {frame}")
+            rows.append(shot.view_at(frame))
             yield (i + 1) / len(frames)
     finally:
         scene.frame_set(saved)
-    yield Ks, Es, images, masks, names
-
+    yield tuple(list(column) for column in zip(*rows))

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import json
-import threading
 
 import bpy
 
 import volrecon as vr
 
 from . import scene_io
+from .job import CANCELLED, FINISHED, SolveJob
 
 
 def _summary(report: dict) -> str:
@@ -26,9 +26,7 @@ class VOLRECON_OT_reconstruct(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     _timer = None
-    _steps = None
-    _thread = None
-    _state = None
+    _job = None
 
     def execute(self, context):
         options = scene_io.Options.from_settings(context.scene.volrecon)
@@ -37,31 +35,19 @@ class VOLRECON_OT_reconstruct(bpy.types.Operator):
         except vr.InputError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        _report_warnings(self, report)
         self.report({"INFO"}, _summary(report))
         return {"FINISHED"}
 
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
-        options = scene_io.Options.from_settings(context.scene.volrecon)
-        self._state = {"options": options, "fraction": 0.0, "stage": "views", "cancel": False}
-        self._steps = scene_io.iter_views(context.scene, options)
+        self._job = SolveJob(context.scene, scene_io.Options.from_settings(context.scene.volrecon))
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.1, window=context.window)
         wm.progress_begin(0, 100)
         wm.modal_handler_add(self)
         return {"RUNNING_MODAL"}
-
-    def _solve(self, views):
-        st = self._state
-        try:
-            st["result"] = scene_io.solve_views(views, st["options"], progress=self._progress,
-                                                cancel=lambda: st["cancel"])
-        except BaseException as exc:  # handed to the main thread, which reports or re-raises it
-            st["error"] = exc
-
-    def _progress(self, fraction, stage):
-        self._state["fraction"], self._state["stage"] = fraction, stage
 
     def _finish(self, context):
         wm = context.window_manager
@@ -70,49 +56,37 @@ class VOLRECON_OT_reconstruct(bpy.types.Operator):
         context.workspace.status_text_set(None)
 
     def modal(self, context, event):
-        st = self._state
+        job = self._job
         if event.type == "ESC":
-            st["cancel"] = True
-        if event.type != "TIMER" and not st["cancel"]:
+            job.cancel()
+        elif event.type != "TIMER":
             return {"PASS_THROUGH"}
         try:
-            if self._thread is None:
-                if st["cancel"]:
-                    raise vr.Cancelled("cancelled")
-                step = next(self._steps)
-                if isinstance(step, vr.ViewSet):
-                    self._thread = threading.Thread(target=self._solve, args=(step,), daemon=True)
-                    self._thread.start()
-                else:
-                    st["fraction"], st["stage"] = 0.3 * step, "rendering views"
-            elif not self._thread.is_alive():
-                if "error" in st:
-                    raise st["error"]
-                scene_io.place_result(context.scene, st["result"], voxels=st["options"].voxels)
-                self._finish(context)
-                self.report({"INFO"}, _summary(st["result"].report))
-                return {"FINISHED"}
-        except vr.Cancelled:
-            self._steps.close()
-            if self._thread is not None:
-                self._thread.join()
-            self._finish(context)
-            self.report({"WARNING"}, "Reconstruction cancelled; the scene is unchanged")
-            return {"CANCELLED"}
+            state = job.poll()
         except vr.InputError as exc:
-            self._steps.close()
             self._finish(context)
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         except BaseException:
-            # Anything else is a bug: take the timer and progress bar down, then let it raise.
-            self._steps.close()
-            self._finish(context)
+            self._finish(context)  # a bug: take the timer and progress bar down, then let it raise
             raise
-        frac = st["fraction"] if self._thread is None else 0.3 + 0.7 * st["fraction"]
-        context.window_manager.progress_update(int(100 * frac))
-        context.workspace.status_text_set(f"volrecon: {st['stage']} {100 * frac:.0f}%  (Esc to cancel)")
+        if state == CANCELLED:
+            self._finish(context)
+            self.report({"WARNING"}, "Reconstruction cancelled; the scene is unchanged")
+            return {"CANCELLED"}
+        if state == FINISHED:
+            self._finish(context)
+            _report_warnings(self, job.result.report)
+            self.report({"INFO"}, _summary(job.result.report))
+            return {"FINISHED"}
+        context.window_manager.progress_update(int(100 * job.progress))
+        context.workspace.status_text_set(f"volrecon: {job.stage} {100 * job.progress:.0f}%  (Esc to cancel)")
         return {"RUNNING_MODAL"}
+
+
+def _report_warnings(operator, report: dict) -> None:
+    for warning in report.get("warnings", ()):
+        operator.report({"WARNING"}, warning)
 
 
 class _ImportCameras:
@@ -171,9 +145,31 @@ class VOLRECON_OT_auto_box(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class VOLRECON_OT_preview_mask(bpy.types.Operator):
+    """Show the mask of the active camera's view (or the footage's current frame) in the Image editor,
+    as the chosen mask source makes it, before running"""
+
+    bl_idname = "volrecon.preview_mask"
+    bl_label = "Preview Mask"
+
+    def execute(self, context):
+        try:
+            image, name = scene_io.preview_mask(context.scene, scene_io.Options.from_settings(context.scene.volrecon))
+        except vr.InputError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        for area in context.screen.areas if context.screen else ():
+            if area.type == "IMAGE_EDITOR":
+                area.spaces.active.image = image
+                break
+        self.report({"INFO"}, f"Mask of {name} in image {image.name!r}")
+        return {"FINISHED"}
+
+
 def report_of(obj) -> dict | None:
     raw = obj.get(scene_io.REPORT_KEY) if obj is not None else None
     return json.loads(raw) if raw else None
 
 
-CLASSES = [VOLRECON_OT_reconstruct, VOLRECON_OT_import_middlebury, VOLRECON_OT_import_colmap, VOLRECON_OT_auto_box]
+CLASSES = [VOLRECON_OT_reconstruct, VOLRECON_OT_import_middlebury, VOLRECON_OT_import_colmap, VOLRECON_OT_auto_box,
+           VOLRECON_OT_preview_mask]

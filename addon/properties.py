@@ -34,7 +34,8 @@ PROJECTION_ITEMS = [
     ("euclidean", "Euclidean", "Exact projection onto the silhouette constraints (Dykstra)"),
     ("iterative", "Iterative", "Faster sequential projection, one view after another"),
 ]
-DEVICE_ITEMS = [("auto", "Auto", "CUDA when a GPU is present, else CPU"), ("cpu", "CPU", ""), ("cuda", "CUDA", "")]
+DEVICE_ITEMS = [("auto", "Auto", "The preferences' device (there: CUDA when a GPU is present, else CPU)"),
+                ("cpu", "CPU", ""), ("cuda", "CUDA", "The GPU; without one, or short of its memory, the CPU with a warning")]
 SOURCE_ITEMS = [
     ("RENDER", "Render Cameras", "Render each camera with Cycles; the alpha channel is the mask"),
     ("FOLDER", "Image Folder", "Photos in a folder, matched to cameras by name"),

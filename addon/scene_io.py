@@ -54,11 +54,15 @@ class Options:
 
     @classmethod
     def from_settings(cls, s) -> "Options":
+        from .preferences import preferences
+
         reference = (s.reference_a.name, s.reference_b.name) if s.reference_a and s.reference_b else None
+        prefs = preferences()
+        device = prefs.device if s.device == "auto" and prefs is not None else s.device
         return cls(method=s.method, projection=s.projection, carving_threshold=s.carving_threshold,
                    carving_start=s.carving_start, voxels=s.voxels, graph_cut_formulation=s.graph_cut_formulation,
                    graph_cut_smoothing=s.graph_cut_smoothing, reference_cameras=reference,
-                   resolution=s.resolution, device=s.device,
+                   resolution=s.resolution, device=device,
                    source=s.source,
                    selected_only=s.selected_only, folder=bpy.path.abspath(s.folder), mask_mode=s.mask_mode,
                    threshold=s.threshold, dilate=s.dilate, key_color=tuple(s.key_color), key_tolerance=s.key_tolerance,
@@ -261,6 +265,49 @@ def iter_views(scene, options: Options, *, bbox=None):
 def gather_views(scene, options: Options, *, bbox=None) -> vr.ViewSet:
     *_, views = iter_views(scene, options, bbox=bbox)
     return views
+
+
+PREVIEW_IMAGE = "volrecon Mask Preview"
+
+
+def preview_mask(scene, options: Options):
+    """The mask of the active camera's view (the footage's current frame for Footage) as an image
+    datablock: the photo where the mask says object, dimmed where background, tinted where unknown."""
+    if options.source == "FOOTAGE":
+        from . import footage
+
+        frame = scene.frame_current
+        _, _, img, mask, name = footage.Footage(scene, options).view_at(frame)
+        scene.frame_set(frame)
+    else:
+        cam = scene.camera
+        if cam is None or cam.type != "CAMERA":
+            raise vr.InputError(f"the scene {scene.name!r} has no active camera to preview the mask of")
+        name = cam.name
+        if options.source == "RENDER":
+            renders = iter_rendered_views(scene, [cam])
+            try:
+                _, img, mask = next(renders)
+            finally:
+                renders.close()  # puts the render settings back
+        elif options.source == "BACKGROUND":
+            img, mask = background_view(cam, options)
+        else:
+            img, mask = folder_view(Path(options.folder), cam.name, options)
+    h, w = mask.shape
+    m = (mask.astype(np.float32) / 255.0)[..., None]
+    unknown = ((mask > 0) & (mask < 255))[..., None]
+    rgb = np.where(unknown, 0.5 * img + 0.5 * np.array([1.0, 0.0, 1.0]), img * (0.2 + 0.8 * m))
+    image = bpy.data.images.get(PREVIEW_IMAGE)
+    if image is None or tuple(image.size) != (w, h):
+        if image is not None:
+            bpy.data.images.remove(image)
+        image = bpy.data.images.new(PREVIEW_IMAGE, w, h, alpha=True)
+    rgba = np.ones((h, w, 4), np.float32)
+    rgba[..., :3] = rgb
+    image.pixels.foreach_set(rgba[::-1].ravel())
+    image.update()
+    return image, name
 
 
 AUTO_BOX_NAME = "Reconstruction Box"

@@ -59,8 +59,43 @@ def check_box_in_view(views: ViewSet, grid: Grid) -> np.ndarray:
             break
     if not seen_any:
         raise InputError("the reconstruction box lies outside every view's image: no camera sees it")
+    local = np.linalg.inv(views.box_to_world)
+    for v in range(len(views)):
+        R, t = E[v, :3, :3], E[v, :3, 3]
+        centre = local @ np.append(-R.T @ t, 1.0)
+        if np.all(np.abs(centre[:3]) < 1.0):
+            raise InputError(f"camera {_name(views, v)} is inside the reconstruction box: shrink the box to the "
+                             "object (Auto Box finds one) so that every camera is outside it")
     near = np.where(depth > 0, depth, np.inf).min(axis=1)
     return near
+
+
+def _name(views: ViewSet, v: int) -> str:
+    return repr(views.names[v]) if views.names is not None else str(v)
+
+
+def disagreeing_view(views: ViewSet, samples: int = 24) -> str:
+    """Why a hull came out empty, in words: the view without which the other silhouettes still
+    share voxels (on a coarse lattice of the box), or that no single view explains it."""
+    axis = (np.arange(samples) + 0.5) / samples * 2.0 - 1.0
+    unit = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    points = unit @ views.box_to_world[:3, :3].T + views.box_to_world[:3, 3]
+    inside = np.zeros((len(views), len(points)), bool)
+    for v, P in enumerate(views.projection_matrices()):
+        uvw = np.concatenate([points, np.ones((len(points), 1))], axis=1) @ P.T
+        front = uvw[:, 2] > 0
+        uv = np.floor(uvw[:, :2] / np.where(front, uvw[:, 2], 1.0)[:, None]).astype(np.int64)
+        h, w = views.masks[v].shape
+        ok = front & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < w) & (uv[:, 1] < h)
+        inside[v, ok] = views.masks[v][uv[ok, 1], uv[ok, 0]] != BACKGROUND
+    count = inside.sum(axis=0)
+    without = [int(np.sum((count == len(views) - 1) & ~inside[v])) for v in range(len(views))]
+    worst = int(np.argmax(without))
+    if without[worst] == 0:
+        return ("no single view explains it: check that the box holds the object and the masks are not "
+                "inverted")
+    return (f"view {_name(views, worst)} disagrees with the others: without it the other silhouettes share "
+            f"{100.0 * without[worst] / len(points):.1f}% of the box (check its mask and its camera)")
 
 
 def pixels_per_voxel(views: ViewSet, grid: Grid, near_depth: np.ndarray) -> np.ndarray:

@@ -177,6 +177,7 @@ def _reconstruct_on(dev, *, views, method, grid, progress, cancel, colors, metri
     clock = StageClock(dev, progress, cancel, plan=plan)
 
     solved = hull.visual_hull(views, grid, dev, clock)
+    hull_occupied = bool(solved.occupancy.any())
     extra = {"hull": solved.stats}
     voxels = surface = None
     if method == "convex":
@@ -191,9 +192,11 @@ def _reconstruct_on(dev, *, views, method, grid, progress, cancel, colors, metri
         else:
             vertices, faces = mesh.extract_surface(solved.field, grid)
     if len(faces) == 0:
-        raise InputError(f"the {'visual hull' if method == 'visual_hull' else 'result'} is empty: no voxel "
-                         "lies inside every view's silhouette (check that the box holds the object and the "
-                         "masks are not inverted)")
+        if not hull_occupied or method == "visual_hull":
+            raise InputError(f"the visual hull is empty: no voxel lies inside every view's silhouette; "
+                             f"{hull.disagreeing_view(views)}")
+        raise InputError(f"the {method} result is empty although the visual hull is not: its photo-consistency "
+                         "kept no voxel (check the photos, or loosen the method's threshold)")
     with clock.stage("colors"):
         depths, depth_flat = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True)
         vcolors = None

@@ -1,0 +1,102 @@
+"""What users feed the solver by mistake, and machines that lack a GPU or run out of its memory:
+each a clear message naming the view or value, or a run that falls back to the CPU and says so."""
+
+import dataclasses
+import importlib
+
+import numpy as np
+import pytest
+
+import volrecon as vr
+import volrecon.device
+from volrecon.synthetic import make_scene
+
+from ..conftest import HOST
+
+reconstruct_module = importlib.import_module("volrecon.reconstruct")  # the package exports the function by this name
+
+
+@pytest.fixture(scope="module")
+def views():
+    return make_scene("sphere", views=8, size=(96, 72), device=HOST)
+
+
+def test_camera_inside_the_box(views):
+    centre = -views.world_to_cam[2][:3, :3].T @ views.world_to_cam[2][:3, 3]
+    box = (-np.abs(centre) - 0.5, np.abs(centre) + 0.5)
+    with pytest.raises(vr.InputError, match="camera 'sphere_002' is inside the reconstruction box"):
+        vr.reconstruct(views.with_box(box), resolution=24, device=HOST)
+
+
+def test_every_mask_full(views):
+    with pytest.raises(vr.InputError, match="every mask is full"):
+        dataclasses.replace(views, masks=[np.full_like(m, 255) for m in views.masks])
+
+
+def test_views_that_disagree_name_the_odd_one(views):
+    masks = [m.copy() for m in views.masks]
+    masks[5][:] = 0
+    masks[5][:4, :4] = 255  # a corner no other view's silhouette reaches
+    with pytest.raises(vr.InputError, match=r"hull is empty.*view 'sphere_005' disagrees with the others"):
+        vr.reconstruct(dataclasses.replace(views, masks=masks), resolution=32, device=HOST)
+
+
+def test_missing_gpu_falls_back_to_the_cpu_with_a_warning(views, monkeypatch):
+    monkeypatch.setattr(reconstruct_module, "cuda_devices", lambda: [])
+    result = vr.reconstruct(views, resolution=24, device="cuda")
+    assert result.report["device"] == "cpu"
+    assert result.report["warnings"] == ["device 'cuda' was asked for, but Warp finds no CUDA GPU here; ran on the CPU"]
+
+
+def test_out_of_memory_mid_run_runs_again_on_the_cpu(views, monkeypatch):
+    """The first attempt fails the way Warp fails to allocate on a GPU; the run goes on on the CPU."""
+    real = reconstruct_module._reconstruct_on
+    attempts = []
+
+    def gpu_then_cpu(dev, **run):
+        attempts.append(dev.name)
+        if len(attempts) == 1:
+            raise RuntimeError("Failed to allocate 81604378624 bytes on device 'cuda:0'")
+        return real(dev, **run)
+
+    monkeypatch.setattr(reconstruct_module, "_reconstruct_on", gpu_then_cpu)
+    monkeypatch.setattr(reconstruct_module, "_device_for_run",
+                        lambda requested, grid: (volrecon.device.Device("cuda:0", "cuda:0 (pretend)"), []))
+    result = vr.reconstruct(views, resolution=24, device="cuda")
+    assert attempts == ["cuda:0", "cpu"] and result.report["device"] == "cpu"
+    assert "ran out of memory mid-run" in result.report["warnings"][0]
+    assert result.report["metrics"]["silhouette_iou_min"] > 0.9
+
+
+def test_other_gpu_errors_are_not_hidden(views, monkeypatch):
+    def broken(dev, **run):
+        raise RuntimeError("an unrelated bug")
+
+    monkeypatch.setattr(reconstruct_module, "_reconstruct_on", broken)
+    monkeypatch.setattr(reconstruct_module, "_device_for_run",
+                        lambda requested, grid: (volrecon.device.Device("cuda:0", "cuda:0 (pretend)"), []))
+    with pytest.raises(RuntimeError, match="unrelated bug"):
+        vr.reconstruct(views, resolution=24, device="cuda")
+
+
+def test_a_grid_over_the_gpu_memory_cap_runs_on_the_cpu(views, monkeypatch):
+    grid = vr.grid.make_grid(views.box_to_world, 64)
+    monkeypatch.setattr(reconstruct_module, "resolve_device",
+                        lambda requested: volrecon.device.Device("cuda:0", "cuda:0 (pretend)") if requested != "cpu"
+                        else volrecon.device.Device("cpu", "cpu"))
+    monkeypatch.setattr(reconstruct_module, "cuda_devices", lambda: ["cuda:0"])
+    monkeypatch.setattr(reconstruct_module, "free_memory", lambda dev: 1_000_000)
+    dev, warnings = reconstruct_module._device_for_run("cuda", grid)
+    assert dev.name == "cpu" and "about 6.3 MB but 1.0 MB of cuda:0 (pretend) may be used" in warnings[0]
+    monkeypatch.setattr(reconstruct_module, "free_memory", lambda dev: 10_000_000)
+    assert reconstruct_module._device_for_run("cuda", grid) == (volrecon.device.Device("cuda:0", "cuda:0 (pretend)"), [])
+
+
+def test_gpu_memory_cap_setting():
+    with pytest.raises(vr.InputError, match="positive number of bytes"):
+        volrecon.device.configure(gpu_memory_cap=0)
+    volrecon.device.configure(gpu_memory_cap=123)
+    try:
+        assert volrecon.device.free_memory(volrecon.device.Device("cpu", "cpu")) > 123  # the cap is for GPUs
+    finally:
+        volrecon.device.configure(gpu_memory_cap=None)
