@@ -1,7 +1,5 @@
 """The add-on's preferences: the default device, a cap on GPU memory, where Warp caches kernels."""
 
-from __future__ import annotations
-
 import os
 import tempfile
 

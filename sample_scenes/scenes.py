@@ -84,6 +84,35 @@ def build(name: str = "suzanne", *, cameras: int = 24, size=(320, 240), samples:
     return scene
 
 
+def build_tracked_shot(folder, *, frames: int = 24, size=(160, 120), samples: int = 1):
+    """A tracked-video stand-in: a keyframed camera orbiting the textured Suzanne over frames
+    1..``frames``, rendered to an image sequence in ``folder``, loaded back as a Movie Clip and set
+    as the camera's background footage. Returns the scene, the camera and the clip."""
+    from pathlib import Path
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    scene = build("suzanne", cameras=1, size=size, samples=samples)
+    cam = scene.camera
+    cam.name = "Tracked Camera"
+    for frame, centre in enumerate(camera_ring(frames, distance=3.2), start=1):
+        cam.matrix_world = Matrix(matrix_world_from_opencv(look_at(centre)).tolist())
+        cam.keyframe_insert("location", frame=frame)
+        cam.keyframe_insert("rotation_euler", frame=frame)
+    scene.frame_start, scene.frame_end = 1, frames
+    r = scene.render
+    r.image_settings.file_format, r.image_settings.color_mode = "PNG", "RGBA"
+    saved = r.filepath
+    r.filepath = str(folder / "shot_")
+    bpy.ops.render.render(animation=True, scene=scene.name)
+    r.filepath = saved
+    clip = bpy.data.movieclips.load(str(folder / "shot_0001.png"))
+    bg = cam.data.background_images.new()
+    bg.source, bg.clip = "MOVIE_CLIP", clip
+    cam.data.show_background_images = True
+    return scene, cam, clip
+
+
 if __name__ == "__main__":
     import addon
 

@@ -20,7 +20,7 @@ from .errors import InputError
 from .grid import Grid
 from .resident import DeviceViews, upload_views
 from .sampling import bilinear, project_points
-from .viewset import BACKGROUND, ViewSet
+from .viewset import BACKGROUND, OBJECT, ViewSet
 
 MAX_COVERAGE_LEVEL = 12
 # Coverage texel edge in voxel footprints, at the box's nearest point to each camera.
@@ -59,15 +59,24 @@ def check_box_in_view(views: ViewSet, grid: Grid) -> np.ndarray:
             break
     if not seen_any:
         raise InputError("the reconstruction box lies outside every view's image: no camera sees it")
+
+    near = np.where(depth > 0, depth, np.inf).min(axis=1)
+    return near
+
+
+def check_cameras_outside_box(views: ViewSet) -> None:
+    """Refuse a box that holds a camera: what lies behind that camera would be carved by none of
+    its pixels, and its near voxels project without bound."""
     local = np.linalg.inv(views.box_to_world)
     for v in range(len(views)):
-        R, t = E[v, :3, :3], E[v, :3, 3]
+        R, t = views.world_to_cam[v, :3, :3], views.world_to_cam[v, :3, 3]
         centre = local @ np.append(-R.T @ t, 1.0)
         if np.all(np.abs(centre[:3]) < 1.0):
             raise InputError(f"camera {_name(views, v)} is inside the reconstruction box: shrink the box to the "
                              "object (Auto Box finds one) so that every camera is outside it")
-    near = np.where(depth > 0, depth, np.inf).min(axis=1)
-    return near
+    if all(np.all(m == OBJECT) for m in views.masks):
+        raise InputError("every mask is full: every pixel of every view is object, which leaves only the box; "
+                         "the masks are missing or inverted")
 
 
 def _name(views: ViewSet, v: int) -> str:

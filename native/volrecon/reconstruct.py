@@ -140,6 +140,7 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     if method == "space_carving" and views.images is None:
         raise InputError("method 'space_carving' needs the views' photos: it keeps the voxels whose colours "
                          "agree; this view set has masks only")
+    hull.check_cameras_outside_box(views)
     grid = make_grid(views.box_to_world, resolution, memory_limit=memory_limit)
     dev, warnings = _device_for_run(device, grid)
     run = dict(views=views, method=method, grid=grid, progress=progress, cancel=cancel, colors=colors,

@@ -133,9 +133,6 @@ class ViewSet:
             masks.append(np.ascontiguousarray(m))
         if all(not np.any(m != BACKGROUND) for m in masks):
             raise InputError("all masks are empty: every pixel of every view is background")
-        if all(np.all(m == OBJECT) for m in masks):
-            raise InputError("every mask is full: every pixel of every view is object, which leaves only the box; "
-                             "the masks are missing or inverted")
         images = None
         if self.images is not None:
             if len(self.images) != n:

@@ -2,7 +2,6 @@
 Clip, and Mask datablocks drawn per frame."""
 
 import bpy
-from mathutils import Matrix
 import numpy as np
 import pytest
 
@@ -10,8 +9,7 @@ import volrecon as vr
 from addon import footage, scene_io
 from sample_scenes import scenes
 from volrecon import spline_mask
-from volrecon.camera import matrix_world_from_opencv
-from volrecon.synthetic import camera_ring, look_at
+from volrecon.synthetic import camera_ring
 
 from .conftest import snapshot
 
@@ -19,26 +17,9 @@ FRAMES = 24
 
 
 def _tracked_shot(tmp_path, *, size=(160, 120)):
-    """An orbiting keyframed camera over frames 1-24 around a textured object, rendered to an
-    image sequence in a folder whose name has a space and non-ASCII letters, loaded back as a
-    Movie Clip and set as the camera's footage."""
-    scene = scenes.build("suzanne", cameras=1, size=size, samples=1)
-    cam = scene.camera
-    cam.name = "Tracked Camera"
-    for frame, centre in enumerate(camera_ring(FRAMES, distance=3.2), start=1):
-        cam.matrix_world = Matrix(matrix_world_from_opencv(look_at(centre)).tolist())
-        cam.keyframe_insert("location", frame=frame)
-        cam.keyframe_insert("rotation_euler", frame=frame)
-    scene.frame_start, scene.frame_end = 1, FRAMES
-    folder = tmp_path / "Aufnahme ü"
-    folder.mkdir()
-    r = scene.render
-    r.image_settings.file_format, r.image_settings.color_mode = "PNG", "RGBA"
-    r.filepath = str(folder / "shot_")
-    bpy.ops.render.render(animation=True, scene=scene.name)
-    clip = bpy.data.movieclips.load(str(folder / "shot_0001.png"))
-    bg = cam.data.background_images.new()
-    bg.source, bg.clip = "MOVIE_CLIP", clip
+    """The sample tracked shot, its frames in a folder whose name has a space and a non-ASCII letter;
+    the user stands at frame 7."""
+    scene, cam, clip = scenes.build_tracked_shot(tmp_path / "Aufnahme ü", frames=FRAMES, size=size)
     scene.frame_set(7)
     return scene, cam, clip
 

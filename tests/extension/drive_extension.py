@@ -23,6 +23,12 @@ import volrecon  # noqa: E402  (importable only through the extension's wheels h
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from sample_scenes import scenes  # noqa: E402
 
+prefs = bpy.context.preferences.addons[module].preferences
+prefs.device = "cpu"  # a scene left on Auto runs where the preferences say
+prefs.gpu_memory_cap_gb = 2.5
+import volrecon.device  # noqa: E402
+
+cap = volrecon.device._gpu_memory_cap
 scene = scenes.build("sphere", cameras=12, size=(128, 96), samples=1)
 scene.volrecon.resolution = 64
 op = bpy.ops.volrecon.reconstruct()
@@ -32,4 +38,5 @@ print("EXTENSION_RESULT " + json.dumps({
     "install": sorted(result), "enabled": bool(enabled), "operator": sorted(op),
     "volrecon_file": volrecon.__file__, "repo_dir": repo.directory if repo else None,
     "object": obj.name if obj else None, "collection": obj.users_collection[0].name if obj else None,
-    "faces": len(obj.data.polygons) if obj else 0, "report": report}))
+    "faces": len(obj.data.polygons) if obj else 0, "report": report, "gpu_memory_cap": cap,
+    "kernel_cache": volrecon.device._kernel_cache_dir}))

@@ -49,3 +49,6 @@ def test_installed_extension_reconstructs(extension_zip, tmp_path):
     assert got["collection"] == "Reconstructions" and got["faces"] > 1000
     assert got["report"]["grid"] == [64, 64, 64]
     assert got["report"]["metrics"]["silhouette_iou_min"] > 0.95
+    # The preferences: the device a scene on Auto takes, the GPU memory cap, the kernel cache in the user folder.
+    assert got["report"]["device"] == "cpu" and got["gpu_memory_cap"] == 2_500_000_000
+    assert str(tmp_path / "blender_user") in got["kernel_cache"], got["kernel_cache"]

@@ -29,8 +29,9 @@ def test_camera_inside_the_box(views):
 
 
 def test_every_mask_full(views):
+    full = dataclasses.replace(views, masks=[np.full_like(m, 255) for m in views.masks])
     with pytest.raises(vr.InputError, match="every mask is full"):
-        dataclasses.replace(views, masks=[np.full_like(m, 255) for m in views.masks])
+        vr.reconstruct(full, resolution=24, device=HOST)
 
 
 def test_views_that_disagree_name_the_odd_one(views):
