@@ -199,8 +199,8 @@ def background_view(cam, options: Options):
     images = [b for b in entries if b.source == "IMAGE" and b.image is not None]
     if not images:
         if any(b.source == "MOVIE_CLIP" for b in entries):
-            raise vr.InputError(f"camera {cam.name!r}: its background is a movie clip; only still images are read "
-                                f"as views so far (export the clip's frames to a folder and use Image Folder)")
+            raise vr.InputError(f"camera {cam.name!r}: its background is a movie clip, which is footage: choose the "
+                                "Footage view source (each frame a view) instead of Camera Backgrounds")
         raise vr.InputError(f"camera {cam.name!r} has no background image")
     image = images[0].image
     w, h = image.size
