@@ -45,6 +45,14 @@ def run(argv) -> int:
     args = parser().parse_args(argv)
     if args.blend:
         bpy.ops.wm.open_mainfile(filepath=str(Path(args.blend).resolve()))
+    from volrecon.loaders import check_writable
+
+    try:  # refuse outputs that cannot be written before any work
+        for path, what in ((args.ply, "mesh"), (args.report, "report"), (args.save, ".blend")):
+            check_writable(path, what)
+    except vr.InputError as exc:
+        print(f"volrecon: error: {exc}", file=sys.stderr)
+        return 2
     scene = bpy.context.scene
     if args.import_colmap:
         try:

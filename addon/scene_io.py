@@ -255,6 +255,9 @@ def iter_views(scene, options: Options, *, bbox=None):
             yield (i + 1) / len(cameras)
     for i, (cam, (K, E, size)) in enumerate(zip(cameras, models)):
         h, w = masks[i].shape
+        if images[i].shape[:2] != (h, w):
+            raise vr.InputError(f"camera {cam.name!r}: its image is {images[i].shape[1]}x{images[i].shape[0]} "
+                                f"but its mask is {w}x{h}")
         if (w, h) != size:
             raise vr.InputError(f"camera {cam.name!r}: its image is {w}x{h} but the scene renders {size[0]}x{size[1]}: "
                                 f"set the output resolution to the photos' size")

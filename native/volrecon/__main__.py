@@ -8,32 +8,14 @@ import sys
 from pathlib import Path
 
 
-def _check_writable(path: str | None, what: str) -> None:
-    """Refuse, before any work, an output path that cannot be written (and say why)."""
-    if not path:
-        return
-    from volrecon.errors import InputError
-
-    parent = Path(path).resolve().parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"cannot write the {what} to {path}: {exc.strerror or exc} ({parent})") from None
-    if Path(path).is_dir():
-        raise InputError(f"cannot write the {what} to {path}: it is a folder")
-    import os
-
-    if not os.access(parent, os.W_OK):
-        raise InputError(f"cannot write the {what} to {path}: the folder {parent} is read-only")
-
-
 def _reconstruct(args) -> int:
     import volrecon as vr
     from volrecon import mesh, metrics
     from volrecon.grid import make_grid
+    from volrecon.loaders import check_writable
 
-    _check_writable(args.out, "mesh")
-    _check_writable(args.report, "report")
+    check_writable(args.out, "mesh")
+    check_writable(args.report, "report")
     views = vr.load_views(args.input)
     good = getattr(views, "good_views", None)
 

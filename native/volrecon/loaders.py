@@ -15,6 +15,21 @@ from .viewset import BACKGROUND, OBJECT, ViewSet
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr")
 
 
+def check_writable(path, what: str) -> None:
+    """Refuse, before any work, an output path that cannot be written (and say why)."""
+    if not path:
+        return
+    parent = Path(path).resolve().parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot write the {what} to {path}: {exc.strerror or exc} ({parent})") from None
+    if Path(path).is_dir():
+        raise InputError(f"cannot write the {what} to {path}: it is a folder")
+    if not os.access(parent, os.W_OK):
+        raise InputError(f"cannot write the {what} to {path}: the folder {parent} is read-only")
+
+
 def read_image(path) -> np.ndarray:
     """An image file as float32 in [0, 1], (H, W, C) with C in 1..4 (as stored, not linearised)."""
     from skimage import io

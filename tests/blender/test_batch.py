@@ -37,3 +37,12 @@ def test_cli_command_handler_reports_bad_input(empty_scene, capsys):
     # What `blender -b x.blend --command volrecon ...` calls: an empty scene has no cameras.
     assert cli.cli_command(["--resolution", "32"]) == 2
     assert "no cameras" in capsys.readouterr().err
+
+
+def test_cli_refuses_an_output_it_cannot_write_before_working(tmp_path, empty_scene, capsys):
+    scenes.build("sphere", cameras=4, size=(64, 48), samples=1)
+    blocker = tmp_path / "a file, not a folder"
+    blocker.write_text("")
+    assert cli.cli_command(["--resolution", "24", "--ply", str(blocker / "out.ply")]) == 2
+    assert "cannot write the mesh" in capsys.readouterr().err
+    assert "Reconstructions" not in bpy.data.collections  # nothing ran

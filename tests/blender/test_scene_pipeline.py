@@ -147,6 +147,33 @@ def test_wrong_size_photo(tmp_path, empty_scene):
     assert snapshot(scene) == before
 
 
+def test_missing_and_unreadable_photos_name_the_camera(tmp_path, empty_scene):
+    scene = scenes.build("sphere", cameras=3, size=(64, 48), samples=1)
+    from skimage import io
+
+    io.imsave(tmp_path / "Cam00.png", np.full((48, 64, 4), 255, np.uint8), check_contrast=False)
+    (tmp_path / "Cam01.png").write_bytes(b"\x89PNG this is not a picture")
+    before = snapshot(scene)
+    with pytest.raises(vr.InputError, match="Cam01.png"):
+        _run(scene, source="FOLDER", folder=str(tmp_path), box="Reconstruction Box")
+    (tmp_path / "Cam01.png").unlink()
+    with pytest.raises(vr.InputError, match="no photo for camera 'Cam01'"):
+        _run(scene, source="FOLDER", folder=str(tmp_path), box="Reconstruction Box")
+    assert snapshot(scene) == before
+
+
+def test_mask_file_of_another_size_names_the_camera(tmp_path, empty_scene):
+    scene = scenes.build("sphere", cameras=2, size=(64, 48), samples=1)
+    from skimage import io
+
+    for i in range(2):
+        io.imsave(tmp_path / f"Cam0{i}.png", np.full((48, 64, 3), 200, np.uint8), check_contrast=False)
+        io.imsave(tmp_path / f"Cam0{i}_mask.png", np.full((48 if i == 0 else 40, 64), 255, np.uint8),
+                  check_contrast=False)
+    with pytest.raises(vr.InputError, match="Cam01.*image is 64x48 but its mask is 64x40"):
+        _run(scene, source="FOLDER", folder=str(tmp_path), mask_mode="MASK_FILE", box="Reconstruction Box")
+
+
 def test_all_masks_empty(empty_scene):
     scene = scenes.build("sphere", cameras=3, size=(64, 48), samples=1)
     scene.objects["GT"].hide_render = True
