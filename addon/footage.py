@@ -32,17 +32,17 @@ def footage_camera(scene, options):
 
 
 def footage_of(scene, cam):
-    """The camera's footage: its background Movie Clip (or the scene's active clip) or image
-    sequence."""
+    """The camera's footage and, for an image sequence, its image user (which frame shows when):
+    its background Movie Clip (or the scene's active clip) or image sequence."""
     for bg in cam.data.background_images:
         if bg.source == "MOVIE_CLIP":
             clip = scene.active_clip if bg.use_camera_clip else bg.clip
             if clip is not None:
-                return clip
+                return clip, None
         elif bg.image is not None and bg.image.source in ("SEQUENCE", "MOVIE"):
-            return bg.image
+            return bg.image, bg.image_user
     if scene.active_clip is not None:
-        return scene.active_clip
+        return scene.active_clip, None
     raise vr.InputError(f"camera {cam.name!r} has no footage: give it a Movie Clip or an image sequence as "
                         "background image, or set the scene's active clip")
 
@@ -82,8 +82,9 @@ def _numbered(path: Path) -> tuple[str, int, int, str]:
     return m.group(1), int(m.group(2)), len(m.group(2)), m.group(3)
 
 
-def frame_file(footage, frame: int) -> Path:
-    """The file that holds scene frame ``frame`` of an image-sequence clip or image."""
+def frame_file(footage, frame: int, image_user=None) -> Path:
+    """The file that holds scene frame ``frame`` of an image-sequence clip, or of an image
+    sequence shown through ``image_user``."""
     first = Path(bpy.path.abspath(footage.filepath))
     if footage.source == "MOVIE":
         raise vr.InputError(f"footage {footage.name!r} is a movie file ({first.name}); volrecon reads image "
@@ -91,8 +92,16 @@ def frame_file(footage, frame: int) -> Path:
     head, number, digits, tail = _numbered(first)
     if isinstance(footage, bpy.types.MovieClip):
         n = number + frame - footage.frame_start + footage.frame_offset
-    else:
-        n = frame  # an image sequence's files carry the scene frame, as Blender reads them
+    else:  # an image sequence: its files carry the image frame's own number, as Blender counts it
+        start, offset, duration = ((image_user.frame_start, image_user.frame_offset, image_user.frame_duration)
+                                   if image_user is not None else (1, 0, 0))
+        if duration < 1:
+            raise vr.InputError(f"footage {footage.name!r}: the image sequence shows no frames (its Frames count "
+                                "is 0): set Frames in the camera's background image panel")
+        if not 1 <= frame - start + 1 <= duration:
+            raise vr.InputError(f"footage {footage.name!r}: frame {frame} is outside the image sequence, which "
+                                f"runs from frame {start} for {duration} frames")
+        n = frame - start + 1 + offset
     path = first.with_name(f"{head}{n:0{digits}d}{tail}")
     if not path.exists():
         raise vr.InputError(f"footage {footage.name!r}: frame {frame} should be {path}, which does not exist")
@@ -161,7 +170,7 @@ class Footage:
     def __init__(self, scene, options):
         self.scene, self.options = scene, options
         self.camera = footage_camera(scene, options)
-        self.frames_of = footage_of(scene, self.camera)
+        self.frames_of, self.image_user = footage_of(scene, self.camera)
         check_undistorted(self.frames_of)
         self.clip = solved_clip(scene, self.camera)
         if self.clip is not None:
@@ -175,7 +184,7 @@ class Footage:
         from . import scene_io
 
         self.scene.frame_set(frame)
-        path = frame_file(self.frames_of, frame)
+        path = frame_file(self.frames_of, frame, self.image_user)
         img = read_image(path)
         h, w = img.shape[:2]
         K = footage_intrinsics(self.scene, self.camera, self.clip, (w, h))

@@ -46,6 +46,32 @@ def test_tracked_footage_reconstructs(tmp_path, empty_scene):
     assert every_third.names == [f"Tracked Camera frame {f}" for f in range(1, FRAMES + 1, 3)]
 
 
+def test_image_sequence_background_is_footage_too(tmp_path, empty_scene):
+    """The same frames as an image sequence instead of a Movie Clip; an offset in the image user
+    shifts which file each frame reads."""
+    scene, cam, clip = _tracked_shot(tmp_path, size=(48, 36))
+    from_clip = scene_io.gather_views(scene, scene_io.Options(source="FOOTAGE", box="Reconstruction Box"))
+    sequence = bpy.data.images.load(bpy.path.abspath(clip.filepath))
+    sequence.source = "SEQUENCE"
+    cam.data.background_images.clear()
+    bg = cam.data.background_images.new()
+    bg.image = sequence
+    with pytest.raises(vr.InputError, match="shows no frames"):
+        scene_io.gather_views(scene, scene_io.Options(source="FOOTAGE", box="Reconstruction Box"))
+    bg.image_user.frame_start, bg.image_user.frame_duration = 1, FRAMES  # what loading it in the panel sets
+    from_sequence = scene_io.gather_views(scene, scene_io.Options(source="FOOTAGE", box="Reconstruction Box"))
+    for i in (0, 11, 23):
+        np.testing.assert_array_equal(from_sequence.masks[i], from_clip.masks[i])
+        np.testing.assert_array_equal(from_sequence.images[i], from_clip.images[i])
+    bg.image_user.frame_offset = 2  # frame f shows file f + 2
+    bg.image_user.frame_duration = FRAMES - 2
+    with pytest.raises(vr.InputError, match="frame 23 is outside the image sequence"):
+        scene_io.gather_views(scene, scene_io.Options(source="FOOTAGE", box="Reconstruction Box"))
+    scene.frame_end = FRAMES - 2
+    shifted = scene_io.gather_views(scene, scene_io.Options(source="FOOTAGE", box="Reconstruction Box"))
+    np.testing.assert_array_equal(shifted.images[0], from_clip.images[2])
+
+
 def test_distorted_footage_is_refused(tmp_path, empty_scene):
     scene, cam, clip = _tracked_shot(tmp_path, size=(32, 24))
     clip.tracking.camera.distortion_model = "POLYNOMIAL"
