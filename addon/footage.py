@@ -82,13 +82,47 @@ def _numbered(path: Path) -> tuple[str, int, int, str]:
     return m.group(1), int(m.group(2)), len(m.group(2)), m.group(3)
 
 
+def decode_movie(clip, frames: list[int], folder: Path) -> dict:
+    """The frames of a movie-file clip as PNG files in ``folder``, decoded by Blender itself: a
+    throw-away scene whose compositor shows the clip renders the frames (the user's scene is not
+    touched). Returns scene frame -> file."""
+    scene = bpy.data.scenes.new("volrecon decode")
+    tree = bpy.data.node_groups.new("volrecon decode", "CompositorNodeTree")
+    camera = bpy.data.cameras.new("volrecon decode")
+    holder = bpy.data.objects.new("volrecon decode", camera)
+    try:
+        scene.compositing_node_group = tree
+        node = tree.nodes.new("CompositorNodeMovieClip")
+        node.clip = clip
+        tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+        tree.links.new(node.outputs["Image"], tree.nodes.new("NodeGroupOutput").inputs[0])
+        scene.collection.objects.link(holder)
+        scene.camera = holder
+        r = scene.render
+        r.engine = "BLENDER_WORKBENCH"
+        r.resolution_x, r.resolution_y = clip.size
+        r.resolution_percentage = 100
+        scene.view_settings.view_transform = "Standard"  # the frames' own colours, not a film look
+        r.image_settings.file_format, r.image_settings.color_mode = "PNG", "RGB"
+        r.filepath = str(folder / "frame_")
+        step = frames[1] - frames[0] if len(frames) > 1 else 1
+        scene.frame_start, scene.frame_end, scene.frame_step = frames[0], frames[-1], step
+        bpy.ops.render.render(animation=True, scene=scene.name)
+    finally:
+        bpy.data.objects.remove(holder)
+        bpy.data.cameras.remove(camera)
+        bpy.data.scenes.remove(scene)
+        bpy.data.node_groups.remove(tree)
+    return {f: folder / f"frame_{f:04d}.png" for f in frames}
+
+
 def frame_file(footage, frame: int, image_user=None) -> Path:
     """The file that holds scene frame ``frame`` of an image-sequence clip, or of an image
     sequence shown through ``image_user``."""
     first = Path(bpy.path.abspath(footage.filepath))
     if footage.source == "MOVIE":
-        raise vr.InputError(f"footage {footage.name!r} is a movie file ({first.name}); volrecon reads image "
-                            "sequences: render the clip to PNG frames (or extract them with ffmpeg) and load those")
+        raise vr.InputError(f"footage {footage.name!r} is a movie file ({first.name}) as an image; load it as a "
+                            "Movie Clip instead (Movie Clip editor > Open) and set that as the camera's background")
     head, number, digits, tail = _numbered(first)
     if isinstance(footage, bpy.types.MovieClip):
         n = number + frame - footage.frame_start + footage.frame_offset
@@ -165,9 +199,10 @@ def footage_frames(scene, options) -> list[int]:
 
 
 class Footage:
-    """The footage camera, its frames and its solved clip, checked once."""
+    """The footage camera, its frames and its solved clip, checked once. Use it in a ``with``
+    block: a movie file's decoded frames live in a temporary folder until it ends."""
 
-    def __init__(self, scene, options):
+    def __init__(self, scene, options, frames: list[int]):
         self.scene, self.options = scene, options
         self.camera = footage_camera(scene, options)
         self.frames_of, self.image_user = footage_of(scene, self.camera)
@@ -175,6 +210,28 @@ class Footage:
         self.clip = solved_clip(scene, self.camera)
         if self.clip is not None:
             check_undistorted(self.clip)
+        self._decoded, self._folder = None, None
+        if isinstance(self.frames_of, bpy.types.MovieClip) and self.frames_of.source == "MOVIE":
+            import tempfile
+
+            self._folder = tempfile.TemporaryDirectory(prefix="volrecon_frames_")
+            self._decoded = decode_movie(self.frames_of, frames, Path(self._folder.name))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self._folder is not None:
+            self._folder.cleanup()
+
+    def _file(self, frame: int) -> Path:
+        if self._decoded is None:
+            return frame_file(self.frames_of, frame, self.image_user)
+        path = self._decoded.get(frame)
+        if path is None or not path.exists():
+            raise vr.InputError(f"footage {self.frames_of.name!r}: Blender could not decode frame {frame} of "
+                                f"{bpy.path.abspath(self.frames_of.filepath)}")
+        return path
 
     def view_at(self, frame: int):
         """(K, world_to_cam, image, mask, name) of the view at ``frame``; leaves the scene there."""
@@ -184,7 +241,7 @@ class Footage:
         from . import scene_io
 
         self.scene.frame_set(frame)
-        path = frame_file(self.frames_of, frame, self.image_user)
+        path = self._file(frame)
         img = read_image(path)
         h, w = img.shape[:2]
         K = footage_intrinsics(self.scene, self.camera, self.clip, (w, h))
@@ -200,14 +257,14 @@ def iter_footage_views(scene, options):
     """Yield progress fractions, then (K, world_to_cam, images, masks, names): one view per frame.
 
     The scene's current frame is put back afterwards."""
-    shot = Footage(scene, options)
     frames = footage_frames(scene, options)
     saved = scene.frame_current
     rows = []
     try:
-        for i, frame in enumerate(frames):
-            rows.append(shot.view_at(frame))
-            yield (i + 1) / len(frames)
+        with Footage(scene, options, frames) as shot:
+            for i, frame in enumerate(frames):
+                rows.append(shot.view_at(frame))
+                yield (i + 1) / len(frames)
     finally:
         scene.frame_set(saved)
     yield tuple(list(column) for column in zip(*rows))

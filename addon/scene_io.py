@@ -280,8 +280,8 @@ def preview_mask(scene, options: Options):
         from . import footage
 
         frame = scene.frame_current
-        _, _, img, mask, name = footage.Footage(scene, options).view_at(frame)
-        scene.frame_set(frame)
+        with footage.Footage(scene, options, [frame]) as shot:
+            _, _, img, mask, name = shot.view_at(frame)
     else:
         cam = scene.camera
         if cam is None or cam.type != "CAMERA":

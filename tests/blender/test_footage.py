@@ -72,6 +72,36 @@ def test_image_sequence_background_is_footage_too(tmp_path, empty_scene):
     np.testing.assert_array_equal(shifted.images[0], from_clip.images[2])
 
 
+def test_movie_file_footage_is_decoded_by_blender(tmp_path, empty_scene):
+    """The shot rendered again to an H.264 movie: each frame Blender decodes is the frame of the
+    image sequence with the same number (and not its neighbour's)."""
+    scene, cam, clip = _tracked_shot(tmp_path, size=(160, 120))
+    stills = scene_io.gather_views(scene, scene_io.Options(source="FOOTAGE", box="Reconstruction Box"))
+    r = scene.render
+    r.image_settings.media_type = "VIDEO"
+    r.image_settings.file_format = "FFMPEG"
+    r.ffmpeg.format, r.ffmpeg.codec, r.ffmpeg.constant_rate_factor = "MPEG4", "H264", "PERC_LOSSLESS"
+    r.filepath = str(tmp_path / "Aufnahme ü" / "shot.mp4")
+    bpy.ops.render.render(animation=True, scene=scene.name)
+    movie = bpy.data.movieclips.load(next(str(p) for p in (tmp_path / "Aufnahme ü").glob("shot*.mp4")))
+    assert movie.source == "MOVIE" and movie.frame_duration == FRAMES
+    cam.data.background_images[0].clip = movie
+    before = sorted(s.name for s in bpy.data.scenes), sorted(n.name for n in bpy.data.node_groups)
+    opts = scene_io.Options(source="FOOTAGE", mask_mode="THRESHOLD", threshold=0.05, dilate=0, box="Reconstruction Box",
+                            resolution=96)
+    decoded = scene_io.gather_views(scene, opts)
+    assert (sorted(s.name for s in bpy.data.scenes), sorted(n.name for n in bpy.data.node_groups)) == before
+    assert scene.frame_current == 7
+    for i in (0, 5, 17):
+        same = np.abs(decoded.images[i] - stills.images[i]).mean()
+        neighbour = np.abs(decoded.images[i] - stills.images[i + 1]).mean()
+        assert same < 0.02 and same < neighbour / 3, (i, same, neighbour)
+    obj, report = scene_io.reconstruct_scene(scene, opts)
+    print(f"movie-file footage: {FRAMES} H.264 frames 160x120, threshold masks, hull at 96: silhouette IoU min "
+          f"{report['metrics']['silhouette_iou_min']:.4f}")
+    assert report["metrics"]["silhouette_iou_min"] >= 0.95
+
+
 def test_distorted_footage_is_refused(tmp_path, empty_scene):
     scene, cam, clip = _tracked_shot(tmp_path, size=(32, 24))
     clip.tracking.camera.distortion_model = "POLYNOMIAL"
