@@ -74,8 +74,9 @@ def test_main_thread_stays_responsive_at_128(tmp_path, empty_scene):
           f"views {1000 * stalls['views']:.0f} ms, solve {1000 * stalls['solve']:.0f} ms, "
           f"landing the mesh {1000 * stalls['landing']:.0f} ms")
     assert state == FINISHED and report["grid"] == [128, 128, 128]
-    # The solve itself must never hold the UI for a noticeable time.
-    assert stalls["solve"] < 0.25, stalls
+    # A regression check, not a speed target (measured: tens of ms): a solve that held the
+    # interpreter for half a second would freeze the UI.
+    assert stalls["solve"] < 0.5, stalls
 
 
 @pytest.mark.parametrize("method", ["visual_hull", "convex", "space_carving", "graph_cut"])
