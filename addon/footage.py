@@ -82,38 +82,50 @@ def _numbered(path: Path) -> tuple[str, int, int, str]:
     return m.group(1), int(m.group(2)), len(m.group(2)), m.group(3)
 
 
-def decode_movie(clip, frames: list[int], folder: Path) -> dict:
-    """The frames of a movie-file clip as PNG files in ``folder``, decoded by Blender itself: a
-    throw-away scene whose compositor shows the clip renders the frames (the user's scene is not
-    touched). Returns scene frame -> file."""
-    scene = bpy.data.scenes.new("volrecon decode")
-    tree = bpy.data.node_groups.new("volrecon decode", "CompositorNodeTree")
-    camera = bpy.data.cameras.new("volrecon decode")
-    holder = bpy.data.objects.new("volrecon decode", camera)
-    try:
-        scene.compositing_node_group = tree
-        node = tree.nodes.new("CompositorNodeMovieClip")
+class MovieDecoder:
+    """A movie-file clip's frames as PNG files, decoded by Blender itself, one frame per call (a
+    view per timer tick): a throw-away scene whose compositor shows the clip renders them into a
+    temporary folder. The user's scene is not touched; :meth:`close` removes it all."""
+
+    def __init__(self, clip):
+        import tempfile
+
+        self.clip = clip
+        self._folder = tempfile.TemporaryDirectory(prefix="volrecon_frames_")
+        self.scene = bpy.data.scenes.new("volrecon decode")
+        self.tree = bpy.data.node_groups.new("volrecon decode", "CompositorNodeTree")
+        self.camera = bpy.data.cameras.new("volrecon decode")
+        self.holder = bpy.data.objects.new("volrecon decode", self.camera)
+        self.scene.compositing_node_group = self.tree
+        node = self.tree.nodes.new("CompositorNodeMovieClip")
         node.clip = clip
-        tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
-        tree.links.new(node.outputs["Image"], tree.nodes.new("NodeGroupOutput").inputs[0])
-        scene.collection.objects.link(holder)
-        scene.camera = holder
-        r = scene.render
+        self.tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+        self.tree.links.new(node.outputs["Image"], self.tree.nodes.new("NodeGroupOutput").inputs[0])
+        self.scene.collection.objects.link(self.holder)
+        self.scene.camera = self.holder  # a render needs a camera, though nothing is rendered through it
+        r = self.scene.render
         r.engine = "BLENDER_WORKBENCH"
         r.resolution_x, r.resolution_y = clip.size
         r.resolution_percentage = 100
-        scene.view_settings.view_transform = "Standard"  # the frames' own colours, not a film look
+        self.scene.view_settings.view_transform = "Standard"  # the frames' own colours, not a film look
         r.image_settings.file_format, r.image_settings.color_mode = "PNG", "RGB"
-        r.filepath = str(folder / "frame_")
-        step = frames[1] - frames[0] if len(frames) > 1 else 1
-        scene.frame_start, scene.frame_end, scene.frame_step = frames[0], frames[-1], step
-        bpy.ops.render.render(animation=True, scene=scene.name)
-    finally:
-        bpy.data.objects.remove(holder)
-        bpy.data.cameras.remove(camera)
-        bpy.data.scenes.remove(scene)
-        bpy.data.node_groups.remove(tree)
-    return {f: folder / f"frame_{f:04d}.png" for f in frames}
+
+    def frame(self, frame: int) -> Path:
+        path = Path(self._folder.name) / f"frame_{frame:06d}.png"
+        self.scene.frame_set(frame)
+        self.scene.render.filepath = str(path)
+        bpy.ops.render.render(write_still=True, scene=self.scene.name)
+        if not path.exists():
+            raise vr.InputError(f"footage {self.clip.name!r}: Blender could not decode frame {frame} of "
+                                f"{bpy.path.abspath(self.clip.filepath)}")
+        return path
+
+    def close(self) -> None:
+        bpy.data.objects.remove(self.holder)
+        bpy.data.cameras.remove(self.camera)
+        bpy.data.scenes.remove(self.scene)
+        bpy.data.node_groups.remove(self.tree)
+        self._folder.cleanup()
 
 
 def frame_file(footage, frame: int, image_user=None) -> Path:
@@ -202,7 +214,7 @@ class Footage:
     """The footage camera, its frames and its solved clip, checked once. Use it in a ``with``
     block: a movie file's decoded frames live in a temporary folder until it ends."""
 
-    def __init__(self, scene, options, frames: list[int]):
+    def __init__(self, scene, options):
         self.scene, self.options = scene, options
         self.camera = footage_camera(scene, options)
         self.frames_of, self.image_user = footage_of(scene, self.camera)
@@ -210,28 +222,21 @@ class Footage:
         self.clip = solved_clip(scene, self.camera)
         if self.clip is not None:
             check_undistorted(self.clip)
-        self._decoded, self._folder = None, None
+        self._decoder = None
         if isinstance(self.frames_of, bpy.types.MovieClip) and self.frames_of.source == "MOVIE":
-            import tempfile
-
-            self._folder = tempfile.TemporaryDirectory(prefix="volrecon_frames_")
-            self._decoded = decode_movie(self.frames_of, frames, Path(self._folder.name))
+            self._decoder = MovieDecoder(self.frames_of)
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
-        if self._folder is not None:
-            self._folder.cleanup()
+        if self._decoder is not None:
+            self._decoder.close()
 
     def _file(self, frame: int) -> Path:
-        if self._decoded is None:
-            return frame_file(self.frames_of, frame, self.image_user)
-        path = self._decoded.get(frame)
-        if path is None or not path.exists():
-            raise vr.InputError(f"footage {self.frames_of.name!r}: Blender could not decode frame {frame} of "
-                                f"{bpy.path.abspath(self.frames_of.filepath)}")
-        return path
+        if self._decoder is not None:
+            return self._decoder.frame(frame)
+        return frame_file(self.frames_of, frame, self.image_user)
 
     def view_at(self, frame: int):
         """(K, world_to_cam, image, mask, name) of the view at ``frame``; leaves the scene there."""
@@ -261,7 +266,7 @@ def iter_footage_views(scene, options):
     saved = scene.frame_current
     rows = []
     try:
-        with Footage(scene, options, frames) as shot:
+        with Footage(scene, options) as shot:
             for i, frame in enumerate(frames):
                 rows.append(shot.view_at(frame))
                 yield (i + 1) / len(frames)

@@ -183,7 +183,12 @@ def photo_mask(img: np.ndarray, path: Path, options: Options) -> np.ndarray:
 
         hue = float(rgb2hsv(np.array([[options.key_color]], np.float64))[0, 0, 0])
         return chroma_key_mask(img, key_hue=hue, hue_tolerance=options.key_tolerance)
-    return threshold_mask(img, threshold=options.threshold, dilate=options.dilate, erode=0)
+    if mode == "THRESHOLD":
+        return threshold_mask(img, threshold=options.threshold, dilate=options.dilate, erode=0)
+    if mode == "DATABLOCK":
+        raise vr.InputError("mask datablocks are drawn per frame of footage: choose the Footage view source, "
+                            "or another mask source for still views")
+    raise vr.InputError(f"unknown mask mode {mode!r}: use ALPHA, MASK_FILE, THRESHOLD, CHROMA or DATABLOCK")
 
 
 def folder_view(folder: Path, cam_name: str, options: Options):
@@ -280,7 +285,7 @@ def preview_mask(scene, options: Options):
         from . import footage
 
         frame = scene.frame_current
-        with footage.Footage(scene, options, [frame]) as shot:
+        with footage.Footage(scene, options) as shot:
             _, _, img, mask, name = shot.view_at(frame)
     else:
         cam = scene.camera
@@ -451,17 +456,23 @@ def import_cameras(scene, rows, collection: str) -> list:
     its photo as background image; the scene's output size becomes the photos'."""
     sizes = {}
     images = []
-    for name, K, E, path in rows:
-        try:
-            img = bpy.data.images.load(str(path), check_existing=True)
-        except RuntimeError as exc:
-            raise vr.InputError(f"camera {name!r}: its photo {path} cannot be read ({exc})") from None
-        images.append(img)
-        sizes.setdefault(tuple(img.size), []).append(name)
-    if len(sizes) > 1:
-        listed = "; ".join(f"{w}x{h}: {', '.join(names[:3])}" for (w, h), names in sizes.items())
-        raise vr.InputError(f"the photos differ in size ({listed}); Blender's cameras share the scene's output size: "
-                            "import photos of one size")
+    existing = set(bpy.data.images)
+    try:
+        for name, K, E, path in rows:
+            try:
+                img = bpy.data.images.load(str(path), check_existing=True)
+            except RuntimeError as exc:
+                raise vr.InputError(f"camera {name!r}: its photo {path} cannot be read ({exc})") from None
+            images.append(img)
+            sizes.setdefault(tuple(img.size), []).append(name)
+        if len(sizes) > 1:
+            listed = "; ".join(f"{w}x{h}: {', '.join(names[:3])}" for (w, h), names in sizes.items())
+            raise vr.InputError(f"the photos differ in size ({listed}); Blender's cameras share the scene's output "
+                                "size: import photos of one size")
+    except vr.InputError:
+        for img in set(images) - existing:  # a refused import leaves no images behind
+            bpy.data.images.remove(img)
+        raise
     coll = bpy.data.collections.get(collection) or bpy.data.collections.new(collection)
     if coll.name not in scene.collection.children:
         scene.collection.children.link(coll)

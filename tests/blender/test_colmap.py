@@ -76,7 +76,7 @@ def test_colmap_photos_of_different_sizes_are_refused(cup_model, empty_scene):
     from skimage import io
 
     io.imsave(folder / "images" / f"{views.names[3]}.png", np.zeros((100, 80, 3), np.uint8), check_contrast=False)
-    before = sorted(o.name for o in bpy.data.objects)
+    before = sorted(o.name for o in bpy.data.objects), sorted(i.name for i in bpy.data.images)
     with pytest.raises(vr.InputError, match=r"differ in size \(320x240: .*; 80x100: cup_003"):
         scene_io.import_colmap(empty_scene, folder)
-    assert sorted(o.name for o in bpy.data.objects) == before
+    assert (sorted(o.name for o in bpy.data.objects), sorted(i.name for i in bpy.data.images)) == before

@@ -234,6 +234,15 @@ def test_footage_with_a_mask_datablock(tmp_path, empty_scene):
                                                           mask_datablock="Left Half", box="Reconstruction Box"))
     for m in views.masks:
         assert m[:, :24].min() == 255 and m[:, 24:].max() == 0
+    # The preview shows the current frame's mask: the photo on the left, dimmed on the right.
+    image, name = scene_io.preview_mask(scene, scene_io.Options(source="FOOTAGE", mask_mode="DATABLOCK",
+                                                                mask_datablock="Left Half"))
+    assert name == "Tracked Camera frame 7" and scene.frame_current == 7
+    px = np.empty(48 * 36 * 4, np.float32)
+    image.pixels.foreach_get(px)
+    shown = px.reshape(36, 48, 4)[::-1, :, :3]
+    np.testing.assert_allclose(shown[:, :24], views.images[6][:, :24], atol=1 / 255)  # a byte image
+    np.testing.assert_allclose(shown[:, 24:], 0.2 * views.images[6][:, 24:], atol=1 / 255)
     with pytest.raises(vr.InputError, match="no mask datablock named 'Nope'"):
         scene_io.gather_views(scene, scene_io.Options(source="FOOTAGE", mask_mode="DATABLOCK", mask_datablock="Nope",
                                                       box="Reconstruction Box"))
