@@ -59,7 +59,6 @@ def check_box_in_view(views: ViewSet, grid: Grid) -> np.ndarray:
             break
     if not seen_any:
         raise InputError("the reconstruction box lies outside every view's image: no camera sees it")
-
     near = np.where(depth > 0, depth, np.inf).min(axis=1)
     return near
 
