@@ -11,7 +11,9 @@ import bpy
 import numpy as np
 
 import volrecon as vr
-from volrecon import spline_mask
+
+from .cameras import camera_model, matrix_of
+from .masks import datablock_mask, photo_mask
 
 # The coefficients of each lens-distortion model of Blender's tracking camera.
 DISTORTION_COEFFICIENTS = {
@@ -163,40 +165,11 @@ def footage_intrinsics(scene, cam, clip, size) -> np.ndarray:
         ppx, ppy = tc.principal_point_pixels
         # Clip coordinates grow upwards from the bottom-left corner; image rows grow downwards.
         return np.array([[f, 0.0, ppx], [0.0, f * tc.pixel_aspect, h - ppy], [0.0, 0.0, 1.0]])
-    from . import scene_io
-
-    K, _, render_size = scene_io.camera_model(scene, cam)
+    K, _, render_size = camera_model(scene, cam)
     if tuple(render_size) != tuple(size):
         raise vr.InputError(f"camera {cam.name!r}: the footage is {size[0]}x{size[1]} but the scene renders "
                             f"{render_size[0]}x{render_size[1]}: set the output resolution to the footage's size")
     return K
-
-
-def mask_layers(mask) -> list:
-    """A Mask datablock's visible layers as plain arrays, at the current frame."""
-    layers = []
-    for layer in mask.layers:
-        if layer.hide_render:
-            continue
-        splines = []
-        for s in layer.splines:
-            pts = list(s.points)
-            splines.append(spline_mask.Spline(
-                co=np.array([p.co[:] for p in pts]), handle_left=np.array([p.handle_left[:] for p in pts]),
-                handle_right=np.array([p.handle_right[:] for p in pts]), feather=np.array([p.weight for p in pts]),
-                cyclic=s.use_cyclic, fill=s.use_fill))
-        layers.append(spline_mask.Layer(splines=splines, alpha=layer.alpha, blend=layer.blend, invert=layer.invert,
-                                        falloff=layer.falloff, fill_holes=layer.use_fill_holes))
-    return layers
-
-
-def datablock_mask(mask_name: str, size) -> np.ndarray:
-    """The named Mask datablock rasterised at the current frame as a view's mask."""
-    mask = bpy.data.masks.get(mask_name)
-    if mask is None:
-        raise vr.InputError(f"there is no mask datablock named {mask_name!r}")
-    evaluated = mask.evaluated_get(bpy.context.evaluated_depsgraph_get())  # animation and tracking parents
-    return spline_mask.silhouette(spline_mask.rasterize(mask_layers(evaluated), size))
 
 
 def footage_frames(scene, options) -> list[int]:
@@ -243,18 +216,16 @@ class Footage:
         from volrecon.camera import world_to_cam_from_blender
         from volrecon.loaders import read_image, rgb_of
 
-        from . import scene_io
-
         self.scene.frame_set(frame)
         path = self._file(frame)
         img = read_image(path)
         h, w = img.shape[:2]
         K = footage_intrinsics(self.scene, self.camera, self.clip, (w, h))
-        E = world_to_cam_from_blender(scene_io._matrix(self.camera.matrix_world))
+        E = world_to_cam_from_blender(matrix_of(self.camera.matrix_world))
         if self.options.mask_mode == "DATABLOCK":
             mask = datablock_mask(self.options.mask_datablock or "", (w, h))
         else:
-            mask = scene_io.photo_mask(img, path, self.options)
+            mask = photo_mask(img, path, self.options)
         return K, E, rgb_of(img), mask, f"{self.camera.name} frame {frame}"
 
 

@@ -16,10 +16,11 @@ from mathutils import Matrix, Vector
 import numpy as np
 
 import volrecon as vr
-from volrecon.camera import (blender_from_intrinsics, intrinsics_from_blender, matrix_world_from_opencv,
-                             world_to_cam_from_blender)
-from volrecon.loaders import (IMAGE_SUFFIXES, chroma_key_mask, mask_from_image, read_image, read_middlebury_par,
-                              rgb_of, threshold_mask)
+from volrecon.camera import blender_from_intrinsics, matrix_world_from_opencv
+from volrecon.loaders import IMAGE_SUFFIXES, mask_from_image, read_image, read_middlebury_par, rgb_of
+
+from .cameras import camera_model, matrix_of, scene_cameras
+from .masks import photo_mask
 
 COLLECTION = "Reconstructions"
 COLOUR_MATERIAL = "Reconstruction Colors"
@@ -70,30 +71,7 @@ class Options:
                    box=s.box.name if s.box else None)
 
 
-def _matrix(m) -> np.ndarray:
-    return np.array([list(row) for row in m], dtype=np.float64)
-
-
-def scene_cameras(scene, *, selected_only: bool = False) -> list:
-    cams = [o for o in scene.objects if o.type == "CAMERA" and (not selected_only or o.select_get())]
-    if not cams:
-        which = "selected cameras" if selected_only else "cameras"
-        raise vr.InputError(f"the scene {scene.name!r} has no {which}: add camera objects that see the object")
-    return sorted(cams, key=lambda o: o.name)
-
-
-def camera_model(scene, cam) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
-    """K, world_to_cam and the render size of one camera object under the scene's render settings."""
-    d, r = cam.data, scene.render
-    K, size = intrinsics_from_blender(
-        lens=d.lens, sensor_width=d.sensor_width, sensor_height=d.sensor_height, sensor_fit=d.sensor_fit,
-        shift_x=d.shift_x, shift_y=d.shift_y, resolution_x=r.resolution_x, resolution_y=r.resolution_y,
-        percentage=r.resolution_percentage, pixel_aspect_x=r.pixel_aspect_x, pixel_aspect_y=r.pixel_aspect_y,
-        camera_type=d.type, name=cam.name)
-    return K, world_to_cam_from_blender(_matrix(cam.matrix_world)), size
-
-
-def box_matrix(scene, box_name: str | None) -> np.ndarray | tuple:
+def boxmatrix_of(scene, box_name: str | None) -> np.ndarray | tuple:
     """The box object's matrix_world (a unit cube of +-1), or the bounds of the visible meshes."""
     if box_name:
         obj = scene.objects.get(box_name)
@@ -104,8 +82,8 @@ def box_matrix(scene, box_name: str | None) -> np.ndarray | tuple:
         local = np.eye(4)
         local[:3, :3] = np.diag((hi - lo) / 2)
         local[:3, 3] = (hi + lo) / 2
-        return _matrix(obj.matrix_world) @ local
-    pts = [(_matrix(o.matrix_world) @ np.append(c, 1.0))[:3] for o in scene.objects
+        return matrix_of(obj.matrix_world) @ local
+    pts = [(matrix_of(o.matrix_world) @ np.append(c, 1.0))[:3] for o in scene.objects
            if o.type == "MESH" and o.visible_get() and not o.hide_render for c in (tuple(v) for v in o.bound_box)]
     if not pts:
         raise vr.InputError("no box object is set and the scene has no visible mesh to bound: set Box")
@@ -163,34 +141,6 @@ def _find_photo(folder: Path, name: str) -> Path:
     raise vr.InputError(f"no photo for camera {name!r} in {folder} (expected {name}.png or .jpg)")
 
 
-def photo_mask(img: np.ndarray, path: Path, options: Options) -> np.ndarray:
-    """The mask of one photo (``path``: where it lives, for mask files beside it) by the chosen mode."""
-    mode = options.mask_mode
-    if mode == "ALPHA":
-        if img.shape[-1] != 4:
-            raise vr.InputError(f"photo {path.name} has no alpha channel; choose another mask source")
-        return mask_from_image(img)
-    if mode == "MASK_FILE":
-        folder = path.parent
-        cands = [path.with_name(path.stem + "_mask.png"), folder / "masks" / f"{path.name}.png",
-                 folder / "masks" / f"{path.stem}.png", folder.parent / "masks" / f"{path.name}.png"]
-        found = next((c for c in cands if c.exists()), None)
-        if found is None:
-            raise vr.InputError(f"no mask for {path.name}: looked for {', '.join(c.name for c in cands)}")
-        return mask_from_image(read_image(found))
-    if mode == "CHROMA":
-        from skimage.color import rgb2hsv
-
-        hue = float(rgb2hsv(np.array([[options.key_color]], np.float64))[0, 0, 0])
-        return chroma_key_mask(img, key_hue=hue, hue_tolerance=options.key_tolerance)
-    if mode == "THRESHOLD":
-        return threshold_mask(img, threshold=options.threshold, dilate=options.dilate, erode=0)
-    if mode == "DATABLOCK":
-        raise vr.InputError("mask datablocks are drawn per frame of footage: choose the Footage view source, "
-                            "or another mask source for still views")
-    raise vr.InputError(f"unknown mask mode {mode!r}: use ALPHA, MASK_FILE, THRESHOLD, CHROMA or DATABLOCK")
-
-
 def folder_view(folder: Path, cam_name: str, options: Options):
     """The photo and mask of one camera from an image folder."""
     path = _find_photo(folder, cam_name)
@@ -227,7 +177,7 @@ def iter_views(scene, options: Options, *, bbox=None):
     bpy.context.view_layer.update()  # matrices of objects moved by a script are stale until then
     if options.source != "FOOTAGE":
         scene_cameras(scene, selected_only=options.selected_only)  # no cameras: say so before anything else
-    box = box_matrix(scene, options.box) if bbox is None else bbox
+    box = boxmatrix_of(scene, options.box) if bbox is None else bbox
     if options.mask_mode == "DATABLOCK" and options.source != "FOOTAGE":
         raise vr.InputError("mask datablocks are drawn per frame of footage: choose the Footage view source, "
                             "or another mask source for still views")
@@ -328,7 +278,7 @@ def auto_box_object(scene, options: Options):
     from volrecon.loaders import box_around_focus
 
     if options.box:
-        region = box_matrix(scene, options.box)
+        region = boxmatrix_of(scene, options.box)
     else:
         cameras = scene_cameras(scene, selected_only=options.selected_only)
         region = box_around_focus(np.array([camera_model(scene, c)[1] for c in cameras]))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import volrecon as vr
-from addon import footage, scene_io
+from addon import masks, scene_io
 from sample_scenes import scenes
 from volrecon import spline_mask
 from volrecon.synthetic import camera_ring
@@ -158,7 +158,7 @@ def _spline(layer, points, handles="straight"):
 
 
 def _mask_value(mask, size):
-    return spline_mask.rasterize(footage.mask_layers(mask), size)
+    return spline_mask.rasterize(masks.mask_layers(mask), size)
 
 
 def test_mask_datablock_matches_a_polygon_fill(empty_scene):
@@ -200,7 +200,7 @@ def test_mask_datablock_matches_blenders_compositor(tmp_path, empty_scene):
     for p, co in zip(s.points, [(0.2, 0.3), (0.8, 0.25), (0.75, 0.75), (0.3, 0.7)]):
         p.co, p.handle_type = co, "AUTO"
     bpy.context.view_layer.update()
-    ours = footage.datablock_mask("Roto", size)
+    ours = masks.datablock_mask("Roto", size)
     tree = bpy.data.node_groups.new("Mask Reference", "CompositorNodeTree")
     scene.compositing_node_group = tree
     node = tree.nodes.new("CompositorNodeMask")
