@@ -161,12 +161,14 @@ def _device_for_run(requested, grid):
         return resolve_device("cpu"), [f"device {requested!r} was asked for, but Warp finds no CUDA GPU here; "
                                        "ran on the CPU"]
     dev = resolve_device(requested)
-    need = grid.num_voxels * BYTES_PER_VOXEL
-    if dev.is_cuda and need > free_memory(dev):
+    if not dev.is_cuda:
+        return dev, []
+    need, may_use = grid.num_voxels * BYTES_PER_VOXEL, free_memory(dev)
+    if need > may_use:
         from .grid import _format_bytes
 
         return resolve_device("cpu"), [f"the {'x'.join(map(str, grid.shape))} grid needs about {_format_bytes(need)} "
-                                       f"but {_format_bytes(free_memory(dev))} of {dev.description} may be used; "
+                                       f"but {_format_bytes(may_use)} of {dev.description} may be used; "
                                        "ran on the CPU"]
     return dev, []
 
