@@ -34,7 +34,7 @@ def register():
     except RuntimeError:  # re-registered after a solve: Warp keeps the folder it started with
         pass
     if prefs is not None:
-        preferences._apply_cap(prefs, bpy.context)
+        preferences.apply_gpu_memory_cap(prefs, bpy.context)
     global _cli_handle
     from . import cli
 

@@ -24,7 +24,7 @@ DISTORTION_COEFFICIENTS = {
 }
 
 
-def footage_camera(scene, options):
+def footage_camera(scene):
     """The camera that films the footage: the scene's active camera."""
     cam = scene.camera
     if cam is None or cam.type != "CAMERA":
@@ -189,7 +189,7 @@ class Footage:
 
     def __init__(self, scene, options):
         self.scene, self.options = scene, options
-        self.camera = footage_camera(scene, options)
+        self.camera = footage_camera(scene)
         self.frames_of, self.image_user = footage_of(scene, self.camera)
         check_undistorted(self.frames_of)
         self.clip = solved_clip(scene, self.camera)

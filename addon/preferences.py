@@ -16,7 +16,7 @@ def preferences():
     return addon.preferences if addon is not None else None
 
 
-def _apply_cap(self, context):
+def apply_gpu_memory_cap(self, context):
     import volrecon.device
 
     cap = int(self.gpu_memory_cap_gb * 1e9) if self.gpu_memory_cap_gb > 0 else None
@@ -45,7 +45,7 @@ class VOLRECON_AP_preferences(bpy.types.AddonPreferences):
     device: bpy.props.EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto",
                                    description="Where a scene whose Device is Auto runs")
     gpu_memory_cap_gb: bpy.props.FloatProperty(
-        name="GPU Memory Cap (GB)", default=0.0, min=0.0, soft_max=80.0, update=_apply_cap,
+        name="GPU Memory Cap (GB)", default=0.0, min=0.0, soft_max=80.0, update=apply_gpu_memory_cap,
         description="A run that would plan more GPU memory than this runs on the CPU instead (0: no cap)")
     kernel_cache: bpy.props.StringProperty(
         name="Kernel Cache", subtype="DIR_PATH", default="",
