@@ -48,7 +48,7 @@ def main(argv) -> int:
     elif cmd == "test":
         args = ["-m", "pytest", str(ROOT / "tests")] + rest
     elif cmd == "bench":
-        args = ["-m", "volrecon", "bench"] + rest
+        args = ["-m", "bench"] + rest
     else:
         args = rest
     return subprocess.run([str(PY)] + args, cwd=ROOT, env=env).returncode

@@ -12,35 +12,35 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import numpy, skimage, scipy; print('numpy', numpy.__version__, 'skimage', skimage.__version__)"
 if [ "${1:-bench}" = tiny ]; then
   # Least device time: the hull targets and the new kernels' tests on CUDA.
-  timeout 100 python3 -m volrecon bench --device cuda:0 --resolutions 256,512 --repeats 20 \
+  timeout 100 python3 -m bench --device cuda:0 --resolutions 256,512 --repeats 20 \
       --json "$OUT/bench_gpu.json" 2>&1 | quiet | tee "$OUT/bench_gpu.log"
   timeout 120 python3 -m pytest tests/solver/test_photo.py tests/solver/test_convex_kernels.py -q \
       -p no:cacheprovider > "$OUT/tests_gpu.log" 2>&1
   tail -8 "$OUT/tests_gpu.log"
 elif [ "${1:-bench}" = short ]; then
   # One call when device time is short: hull targets, the kernels' tests on CUDA, convex at 256^3.
-  timeout 120 python3 -m volrecon bench --device cuda:0 --resolutions 256,512 --repeats 20 \
+  timeout 120 python3 -m bench --device cuda:0 --resolutions 256,512 --repeats 20 \
       --json "$OUT/bench_gpu.json" 2>&1 | quiet | tee "$OUT/bench_gpu.log"
   timeout 150 python3 -m pytest tests/solver/test_hull_kernels.py tests/solver/test_photo.py \
       tests/solver/test_convex_kernels.py tests/solver/test_raster.py -q -p no:cacheprovider > "$OUT/tests_gpu.log" 2>&1
   tail -5 "$OUT/tests_gpu.log"
-  timeout "${CONVEX_SECONDS:-200}" python3 -m volrecon bench --method convex --device cuda:0 --resolutions 256 \
+  timeout "${CONVEX_SECONDS:-200}" python3 -m bench --method convex --device cuda:0 --resolutions 256 \
       --json "$OUT/bench_convex_gpu.json" 2>&1 | quiet | tee "$OUT/bench_convex_gpu.log"
 elif [ "${1:-bench}" = bench ]; then
-  timeout "${BENCH_SECONDS:-150}" python3 -m volrecon bench --device cuda:0 \
+  timeout "${BENCH_SECONDS:-150}" python3 -m bench --device cuda:0 \
       --resolutions "${BENCH_RES:-128,256,512}" --repeats 20 --json "$OUT/bench_gpu.json" 2>&1 | quiet | tee "$OUT/bench_gpu.log"
-  timeout "${CONVEX_SECONDS:-300}" python3 -m volrecon bench --method convex --device cuda:0 \
+  timeout "${CONVEX_SECONDS:-300}" python3 -m bench --method convex --device cuda:0 \
       --resolutions "${CONVEX_RES:-256}" --json "$OUT/bench_convex_gpu.json" 2>&1 | quiet | tee "$OUT/bench_convex_gpu.log"
 elif [ "${1:-bench}" = carving ]; then
   # Space Carving: its tests on CUDA, the paper's gargoyle size (368^3, 16 views of 640x480), 256^3 from 36 views.
   timeout 200 python3 -m pytest tests/solver/test_carving.py -q -p no:cacheprovider -x > "$OUT/tests_carving_gpu.log" 2>&1
   tail -4 "$OUT/tests_carving_gpu.log"
   for th in ${CARVING_THRESHOLDS:-0.15}; do
-    timeout 150 python3 -m volrecon bench --method space_carving --device cuda:0 --resolutions 368 --views 16 \
+    timeout 150 python3 -m bench --method space_carving --device cuda:0 --resolutions 368 --views 16 \
         --size 640x480 --cube --threshold "$th" --json "$OUT/bench_carving_368cube_$th.json" 2>&1 | quiet
-    timeout 150 python3 -m volrecon bench --method space_carving --device cuda:0 --resolutions 256 --views 36 \
+    timeout 150 python3 -m bench --method space_carving --device cuda:0 --resolutions 256 --views 36 \
         --size 1024x768 --threshold "$th" --json "$OUT/bench_carving_256_$th.json" 2>&1 | quiet
-    timeout 120 python3 -m volrecon bench --method space_carving --device cuda:0 --resolutions 368 --views 16 \
+    timeout 120 python3 -m bench --method space_carving --device cuda:0 --resolutions 368 --views 16 \
         --size 640x480 --threshold "$th" --json "$OUT/bench_carving_368_$th.json" 2>&1 | quiet
   done
 elif [ "${1:-bench}" = graphcut ]; then
@@ -49,17 +49,17 @@ elif [ "${1:-bench}" = graphcut ]; then
   timeout 200 python3 -m pytest tests/solver/test_maxflow.py tests/solver/test_surface_graph.py tests/solver/test_graphcut.py \
       -q -p no:cacheprovider > "$OUT/tests_graphcut_gpu.log" 2>&1
   tail -4 "$OUT/tests_graphcut_gpu.log"
-  timeout 200 python3 -m volrecon bench --method graph_cut --device cuda:0 --resolutions 128,256 --views 12 --size 640x480 \
+  timeout 200 python3 -m bench --method graph_cut --device cuda:0 --resolutions 128,256 --views 12 --size 640x480 \
       --maxflow-resolution "${MAXFLOW_RES:-284}" --json "$OUT/bench_graphcut.json" 2>&1 | quiet
-  timeout 120 python3 -m volrecon bench --method graph_cut --device cuda:0 --resolutions 128 --camera-counts 5,10,20 \
+  timeout 120 python3 -m bench --method graph_cut --device cuda:0 --resolutions 128 --camera-counts 5,10,20 \
       --size 640x480 --json "$OUT/bench_graphcut_cameras.json" 2>&1 | quiet
-  timeout 100 python3 -m volrecon bench --method graph_cut --scene cup --device cuda:0 --resolutions 128 --views 36 \
+  timeout 100 python3 -m bench --method graph_cut --scene cup --device cuda:0 --resolutions 128 --views 36 \
       --size 1024x768 --json "$OUT/bench_graphcut_cup.json" 2>&1 | quiet
 else
   timeout "${TEST_SECONDS:-360}" python3 -m pytest tests/solver -q -p no:cacheprovider 2>&1 > "$OUT/tests_gpu.log"
   tail -15 "$OUT/tests_gpu.log"
   if [ -n "${FIG10_RES:-}" ]; then
-    timeout "${FIG10_SECONDS:-200}" python3 -m volrecon bench --method fig10 --device cuda:0 \
+    timeout "${FIG10_SECONDS:-200}" python3 -m bench --method fig10 --device cuda:0 \
         --resolutions "$FIG10_RES" --size 1024x768 --json "$OUT/bench_fig10_gpu.json" 2>&1 | quiet | tee "$OUT/bench_fig10_gpu.log"
   fi
 fi

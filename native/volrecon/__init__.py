@@ -8,9 +8,11 @@
 from .errors import Cancelled, InputError
 from .hull import auto_box
 from .loaders import load_views, save_views
-from .reconstruct import METHODS, Result, reconstruct
-from .viewset import ViewSet
+from .methods import get_method, methods
+from .reconstruct import METHODS, Plan, Result, memory_estimate, method_options, plan_run, reconstruct
+from .viewset import CameraSet, ViewSet
 
 __version__ = "0.1.0"
-__all__ = ["Cancelled", "InputError", "METHODS", "Result", "ViewSet", "auto_box", "load_views", "reconstruct",
-           "save_views", "__version__"]
+__all__ = ["CameraSet", "Cancelled", "InputError", "METHODS", "Plan", "Result", "ViewSet", "auto_box", "get_method",
+           "load_views", "memory_estimate", "method_options", "methods", "plan_run", "reconstruct", "save_views",
+           "__version__"]

@@ -73,6 +73,10 @@ def check_cameras_outside_box(views: ViewSet) -> None:
         if np.all(np.abs(centre[:3]) < 1.0):
             raise InputError(f"camera {_name(views, v)} is inside the reconstruction box: shrink the box to the "
                              "object (Auto Box finds one) so that every camera is outside it")
+
+
+def check_masks_not_all_full(views: ViewSet) -> None:
+    """Refuse masks that are object everywhere: they leave only the box."""
     if all(np.all(m == OBJECT) for m in views.masks):
         raise InputError("every mask is full: every pixel of every view is object, which leaves only the box; "
                          "the masks are missing or inverted")

@@ -12,6 +12,15 @@ from .sampling import bilinear, project_points
 from .viewset import ViewSet
 
 
+def surface_field(occupancy: np.ndarray, hull_field: np.ndarray | None) -> np.ndarray:
+    """Level set of the kept voxels: -0.5 in, +0.5 out, and the hull's smooth field where the
+    kept voxels meet the hull's boundary, so uncarved silhouette edges stay as smooth as the hull's."""
+    field = np.where(occupancy, np.float32(-0.5), np.float32(0.5))
+    if hull_field is not None:
+        field = np.where(occupancy, np.maximum(field, hull_field), field)
+    return field.astype(np.float32)
+
+
 def extract_surface(field: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
     """Zero level of ``field`` as a closed, outward-facing triangle mesh in world coordinates.
 

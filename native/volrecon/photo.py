@@ -5,8 +5,8 @@ them; at depths a voxel apart, the patch around the pixel is warped (fronto-para
 view's nearest neighbours and scored by normalised cross-correlation. The local NCC maxima of
 every neighbour, summed with a one-sample Parzen window, pick the ray's best depth; the ray
 votes that score into the voxel there. rho = exp(-mu * votes): 1 where nobody votes, small
-where many views agree on a surface. The scheme of Vogiatzis et al. / Hernandez & Schmitt as
-../shared/notes/photoconsistency.md sums it up, voting per ray instead of per voxel: a voxel
+where many views agree on a surface: the scheme of Vogiatzis et al. and Hernandez & Schmitt,
+voting per ray instead of per voxel: a voxel
 gets a view's vote exactly when it holds that view's best depth.
 
 Visibility comes from the visual hull: a neighbour is asked about a point only when the point
@@ -17,6 +17,7 @@ other part of the hull).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -24,17 +25,23 @@ from .device import Device, launch_slabs, warp, warp_mat44
 from .errors import InputError
 from .grid import Grid
 from .hull import pixels_per_voxel
+from .options import MethodOptions, option
 from .sampling import bilinear
 from .viewset import BACKGROUND, ViewSet
 
 LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 
 
+MAX_NEIGHBOURS = 6  # as kernels.photo.MAX_NEIGHBOURS
+
+
 @dataclass(frozen=True)
-class PhotoOptions:
+class PhotoOptions(MethodOptions):
     """Settings of the voting scheme (defaults from the notes: 7x7 patches, 4 neighbours)."""
 
-    patch_radius: int = 3
+    method_name: ClassVar[str] = "photo-consistency"
+
+    patch_radius: int = option(3, low=1, help="NCC patch half-width in samples (3: 7x7 patches)")
     # Patch width in voxel footprints: its samples are spaced so that the patch spans about this
     # many voxels (and the photos blurred to that spacing). A 7x7 patch of single pixels is a
     # fraction of a voxel when pixels are finer than voxels; its NCC then peaks over several depths
@@ -42,22 +49,30 @@ class PhotoOptions:
     # with 3 and 92 % with 5, i.e. patches of 0.6, 1.7 and 2.8 voxels).
     # On the cup at 128^3 and 256^3 (H100), the converged solution's IoU was 0.43 / 0.33 at 2.5,
     # 0.49 / 0.40 at 5 and 0.48 / 0.39 at 8.
-    patch_voxels: float = 5.0
-    neighbours: int = 4
-    min_angle_deg: float = 5.0
-    max_angle_deg: float = 45.0
-    ncc_threshold: float = 0.70710678  # weaker local maxima are mostly noise
-    min_ref_std: float = 0.01  # rays through textureless patches do not vote
+    patch_voxels: float = option(5.0, low=0.0, low_open=True, help="NCC patch width in voxel footprints")
+    neighbours: int = option(4, low=1, high=MAX_NEIGHBOURS, help="views each view's patches are compared with")
+    min_angle_deg: float = option(5.0, low=0.0, high=180.0, help="smallest angle to a neighbour view, degrees")
+    max_angle_deg: float = option(45.0, low=0.0, high=180.0, help="largest angle to a neighbour view, degrees")
+    ncc_threshold: float = option(0.70710678, low=-1.0, high=1.0,
+                                  help="NCC local maxima below this are noise and do not vote")
+    min_ref_std: float = option(0.01, low=0.0, help="rays through patches flatter than this grey std do not vote")
     # The notes suggest 0.05 for per-voxel votes; ours weigh each view's ray once per voxel, and on
     # sample:cup (64^3, 1024x768) surface voxels gather 1-5 votes, air 0.07; the relaxed minimum's
     # IoU was 0.47 with mu 2 and 0.52 with mu 4 (patches of 2.5 voxels).
-    mu: float = 4.0
-    ray_stride: int | None = None  # pixels between rays; default about one voxel's footprint
-    visibility_slack_voxels: float = 2.0
+    photo_mu: float = option(4.0, low=0.0, low_open=True, help="rho = exp(-photo_mu * votes)")
+    ray_stride: int | None = option(None, kind="int", low=1,
+                                    help="pixels between rays (None: about one voxel's footprint)")
+    visibility_slack_voxels: float = option(2.0, low=0.0,
+                                            help="how far past a neighbour's first hull segment a point still counts as seen")
     # Votes spread to the voxels within this many voxels (a grey dilation). Off by default: the
     # solver weighs each face by the mean diffusivity of its two voxels, so a one-voxel shell of
     # votes is already cheap from either side, and spreading widens the noise votes as much.
-    spread_voxels: int = 0
+    spread_voxels: int = option(0, low=0, help="votes spread to the voxels this many voxels around")
+
+    def _check(self) -> None:
+        if self.max_angle_deg < self.min_angle_deg:
+            raise InputError(f"{self.method_name} option max_angle_deg ({self.max_angle_deg}) must not be below "
+                             f"min_angle_deg ({self.min_angle_deg})")
 
 
 @dataclass
@@ -240,10 +255,6 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     from .kernels import common
     from .kernels import photo as k
 
-    if options.patch_radius < 1:
-        raise InputError(f"patch_radius must be at least 1, got {options.patch_radius}")
-    if options.mu <= 0:
-        raise InputError(f"photo-consistency mu must be positive, got {options.mu}")
     occ = np.ascontiguousarray(hull_occupancy, dtype=np.uint8)
     if occ.shape != tuple(grid.shape):
         raise InputError(f"hull occupancy has shape {occ.shape}, the grid {tuple(grid.shape)}")
@@ -273,7 +284,7 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     votes_f = wp.empty(grid.num_voxels, dtype=wp.float32, device=dev)
     wp.launch(common.fixed_to_float, dim=grid.num_voxels, device=dev, inputs=[votes, votes_f])
     votes_h = votes_f.numpy().reshape(grid.shape)
-    rho = rho_from_votes(votes_h, mu=options.mu, spread_voxels=options.spread_voxels)
+    rho = rho_from_votes(votes_h, mu=options.photo_mu, spread_voxels=options.spread_voxels)
     best_depth, best_score = outs[0].numpy(), outs[1].numpy()
     voted = np.count_nonzero(outs[3].numpy() > 0)
     stats = {

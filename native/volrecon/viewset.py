@@ -95,28 +95,8 @@ class ViewSet:
     def __post_init__(self) -> None:
         K = np.array(self.K, dtype=np.float64)
         E = np.array(self.world_to_cam, dtype=np.float64)
-        if K.ndim != 3 or K.shape[1:] != (3, 3):
-            raise InputError(f"K must have shape (V, 3, 3), got {K.shape}")
+        self.names = _checked_cameras(K, E, self.names)
         n = K.shape[0]
-        if n == 0:
-            raise InputError("no views: the view set has no cameras")
-        if E.shape != (n, 4, 4):
-            raise InputError(f"world_to_cam must have shape ({n}, 4, 4) to match K, got {E.shape}")
-        names = None if self.names is None else [str(s) for s in self.names]
-        if names is not None and len(names) != n:
-            raise InputError(f"{len(names)} names for {n} views")
-        self.names = names or [f"view{i}" for i in range(n)]
-        for i in range(n):
-            who = _view_name(self.names, i)
-            if not np.all(np.isfinite(K[i])) or not np.all(np.isfinite(E[i])):
-                raise InputError(f"{who}: camera matrices contain NaN or infinity")
-            if K[i, 0, 0] <= 0 or K[i, 1, 1] <= 0:
-                raise InputError(f"{who}: focal lengths must be positive, got fx={K[i,0,0]}, fy={K[i,1,1]}")
-            if not np.allclose(K[i, 2], [0, 0, 1]):
-                raise InputError(f"{who}: K's last row must be (0, 0, 1), got {K[i, 2].tolist()}")
-            R = E[i, :3, :3]
-            if np.abs(R @ R.T - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
-                raise InputError(f"{who}: world_to_cam's rotation is not a proper rotation")
         if self.masks is None or len(self.masks) != n:
             got = 0 if self.masks is None else len(self.masks)
             raise InputError(f"{got} masks for {n} views: every view needs a mask")
@@ -185,3 +165,88 @@ class ViewSet:
         R = self.world_to_cam[:, :3, :3]
         t = self.world_to_cam[:, :3, 3]
         return -np.einsum("vji,vj->vi", R, t)
+
+    @property
+    def cameras(self) -> "CameraSet":
+        """The pixel-free part of this view set."""
+        return CameraSet(K=self.K, world_to_cam=self.world_to_cam, image_sizes=self.image_sizes,
+                         box_to_world=self.box_to_world, names=self.names)
+
+
+@dataclass(frozen=True)
+class CameraSet:
+    """The pixel-free part of a view set: cameras, image sizes and the box. Everything that can be
+    checked before a photo is read or a camera rendered works on this."""
+
+    K: np.ndarray
+    world_to_cam: np.ndarray
+    image_sizes: list  # [width, height] per view
+    box_to_world: np.ndarray
+    names: list
+
+    @classmethod
+    def of(cls, K, world_to_cam, image_sizes, bbox, names=None) -> "CameraSet":
+        """Checked cameras: the same rules as :class:`ViewSet`'s, without masks."""
+        K = np.array(K, dtype=np.float64)
+        E = np.array(world_to_cam, dtype=np.float64)
+        n = K.shape[0] if K.ndim == 3 else 0
+        sizes = [[int(w), int(h)] for w, h in image_sizes]
+        if len(sizes) != n:
+            raise InputError(f"{len(sizes)} image sizes for {n} views")
+        names = _checked_cameras(K, E, names)
+        if any(w <= 0 or h <= 0 for w, h in sizes):
+            bad = next(i for i, (w, h) in enumerate(sizes) if w <= 0 or h <= 0)
+            raise InputError(f"{_view_name(names, bad)}: its image is {sizes[bad][0]}x{sizes[bad][1]} pixels")
+        return cls(K=K, world_to_cam=E, image_sizes=sizes, box_to_world=box_to_world_matrix(bbox), names=names)
+
+    def __len__(self) -> int:
+        return self.K.shape[0]
+
+    def view_name(self, index: int) -> str:
+        return _view_name(self.names, index)
+
+    def projection_matrices(self) -> np.ndarray:
+        """(V, 3, 4) pixel projection matrices K [R | t]."""
+        return self.K @ self.world_to_cam[:, :3, :]
+
+    def camera_centers(self) -> np.ndarray:
+        """(V, 3) camera centres in world coordinates."""
+        R = self.world_to_cam[:, :3, :3]
+        t = self.world_to_cam[:, :3, 3]
+        return -np.einsum("vji,vj->vi", R, t)
+
+    def box_corners(self) -> np.ndarray:
+        """(8, 3) world corners of the reconstruction box."""
+        unit = np.array([[sx, sy, sz, 1.0] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+        return (unit @ self.box_to_world.T)[:, :3]
+
+    @property
+    def num_pixels(self) -> int:
+        return int(sum(w * h for w, h in self.image_sizes))
+
+
+def _checked_cameras(K: np.ndarray, E: np.ndarray, names) -> list[str]:
+    """The views' names, after checking every camera's matrices (InputError naming the view)."""
+    if K.ndim != 3 or K.shape[1:] != (3, 3):
+        raise InputError(f"K must have shape (V, 3, 3), got {K.shape}")
+    n = K.shape[0]
+    if n == 0:
+        raise InputError("no views: the view set has no cameras")
+    if E.shape != (n, 4, 4):
+        raise InputError(f"world_to_cam must have shape ({n}, 4, 4) to match K, got {E.shape}")
+    names = None if names is None else [str(s) for s in names]
+    if names is not None and len(names) != n:
+        raise InputError(f"{len(names)} names for {n} views")
+    names = names or [f"view{i}" for i in range(n)]
+    for i in range(n):
+        who = _view_name(names, i)
+        if not np.all(np.isfinite(K[i])) or not np.all(np.isfinite(E[i])):
+            raise InputError(f"{who}: camera matrices contain NaN or infinity")
+        if K[i, 0, 0] <= 0 or K[i, 1, 1] <= 0:
+            raise InputError(f"{who}: focal lengths must be positive, got fx={K[i,0,0]}, fy={K[i,1,1]}")
+        if not np.allclose(K[i, 2], [0, 0, 1]):
+            raise InputError(f"{who}: K's last row must be (0, 0, 1), got {K[i, 2].tolist()}")
+        R = E[i, :3, :3]
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
+            raise InputError(f"{who}: world_to_cam's rotation is not a proper rotation")
+    return names

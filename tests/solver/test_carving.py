@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import volrecon as vr
-from volrecon import carving
+from volrecon.methods.space_carving import carving
 from volrecon.device import resolve_device
 from volrecon.errors import InputError
 from volrecon.grid import make_grid

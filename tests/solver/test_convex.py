@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 import volrecon as vr
-from volrecon import convex, hull, loaders, photo
+from volrecon import hull, loaders, photo
+from volrecon.methods.convex import solver as convex
 from volrecon.device import resolve_device
 from volrecon.grid import make_grid
 from volrecon.synthetic import make_scene

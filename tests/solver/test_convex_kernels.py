@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from volrecon import convex
+from volrecon.methods.convex import solver as convex
 from volrecon.device import resolve_device, warp
 from volrecon.grid import make_grid
 

@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 
 import volrecon as vr
-from volrecon import graphcut as gc
+from volrecon.methods.graph_cut import height_field as gc
+from volrecon.methods.graph_cut.volumetric import volumetric_cut
 from volrecon.device import resolve_device
 from volrecon.errors import InputError
-from volrecon.surface_graph import HeightFieldTerms, solve_height_field
+from volrecon.methods.graph_cut.surface_graph import HeightFieldTerms, solve_height_field
 from volrecon.synthetic import make_scene
 
 from ..conftest import HOST

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from volrecon.errors import InputError
-from volrecon.maxflow import GridGraph, cut_capacity, min_cut, reference_max_flow
+from volrecon.methods.graph_cut.maxflow import GridGraph, cut_capacity, min_cut, reference_max_flow
 
 OFFSETS = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 0, 0), (1, 1, 0), (0, -1, 1), (-2, 0, 1)]
 

@@ -48,7 +48,7 @@ def test_votes_match_numpy(device, cup_small, patch_voxels):
     # ... or count one neighbour's maximum that sits on the threshold on one side only.
     assert np.mean(np.abs(pm.best_score[same] - score[same]) < 1e-3) > 0.98
     assert abs(pm.votes.sum() - votes.sum()) < 0.03 * votes.sum()
-    np.testing.assert_allclose(pm.rho, photo.rho_from_votes(pm.votes, mu=options.mu, spread_voxels=0))
+    np.testing.assert_allclose(pm.rho, photo.rho_from_votes(pm.votes, mu=options.photo_mu, spread_voxels=0))
 
 
 def test_votes_land_on_the_surface(cup_small):

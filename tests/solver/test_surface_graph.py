@@ -5,9 +5,9 @@ import itertools
 import numpy as np
 import pytest
 
-from volrecon.surface_graph import (HeightFieldTerms, cut_of_height, functional, height_field_graph, height_of_cut,
+from volrecon.methods.graph_cut.surface_graph import (HeightFieldTerms, cut_of_height, functional, height_field_graph, height_of_cut,
                                solve_height_field)
-from volrecon.maxflow import cut_capacity
+from volrecon.methods.graph_cut.maxflow import cut_capacity
 
 
 def random_terms(rng, shape, spacing=(1.0, 1.0, 1.0)):

@@ -2,9 +2,8 @@
 
 from typing import Any
 
-from ..device import warp
+import warp as wp
 
-wp = warp()
 wp.set_module_options({"enable_backward": False})
 
 

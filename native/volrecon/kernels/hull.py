@@ -15,10 +15,9 @@ one unit per voxel across it (the signed distance in voxels near the edge), so m
 sees a smooth surface.
 """
 
-from ..device import warp
+import warp as wp
 from .common import bilerp
 
-wp = warp()
 wp.set_module_options({"enable_backward": False})
 
 OUTSIDE = wp.constant(0)

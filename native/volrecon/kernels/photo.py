@@ -12,10 +12,9 @@ votes:    per reference ray, depths sampled a voxel apart through its first hull
 scatter:  votes land in the voxel at the winning depth.
 """
 
-from ..device import warp
+import warp as wp
 from .common import sample_bilinear, to_fixed
 
-wp = warp()
 wp.set_module_options({"enable_backward": False})
 
 MAX_NEIGHBOURS = 6

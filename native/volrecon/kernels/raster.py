@@ -4,10 +4,9 @@ Its coverage is the mesh's silhouette (for silhouette IoU) and its depth says wh
 vertex (for vertex colours).
 """
 
-from ..device import warp
+import warp as wp
 from .common import project_row_major, sample_bilinear
 
-wp = warp()
 wp.set_module_options({"enable_backward": False})
 
 

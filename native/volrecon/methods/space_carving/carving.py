@@ -13,15 +13,17 @@ sums are then the colours of every camera that sees each voxel of the final shap
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-from .device import Device, launch_slabs, warp, warp_mat44
-from .errors import InputError
-from .grid import Grid
-from .resident import upload_views
-from .sampling import project_points
-from .viewset import BACKGROUND, ViewSet
+from ...device import Device, launch_slabs, warp, warp_mat44
+from ...errors import InputError
+from ...grid import Grid
+from ...options import MethodOptions, option
+from ...resident import upload_views
+from ...sampling import project_points
+from ...viewset import BACKGROUND, ViewSet
 
 # (axis, sign): the plane moves towards +axis (sign 1) or -axis (sign -1).
 SWEEPS = ((0, 1), (0, -1), (1, 1), (1, -1), (2, 1), (2, -1))
@@ -32,7 +34,7 @@ UNSEEN_COLOUR = (0.5, 0.5, 0.5)  # voxels no camera saw: no colour can be known 
 
 
 @dataclass(frozen=True)
-class CarvingOptions:
+class CarvingOptions(MethodOptions):
     """Settings of Space Carving.
 
     ``threshold`` is the colours' standard deviation per channel (sRGB, 0-1) above which a voxel
@@ -58,30 +60,22 @@ class CarvingOptions:
     (section 6.1).
     """
 
-    consistency: str = "std"
-    threshold: float = 0.15
-    sigma0: float = 0.02
-    confidence: float = 0.99
-    min_cameras: int = 2
-    start: str = "hull"
-    max_rounds: int = 50
+    method_name: ClassVar[str] = "space_carving"
 
-    def validated(self) -> "CarvingOptions":
-        if self.consistency not in CONSISTENCY:
-            raise InputError(f"consistency must be one of {', '.join(CONSISTENCY)}, got {self.consistency!r}")
-        if self.start not in STARTS:
-            raise InputError(f"start must be one of {', '.join(STARTS)}, got {self.start!r}")
-        if not float(self.threshold) > 0:
-            raise InputError(f"threshold must be positive, got {self.threshold}")
-        if not float(self.sigma0) > 0:
-            raise InputError(f"sigma0 must be positive, got {self.sigma0}")
-        if not 0.0 < float(self.confidence) < 1.0:
-            raise InputError(f"confidence must lie in (0, 1), got {self.confidence}")
-        if int(self.min_cameras) < 2:
-            raise InputError(f"min_cameras must be at least 2 (one colour is always consistent), got {self.min_cameras}")
-        if int(self.max_rounds) < 1:
-            raise InputError(f"max_rounds must be at least 1, got {self.max_rounds}")
-        return self
+    consistency: str = option("std", choices=CONSISTENCY,
+                              help="the colour test: standard deviation per channel (std) or the likelihood "
+                                   "ratio of eq. (1) (chi2)")
+    threshold: float = option(0.15, low=0.0, low_open=True, shown=True, label="Color Threshold",
+                              help="a voxel whose colours differ by more than this standard deviation (per "
+                                   "channel, 0-1) between the cameras that see it is carved")
+    sigma0: float = option(0.02, low=0.0, low_open=True, help="chi2: the sensor noise, per channel (0-1)")
+    confidence: float = option(0.99, low=0.0, high=1.0, low_open=True, high_open=True,
+                               help="chi2: the chi-square quantile a consistent voxel stays under")
+    min_cameras: int = option(2, low=2, help="a voxel seen by fewer cameras is kept (one colour always agrees "
+                                             "with itself)")
+    start: str = option("hull", choices=STARTS, shown=True,
+                        help="carve the visual hull (masks used), or the whole box from the photos alone")
+    max_rounds: int = option(50, low=1, help="rounds of six sweeps at most")
 
     @property
     def test_scale(self) -> float:
@@ -120,7 +114,7 @@ class _SweepViews:
 
     def __init__(self, views: ViewSet, grid: Grid, device: Device, use_masks: bool):
         wp = warp()
-        from .mesh import _device_images, _pixel_offsets
+        from ...mesh import _device_images, _pixel_offsets
 
         dev = device.name
         self.dv = upload_views(views, device)
@@ -158,7 +152,6 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     """
     if views.images is None:
         raise InputError("Space Carving needs the views' photos; this view set has masks only")
-    options = options.validated()
     start = np.asarray(start)
     if start.shape != tuple(grid.shape):
         raise InputError(f"start has shape {start.shape}, the grid {tuple(grid.shape)}")
@@ -174,7 +167,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     cells = wp.zeros(max(shape[0] * shape[1], shape[1] * shape[2], shape[0] * shape[2]), dtype=wp.uint8, device=dev)
     carved = wp.zeros(len(SWEEPS), dtype=wp.int32, device=dev)  # per sweep of a round
     limits = wp.array(chi2_limits(len(views), options.confidence), dtype=wp.float32, device=dev)
-    from .kernels import carving as k
+    from . import kernels as k
 
     cams = k.SweepCameras()
     cams.g2w = warp_mat44(grid.grid_to_world)
@@ -273,15 +266,6 @@ def _occupied_range(occupancy) -> tuple[list[int], list[int]]:
 # ---------------------------------------------------------------- output
 
 
-def surface_field(occupancy: np.ndarray, hull_field: np.ndarray | None) -> np.ndarray:
-    """Level set of the kept voxels: -0.5 in, +0.5 out, and the hull's smooth field where the
-    kept voxels meet the hull's boundary, so uncarved silhouette edges stay as smooth as the hull's."""
-    field = np.where(occupancy, np.float32(-0.5), np.float32(0.5))
-    if hull_field is not None:
-        field = np.where(occupancy, np.maximum(field, hull_field), field)
-    return field.astype(np.float32)
-
-
 def colours_at(points: np.ndarray, grid: Grid, voxels: CarvedVoxels, min_cameras: int = 1) -> np.ndarray:
     """Colour at world points: the trilinear mean of the colours of the kept, seen voxels among
     the eight around each point (grey where none of them was seen)."""
@@ -323,7 +307,6 @@ def surface_voxels(occupancy: np.ndarray) -> np.ndarray:
 
 def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: CarvingOptions) -> CarvedVoxels:
     """Voxel by voxel, in numpy: the same multi-sweep algorithm, for tests on small grids."""
-    options = options.validated()
     occ = np.array(start, dtype=bool)
     shape = occ.shape
     P = views.projection_matrices().astype(np.float32)

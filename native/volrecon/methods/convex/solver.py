@@ -18,14 +18,16 @@ threshold mu of (12), which makes every object ray meet an occupied voxel (Propo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-from .device import Device, launch_slabs, warp, warp_mat44
-from .errors import InputError
-from .grid import Grid
-from .hull import pixels_per_voxel
-from .viewset import BACKGROUND, OBJECT, ViewSet
+from ...device import Device, launch_slabs, warp, warp_mat44
+from ...errors import InputError
+from ...grid import Grid
+from ...hull import pixels_per_voxel
+from ...options import MethodOptions, option
+from ...viewset import BACKGROUND, OBJECT, ViewSet
 
 PROJECTIONS = ("euclidean", "iterative")
 # Block status values, as the kernels read them.
@@ -33,60 +35,52 @@ BLOCK_BACKGROUND, BLOCK_OBJECT, BLOCK_FREE = 0, 1, 2
 
 
 @dataclass(frozen=True)
-class ConvexOptions:
+class ConvexOptions(MethodOptions):
     """Settings of the optimisation (defaults from the paper where it gives them)."""
 
-    projection: str = "euclidean"
-    constraint_fraction: float = 1.0  # share of object constraints kept (section 6.6)
-    seed: int = 0  # which object constraints are dropped when constraint_fraction < 1
-    omega: float = 1.3
-    epsilon: float = 1e-3
+    method_name: ClassVar[str] = "convex"
+
+    projection: str = option("euclidean", choices=PROJECTIONS, shown=True,
+                             help="how u is kept silhouette-consistent: Dykstra's exact projection (euclidean) "
+                                  "or the faster sequential one (iterative)")
+    constraint_fraction: float = option(1.0, low=0.0, high=1.0,
+                                        help="share of the object constraints kept (section 6.6)")
+    seed: int = option(0, help="which object constraints are dropped when constraint_fraction < 1")
+    omega: float = option(1.3, low=0.0, high=2.0, low_open=True, high_open=True,
+                          help="SOR over-relaxation (in (0, 2) for SOR to converge)")
+    epsilon: float = option(1e-3, low=0.0, low_open=True, help="the diffusivity's regularisation of |grad u|")
     # Continuation: solve with this epsilon until the energy settles, then with a tenth of it,
     # down to ``epsilon``. It reaches the minimiser of the relaxed problem (8) in far fewer
     # iterations, but on our scenes that minimiser is a faint "fog" spread along the rays, whose
     # threshold (12) keeps little of the shape (sample:sphere IoU 0.30 at 64^3). None, the
     # default, is the paper's scheme: epsilon fixed, from the visual hull, until the decay stops.
-    epsilon_start: float | None = None
-    sweeps_per_update: int = 10
-    max_iterations: int = 400
-    tolerance: float = 1e-4  # relative energy decay that ends the optimisation
-    dykstra_cycles: int = 3
-    thickness_voxels: float = 1.0  # delta of (7): material along a ray below which an object is see-through
-    block_pixels: int | None = None  # constraint block edge; default about a voxel's footprint
+    epsilon_start: float | None = option(None, kind="float", low=0.0, low_open=True,
+                                         help="continuation: start epsilon, divided by 10 down to epsilon "
+                                              "(None: epsilon fixed, the paper's scheme)")
+    sweeps_per_update: int = option(10, low=1, help="SOR sweeps between diffusivity updates")
+    max_iterations: int = option(400, low=1, help="diffusivity updates at most")
+    tolerance: float = option(1e-4, low=0.0, help="relative energy decay that ends the optimisation")
+    dykstra_cycles: int = option(3, low=1, help="Dykstra cycles over the views per projection")
+    thickness_voxels: float = option(1.0, low=0.0, low_open=True,
+                                     help="delta of (7): material along a ray below which an object is see-through")
+    block_pixels: int | None = option(None, kind="int", low=1,
+                                      help="constraint block edge in pixels (None: about a voxel's footprint)")
     # "closest": mu of (12); "lowest_energy": the level <= mu whose binary solution has the least
     # energy (the alternative of the paper's footnote 2). Both keep every silhouette.
-    threshold: str = "closest"
+    threshold: str = option("closest", choices=("closest", "lowest_energy"),
+                            help="how u is made binary: mu of (12), or the lowest-energy level below it")
     # Coarse-to-fine: solve the same problem on a grid half as fine first (recursively, this many
     # times) and start from its solution read at this grid's voxels. The relaxed problem is
     # convex, so the minimiser stays; the run gets there sooner: on sample:cup at 64^3 with
     # epsilon_start=0.1, 75 updates instead of 255 reached the same IoU (at 128^3 on an H100 the
     # tolerance stopped it at IoU 0.46 where 1338 updates from the hull reached 0.49).
     # 0 starts from the visual hull, as the paper does.
-    coarse_levels: int = 0
+    coarse_levels: int = option(0, low=0, help="solve on grids this many times coarser first, each starting the next")
 
-    def validated(self) -> "ConvexOptions":
-        if self.projection not in PROJECTIONS:
-            raise InputError(f"projection must be one of {', '.join(PROJECTIONS)}, got {self.projection!r}")
-        if self.threshold not in ("closest", "lowest_energy"):
-            raise InputError(f"threshold must be 'closest' or 'lowest_energy', got {self.threshold!r}")
-        if not 0.0 <= float(self.constraint_fraction) <= 1.0:
-            raise InputError(f"constraint_fraction must lie in [0, 1], got {self.constraint_fraction}")
-        if not 0.0 < float(self.omega) < 2.0:
-            raise InputError(f"omega must lie in (0, 2) for SOR to converge, got {self.omega}")
-        for name in ("sweeps_per_update", "max_iterations", "dykstra_cycles"):
-            if int(getattr(self, name)) < 1:
-                raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if int(self.coarse_levels) < 0:
-            raise InputError(f"coarse_levels must be 0 or more, got {self.coarse_levels}")
-        if float(self.thickness_voxels) <= 0:
-            raise InputError(f"thickness_voxels must be positive, got {self.thickness_voxels}")
-        if self.epsilon_start is not None and float(self.epsilon_start) < float(self.epsilon):
-            raise InputError(f"epsilon_start ({self.epsilon_start}) must not be below epsilon ({self.epsilon})")
-        if float(self.epsilon) <= 0 or float(self.tolerance) < 0:
-            raise InputError("epsilon must be positive and tolerance non-negative")
-        if self.block_pixels is not None and int(self.block_pixels) < 1:
-            raise InputError(f"block_pixels must be at least 1, got {self.block_pixels}")
-        return self
+    def _check(self) -> None:
+        if self.epsilon_start is not None and self.epsilon_start < self.epsilon:
+            raise InputError(f"convex option epsilon_start ({self.epsilon_start}) must not be below "
+                             f"epsilon ({self.epsilon})")
 
 
 def block_status(mask: np.ndarray, block: int) -> np.ndarray:
@@ -135,7 +129,7 @@ class Constraints:
 
 def _block_views(views: ViewSet, block: np.ndarray, blocks_shape: np.ndarray, block_offset: np.ndarray, device):
     wp = warp()
-    from .kernels.convex import BlockView
+    from .kernels import BlockView
 
     P = views.projection_matrices()
     out = []
@@ -154,8 +148,8 @@ def _block_views(views: ViewSet, block: np.ndarray, blocks_shape: np.ndarray, bl
 
 def _check_memory(device: Device, num_views: int, num_domain: int, grid: Grid) -> None:
     """Refuse a solve whose constraint rays and fields would not fit on the device."""
-    from .device import free_memory
-    from .grid import _format_bytes
+    from ...device import free_memory
+    from ...grid import _format_bytes
 
     # A ray index per view and domain voxel, four float fields, Dykstra's box increments.
     need = 4 * num_views * num_domain + 16 * grid.num_voxels + 8 * num_domain
@@ -170,8 +164,8 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                       near_depth: np.ndarray, *, options: ConvexOptions) -> Constraints:
     """Blocks, domain and per-view constraint rays of every domain voxel."""
     wp = warp()
-    from .kernels import common
-    from .kernels import convex as k
+    from ...kernels import common
+    from . import kernels as k
 
     dev = device.name
     if options.block_pixels is not None:
@@ -251,7 +245,7 @@ class Projector:
 
     def _views(self, u, dykstra: int) -> None:
         wp = warp()
-        from .kernels import convex as k
+        from . import kernels as k
 
         c = self.cons
         dev = c.device.name
@@ -264,7 +258,7 @@ class Projector:
                          lambda n0, v=v: [n0, v, u, c.dom, c.ray_of, self.delta])
 
     def _box(self, u, dykstra: int) -> None:
-        from .kernels import convex as k
+        from . import kernels as k
 
         c = self.cons
         launch_slabs(k.box_project, (c.num_domain,), c.device, lambda n0: [n0, u, c.dom, self.box_kept, dykstra])
@@ -285,7 +279,7 @@ def energy(u, rho, grid: Grid, device: Device) -> float:
     """sum rho |grad u| (mean of forward and backward differences, zero beyond the grid) of flat
     device fields."""
     wp = warp()
-    from .kernels import convex as k
+    from . import kernels as k
 
     out = wp.empty(grid.shape[:2], dtype=wp.float64, device=device.name)
     dims = wp.vec3i(*grid.shape)
@@ -306,7 +300,7 @@ class ConvexSolution:
 def sor_sweeps(u, g, domain_d, grid: Grid, device: Device, *, omega: float, sweeps: int) -> None:
     """Red-black SOR sweeps of (18) on flat device fields, clipped to [0, 1]."""
     wp = warp()
-    from .kernels import convex as k
+    from . import kernels as k
 
     dims = wp.vec3i(*grid.shape)
     for _ in range(sweeps):
@@ -317,7 +311,7 @@ def sor_sweeps(u, g, domain_d, grid: Grid, device: Device, *, omega: float, swee
 
 def update_diffusivity(u, rho, g, grid: Grid, device: Device, *, epsilon: float) -> None:
     wp = warp()
-    from .kernels import convex as k
+    from . import kernels as k
 
     dims = wp.vec3i(*grid.shape)
     launch_slabs(k.diffusivity, grid.shape, device, lambda i0: [i0, u, rho, dims, float(epsilon), g])
@@ -326,7 +320,7 @@ def update_diffusivity(u, rho, g, grid: Grid, device: Device, *, epsilon: float)
 def ray_maxima(cons: Constraints, u) -> np.ndarray:
     """Per block, the largest u over its domain voxels (-1 for blocks without constraint)."""
     wp = warp()
-    from .kernels import convex as k
+    from . import kernels as k
 
     dev = cons.device.name
     maxima = wp.full(len(cons.status), -1.0, dtype=wp.float32, device=dev)
@@ -433,7 +427,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
 def resample(u: np.ndarray, source: Grid, target: Grid, device: Device) -> np.ndarray:
     """``u`` on grid ``source`` read trilinearly at the voxel centres of ``target`` (same box)."""
     wp = warp()
-    from .kernels import convex as k
+    from . import kernels as k
 
     u = np.ascontiguousarray(u, dtype=np.float32)
     if u.shape != tuple(source.shape):

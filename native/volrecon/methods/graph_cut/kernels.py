@@ -8,10 +8,9 @@ consistency: every voxel of the surface layout (planes of constant depth from th
              the angle it is.
 """
 
-from ..device import warp
-from .common import project_row_major, sample_bilinear
+import warp as wp
+from ...kernels.common import project_row_major, sample_bilinear
 
-wp = warp()
 wp.set_module_options({"enable_backward": False})
 
 INCONSISTENT = wp.constant(1.0e30)

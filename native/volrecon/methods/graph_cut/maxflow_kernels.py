@@ -17,9 +17,8 @@ heights:  the global relabel: exact distances to the sink in the residual graph,
           source side.
 """
 
-from ..device import warp
+import warp as wp
 
-wp = warp()
 wp.set_module_options({"enable_backward": False})
 
 UNREACHED = wp.constant(1 << 30)

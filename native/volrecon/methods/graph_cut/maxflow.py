@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .device import Device, resolve_device, warp
-from .errors import InputError
+from ...device import Device, resolve_device, warp
+from ...errors import InputError
 
 ENGINES = ("auto", "push_relabel", "bk")
 # Push-relabel integers: the largest finite capacity maps to 2^24, the sum of all finite
@@ -276,7 +276,7 @@ def _quantised(a: np.ndarray, scale: float) -> np.ndarray:
 
 
 def _push_relabel(graph: GridGraph, device: Device, check_cancel=None) -> MinCut:
-    from .kernels import maxflow as k
+    from . import maxflow_kernels as k
 
     wp = warp()
     dev = device.name

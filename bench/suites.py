@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import hull
-from .device import resolve_device, warp
-from .errors import InputError
-from .grid import make_grid
-from .resident import upload_views
-from .timing import StageClock, device_peak_bytes, host_peak_bytes
+from volrecon import hull
+from volrecon.device import resolve_device, warp
+from volrecon.errors import InputError
+from volrecon.grid import make_grid
+from volrecon.resident import upload_views
+from volrecon.timing import StageClock, device_peak_bytes, host_peak_bytes
 
 
 def _commit() -> str:
@@ -145,7 +145,7 @@ def bench_visual_hull(views, resolution: int, device: str, *, repeats: int = 5, 
 def run(devices=("auto",), resolutions=(128, 256), views: int = 36, size=(1024, 768), scene: str = "sphere",
         repeats: int = 5, baselines: bool = True) -> list[dict]:
     """The bench the issue asks for: visual hull at each resolution on each device."""
-    from .synthetic import make_scene
+    from volrecon.synthetic import make_scene
 
     records = []
     for device in devices:
@@ -168,7 +168,7 @@ def run(devices=("auto",), resolutions=(128, 256), views: int = 36, size=(1024, 
 
 def _convex_setup(views, resolution: int, device: str, photo_options=None):
     """Hull and photo-consistency of a convex run, each timed (device synchronised)."""
-    from . import photo
+    from volrecon import photo
 
     dev = resolve_device(device)
     grid = make_grid(views.box_to_world, resolution)
@@ -182,7 +182,7 @@ def _convex_setup(views, resolution: int, device: str, photo_options=None):
 
 def _against_truth(views, grid, field, hull_field) -> dict:
     """IoU and chamfer (voxels) of a solution's level set and of the hull's, against the GT."""
-    from . import mesh, metrics
+    from volrecon import mesh, metrics
 
     truth_occ = views.ground_truth.occupancy(grid)
     truth_mesh = views.ground_truth.mesh()
@@ -213,7 +213,7 @@ def bench_convex(views, resolution: int, device: str, *, projections=("euclidean
     """Time the convex fusion's stages: photo-consistency on its own, constraints, and the
     optimisation with each projection from the same map (the paper's scheme, and continued to the
     relaxed minimum); kernels are compiled beforehand."""
-    from . import convex
+    from volrecon.methods.convex import solver as convex
 
     base = convex_options or convex.ConvexOptions()
     # Compile every kernel on a small grid first: the timed runs measure work, not the compiler.
@@ -261,7 +261,7 @@ def bench_fig10(views, resolution: int, device: str, *, fractions=(1.0, 0.5, 0.2
     """Fig. 10: epsilon_p against the fraction p of object constraints kept (random subsets),
     averaged over ``seeds``, for the default (the paper's scheme) and the relaxed minimum;
     every run shares one photo-consistency map."""
-    from . import convex
+    from volrecon.methods.convex import solver as convex
 
     base = convex_options or convex.ConvexOptions()
     dev, grid, hf, near, pm, _ = _convex_setup(views, resolution, device, photo_options)
@@ -287,7 +287,7 @@ def bench_fig10(views, resolution: int, device: str, *, fractions=(1.0, 0.5, 0.2
 def run_convex(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024, 768), scene: str = "cup",
                fig10: bool = False) -> list[dict]:
     """The convex fusion's bench (``fig10``: the epsilon_p experiment instead) per device and resolution."""
-    from .synthetic import make_scene
+    from volrecon.synthetic import make_scene
 
     records = []
     for device in devices:
@@ -318,7 +318,7 @@ def run_convex(devices=("auto",), resolutions=(128,), views: int = 36, size=(102
 def bench_space_carving(views, resolution: int, device: str, **options) -> dict:
     """One Space Carving run through ``reconstruct`` (kernels compiled beforehand on 16^3): its
     stages, the carving report, IoU, chamfer and colour error beside the visual hull's."""
-    from .reconstruct import reconstruct
+    from volrecon.reconstruct import reconstruct
 
     reconstruct(views, method="space_carving", resolution=16, device=device, **options)
     hull_run = reconstruct(views, method="visual_hull", resolution=resolution, device=device, colors=False)
@@ -346,7 +346,7 @@ def cubic_box(views):
 def run_space_carving(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024, 768), scene: str = "cup",
                       cube: bool = False, **options) -> list[dict]:
     """The Space Carving bench per device and resolution (``cube``: on a cubic box)."""
-    from .synthetic import make_scene
+    from volrecon.synthetic import make_scene
 
     records = []
     for device in devices:
@@ -370,9 +370,9 @@ def run_space_carving(devices=("auto",), resolutions=(128,), views: int = 36, si
 def bench_maxflow(views, resolution: int, device: str, *, engines=("bk", "push_relabel")) -> dict:
     """The convex height-field graph of one relief pass (the layout at ``resolution``), cut by each
     engine on the same graph: graph build, the engine's own build and the cut, and the flows."""
-    from . import graphcut as gc
-    from .maxflow import min_cut
-    from .surface_graph import height_field_graph
+    from volrecon.methods.graph_cut import height_field as gc
+    from volrecon.methods.graph_cut.maxflow import min_cut
+    from volrecon.methods.graph_cut.surface_graph import height_field_graph
 
     dev = resolve_device(device)
     layout = gc.surface_layout(views, resolution)
@@ -409,7 +409,7 @@ def bench_maxflow(views, resolution: int, device: str, *, engines=("bk", "push_r
 
 def bench_graph_cut(views, resolution: int, device: str, **options) -> dict:
     """One graph_cut run through ``reconstruct`` (kernels compiled beforehand on 16 voxels)."""
-    from .reconstruct import reconstruct
+    from volrecon.reconstruct import reconstruct
 
     try:  # compiles the kernels; so coarse a grid may find no consistent surface, which is fine here
         reconstruct(views, method="graph_cut", resolution=16, device=device, **options)
@@ -432,7 +432,7 @@ def run_graph_cut(devices=("auto",), resolutions=(64,), views: int = 12, size=(3
                   camera_counts=(), maxflow_resolution: int | None = None) -> list[dict]:
     """The graph-cut bench: quality per resolution, the camera-count study (Fig. 15), and both
     max-flow engines on one relief graph."""
-    from .synthetic import make_scene
+    from volrecon.synthetic import make_scene
 
     records = []
     for device in devices:

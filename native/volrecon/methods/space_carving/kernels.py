@@ -17,10 +17,9 @@ A voxel's footprint in a view is the square of pixels whose centres lie within h
 voxel of its projected centre; its colour in that view is the mean of the footprint's unmarked object pixels.
 """
 
-from ..device import warp
-from .common import project_row_major
+import warp as wp
+from ...kernels.common import project_row_major
 
-wp = warp()
 wp.set_module_options({"enable_backward": False})
 
 # Plane cells as the apply kernel reads them.

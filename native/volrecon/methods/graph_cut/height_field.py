@@ -24,64 +24,58 @@ curvature PDE (8), which does not diffuse across the located discontinuities.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import ClassVar
 
 import numpy as np
 
-from .device import Device, launch_slabs, warp, warp_mat44
-from .errors import InputError
-from .resident import upload_views
+from ...device import Device, launch_slabs, warp, warp_mat44
+from ...errors import InputError
+from ...options import MethodOptions, option
+from ...resident import upload_views
 from .surface_graph import HeightFieldTerms, solve_height_field
-from .viewset import ViewSet
+from ...viewset import ViewSet
 
 FORMULATIONS = ("auto", "height_field", "volumetric")
 
 
 @dataclass(frozen=True)
-class GraphCutOptions:
+class GraphCutOptions(MethodOptions):
     """Settings of the graph-cut surface (defaults tuned on sample:relief, see the bench)."""
 
-    formulation: str = "auto"  # "height_field" (section IV), "volumetric" (closed objects), or by the cameras
-    reference_cameras: tuple[int, int] | None = None  # the pair that sets the layout; default the farthest apart
-    smoothing: str = "convex"  # "convex" (Fig. 5) or "linear" (Fig. 3)
-    smoothing_strength: float = 0.02  # A: alpha where no discontinuity is detected
-    convex_weight: float = 0.1  # B / A: only needs to be small (section III-D)
-    consistency_threshold: float = 0.12  # voxels whose HSV spread is below it are consistent
-    discontinuities: bool = True  # chi from the column colours; False: chi = 1 everywhere
-    discontinuity_floor: float = 0.02  # Gamma of (6): neighbourhoods with less colour spread show none
-    min_views: int = 3  # colours of fewer views agree by chance too often (inside a slab seen through its sides)
-    max_passes: int = 3
-    min_domain_fraction: float = 0.02  # a pass whose domain has fewer columns than this share ends the loop
-    smoothing_iterations: int = 15  # PDE (8) steps; 0 keeps the staircase of the discrete cut
-    engine: str = "auto"
+    method_name: ClassVar[str] = "graph_cut"
+
+    formulation: str = option("auto", choices=FORMULATIONS, shown=True,
+                              help="height_field: an open surface seen from one side (section IV); volumetric: "
+                                   "a closed surface around the object; auto: by where the cameras are")
+    reference_cameras: tuple[int, int] | None = option(
+        None, kind="pair", help="the two views that set the voxel layout (None: the two farthest apart)")
+    smoothing: str = option("convex", choices=("convex", "linear"), shown=True,
+                            help="convex: smooth slopes without spurious steps (Fig. 5); linear: the plain "
+                                 "first graph, slopes may come out as staircases (Fig. 3)")
+    smoothing_strength: float = option(0.02, low=0.0, help="A: alpha where no discontinuity is detected")
+    convex_weight: float = option(0.1, low=0.0, help="B / A: only needs to be small (section III-D)")
+    consistency_threshold: float = option(0.12, low=0.0, low_open=True,
+                                          help="voxels whose HSV spread is below it are consistent")
+    discontinuities: bool = option(True, help="chi from the column colours; False: chi = 1 everywhere")
+    discontinuity_floor: float = option(0.02, low=0.0,
+                                        help="Gamma of (6): neighbourhoods with less colour spread show none")
+    min_views: int = option(3, low=1, help="colours of fewer views agree by chance too often")
+    max_passes: int = option(3, low=1, help="occlusion passes, front to back, at most")
+    min_domain_fraction: float = option(0.02, low=0.0, high=1.0,
+                                        help="a pass whose domain has fewer columns than this share ends the loop")
+    smoothing_iterations: int = option(15, low=0, help="PDE (8) steps; 0 keeps the staircase of the discrete cut")
+    engine: str = option("auto", choices=("auto", "bk", "push_relabel"),
+                         help="max-flow engine: Boykov-Kolmogorov on the CPU, push-relabel on a GPU (auto: by device)")
     # The volumetric formulation (cameras all around): n-links rho dA, outside the visual hull
     # tied to the sink, and towards the source either a ballooning term or a core (hull voxels
     # deeper than ``core_voxels`` inside it). ``balloon`` is relative to the hull: each hull voxel
     # gets balloon * (hull faces / hull voxels), so emptying the hull saves balloon times its
     # area, whatever the resolution; above 1 the result is never empty (rho <= 1).
-    volumetric_source: str = "balloon"
-    balloon: float = 1.5
-    core_voxels: float = 4.0
-
-    def validated(self) -> "GraphCutOptions":
-        if self.formulation not in FORMULATIONS:
-            raise InputError(f"formulation must be one of {', '.join(FORMULATIONS)}, got {self.formulation!r}")
-        if self.smoothing not in ("convex", "linear"):
-            raise InputError(f"smoothing must be 'convex' or 'linear', got {self.smoothing!r}")
-        for name in ("smoothing_strength", "convex_weight", "discontinuity_floor"):
-            if not float(getattr(self, name)) >= 0:
-                raise InputError(f"{name} must be non-negative, got {getattr(self, name)}")
-        if not float(self.consistency_threshold) > 0:
-            raise InputError(f"consistency_threshold must be positive, got {self.consistency_threshold}")
-        for name in ("min_views", "max_passes"):
-            if int(getattr(self, name)) < 1:
-                raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.volumetric_source not in ("balloon", "core"):
-            raise InputError(f"volumetric_source must be 'balloon' or 'core', got {self.volumetric_source!r}")
-        if not float(self.balloon) >= 0 or not float(self.core_voxels) > 0:
-            raise InputError(f"balloon must be non-negative and core_voxels positive, got {self.balloon}, {self.core_voxels}")
-        if int(self.smoothing_iterations) < 0:
-            raise InputError(f"smoothing_iterations must be 0 or more, got {self.smoothing_iterations}")
-        return self
+    volumetric_source: str = option("balloon", choices=("balloon", "core"),
+                                    help="volumetric: what ties voxels to the source, a balloon term or a core")
+    balloon: float = option(1.5, low=0.0, help="volumetric: the balloon's pressure, relative to the hull's area")
+    core_voxels: float = option(4.0, low=0.0, low_open=True,
+                                help="volumetric core: hull voxels deeper than this are the source")
 
 
 # ---------------------------------------------------------------- the voxel layout (IV-A)
@@ -121,7 +115,7 @@ class SurfaceLayout:
                          (d - self.d0) / self.dd], axis=-1)
 
     def kernel_struct(self, box_to_world: np.ndarray):
-        from .kernels import graphcut as k
+        from . import kernels as k
 
         wp = warp()
         g = k.SurfaceLayout()
@@ -199,8 +193,8 @@ def layout_consistency(views: ViewSet, layout: SurfaceLayout, device: Device, *,
     ``occluded``: flat uint8 per pixel of every view (the masks' layout), non-zero where an
     earlier pass's surface covers the pixel.
     """
-    from .kernels import graphcut as k
-    from .mesh import _device_images
+    from . import kernels as k
+    from ...mesh import _device_images
 
     wp = warp()
     dev = device.name
@@ -228,7 +222,7 @@ def reference_layout_consistency(views: ViewSet, layout: SurfaceLayout, *, occlu
     """Numpy twin of the ``consistency`` kernel, HSV by ``skimage.color.rgb2hsv`` (for tests)."""
     from skimage.color import rgb2hsv
 
-    from .sampling import bilinear, project_points
+    from ...sampling import bilinear, project_points
 
     idx = np.stack(np.meshgrid(*[np.arange(n) for n in layout.shape], indexing="ij"), axis=-1).reshape(-1, 3)
     pts = layout.points(idx[:, 0], idx[:, 1], idx[:, 2])
@@ -478,7 +472,7 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
     """Passes front to back (Fig. 7) until no domain is left or ``max_passes`` ran."""
     from scipy.ndimage import binary_closing, binary_dilation
 
-    from .mesh import depth_buffers
+    from ...mesh import depth_buffers
     from .surface_graph import functional
 
     if views.images is None:
@@ -533,63 +527,6 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
         maps = depth_buffers(views, *blocker, device)
         occluded |= np.concatenate([binary_dilation(np.isfinite(m)).ravel() for m in maps]).astype(np.uint8)
     return passes
-
-
-# ---------------------------------------------------------------- closed objects: the volumetric graph
-
-
-def volumetric_cut(rho: np.ndarray, hull_occupancy: np.ndarray, *, options: GraphCutOptions, device: Device,
-                   clock=None):
-    """The minimal rho-weighted surface around the object, for cameras all around it.
-
-    Nodes are voxels; each 6-neighbour pair is joined by the mean rho of its two voxels (the
-    face's area is one voxel face), so the cut runs where the photos agree. Voxels outside the
-    visual hull are tied to the sink. Towards the source, ``balloon`` ties every hull voxel (an
-    inflating pressure against the surface's cost, relative to the hull's area per voxel), or
-    ``core`` ties the hull voxels deeper than ``core_voxels`` inside it.
-
-    Returns
-    -------
-    occupancy : (nx, ny, nz) bool
-        The source side.
-    report : dict
-    """
-    from scipy.ndimage import distance_transform_edt
-
-    from .maxflow import GridGraph, min_cut
-
-    hull_occ = np.asarray(hull_occupancy, bool)
-    rho = np.asarray(rho, np.float64)
-    shape = hull_occ.shape
-    source = np.zeros((1,) + shape)
-    sink = np.where(hull_occ, 0.0, np.inf)[None]
-    if options.volumetric_source == "balloon":
-        faces = sum(int(np.count_nonzero(np.diff(hull_occ, axis=a, prepend=False, append=False))) for a in range(3))
-        per_voxel = float(options.balloon) * faces / max(int(hull_occ.sum()), 1)
-        source[0] = np.where(hull_occ, per_voxel, 0.0)
-    else:
-        depth = distance_transform_edt(hull_occ)
-        core = depth > float(options.core_voxels)
-        if not core.any():
-            raise InputError(f"no hull voxel lies deeper than core_voxels={options.core_voxels}: lower it or "
-                             "raise the resolution")
-        source[0] = np.where(core, np.inf, 0.0)
-    g = GridGraph(shape, 1, source, sink)
-    for axis in range(3):
-        offset = tuple(int(a == axis) for a in range(3))
-        g.add_edges(0, 0, offset, 0.5 * (rho + np.roll(rho, -1, axis=axis)))
-    cut = min_cut(g, engine=options.engine, device=device,
-                  check_cancel=clock.check_cancel if clock is not None else None)
-    occupancy = cut.source_side[0] & hull_occ
-    report = {"formulation": "volumetric", "source": options.volumetric_source, "flow": cut.flow,
-              "engine": cut.engine, "cut_seconds": cut.seconds, "kept_voxels": int(occupancy.sum()),
-              "hull_voxels": int(hull_occ.sum())}
-    if options.volumetric_source == "balloon":
-        report["balloon"] = float(options.balloon)
-        report["balloon_per_voxel"] = per_voxel
-    else:
-        report["core_voxels"] = float(options.core_voxels)
-    return occupancy, report
 
 
 # ---------------------------------------------------------------- the regular grid's view of a height field

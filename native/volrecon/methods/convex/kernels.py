@@ -17,10 +17,9 @@ resample:  a coarser grid's solution read trilinearly at this grid's voxel centr
            a coarse-to-fine run), edge values repeated beyond the coarse grid.
 """
 
-from ..device import warp
-from .common import FIXED_ONE, to_fixed
+import warp as wp
+from ...kernels.common import FIXED_ONE, to_fixed
 
-wp = warp()
 wp.set_module_options({"enable_backward": False})
 
 NO_RAY = wp.constant(-1)

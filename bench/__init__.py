@@ -1,0 +1,1 @@
+"""volrecon benchmarks (not shipped): ``python3.11 dev.py bench``."""

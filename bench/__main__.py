@@ -1,0 +1,81 @@
+"""Benchmarks, from the repository: ``python3.11 dev.py bench ...`` (``python -m bench``).
+
+They stay outside the shipped package: a user's install needs none of this, and the records in
+``bench/results/`` are this repository's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import suites
+
+
+def _bench(args) -> int:
+
+    if args.device == "all":
+        from volrecon.device import available_devices
+
+        devices = available_devices()
+    else:
+        devices = [d.strip() for d in args.device.split(",")]
+    size = tuple(int(x) for x in args.size.lower().split("x"))
+    resolutions = [int(r) for r in args.resolutions.split(",")]
+    if args.method == "visual_hull":
+        records = suites.run(devices=devices, resolutions=resolutions, views=args.views, size=size,
+                            scene=args.scene or "sphere", repeats=args.repeats, baselines=not args.no_baselines)
+    elif args.method in ("convex", "fig10"):
+        records = suites.run_convex(devices=devices, resolutions=resolutions, views=args.views, size=size,
+                                   scene=args.scene or "cup", fig10=args.method == "fig10")
+    elif args.method == "space_carving":
+        options = {} if args.threshold is None else {"threshold": args.threshold}
+        records = suites.run_space_carving(devices=devices, resolutions=resolutions, views=args.views, size=size,
+                                          scene=args.scene or "cup", cube=args.cube, **options)
+    elif args.method == "graph_cut":
+        counts = [int(c) for c in args.camera_counts.split(",")] if args.camera_counts else []
+        records = suites.run_graph_cut(devices=devices, resolutions=resolutions, views=args.views, size=size,
+                                      scene=args.scene or "relief", camera_counts=counts,
+                                      maxflow_resolution=args.maxflow_resolution)
+    else:
+        raise SystemExit(f"bench --method must be visual_hull, convex, fig10, space_carving or graph_cut, "
+                         f"got {args.method!r}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(records, indent=1))
+        print(f"bench records: {args.json}")
+    return 0
+
+
+def main(argv=None) -> int:
+    b = argparse.ArgumentParser(prog="dev.py bench", description="time the solver stages")
+    b.add_argument("--device", default="all", help="'all' (every device present) or a list, e.g. cpu,cuda:0")
+    b.add_argument("--json", help="write the bench records here")
+    b.add_argument("--resolutions", default="128,256")
+    b.add_argument("--views", type=int, default=36)
+    b.add_argument("--size", default="1024x768")
+    b.add_argument("--scene", default=None, help="synthetic scene (default: sphere; cup for convex and space_carving)")
+    b.add_argument("--method", default="visual_hull",
+                   help="visual_hull, convex, fig10 (epsilon_p vs p), space_carving or graph_cut")
+    b.add_argument("--camera-counts", default=None, help="graph_cut: view counts to compare, e.g. 5,10,20 (Fig. 15)")
+    b.add_argument("--maxflow-resolution", type=int, default=None,
+                   help="graph_cut: also cut one relief graph at this layout resolution with each engine")
+    b.add_argument("--cube", action="store_true",
+                   help="space_carving: grow the box to a cube, so --resolutions N lays N^3 voxels")
+    b.add_argument("--threshold", type=float, default=None, help="space_carving: the colour threshold")
+    b.add_argument("--repeats", type=int, default=5)
+    b.add_argument("--no-baselines", action="store_true")
+    args = b.parse_args(argv)
+    from volrecon.errors import InputError
+
+    try:
+        return _bench(args)
+    except InputError as exc:
+        print(f"bench: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

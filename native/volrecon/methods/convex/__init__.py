@@ -1,0 +1,99 @@
+"""Convex silhouette and stereo fusion (Kolev & Cremers 2011): the minimum of a photo-consistency
+weighted TV energy over the convex set of silhouette-consistent shapes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import ClassVar
+
+import numpy as np
+
+from ... import hull as visual_hull
+from ...errors import InputError
+from ...grid import make_grid
+from ...photo import PhotoOptions, photo_consistency
+from ...timing import StageClock
+from ..base import Method, MethodResult, RunContext, RunPlan, StageMemory, option
+from .solver import ConvexOptions, build_constraints, resample, solve
+
+COARSEST_RESOLUTION = 16  # no coarse-to-fine level is solved on fewer voxels along the box
+
+
+@dataclass(frozen=True)
+class Options(ConvexOptions, PhotoOptions):
+    """The optimisation's settings (:class:`ConvexOptions`), the photo-consistency map's
+    (:class:`~volrecon.photo.PhotoOptions`), and ``rho``: a precomputed photo-consistency map on
+    this grid (skips the photo stage and any coarse-to-fine level)."""
+
+    method_name: ClassVar[str] = "convex"
+
+    rho: np.ndarray | None = option(None, kind="array", help="a precomputed photo-consistency map on the grid")
+
+    def _check(self) -> None:
+        ConvexOptions._check(self)
+        PhotoOptions._check(self)
+        if self.rho is not None:
+            rho = np.asarray(self.rho, dtype=np.float32)
+            if rho.ndim != 3:
+                raise InputError(f"convex option rho must be a 3-D array on the grid, got shape {rho.shape}")
+            if not np.all((rho > 0) & (rho <= 1)):
+                raise InputError("rho must lie in (0, 1] everywhere")
+            object.__setattr__(self, "rho", rho)
+
+
+class ConvexFusion(Method):
+    name = "convex"
+    label = "Convex"
+    description = ("Silhouette-consistent minimal surface weighted by photo-consistency (Kolev & Cremers): "
+                   "recovers concavities the silhouettes miss")
+    Options = Options
+    why_photos = "its photo-consistency map compares them"
+    stages = ("coarse", "photo", "constraints", "optimize")
+
+    def memory(self, plan: RunPlan, options, *, fill: float = 1.0) -> StageMemory:
+        from ..memory_model import convex_memory
+
+        return convex_memory(plan, options, fill)
+
+    def run(self, ctx: RunContext, options) -> MethodResult:
+        if options.rho is not None and options.rho.shape != tuple(ctx.grid.shape):
+            raise InputError(f"rho has shape {options.rho.shape} but resolution {max(ctx.grid.shape)} gives a "
+                             f"{'x'.join(map(str, ctx.grid.shape))} grid")
+        sol, report = _fuse(ctx.views, ctx.grid, ctx.device, ctx.clock, ctx.hull, options)
+        return MethodResult(field=sol.field, occupancy=sol.occupancy, report=report)
+
+
+def _fuse(views, grid, dev, clock, hull_field, options):
+    """Photo-consistency, constraints and optimisation on top of the visual hull."""
+    near = visual_hull.check_box_in_view(views, grid)
+    start, coarse = None, None
+    rho = options.rho
+    if options.coarse_levels > 0 and rho is None and max(grid.shape) // 2 >= COARSEST_RESOLUTION:
+        with clock.stage("coarse"):
+            start, coarse = _coarse_start(views, grid, dev, clock, options)
+    photo_stats = None
+    if rho is None:
+        with clock.stage("photo"):
+            pm = photo_consistency(views, grid, hull_field.occupancy, dev, near, options=options)
+        rho, photo_stats = pm.rho, pm.stats
+    with clock.stage("constraints"):
+        cons = build_constraints(views, grid, hull_field.occupancy, dev, near, options=options)
+    start_progress = len([s for s in clock.plan if s in clock.seconds]) / max(len(clock.plan), 1)
+    with clock.stage("optimize"):
+        sol = solve(cons, rho, options=options, start=start, clock=clock,
+                    progress_span=(start_progress, start_progress + 1.0 / max(len(clock.plan), 1)))
+    report = {"energy": dict(sol.report, coarse=coarse), "photo": photo_stats}
+    return sol, report
+
+
+def _coarse_start(views, grid, dev, clock, options):
+    """The same problem solved on a grid half as fine, read at ``grid``'s voxels, and its report."""
+    coarse_grid = make_grid(views.box_to_world, max(grid.shape) // 2)
+    inner = StageClock(dev, None, clock.cancel, plan=())  # its stages time into "coarse"
+    coarse_hull = visual_hull.visual_hull(views, coarse_grid, dev, inner)
+    sol, report = _fuse(views, coarse_grid, dev, inner, coarse_hull,
+                        replace(options, coarse_levels=options.coarse_levels - 1))
+    energy = report["energy"]
+    summary = {"grid": list(coarse_grid.shape), "iterations": energy["iterations"], "gap": energy["gap"],
+               "coarse": energy["coarse"]}
+    return resample(sol.u, coarse_grid, grid, dev), summary

@@ -1,0 +1,47 @@
+"""Space Carving (Kutulakos & Seitz 2000): the photo hull, coloured, by multi-sweep plane carving."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...mesh import surface_field
+from ...metrics import reprojection_colour_error
+from ..base import Method, MethodResult, RunContext, RunPlan, StageMemory, SurfaceVoxels
+from .carving import CarvingOptions, carve, colours_at, surface_voxels
+
+
+class SpaceCarving(Method):
+    name = "space_carving"
+    label = "Space Carving"
+    description = ("The photo hull (Kutulakos & Seitz): carves every voxel whose colours disagree between the "
+                   "cameras that see it; a coloured model with no smoothing")
+    Options = CarvingOptions
+    why_photos = "it keeps the voxels whose colours agree"
+    stages = ("sweeps",)
+    makes_voxels = True
+
+    def memory(self, plan: RunPlan, options, *, fill: float = 1.0) -> StageMemory:
+        from ..memory_model import space_carving_memory
+
+        return space_carving_memory(plan, options, fill)
+
+    def run(self, ctx: RunContext, options) -> MethodResult:
+        grid, clock, hull = ctx.grid, ctx.clock, ctx.hull
+        start = hull.occupancy if options.start == "hull" else np.ones(grid.shape, bool)
+        start_progress = len([s for s in clock.plan if s in clock.seconds]) / max(len(clock.plan), 1)
+        with clock.stage("sweeps"):
+            voxels = carve(ctx.views, grid, start, ctx.device, options=options, clock=clock,
+                           progress_span=(start_progress, start_progress + 1.0 / max(len(clock.plan), 1)))
+        field = surface_field(voxels.occupancy, hull.field if options.start == "hull" else None)
+        indices = surface_voxels(voxels.occupancy).astype(np.int32)
+        means = voxels.colours()
+        surface = SurfaceVoxels(indices=indices, colors=means[indices[:, 0], indices[:, 1], indices[:, 2]])
+
+        def colour_at(points):
+            return colours_at(points, grid, voxels)
+
+        def measure(vertices, faces, depths):
+            return reprojection_colour_error(ctx.views, depths, colour_at, step=0.5 * grid.voxel_size)
+
+        return MethodResult(field=field, occupancy=voxels.occupancy, report={"carved": voxels.report},
+                            voxels=surface, colour_at=colour_at, measure=measure)
