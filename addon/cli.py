@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -11,26 +12,33 @@ import bpy
 
 import volrecon as vr
 from volrecon.mesh import write_ply
+from volrecon.options import add_option_flags, options_given
 
 from . import scene_io
 
 
+SOURCES = ["RENDER", "FOLDER", "BACKGROUND", "FOOTAGE"]
+MASK_MODES = ["ALPHA", "MASK_FILE", "THRESHOLD", "CHROMA", "DATABLOCK"]
+
+
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="volrecon", description="Reconstruct a mesh from a .blend's cameras")
+    """Every flag defaults to "not given": the .blend's saved settings fill in the rest."""
+    p = argparse.ArgumentParser(prog="volrecon", description="Reconstruct a mesh from a .blend's cameras, with the "
+                                "method and settings saved in it unless a flag says otherwise")
     p.add_argument("blend", nargs="?", help=".blend to open (default: the one Blender has open)")
-    p.add_argument("--method", default="visual_hull", choices=["visual_hull", "convex", "space_carving", "graph_cut"])
-    p.add_argument("--formulation", default="auto", choices=["auto", "height_field", "volumetric"],
-                   help="graph_cut: open height field (cameras on one side) or closed volumetric surface")
+    p.add_argument("--method", default=None, choices=list(vr.methods()), help="default: the .blend's")
+    p.add_argument("--formulation", default=None, choices=["auto", "height_field", "volumetric"],
+                   help="graph_cut: as --graph-cut-formulation")
     p.add_argument("--reference-cameras", default=None,
-                   help="graph_cut: two camera names, comma-separated, that set the layout (default: the farthest pair)")
-    p.add_argument("--projection", default="euclidean", choices=["euclidean", "iterative"],
-                   help="convex: how the silhouette constraints are kept")
-    p.add_argument("--resolution", type=int, default=128)
-    p.add_argument("--device", default="auto")
-    p.add_argument("--source", choices=["RENDER", "FOLDER", "BACKGROUND", "FOOTAGE"], default="RENDER")
-    p.add_argument("--folder", default="")
-    p.add_argument("--frame-step", type=int, default=1, help="FOOTAGE: every k-th frame of the scene's range is a view")
-    p.add_argument("--mask-mode", choices=["ALPHA", "MASK_FILE", "THRESHOLD", "CHROMA", "DATABLOCK"], default="ALPHA")
+                   help="graph_cut: two camera names, comma-separated (as --graph-cut-reference-cameras)")
+    p.add_argument("--projection", default=None, choices=["euclidean", "iterative"],
+                   help="convex: as --convex-projection")
+    p.add_argument("--resolution", type=int, default=None)
+    p.add_argument("--device", default=None)
+    p.add_argument("--source", choices=SOURCES, default=None)
+    p.add_argument("--folder", default=None)
+    p.add_argument("--frame-step", type=int, default=None, help="FOOTAGE: every k-th frame of the scene's range is a view")
+    p.add_argument("--mask-mode", choices=MASK_MODES, default=None)
     p.add_argument("--mask", help="DATABLOCK masks: the Mask datablock's name")
     p.add_argument("--box", help="name of the box object")
     p.add_argument("--import-colmap", metavar="DIR",
@@ -38,7 +46,29 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--save", help="write the .blend with the result here")
     p.add_argument("--ply", help="write the mesh here")
     p.add_argument("--report", help="write the report here")
+    add_option_flags(p, vr.methods())
     return p
+
+
+def options_of(scene, args) -> scene_io.Options:
+    """The run's settings: the scene's saved ones (when the add-on's settings are on it), each
+    flag given replacing its own."""
+    settings = getattr(scene, "volrecon", None)
+    base = scene_io.Options.from_settings(settings) if settings is not None else scene_io.Options()
+    changes = {}
+    for flag, field_name in (("resolution", "resolution"), ("device", "device"), ("source", "source"),
+                             ("folder", "folder"), ("frame_step", "frame_step"), ("mask_mode", "mask_mode"),
+                             ("mask", "mask_datablock"), ("box", "box")):
+        if getattr(args, flag) is not None:
+            changes[field_name] = getattr(args, flag)
+    method = args.method or base.method
+    values = dict(base.method_options) if method == base.method else {}
+    legacy = {"graph_cut": {"formulation": args.formulation}, "convex": {"projection": args.projection}}
+    if args.reference_cameras:
+        legacy["graph_cut"]["reference_cameras"] = tuple(n.strip() for n in args.reference_cameras.split(","))
+    values.update({k: v for k, v in legacy.get(method, {}).items() if v is not None})
+    values.update(options_given(args, method, vr.methods()[method].Options.specs()))
+    return dataclasses.replace(base, method=method, method_options=values, **changes)
 
 
 def run(argv) -> int:
@@ -54,31 +84,16 @@ def run(argv) -> int:
         print(f"volrecon: error: {exc}", file=sys.stderr)
         return 2
     scene = bpy.context.scene
-    if args.import_colmap:
-        try:
-            scene_io.import_colmap(scene, args.import_colmap)
-        except vr.InputError as exc:
-            print(f"volrecon: error: {exc}", file=sys.stderr)
-            return 2
-    settings = getattr(scene, "volrecon", None)
-    box = args.box or (settings.box.name if settings is not None and settings.box else None)
-    reference = None
-    if args.reference_cameras:
-        reference = tuple(n.strip() for n in args.reference_cameras.split(","))
-        if len(reference) != 2:
-            print(f"volrecon: error: --reference-cameras needs two camera names, got {args.reference_cameras!r}",
-                  file=sys.stderr)
-            return 2
-    options = scene_io.Options(method=args.method, projection=args.projection, resolution=args.resolution, device=args.device,
-                               source=args.source, folder=args.folder, mask_mode=args.mask_mode, box=box,
-                               graph_cut_formulation=args.formulation, reference_cameras=reference,
-                               frame_step=args.frame_step, mask_datablock=args.mask)
     try:
+        if args.import_colmap:
+            scene_io.import_colmap(scene, args.import_colmap)
+        options = options_of(scene, args)
+        scene_io.run_options(options, [])  # unknown or invalid options: refused before any work
         result = scene_io.solve_scene(scene, options)
     except vr.InputError as exc:
         print(f"volrecon: error: {exc}", file=sys.stderr)
         return 2
-    obj, report = scene_io.place_result(scene, result), result.report
+    obj, report = scene_io.place_result(scene, result, voxels=options.voxels), result.report
     if args.ply:
         write_ply(args.ply, result.vertices, result.faces, result.colors)
         print(f"mesh: {Path(args.ply).resolve()}")
@@ -89,8 +104,8 @@ def run(argv) -> int:
         bpy.ops.wm.save_as_mainfile(filepath=str(Path(args.save).resolve()), copy=True)
         print(f"blend: {Path(args.save).resolve()}")
     m = report["metrics"]
-    print(f"{obj.name}: {report['mesh']['faces']} faces, silhouette IoU min {m['silhouette_iou_min']:.4f}, "
-          f"{report['seconds']['total']:.2f} s on {report['device']}")
+    print(f"{obj.name}: {report['method']}, {report['mesh']['faces']} faces, silhouette IoU min "
+          f"{m['silhouette_iou_min']:.4f}, {report['seconds']['total']:.2f} s on {report['device']}")
     return 0
 
 

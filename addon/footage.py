@@ -229,6 +229,23 @@ class Footage:
         return K, E, rgb_of(img), mask, f"{self.camera.name} frame {frame}"
 
 
+def footage_cameras(scene, options, box):
+    """The footage camera at every frame that becomes a view, with the render size: what the
+    checks before any frame is read need. The current frame is put back."""
+    frames = footage_frames(scene, options)
+    cam = footage_camera(scene)
+    saved = scene.frame_current
+    rows = []
+    try:
+        for frame in frames:
+            scene.frame_set(frame)
+            rows.append(camera_model(scene, cam))
+    finally:
+        scene.frame_set(saved)
+    return vr.CameraSet.of([r[0] for r in rows], [r[1] for r in rows], [r[2] for r in rows], box,
+                           [f"{cam.name} frame {f}" for f in frames])
+
+
 def iter_footage_views(scene, options):
     """Yield progress fractions, then (K, world_to_cam, images, masks, names): one view per frame.
 

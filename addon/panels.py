@@ -3,6 +3,7 @@
 import bpy
 
 from .operators import report_of
+from .properties import METHODS, property_name, shown_options
 
 
 class VOLRECON_PT_reconstruct(bpy.types.Panel):
@@ -17,17 +18,12 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
         layout = self.layout
         layout.use_property_split = True
         layout.prop(s, "method")
-        if s.method == "convex":
-            layout.prop(s, "projection")
-        elif s.method == "space_carving":
-            layout.prop(s, "carving_threshold")
-            layout.prop(s, "carving_start")
+        for name, _, meta in shown_options(s.method):
+            prop = property_name(s.method, name)
+            for p in ((prop + "_a", prop + "_b") if meta["kind"] == "pair" else (prop,)):
+                layout.prop(s, p)
+        if METHODS[s.method].makes_voxels:
             layout.prop(s, "voxels")
-        elif s.method == "graph_cut":
-            layout.prop(s, "graph_cut_formulation")
-            layout.prop(s, "graph_cut_smoothing")
-            layout.prop(s, "reference_a")
-            layout.prop(s, "reference_b")
         layout.prop(s, "resolution")
         row = layout.row(align=True)
         row.prop(s, "box")

@@ -2,38 +2,16 @@
 
 import bpy
 
-METHOD_ITEMS = [
-    ("visual_hull", "Visual Hull", "Intersection of the silhouette cones"),
-    ("convex", "Convex", "Silhouette-consistent minimal surface weighted by photo-consistency (Kolev & Cremers): "
-     "recovers concavities the silhouettes miss"),
-    ("space_carving", "Space Carving", "The photo hull (Kutulakos & Seitz): carves every voxel whose colours "
-     "disagree between the cameras that see it; a coloured model with no smoothing"),
-    ("graph_cut", "Graph Cut", "Globally minimal surface by an exact min-cut (Paris, Sillion & Quan): for cameras "
-     "on one side (a wall, a face, a short sweep), or around the object through a volumetric graph"),
-]
-FORMULATION_ITEMS = [
-    ("auto", "Auto", "Height field when every camera is on one side of the box, volumetric otherwise"),
-    ("height_field", "Height Field", "Open surface seen from one side, reconstructed front to back in passes"),
-    ("volumetric", "Volumetric", "Closed surface around the object, inside its visual hull"),
-]
-SMOOTHING_ITEMS = [
-    ("convex", "Convex", "Smooth slopes without spurious steps (the paper's convex term)"),
-    ("linear", "Linear", "The plain first graph: slopes may come out as staircases"),
-]
-CARVING_START_ITEMS = [
-    ("hull", "Visual Hull", "Carve the visual hull (the masks are used)"),
-    ("box", "Box", "Carve the whole box from the photos alone: segments an object whose background changes "
-     "between photos"),
-]
+import volrecon as vr
+
+METHODS = vr.methods()
+METHOD_ITEMS = [(name, m.label, m.description) for name, m in METHODS.items()]
 VOXEL_ITEMS = [
     ("NONE", "None", "The surface mesh only"),
     ("POINTS", "Points", "Also a point per surface voxel, coloured"),
     ("CUBES", "Cubes", "Also a cube per surface voxel, coloured"),
 ]
-PROJECTION_ITEMS = [
-    ("euclidean", "Euclidean", "Exact projection onto the silhouette constraints (Dykstra)"),
-    ("iterative", "Iterative", "Faster sequential projection, one view after another"),
-]
+
 DEVICE_ITEMS = [("auto", "Auto", "The preferences' device (there: CUDA when a GPU is present, else CPU)"),
                 ("cpu", "CPU", ""), ("cuda", "CUDA", "The GPU; without one, or short of its memory, the CPU with a warning")]
 SOURCE_ITEMS = [
@@ -62,23 +40,47 @@ def _is_camera(self, obj):
     return obj.type == "CAMERA"
 
 
+def shown_options(method: str) -> list[tuple[str, object, dict]]:
+    """(option name, default, metadata) of the options the panel shows for ``method``."""
+    return [spec for spec in METHODS[method].Options.specs() if spec[2]["shown"]]
+
+
+def property_name(method: str, option: str) -> str:
+    """The scene property that keeps a shown option: ``space_carving_threshold``."""
+    return f"{method}_{option}"
+
+
+def _option_properties(method: str) -> dict:
+    """Blender properties for the options ``method`` shows, from their metadata: a pair of view
+    indices becomes two camera pickers (``..._a``, ``..._b``)."""
+    out = {}
+    m = METHODS[method]
+    for name, default, meta in shown_options(method):
+        label = meta["label"] or name.replace("_", " ").title()
+        description = f"{m.label}: {meta['help']}"
+        prop = property_name(method, name)
+        kind = meta["kind"]
+        if kind == "pair":
+            for end in ("a", "b"):
+                out[f"{prop}_{end}"] = bpy.props.PointerProperty(
+                    name=f"{label} {end.upper()}", type=bpy.types.Object, poll=_is_camera,
+                    description=description + " (empty: chosen for you)")
+        elif meta["choices"]:
+            items = [(c, c.replace("_", " ").title(), "") for c in meta["choices"]]
+            out[prop] = bpy.props.EnumProperty(name=label, items=items, default=default, description=description)
+        elif kind == "bool":
+            out[prop] = bpy.props.BoolProperty(name=label, default=default, description=description)
+        elif kind in ("int", "float") and default is not None:
+            bounds = {k: v for k, v in (("min", meta["low"]), ("max", meta["high"])) if v is not None}
+            make = bpy.props.IntProperty if kind == "int" else bpy.props.FloatProperty
+            out[prop] = make(name=label, default=default, description=description, **bounds)
+        else:
+            raise TypeError(f"{method} option {name}: the panel cannot show a {kind} option without a default")
+    return out
+
+
 class VOLRECON_PG_settings(bpy.types.PropertyGroup):
     method: bpy.props.EnumProperty(name="Method", items=METHOD_ITEMS, default="visual_hull")
-    projection: bpy.props.EnumProperty(name="Projection", items=PROJECTION_ITEMS, default="euclidean",
-                                       description="How the convex method keeps every silhouette")
-    carving_threshold: bpy.props.FloatProperty(
-        name="Color Threshold", default=0.15, min=0.001, soft_max=0.5,
-        description="Space Carving: a voxel whose colours differ by more than this standard deviation "
-                    "(per channel, 0-1) between the cameras that see it is carved")
-    carving_start: bpy.props.EnumProperty(name="Start", items=CARVING_START_ITEMS, default="hull")
-    graph_cut_formulation: bpy.props.EnumProperty(name="Formulation", items=FORMULATION_ITEMS, default="auto")
-    graph_cut_smoothing: bpy.props.EnumProperty(name="Smoothing", items=SMOOTHING_ITEMS, default="convex")
-    reference_a: bpy.props.PointerProperty(
-        name="Reference A", type=bpy.types.Object, poll=_is_camera,
-        description="Graph Cut: one of the two cameras that set the voxel layout (empty: the two farthest apart)")
-    reference_b: bpy.props.PointerProperty(
-        name="Reference B", type=bpy.types.Object, poll=_is_camera,
-        description="Graph Cut: the other reference camera (empty: the two farthest apart)")
     voxels: bpy.props.EnumProperty(name="Voxels", items=VOXEL_ITEMS, default="NONE",
                                    description="Space Carving: also show the coloured voxels for inspection")
     resolution: bpy.props.IntProperty(name="Resolution", description="Voxels along the box's longest side",
@@ -107,6 +109,9 @@ class VOLRECON_PG_settings(bpy.types.PropertyGroup):
     voxel_result: bpy.props.PointerProperty(name="Voxels Result", type=bpy.types.Object,
                                             description="The voxels object the last Space Carving run made")
 
+
+for _method in METHODS:
+    VOLRECON_PG_settings.__annotations__.update(_option_properties(_method))
 
 CLASSES = [VOLRECON_PG_settings]
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import bpy
@@ -32,13 +32,9 @@ class Options:
     """What a run needs from the settings, as plain values (usable outside the UI)."""
 
     method: str = "visual_hull"
-    projection: str = "euclidean"  # convex only
-    carving_threshold: float = 0.15  # space_carving only
-    carving_start: str = "hull"  # space_carving only
-    voxels: str = "NONE"  # space_carving: also show the coloured surface voxels as POINTS or CUBES
-    graph_cut_formulation: str = "auto"  # graph_cut only
-    graph_cut_smoothing: str = "convex"  # graph_cut only
-    reference_cameras: tuple[str, str] | None = None  # graph_cut: camera names; None chooses the farthest pair
+    # The method's options by name (vr.methods()[method].Options); a pair of views as two camera names.
+    method_options: dict = field(default_factory=dict)
+    voxels: str = "NONE"  # methods that make voxels: also show them as POINTS or CUBES
     resolution: int = 128
     device: str = "auto"
     source: str = "RENDER"
@@ -57,12 +53,20 @@ class Options:
     def from_settings(cls, s) -> "Options":
         from .preferences import preferences
 
-        reference = (s.reference_a.name, s.reference_b.name) if s.reference_a and s.reference_b else None
+        from .properties import property_name, shown_options
+
+        method_options = {}
+        for name, _, meta in shown_options(s.method):
+            prop = property_name(s.method, name)
+            if meta["kind"] == "pair":
+                a, b = getattr(s, prop + "_a"), getattr(s, prop + "_b")
+                if a and b:
+                    method_options[name] = (a.name, b.name)
+            else:
+                method_options[name] = getattr(s, prop)
         prefs = preferences()
         device = prefs.device if s.device == "auto" and prefs is not None else s.device
-        return cls(method=s.method, projection=s.projection, carving_threshold=s.carving_threshold,
-                   carving_start=s.carving_start, voxels=s.voxels, graph_cut_formulation=s.graph_cut_formulation,
-                   graph_cut_smoothing=s.graph_cut_smoothing, reference_cameras=reference,
+        return cls(method=s.method, method_options=method_options, voxels=s.voxels,
                    resolution=s.resolution, device=device,
                    source=s.source,
                    selected_only=s.selected_only, folder=bpy.path.abspath(s.folder), mask_mode=s.mask_mode,
@@ -184,6 +188,7 @@ def iter_views(scene, options: Options, *, bbox=None):
     if options.source == "FOOTAGE":
         from . import footage
 
+        check_before_pixels(options, footage.footage_cameras(scene, options, box))
         for step in footage.iter_footage_views(scene, options):
             if isinstance(step, float):
                 yield step
@@ -192,6 +197,8 @@ def iter_views(scene, options: Options, *, bbox=None):
         return
     cameras = scene_cameras(scene, selected_only=options.selected_only)
     models = [camera_model(scene, c) for c in cameras]
+    check_before_pixels(options, vr.CameraSet.of([m[0] for m in models], [m[1] for m in models],
+                                                 [m[2] for m in models], box, [c.name for c in cameras]))
     images, masks = [None] * len(cameras), [None] * len(cameras)
     if options.source == "RENDER":
         for i, img, mask in iter_rendered_views(scene, cameras):
@@ -466,22 +473,33 @@ def import_colmap(scene, folder) -> list:
     return import_cameras(scene, rows, "COLMAP Cameras")
 
 
+def run_options(options: Options, names):
+    """The solver's Options of ``options.method``, with camera names turned into view indices."""
+    m = vr.get_method(options.method)
+    values = dict(options.method_options)
+    for name, _, meta in m.Options.specs():
+        if meta["kind"] == "pair" and values.get(name) is not None:
+            indices = []
+            for cam in values[name]:
+                if str(cam) in names:
+                    indices.append(names.index(str(cam)))
+                elif str(cam).strip().isdigit():
+                    indices.append(int(cam))
+                else:
+                    raise vr.InputError(f"{m.name} option {name}: camera {cam!r} is not among the views "
+                                        f"({', '.join(names)})")
+            values[name] = tuple(indices)
+    return vr.method_options(m, **values)
+
+
+def check_before_pixels(options: Options, cameras: vr.CameraSet):
+    """Every check of the run that needs no pixel, before any camera is rendered or photo read."""
+    return vr.plan_run(cameras, options.method, options.resolution, run_options(options, list(cameras.names)))
+
+
 def solve_views(views: vr.ViewSet, options: Options, *, progress=None, cancel=None) -> vr.Result:
-    method_options = {}
-    if options.method == "convex":
-        method_options = {"projection": options.projection}
-    elif options.method == "space_carving":
-        method_options = {"threshold": options.carving_threshold, "start": options.carving_start}
-    elif options.method == "graph_cut":
-        method_options = {"formulation": options.graph_cut_formulation, "smoothing": options.graph_cut_smoothing}
-        if options.reference_cameras is not None:
-            names = list(views.names)
-            missing = [n for n in options.reference_cameras if n not in names]
-            if missing:
-                raise vr.InputError(f"reference camera {missing[0]!r} is not among the views ({', '.join(names)})")
-            method_options["reference_cameras"] = tuple(names.index(n) for n in options.reference_cameras)
     return vr.reconstruct(views, method=options.method, resolution=options.resolution, device=options.device,
-                          progress=progress, cancel=cancel, **method_options)
+                          progress=progress, cancel=cancel, options=run_options(options, list(views.names)))
 
 
 def place_result(scene, result: vr.Result, *, voxels: str = "NONE"):
@@ -491,7 +509,7 @@ def place_result(scene, result: vr.Result, *, voxels: str = "NONE"):
     obj = result_to_object(scene, result, previous=settings.result if settings is not None else None)
     if settings is not None:
         settings.result = obj
-    if voxels != "NONE" and result.surface_voxels is not None:
+    if voxels != "NONE" and result.surface_voxels is not None:  # only methods that make voxels give them
         vox = voxels_to_object(scene, result, voxels,
                                previous=settings.voxel_result if settings is not None else None)
         if settings is not None:

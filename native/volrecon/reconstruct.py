@@ -89,15 +89,7 @@ def memory_estimate(method, cameras: CameraSet, resolution: int, options=None, *
 def _estimate(m, plan: RunPlan, options, device_is_cuda: bool, fill: float) -> MemoryEstimate:
     from .methods.memory_model import pipeline_memory
 
-    stages = pipeline_memory(plan, fill)
-    own = m.memory(plan, options, fill=fill)
-    stages.kept_host += own.kept_host
-    stages.kept_device += own.kept_device
-    for s, b in own.host.items():
-        stages.add(s, host=b)
-    for s, b in own.device.items():
-        stages.add(s, device=b)
-    return stages.estimate(device_is_cuda)
+    return pipeline_memory(plan, fill).merge(m.memory(plan, options, fill=fill)).estimate(device_is_cuda)
 
 
 def plan_run(cameras: CameraSet, method="visual_hull", resolution: int = 128, options=None, *,

@@ -52,27 +52,27 @@ class MemoryEstimate:
 
 @dataclass
 class StageMemory:
-    """Bytes per stage: ``kept`` lives through the whole run, each stage adds its own on top.
-    Host and device are counted apart; the peak is the kept bytes plus the largest stage."""
+    """Peak bytes above the run's start, per stage, on the host and on the GPU. Where the
+    pipeline and a method both give a stage, the larger counts; the run's peak is the largest."""
 
-    kept_host: float = 0.0
-    kept_device: float = 0.0
     host: dict = field(default_factory=dict)
     device: dict = field(default_factory=dict)
 
     def add(self, stage: str, *, host: float = 0.0, device: float = 0.0) -> "StageMemory":
-        self.host[stage] = self.host.get(stage, 0.0) + host
-        self.device[stage] = self.device.get(stage, 0.0) + device
+        self.host[stage] = max(self.host.get(stage, 0.0), float(host))
+        self.device[stage] = max(self.device.get(stage, 0.0), float(device))
+        return self
+
+    def merge(self, other: "StageMemory") -> "StageMemory":
+        for s in set(other.host) | set(other.device):
+            self.add(s, host=other.host.get(s, 0.0), device=other.device.get(s, 0.0))
         return self
 
     def estimate(self, device_is_cuda: bool) -> MemoryEstimate:
-        stages = set(self.host) | set(self.device)
-        if device_is_cuda:
-            host = self.kept_host + max((self.host.get(s, 0.0) for s in stages), default=0.0)
-            dev = self.kept_device + max((self.device.get(s, 0.0) for s in stages), default=0.0)
-            return MemoryEstimate(host=int(host), device=int(dev))
-        both = max((self.host.get(s, 0.0) + self.device.get(s, 0.0) for s in stages), default=0.0)
-        return MemoryEstimate(host=int(self.kept_host + self.kept_device + both), device=0)
+        host = max(self.host.values(), default=0.0)
+        if not device_is_cuda:
+            return MemoryEstimate(host=int(host), device=0)
+        return MemoryEstimate(host=int(host), device=int(max(self.device.values(), default=0.0)))
 
 
 @dataclass

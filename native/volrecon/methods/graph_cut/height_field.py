@@ -48,7 +48,8 @@ class GraphCutOptions(MethodOptions):
                               help="height_field: an open surface seen from one side (section IV); volumetric: "
                                    "a closed surface around the object; auto: by where the cameras are")
     reference_cameras: tuple[int, int] | None = option(
-        None, kind="pair", help="the two views that set the voxel layout (None: the two farthest apart)")
+        None, kind="pair", shown=True, label="Reference",
+        help="the two views that set the voxel layout (None: the two farthest apart)")
     smoothing: str = option("convex", choices=("convex", "linear"), shown=True,
                             help="convex: smooth slopes without spurious steps (Fig. 5); linear: the plain "
                                  "first graph, slopes may come out as staircases (Fig. 3)")
