@@ -24,7 +24,11 @@ def _bench(args) -> int:
         devices = [d.strip() for d in args.device.split(",")]
     size = tuple(int(x) for x in args.size.lower().split("x"))
     resolutions = [int(r) for r in args.resolutions.split(",")]
-    if args.method == "visual_hull":
+    if args.method == "memory":
+        from .memory import run_memory
+
+        records = run_memory(devices=devices)
+    elif args.method == "visual_hull":
         records = suites.run(devices=devices, resolutions=resolutions, views=args.views, size=size,
                             scene=args.scene or "sphere", repeats=args.repeats, baselines=not args.no_baselines)
     elif args.method in ("convex", "fig10"):
@@ -58,7 +62,7 @@ def main(argv=None) -> int:
     b.add_argument("--size", default="1024x768")
     b.add_argument("--scene", default=None, help="synthetic scene (default: sphere; cup for convex and space_carving)")
     b.add_argument("--method", default="visual_hull",
-                   help="visual_hull, convex, fig10 (epsilon_p vs p), space_carving or graph_cut")
+                   help="visual_hull, convex, fig10 (epsilon_p vs p), space_carving, graph_cut or memory (estimate vs peak)")
     b.add_argument("--camera-counts", default=None, help="graph_cut: view counts to compare, e.g. 5,10,20 (Fig. 15)")
     b.add_argument("--maxflow-resolution", type=int, default=None,
                    help="graph_cut: also cut one relief graph at this layout resolution with each engine")

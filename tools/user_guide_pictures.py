@@ -121,7 +121,7 @@ def photogrammetry_cameras(out: Path, work: Path) -> None:
 
 def scene_authored(out: Path, work: Path) -> None:
     scene = scenes.build("suzanne", cameras=24, size=(320, 240), samples=8)
-    opts = scene_io.Options(method="convex", projection="iterative", box="Reconstruction Box", resolution=128)
+    opts = scene_io.Options(method="convex", method_options={"projection": "iterative"}, box="Reconstruction Box", resolution=128)
     views = scene_io.gather_views(scene, opts)
     obj, report = scene_io.reconstruct_scene(scene, opts)
     _report_line("scene-authored test (Suzanne)", report)

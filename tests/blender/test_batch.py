@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import bpy
+import pytest
 
 from addon import cli
 from sample_scenes import scenes
@@ -46,3 +47,28 @@ def test_cli_refuses_an_output_it_cannot_write_before_working(tmp_path, empty_sc
     assert cli.cli_command(["--resolution", "24", "--ply", str(blocker / "out.ply")]) == 2
     assert "cannot write the mesh" in capsys.readouterr().err
     assert "Reconstructions" not in bpy.data.collections  # nothing ran
+
+
+def test_batch_cli_runs_the_method_and_options_saved_in_the_blend(tmp_path, empty_scene):
+    scene = scenes.build("sphere", cameras=8, size=(96, 72), samples=2)
+    s = scene.volrecon
+    s.method, s.resolution, s.space_carving_threshold, s.box = "space_carving", 24, 0.3, \
+        scene.objects["Reconstruction Box"]
+    scene_file = tmp_path / "saved.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(scene_file))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "native")])}
+
+    def run(*flags):
+        report = tmp_path / f"r{len(list(tmp_path.glob('r*.json')))}.json"
+        r = subprocess.run([sys.executable, "-m", "addon", str(scene_file), "--report", str(report), *flags],
+                           capture_output=True, text=True, env=env, cwd=ROOT, timeout=900)
+        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+        return json.loads(report.read_text())
+
+    saved = run()
+    assert saved["method"] == "space_carving" and saved["carved"]["threshold"] == pytest.approx(0.3)
+    assert saved["grid"][0] == 24 or max(saved["grid"]) == 24
+    flagged = run("--space-carving-threshold", "0.2", "--resolution", "20")
+    assert flagged["carved"]["threshold"] == pytest.approx(0.2) and max(flagged["grid"]) == 20
+    other = run("--method", "visual_hull")
+    assert other["method"] == "visual_hull" and max(other["grid"]) == 24

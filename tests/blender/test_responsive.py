@@ -83,7 +83,7 @@ def test_main_thread_stays_responsive_at_128(tmp_path, empty_scene):
 def test_cancel_at_every_stage_within_a_second(tmp_path, empty_scene, method):
     scene = _photo_scene(tmp_path, cameras=8, size=(96, 72))
     opts = scene_io.Options(method=method, source="FOLDER", folder=str(tmp_path), resolution=40,
-                            box="Reconstruction Box", projection="iterative")
+                            box="Reconstruction Box", method_options={"projection": "iterative"} if method == "convex" else {})
     job = _WatchedJob(scene, opts)
     assert _drive(job)[0] == FINISHED
     stages = [s for s in job.seen if s != "done"]

@@ -194,7 +194,7 @@ def test_box_behind_every_camera_and_huge_grid(empty_scene):
         _run(scene, box=box.name)
     box.location = (0, 0, 0)
     box.scale = (0.75, 0.75, 0.75)
-    with pytest.raises(vr.InputError, match="needs a 5000x5000x5000 grid"):
+    with pytest.raises(vr.InputError, match="needs a 5000x5000x5000 grid.*the largest resolution that fits visual_hull is"):
         _run(scene, box=box.name, resolution=5000)
     assert snapshot(scene)[:2] == before[:2]
 
@@ -210,7 +210,7 @@ def test_cancel_leaves_nothing(empty_scene):
 def test_convex_from_the_panel_lands_like_the_hull(empty_scene):
     scene = scenes.build("sphere", cameras=12, size=(120, 90), samples=1)
     scene.volrecon.method = "convex"
-    scene.volrecon.projection = "iterative"
+    scene.volrecon.convex_projection = "iterative"
     scene.volrecon.resolution = 32
     assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}
     obj = scene.volrecon.result
@@ -238,7 +238,7 @@ def test_cancel_during_the_convex_optimisation_leaves_nothing(empty_scene):
 def test_space_carving_from_the_panel_lands_coloured(empty_scene):
     scene = scenes.build("sphere", cameras=12, size=(120, 90), samples=4)
     s = scene.volrecon
-    s.method, s.resolution, s.carving_threshold, s.voxels = "space_carving", 32, 0.25, "CUBES"
+    s.method, s.resolution, s.space_carving_threshold, s.voxels = "space_carving", 32, 0.25, "CUBES"
     assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}
     obj = s.result
     report = json.loads(obj[scene_io.REPORT_KEY])
@@ -283,7 +283,7 @@ def test_graph_cut_from_the_panel_chooses_and_takes_reference_cameras(empty_scen
     names = [c.name for c in sorted(upper, key=lambda c: c.name)]
     auto = flow["reference_cameras"]
     assert len(set(auto)) == 2 and obj.users_collection[0].name == "Reconstructions" and len(obj.data.polygons) > 100
-    s.reference_a, s.reference_b = scene.objects[names[0]], scene.objects[names[1]]
+    s.graph_cut_reference_cameras_a, s.graph_cut_reference_cameras_b = scene.objects[names[0]], scene.objects[names[1]]
     assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}
     chosen = json.loads(s.result[scene_io.REPORT_KEY])["flow"]["reference_cameras"]
     assert chosen == [0, 1] and chosen != auto and s.result == obj
@@ -293,7 +293,7 @@ def test_graph_cut_height_field_around_the_object_is_refused(empty_scene):
     scene = scenes.build("sphere", cameras=8, size=(96, 72), samples=1)
     before = snapshot(scene)
     with pytest.raises(vr.InputError, match="no plane separates"):
-        _run(scene, box="Reconstruction Box", method="graph_cut", graph_cut_formulation="height_field", resolution=24)
+        _run(scene, box="Reconstruction Box", method="graph_cut", method_options={"formulation": "height_field"}, resolution=24)
     assert snapshot(scene) == before
     obj, report = scene_io.reconstruct_scene(scene, scene_io.Options(method="graph_cut", resolution=24,
                                                                      box="Reconstruction Box"))
@@ -346,3 +346,50 @@ def test_auto_box_makes_a_wire_cube_around_the_object(empty_scene):
     assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}  # the run takes the new box
     report = json.loads(s.result[scene_io.REPORT_KEY])
     assert report["metrics"]["silhouette_iou_min"] > 0.9
+
+
+def test_voxels_setting_survives_a_switch_to_every_other_method(empty_scene):
+    """Space Carving with Voxels: Cubes, then each other method with the setting left on: each
+    runs, and only Space Carving makes voxels."""
+    scene = scenes.build("sphere", cameras=10, size=(96, 72), samples=2)
+    s = scene.volrecon
+    s.method, s.resolution, s.voxels = "space_carving", 24, "CUBES"
+    assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}
+    assert s.voxel_result is not None
+    cubes = s.voxel_result.name
+    for method in [m for m in vr.methods() if m != "space_carving"]:
+        s.method = method
+        assert bpy.ops.volrecon.reconstruct() == {"FINISHED"}, method
+        assert json.loads(s.result[scene_io.REPORT_KEY])["method"] == method
+        assert s.voxel_result.name == cubes  # not replaced by a method that makes no voxels
+
+
+def test_camera_inside_the_box_is_refused_before_any_camera_is_rendered(empty_scene, monkeypatch):
+    scene = scenes.build("sphere", cameras=6, size=(64, 48), samples=1)
+    box = scene.objects["Reconstruction Box"]
+    box.scale = (10.0, 10.0, 10.0)
+    rendered = []
+    monkeypatch.setattr(bpy.ops.render, "render", lambda *a, **k: rendered.append(1) or {"FINISHED"})
+    with pytest.raises(vr.InputError, match="inside the reconstruction box"):
+        _run(scene, box=box.name)
+    assert rendered == []
+    box.scale = (0.75, 0.75, 0.75)  # and a grid too large for the method: also before any render
+    with pytest.raises(vr.InputError, match="the largest resolution that fits graph_cut is"):
+        _run(scene, box=box.name, method="graph_cut", resolution=4000)
+    assert rendered == []
+
+
+def test_panel_lists_the_registry_and_its_shown_options(empty_scene):
+    from addon.properties import METHOD_ITEMS, property_name, shown_options
+
+    assert [item[0] for item in METHOD_ITEMS] == list(vr.methods())
+    s = empty_scene.volrecon
+    for method, m in vr.methods().items():
+        for name, default, meta in shown_options(method):
+            prop = property_name(method, name)
+            if meta["kind"] == "pair":
+                assert hasattr(s, prop + "_a") and hasattr(s, prop + "_b")
+            else:
+                assert getattr(s, prop) == pytest.approx(default), prop
+    s.method, s.space_carving_threshold = "space_carving", 0.3
+    assert scene_io.Options.from_settings(s).method_options == {"threshold": pytest.approx(0.3), "start": "hull"}
