@@ -1,6 +1,7 @@
 """Each method's memory estimate against the measured peak of whole runs, and the refusal of a
 grid too large for the method, naming the method's own largest resolution."""
 
+import re
 import sys
 
 import pytest
@@ -32,7 +33,7 @@ def test_refusal_names_the_methods_own_largest_resolution():
     for method in vr.methods():
         with pytest.raises(vr.InputError, match=rf"the largest resolution that fits {method} is (\d+)") as info:
             vr.plan_run(views.cameras, method, 2000, memory_limit=limit)
-        r = int(info.match.group(1))
+        r = int(re.search(rf"the largest resolution that fits {method} is (\d+)", str(info.value)).group(1))
         assert vr.memory_estimate(method, views.cameras, r).host <= limit < \
             vr.memory_estimate(method, views.cameras, r + 1).host
         vr.plan_run(views.cameras, method, r, memory_limit=limit)  # the offer is taken

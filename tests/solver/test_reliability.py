@@ -62,7 +62,7 @@ def test_out_of_memory_mid_run_runs_again_on_the_cpu(views, monkeypatch):
 
     monkeypatch.setattr(reconstruct_module, "_reconstruct_on", gpu_then_cpu)
     monkeypatch.setattr(reconstruct_module, "_device_for_run",
-                        lambda requested, grid: (volrecon.device.Device("cuda:0", "cuda:0 (pretend)"), []))
+                        lambda requested, method, plan: (volrecon.device.Device("cuda:0", "cuda:0 (pretend)"), []))
     result = vr.reconstruct(views, resolution=24, device="cuda")
     assert attempts == ["cuda:0", "cpu"] and result.report["device"] == "cpu"
     assert "ran out of memory mid-run" in result.report["warnings"][0]
@@ -75,22 +75,24 @@ def test_other_gpu_errors_are_not_hidden(views, monkeypatch):
 
     monkeypatch.setattr(reconstruct_module, "_reconstruct_on", broken)
     monkeypatch.setattr(reconstruct_module, "_device_for_run",
-                        lambda requested, grid: (volrecon.device.Device("cuda:0", "cuda:0 (pretend)"), []))
+                        lambda requested, method, plan: (volrecon.device.Device("cuda:0", "cuda:0 (pretend)"), []))
     with pytest.raises(RuntimeError, match="unrelated bug"):
         vr.reconstruct(views, resolution=24, device="cuda")
 
 
 def test_a_grid_over_the_gpu_memory_cap_runs_on_the_cpu(views, monkeypatch):
-    grid = vr.grid.make_grid(views.box_to_world, 64)
+    plan = vr.plan_run(views.cameras, "visual_hull", 64)
+    need = vr.memory_estimate("visual_hull", views.cameras, 64, device_is_cuda=True).device
     monkeypatch.setattr(reconstruct_module, "resolve_device",
                         lambda requested: volrecon.device.Device("cuda:0", "cuda:0 (pretend)") if requested != "cpu"
                         else volrecon.device.Device("cpu", "cpu"))
     monkeypatch.setattr(reconstruct_module, "cuda_devices", lambda: ["cuda:0"])
-    monkeypatch.setattr(reconstruct_module, "free_memory", lambda dev: 1_000_000)
-    dev, warnings = reconstruct_module._device_for_run("cuda", grid)
-    assert dev.name == "cpu" and "about 6.3 MB but 1.0 MB of cuda:0 (pretend) may be used" in warnings[0]
-    monkeypatch.setattr(reconstruct_module, "free_memory", lambda dev: 10_000_000)
-    assert reconstruct_module._device_for_run("cuda", grid) == (volrecon.device.Device("cuda:0", "cuda:0 (pretend)"), [])
+    monkeypatch.setattr(reconstruct_module, "free_memory", lambda dev: need - 1)
+    dev, warnings = reconstruct_module._device_for_run("cuda", plan.method, plan)
+    assert dev.name == "cpu" and "of cuda:0 (pretend) may be used; ran on the CPU" in warnings[0]
+    monkeypatch.setattr(reconstruct_module, "free_memory", lambda dev: need + 1)
+    assert reconstruct_module._device_for_run("cuda", plan.method, plan) == \
+        (volrecon.device.Device("cuda:0", "cuda:0 (pretend)"), [])
 
 
 def test_gpu_memory_cap_setting():

@@ -154,7 +154,7 @@ def test_box_behind_every_camera(sphere_views):
 
 
 def test_resolution_too_large_is_refused_with_the_number(sphere_views):
-    with pytest.raises(vr.InputError, match=r"needs a 4096x4096x4096 grid, about [\d.]+ TB"):
+    with pytest.raises(vr.InputError, match=r"needs a 4096x4096x4096 grid and up to [\d.]+ [GT]B of memory"):
         vr.reconstruct(sphere_views, resolution=4096, device=HOST)
 
 
