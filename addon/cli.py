@@ -87,8 +87,7 @@ def run(argv) -> int:
     try:
         if args.import_colmap:
             scene_io.import_colmap(scene, args.import_colmap)
-        options = options_of(scene, args)
-        scene_io.run_options(options, [])  # unknown or invalid options: refused before any work
+        options = options_of(scene, args)  # checked, with the cameras, before any pixel is read
         result = scene_io.solve_scene(scene, options)
     except vr.InputError as exc:
         print(f"volrecon: error: {exc}", file=sys.stderr)

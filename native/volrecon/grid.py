@@ -72,7 +72,8 @@ def _format_bytes(n: float) -> str:
     return f"{n:.1f} PB"
 
 
-def make_grid(box_to_world: np.ndarray, resolution: int, *, memory_limit: int | None = None) -> Grid:
+def make_grid(box_to_world: np.ndarray, resolution: int, *, memory_limit: int | None = None,
+              check_memory: bool = True) -> Grid:
     """Lay a grid of cube voxels with ``resolution`` voxels along the box's longest axis.
 
     Parameters
@@ -83,6 +84,9 @@ def make_grid(box_to_world: np.ndarray, resolution: int, *, memory_limit: int | 
         Voxels along the longest box axis.
     memory_limit : int, optional
         Bytes the run may take; the default is the host memory available now.
+    check_memory : bool
+        Refuse a grid of more than ``memory_limit`` at the visual hull's bytes per voxel; False
+        when the caller checks a method's own cost (:func:`volrecon.plan_run`).
 
     Raises
     ------
@@ -102,7 +106,7 @@ def make_grid(box_to_world: np.ndarray, resolution: int, *, memory_limit: int | 
         return size, dims, float(np.prod(dims, dtype=np.float64)) * BYTES_PER_VOXEL
 
     voxel_size, shape, need = layout(resolution)
-    limit = available_host_memory() if memory_limit is None else int(memory_limit)
+    limit = (available_host_memory() if memory_limit is None else int(memory_limit)) if check_memory else need
     if need > limit:
         fits = max(1, int(resolution * (limit / need) ** (1.0 / 3.0)) + 1)
         while fits > 1 and layout(fits)[2] > limit:

@@ -243,6 +243,7 @@ class HullField:
     field: np.ndarray
     occupancy: np.ndarray
     stats: dict
+    near_depth: np.ndarray | None = None  # per view, the grid's nearest positive depth
 
 
 def _fill_pyramid_on_host(views: ViewSet, pyr: Pyramid, levels: np.ndarray) -> None:
@@ -349,7 +350,7 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
         "edge_views_mean": float(np.unpackbits(edge_views.numpy()[finest >= 2].view(np.uint8), axis=1).sum(axis=1).mean())
         if np.any(finest >= 2) else 0.0,
     }
-    return HullField(field=field, occupancy=occupancy, stats=stats)
+    return HullField(field=field, occupancy=occupancy, stats=stats, near_depth=near)
 
 
 # ---------------------------------------------------------------- plain reference

@@ -138,10 +138,6 @@ class MethodOptions:
     def _check(self) -> None:
         """Rules that join several fields (none by default)."""
 
-    def validated(self):
-        """The options themselves: they were checked when they were made."""
-        return self
-
     @classmethod
     def specs(cls) -> list[tuple[str, Any, dict]]:
         """(name, default, metadata) of every option, in declaration order."""

@@ -82,7 +82,7 @@ def memory_estimate(method, cameras: CameraSet, resolution: int, options=None, *
     resolution, when the visual hull fills ``fill`` of the box (1: the most it can cost)."""
     m = get_method(method)
     options = m.Options() if options is None else options
-    grid = make_grid(cameras.box_to_world, resolution, memory_limit=1 << 62)
+    grid = make_grid(cameras.box_to_world, resolution, check_memory=False)
     return _estimate(m, RunPlan(cameras=cameras, grid=grid), options, device_is_cuda, fill)
 
 
@@ -116,7 +116,7 @@ def plan_run(cameras: CameraSet, method="visual_hull", resolution: int = 128, op
     m = get_method(method)
     options = m.Options() if options is None else options
     hull.check_cameras_outside_box(cameras)
-    grid = make_grid(cameras.box_to_world, resolution, memory_limit=1 << 62)  # the method's own check follows
+    grid = make_grid(cameras.box_to_world, resolution, check_memory=False)  # the method's own check follows
     plan = RunPlan(cameras=cameras, grid=grid)
     hull.check_box_in_view(cameras, grid)
     m.check(plan, options)
@@ -130,7 +130,7 @@ def plan_run(cameras: CameraSet, method="visual_hull", resolution: int = 128, op
 def _too_large(m, cameras, grid, resolution, options, need, limit) -> str:
     """The refusal of a grid too large for ``m``, naming the largest resolution that fits it."""
     def fits(r):
-        g = make_grid(cameras.box_to_world, r, memory_limit=1 << 62)
+        g = make_grid(cameras.box_to_world, r, check_memory=False)
         return _estimate(m, RunPlan(cameras=cameras, grid=g), options, False, 1.0).host <= limit
 
     lo, hi = 1, int(resolution)  # fits(lo) is assumed, fits(hi) is false
@@ -186,8 +186,7 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
         raise InputError(f"views must be a volrecon.ViewSet, got {type(views).__name__}")
     m = get_method(method)
     options = method_options(m, options, **method_keywords)
-    rho_given = getattr(options, "rho", None) is not None
-    if m.needs_photos and views.images is None and not rho_given:
+    if m.needs_photos_for(options) and views.images is None:
         raise InputError(f"method {m.name!r} needs the views' photos: {m.why_photos}; this view set has masks only")
     plan = plan_run(views.cameras, m, resolution, options, memory_limit=memory_limit)
     hull.check_masks_not_all_full(views)
@@ -225,8 +224,7 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
     clock = StageClock(dev, progress, cancel, plan=HULL_STAGES + tuple(m.stages) + FINAL_STAGES)
     solved = hull.visual_hull(views, grid, dev, clock)
     hull_occupied = bool(solved.occupancy.any())
-    ctx = RunContext(views=views, grid=grid, device=dev, clock=clock, hull=solved,
-                     near_depth=hull.check_box_in_view(views, grid))
+    ctx = RunContext(views=views, grid=grid, device=dev, clock=clock, hull=solved, near_depth=solved.near_depth)
     result: MethodResult = m.run(ctx, options)
     with clock.stage("mesh"):
         if result.surface is not None:  # an open surface, as the height-field passes make

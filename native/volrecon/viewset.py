@@ -133,14 +133,15 @@ class ViewSet:
                 images.append(rgb)
         self.K, self.world_to_cam, self.masks, self.images = K, E, masks, images
         self.box_to_world = box_to_world_matrix(self.bbox)
+        self._cameras = CameraSet(K=K, world_to_cam=E, image_sizes=self.image_sizes, box_to_world=self.box_to_world,
+                                  names=self.names)
 
     def __len__(self) -> int:
         return self.K.shape[0]
 
     def box_corners(self) -> np.ndarray:
         """(8, 3) world corners of the reconstruction box."""
-        unit = np.array([[sx, sy, sz, 1.0] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-        return (unit @ self.box_to_world.T)[:, :3]
+        return self._cameras.box_corners()
 
     def with_box(self, bbox) -> "ViewSet":
         """The same views with another reconstruction box (nothing copied, no cache carried over)."""
@@ -158,19 +159,16 @@ class ViewSet:
 
     def projection_matrices(self) -> np.ndarray:
         """(V, 3, 4) pixel projection matrices K [R | t]."""
-        return self.K @ self.world_to_cam[:, :3, :]
+        return self._cameras.projection_matrices()
 
     def camera_centers(self) -> np.ndarray:
         """(V, 3) camera centres in world coordinates."""
-        R = self.world_to_cam[:, :3, :3]
-        t = self.world_to_cam[:, :3, 3]
-        return -np.einsum("vji,vj->vi", R, t)
+        return self._cameras.camera_centers()
 
     @property
     def cameras(self) -> "CameraSet":
         """The pixel-free part of this view set."""
-        return CameraSet(K=self.K, world_to_cam=self.world_to_cam, image_sizes=self.image_sizes,
-                         box_to_world=self.box_to_world, names=self.names)
+        return self._cameras
 
 
 @dataclass(frozen=True)
@@ -189,11 +187,10 @@ class CameraSet:
         """Checked cameras: the same rules as :class:`ViewSet`'s, without masks."""
         K = np.array(K, dtype=np.float64)
         E = np.array(world_to_cam, dtype=np.float64)
-        n = K.shape[0] if K.ndim == 3 else 0
-        sizes = [[int(w), int(h)] for w, h in image_sizes]
-        if len(sizes) != n:
-            raise InputError(f"{len(sizes)} image sizes for {n} views")
         names = _checked_cameras(K, E, names)
+        sizes = [[int(w), int(h)] for w, h in image_sizes]
+        if len(sizes) != len(K):
+            raise InputError(f"{len(sizes)} image sizes for {len(K)} views")
         if any(w <= 0 or h <= 0 for w, h in sizes):
             bad = next(i for i, (w, h) in enumerate(sizes) if w <= 0 or h <= 0)
             raise InputError(f"{_view_name(names, bad)}: its image is {sizes[bad][0]}x{sizes[bad][1]} pixels")

@@ -20,7 +20,7 @@ def _solve(views, resolution, projection, **options):
     occ = hull.visual_hull(views, grid, dev, StageClock(dev)).occupancy
     near = hull.check_box_in_view(views, grid)
     rho = photo.photo_consistency(views, grid, occ, dev, near).rho
-    opts = convex.ConvexOptions(projection=projection, **options).validated()
+    opts = convex.ConvexOptions(projection=projection, **options)
     cons = convex.build_constraints(views, grid, occ, dev, near, options=opts)
     return grid, cons, convex.solve(cons, rho, options=opts)
 

@@ -129,6 +129,10 @@ class Method:
     stages: ClassVar[tuple[str, ...]] = ()  # its own, run between the hull's and the mesh's
     makes_voxels: ClassVar[bool] = False  # its result can carry coloured SurfaceVoxels
 
+    def needs_photos_for(self, options) -> bool:
+        """Whether a run with ``options`` reads the photos (the default: :attr:`needs_photos`)."""
+        return self.needs_photos
+
     def memory(self, plan: RunPlan, options, *, fill: float = 1.0) -> StageMemory:
         """Bytes per stage of a run of ``plan`` with ``options``, for a visual hull that fills
         ``fill`` of the grid (1: an object that fills the box, the most it can cost)."""

@@ -50,6 +50,9 @@ class ConvexFusion(Method):
     why_photos = "its photo-consistency map compares them"
     stages = ("coarse", "photo", "constraints", "optimize")
 
+    def needs_photos_for(self, options) -> bool:
+        return options.rho is None  # a precomputed photo-consistency map stands in for the photos
+
     def memory(self, plan: RunPlan, options, *, fill: float = 1.0) -> StageMemory:
         from ..memory_model import convex_memory
 
@@ -65,7 +68,7 @@ class ConvexFusion(Method):
 
 def _fuse(views, grid, dev, clock, hull_field, options):
     """Photo-consistency, constraints and optimisation on top of the visual hull."""
-    near = visual_hull.check_box_in_view(views, grid)
+    near = hull_field.near_depth
     start, coarse = None, None
     rho = options.rho
     if options.coarse_levels > 0 and rho is None and max(grid.shape) // 2 >= COARSEST_RESOLUTION:

@@ -8,7 +8,6 @@ from __future__ import annotations
 import numpy as np
 
 from ...errors import InputError
-from ...hull import check_box_in_view
 from ...mesh import surface_field
 from ...metrics import reference_depth_error
 from ...photo import photo_consistency
@@ -54,9 +53,8 @@ class GraphCut(Method):
         views, grid, dev, clock, hull = ctx.views, ctx.grid, ctx.device, ctx.clock, ctx.hull
         formulation = formulation_for(views, options)
         if formulation == "volumetric":
-            near = check_box_in_view(views, grid)
             with clock.stage("photo"):
-                pm = photo_consistency(views, grid, hull.occupancy, dev, near)
+                pm = photo_consistency(views, grid, hull.occupancy, dev, ctx.near_depth)
             with clock.stage("cut"):
                 occupancy, report = volumetric_cut(pm.rho, hull.occupancy, options=options, device=dev, clock=clock)
             return MethodResult(field=surface_field(occupancy, hull.field), occupancy=occupancy,

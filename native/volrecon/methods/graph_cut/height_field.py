@@ -478,7 +478,6 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
 
     if views.images is None:
         raise InputError("graph_cut needs the views' photos: its consistency compares their colours")
-    options = options.validated()
     dv = upload_views(views, device)
     occluded = np.zeros(int(np.sum(dv.sizes[:, 0].astype(np.int64) * dv.sizes[:, 1])), np.uint8)
     columns = layout.shape[0] * layout.shape[1]
