@@ -25,9 +25,15 @@ def _bench(args) -> int:
     size = tuple(int(x) for x in args.size.lower().split("x"))
     resolutions = [int(r) for r in args.resolutions.split(",")]
     if args.method == "memory":
-        from .memory import run_memory
+        from . import memory
 
-        records = run_memory(devices=devices)
+        records = memory.run_memory(devices=devices, cases=memory.FIT_CASES if args.fit else None)
+        if args.fit:
+            memory.fit([r for r in records if r["device"] == "cpu"], "host")
+            cuda = [r for r in records if r["device"] != "cpu"]
+            if cuda:
+                memory.fit(cuda, "host")
+                memory.fit(cuda, "device")
     elif args.method == "visual_hull":
         records = suites.run(devices=devices, resolutions=resolutions, views=args.views, size=size,
                             scene=args.scene or "sphere", repeats=args.repeats, baselines=not args.no_baselines)
@@ -69,6 +75,8 @@ def main(argv=None) -> int:
     b.add_argument("--cube", action="store_true",
                    help="space_carving: grow the box to a cube, so --resolutions N lays N^3 voxels")
     b.add_argument("--threshold", type=float, default=None, help="space_carving: the colour threshold")
+    b.add_argument("--fit", action="store_true",
+                   help="memory: run the fitting cases and print the memory model's coefficients")
     b.add_argument("--repeats", type=int, default=5)
     b.add_argument("--no-baselines", action="store_true")
     args = b.parse_args(argv)

@@ -43,6 +43,17 @@ elif [ "${1:-bench}" = carving ]; then
     timeout 120 python3 -m bench --method space_carving --device cuda:0 --resolutions 368 --views 16 \
         --size 640x480 --threshold "$th" --json "$OUT/bench_carving_368_$th.json" 2>&1 | quiet
   done
+elif [ "${1:-bench}" = memory ]; then
+  # Memory: the fitting runs (host and GPU per stage), then the checking runs against the model.
+  nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/card.txt"
+  if [ -z "${MEMORY_CHECK_ONLY:-}" ]; then
+    timeout "${FIT_SECONDS:-420}" python3 -m bench --method memory --fit --device cuda:0 \
+        --json "$OUT/memory_fit_gpu.json" 2>&1 | quiet | tee "$OUT/memory_fit_gpu.log"
+  fi
+  if [ -z "${MEMORY_FIT_ONLY:-}" ]; then
+    timeout "${CHECK_SECONDS:-200}" python3 -m bench --method memory --device cuda:0 \
+        --json "$OUT/memory_gpu.json" 2>&1 | quiet | tee "$OUT/memory_gpu.log"
+  fi
 elif [ "${1:-bench}" = graphcut ]; then
   # Graph cut: max-flow, graph and pipeline tests on CUDA, the relief's depth error, the camera study,
   # both engines on one ~8 M-voxel relief graph, the cup through the volumetric graph.

@@ -17,7 +17,7 @@ from . import hull, mesh, metrics
 from .device import cuda_devices, free_memory, is_out_of_memory, resolve_device
 from .errors import InputError
 from .grid import _format_bytes, available_host_memory, make_grid
-from .methods import MethodResult, RunContext, RunPlan, get_method, methods
+from .methods import MethodResult, RunContext, RunPlan, get_method, memory_model, methods
 from .methods.base import MemoryEstimate
 from .timing import StageClock, device_peak_bytes, host_peak_bytes
 from .viewset import CameraSet, ViewSet
@@ -87,9 +87,8 @@ def memory_estimate(method, cameras: CameraSet, resolution: int, options=None, *
 
 
 def _estimate(m, plan: RunPlan, options, device_is_cuda: bool, fill: float) -> MemoryEstimate:
-    from .methods.memory_model import pipeline_memory
-
-    return pipeline_memory(plan, fill).merge(m.memory(plan, options, fill=fill)).estimate(device_is_cuda)
+    stages = memory_model.stages("pipeline", plan, fill).merge(m.memory(plan, options, fill=fill))
+    return stages.estimate(device_is_cuda)
 
 
 def plan_run(cameras: CameraSet, method="visual_hull", resolution: int = 128, options=None, *,

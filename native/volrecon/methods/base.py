@@ -46,33 +46,34 @@ class MemoryEstimate:
     host: int
     device: int = 0
 
-    def on(self, device_is_cuda: bool) -> "MemoryEstimate":
-        return self if device_is_cuda else MemoryEstimate(host=self.host + self.device, device=0)
-
 
 @dataclass
 class StageMemory:
-    """Peak bytes above the run's start, per stage, on the host and on the GPU. Where the
-    pipeline and a method both give a stage, the larger counts; the run's peak is the largest."""
+    """Peak bytes above the run's start, per stage: of a run on the CPU (``cpu``, the device's
+    arrays included), and of a run on a GPU, on the host (``gpu_host``) and on the GPU
+    (``gpu_device``). Where the pipeline and a method both give a stage, the larger counts; the
+    run's peak is the largest stage."""
 
-    host: dict = field(default_factory=dict)
-    device: dict = field(default_factory=dict)
+    cpu: dict = field(default_factory=dict)
+    gpu_host: dict = field(default_factory=dict)
+    gpu_device: dict = field(default_factory=dict)
 
-    def add(self, stage: str, *, host: float = 0.0, device: float = 0.0) -> "StageMemory":
-        self.host[stage] = max(self.host.get(stage, 0.0), float(host))
-        self.device[stage] = max(self.device.get(stage, 0.0), float(device))
+    def add(self, stage: str, *, cpu: float = 0.0, gpu_host: float = 0.0, gpu_device: float = 0.0) -> "StageMemory":
+        for table, value in ((self.cpu, cpu), (self.gpu_host, gpu_host), (self.gpu_device, gpu_device)):
+            table[stage] = max(table.get(stage, 0.0), float(value))
         return self
 
     def merge(self, other: "StageMemory") -> "StageMemory":
-        for s in set(other.host) | set(other.device):
-            self.add(s, host=other.host.get(s, 0.0), device=other.device.get(s, 0.0))
+        for s in set(other.cpu) | set(other.gpu_host) | set(other.gpu_device):
+            self.add(s, cpu=other.cpu.get(s, 0.0), gpu_host=other.gpu_host.get(s, 0.0),
+                     gpu_device=other.gpu_device.get(s, 0.0))
         return self
 
     def estimate(self, device_is_cuda: bool) -> MemoryEstimate:
-        host = max(self.host.values(), default=0.0)
         if not device_is_cuda:
-            return MemoryEstimate(host=int(host), device=0)
-        return MemoryEstimate(host=int(host), device=int(max(self.device.values(), default=0.0)))
+            return MemoryEstimate(host=int(max(self.cpu.values(), default=0.0)), device=0)
+        return MemoryEstimate(host=int(max(self.gpu_host.values(), default=0.0)),
+                              device=int(max(self.gpu_device.values(), default=0.0)))
 
 
 @dataclass

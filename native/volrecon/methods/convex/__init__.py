@@ -13,6 +13,7 @@ from ...errors import InputError
 from ...grid import make_grid
 from ...photo import PhotoOptions, photo_consistency
 from ...timing import StageClock
+from .. import memory_model
 from ..base import Method, MethodResult, RunContext, RunPlan, StageMemory, option
 from .solver import ConvexOptions, build_constraints, resample, solve
 
@@ -54,9 +55,7 @@ class ConvexFusion(Method):
         return options.rho is None  # a precomputed photo-consistency map stands in for the photos
 
     def memory(self, plan: RunPlan, options, *, fill: float = 1.0) -> StageMemory:
-        from ..memory_model import convex_memory
-
-        return convex_memory(plan, options, fill)
+        return memory_model.stages("convex", plan, fill)
 
     def run(self, ctx: RunContext, options) -> MethodResult:
         if options.rho is not None and options.rho.shape != tuple(ctx.grid.shape):

@@ -11,6 +11,7 @@ from ...errors import InputError
 from ...mesh import surface_field
 from ...metrics import reference_depth_error
 from ...photo import photo_consistency
+from .. import memory_model
 from ..base import Method, MethodResult, RunContext, RunPlan, StageMemory
 from .height_field import (GraphCutOptions, height_field_surfaces, occupancy_behind, separating_frame,
                            surface_layout)
@@ -45,9 +46,10 @@ class GraphCut(Method):
         return surface_layout(plan.cameras, max(plan.grid.shape), reference=options.reference_cameras).shape
 
     def memory(self, plan: RunPlan, options, *, fill: float = 1.0) -> StageMemory:
-        from ..memory_model import graph_cut_memory
-
-        return graph_cut_memory(plan, options, fill, self.layout_shape(plan, options))
+        layout = self.layout_shape(plan, options)
+        if layout is None:
+            return memory_model.stages("graph_cut_volumetric", plan, fill)
+        return memory_model.stages("graph_cut_height_field", plan, fill, layout)
 
     def run(self, ctx: RunContext, options) -> MethodResult:
         views, grid, dev, clock, hull = ctx.views, ctx.grid, ctx.device, ctx.clock, ctx.hull

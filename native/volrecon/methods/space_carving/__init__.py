@@ -6,6 +6,7 @@ import numpy as np
 
 from ...mesh import surface_field
 from ...metrics import reprojection_colour_error
+from .. import memory_model
 from ..base import Method, MethodResult, RunContext, RunPlan, StageMemory, SurfaceVoxels
 from .carving import CarvingOptions, carve, colours_at, surface_voxels
 
@@ -21,9 +22,7 @@ class SpaceCarving(Method):
     makes_voxels = True
 
     def memory(self, plan: RunPlan, options, *, fill: float = 1.0) -> StageMemory:
-        from ..memory_model import space_carving_memory
-
-        return space_carving_memory(plan, options, fill)
+        return memory_model.stages("space_carving", plan, fill)
 
     def run(self, ctx: RunContext, options) -> MethodResult:
         grid, clock, hull = ctx.grid, ctx.clock, ctx.hull
