@@ -133,7 +133,8 @@ def coverage_levels(views: ViewSet, grid: Grid, near_depth: np.ndarray) -> np.nd
 class Pyramid:
     """Per-view coverage texels and the summed-area table of their counts, on the device."""
 
-    cams: object  # wp.array of kernels.hull.HullView
+    cams: object  # wp.array of kernels.common.Camera (the view set's)
+    covers: object  # wp.array of kernels.hull.HullCoverage
     coverage: object
     table: object
 
@@ -177,19 +178,14 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray, *, times:
     table_counts = (cov_dims[:, 0] + 1) * (cov_dims[:, 1] + 1)
     cov_offset = np.concatenate([[0], np.cumsum(cov_counts)[:-1]])
     table_offset = np.concatenate([[0], np.cumsum(table_counts)[:-1]])
-    proj = np.zeros((len(views), 4, 4), np.float32)
-    proj[:, :3] = views.projection_matrices()
-    focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1])
     # One structured array and one copy: building Warp structs field by field costs ~1 ms.
-    cams = np.zeros(len(views), dtype=np.dtype(k.HullView.numpy_dtype()))
-    cams["proj"] = proj
-    cams["width"], cams["height"] = dv.sizes[:, 0], dv.sizes[:, 1]
-    cams["focal"] = focal
-    cams["level"] = levels
-    cams["cov_offset"], cams["cov_w"], cams["cov_h"] = cov_offset, cov_dims[:, 0], cov_dims[:, 1]
-    cams["table_offset"] = table_offset
+    covers = np.zeros(len(views), dtype=np.dtype(k.HullCoverage.numpy_dtype()))
+    covers["level"] = levels
+    covers["cov_offset"], covers["cov_w"], covers["cov_h"] = cov_offset, cov_dims[:, 0], cov_dims[:, 1]
+    covers["table_offset"] = table_offset
     pyr = Pyramid(
-        cams=wp.array(cams, dtype=k.HullView, device=dev),
+        cams=dv.cameras,
+        covers=wp.array(covers, dtype=k.HullCoverage, device=dev),
         coverage=wp.empty(int(cov_counts.sum()), dtype=wp.float32, device=dev),
         table=wp.empty(int(table_counts.sum()), dtype=wp.int32, device=dev),
     )
@@ -210,17 +206,17 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray, *, times:
     step = times or _untimed
     with step("count_blocks"):
         launch_slabs(k.count_blocks, (V, widest), dv.device,
-                     lambda v0: [v0, dv.masks, dv.mask_offset, pyr.cams, counts])
+                     lambda v0: [v0, dv.masks, pyr.cams, pyr.covers, counts])
     # The table from two device-wide scans: rows of every view in one, then columns in another.
     with step("scan_rows"):
         wp.utils.array_scan(counts, scanned, inclusive=True)
-        launch_slabs(k.row_sums_transposed, (V, widest), dv.device, lambda v0: [v0, pyr.cams, scanned, counts])
+        launch_slabs(k.row_sums_transposed, (V, widest), dv.device, lambda v0: [v0, pyr.covers, scanned, counts])
     with step("scan_columns"):
         wp.utils.array_scan(counts, scanned, inclusive=True)
-        launch_slabs(k.table_from_columns, (V, widest), dv.device, lambda v0: [v0, pyr.cams, scanned, pyr.table])
+        launch_slabs(k.table_from_columns, (V, widest), dv.device, lambda v0: [v0, pyr.covers, scanned, pyr.table])
     with step("coverage"):
         launch_slabs(k.coverage_from_table, (V, widest), dv.device,
-                     lambda v0: [v0, pyr.cams, pyr.table, pyr.coverage])
+                     lambda v0: [v0, pyr.covers, pyr.table, pyr.coverage])
     return pyr
 
 
@@ -248,14 +244,14 @@ class HullField:
 
 def _fill_pyramid_on_host(views: ViewSet, pyr: Pyramid, levels: np.ndarray) -> None:
     """The CPU twin of the prepare kernels, written into the same flat layout."""
-    cams = pyr.cams.numpy()
+    covers = pyr.covers.numpy()
     coverage = pyr.coverage.numpy()
     table = pyr.table.numpy()
 
     def one(v):
         blocks = reference_blocks(views.masks[v], int(levels[v]))
         h, w = blocks.shape
-        c0, t0 = cams["cov_offset"][v], cams["table_offset"][v]
+        c0, t0 = covers["cov_offset"][v], covers["table_offset"][v]
         coverage[c0:c0 + h * w] = reference_coverage(None, int(levels[v]), blocks).ravel()
         table[t0:t0 + (h + 1) * (w + 1)] = reference_table(blocks).ravel()
 
@@ -290,7 +286,7 @@ def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = Fals
     shape = grid.shape
     g2w = warp_mat44(grid.grid_to_world)
     field = wp.empty(shape, dtype=wp.float32, device=dev)
-    view_args = [dv.num_views, pyr.cams, pyr.coverage]
+    view_args = [dv.num_views, pyr.cams, pyr.covers, pyr.coverage]
     words = (dv.num_views + 31) // 32
     if brute_force:
         no_views = wp.zeros((1, words), dtype=wp.uint32, device=dev)
@@ -307,7 +303,7 @@ def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = Fals
         with step(f"classify_{sizes[level]}"):
             wp.launch(k.classify_cells, dim=tuple(int(x) for x in level_shape[level]), device=dev,
                       inputs=[level, cell_size, level_offset_d, level_shape_d, status, wp.vec3i(*shape), g2w,
-                              dv.num_views, pyr.cams, pyr.table, finest, edge_views])
+                              dv.num_views, pyr.cams, pyr.covers, pyr.table, finest, edge_views])
     occupancy = wp.empty(shape, dtype=wp.uint8, device=dev)
     with step("finalize"):
         launch_slabs(k.finalize_field, shape, dv.device,

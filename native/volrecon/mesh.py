@@ -59,11 +59,6 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
 
 
-def _pixel_offsets(sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    counts = sizes[:, 0].astype(np.int64) * sizes[:, 1]
-    return np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64), counts
-
-
 def depth_buffers(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, device: Device,
                   *, keep_on_device: bool = False):
     """Per view, the (H, W) depth of the nearest mesh surface (inf where the mesh is absent).
@@ -74,27 +69,14 @@ def depth_buffers(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, devic
     from .kernels import raster
 
     dv = upload_views(views, device)
-    offsets, counts = _pixel_offsets(dv.sizes)
-    depth = wp.full(int(counts.sum()), np.inf, dtype=wp.float32, device=device.name)
+    depth = wp.full(dv.num_pixels, np.inf, dtype=wp.float32, device=device.name)
     if len(faces):
-        offsets_d = wp.array(offsets, dtype=wp.int64, device=device.name)
         verts_d = wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=device.name)
         faces_d = wp.array(np.asarray(faces, np.int32), dtype=wp.int32, device=device.name)
         launch_slabs(raster.rasterize_depth, (len(views), len(faces)), device,
-                     lambda v0: [v0, dv.proj, dv.image_size, offsets_d, verts_d, faces_d, depth])
-    flat = depth.numpy()
-    maps = [flat[o:o + n].reshape(h, w) for o, n, (w, h) in zip(offsets, counts, dv.sizes)]
+                     lambda v0: [v0, dv.cameras, verts_d, faces_d, depth])
+    maps = dv.per_pixel(depth.numpy())
     return (maps, depth) if keep_on_device else maps
-
-
-def _device_images(views: ViewSet, device: Device):
-    """All photos as one flat array of RGB on ``device`` (cached per view set)."""
-    key = ("device_images", device.name)
-    if key not in views._cache:
-        wp = warp()
-        flat = np.concatenate([im.reshape(-1, 3) for im in views.images]).astype(np.float32, copy=False)
-        views._cache[key] = wp.array(flat, dtype=wp.vec3, device=device.name)
-    return views._cache[key]
 
 
 def vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depth, device: Device,
@@ -111,11 +93,8 @@ def vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depth
     from .kernels import raster
 
     dv = upload_views(views, device)
-    offsets, _ = _pixel_offsets(dv.sizes)
     dev = device.name
-    args = [len(views), dv.proj, dv.image_size,
-            wp.array(views.camera_centers().astype(np.float32), dtype=wp.vec3, device=dev), depth,
-            wp.array(offsets, dtype=wp.int64, device=dev), _device_images(views, device),
+    args = [len(views), dv.cameras, depth, dv.images,
             wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=dev),
             wp.array(vertex_normals(vertices, faces).astype(np.float32), dtype=wp.vec3, device=dev),
             float(depth_tolerance)]

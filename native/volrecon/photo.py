@@ -26,6 +26,7 @@ from .errors import InputError
 from .grid import Grid
 from .hull import pixels_per_voxel
 from .options import MethodOptions, option
+from .resident import upload_views
 from .sampling import bilinear
 from .viewset import BACKGROUND, ViewSet
 
@@ -79,7 +80,7 @@ class PhotoOptions(MethodOptions):
 class RayPlan:
     """Host description of every ray: per-view pinholes, strides, neighbours, warps."""
 
-    cams: np.ndarray  # structured copy of the RefView fields (host side)
+    cams: dict  # per-view pinhole and ray fields (host side; the numpy reference reads them)
     strides: np.ndarray  # (V,)
     rays_shape: np.ndarray  # (V, 2) rays_w, rays_h
     segment_offset: np.ndarray  # (V,)
@@ -195,30 +196,20 @@ def plan_rays(views: ViewSet, grid: Grid, near_depth: np.ndarray, options: Photo
                    vote_index=np.concatenate(vote_index), grey=grey)
 
 
-def _device_cams(plan: RayPlan, device: Device):
+def _device_rays(plan: RayPlan, device: Device):
+    """Each view's rays (stride, ray grid, segment offset, patch step) as the kernels read them,
+    beside the view set's Camera array."""
     wp = warp()
-    from .kernels.photo import RefView
+    from .kernels.photo import RayView
 
     c = plan.cams
-    out = []
-    for v in range(len(c["stride"])):
-        cam = RefView()
-        cam.centre = wp.vec3(*c["centre"][v].astype(np.float32).tolist())
-        cam.cam_to_world_rays = wp.mat33(*c["rays"][v].astype(np.float32).ravel().tolist())
-        cam.width = int(c["width"][v])
-        cam.height = int(c["height"][v])
-        cam.grey_offset = wp.int64(int(c["grey_offset"][v]))
-        cam.stride = int(c["stride"][v])
-        cam.rays_w = int(c["rays_w"][v])
-        cam.rays_h = int(c["rays_h"][v])
-        cam.segment_offset = int(c["segment_offset"][v])
-        cam.focal = float(c["focal"][v])
-        cam.patch_step = int(c["patch_step"][v])
-        out.append(cam)
-    return wp.array(out, dtype=RefView, device=device.name)
+    rays = np.zeros(len(c["stride"]), dtype=np.dtype(RayView.numpy_dtype()))
+    for name in ("stride", "rays_w", "rays_h", "segment_offset", "patch_step"):
+        rays[name] = c[name]
+    return wp.array(rays, dtype=RayView, device=device.name)
 
 
-def ray_segments(plan: RayPlan, grid: Grid, occ_d, cams, device: Device):
+def ray_segments(plan: RayPlan, grid: Grid, occ_d, cams, rays, device: Device):
     """Device (z_in, z_out) of the first hull segment for every block of every view."""
     wp = warp()
     from .kernels import photo as k
@@ -228,7 +219,7 @@ def ray_segments(plan: RayPlan, grid: Grid, occ_d, cams, device: Device):
     seg_view = np.repeat(np.arange(len(per_view), dtype=np.int32), per_view)
     seg_index = np.concatenate([np.arange(n, dtype=np.int32) for n in per_view])
     segments = wp.empty(len(seg_view), dtype=wp.vec2, device=dev)
-    args = [cams, wp.array(seg_view, dtype=wp.int32, device=dev), wp.array(seg_index, dtype=wp.int32, device=dev)]
+    args = [cams, rays, wp.array(seg_view, dtype=wp.int32, device=dev), wp.array(seg_index, dtype=wp.int32, device=dev)]
     tail = [occ_d, warp_mat44(np.linalg.inv(grid.grid_to_world)), wp.vec3i(*grid.shape), float(grid.voxel_size),
             segments]
     launch_slabs(k.first_segments, (len(seg_view),), device, lambda r0: args + [r0] + tail)
@@ -260,17 +251,17 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
         raise InputError(f"hull occupancy has shape {occ.shape}, the grid {tuple(grid.shape)}")
     plan = plan_rays(views, grid, near_depth, options)
     dev = device.name
-    cams = _device_cams(plan, device)
+    cams, rays = upload_views(views, device).cameras, _device_rays(plan, device)
     occ_d = wp.array(occ, dtype=wp.uint8, device=dev)
     w2g = warp_mat44(np.linalg.inv(grid.grid_to_world))
     dims = wp.vec3i(*grid.shape)
-    segments = ray_segments(plan, grid, occ_d, cams, device)
+    segments = ray_segments(plan, grid, occ_d, cams, rays, device)
     grey_d = wp.array(np.concatenate([g.ravel() for g in plan.grey]), dtype=wp.float32, device=dev)
     num_rays = len(plan.vote_view)
     outs = [wp.zeros(num_rays, dtype=t, device=dev) for t in (wp.float32, wp.float32, wp.vec3, wp.float32)]
     votes = wp.zeros(grid.num_voxels, dtype=wp.int64, device=dev)
     if num_rays:
-        args = [cams, wp.array(plan.vote_view, dtype=wp.int32, device=dev),
+        args = [cams, rays, wp.array(plan.vote_view, dtype=wp.int32, device=dev),
                 wp.array(plan.vote_index, dtype=wp.int32, device=dev)]
         tail = [wp.array(plan.neighbours, dtype=wp.int32, device=dev),
                 wp.array(plan.pair_a.astype(np.float32), dtype=wp.mat33, device=dev),

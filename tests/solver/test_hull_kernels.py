@@ -46,7 +46,7 @@ def test_coverage_and_table_match_numpy(device, seed):
 def _check_pyramid(views, grid, levels, dv, pyr):
     cov = pyr.coverage.numpy()
     table = pyr.table.numpy()
-    cams = pyr.cams.numpy()
+    cams = pyr.covers.numpy()
     for v in range(len(views)):
         ref = hull.reference_coverage(views.masks[v], int(levels[v]))
         h, w = ref.shape

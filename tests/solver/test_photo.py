@@ -6,6 +6,7 @@ import pytest
 from volrecon import photo
 from volrecon.device import resolve_device, warp
 from volrecon.errors import InputError
+from volrecon.resident import upload_views
 from volrecon.synthetic import scene_sdf_np
 
 from ..conftest import HOST
@@ -23,7 +24,8 @@ def test_segments_match_numpy(device, cup_small):
     plan = photo.plan_rays(views, grid, near, photo.PhotoOptions())
     wp = warp()
     occ_d = wp.array(occupancy.astype(np.uint8), dtype=wp.uint8, device=dev.name)
-    got = photo.ray_segments(plan, grid, occ_d, photo._device_cams(plan, dev), dev).numpy()
+    cams = upload_views(views, dev).cameras
+    got = photo.ray_segments(plan, grid, occ_d, cams, photo._device_rays(plan, dev), dev).numpy()
     z_in, z_out = photo.reference_segments(plan, grid, occupancy)
     hit = z_in < z_out
     assert hit.sum() > 1000 and (~hit).sum() > 1000  # rays that meet the hull and rays that miss it

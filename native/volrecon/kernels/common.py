@@ -1,4 +1,5 @@
-"""Warp helpers that several stages share: projecting through a 3x4 matrix, bilinear sampling."""
+"""What several stages share: the one camera struct every kernel reads a view through, projecting
+through it, bilinear sampling, and fixed-point sums."""
 
 from typing import Any
 
@@ -7,12 +8,27 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.struct
+class Camera:
+    """One view on the device: every stage reads the views through an array of these, uploaded
+    once per view set (``volrecon.resident``); a stage's own per-view data sits beside it."""
+
+    proj: wp.mat44  # rows 0-2: K [R | t]; row 3 (0, 0, 0, 1)
+    rays: wp.mat33  # R^T K^-1: world direction of pixel (u, y) per unit depth
+    centre: wp.vec3  # in world coordinates
+    focal: float  # sqrt(fx fy), pixels
+    width: int
+    height: int
+    pixel_offset: wp.int64  # the view's first pixel in the flat per-pixel arrays (masks, photos, depth)
+
+
 @wp.func
-def project_row_major(proj: wp.array2d(dtype=wp.float32), v: int, p: wp.vec3):
-    """(x, y, z) of point ``p`` through view ``v``'s K [R | t], stored as 12 row-major floats."""
-    x = proj[v, 0] * p[0] + proj[v, 1] * p[1] + proj[v, 2] * p[2] + proj[v, 3]
-    y = proj[v, 4] * p[0] + proj[v, 5] * p[1] + proj[v, 6] * p[2] + proj[v, 7]
-    z = proj[v, 8] * p[0] + proj[v, 9] * p[1] + proj[v, 10] * p[2] + proj[v, 11]
+def project(cam: Camera, p: wp.vec3):
+    """(x, y, z) of world point ``p`` through the view's K [R | t]: pixel (x / z, y / z)."""
+    m = cam.proj
+    x = m[0, 0] * p[0] + m[0, 1] * p[1] + m[0, 2] * p[2] + m[0, 3]
+    y = m[1, 0] * p[0] + m[1, 1] * p[1] + m[1, 2] * p[2] + m[1, 3]
+    z = m[2, 0] * p[0] + m[2, 1] * p[1] + m[2, 2] * p[2] + m[2, 3]
     return wp.vec3(x, y, z)
 
 

@@ -16,7 +16,7 @@ sees a smooth surface.
 """
 
 import warp as wp
-from .common import bilerp
+from .common import Camera, bilerp
 
 wp.set_module_options({"enable_backward": False})
 
@@ -31,13 +31,10 @@ MIXED_SEEN = wp.constant(3)
 
 
 @wp.struct
-class HullView:
-    """One view as the hull kernels read it, in a single load."""
+class HullCoverage:
+    """A view's coverage texels and summed-area table as the hull kernels read them (its camera
+    is the view set's Camera)."""
 
-    proj: wp.mat44  # rows 0-2: K [R | t]; row 3 unused
-    width: int
-    height: int
-    focal: float
     level: int  # coverage boxes are 2^level pixels wide, laid every 2^(level-1) pixels
     cov_offset: int
     cov_w: int  # blocks of 2^(level-1) pixels across; as many coverage texels
@@ -51,38 +48,38 @@ def grid_point(g2w: wp.mat44, gx: float, gy: float, gz: float):
 
 
 @wp.func
-def project_view(cam: HullView, p: wp.vec3):
+def project_view(cam: Camera, p: wp.vec3):
     q = cam.proj * wp.vec4(p[0], p[1], p[2], 1.0)
     return wp.vec3(q[0], q[1], q[2])
 
 
 @wp.func
-def table_sum(table: wp.array(dtype=wp.int32), cam: HullView, a0: int, b0: int, a1: int, b1: int):
+def table_sum(table: wp.array(dtype=wp.int32), cover: HullCoverage, a0: int, b0: int, a1: int, b1: int):
     """Non-background pixels in blocks [a0, a1) x [b0, b1), from the view's summed-area table."""
-    base = cam.table_offset
-    stride = cam.cov_w + 1
+    base = cover.table_offset
+    stride = cover.cov_w + 1
     return (table[base + b1 * stride + a1] - table[base + b0 * stride + a1]
             - table[base + b1 * stride + a0] + table[base + b0 * stride + a0])
 
 
 @wp.func
-def count_in_rect(table: wp.array(dtype=wp.int32), cam: HullView, x0: float, y0: float, x1: float, y1: float):
+def count_in_rect(table: wp.array(dtype=wp.int32), cover: HullCoverage, x0: float, y0: float, x1: float, y1: float):
     """Pixels in the blocks under [x0, x1) x [y0, y1): (all of them, the non-background ones)."""
-    scale = float(1 << (cam.level - 1))
-    a0 = wp.clamp(int(wp.floor(x0 / scale)), 0, cam.cov_w)
-    b0 = wp.clamp(int(wp.floor(y0 / scale)), 0, cam.cov_h)
-    a1 = wp.clamp(int(wp.ceil(x1 / scale)), 0, cam.cov_w)
-    b1 = wp.clamp(int(wp.ceil(y1 / scale)), 0, cam.cov_h)
-    s = 1 << (cam.level - 1)
-    return wp.vec2i((a1 - a0) * (b1 - b0) * s * s, table_sum(table, cam, a0, b0, a1, b1))
+    scale = float(1 << (cover.level - 1))
+    a0 = wp.clamp(int(wp.floor(x0 / scale)), 0, cover.cov_w)
+    b0 = wp.clamp(int(wp.floor(y0 / scale)), 0, cover.cov_h)
+    a1 = wp.clamp(int(wp.ceil(x1 / scale)), 0, cover.cov_w)
+    b1 = wp.clamp(int(wp.ceil(y1 / scale)), 0, cover.cov_h)
+    s = 1 << (cover.level - 1)
+    return wp.vec2i((a1 - a0) * (b1 - b0) * s * s, table_sum(table, cover, a0, b0, a1, b1))
 
 
 @wp.func
-def coverage_at(coverage: wp.array(dtype=wp.float32), cam: HullView, u: float, y: float):
+def coverage_at(coverage: wp.array(dtype=wp.float32), cover: HullCoverage, u: float, y: float):
     # Texel j is the box over blocks j and j + 1: its centre is at (j + 1) blocks.
-    block = float(1 << (cam.level - 1))
-    w = cam.cov_w
-    h = cam.cov_h
+    block = float(1 << (cover.level - 1))
+    w = cover.cov_w
+    h = cover.cov_h
     tx = u / block - 1.0
     ty = y / block - 1.0
     fx0 = wp.floor(tx)
@@ -93,7 +90,7 @@ def coverage_at(coverage: wp.array(dtype=wp.float32), cam: HullView, u: float, y
     x1 = wp.clamp(int(fx0) + 1, 0, w - 1)
     y0 = wp.clamp(int(fy0), 0, h - 1)
     y1 = wp.clamp(int(fy0) + 1, 0, h - 1)
-    base = cam.cov_offset
+    base = cover.cov_offset
     c00 = coverage[base + y0 * w + x0]
     c10 = coverage[base + y0 * w + x1]
     c01 = coverage[base + y1 * w + x0]
@@ -105,32 +102,33 @@ def coverage_at(coverage: wp.array(dtype=wp.float32), cam: HullView, u: float, y
 
 
 @wp.func
-def block_of(cam: HullView, t: int):
+def block_of(cover: HullCoverage, t: int):
     """(x, y) of block ``t`` of a view, or (-1, -1) past its last block."""
-    if t >= cam.cov_w * cam.cov_h:
+    if t >= cover.cov_w * cover.cov_h:
         return wp.vec2i(-1, -1)
-    return wp.vec2i(t % cam.cov_w, t / cam.cov_w)
+    return wp.vec2i(t % cover.cov_w, t / cover.cov_w)
 
 
 @wp.kernel
 def count_blocks(
     v_begin: int,
     masks: wp.array(dtype=wp.uint8),
-    mask_offset: wp.array(dtype=wp.int64),
-    cams: wp.array(dtype=HullView),
+    cams: wp.array(dtype=Camera),
+    covers: wp.array(dtype=HullCoverage),
     counts: wp.array(dtype=wp.int32),
 ):
     """Non-background pixels per block, row-major per view."""
     v, t = wp.tid()
     v = v + v_begin
     cam = cams[v]
-    xy = block_of(cam, t)
+    cover = covers[v]
+    xy = block_of(cover, t)
     if xy[0] < 0:
         return
     tx = xy[0]
     ty = xy[1]
-    s = 1 << (cam.level - 1)
-    base = mask_offset[v]
+    s = 1 << (cover.level - 1)
+    base = cam.pixel_offset
     other = int(0)
     for yy in range(ty * s, ty * s + s):
         for xx in range(tx * s, tx * s + s):
@@ -139,7 +137,7 @@ def count_blocks(
                 other += 1
             elif masks[base + wp.int64(yy * cam.width + xx)] != wp.uint8(0):
                 other += 1
-    counts[cam.cov_offset + t] = other
+    counts[cover.cov_offset + t] = other
 
 
 @wp.func
@@ -152,40 +150,40 @@ def run_before(scan: wp.array(dtype=wp.int32), start: int):
 
 
 @wp.kernel
-def row_sums_transposed(v_begin: int, cams: wp.array(dtype=HullView), scanned: wp.array(dtype=wp.int32),
+def row_sums_transposed(v_begin: int, covers: wp.array(dtype=HullCoverage), scanned: wp.array(dtype=wp.int32),
                         out: wp.array(dtype=wp.int32)):
     """Prefix sums along each row (from one scan of all rows), written column-major per view."""
     v, t = wp.tid()
     v = v + v_begin
-    cam = cams[v]
-    w = cam.cov_w
-    h = cam.cov_h
-    xy = block_of(cam, t)
+    cover = covers[v]
+    w = cover.cov_w
+    h = cover.cov_h
+    xy = block_of(cover, t)
     if xy[0] < 0:
         return
     x = xy[0]
     y = xy[1]
-    row = cam.cov_offset + y * w
-    out[cam.cov_offset + x * h + y] = scanned[cam.cov_offset + t] - run_before(scanned, row)
+    row = cover.cov_offset + y * w
+    out[cover.cov_offset + x * h + y] = scanned[cover.cov_offset + t] - run_before(scanned, row)
 
 
 @wp.kernel
-def table_from_columns(v_begin: int, cams: wp.array(dtype=HullView), scanned: wp.array(dtype=wp.int32),
+def table_from_columns(v_begin: int, covers: wp.array(dtype=HullCoverage), scanned: wp.array(dtype=wp.int32),
                        table: wp.array(dtype=wp.int32)):
     """Summed-area table (h + 1) x (w + 1), first row and column zero, from one scan of the
     column-major row sums."""
     v, t = wp.tid()
     v = v + v_begin
-    cam = cams[v]
-    w = cam.cov_w
-    h = cam.cov_h
-    xy = block_of(cam, t)
+    cover = covers[v]
+    w = cover.cov_w
+    h = cover.cov_h
+    xy = block_of(cover, t)
     if xy[0] < 0:
         return
     x = xy[0]
     y = xy[1]
-    col = cam.cov_offset + x * h
-    tb = cam.table_offset
+    col = cover.cov_offset + x * h
+    tb = cover.table_offset
     table[tb + (y + 1) * (w + 1) + x + 1] = scanned[col + y] - run_before(scanned, col)
     if x == 0:
         table[tb + (y + 1) * (w + 1)] = 0
@@ -196,25 +194,25 @@ def table_from_columns(v_begin: int, cams: wp.array(dtype=HullView), scanned: wp
 
 
 @wp.kernel
-def coverage_from_table(v_begin: int, cams: wp.array(dtype=HullView), table: wp.array(dtype=wp.int32),
+def coverage_from_table(v_begin: int, covers: wp.array(dtype=HullCoverage), table: wp.array(dtype=wp.int32),
                         coverage: wp.array(dtype=wp.float32)):
     """Coverage of the box over blocks [j, j + 2) per axis; blocks past the edge are unknown."""
     v, t = wp.tid()
     v = v + v_begin
-    cam = cams[v]
-    w = cam.cov_w
-    h = cam.cov_h
-    xy = block_of(cam, t)
+    cover = covers[v]
+    w = cover.cov_w
+    h = cover.cov_h
+    xy = block_of(cover, t)
     if xy[0] < 0:
         return
     tx = xy[0]
     ty = xy[1]
     a1 = wp.min(tx + 2, w)
     b1 = wp.min(ty + 2, h)
-    inside = table_sum(table, cam, tx, ty, a1, b1)
-    s = 1 << (cam.level - 1)
+    inside = table_sum(table, cover, tx, ty, a1, b1)
+    s = 1 << (cover.level - 1)
     missing = 4 - (a1 - tx) * (b1 - ty)
-    coverage[cam.cov_offset + t] = float(inside + missing * s * s) / float(4 * s * s)
+    coverage[cover.cov_offset + t] = float(inside + missing * s * s) / float(4 * s * s)
 
 
 # ---------------------------------------------------------------- classify
@@ -230,7 +228,8 @@ def classify_cells(
     grid_shape: wp.vec3i,
     g2w: wp.mat44,
     num_views: int,
-    cams: wp.array(dtype=HullView),
+    cams: wp.array(dtype=Camera),
+    covers: wp.array(dtype=HullCoverage),
     table: wp.array(dtype=wp.int32),
     finest: int,
     edge_views: wp.array2d(dtype=wp.uint32),
@@ -269,6 +268,7 @@ def classify_cells(
             edge_views[cell, word] = wp.uint32(0)
     for v in range(num_views):
         cam = cams[v]
+        cover = covers[v]
         umin = float(1.0e30)
         vmin = float(1.0e30)
         umax = float(-1.0e30)
@@ -302,8 +302,8 @@ def classify_cells(
         if not behind and not (umax < 0.0 or vmax < 0.0 or umin >= width or vmin >= height):
             whole = umin >= 0.0 and vmin >= 0.0 and umax < width and vmax < height
             # Bilinear coverage at a point reads boxes reaching one box width (2^level px) away.
-            pad = float(1 << cam.level) + 1.0
-            counts = count_in_rect(table, cam, wp.max(umin - pad, 0.0), wp.max(vmin - pad, 0.0),
+            pad = float(1 << cover.level) + 1.0
+            counts = count_in_rect(table, cover, wp.max(umin - pad, 0.0), wp.max(vmin - pad, 0.0),
                                    wp.min(umax + pad, width), wp.min(vmax + pad, height))
             if whole and counts[1] == 0:
                 status[out] = wp.uint8(OUTSIDE)
@@ -330,7 +330,8 @@ def classify_cells(
 
 @wp.func
 def voxel_level_set(g2w: wp.mat44, gx: float, gy: float, gz: float, voxel_size: float, num_views: int,
-                    cams: wp.array(dtype=HullView), coverage: wp.array(dtype=wp.float32),
+                    cams: wp.array(dtype=Camera), covers: wp.array(dtype=HullCoverage),
+                    coverage: wp.array(dtype=wp.float32),
                     edge_views: wp.array2d(dtype=wp.uint32), cell: int, seen_already: bool):
     """Clamped max over views of the per-view level set; with ``cell`` >= 0 only the views
     flagged in ``edge_views[cell]`` (the others give <= -1 there, or see nothing)."""
@@ -350,10 +351,11 @@ def voxel_level_set(g2w: wp.mat44, gx: float, gy: float, gz: float, voxel_size: 
         if u < 0.0 or y < 0.0 or u >= float(cam.width) or y >= float(cam.height):
             continue
         seen = True
-        cov = coverage_at(coverage, cam, u, y)
+        cover = covers[v]
+        cov = coverage_at(coverage, cover, u, y)
         # Scaled to reach +-1 before the ramp saturates, so decided cells (+-1) agree with it;
         # scaling moves no zero crossing.
-        f = (0.5 - cov) * wp.max(float(1 << cam.level) * q[2] / (cam.focal * voxel_size), 2.0)
+        f = (0.5 - cov) * wp.max(float(1 << cover.level) * q[2] / (cam.focal * voxel_size), 2.0)
         best = wp.max(best, f)
         if best >= 1.0:
             break
@@ -373,7 +375,8 @@ def finalize_field(
     g2w: wp.mat44,
     voxel_size: float,
     num_views: int,
-    cams: wp.array(dtype=HullView),
+    cams: wp.array(dtype=Camera),
+    covers: wp.array(dtype=HullCoverage),
     coverage: wp.array(dtype=wp.float32),
     edge_views: wp.array2d(dtype=wp.uint32),
     field: wp.array3d(dtype=wp.float32),
@@ -395,8 +398,8 @@ def finalize_field(
             field[i, j, k] = 1.0
             occupancy[i, j, k] = wp.uint8(0)
             return
-    f = voxel_level_set(g2w, float(i) + 0.5, float(j) + 0.5, float(k) + 0.5, voxel_size, num_views, cams, coverage,
-                        edge_views, cell, st == wp.uint8(MIXED_SEEN))
+    f = voxel_level_set(g2w, float(i) + 0.5, float(j) + 0.5, float(k) + 0.5, voxel_size, num_views, cams, covers,
+                        coverage, edge_views, cell, st == wp.uint8(MIXED_SEEN))
     field[i, j, k] = f
     if f < 0.0:
         occupancy[i, j, k] = wp.uint8(1)
@@ -406,10 +409,11 @@ def finalize_field(
 
 @wp.kernel
 def brute_force_field(i_begin: int, g2w: wp.mat44, voxel_size: float, num_views: int,
-                      cams: wp.array(dtype=HullView), coverage: wp.array(dtype=wp.float32),
-                      no_views: wp.array2d(dtype=wp.uint32), field: wp.array3d(dtype=wp.float32)):
+                      cams: wp.array(dtype=Camera), covers: wp.array(dtype=HullCoverage),
+                      coverage: wp.array(dtype=wp.float32), no_views: wp.array2d(dtype=wp.uint32),
+                      field: wp.array3d(dtype=wp.float32)):
     """Every voxel against every view: the bench's baseline and the classifier's check."""
     i, j, k = wp.tid()
     i = i + i_begin
     field[i, j, k] = voxel_level_set(g2w, float(i) + 0.5, float(j) + 0.5, float(k) + 0.5, voxel_size,
-                                     num_views, cams, coverage, no_views, -1, False)
+                                     num_views, cams, covers, coverage, no_views, -1, False)

@@ -13,7 +13,7 @@ scatter:  votes land in the voxel at the winning depth.
 """
 
 import warp as wp
-from .common import sample_bilinear, to_fixed
+from .common import Camera, sample_bilinear, to_fixed
 
 wp.set_module_options({"enable_backward": False})
 
@@ -25,19 +25,14 @@ PARZEN_SIDE = wp.constant(0.60653066)  # exp(-1/2)
 
 
 @wp.struct
-class RefView:
-    """A view's pinhole as the photo kernels read it: depth z along ray(u, y) from the centre."""
+class RayView:
+    """A view's rays as the photo kernels cast them (its pinhole is its Camera: depth z along
+    ``rays * (u, y, 1)`` from the centre)."""
 
-    centre: wp.vec3
-    cam_to_world_rays: wp.mat33  # R^T K^-1: world direction of pixel (u, y) per unit depth
-    width: int
-    height: int
-    grey_offset: wp.int64
     stride: int  # rays every stride pixels, at the stride block's centre pixel
     rays_w: int
     rays_h: int
     segment_offset: int
-    focal: float
     patch_step: int  # pixels between patch samples, so a patch spans a few voxel footprints
 
 
@@ -45,10 +40,10 @@ class RefView:
 
 
 @wp.func
-def grey_at(grey: wp.array(dtype=wp.float32), cam: RefView, px: int, py: int):
+def grey_at(grey: wp.array(dtype=wp.float32), cam: Camera, px: int, py: int):
     x = wp.clamp(px, 0, cam.width - 1)
     y = wp.clamp(py, 0, cam.height - 1)
-    return grey[cam.grey_offset + wp.int64(y * cam.width + x)]
+    return grey[cam.pixel_offset + wp.int64(y * cam.width + x)]
 
 
 @wp.func
@@ -82,11 +77,11 @@ def occupied_at(occupancy: wp.array3d(dtype=wp.uint8), g: wp.vec3, dims: wp.vec3
 
 
 @wp.func
-def first_segment(occupancy: wp.array3d(dtype=wp.uint8), w2g: wp.mat44, dims: wp.vec3i, cam: RefView,
+def first_segment(occupancy: wp.array3d(dtype=wp.uint8), w2g: wp.mat44, dims: wp.vec3i, cam: Camera,
                   u: float, y: float, step_z: float):
     """(z_in, z_out) of the first run of hull voxels along the ray of pixel (u, y), sampled
     every ``step_z`` of depth at the centres of the steps; z_in >= z_out when the ray misses."""
-    d_world = cam.cam_to_world_rays * wp.vec3(u, y, 1.0)
+    d_world = cam.rays * wp.vec3(u, y, 1.0)
     origin = wp.transform_point(w2g, cam.centre)
     direction = wp.transform_vector(w2g, d_world)
     span = box_entry_exit(origin, direction, dims, 1.0e-6)
@@ -111,12 +106,12 @@ def first_segment(occupancy: wp.array3d(dtype=wp.uint8), w2g: wp.mat44, dims: wp
 
 
 @wp.func
-def ray_pixel(cam: RefView, r: int):
+def ray_pixel(cam: Camera, ray: RayView, r: int):
     """Pixel coordinates of the centre pixel of ray ``r``'s stride block."""
-    bx = r % cam.rays_w
-    by = r / cam.rays_w
-    px = wp.min(bx * cam.stride + cam.stride / 2, cam.width - 1)
-    py = wp.min(by * cam.stride + cam.stride / 2, cam.height - 1)
+    bx = r % ray.rays_w
+    by = r / ray.rays_w
+    px = wp.min(bx * ray.stride + ray.stride / 2, cam.width - 1)
+    py = wp.min(by * ray.stride + ray.stride / 2, cam.height - 1)
     return wp.vec2i(px, py)
 
 
@@ -125,7 +120,8 @@ def ray_pixel(cam: RefView, r: int):
 
 @wp.kernel
 def first_segments(
-    cams: wp.array(dtype=RefView),
+    cams: wp.array(dtype=Camera),
+    ray_views: wp.array(dtype=RayView),
     ray_view: wp.array(dtype=wp.int32),
     ray_index: wp.array(dtype=wp.int32),
     r_begin: int,
@@ -137,18 +133,19 @@ def first_segments(
 ):
     t = wp.tid() + r_begin
     cam = cams[ray_view[t]]
-    pix = ray_pixel(cam, ray_index[t])
+    ray = ray_views[ray_view[t]]
+    pix = ray_pixel(cam, ray, ray_index[t])
     u = float(pix[0]) + 0.5
     y = float(pix[1]) + 0.5
-    step_z = voxel_size / wp.length(cam.cam_to_world_rays * wp.vec3(u, y, 1.0))
-    segments[cam.segment_offset + ray_index[t]] = first_segment(occupancy, w2g, dims, cam, u, y, step_z)
+    step_z = voxel_size / wp.length(cam.rays * wp.vec3(u, y, 1.0))
+    segments[ray.segment_offset + ray_index[t]] = first_segment(occupancy, w2g, dims, cam, u, y, step_z)
 
 
 # ---------------------------------------------------------------- votes
 
 
 @wp.func
-def patch_ncc(grey: wp.array(dtype=wp.float32), ref: RefView, nb: RefView, px: int, py: int, radius: int,
+def patch_ncc(grey: wp.array(dtype=wp.float32), ref: Camera, patch_step: int, nb: Camera, px: int, py: int, radius: int,
               ref_mean: float, ref_var: float, b: wp.vec3, q0: wp.vec3, qx: wp.vec3, qy: wp.vec3, z: float):
     """NCC of the reference patch around (px, py) with its fronto-parallel warp at depth z into
     the neighbour; the neighbour pixel of offset (dx, dy) is the projection b + z (q0 + dx qx + dy qy)."""
@@ -158,12 +155,12 @@ def patch_ncc(grey: wp.array(dtype=wp.float32), ref: RefView, nb: RefView, px: i
     rs = float(0.0)
     for dy in range(-radius, radius + 1):
         for dx in range(-radius, radius + 1):
-            ox = dx * ref.patch_step
-            oy = dy * ref.patch_step
+            ox = dx * patch_step
+            oy = dy * patch_step
             q = b + (q0 + qx * float(ox) + qy * float(oy)) * z
             if q[2] <= 1.0e-9:
                 return NO_SCORE
-            s = sample_bilinear(grey, nb.grey_offset, nb.width, nb.height, q[0] / q[2], q[1] / q[2])
+            s = sample_bilinear(grey, nb.pixel_offset, nb.width, nb.height, q[0] / q[2], q[1] / q[2])
             r = grey_at(grey, ref, px + ox, py + oy)
             n += 1.0
             s1 += s
@@ -178,7 +175,8 @@ def patch_ncc(grey: wp.array(dtype=wp.float32), ref: RefView, nb: RefView, px: i
 
 @wp.kernel
 def vote_rays(
-    cams: wp.array(dtype=RefView),
+    cams: wp.array(dtype=Camera),
+    ray_views: wp.array(dtype=RayView),
     ray_view: wp.array(dtype=wp.int32),
     ray_index: wp.array(dtype=wp.int32),
     r_begin: int,
@@ -202,14 +200,15 @@ def vote_rays(
     t = wp.tid() + r_begin
     v = ray_view[t]
     ref = cams[v]
-    pix = ray_pixel(ref, ray_index[t])
+    ref_ray = ray_views[v]
+    pix = ray_pixel(ref, ref_ray, ray_index[t])
     px = pix[0]
     py = pix[1]
     best_depth[t] = 0.0
     best_score[t] = 0.0
     vote_point[t] = wp.vec3(0.0, 0.0, 0.0)
     vote_weight[t] = 0.0
-    seg = segments[ref.segment_offset + ray_index[t]]
+    seg = segments[ref_ray.segment_offset + ray_index[t]]
     if seg[0] >= seg[1]:
         return
     # The reference patch's statistics, once per ray.
@@ -218,7 +217,7 @@ def vote_rays(
     s2 = float(0.0)
     for dy in range(-radius, radius + 1):
         for dx in range(-radius, radius + 1):
-            r = grey_at(grey, ref, px + dx * ref.patch_step, py + dy * ref.patch_step)
+            r = grey_at(grey, ref, px + dx * ref_ray.patch_step, py + dy * ref_ray.patch_step)
             n += 1.0
             s1 += r
             s2 += r * r
@@ -228,7 +227,7 @@ def vote_rays(
         return
     u = float(px) + 0.5
     y = float(py) + 0.5
-    ray = ref.cam_to_world_rays * wp.vec3(u, y, 1.0)
+    ray = ref.rays * wp.vec3(u, y, 1.0)
     step_z = voxel_size / wp.length(ray)
     origin = wp.transform_point(w2g, ref.centre)
     direction = wp.transform_vector(w2g, ray)
@@ -254,6 +253,7 @@ def vote_rays(
             c = NO_SCORE
             if s < steps:
                 nb = cams[neighbours[v, j]]
+                nb_ray = ray_views[neighbours[v, j]]
                 a = pair_a[v, j]
                 b = pair_b[v, j]
                 q0 = a * wp.vec3(u, y, 1.0)
@@ -264,11 +264,12 @@ def vote_rays(
                     cu = centre[0] / centre[2]
                     cy = centre[1] / centre[2]
                     if cu >= 0.0 and cy >= 0.0 and cu < float(nb.width) and cy < float(nb.height):
-                        bx = wp.min(int(cu) / nb.stride, nb.rays_w - 1)
-                        by = wp.min(int(cy) / nb.stride, nb.rays_h - 1)
-                        exit_z = segments[nb.segment_offset + by * nb.rays_w + bx][1]
+                        bx = wp.min(int(cu) / nb_ray.stride, nb_ray.rays_w - 1)
+                        by = wp.min(int(cy) / nb_ray.stride, nb_ray.rays_h - 1)
+                        exit_z = segments[nb_ray.segment_offset + by * nb_ray.rays_w + bx][1]
                         if centre[2] <= exit_z + visibility_slack:
-                            c = patch_ncc(grey, ref, nb, px, py, radius, ref_mean, ref_var, b, q0, qx, qy, z)
+                            c = patch_ncc(grey, ref, ref_ray.patch_step, nb, px, py, radius, ref_mean, ref_var, b,
+                                          q0, qx, qy, z)
             m = prev1[j]
             if m > ncc_threshold and m > prev2[j] and m >= c:
                 acc_m2 += PARZEN_SIDE * m
@@ -291,7 +292,7 @@ def vote_rays(
     vote_point[t] = origin + direction * z_best
     # About (focal * voxel / z / stride)^2 rays of this view cross a voxel at this depth: each
     # view gives a voxel one vote's worth, as in the per-voxel formulation.
-    per_voxel = ref.focal * voxel_size / (z_best * float(ref.stride))
+    per_voxel = ref.focal * voxel_size / (z_best * float(ref_ray.stride))
     vote_weight[t] = best / wp.max(per_voxel * per_voxel, 1.0)
 
 

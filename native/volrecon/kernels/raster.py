@@ -5,7 +5,7 @@ vertex (for vertex colours).
 """
 
 import warp as wp
-from .common import project_row_major, sample_bilinear
+from .common import Camera, project, sample_bilinear
 
 wp.set_module_options({"enable_backward": False})
 
@@ -18,27 +18,26 @@ def edge(ax: float, ay: float, bx: float, by: float, px: float, py: float):
 @wp.kernel
 def rasterize_depth(
     v_begin: int,
-    proj: wp.array2d(dtype=wp.float32),
-    image_size: wp.array2d(dtype=wp.int32),
-    depth_offset: wp.array(dtype=wp.int64),
+    cams: wp.array(dtype=Camera),
     vertices: wp.array(dtype=wp.vec3),
     faces: wp.array2d(dtype=wp.int32),
     depth: wp.array(dtype=wp.float32),
 ):
     v, f = wp.tid()
     v = v + v_begin
+    cam = cams[v]
     us = wp.vec3()
     ys = wp.vec3()
     zs = wp.vec3()
     for c in range(3):
-        q = project_row_major(proj, v, vertices[faces[f, c]])
+        q = project(cam, vertices[faces[f, c]])
         if q[2] <= 1.0e-6:
             return
         us[c] = q[0] / q[2]
         ys[c] = q[1] / q[2]
         zs[c] = q[2]
-    width = image_size[v, 0]
-    height = image_size[v, 1]
+    width = cam.width
+    height = cam.height
     x0 = wp.max(int(wp.floor(wp.min(us[0], wp.min(us[1], us[2])) - 0.5)), 0)
     x1 = wp.min(int(wp.ceil(wp.max(us[0], wp.max(us[1], us[2])) - 0.5)), width - 1)
     y0 = wp.max(int(wp.floor(wp.min(ys[0], wp.min(ys[1], ys[2])) - 0.5)), 0)
@@ -49,7 +48,7 @@ def rasterize_depth(
     # Closed meshes must cover every pixel inside their silhouette: accept pixel centres on edges.
     tol = -1.0e-6 * wp.abs(area)
     sign = wp.sign(area)
-    base = depth_offset[v]
+    base = cam.pixel_offset
     for py in range(y0, y1 + 1):
         cy = float(py) + 0.5
         for px in range(x0, x1 + 1):
@@ -66,11 +65,8 @@ def rasterize_depth(
 def vertex_colors(
     i_begin: int,
     num_views: int,
-    proj: wp.array2d(dtype=wp.float32),
-    image_size: wp.array2d(dtype=wp.int32),
-    centres: wp.array(dtype=wp.vec3),
+    cams: wp.array(dtype=Camera),
     depth: wp.array(dtype=wp.float32),
-    pixel_offset: wp.array(dtype=wp.int64),
     images: wp.array(dtype=wp.vec3),
     vertices: wp.array(dtype=wp.vec3),
     normals: wp.array(dtype=wp.vec3),
@@ -87,17 +83,18 @@ def vertex_colors(
     fallback = wp.vec3()
     count = float(0.0)
     for v in range(num_views):
-        q = project_row_major(proj, v, p)
+        cam = cams[v]
+        q = project(cam, p)
         z = q[2]
         if z <= 1.0e-9:
             continue
         u = q[0] / z
         yy = q[1] / z
-        w = image_size[v, 0]
-        h = image_size[v, 1]
+        w = cam.width
+        h = cam.height
         if u < 0.0 or yy < 0.0 or u >= float(w) or yy >= float(h):
             continue
-        base = pixel_offset[v]
+        base = cam.pixel_offset
         c = sample_bilinear(images, base, w, h, u, yy)
         fallback = fallback + c
         count = count + 1.0
@@ -109,7 +106,7 @@ def vertex_colors(
         near = wp.min(near, depth[base + wp.int64(py * w + wp.min(px + 1, w - 1))])
         near = wp.min(near, depth[base + wp.int64(wp.max(py - 1, 0) * w + px)])
         near = wp.min(near, depth[base + wp.int64(wp.min(py + 1, h - 1) * w + px)])
-        facing = wp.dot(n, wp.normalize(centres[v] - p))
+        facing = wp.dot(n, wp.normalize(cam.centre - p))
         if z <= near + depth_tolerance and facing > 0.05:
             acc = acc + c * facing
             weight = weight + facing

@@ -18,7 +18,7 @@ resample:  a coarser grid's solution read trilinearly at this grid's voxel centr
 """
 
 import warp as wp
-from ...kernels.common import FIXED_ONE, to_fixed
+from ...kernels.common import FIXED_ONE, Camera, to_fixed
 
 wp.set_module_options({"enable_backward": False})
 
@@ -30,11 +30,8 @@ BLOCK_FREE = wp.constant(2)  # unknown, mixed, dropped: no constraint
 
 @wp.struct
 class BlockView:
-    """A view as the constraint kernels read it: projection and its grid of constraint blocks."""
+    """A view's grid of constraint blocks (its camera is the view set's Camera)."""
 
-    proj: wp.mat44
-    width: int
-    height: int
     block: int  # pixels per block edge
     blocks_w: int
     blocks_h: int
@@ -59,7 +56,7 @@ def value_at(u: wp.array(dtype=wp.float32), dims: wp.vec3i, i: int, j: int, k: i
 
 
 @wp.func
-def block_of_voxel(cam: BlockView, g2w: wp.mat44, ijk: wp.vec3i):
+def block_of_voxel(cam: Camera, blocks: BlockView, g2w: wp.mat44, ijk: wp.vec3i):
     """Flat block index (over all views) that voxel ``ijk``'s centre projects into, or -1."""
     p = wp.transform_point(g2w, wp.vec3(float(ijk[0]) + 0.5, float(ijk[1]) + 0.5, float(ijk[2]) + 0.5))
     q = cam.proj * wp.vec4(p[0], p[1], p[2], 1.0)
@@ -69,9 +66,9 @@ def block_of_voxel(cam: BlockView, g2w: wp.mat44, ijk: wp.vec3i):
     y = q[1] / q[2]
     if x < 0.0 or y < 0.0 or x >= float(cam.width) or y >= float(cam.height):
         return -1
-    bx = wp.min(int(x) / cam.block, cam.blocks_w - 1)
-    by = wp.min(int(y) / cam.block, cam.blocks_h - 1)
-    return cam.block_offset + by * cam.blocks_w + bx
+    bx = wp.min(int(x) / blocks.block, blocks.blocks_w - 1)
+    by = wp.min(int(y) / blocks.block, blocks.blocks_h - 1)
+    return blocks.block_offset + by * blocks.blocks_w + bx
 
 
 # ---------------------------------------------------------------- setup
@@ -79,14 +76,14 @@ def block_of_voxel(cam: BlockView, g2w: wp.mat44, ijk: wp.vec3i):
 
 @wp.kernel
 def domain_mask(i_begin: int, hull: wp.array(dtype=wp.uint8), dims: wp.vec3i, g2w: wp.mat44, num_views: int,
-                cams: wp.array(dtype=BlockView), block_status: wp.array(dtype=wp.uint8),
-                domain: wp.array(dtype=wp.uint8)):
+                cams: wp.array(dtype=Camera), blocks: wp.array(dtype=BlockView),
+                block_status: wp.array(dtype=wp.uint8), domain: wp.array(dtype=wp.uint8)):
     n = wp.tid() + i_begin
     inside = hull[n] != wp.uint8(0)
     if inside:
         ijk = voxel_ijk(n, dims)
         for v in range(num_views):
-            b = block_of_voxel(cams[v], g2w, ijk)
+            b = block_of_voxel(cams[v], blocks[v], g2w, ijk)
             if b >= 0 and block_status[b] == wp.uint8(BLOCK_BACKGROUND):
                 inside = False
                 break
@@ -98,10 +95,10 @@ def domain_mask(i_begin: int, hull: wp.array(dtype=wp.uint8), dims: wp.vec3i, g2
 
 @wp.kernel
 def assign_rays(n_begin: int, view: int, dom: wp.array(dtype=wp.int32), dims: wp.vec3i, g2w: wp.mat44,
-                cams: wp.array(dtype=BlockView), block_status: wp.array(dtype=wp.uint8),
-                ray_of: wp.array2d(dtype=wp.int32)):
+                cams: wp.array(dtype=Camera), blocks: wp.array(dtype=BlockView),
+                block_status: wp.array(dtype=wp.uint8), ray_of: wp.array2d(dtype=wp.int32)):
     t = wp.tid() + n_begin
-    b = block_of_voxel(cams[view], g2w, voxel_ijk(dom[t], dims))
+    b = block_of_voxel(cams[view], blocks[view], g2w, voxel_ijk(dom[t], dims))
     r = NO_RAY
     if b >= 0 and block_status[b] == wp.uint8(BLOCK_OBJECT):
         r = b

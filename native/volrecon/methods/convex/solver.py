@@ -26,6 +26,7 @@ from ...device import Device, launch_slabs, warp, warp_mat44
 from ...errors import InputError
 from ...grid import Grid
 from ...hull import pixels_per_voxel
+from ...resident import upload_views
 from ...options import MethodOptions, option
 from ...viewset import BACKGROUND, OBJECT, ViewSet
 
@@ -128,21 +129,14 @@ class Constraints:
 
 
 def _block_views(views: ViewSet, block: np.ndarray, blocks_shape: np.ndarray, block_offset: np.ndarray, device):
+    """Each view's constraint blocks as the kernels read them, beside the view set's Camera array."""
     wp = warp()
     from .kernels import BlockView
 
-    P = views.projection_matrices()
-    out = []
-    for v in range(len(views)):
-        cam = BlockView()
-        m = np.eye(4, dtype=np.float32)
-        m[:3] = P[v]
-        cam.proj = wp.mat44(*m.ravel().tolist())
-        cam.width, cam.height = (int(x) for x in views.image_sizes[v])
-        cam.block = int(block[v])
-        cam.blocks_w, cam.blocks_h = int(blocks_shape[v, 0]), int(blocks_shape[v, 1])
-        cam.block_offset = int(block_offset[v])
-        out.append(cam)
+    out = np.zeros(len(views), dtype=np.dtype(BlockView.numpy_dtype()))
+    out["block"] = block
+    out["blocks_w"], out["blocks_h"] = blocks_shape[:, 0], blocks_shape[:, 1]
+    out["block_offset"] = block_offset
     return wp.array(out, dtype=BlockView, device=device.name)
 
 
@@ -185,14 +179,15 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
         drop = rng.permutation(object_blocks)[keep:]
         status[drop] = BLOCK_FREE
         dropped = len(drop)
-    cams = _block_views(views, block, blocks_shape, block_offset, device)
+    cams = upload_views(views, device).cameras
+    blocks = _block_views(views, block, blocks_shape, block_offset, device)
     g2w = warp_mat44(grid.grid_to_world)
     dims = wp.vec3i(*grid.shape)
     status_d = wp.array(status, dtype=wp.uint8, device=dev)
     hull_d = wp.array(np.ascontiguousarray(hull_occupancy, np.uint8).ravel(), dtype=wp.uint8, device=dev)
     domain_d = wp.empty(grid.num_voxels, dtype=wp.uint8, device=dev)
     launch_slabs(k.domain_mask, (grid.num_voxels,), device,
-                 lambda n0: [n0, hull_d, dims, g2w, len(views), cams, status_d, domain_d])
+                 lambda n0: [n0, hull_d, dims, g2w, len(views), cams, blocks, status_d, domain_d])
     domain = domain_d.numpy().reshape(grid.shape).astype(bool)
     dom_h = np.flatnonzero(domain.ravel()).astype(np.int32)
     if len(dom_h) == 0:
@@ -203,7 +198,7 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     ray_of = wp.empty((len(views), len(dom_h)), dtype=wp.int32, device=dev)
     for v in range(len(views)):
         launch_slabs(k.assign_rays, (len(dom_h),), device,
-                     lambda n0, v=v: [n0, v, dom, dims, g2w, cams, status_d, ray_of])
+                     lambda n0, v=v: [n0, v, dom, dims, g2w, cams, blocks, status_d, ray_of])
     counts_fixed = wp.zeros(len(status), dtype=wp.int64, device=dev)
     ones = wp.full(grid.num_voxels, 1.0, dtype=wp.float32, device=dev)
     for v in range(len(views)):

@@ -195,24 +195,23 @@ def layout_consistency(views: ViewSet, layout: SurfaceLayout, device: Device, *,
     earlier pass's surface covers the pixel.
     """
     from . import kernels as k
-    from ...mesh import _device_images
 
     wp = warp()
     dev = device.name
     dv = upload_views(views, device)
     if occluded is None:
-        occluded = np.zeros(int(np.sum(dv.sizes[:, 0].astype(np.int64) * dv.sizes[:, 1])), np.uint8)
+        occluded = np.zeros(dv.num_pixels, np.uint8)
     occ = wp.array(np.ascontiguousarray(occluded, np.uint8), dtype=wp.uint8, device=dev)
     c = wp.empty(layout.shape, dtype=wp.float32, device=dev)
     colour = wp.empty(layout.shape, dtype=wp.vec3, device=dev)
     seen = wp.empty(layout.shape, dtype=wp.int32, device=dev)
-    images = _device_images(views, device)
+    images = dv.images
 
     def inputs(i0):
         # A slab starts at column i0: shift the layout so its index 0 is column i0.
         gs = layout.kernel_struct(views.box_to_world)
         gs.s0 = float(layout.s0 + i0 * layout.ds)
-        return [gs, len(views), dv.proj, dv.image_size, dv.mask_offset, dv.masks, occ, images, int(min_views),
+        return [gs, len(views), dv.cameras, dv.masks, occ, images, int(min_views),
                 c[i0:], colour[i0:], seen[i0:]]
 
     launch_slabs(k.consistency, layout.shape, device, inputs, cost_per_item=len(views))
@@ -479,7 +478,7 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
     if views.images is None:
         raise InputError("graph_cut needs the views' photos: its consistency compares their colours")
     dv = upload_views(views, device)
-    occluded = np.zeros(int(np.sum(dv.sizes[:, 0].astype(np.int64) * dv.sizes[:, 1])), np.uint8)
+    occluded = np.zeros(dv.num_pixels, np.uint8)
     columns = layout.shape[0] * layout.shape[1]
     passes = []
     for p in range(int(options.max_passes)):

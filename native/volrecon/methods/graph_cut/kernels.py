@@ -9,7 +9,7 @@ consistency: every voxel of the surface layout (planes of constant depth from th
 """
 
 import warp as wp
-from ...kernels.common import project_row_major, sample_bilinear
+from ...kernels.common import Camera, project, sample_bilinear
 
 wp.set_module_options({"enable_backward": False})
 
@@ -69,9 +69,7 @@ def hsv_cone(c: wp.vec3):
 def consistency(
     g: SurfaceLayout,
     num_views: int,
-    proj: wp.array2d(dtype=wp.float32),
-    sizes: wp.array2d(dtype=wp.int32),
-    pix_offset: wp.array(dtype=wp.int64),
+    cams: wp.array(dtype=Camera),
     masks: wp.array(dtype=wp.uint8),
     occluded: wp.array(dtype=wp.uint8),
     images: wp.array(dtype=wp.vec3),
@@ -93,21 +91,22 @@ def consistency(
     q_sq = float(0.0)
     rgb_sum = wp.vec3(0.0, 0.0, 0.0)
     for v in range(num_views):
-        x = project_row_major(proj, v, p)
+        cam = cams[v]
+        x = project(cam, p)
         if x[2] <= 1.0e-6:
             continue
         u = x[0] / x[2]
         y = x[1] / x[2]
-        w = sizes[v, 0]
-        h = sizes[v, 1]
+        w = cam.width
+        h = cam.height
         if u < 0.0 or y < 0.0 or u >= float(w) or y >= float(h):
             continue
-        pix = pix_offset[v] + wp.int64(int(y) * w + int(u))
+        pix = cam.pixel_offset + wp.int64(int(y) * w + int(u))
         if masks[pix] == wp.uint8(0):
             return  # certainly background in this view: not on the object
         if occluded[pix] != wp.uint8(0):
             continue
-        rgb = sample_bilinear(images, pix_offset[v], w, h, u, y)
+        rgb = sample_bilinear(images, cam.pixel_offset, w, h, u, y)
         q = hsv_cone(rgb)
         q_sum = q_sum + q
         q_sq = q_sq + wp.dot(q, q)

@@ -114,17 +114,11 @@ class _SweepViews:
 
     def __init__(self, views: ViewSet, grid: Grid, device: Device, use_masks: bool):
         wp = warp()
-        from ...mesh import _device_images, _pixel_offsets
-
-        dev = device.name
         self.dv = upload_views(views, device)
-        self.offsets, counts = _pixel_offsets(self.dv.sizes)
-        self.num_pixels = int(counts.sum())
-        self.cam_grid = wp.array(grid.to_grid(views.camera_centers()).astype(np.float32), dtype=wp.vec3, device=dev)
-        focal = 0.5 * (views.K[:, 0, 0] + views.K[:, 1, 1])
-        self.focal = wp.array(focal.astype(np.float32), dtype=wp.float32, device=dev)
-        self.pix_offset = wp.array(self.offsets, dtype=wp.int64, device=dev)
-        self.images = _device_images(views, device)
+        self.num_pixels = self.dv.num_pixels
+        self.cam_grid = wp.array(grid.to_grid(views.camera_centers()).astype(np.float32), dtype=wp.vec3,
+                                 device=device.name)
+        self.images = self.dv.images
         self.use_masks = int(use_masks)
 
 
@@ -173,8 +167,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     cams.g2w = warp_mat44(grid.grid_to_world)
     cams.voxel_size = float(grid.voxel_size)
     cams.num_views = len(views)
-    cams.proj, cams.cam_grid, cams.focal = sv.dv.proj, sv.cam_grid, sv.focal
-    cams.sizes, cams.pix_offset = sv.dv.image_size, sv.pix_offset
+    cams.cameras, cams.cam_grid = sv.dv.cameras, sv.cam_grid
     mode = CONSISTENCY.index(options.consistency)
 
     def sweep(s: int, axis: int, sign: int, lo, hi) -> None:
@@ -311,7 +304,7 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
     shape = occ.shape
     P = views.projection_matrices().astype(np.float32)
     cams = grid.to_grid(views.camera_centers()).astype(np.float32)
-    focal = (0.5 * (views.K[:, 0, 0] + views.K[:, 1, 1])).astype(np.float32)
+    focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1]).astype(np.float32)  # as the Camera struct holds it
     use_masks = options.start == "hull"
     limits = chi2_limits(len(views), options.confidence)
     g2w = grid.grid_to_world.astype(np.float32)

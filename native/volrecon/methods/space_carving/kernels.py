@@ -18,7 +18,7 @@ voxel of its projected centre; its colour in that view is the mean of the footpr
 """
 
 import warp as wp
-from ...kernels.common import project_row_major
+from ...kernels.common import Camera, project
 
 wp.set_module_options({"enable_backward": False})
 
@@ -42,11 +42,8 @@ class SweepCameras:
     g2w: wp.mat44
     voxel_size: float
     num_views: int
-    proj: wp.array2d(dtype=wp.float32)  # K [R | t] per view, 12 row-major floats
+    cameras: wp.array(dtype=Camera)  # the view set's
     cam_grid: wp.array(dtype=wp.vec3)  # camera centres in grid coordinates
-    focal: wp.array(dtype=wp.float32)
-    sizes: wp.array2d(dtype=wp.int32)
-    pix_offset: wp.array(dtype=wp.int64)  # first pixel of each view in the flat pixel arrays
 
 
 @wp.struct
@@ -104,15 +101,15 @@ def beam_axis(d: wp.vec3):
 
 
 @wp.func
-def pixel_in_view(proj: wp.array2d(dtype=wp.float32), sizes: wp.array2d(dtype=wp.int32), cam: int, pw: wp.vec3):
+def pixel_in_view(cam: Camera, pw: wp.vec3):
     """(u, y, depth) of world point ``pw`` in view ``cam``; depth -1 when it is behind the camera
     or outside the image."""
-    x = project_row_major(proj, cam, pw)
+    x = project(cam, pw)
     if x[2] <= 0.0:
         return wp.vec3(0.0, 0.0, -1.0)
     u = x[0] / x[2]
     y = x[1] / x[2]
-    if u < 0.0 or y < 0.0 or u >= float(sizes[cam, 0]) or y >= float(sizes[cam, 1]):
+    if u < 0.0 or y < 0.0 or u >= float(cam.width) or y >= float(cam.height):
         return wp.vec3(0.0, 0.0, -1.0)
     return wp.vec3(u, y, x[2])
 
@@ -215,19 +212,20 @@ def test_plane(
     s = colour_sum[v[0], v[1], v[2]]
     q = colour_sq[v[0], v[1], v[2]]
     n = colour_n[v[0], v[1], v[2]]
-    for cam in range(cams.num_views):
-        d = cams.cam_grid[cam] - pg
+    for i in range(cams.num_views):
+        d = cams.cam_grid[i] - pg
         if beam_axis(d) != plane.axis or d[plane.axis] * float(plane.sign) >= 0.0:
             continue
-        x = pixel_in_view(cams.proj, cams.sizes, cam, pw)
+        cam = cams.cameras[i]
+        x = pixel_in_view(cam, pw)
         if x[2] <= 0.0:
             continue
-        w = cams.sizes[cam, 0]
-        base = cams.pix_offset[cam]
+        w = cam.width
+        base = cam.pixel_offset
         centre = base + wp.int64(int(x[1]) * w + int(x[0]))
         if marks[centre] != wp.uint8(0):
             continue  # a kept voxel of an earlier plane hides this one
-        fp = footprint(x[0], x[1], 0.5 * cams.focal[cam] * cams.voxel_size / x[2], w, cams.sizes[cam, 1])
+        fp = footprint(x[0], x[1], 0.5 * cam.focal * cams.voxel_size / x[2], w, cam.height)
         c = footprint_colour(images, masks, use_masks, marks, base, w, fp, centre)
         s += c
         q += wp.cw_mul(c, c)
@@ -262,16 +260,17 @@ def apply_plane(
         return
     pg = wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5)
     pw = wp.transform_point(cams.g2w, pg)
-    for cam in range(cams.num_views):
-        d = cams.cam_grid[cam] - pg
+    for i in range(cams.num_views):
+        d = cams.cam_grid[i] - pg
         if d[plane.axis] * float(plane.sign) >= 0.0:
             continue  # the plane has not passed this camera's side yet
-        x = pixel_in_view(cams.proj, cams.sizes, cam, pw)
+        cam = cams.cameras[i]
+        x = pixel_in_view(cam, pw)
         if x[2] <= 0.0:
             continue
-        w = cams.sizes[cam, 0]
-        fp = footprint(x[0], x[1], 0.5 * cams.focal[cam] * cams.voxel_size / x[2], w, cams.sizes[cam, 1])
-        base = cams.pix_offset[cam]
+        w = cam.width
+        fp = footprint(x[0], x[1], 0.5 * cam.focal * cams.voxel_size / x[2], w, cam.height)
+        base = cam.pixel_offset
         for py in range(fp[2], fp[3] + 1):
             for px in range(fp[0], fp[1] + 1):
                 marks[base + wp.int64(py * w + px)] = wp.uint8(1)
