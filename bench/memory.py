@@ -95,6 +95,18 @@ def fit(records: list[dict], side: str) -> dict:
     return out
 
 
+def estimate_of(rec: dict, device_is_cuda: bool):
+    """The model's estimate for a measured record, from the terms it recorded (so a record taken
+    before the model's coefficients changed can be checked against the new ones)."""
+    from volrecon.methods import memory_model
+
+    model = model_of(rec)
+    stages = memory_model.stages_of_terms("pipeline", rec["terms"])
+    if model != "visual_hull":
+        stages.merge(memory_model.stages_of_terms(model, rec["terms"]))
+    return stages.estimate(device_is_cuda)
+
+
 def _status(key: str) -> int:
     with open("/proc/self/status") as f:
         for line in f:

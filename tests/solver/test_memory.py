@@ -24,6 +24,10 @@ def test_estimate_within_a_quarter_of_the_measured_peak(case):
         print(f"{case[2]} {case[0]} {resolution}: peak {peak / 1e6:.1f} MB, estimate {estimate / 1e6:.1f} MB")
         assert 0.75 <= estimate / peak <= 1.25, rec
         assert rec["bound_bytes"]["host"] >= estimate  # the pixel-free check uses the bound
+        if rec["device_ratio"] is not None:  # a GPU run: its device side too
+            print(f"    GPU: peak {rec['peak_bytes']['device'] / 1e6:.1f} MB, "
+                  f"estimate {rec['estimate_bytes']['device'] / 1e6:.1f} MB")
+            assert 0.75 <= rec["device_ratio"] <= 1.25, rec
 
 
 def test_refusal_names_the_methods_own_largest_resolution():

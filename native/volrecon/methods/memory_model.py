@@ -70,7 +70,11 @@ def terms(plan: RunPlan, fill: float, layout_shape=None) -> dict:
 
 def stages(model: str, plan: RunPlan, fill: float, layout_shape=None) -> StageMemory:
     """Bytes per stage of ``model`` (a key of the tables) for a run of ``plan``."""
-    t = terms(plan, fill, layout_shape)
+    return stages_of_terms(model, terms(plan, fill, layout_shape))
+
+
+def stages_of_terms(model: str, t: dict) -> StageMemory:
+    """Bytes per stage of ``model`` for the terms ``t`` of :func:`terms`."""
     out = StageMemory()
 
     def bytes_of(table, stage):
