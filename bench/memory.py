@@ -152,7 +152,8 @@ class _HostPeak:
 
 
 class _DevicePeak:
-    """The CUDA memory pool's used-memory high-water mark since the last reset."""
+    """The CUDA memory pool's used-memory high-water mark since the last reset (where the driver
+    refuses the reset, since the run's start: then every stage reads the run's peak so far)."""
 
     USED_MEM_CURRENT, USED_MEM_HIGH = 7, 8  # CUmemPool_attribute
 
@@ -163,6 +164,7 @@ class _DevicePeak:
         if self.cuda.cuDeviceGet(ctypes.byref(device), ordinal) != 0 or \
                 self.cuda.cuDeviceGetMemPool(ctypes.byref(self.pool), device) != 0:
             raise RuntimeError("cannot reach the CUDA device's memory pool")
+        self.resettable = True
 
     def _get(self, attribute: int) -> int:
         value = ctypes.c_uint64()
@@ -175,8 +177,8 @@ class _DevicePeak:
 
     def reset(self) -> None:
         zero = ctypes.c_uint64(0)  # sets the mark to the current use
-        if self.cuda.cuMemPoolSetAttribute(self.pool, self.USED_MEM_HIGH, ctypes.byref(zero)) != 0:
-            raise RuntimeError("cuMemPoolSetAttribute failed")
+        if self.resettable and self.cuda.cuMemPoolSetAttribute(self.pool, self.USED_MEM_HIGH, ctypes.byref(zero)) != 0:
+            self.resettable = False
 
     def peak(self) -> int:
         return self._get(self.USED_MEM_HIGH)
@@ -246,6 +248,7 @@ def measure_here(scene: str, scene_kw: dict, method: str, resolution: int, optio
             "pixels": int(sum(w * h for w, h in views.image_sizes)), "hull_fill": hull_fill,
             "faces": res.report["mesh"]["faces"], "layout": res.report.get("flow", {}).get("layout"),
             "terms": memory_model.terms(plan, hull_fill, layout), "host_sampled": host.sampled,
+            "device_stages_reset": gpu.resettable if gpu is not None else None,
             "peak_bytes": peak, "stage_peak_bytes": {k: int(v) for k, v in host_stages.items()},
             "stage_peak_device_bytes": {k: int(v) for k, v in device_stages.items()},
             "estimate_bytes": {"host": estimate.host, "device": estimate.device},
