@@ -69,6 +69,20 @@ class PhotoOptions(MethodOptions):
     # solver weighs each face by the mean diffusivity of its two voxels, so a one-voxel shell of
     # votes is already cheap from either side, and spreading widens the noise votes as much.
     spread_voxels: int = option(0, low=0, help="votes spread to the voxels this many voxels around")
+    # Free space: a ray that votes at depth d saw through the hull voxels before d. The margin
+    # keeps the voxels just in front of a vote (depth errors are a voxel or two along the ray:
+    # on sample:cup at 64^3, half the votes lie within a voxel of the true first hit, and a fifth
+    # more than two voxels behind it, mostly at grazing angles).
+    # The patch's plane: fronto-parallel to the reference view (the notes' warp), or tilted to
+    # the visual hull's normal where the ray enters it. On sample:sphere at 64^3, fronto-parallel
+    # rays 53-72 degrees off the normal voted a median 3.9 voxels too deep along the ray (0.24
+    # within 25 degrees): the patch's far side recedes, and the warp's best depth with it.
+    patch_plane: str = option("fronto", choices=("fronto", "hull"),
+                              help="the NCC patch's plane: fronto-parallel, or tilted to the visual hull's normal")
+    max_tilt_deg: float = option(70.0, low=0.0, high=89.0,
+                                 help="hull patches: the tilt from fronto-parallel at most, degrees")
+    free_margin_voxels: float = option(2.0, low=0.0,
+                                       help="voxels before a ray's voted depth that still do not count as seen through")
 
     def _check(self) -> None:
         if self.max_angle_deg < self.min_angle_deg:
@@ -100,6 +114,8 @@ class PhotoMap:
     best_score: np.ndarray
     vote_points: np.ndarray  # (R, 3) grid coordinates of each ray's best depth
     stats: dict
+    # (nx, ny, nz) float32: the views that saw through each hull voxel (in front of their vote)
+    free: np.ndarray | None = None
 
 
 def grey_images(views: ViewSet) -> list[np.ndarray]:
@@ -209,6 +225,40 @@ def _device_rays(plan: RayPlan, device: Device):
     return wp.array(rays, dtype=RayView, device=device.name)
 
 
+def patch_slants(plan: RayPlan, grid: Grid, hull_occupancy: np.ndarray, segment_in: np.ndarray,
+                 options: PhotoOptions) -> np.ndarray:
+    """(R, 2) per voting ray, the patch plane's depth slope per pixel of offset: the plane with
+    the hull's normal where the ray enters it (``patch_plane="hull"``), or zeros (fronto-parallel).
+
+    A plane through depth z along the ray r0 with normal n holds the ray of offset (dx, dy),
+    r0 + dx rx + dy ry, at depth z / (1 + dx gx + dy gy) with g = (n rx, n ry) / (n r0). The tilt
+    is capped at ``max_tilt_deg``: near the silhouette the hull's normal is nearly across the ray."""
+    num = len(plan.vote_view)
+    if options.patch_plane == "fronto" or num == 0:
+        return np.zeros((num, 2))
+    from scipy.ndimage import gaussian_filter, map_coordinates
+
+    c = plan.cams
+    rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
+    _, _, r0, og, dg, _ = _ray_geometry(plan, grid)(rv, ri)
+    entry = og + dg * segment_in[plan.segment_offset[rv] + ri][:, None]
+    smooth = gaussian_filter(np.asarray(hull_occupancy, np.float32), sigma=1.5, mode="constant")
+    grad_g = np.stack([map_coordinates(np.gradient(smooth, axis=a), (entry - 0.5).T, order=1, mode="nearest")
+                       for a in range(3)], axis=1)
+    # World normal of a grid-space gradient: the inverse transpose of grid-to-world's linear part.
+    normal = -grad_g @ np.linalg.inv(grid.grid_to_world[:3, :3])
+    rx, ry = c["rays"][rv][:, :, 0], c["rays"][rv][:, :, 1]
+    n_r0 = np.einsum("ri,ri->r", normal, r0)
+    ok = (np.linalg.norm(normal, axis=1) > 1e-6) & (n_r0 < -1e-9)  # a normal that faces the view
+    safe = np.where(ok, n_r0, -1.0)
+    g = np.stack([np.einsum("ri,ri->r", normal, rx) / safe, np.einsum("ri,ri->r", normal, ry) / safe], axis=1)
+    g[~ok] = 0.0
+    # |g| f is the tangent of the tilt from fronto-parallel (f in pixels).
+    limit = np.tan(np.radians(options.max_tilt_deg)) / c["focal"][rv]
+    size = np.linalg.norm(g, axis=1)
+    return g * np.minimum(1.0, limit / np.maximum(size, 1e-30))[:, None]
+
+
 def ray_segments(plan: RayPlan, grid: Grid, occ_d, cams, rays, device: Device):
     """Device (z_in, z_out) of the first hull segment for every block of every view."""
     wp = warp()
@@ -243,7 +293,6 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     PhotoMap
     """
     wp = warp()
-    from .kernels import common
     from .kernels import photo as k
 
     occ = np.ascontiguousarray(hull_occupancy, dtype=np.uint8)
@@ -258,6 +307,7 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     segments = ray_segments(plan, grid, occ_d, cams, rays, device)
     grey_d = wp.array(np.concatenate([g.ravel() for g in plan.grey]), dtype=wp.float32, device=dev)
     num_rays = len(plan.vote_view)
+    slants = patch_slants(plan, grid, occ, segments.numpy()[:, 0], options)
     outs = [wp.zeros(num_rays, dtype=t, device=dev) for t in (wp.float32, wp.float32, wp.vec3, wp.float32)]
     votes = wp.zeros(grid.num_voxels, dtype=wp.int64, device=dev)
     if num_rays:
@@ -268,13 +318,17 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                 wp.array(plan.pair_b.astype(np.float32), dtype=wp.vec3, device=dev),
                 grey_d, segments, w2g, dims, float(grid.voxel_size), int(options.patch_radius),
                 float(options.min_ref_std), float(options.ncc_threshold),
-                float(options.visibility_slack_voxels * grid.voxel_size)] + outs
+                float(options.visibility_slack_voxels * grid.voxel_size),
+                wp.array(slants.astype(np.float32), dtype=wp.vec2, device=dev)] + outs
         launch_slabs(k.vote_rays, (num_rays,), device, lambda r0: args + [r0] + tail)
         # One launch: atomics on CPU are only safe on one thread.
         wp.launch(k.scatter_votes, dim=num_rays, device=dev, inputs=[outs[2], outs[3], wp.vec3i(*grid.shape), votes])
-    votes_f = wp.empty(grid.num_voxels, dtype=wp.float32, device=dev)
-    wp.launch(common.fixed_to_float, dim=grid.num_voxels, device=dev, inputs=[votes, votes_f])
-    votes_h = votes_f.numpy().reshape(grid.shape)
+    free = wp.zeros(grid.num_voxels, dtype=wp.int64, device=dev)
+    if num_rays:
+        wp.launch(k.march_free_space, dim=num_rays, device=dev,
+                  inputs=[cams, rays, args[2], args[3], outs[0], occ_d, w2g, dims, float(grid.voxel_size),
+                          float(options.free_margin_voxels), free])
+    votes_h, free_h = (_fixed_grid(a, grid, device) for a in (votes, free))
     rho = rho_from_votes(votes_h, mu=options.photo_mu, spread_voxels=options.spread_voxels)
     best_depth, best_score = outs[0].numpy(), outs[1].numpy()
     voted = np.count_nonzero(outs[3].numpy() > 0)
@@ -287,7 +341,41 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
         "rho_min": float(rho.min()),
     }
     return PhotoMap(rho=rho, votes=votes_h, best_depth=best_depth, best_score=best_score,
-                    vote_points=outs[2].numpy(), stats=stats)
+                    vote_points=outs[2].numpy(), stats=stats, free=free_h)
+
+
+def free_space_cost(free: np.ndarray, hull_occupancy: np.ndarray, *, weight: float, skin_voxels: float) -> np.ndarray:
+    """The regional cost of filling each voxel: ``weight`` * (hull faces / hull voxels) per view
+    that saw through it, zero within ``skin_voxels`` of the hull's boundary (rays that graze the
+    hull vote a few voxels too deep, and would peel its skin off) and off the hull.
+
+    The hull's area per voxel makes the cost a pressure against the surface term whatever the
+    resolution, as the graph cut's balloon is."""
+    from scipy.ndimage import distance_transform_edt
+
+    hull = np.asarray(hull_occupancy, bool)
+    free = np.asarray(free, np.float64)
+    if free.shape != hull.shape:
+        raise InputError(f"free space has shape {free.shape}, the hull {hull.shape}")
+    deep = distance_transform_edt(hull) > float(skin_voxels)
+    return np.where(deep, float(weight) * hull_area_per_voxel(hull) * free, 0.0)
+
+
+def hull_area_per_voxel(hull_occupancy: np.ndarray) -> float:
+    """Voxel faces on the hull's boundary per hull voxel: about 6 / (the hull's thickness in voxels)."""
+    hull = np.asarray(hull_occupancy, bool)
+    faces = sum(int(np.count_nonzero(np.diff(hull, axis=a, prepend=False, append=False))) for a in range(3))
+    return faces / max(int(hull.sum()), 1)
+
+
+def _fixed_grid(fixed, grid: Grid, device: Device) -> np.ndarray:
+    """A device fixed-point sum per voxel as a float32 grid on the host."""
+    wp = warp()
+    from .kernels import common
+
+    out = wp.empty(grid.num_voxels, dtype=wp.float32, device=device.name)
+    wp.launch(common.fixed_to_float, dim=grid.num_voxels, device=device.name, inputs=[fixed, out])
+    return out.numpy().reshape(grid.shape)
 
 
 # rho stays in (0, 1]: with mu 4, the rim of sample:cup at 128^3 gathered enough votes for
@@ -381,6 +469,7 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
     occ = np.asarray(hull_occupancy, np.uint8)
     rays_of = _ray_geometry(plan, grid)
     seg_in, seg_out = reference_segments(plan, grid, occ)
+    slants = patch_slants(plan, grid, occ, seg_in, options)
     rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
     n_r = len(rv)
     px, py, d, og, dg, step_z = rays_of(rv, ri)
@@ -408,7 +497,7 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
     best_s = np.full(n_r, -1)
     uv1 = np.stack([px + 0.5, py + 0.5, np.ones(n_r)], 1)
     for s in range(int(steps.max(initial=0)) + 2):
-        z = z_in + (s + 0.5) * step_z
+        z = z_in + s * step_z
         for slot in range(nbs.shape[1]):
             cval = np.full(n_r, -1.0)
             todo = np.flatnonzero(active & (s < steps) & (slot < num_nb))
@@ -426,8 +515,9 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
                 by = np.minimum(np.clip(cy, 0, h - 1).astype(int) // st, c["rays_h"][view_j] - 1)
                 exit_z = seg_out[plan.segment_offset[view_j] + by * c["rays_w"][view_j] + bx]
                 ok = inside & (centre[:, 2] <= exit_z + options.visibility_slack_voxels * grid.voxel_size)
+                z_k = z[sel, None] / (1.0 + dxx[sel] * slants[sel, 0:1] + dyy[sel] * slants[sel, 1:2])
                 q = (b[:, None, :] + (q0[:, None, :] + a[:, None, :, 0] * dxx[sel, :, None]
-                                      + a[:, None, :, 1] * dyy[sel, :, None]) * z[sel, None, None])
+                                      + a[:, None, :, 1] * dyy[sel, :, None]) * z_k[:, :, None])
                 front = np.all(q[..., 2] > 1e-9, axis=1)
                 safe = np.where(q[..., 2] > 1e-9, q[..., 2], 1.0)
                 smp = bilinear(plan.grey[view_j], (q[..., 0] / safe - 0.5).ravel(),
@@ -451,11 +541,45 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
             best_s[better] = s - 2
         acc = np.concatenate([acc[:, 1:], np.zeros((n_r, 1))], axis=1)
     voted = best_s >= 0
-    best_depth = np.where(voted, z_in + (best_s + 0.5) * step_z, 0.0)
+    best_depth = np.where(voted, z_in + best_s * step_z, 0.0)
     best_score = np.where(voted, best, 0.0)
     per_voxel = c["focal"][rv] * grid.voxel_size / (np.where(voted, best_depth, 1.0) * c["stride"][rv])
     weight = np.where(voted, best_score / np.maximum(per_voxel ** 2, 1.0), 0.0)
     return best_depth, best_score, splat_trilinear(og + dg * best_depth[:, None], weight, grid.shape)
+
+
+def reference_free_space(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near_depth: np.ndarray,
+                         best_depth: np.ndarray, *, options: PhotoOptions = PhotoOptions()) -> np.ndarray:
+    """Numpy twin of ``march_free_space``: per hull voxel, the views that saw through it, from
+    each voting ray's best depth (as :func:`photo_consistency` returns them)."""
+    plan = plan_rays(views, grid, near_depth, options)
+    c = plan.cams
+    occ = np.asarray(hull_occupancy, bool)
+    rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
+    z_best = np.asarray(best_depth, np.float64)
+    keep = z_best > 0
+    rv, ri, z_best = rv[keep], ri[keep], z_best[keep]
+    _, _, _, og, dg, step_z = _ray_geometry(plan, grid)(rv, ri)
+    dims = np.array(grid.shape, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta, tb = (0.0 - og) / dg, (dims - og) / dg
+    lo = np.where(np.abs(dg) < 1e-12, np.where((og < 0) | (og > dims), np.inf, -np.inf), np.minimum(ta, tb))
+    hi = np.where(np.abs(dg) < 1e-12, np.where((og < 0) | (og > dims), -np.inf, np.inf), np.maximum(ta, tb))
+    z0 = np.maximum(lo.max(axis=1), 1e-6)
+    z_end = np.minimum(z_best - options.free_margin_voxels * step_z, hi.min(axis=1))
+    per_voxel = c["focal"][rv] * grid.voxel_size / (z_best * c["stride"][rv])
+    weight = 0.5 / np.maximum(per_voxel ** 2, 1.0)
+    steps = np.where(z0 < z_end, np.ceil((z_end - z0) / (0.5 * step_z)), 0).astype(int)
+    out = np.zeros(grid.shape)
+    for s in range(int(steps.max(initial=0))):
+        z = z0 + (s + 0.5) * 0.5 * step_z
+        live = (s < steps) & (z < z_end)
+        g = np.floor(og[live] + dg[live] * z[live, None]).astype(int)
+        inside = np.all((g >= 0) & (g < np.array(grid.shape)), axis=1)
+        g, w = g[inside], weight[live][inside]
+        hit = occ[g[:, 0], g[:, 1], g[:, 2]]
+        np.add.at(out, tuple(g[hit].T), w[hit])
+    return out
 
 
 def splat_trilinear(points: np.ndarray, weights: np.ndarray, shape) -> np.ndarray:

@@ -28,7 +28,9 @@ def small_sphere():
     dict(),  # the paper's test: std per channel, from the visual hull
     dict(consistency="chi2", sigma0=0.03, min_cameras=3),
     dict(threshold=0.2),  # looser: some voxels survive, with colours
-], ids=["std", "chi2", "std-loose"])
+    dict(consistency="adaptive", threshold=0.12, texture_factor=1.0),  # plus the footprints' own spread
+    dict(threshold=0.2, max_view_angle_deg=60.0),  # grazing cameras left out
+], ids=["std", "chi2", "std-loose", "adaptive", "normal-angle"])
 def test_sweeps_match_reference(device, small_cup, options):
     views, grid, hull_occ, _ = small_cup
     opts = carving.CarvingOptions(**options)
@@ -116,7 +118,7 @@ def _visibility_from_shape(views, grid, occ, use_masks=True):
                 seen[:, c] |= visible
                 for i in np.flatnonzero(visible):
                     colours[(i, c)] = carving._reference_colour(views.images[c], views.masks[c], use_masks, fps[i],
-                                                                first < order[i], (px[i], py[i]))
+                                                                first < order[i], (px[i], py[i]))[0]
     return kept, seen, colours
 
 

@@ -107,6 +107,24 @@ def test_reconstruct_convex_reports_energy(cup_views):
     assert len(res.faces) > 0 and res.occupancy.shape == tuple(res.report["grid"])
 
 
+def test_free_space_term_carves_the_cup_and_keeps_the_silhouettes(cup_views):
+    """The regional term opens the cavity the hull fills (the paper's energy alone does not, on
+    this scene), and the threshold (12) still keeps every object ray (Proposition 3)."""
+    hull_iou = vr.reconstruct(cup_views, method="visual_hull", resolution=40, device=HOST,
+                              colors=False).report["metrics"]["iou"]
+    paper = vr.reconstruct(cup_views, method="convex", resolution=40, device=HOST, colors=False,
+                           free_space_weight=0.0)
+    fused = vr.reconstruct(cup_views, method="convex", resolution=40, device=HOST, colors=False)
+    assert paper.report["metrics"]["iou"] < hull_iou + 0.05
+    assert fused.report["metrics"]["iou"] > hull_iou + 0.15
+    assert fused.report["energy"]["gap"] < 2.0
+    grid = make_grid(cup_views.box_to_world, 40)
+    occ = hull.visual_hull(cup_views, grid, resolve_device(HOST), StageClock()).occupancy
+    cons = convex.build_constraints(cup_views, grid, occ, resolve_device(HOST), hull.check_box_in_view(cup_views, grid),
+                                    options=convex.ConvexOptions())
+    check_proposition_3(cup_views, grid, cons, fused.occupancy)
+
+
 def test_coarse_to_fine_keeps_the_silhouettes(cup_views):
     res = vr.reconstruct(cup_views, method="convex", resolution=36, device=HOST, colors=False,
                          coarse_levels=1, epsilon_start=0.1)

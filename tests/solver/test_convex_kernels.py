@@ -20,25 +20,33 @@ def _fields(shape, seed):
     return u, rho, domain
 
 
-def test_diffusivity_sor_and_energy_match_numpy(device):
+@pytest.mark.parametrize("with_regional", [False, True], ids=["paper", "regional"])
+def test_diffusivity_sor_and_energy_match_numpy(device, with_regional):
     wp = warp()
     dev = resolve_device(device)
     shape = (9, 10, 11)
     grid = make_grid(np.diag([4.5, 5.0, 5.5, 1.0]), 11)
     assert grid.shape == shape
     u, rho, domain = _fields(shape, 0)
+    # A regional term of both signs, as free-space cost less the balloon makes it.
+    regional = np.random.default_rng(1).uniform(-0.3, 0.6, shape).astype(np.float32) if with_regional else None
+    f_d = wp.array(regional.ravel(), dtype=wp.float32, device=dev.name) if with_regional else None
     u_d = wp.array(u.ravel(), dtype=wp.float32, device=dev.name)
     rho_d = wp.array(rho.ravel(), dtype=wp.float32, device=dev.name)
     g_d = wp.empty(u.size, dtype=wp.float32, device=dev.name)
     convex.update_diffusivity(u_d, rho_d, g_d, grid, dev, epsilon=1e-3)
     g_ref = convex.reference_diffusivity(u.astype(np.float64), rho, 1e-3)
     np.testing.assert_allclose(g_d.numpy().reshape(shape), g_ref, rtol=1e-4)
-    assert convex.energy(u_d, rho_d, grid, dev) == pytest.approx(convex.reference_energy(u.astype(np.float64), rho), rel=1e-5)
+    assert convex.energy(u_d, rho_d, grid, dev, f_d) == pytest.approx(
+        convex.reference_energy(u.astype(np.float64), rho, regional), rel=1e-5)
     dom_d = wp.array(domain.ravel().astype(np.uint8), dtype=wp.uint8, device=dev.name)
-    convex.sor_sweeps(u_d, g_d, dom_d, grid, dev, omega=1.3, sweeps=1)
-    ref = convex.reference_sor_half_sweep(u, g_ref, domain, 0, 1.3)
-    ref = convex.reference_sor_half_sweep(ref, g_ref, domain, 1, 1.3)
+    convex.sor_sweeps(u_d, g_d, dom_d, grid, dev, omega=1.3, sweeps=1, regional=f_d)
+    ref = convex.reference_sor_half_sweep(u, g_ref, domain, 0, 1.3, regional)
+    ref = convex.reference_sor_half_sweep(ref, g_ref, domain, 1, 1.3, regional)
     np.testing.assert_allclose(u_d.numpy().reshape(shape), ref, atol=2e-5)
+    if with_regional:  # the term moves the update: the same sweep without it lands elsewhere
+        plain = convex.reference_sor_half_sweep(u, g_ref, domain, 0, 1.3)
+        assert np.abs(plain - convex.reference_sor_half_sweep(u, g_ref, domain, 0, 1.3, regional)).max() > 1e-4
     assert np.all(u_d.numpy().reshape(shape)[~domain] == 0)
 
 

@@ -147,6 +147,20 @@ def test_closed_object_uses_the_volumetric_graph():
     assert core.report["flow"]["source"] == "core"
 
 
+def test_free_space_term_opens_the_cup():
+    """The balloon alone keeps the hull's filled cavity; the views that see the cup's floor
+    through it cut it open."""
+    cup = make_scene("cup", views=24, size=(160, 120), device=HOST)
+    hull_iou = vr.reconstruct(cup, method="visual_hull", resolution=40, device=HOST,
+                              colors=False).report["metrics"]["iou"]
+    balloon = vr.reconstruct(cup, method="graph_cut", resolution=40, device=HOST, colors=False, free_space_weight=0.0)
+    fused = vr.reconstruct(cup, method="graph_cut", resolution=40, device=HOST, colors=False)
+    assert "free_space_weight" not in balloon.report["flow"]
+    assert fused.report["flow"]["free_space_weight"] == 0.5 and fused.report["flow"]["free_space_voxels"] > 1000
+    assert balloon.report["metrics"]["iou"] < hull_iou + 0.02
+    assert fused.report["metrics"]["iou"] > hull_iou + 0.15
+
+
 @pytest.mark.parametrize("options, message", [
     (dict(formulation="mesh"), "formulation"),
     (dict(smoothing="quadratic"), "smoothing"),

@@ -33,11 +33,12 @@ def test_segments_match_numpy(device, cup_small):
     np.testing.assert_allclose(got[:, 1], z_out, atol=1e-4)
 
 
-@pytest.mark.parametrize("patch_voxels", [2.5, 7.0], ids=["one-pixel-samples", "spaced-samples"])
-def test_votes_match_numpy(device, cup_small, patch_voxels):
+@pytest.mark.parametrize("patch_voxels, patch_plane", [(2.5, "fronto"), (7.0, "fronto"), (7.0, "hull")],
+                         ids=["one-pixel-samples", "spaced-samples", "hull-tilted"])
+def test_votes_match_numpy(device, cup_small, patch_voxels, patch_plane):
     views, grid, occupancy, near = cup_small
     dev = resolve_device(device)
-    options = photo.PhotoOptions(patch_voxels=patch_voxels)
+    options = photo.PhotoOptions(patch_voxels=patch_voxels, patch_plane=patch_plane)
     plan = photo.plan_rays(views, grid, near, options)
     assert (plan.cams["patch_step"] > 1).all() == (patch_voxels > 2.5)
     pm = photo.photo_consistency(views, grid, occupancy, dev, near, options=options)
@@ -47,10 +48,49 @@ def test_votes_match_numpy(device, cup_small, patch_voxels):
     # (wider patches have flatter NCC peaks: 5 % of rays differ, nearly all by one sample).
     same = np.abs(pm.best_depth - depth) < 1e-3
     assert same.mean() > 0.93
-    # ... or count one neighbour's maximum that sits on the threshold on one side only.
-    assert np.mean(np.abs(pm.best_score[same] - score[same]) < 1e-3) > 0.98
+    # ... or count one neighbour's maximum that sits on the threshold on one side only (the
+    # differences are one neighbour's share, 0.3-0.9; 2.1 % of the same-depth rays with 7-voxel
+    # patches since the samples start at the hull's entry).
+    assert np.mean(np.abs(pm.best_score[same] - score[same]) < 1e-3) > 0.975
     assert abs(pm.votes.sum() - votes.sum()) < 0.03 * votes.sum()
     np.testing.assert_allclose(pm.rho, photo.rho_from_votes(pm.votes, mu=options.photo_mu, spread_voxels=0))
+
+
+def test_hull_tilted_patches_follow_the_hull(cup_small):
+    """The tilt is the hull's: zero for fronto-parallel patches, and for the hull's plane a depth
+    slope whose tangent stays within max_tilt_deg."""
+    views, grid, occupancy, near = cup_small
+    plan = photo.plan_rays(views, grid, near, photo.PhotoOptions())
+    z_in, _ = photo.reference_segments(plan, grid, occupancy)
+    flat = photo.patch_slants(plan, grid, occupancy, z_in, photo.PhotoOptions())
+    assert flat.shape == (len(plan.vote_view), 2) and not flat.any()
+    options = photo.PhotoOptions(patch_plane="hull", max_tilt_deg=60.0)
+    tilted = photo.patch_slants(plan, grid, occupancy, z_in, options)
+    tangent = np.linalg.norm(tilted, axis=1) * plan.cams["focal"][plan.vote_view]
+    assert np.count_nonzero(tangent > 0.1) > 0.5 * len(tangent)
+    assert tangent.max() <= np.tan(np.radians(60.0)) + 1e-6
+
+
+def test_free_space_matches_numpy(device, cup_small):
+    views, grid, occupancy, near = cup_small
+    pm = photo.photo_consistency(views, grid, occupancy, resolve_device(device), near)
+    # The twin marches from the kernel's depths: the votes' float32/float64 near-ties stay out.
+    want = photo.reference_free_space(views, grid, occupancy, near, pm.best_depth)
+    assert want.sum() > 100 and np.count_nonzero(want) > 200
+    assert np.all(pm.free[~occupancy] == 0)  # only hull voxels gather free space
+    np.testing.assert_allclose(pm.free, want, atol=2e-3)
+
+
+def test_free_space_lands_in_the_cavity():
+    """The cup's cavity (air the hull fills) is seen through by several views; its walls mostly
+    not: the regional term's evidence, checked against the true shape."""
+    views, grid, occupancy, near = scene_with_hull("cup", views=24, size=(200, 150), resolution=40)
+    pm = photo.photo_consistency(views, grid, occupancy, resolve_device(HOST), near)
+    sdf = scene_sdf_np("cup", grid.voxel_centers()) / grid.voxel_size
+    air, solid = occupancy & (sdf > 1), occupancy & (sdf < -1)
+    assert air.sum() > 1000 and solid.sum() > 1000
+    assert np.median(pm.free[air]) > 2.0
+    assert np.median(pm.free[solid]) < 0.5 * np.median(pm.free[air])
 
 
 def test_votes_land_on_the_surface(cup_small):

@@ -10,6 +10,8 @@ votes:    per reference ray, depths sampled a voxel apart through its first hull
           (above a threshold) are summed with a Parzen window of one sample; the ray votes for
           the depth of the global maximum, with that score.
 scatter:  votes land in the voxel at the winning depth.
+free:     each voting ray saw through the voxels in front of its depth: it adds its weight
+          (a view's worth) to the hull voxels it crosses up to a margin before that depth.
 """
 
 import warp as wp
@@ -146,9 +148,11 @@ def first_segments(
 
 @wp.func
 def patch_ncc(grey: wp.array(dtype=wp.float32), ref: Camera, patch_step: int, nb: Camera, px: int, py: int, radius: int,
-              ref_mean: float, ref_var: float, b: wp.vec3, q0: wp.vec3, qx: wp.vec3, qy: wp.vec3, z: float):
-    """NCC of the reference patch around (px, py) with its fronto-parallel warp at depth z into
-    the neighbour; the neighbour pixel of offset (dx, dy) is the projection b + z (q0 + dx qx + dy qy)."""
+              ref_mean: float, ref_var: float, b: wp.vec3, q0: wp.vec3, qx: wp.vec3, qy: wp.vec3, z: float,
+              slant: wp.vec2):
+    """NCC of the reference patch around (px, py) with its warp into the neighbour by the plane
+    through depth z whose depth at pixel offset (dx, dy) is z / (1 + dx slant_x + dy slant_y)
+    (slant 0: fronto-parallel); that pixel lands at the projection b + z_k (q0 + dx qx + dy qy)."""
     n = float(0.0)
     s1 = float(0.0)
     s2 = float(0.0)
@@ -157,7 +161,8 @@ def patch_ncc(grey: wp.array(dtype=wp.float32), ref: Camera, patch_step: int, nb
         for dx in range(-radius, radius + 1):
             ox = dx * patch_step
             oy = dy * patch_step
-            q = b + (q0 + qx * float(ox) + qy * float(oy)) * z
+            z_k = z / (1.0 + float(ox) * slant[0] + float(oy) * slant[1])
+            q = b + (q0 + qx * float(ox) + qy * float(oy)) * z_k
             if q[2] <= 1.0e-9:
                 return NO_SCORE
             s = sample_bilinear(grey, nb.pixel_offset, nb.width, nb.height, q[0] / q[2], q[1] / q[2])
@@ -192,6 +197,7 @@ def vote_rays(
     min_ref_std: float,
     ncc_threshold: float,
     visibility_slack: float,
+    slants: wp.array(dtype=wp.vec2),
     best_depth: wp.array(dtype=wp.float32),
     best_score: wp.array(dtype=wp.float32),
     vote_point: wp.array(dtype=wp.vec3),
@@ -248,7 +254,7 @@ def vote_rays(
     best_s = int(-1)
     # Two virtual samples past the end let the last real samples be maxima and be finalised.
     for s in range(steps + 2):
-        z = seg[0] + (float(s) + 0.5) * step_z
+        z = seg[0] + float(s) * step_z
         for j in range(num_nb):
             c = NO_SCORE
             if s < steps:
@@ -269,7 +275,7 @@ def vote_rays(
                         exit_z = segments[nb_ray.segment_offset + by * nb_ray.rays_w + bx][1]
                         if centre[2] <= exit_z + visibility_slack:
                             c = patch_ncc(grey, ref, ref_ray.patch_step, nb, px, py, radius, ref_mean, ref_var, b,
-                                          q0, qx, qy, z)
+                                          q0, qx, qy, z, slants[t])
             m = prev1[j]
             if m > ncc_threshold and m > prev2[j] and m >= c:
                 acc_m2 += PARZEN_SIDE * m
@@ -286,7 +292,7 @@ def vote_rays(
         acc_0 = 0.0
     if best_s < 0:
         return
-    z_best = seg[0] + (float(best_s) + 0.5) * step_z
+    z_best = seg[0] + float(best_s) * step_z
     best_depth[t] = z_best
     best_score[t] = best
     vote_point[t] = origin + direction * z_best
@@ -320,3 +326,54 @@ def scatter_votes(vote_point: wp.array(dtype=wp.vec3), vote_weight: wp.array(dty
             wj = wp.where((c / 2) % 2 == 1, f[1], 1.0 - f[1])
             wk = wp.where(c % 2 == 1, f[2], 1.0 - f[2])
             wp.atomic_add(votes, (i * dims[1] + j) * dims[2] + k, to_fixed(w * wi * wj * wk))
+
+
+# ---------------------------------------------------------------- free space
+
+
+@wp.kernel
+def march_free_space(
+    cams: wp.array(dtype=Camera),
+    ray_views: wp.array(dtype=RayView),
+    ray_view: wp.array(dtype=wp.int32),
+    ray_index: wp.array(dtype=wp.int32),
+    best_depth: wp.array(dtype=wp.float32),
+    occupancy: wp.array3d(dtype=wp.uint8),
+    w2g: wp.mat44,
+    dims: wp.vec3i,
+    voxel_size: float,
+    margin_voxels: float,
+    free: wp.array(dtype=wp.int64),
+):
+    """Half-voxel steps from where the ray enters the box to ``margin_voxels`` before its best
+    depth; each step adds half the ray's weight to the hull voxel it lands in. The weight is
+    1 / (rays of this view crossing a voxel there), so a voxel sums the views that see through it.
+    One launch: the sums are fixed point, order-independent."""
+    t = wp.tid()
+    z_best = best_depth[t]
+    if z_best <= 0.0:
+        return
+    v = ray_view[t]
+    cam = cams[v]
+    ray_v = ray_views[v]
+    pix = ray_pixel(cam, ray_v, ray_index[t])
+    ray = cam.rays * wp.vec3(float(pix[0]) + 0.5, float(pix[1]) + 0.5, 1.0)
+    step_z = voxel_size / wp.length(ray)
+    origin = wp.transform_point(w2g, cam.centre)
+    direction = wp.transform_vector(w2g, ray)
+    span = box_entry_exit(origin, direction, dims, 1.0e-6)
+    z_end = wp.min(z_best - margin_voxels * step_z, span[1])
+    if span[0] >= z_end:
+        return
+    per_voxel = cam.focal * voxel_size / (z_best * float(ray_v.stride))
+    w = to_fixed(0.5 / wp.max(per_voxel * per_voxel, 1.0))
+    steps = int(wp.ceil((z_end - span[0]) / (0.5 * step_z)))
+    for s in range(steps):
+        z = span[0] + (float(s) + 0.5) * 0.5 * step_z
+        if z < z_end:
+            g = origin + direction * z
+            if occupied_at(occupancy, g, dims):
+                i = int(wp.floor(g[0]))
+                j = int(wp.floor(g[1]))
+                k = int(wp.floor(g[2]))
+                wp.atomic_add(free, (i * dims[1] + j) * dims[2] + k, w)

@@ -11,7 +11,7 @@ import numpy as np
 from ... import hull as visual_hull
 from ...errors import InputError
 from ...grid import make_grid
-from ...photo import PhotoOptions, photo_consistency
+from ...photo import PhotoOptions, free_space_cost, hull_area_per_voxel, photo_consistency
 from ...timing import StageClock
 from .. import memory_model
 from ..base import Method, MethodResult, RunContext, RunPlan, StageMemory, option
@@ -73,16 +73,20 @@ def _fuse(views, grid, dev, clock, hull_field, options):
     if options.coarse_levels > 0 and rho is None and max(grid.shape) // 2 >= COARSEST_RESOLUTION:
         with clock.stage("coarse"):
             start, coarse = _coarse_start(views, grid, dev, clock, options)
-    photo_stats = None
+    photo_stats, regional = None, None
     if rho is None:
         with clock.stage("photo"):
             pm = photo_consistency(views, grid, hull_field.occupancy, dev, near, options=options)
+            if options.free_space_weight > 0:
+                regional = free_space_cost(pm.free, hull_field.occupancy, weight=options.free_space_weight,
+                                           skin_voxels=options.free_space_skin_voxels)
+                regional -= options.balloon * hull_area_per_voxel(hull_field.occupancy) * hull_field.occupancy
         rho, photo_stats = pm.rho, pm.stats
     with clock.stage("constraints"):
         cons = build_constraints(views, grid, hull_field.occupancy, dev, near, options=options)
     start_progress = len([s for s in clock.plan if s in clock.seconds]) / max(len(clock.plan), 1)
     with clock.stage("optimize"):
-        sol = solve(cons, rho, options=options, start=start, clock=clock,
+        sol = solve(cons, rho, options=options, start=start, clock=clock, regional=regional,
                     progress_span=(start_progress, start_progress + 1.0 / max(len(clock.plan), 1)))
     report = {"energy": dict(sol.report, coarse=coarse), "photo": photo_stats}
     return sol, report

@@ -133,7 +133,10 @@ def neighbour_pull(u: wp.array(dtype=wp.float32), g: wp.array(dtype=wp.float32),
 
 @wp.kernel
 def sor_half_sweep(i_begin: int, colour: int, u: wp.array(dtype=wp.float32), g: wp.array(dtype=wp.float32),
-                   domain: wp.array(dtype=wp.uint8), dims: wp.vec3i, omega: float):
+                   domain: wp.array(dtype=wp.uint8), dims: wp.vec3i, omega: float,
+                   regional: wp.array(dtype=wp.float32), has_regional: int):
+    """One colour of (18); with a regional term f (energy + sum f u) the update solves
+    sum_j w_ij (u_i - u_j) + f_i = 0 for u_i."""
     i, j, k = wp.tid()
     i += i_begin
     if (i + j + k) % 2 != colour:
@@ -150,7 +153,10 @@ def sor_half_sweep(i_begin: int, colour: int, u: wp.array(dtype=wp.float32), g: 
     acc += neighbour_pull(u, g, dims, gi, i, j, k + 1)
     new = (1.0 - omega) * u[n]
     if acc[1] > 0.0:
-        new += omega * acc[0] / acc[1]
+        pull = acc[0]
+        if has_regional != 0:
+            pull -= regional[n]
+        new += omega * pull / acc[1]
     u[n] = wp.clamp(new, 0.0, 1.0)
 
 
@@ -232,9 +238,10 @@ def box_project(n_begin: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype
 
 @wp.kernel
 def energy_columns(i_begin: int, u: wp.array(dtype=wp.float32), rho: wp.array(dtype=wp.float32), dims: wp.vec3i,
-                   out: wp.array2d(dtype=wp.float64)):
+                   regional: wp.array(dtype=wp.float32), has_regional: int, out: wp.array2d(dtype=wp.float64)):
     """Column sums of rho |grad u|, the mean of the forward- and backward-difference norms: a
-    jump between two voxels costs the mean of their rho, whichever side holds the low value."""
+    jump between two voxels costs the mean of their rho, whichever side holds the low value;
+    plus f u with a regional term f."""
     i, j = wp.tid()
     i += i_begin
     acc = wp.float64(0.0)
@@ -249,6 +256,8 @@ def energy_columns(i_begin: int, u: wp.array(dtype=wp.float32), rho: wp.array(dt
         bz = c - value_at(u, dims, i, j, k - 1)
         norm = wp.sqrt(fx * fx + fy * fy + fz * fz) + wp.sqrt(bx * bx + by * by + bz * bz)
         acc += wp.float64(0.5 * rho[n] * norm)
+        if has_regional != 0:
+            acc += wp.float64(regional[n] * c)
     out[i, j] = acc
 
 

@@ -77,6 +77,21 @@ class ConvexOptions(MethodOptions):
     # tolerance stopped it at IoU 0.46 where 1338 updates from the hull reached 0.49).
     # 0 starts from the visual hull, as the paper does.
     coarse_levels: int = option(0, low=0, help="solve on grids this many times coarser first, each starting the next")
+    # A regional term from the photos (not in the paper): sum f u with f = free_space_weight *
+    # (hull faces / hull voxels) per view that saw through the voxel in front of its voted depth
+    # (:func:`~volrecon.photo.free_space_cost`). It makes the fog that meets every ray's sum >= 1
+    # cheaply inside a cavity cost what the views say; the constraint set is untouched, so the
+    # threshold (12) still keeps every silhouette. 0: the paper's energy.
+    free_space_weight: float = option(0.5, low=0.0,
+                                      help="cost of filling a voxel per view that saw through it, relative to "
+                                           "the hull's area (0: the paper's energy)")
+    free_space_skin_voxels: float = option(2.5, low=0.0,
+                                           help="hull voxels this close to its boundary take no free-space cost")
+    # With the free-space cost, an inflating pressure: f less balloon * (hull faces / hull
+    # voxels) everywhere in the hull, as the volumetric graph cut's balloon. Without it the walls
+    # stay a fog (nothing asks them to be full, only each ray's sum to reach 1).
+    balloon: float = option(1.5, low=0.0, help="with the free-space cost: the inflating pressure, relative to "
+                                               "the hull's area")
 
     def _check(self) -> None:
         if self.epsilon_start is not None and self.epsilon_start < self.epsilon:
@@ -270,15 +285,23 @@ class Projector:
             self._views(u, 1)
 
 
-def energy(u, rho, grid: Grid, device: Device) -> float:
+def _regional_args(regional, device: Device) -> list:
+    """(array, flag) as the kernels take an optional regional term."""
+    if regional is None:
+        return [warp().zeros(1, dtype=warp().float32, device=device.name), 0]
+    return [regional, 1]
+
+
+def energy(u, rho, grid: Grid, device: Device, regional=None) -> float:
     """sum rho |grad u| (mean of forward and backward differences, zero beyond the grid) of flat
-    device fields."""
+    device fields, plus sum f u with a regional term ``regional`` (f)."""
     wp = warp()
     from . import kernels as k
 
     out = wp.empty(grid.shape[:2], dtype=wp.float64, device=device.name)
     dims = wp.vec3i(*grid.shape)
-    launch_slabs(k.energy_columns, grid.shape[:2], device, lambda i0: [i0, u, rho, dims, out])
+    extra = _regional_args(regional, device)
+    launch_slabs(k.energy_columns, grid.shape[:2], device, lambda i0: [i0, u, rho, dims] + extra + [out])
     return float(out.numpy().sum())
 
 
@@ -292,16 +315,18 @@ class ConvexSolution:
     report: dict
 
 
-def sor_sweeps(u, g, domain_d, grid: Grid, device: Device, *, omega: float, sweeps: int) -> None:
-    """Red-black SOR sweeps of (18) on flat device fields, clipped to [0, 1]."""
+def sor_sweeps(u, g, domain_d, grid: Grid, device: Device, *, omega: float, sweeps: int, regional=None) -> None:
+    """Red-black SOR sweeps of (18) on flat device fields, clipped to [0, 1]; ``regional`` (f,
+    optional) adds sum f u to the energy."""
     wp = warp()
     from . import kernels as k
 
     dims = wp.vec3i(*grid.shape)
+    extra = _regional_args(regional, device)
     for _ in range(sweeps):
         for colour in (0, 1):
             launch_slabs(k.sor_half_sweep, grid.shape, device,
-                         lambda i0, colour=colour: [i0, colour, u, g, domain_d, dims, float(omega)])
+                         lambda i0, colour=colour: [i0, colour, u, g, domain_d, dims, float(omega)] + extra)
 
 
 def update_diffusivity(u, rho, g, grid: Grid, device: Device, *, epsilon: float) -> None:
@@ -325,7 +350,7 @@ def ray_maxima(cons: Constraints, u) -> np.ndarray:
 
 
 def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: np.ndarray | None = None,
-          clock=None, progress_span: tuple[float, float] = (0.0, 1.0)) -> ConvexSolution:
+          clock=None, progress_span: tuple[float, float] = (0.0, 1.0), regional: np.ndarray | None = None) -> ConvexSolution:
     """Minimise the weighted TV energy over the silhouette-consistent set, then threshold.
 
     Parameters
@@ -342,6 +367,9 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
         Asked for cancellation and told the progress every outer iteration.
     progress_span : (start, end)
         The share of the whole run's progress bar this optimisation fills.
+    regional : (nx, ny, nz) float array, optional
+        A regional term f: the energy gains sum f u (f > 0 where the photos say empty). The set
+        of silhouette-consistent u is unchanged, so Proposition 3 still holds.
     """
     wp = warp()
     grid, device = cons.grid, cons.device
@@ -350,6 +378,15 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
     if rho.shape != tuple(grid.shape):
         raise InputError(f"rho has shape {rho.shape}, the grid {tuple(grid.shape)}")
     rho_d = wp.array(rho.ravel(), dtype=wp.float32, device=dev)
+    regional_d = None
+    if regional is not None:
+        regional = np.asarray(regional, np.float32)
+        if regional.shape != tuple(grid.shape):
+            raise InputError(f"regional has shape {regional.shape}, the grid {tuple(grid.shape)}")
+        regional_d = wp.array(regional.ravel(), dtype=wp.float32, device=dev)
+    # sum f u with f < 0 somewhere can be negative; the energies reported (and the gap) add
+    # sum max(-f, 0), a constant, so that each is >= 0 as a cut's cost is.
+    offset = float(np.maximum(-regional, 0.0).sum(dtype=np.float64)) if regional is not None else 0.0
     if start is None:
         start = cons.domain  # the visual hull less the background-projecting voxels
     start = np.asarray(start, dtype=np.float32)
@@ -361,7 +398,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
     domain_d = wp.array(cons.domain.ravel().astype(np.uint8), dtype=wp.uint8, device=dev)
     project = Projector(cons, options.projection, cycles=int(options.dykstra_cycles),
                         thickness=float(options.thickness_voxels))
-    trace = [energy(u, rho_d, grid, device)]
+    trace = [energy(u, rho_d, grid, device, regional_d) + offset]
     converged = False
     eps = float(options.epsilon_start or options.epsilon)
     epsilon_steps = []  # (epsilon, outer iterations done when it settled)
@@ -371,9 +408,10 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
             a, b = progress_span
             clock.tell("optimize", a + (b - a) * it / options.max_iterations)
         update_diffusivity(u, rho_d, g, grid, device, epsilon=eps)
-        sor_sweeps(u, g, domain_d, grid, device, omega=options.omega, sweeps=int(options.sweeps_per_update))
+        sor_sweeps(u, g, domain_d, grid, device, omega=options.omega, sweeps=int(options.sweeps_per_update),
+                   regional=regional_d)
         project(u)
-        trace.append(energy(u, rho_d, grid, device))
+        trace.append(energy(u, rho_d, grid, device, regional_d) + offset)
         if abs(trace[-2] - trace[-1]) <= options.tolerance * max(abs(trace[-2]), 1e-30):
             epsilon_steps.append((eps, it + 1))
             if eps <= options.epsilon * (1 + 1e-9):
@@ -389,7 +427,8 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
 
     def binary_energy(level):
         occ = cons.domain & (u_h >= level)
-        return occ, energy(wp.array(occ.ravel().astype(np.float32), dtype=wp.float32, device=dev), rho_d, grid, device)
+        return occ, energy(wp.array(occ.ravel().astype(np.float32), dtype=wp.float32, device=dev), rho_d, grid, device,
+                           regional_d) + offset
 
     occupancy, e_after = binary_energy(mu)
     closest = {"mu": mu, "after_threshold": e_after}
@@ -465,7 +504,8 @@ def reference_diffusivity(u: np.ndarray, rho: np.ndarray, epsilon: float) -> np.
     return rho / np.sqrt(grad2 + epsilon ** 2)
 
 
-def reference_sor_half_sweep(u: np.ndarray, g: np.ndarray, domain: np.ndarray, colour: int, omega: float) -> np.ndarray:
+def reference_sor_half_sweep(u: np.ndarray, g: np.ndarray, domain: np.ndarray, colour: int, omega: float,
+                             regional: np.ndarray | None = None) -> np.ndarray:
     """One colour of the red-black SOR update (18) with the kernels' boundary rule."""
     idx = np.indices(u.shape).sum(axis=0) % 2 == colour
     num = np.zeros_like(u, dtype=np.float64)
@@ -477,6 +517,8 @@ def reference_sor_half_sweep(u: np.ndarray, g: np.ndarray, domain: np.ndarray, c
             w = 0.5 * (g + gj)
             num += w * _shifted(u, a, step)
             den += w
+    if regional is not None:
+        num = num - regional
     new = (1 - omega) * u + omega * np.where(den > 0, num / np.where(den > 0, den, 1), 0)
     out = u.astype(np.float64).copy()
     sel = idx & domain
@@ -484,10 +526,11 @@ def reference_sor_half_sweep(u: np.ndarray, g: np.ndarray, domain: np.ndarray, c
     return out
 
 
-def reference_energy(u: np.ndarray, rho: np.ndarray) -> float:
+def reference_energy(u: np.ndarray, rho: np.ndarray, regional: np.ndarray | None = None) -> float:
     forward = np.sqrt(sum((_shifted(u, a, 1) - u) ** 2 for a in range(3)))
     backward = np.sqrt(sum((u - _shifted(u, a, -1)) ** 2 for a in range(3)))
-    return float((0.5 * rho * (forward + backward)).sum())
+    extra = 0.0 if regional is None else float((regional * u).sum())
+    return float((0.5 * rho * (forward + backward)).sum()) + extra
 
 
 def reference_rays(views: ViewSet, grid: Grid, cons: Constraints) -> np.ndarray:

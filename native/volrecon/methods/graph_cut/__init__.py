@@ -58,7 +58,8 @@ class GraphCut(Method):
             with clock.stage("photo"):
                 pm = photo_consistency(views, grid, hull.occupancy, dev, ctx.near_depth)
             with clock.stage("cut"):
-                occupancy, report = volumetric_cut(pm.rho, hull.occupancy, options=options, device=dev, clock=clock)
+                occupancy, report = volumetric_cut(pm.rho, hull.occupancy, options=options, device=dev, clock=clock,
+                                                   free=pm.free)
             return MethodResult(field=surface_field(occupancy, hull.field), occupancy=occupancy,
                                 report={"flow": report, "photo": pm.stats})
         with clock.stage("cut"):  # the consistency of each pass is part of it

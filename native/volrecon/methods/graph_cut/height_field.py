@@ -77,6 +77,16 @@ class GraphCutOptions(MethodOptions):
     balloon: float = option(1.5, low=0.0, help="volumetric: the balloon's pressure, relative to the hull's area")
     core_voxels: float = option(4.0, low=0.0, low_open=True,
                                 help="volumetric core: hull voxels deeper than this are the source")
+    # A regional term from the photos (not in the paper): each hull voxel's tie to the sink is
+    # free_space_weight * (hull faces / hull voxels) per view that saw through it (in front of
+    # that view's voted depth), so a cavity the hull fills is cut open where the views see its
+    # floor. Voxels within free_space_skin_voxels of the hull's boundary take none: rays that
+    # graze the hull vote a few voxels too deep and would peel its skin off. 0: the balloon alone.
+    free_space_weight: float = option(0.5, low=0.0,
+                                      help="volumetric: cost of filling a voxel per view that saw through it, "
+                                           "relative to the hull's area (0: none)")
+    free_space_skin_voxels: float = option(2.5, low=0.0,
+                                           help="volumetric: hull voxels this close to its boundary take no free-space cost")
 
 
 # ---------------------------------------------------------------- the voxel layout (IV-A)

@@ -27,7 +27,7 @@ from ...viewset import BACKGROUND, ViewSet
 
 # (axis, sign): the plane moves towards +axis (sign 1) or -axis (sign -1).
 SWEEPS = ((0, 1), (0, -1), (1, 1), (1, -1), (2, 1), (2, -1))
-CONSISTENCY = ("std", "chi2")
+CONSISTENCY = ("std", "chi2", "adaptive")
 STARTS = ("hull", "box")
 FOOTPRINT_SAMPLES = 8  # as kernels.carving.FOOTPRINT_SAMPLES
 UNSEEN_COLOUR = (0.5, 0.5, 0.5)  # voxels no camera saw: no colour can be known (section 6.2)
@@ -63,8 +63,9 @@ class CarvingOptions(MethodOptions):
     method_name: ClassVar[str] = "space_carving"
 
     consistency: str = option("std", choices=CONSISTENCY,
-                              help="the colour test: standard deviation per channel (std) or the likelihood "
-                                   "ratio of eq. (1) (chi2)")
+                              help="the colour test: standard deviation per channel (std), the likelihood "
+                                   "ratio of eq. (1) (chi2), or the standard deviation against the threshold "
+                                   "plus the footprints' own spread (adaptive)")
     threshold: float = option(0.15, low=0.0, low_open=True, shown=True, label="Color Threshold",
                               help="a voxel whose colours differ by more than this standard deviation (per "
                                    "channel, 0-1) between the cameras that see it is carved")
@@ -76,11 +77,26 @@ class CarvingOptions(MethodOptions):
     start: str = option("hull", choices=STARTS, shown=True,
                         help="carve the visual hull (masks used), or the whole box from the photos alone")
     max_rounds: int = option(50, low=1, help="rounds of six sweeps at most")
+    # Not in the paper: cameras more than this angle off the shape's normal at a voxel (from its
+    # 3x3x3 neighbourhood) do not judge it. A grazing camera sees the voxel through the
+    # staircase of its neighbours, a point of the true surface a voxel or more away, and on
+    # sample:cup at 64^3 the true shape itself is not photo-consistent with them at std 0.05.
+    max_view_angle_deg: float = option(180.0, low=0.0, high=180.0,
+                                       help="cameras further than this off the surface normal at a voxel do not "
+                                            "judge it (180: every camera, the paper's test)")
+    texture_factor: float = option(1.0, low=0.0,
+                                   help="adaptive: how much of the footprints' own colour spread a voxel's "
+                                        "colours may differ by, beyond the threshold")
+
+    @property
+    def min_cos(self) -> float:
+        """The cosine the kernels compare against; -2 turns the normal test off."""
+        return -2.0 if self.max_view_angle_deg >= 180.0 else float(np.cos(np.radians(self.max_view_angle_deg)))
 
     @property
     def test_scale(self) -> float:
-        """What the kernels compare against: the threshold (std) or sigma_0 (chi2)."""
-        return float(self.threshold if self.consistency == "std" else self.sigma0)
+        """What the kernels compare against: the threshold (std, adaptive) or sigma_0 (chi2)."""
+        return float(self.sigma0 if self.consistency == "chi2" else self.threshold)
 
 
 def chi2_limits(num_views: int, confidence: float) -> np.ndarray:
@@ -156,6 +172,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     occupancy = wp.array(np.ascontiguousarray(start, dtype=bool).view(np.uint8), dtype=wp.uint8, device=dev)
     colour_sum = wp.zeros(shape, dtype=wp.vec3, device=dev)
     colour_sq = wp.zeros(shape, dtype=wp.vec3, device=dev)
+    colour_texture = wp.zeros(shape, dtype=wp.float32, device=dev)
     colour_n = wp.zeros(shape, dtype=wp.int32, device=dev)
     marks = wp.zeros(sv.num_pixels, dtype=wp.uint8, device=dev)
     cells = wp.zeros(max(shape[0] * shape[1], shape[1] * shape[2], shape[0] * shape[2]), dtype=wp.uint8, device=dev)
@@ -181,7 +198,9 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
             plane.axis, plane.sign, plane.index, plane.nb = axis, sign, index, nb
             launch_slabs(k.test_plane, (n_cells,), device, lambda t0: [
                 t0, plane, cams, occupancy, sv.dv.masks, sv.use_masks, sv.images, marks, mode,
-                options.test_scale, int(options.min_cameras), limits, colour_sum, colour_sq, colour_n, cells],
+                options.test_scale, float(options.texture_factor), options.min_cos, int(options.min_cameras), limits,
+                colour_sum,
+                colour_sq, colour_texture, colour_n, cells],
                 cost_per_item=len(views))
             launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
                 t0, plane, cams, cells, occupancy, marks, counter], cost_per_item=len(views))
@@ -204,6 +223,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     for r in range(int(options.max_rounds)):
         colour_sum.zero_()
         colour_sq.zero_()
+        colour_texture.zero_()
         colour_n.zero_()
         carved.zero_()
         if graphs is None:
@@ -228,6 +248,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
         "start": options.start,
         "consistency": options.consistency,
         "threshold": float(options.threshold),
+        "texture_factor": float(options.texture_factor) if options.consistency == "adaptive" else None,
         "sigma0": float(options.sigma0) if options.consistency == "chi2" else None,
         "confidence": float(options.confidence) if options.consistency == "chi2" else None,
         "min_cameras": int(options.min_cameras),
@@ -313,6 +334,7 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
     for _ in range(int(options.max_rounds)):
         s_sum = np.zeros(shape + (3,))
         s_sq = np.zeros(shape + (3,))
+        s_tex = np.zeros(shape)
         s_n = np.zeros(shape, np.int32)
         counts = []
         for axis, sign in SWEEPS:
@@ -328,22 +350,27 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
                         continue
                     pg = v.astype(np.float32) + np.float32(0.5)
                     pw = g2w[:3, :3] @ pg + g2w[:3, 3]
+                    normal = _reference_normal(occ, v)
                     for cam in range(len(views)):
                         d = cams[cam] - pg
                         if int(np.argmax(np.abs(d))) != axis or d[axis] * sign >= 0:
+                            continue
+                        if (options.min_cos > -1.0 and np.linalg.norm(normal) > 0
+                                and normal @ (d / np.linalg.norm(d)) < options.min_cos):
                             continue
                         hit = _reference_pixel(P[cam], pw, views.image_sizes[cam])
                         if hit is None or marks[cam][int(hit[1]), int(hit[0])]:
                             continue
                         fp = _reference_footprint(hit, 0.5 * focal[cam] * grid.voxel_size / hit[2],
                                                   views.image_sizes[cam])
-                        c = _reference_colour(views.images[cam], views.masks[cam], use_masks, fp, marks[cam],
-                                              (int(hit[0]), int(hit[1])))
+                        c, texture = _reference_colour(views.images[cam], views.masks[cam], use_masks, fp,
+                                                       marks[cam], (int(hit[0]), int(hit[1])))
                         s_sum[tuple(v)] += c
                         s_sq[tuple(v)] += c * c
+                        s_tex[tuple(v)] += texture
                         s_n[tuple(v)] += 1
-                    decisions.append((v, _reference_consistent(s_sum[tuple(v)], s_sq[tuple(v)], s_n[tuple(v)],
-                                                               options, limits)))
+                    decisions.append((v, _reference_consistent(s_sum[tuple(v)], s_sq[tuple(v)], s_tex[tuple(v)],
+                                                               s_n[tuple(v)], options, limits)))
                 for v, keep in decisions:
                     if not keep:
                         occ[tuple(v)] = False
@@ -369,6 +396,18 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
               "kept_voxels": int(occ.sum())}
     return CarvedVoxels(occupancy=occ, colour_sum=s_sum.astype(np.float32), colour_sq=s_sq.astype(np.float32),
                         colour_n=s_n, report=report)
+
+
+def _reference_normal(occ: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The kernel's occupancy normal: the unit sum of the directions to the empty voxels around."""
+    n = np.zeros(3)
+    for off in np.ndindex(3, 3, 3):
+        o = np.array(off) - 1
+        w = v + o
+        if np.any(w < 0) or np.any(w >= occ.shape) or not occ[tuple(w)]:
+            n += o
+    length = np.linalg.norm(n)
+    return n / length if length > 0 else n
 
 
 def _reference_is_surface(occ: np.ndarray, v: np.ndarray) -> bool:
@@ -402,24 +441,26 @@ def _reference_footprint(hit, radius: float, size):
 
 def _reference_colour(image: np.ndarray, mask: np.ndarray, use_masks: bool, fp, hidden: np.ndarray,
                       centre: tuple[int, int]) -> np.ndarray:
-    """The kernel's footprint colour: unmarked object pixels, else unmarked ones, else the centre.
-    ``hidden`` (H, W) bool: the pixels kept voxels of earlier planes have marked."""
+    """The kernel's footprint colour and texture (largest channel's variance): unmarked object
+    pixels, else unmarked ones, else the centre. ``hidden`` (H, W) bool: the pixels kept voxels
+    of earlier planes have marked."""
     x0, x1, y0, y1 = fp
     step = -(-max(x1 - x0 + 1, y1 - y0 + 1) // FOOTPRINT_SAMPLES)
     patch = image[y0:y1 + 1:step, x0:x1 + 1:step].reshape(-1, 3).astype(np.float64)
     open_ = ~hidden[y0:y1 + 1:step, x0:x1 + 1:step].ravel()
     obj = open_ & ((mask[y0:y1 + 1:step, x0:x1 + 1:step].ravel() != BACKGROUND) if use_masks else True)
-    if obj.any():
-        return patch[obj].mean(axis=0)
-    if open_.any():
-        return patch[open_].mean(axis=0)
-    return image[centre[1], centre[0]].astype(np.float64)
+    for chosen in (obj, open_):
+        if chosen.any():
+            return patch[chosen].mean(axis=0), float(max(patch[chosen].var(axis=0).max(), 0.0))
+    return image[centre[1], centre[0]].astype(np.float64), 0.0
 
 
-def _reference_consistent(s, q, n, options: CarvingOptions, limits) -> bool:
+def _reference_consistent(s, q, texture, n, options: CarvingOptions, limits) -> bool:
     if n < max(int(options.min_cameras), 2):
         return True
     var = np.maximum(q - s * s / n, 0.0) / (n - 1)
     if options.consistency == "std":
         return bool(var.max() <= options.threshold ** 2)
+    if options.consistency == "adaptive":
+        return bool(var.max() <= (options.threshold + options.texture_factor * np.sqrt(texture / n)) ** 2)
     return bool((n - 1) * var.sum() / options.sigma0 ** 2 <= limits[n])

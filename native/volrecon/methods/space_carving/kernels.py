@@ -28,6 +28,7 @@ CELL_KEEP = wp.constant(1)
 CELL_CARVE = wp.constant(2)
 CONSISTENCY_STD = wp.constant(0)
 CONSISTENCY_CHI2 = wp.constant(1)
+CONSISTENCY_ADAPTIVE = wp.constant(2)
 # At most this many samples per footprint axis are read for a colour (marking reads them all).
 FOOTPRINT_SAMPLES = wp.constant(8)
 
@@ -88,6 +89,22 @@ def is_surface(occupancy: wp.array3d(dtype=wp.uint8), v: wp.vec3i):
 
 
 @wp.func
+def occupancy_normal(occupancy: wp.array3d(dtype=wp.uint8), v: wp.vec3i):
+    """Outward normal of the shape at voxel ``v``: the sum of the directions to its empty voxels
+    of the 3x3x3 block around it (outside the grid counts as empty); zero when it has none."""
+    n = wp.vec3(0.0)
+    for a in range(-1, 2):
+        for b in range(-1, 2):
+            for c in range(-1, 2):
+                if not is_occupied(occupancy, v[0] + a, v[1] + b, v[2] + c):
+                    n += wp.vec3(float(a), float(b), float(c))
+    length = wp.length(n)
+    if length > 0.0:
+        return n / length
+    return n
+
+
+@wp.func
 def beam_axis(d: wp.vec3):
     """The axis a direction leaves a voxel through: its largest component (ties: lowest axis)."""
     ax = wp.abs(d[0])
@@ -128,13 +145,17 @@ def footprint(u: float, y: float, radius: float, width: int, height: int):
 @wp.func
 def footprint_colour(images: wp.array(dtype=wp.vec3), masks: wp.array(dtype=wp.uint8), use_masks: int,
                      marks: wp.array(dtype=wp.uint8), base: wp.int64, width: int, fp: wp.vec4i, centre: wp.int64):
-    """Mean colour of the footprint's unmarked object pixels: a kept voxel of an earlier plane
-    that hides part of the footprint must not tint it. Without such pixels, the unmarked ones;
-    without those, the (unmarked) pixel under the centre."""
+    """(r, g, b, texture): the mean colour of the footprint's unmarked object pixels (a kept voxel
+    of an earlier plane that hides part of the footprint must not tint it; without such pixels,
+    the unmarked ones; without those, the (unmarked) pixel under the centre), and the variance of
+    those pixels about it (largest channel): how much the colour may move with a slightly
+    different footprint."""
     span = wp.max(fp[1] - fp[0] + 1, fp[3] - fp[2] + 1)
     step = (span + FOOTPRINT_SAMPLES - 1) / FOOTPRINT_SAMPLES
     open_sum = wp.vec3(0.0)
     obj_sum = wp.vec3(0.0)
+    open_sq = wp.vec3(0.0)
+    obj_sq = wp.vec3(0.0)
     n_open = int(0)
     n_obj = int(0)
     py = fp[2]
@@ -145,26 +166,41 @@ def footprint_colour(images: wp.array(dtype=wp.vec3), masks: wp.array(dtype=wp.u
             if marks[at] == wp.uint8(0):
                 c = images[at]
                 open_sum += c
+                open_sq += wp.cw_mul(c, c)
                 n_open += 1
                 if use_masks == 0 or masks[at] != wp.uint8(0):
                     obj_sum += c
+                    obj_sq += wp.cw_mul(c, c)
                     n_obj += 1
             px += step
         py += step
     if n_obj > 0:
-        return obj_sum / float(n_obj)
+        return mean_and_spread(obj_sum, obj_sq, n_obj)
     if n_open > 0:
-        return open_sum / float(n_open)
-    return images[centre]
+        return mean_and_spread(open_sum, open_sq, n_open)
+    c = images[centre]
+    return wp.vec4(c[0], c[1], c[2], 0.0)
 
 
 @wp.func
-def is_consistent(s: wp.vec3, q: wp.vec3, count: int, mode: int, threshold: float, min_cameras: int,
-                  chi2_limit: wp.array(dtype=wp.float32)):
+def mean_and_spread(s: wp.vec3, q: wp.vec3, n: int):
+    """(mean r, g, b, largest channel's variance) of n colours from their sum and sum of squares."""
+    k = float(n)
+    m = s / k
+    var = float(0.0)
+    for c in range(3):
+        var = wp.max(var, q[c] / k - m[c] * m[c])
+    return wp.vec4(m[0], m[1], m[2], wp.max(var, 0.0))
+
+
+@wp.func
+def is_consistent(s: wp.vec3, q: wp.vec3, texture: float, count: int, mode: int, threshold: float,
+                  texture_factor: float, min_cameras: int, chi2_limit: wp.array(dtype=wp.float32)):
     """Section 5.4: the colours' standard deviation per channel against ``threshold`` (std), or
     lambda = (K - 1) sigma^2 / sigma_0^2 summed over channels against the chi-square quantile of
-    3 (K - 1) degrees of freedom (chi2; ``threshold`` is sigma_0). Fewer than ``min_cameras``
-    colours are always consistent."""
+    3 (K - 1) degrees of freedom (chi2; ``threshold`` is sigma_0), or (adaptive) against
+    ``threshold`` + ``texture_factor`` * the footprints' own standard deviation (``texture``: the
+    sum of their variances). Fewer than ``min_cameras`` colours are always consistent."""
     if count < min_cameras or count < 2:
         return True
     k = float(count)
@@ -173,6 +209,9 @@ def is_consistent(s: wp.vec3, q: wp.vec3, count: int, mode: int, threshold: floa
         var[c] = wp.max(q[c] - s[c] * s[c] / k, 0.0) / (k - 1.0)
     if mode == CONSISTENCY_STD:
         return wp.max(var[0], wp.max(var[1], var[2])) <= threshold * threshold
+    if mode == CONSISTENCY_ADAPTIVE:
+        limit = threshold + texture_factor * wp.sqrt(texture / k)
+        return wp.max(var[0], wp.max(var[1], var[2])) <= limit * limit
     lam = (k - 1.0) * (var[0] + var[1] + var[2]) / (threshold * threshold)
     return lam <= chi2_limit[count]
 
@@ -192,10 +231,13 @@ def test_plane(
     marks: wp.array(dtype=wp.uint8),
     mode: int,
     threshold: float,
+    texture_factor: float,
+    min_cos: float,
     min_cameras: int,
     chi2_limit: wp.array(dtype=wp.float32),
     colour_sum: wp.array3d(dtype=wp.vec3),
     colour_sq: wp.array3d(dtype=wp.vec3),
+    colour_texture: wp.array3d(dtype=wp.float32),
     colour_n: wp.array3d(dtype=wp.int32),
     cells: wp.array(dtype=wp.uint8),
 ):
@@ -211,11 +253,17 @@ def test_plane(
     pw = wp.transform_point(cams.g2w, pg)
     s = colour_sum[v[0], v[1], v[2]]
     q = colour_sq[v[0], v[1], v[2]]
+    tex = colour_texture[v[0], v[1], v[2]]
     n = colour_n[v[0], v[1], v[2]]
+    normal = wp.vec3(0.0)
+    if min_cos > -1.0:
+        normal = occupancy_normal(occupancy, v)
     for i in range(cams.num_views):
         d = cams.cam_grid[i] - pg
         if beam_axis(d) != plane.axis or d[plane.axis] * float(plane.sign) >= 0.0:
             continue
+        if min_cos > -1.0 and wp.length(normal) > 0.0 and wp.dot(normal, wp.normalize(d)) < min_cos:
+            continue  # a grazing view sees the voxel's staircase, not the surface through it
         cam = cams.cameras[i]
         x = pixel_in_view(cam, pw)
         if x[2] <= 0.0:
@@ -226,14 +274,17 @@ def test_plane(
         if marks[centre] != wp.uint8(0):
             continue  # a kept voxel of an earlier plane hides this one
         fp = footprint(x[0], x[1], 0.5 * cam.focal * cams.voxel_size / x[2], w, cam.height)
-        c = footprint_colour(images, masks, use_masks, marks, base, w, fp, centre)
+        fc = footprint_colour(images, masks, use_masks, marks, base, w, fp, centre)
+        c = wp.vec3(fc[0], fc[1], fc[2])
         s += c
         q += wp.cw_mul(c, c)
+        tex += fc[3]
         n += 1
     colour_sum[v[0], v[1], v[2]] = s
     colour_sq[v[0], v[1], v[2]] = q
+    colour_texture[v[0], v[1], v[2]] = tex
     colour_n[v[0], v[1], v[2]] = n
-    if is_consistent(s, q, n, mode, threshold, min_cameras, chi2_limit):
+    if is_consistent(s, q, tex, n, mode, threshold, texture_factor, min_cameras, chi2_limit):
         cells[t] = wp.uint8(CELL_KEEP)
     else:
         cells[t] = wp.uint8(CELL_CARVE)
