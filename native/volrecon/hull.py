@@ -75,11 +75,14 @@ def check_cameras_outside_box(views: ViewSet) -> None:
                              "object (Auto Box finds one) so that every camera is outside it")
 
 
-def check_masks_not_all_full(views: ViewSet) -> None:
-    """Refuse masks that are object everywhere: they leave only the box."""
+def check_masks_not_all_full(views: ViewSet, method: str = "visual_hull") -> None:
+    """Refuse masks that are object everywhere for a method that needs silhouettes: they leave
+    only the box. The message names the methods that need none."""
     if all(np.all(m == OBJECT) for m in views.masks):
-        raise InputError("every mask is full: every pixel of every view is object, which leaves only the box; "
-                         "the masks are missing or inverted")
+        raise InputError(f"every mask is full: every pixel of every view is object, which leaves {method} only the "
+                         "box; the masks are missing or inverted. Without silhouettes, use graph_cut with the "
+                         "cameras on one side of the box (a wall, a face, a terrain) or space_carving with "
+                         "start='box'")
 
 
 def _name(views: ViewSet, v: int) -> str:

@@ -188,7 +188,8 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     if m.needs_photos_for(options) and views.images is None:
         raise InputError(f"method {m.name!r} needs the views' photos: {m.why_photos}; this view set has masks only")
     plan = plan_run(views.cameras, m, resolution, options, memory_limit=memory_limit)
-    hull.check_masks_not_all_full(views)
+    if m.needs_silhouettes_for(views.cameras, options):
+        hull.check_masks_not_all_full(views, m.name)
     dev, warnings = _device_for_run(device, m, plan)
     run = dict(views=views, plan=plan, progress=progress, cancel=cancel, colors=colors, metrics_views=metrics_views)
     try:

@@ -32,6 +32,25 @@ def test_every_mask_full(views):
     full = dataclasses.replace(views, masks=[np.full_like(m, 255) for m in views.masks])
     with pytest.raises(vr.InputError, match="every mask is full"):
         vr.reconstruct(full, resolution=24, device=HOST)
+    # A method that needs silhouettes says which ones do not.
+    with pytest.raises(vr.InputError, match="leaves convex only the box.*graph_cut.*space_carving with start='box'"):
+        vr.reconstruct(full, method="convex", resolution=24, device=HOST)
+
+
+def test_methods_without_silhouettes_run_on_full_masks(views):
+    """The height-field graph cut and Space Carving from the box read the colours alone: masks
+    that are object everywhere (or none at all) change nothing for them."""
+    relief = make_scene("relief", views=8, size=(160, 120), device=HOST)
+    full = dataclasses.replace(relief, masks=[np.full_like(m, 255) for m in relief.masks])
+    with_masks = vr.reconstruct(relief, method="graph_cut", resolution=32, device=HOST, colors=False)
+    without = vr.reconstruct(full, method="graph_cut", resolution=32, device=HOST, colors=False)
+    assert without.report["flow"]["formulation"] == "height_field"
+    assert without.report["metrics"]["depth_median_pixels"] < 1.5
+    assert without.report["metrics"]["depth_coverage"] > 0.5 * with_masks.report["metrics"]["depth_coverage"]
+    sphere_full = dataclasses.replace(views, masks=[np.full_like(m, 255) for m in views.masks])
+    carved = vr.reconstruct(sphere_full, method="space_carving", resolution=16, device=HOST, colors=False,
+                            start="box", threshold=0.1)
+    assert 0 < carved.report["carved"]["kept_voxels"] < carved.report["carved"]["start_voxels"]
 
 
 def test_views_that_disagree_name_the_odd_one(views):

@@ -134,6 +134,11 @@ class Method:
         """Whether a run with ``options`` reads the photos (the default: :attr:`needs_photos`)."""
         return self.needs_photos
 
+    def needs_silhouettes_for(self, cameras, options) -> bool:
+        """Whether a run with ``options`` from ``cameras`` needs the masks to show a silhouette
+        (the default: yes; masks that are object everywhere leave it only the box)."""
+        return True
+
     def memory(self, plan: RunPlan, options, *, fill: float = 1.0) -> StageMemory:
         """Bytes per stage of a run of ``plan`` with ``options``, for a visual hull that fills
         ``fill`` of the grid (1: an object that fills the box, the most it can cost)."""

@@ -11,6 +11,7 @@ import numpy as np
 from ... import hull as visual_hull
 from ...errors import InputError
 from ...grid import make_grid
+from ...mesh import surface_field
 from ...photo import PhotoOptions, free_space_cost, hull_area_per_voxel, photo_consistency
 from ...timing import StageClock
 from .. import memory_model
@@ -62,7 +63,11 @@ class ConvexFusion(Method):
             raise InputError(f"rho has shape {options.rho.shape} but resolution {max(ctx.grid.shape)} gives a "
                              f"{'x'.join(map(str, ctx.grid.shape))} grid")
         sol, report = _fuse(ctx.views, ctx.grid, ctx.device, ctx.clock, ctx.hull, options)
-        return MethodResult(field=sol.field, occupancy=sol.occupancy, report=report)
+        # The mesh is the kept voxels' level set, with the hull's smooth field where they meet the
+        # hull: mu - u is quantised to voxels at the silhouettes (the Middlebury dino at 96^3 lost
+        # 0.011 of its mean silhouette IoU to it, though Proposition 3 held).
+        return MethodResult(field=surface_field(sol.occupancy, ctx.hull.field), occupancy=sol.occupancy,
+                            report=report)
 
 
 def _fuse(views, grid, dev, clock, hull_field, options):

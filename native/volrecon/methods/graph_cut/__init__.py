@@ -39,6 +39,10 @@ class GraphCut(Method):
             raise InputError(f"graph_cut option reference_cameras {list(options.reference_cameras)} names a view "
                              f"past the last of the {plan.num_views} views")
 
+    def needs_silhouettes_for(self, cameras, options) -> bool:
+        # The height field is found from the colours alone: a wall, a face, a terrain fill the views.
+        return formulation_for(cameras, options) == "volumetric"
+
     def layout_shape(self, plan: RunPlan, options) -> tuple[int, int, int] | None:
         """The height-field layout's shape (None for the volumetric formulation)."""
         if formulation_for(plan.cameras, options) != "height_field":

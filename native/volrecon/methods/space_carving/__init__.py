@@ -21,6 +21,9 @@ class SpaceCarving(Method):
     stages = ("sweeps",)
     makes_voxels = True
 
+    def needs_silhouettes_for(self, cameras, options) -> bool:
+        return options.start == "hull"  # from the box, the photos alone carve
+
     def memory(self, plan: RunPlan, options, *, fill: float = 1.0) -> StageMemory:
         return memory_model.stages("space_carving", plan, fill)
 
