@@ -35,6 +35,8 @@ def parser() -> argparse.ArgumentParser:
                    help="convex: as --convex-projection")
     p.add_argument("--resolution", type=int, default=None)
     p.add_argument("--device", default=None)
+    p.add_argument("--keep-pieces", action="store_true", default=None,
+                   help="keep the pieces fewer than half the views see (default: the .blend's setting, else dropped)")
     p.add_argument("--source", choices=SOURCES, default=None)
     p.add_argument("--folder", default=None)
     p.add_argument("--frame-step", type=int, default=None, help="FOOTAGE: every k-th frame of the scene's range is a view")
@@ -58,7 +60,7 @@ def options_of(scene, args) -> scene_io.Options:
     changes = {}
     for flag, field_name in (("resolution", "resolution"), ("device", "device"), ("source", "source"),
                              ("folder", "folder"), ("frame_step", "frame_step"), ("mask_mode", "mask_mode"),
-                             ("mask", "mask_datablock"), ("box", "box")):
+                             ("mask", "mask_datablock"), ("box", "box"), ("keep_pieces", "keep_pieces")):
         if getattr(args, flag) is not None:
             changes[field_name] = getattr(args, flag)
     method = args.method or base.method

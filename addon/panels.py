@@ -29,6 +29,7 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
         row.prop(s, "box")
         row.operator("volrecon.auto_box", text="", icon="CUBE")
         layout.prop(s, "device")
+        layout.prop(s, "keep_pieces")
         layout.prop(s, "source")
         layout.prop(s, "selected_only")
         if s.source in ("FOLDER", "BACKGROUND", "FOOTAGE"):
@@ -57,6 +58,9 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
             m = report.get("metrics", {})
             box.label(text=f"Silhouette IoU min {m.get('silhouette_iou_min', 0):.3f} "
                            f"mean {m.get('silhouette_iou_mean', 0):.3f}")
+            found = report.get("pieces")
+            if found:
+                box.label(text=f"Pieces: {found['count'] - found['dropped']} kept, {found['dropped']} dropped")
             energy = report.get("energy")
             if energy:
                 box.label(text=f"Energy gap {energy['gap']:.2f} after {energy['iterations']} iterations")

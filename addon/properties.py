@@ -88,6 +88,9 @@ class VOLRECON_PG_settings(bpy.types.PropertyGroup):
     box: bpy.props.PointerProperty(name="Box", type=bpy.types.Object, poll=_is_mesh,
                                    description="A cube object bounding the object to reconstruct")
     device: bpy.props.EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
+    keep_pieces: bpy.props.BoolProperty(name="Keep Stray Pieces", default=False,
+                                        description="Keep the result's pieces that fewer than half the views see "
+                                                    "(dropped otherwise)")
     source: bpy.props.EnumProperty(name="Views", items=SOURCE_ITEMS, default="RENDER")
     selected_only: bpy.props.BoolProperty(name="Selected Cameras Only", default=False,
                                           description="Use only the selected cameras (all cameras otherwise)")

@@ -37,6 +37,7 @@ class Options:
     voxels: str = "NONE"  # methods that make voxels: also show them as POINTS or CUBES
     resolution: int = 128
     device: str = "auto"
+    keep_pieces: bool = False  # keep the pieces fewer than half the views see
     source: str = "RENDER"
     selected_only: bool = False
     folder: str = ""
@@ -67,7 +68,7 @@ class Options:
         prefs = preferences()
         device = prefs.device if s.device == "auto" and prefs is not None else s.device
         return cls(method=s.method, method_options=method_options, voxels=s.voxels,
-                   resolution=s.resolution, device=device,
+                   resolution=s.resolution, device=device, keep_pieces=s.keep_pieces,
                    source=s.source,
                    selected_only=s.selected_only, folder=bpy.path.abspath(s.folder), mask_mode=s.mask_mode,
                    threshold=s.threshold, dilate=s.dilate, key_color=tuple(s.key_color), key_tolerance=s.key_tolerance,
@@ -499,7 +500,8 @@ def check_before_pixels(options: Options, cameras: vr.CameraSet):
 
 def solve_views(views: vr.ViewSet, options: Options, *, progress=None, cancel=None) -> vr.Result:
     return vr.reconstruct(views, method=options.method, resolution=options.resolution, device=options.device,
-                          progress=progress, cancel=cancel, options=run_options(options, list(views.names)))
+                          progress=progress, cancel=cancel, options=run_options(options, list(views.names)),
+                          keep_pieces=options.keep_pieces)
 
 
 def place_result(scene, result: vr.Result, *, voxels: str = "NONE"):

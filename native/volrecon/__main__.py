@@ -30,7 +30,7 @@ def _reconstruct(args) -> int:
             print(f"  {fraction * 100:5.1f}%  {stage}", file=sys.stderr, flush=True)
 
     res = vr.reconstruct(views, method=method.name, resolution=args.resolution, device=args.device,
-                         progress=progress, metrics_views=good, options=options)
+                         progress=progress, metrics_views=good, options=options, keep_pieces=args.keep_pieces)
     if args.gt:
         gv, gf = mesh.read_ply(args.gt)
         grid = make_grid(views.box_to_world, args.resolution)
@@ -65,6 +65,8 @@ def main(argv=None) -> int:
     r.add_argument("--out", help="mesh .ply to write")
     r.add_argument("--report", help="report .json to write")
     r.add_argument("--gt", help="ground-truth mesh .ply for IoU and chamfer")
+    r.add_argument("--keep-pieces", action="store_true",
+                   help="keep the result's pieces that fewer than half the views see (dropped otherwise)")
     r.add_argument("--quiet", action="store_true")
     from volrecon.methods import methods
     from volrecon.options import add_option_flags

@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import hull, mesh, metrics
+from . import hull, mesh, metrics, pieces
 from .device import cuda_devices, free_memory, is_out_of_memory, resolve_device
 from .errors import InputError
 from .grid import _format_bytes, available_host_memory, make_grid
@@ -147,7 +147,8 @@ def _too_large(m, cameras, grid, resolution, options, need, limit) -> str:
 def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 128, device: str = "auto",
                 progress: Callable[[float, str], None] | None = None,
                 cancel: Callable[[], bool] | None = None, *, options=None, colors: bool = True,
-                metrics_views=None, memory_limit: int | None = None, **method_keywords) -> Result:
+                metrics_views=None, memory_limit: int | None = None, keep_pieces: bool = False,
+                **method_keywords) -> Result:
     """Reconstruct the object seen by ``views`` as a mesh.
 
     Parameters
@@ -170,6 +171,9 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
         Views whose silhouette IoU enters the min/mean (default all), e.g. whole silhouettes only.
     memory_limit : int, optional
         Bytes the run may take (default: host memory available now).
+    keep_pieces : bool
+        Keep the result's pieces that fewer than half the views see (default: they are dropped;
+        the report's ``pieces`` counts both).
     **method_keywords
         The same options as keywords (``projection="iterative"``), built into the method's
         Options; unknown names are refused.
@@ -191,7 +195,8 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     if m.needs_silhouettes_for(views.cameras, options):
         hull.check_masks_not_all_full(views, m.name)
     dev, warnings = _device_for_run(device, m, plan)
-    run = dict(views=views, plan=plan, progress=progress, cancel=cancel, colors=colors, metrics_views=metrics_views)
+    run = dict(views=views, plan=plan, progress=progress, cancel=cancel, colors=colors, metrics_views=metrics_views,
+               keep_pieces=bool(keep_pieces))
     try:
         return _reconstruct_on(dev, warnings=warnings, **run)
     except RuntimeError as exc:
@@ -218,7 +223,7 @@ def _device_for_run(requested, m, plan: Plan):
     return dev, []
 
 
-def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics_views, warnings):
+def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics_views, keep_pieces, warnings):
     """One whole run on ``dev``."""
     m, options, grid = plan.method, plan.options, plan.grid
     clock = StageClock(dev, progress, cancel, plan=HULL_STAGES + tuple(m.stages) + FINAL_STAGES)
@@ -226,11 +231,15 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
     hull_occupied = bool(solved.occupancy.any())
     ctx = RunContext(views=views, grid=grid, device=dev, clock=clock, hull=solved, near_depth=solved.near_depth)
     result: MethodResult = m.run(ctx, options)
+    occupancy, field, piece_report, depths = result.occupancy, result.field, None, None
     with clock.stage("mesh"):
         if result.surface is not None:  # an open surface, as the height-field passes make
             vertices, faces = result.surface
         else:
-            vertices, faces = mesh.extract_surface(result.field, grid)
+            vertices, faces = mesh.extract_surface(field, grid)
+            if len(faces):
+                occupancy, field, vertices, faces, depths, piece_report = _drop_stray_pieces(
+                    views, grid, dev, occupancy, field, vertices, faces, keep=keep_pieces)
     if len(faces) == 0:
         if not hull_occupied or m.name == "visual_hull":
             raise InputError(f"the visual hull is empty: no voxel lies inside every view's silhouette; "
@@ -238,7 +247,9 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
         raise InputError(f"the {m.name} result is empty although the visual hull is not: its photo-consistency "
                          "kept no voxel (check the photos, or loosen the method's threshold)")
     with clock.stage("colors"):
-        depths, depth_flat = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True)
+        if depths is None:
+            depths = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True)
+        depths, depth_flat = depths
         vcolors = None
         if colors and result.colour_at is not None:
             vcolors = result.colour_at(vertices)
@@ -249,7 +260,7 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
         report_metrics = metrics.surface_report(views, depths, metrics_views)
         if views.ground_truth is not None:
             truth = views.ground_truth
-            report_metrics["iou"] = metrics.occupancy_iou(result.occupancy, truth.occupancy(grid))
+            report_metrics["iou"] = metrics.occupancy_iou(occupancy, truth.occupancy(grid))
             report_metrics["chamfer_voxels"] = metrics.chamfer_voxels(vertices, faces, *truth.mesh(), grid.voxel_size)
         if result.measure is not None:
             report_metrics.update(result.measure(vertices, faces, depths))
@@ -269,6 +280,7 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
         "mesh": {"vertices": int(len(vertices)), "faces": int(len(faces))},
         "metrics": report_metrics,
         "hull": solved.stats,
+        "pieces": piece_report,
         **result.report,
     }
     if warnings:
@@ -276,6 +288,24 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
     surface_voxels = voxel_colors = None
     if result.voxels is not None:
         surface_voxels, voxel_colors = result.voxels.indices, result.voxels.colors
-    return Result(occupancy=result.occupancy, field=result.field, grid_to_world=grid.grid_to_world.copy(),
+    return Result(occupancy=occupancy, field=field, grid_to_world=grid.grid_to_world.copy(),
                   vertices=vertices, faces=faces, colors=vcolors, report=report, surface_voxels=surface_voxels,
                   voxel_colors=voxel_colors)
+
+
+def _drop_stray_pieces(views, grid, dev, occupancy, field, vertices, faces, *, keep: bool):
+    """The result without the pieces fewer than half the views see (unless ``keep``), its mesh
+    again when one was dropped, the depth buffers of the mesh kept, and the pieces' report."""
+    depths = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True)
+    found = pieces.find_pieces(occupancy, grid, views, depths[0], tolerance=1.5 * grid.voxel_size)
+    stray = pieces.stray_pieces(found, len(views))
+    report = {"count": found.count, "seen_by_fewer_than_half": int(len(stray)), "kept_all": keep,
+              "dropped": 0, "dropped_voxels": 0}
+    if keep or len(stray) == 0:
+        return occupancy, field, vertices, faces, depths, report
+    gone = np.isin(found.labels, stray)
+    occupancy = occupancy & ~gone
+    field = np.where(gone, np.maximum(field, np.float32(0.5)), field).astype(np.float32)
+    vertices, faces = mesh.extract_surface(field, grid)
+    report.update(dropped=int(len(stray)), dropped_voxels=int(gone.sum()))
+    return occupancy, field, vertices, faces, mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True), report

@@ -21,11 +21,12 @@ def test_python_m_addon_on_a_blend(tmp_path, empty_scene):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "native")])}
     r = subprocess.run([sys.executable, "-m", "addon", str(scene_file), "--resolution", "40",
                         "--save", str(tmp_path / "out.blend"), "--ply", str(tmp_path / "out.ply"),
-                        "--report", str(tmp_path / "r.json")], capture_output=True, text=True, env=env,
-                       cwd=ROOT, timeout=900)
+                        "--report", str(tmp_path / "r.json"), "--keep-pieces"], capture_output=True, text=True,
+                       env=env, cwd=ROOT, timeout=900)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["grid"] == [40, 40, 40] and report["metrics"]["silhouette_iou_min"] > 0.95
+    assert report["pieces"]["kept_all"] is True and report["pieces"]["count"] >= 1
     assert (tmp_path / "out.ply").stat().st_size > 1000
     # The saved file holds the result, and the input .blend is untouched.
     bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "out.blend"))

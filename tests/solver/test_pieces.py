@@ -1,0 +1,48 @@
+"""A result's pieces and the views that see them: hidden pieces are stray, the main body is not."""
+
+import numpy as np
+from scipy.ndimage import binary_erosion
+
+import volrecon as vr
+from volrecon import hull, mesh, pieces
+from volrecon.device import resolve_device
+from volrecon.grid import make_grid
+from volrecon.synthetic import make_scene
+from volrecon.timing import StageClock
+
+from ..conftest import HOST
+
+
+def test_a_piece_inside_a_hollow_is_seen_by_no_view():
+    views = make_scene("sphere", views=12, size=(96, 72), device=HOST)
+    dev = resolve_device(HOST)
+    grid = make_grid(views.box_to_world, 24)
+    body = hull.visual_hull(views, grid, dev, StageClock()).occupancy
+    occupancy = body & ~binary_erosion(body, iterations=4)  # a shell with a hollow inside
+    centre = tuple(np.argwhere(body).mean(axis=0).astype(int))
+    assert not occupancy[centre]
+    occupancy[centre] = True
+    vertices, faces = mesh.extract_surface(mesh.surface_field(occupancy, None), grid)
+    depths = mesh.depth_buffers(views, vertices, faces, dev)
+    found = pieces.find_pieces(occupancy, grid, views, depths, tolerance=1.5 * grid.voxel_size)
+    assert found.count == 2
+    inner = found.labels[centre]
+    assert found.seen_by[inner - 1] == 0 and found.voxels[inner - 1] == 1
+    assert found.seen_by[2 - inner] == len(views)  # the shell: every view
+    np.testing.assert_array_equal(pieces.stray_pieces(found, len(views)), [inner])
+
+
+def test_the_most_seen_piece_is_never_stray():
+    labels = np.zeros((4, 4, 4), np.int32)
+    found = pieces.Pieces(labels=labels, count=3, seen_by=np.array([1, 2, 2]), voxels=np.array([9, 3, 5]))
+    np.testing.assert_array_equal(pieces.stray_pieces(found, 10), [1, 2])  # piece 3: most seen, then largest
+
+
+def test_reconstruct_reports_pieces_and_keeps_them_when_asked():
+    views = make_scene("torus", views=12, size=(96, 72), device=HOST)
+    run = vr.reconstruct(views, resolution=24, device=HOST, colors=False)
+    assert run.report["pieces"] == {"count": 1, "seen_by_fewer_than_half": 0, "kept_all": False, "dropped": 0,
+                                    "dropped_voxels": 0}
+    kept = vr.reconstruct(views, resolution=24, device=HOST, colors=False, keep_pieces=True)
+    assert kept.report["pieces"]["kept_all"] is True
+    np.testing.assert_array_equal(kept.occupancy, run.occupancy)
