@@ -5,7 +5,10 @@ source for CPU and GPU) and evaluated in numpy for ground-truth occupancy and me
 
 ``sphere``: a textured ball. ``torus``: a hole every silhouette shows. ``cup``: an open cup whose
 inside no silhouette shows (only stereo can), textured inside. ``relief``: a textured height field
-seen by cameras on one side only.
+seen by cameras on one side only. Four more concavities no silhouette shows: ``bowl`` (a
+hemispherical shell, open on top), ``vase`` (hollow, a narrow neck over a round belly),
+``carved_box`` (a box with a relief carved into one side) and ``eyes`` (a ball with two deep
+sockets, as Suzanne's eyes).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from .viewset import ViewSet
 wp = warp()
 wp.set_module_options({"enable_backward": False})
 
-SCENES = ("sphere", "torus", "cup", "relief", "relief_occluded")
+SCENES = ("sphere", "torus", "cup", "relief", "relief_occluded", "bowl", "vase", "carved_box", "eyes")
 _KIND = {name: i for i, name in enumerate(SCENES)}
 _BOXES = {
     "sphere": ((-0.6, -0.6, -0.6), (0.6, 0.6, 0.6)),
@@ -29,6 +32,10 @@ _BOXES = {
     "cup": ((-0.55, -0.55, -0.45), (0.55, 0.55, 0.45)),
     "relief": ((-0.6, -0.6, -0.35), (0.6, 0.6, 0.3)),
     "relief_occluded": ((-0.6, -0.6, -0.35), (0.6, 0.6, 0.6)),
+    "bowl": ((-0.55, -0.55, -0.4), (0.55, 0.55, 0.25)),
+    "vase": ((-0.45, -0.45, -0.5), (0.45, 0.45, 0.5)),
+    "carved_box": ((-0.5, -0.5, -0.4), (0.5, 0.5, 0.4)),
+    "eyes": ((-0.55, -0.55, -0.55), (0.55, 0.55, 0.55)),
 }
 # Constants of the shapes, shared by the kernel and numpy.
 SPHERE_R = 0.5
@@ -37,6 +44,16 @@ CUP_R, CUP_WALL, CUP_Z0, CUP_Z1, CUP_FLOOR = 0.45, 0.08, -0.35, 0.35, 0.08
 RELIEF_HALF, RELIEF_BOTTOM = 0.5, -0.25
 # relief_occluded: a bar floating over the relief, across x, hiding a strip of it from each camera.
 BAR_HX, BAR_HY, BAR_HZ, BAR_Z = 0.55, 0.07, 0.05, 0.5
+# bowl: a spherical shell about BOWL_C, cut off above BOWL_TOP.
+BOWL_CZ, BOWL_R, BOWL_WALL, BOWL_TOP = 0.15, 0.45, 0.07, 0.15
+# vase: radius vase_radius(z) from VASE_Z0 to VASE_Z1, walls VASE_WALL thick, a floor as thick.
+VASE_Z0, VASE_Z1, VASE_WALL = -0.42, 0.42, 0.05
+# carved_box: a box of half-sizes BOX_H; its -y face carved up to CARVE_DEPTH deep.
+BOX_HX, BOX_HY, BOX_HZ, CARVE_DEPTH = 0.4, 0.35, 0.3, 0.12
+# eyes: a ball with two sockets along +x: cylinders of EYE_R at y = +-EYE_Y, z = EYE_Z, EYE_DEPTH deep.
+EYES_R, EYE_R, EYE_Y, EYE_Z, EYE_DEPTH = 0.45, 0.09, 0.17, 0.08, 0.28
+# Distance bounds of the shapes whose exact distance is not known (sphere tracing stays safe).
+LIPSCHITZ_SAFE = 0.6
 
 
 # ---------------------------------------------------------------- shapes (Warp)
@@ -57,7 +74,50 @@ def relief_height(x: float, y: float):
 
 
 @wp.func
+def vase_radius(z: float):
+    return 0.22 + 0.14 * wp.cos(3.2 * (z + 0.1)) - 0.06 * wp.max(z - 0.2, 0.0) * 5.0
+
+
+@wp.func
+def carve_height(x: float, z: float):
+    """How deep the carving goes into the box's -y face at (x, z): 0 to CARVE_DEPTH."""
+    if wp.abs(x) >= BOX_HX - 0.08 or wp.abs(z) >= BOX_HZ - 0.08:
+        return 0.0
+    return CARVE_DEPTH * wp.clamp(0.5 + 0.6 * wp.sin(9.0 * x) * wp.cos(8.0 * z), 0.0, 1.0)
+
+
+@wp.func
+def concave_sdf(kind: int, p: wp.vec3):
+    """Distance bounds of bowl (5), vase (6), carved_box (7) and eyes (8)."""
+    if kind == 5:
+        shell = wp.abs(wp.length(p - wp.vec3(0.0, 0.0, BOWL_CZ)) - (BOWL_R - 0.5 * BOWL_WALL)) - 0.5 * BOWL_WALL
+        return wp.max(shell, p[2] - BOWL_TOP)
+    if kind == 6:
+        f = (wp.sqrt(p[0] * p[0] + p[1] * p[1]) - vase_radius(p[2])) * LIPSCHITZ_SAFE
+        wall = wp.abs(f + 0.5 * VASE_WALL * LIPSCHITZ_SAFE) - 0.5 * VASE_WALL * LIPSCHITZ_SAFE
+        floor = wp.max(f, wp.abs(p[2] - (VASE_Z0 + 0.5 * VASE_WALL)) - 0.5 * VASE_WALL)
+        return wp.max(wp.min(wall, floor), wp.max(VASE_Z0 - p[2], p[2] - VASE_Z1))
+    if kind == 7:
+        q = wp.vec3(wp.abs(p[0]) - BOX_HX, wp.abs(p[1]) - BOX_HY, wp.abs(p[2]) - BOX_HZ)
+        box = wp.length(wp.vec3(wp.max(q[0], 0.0), wp.max(q[1], 0.0), wp.max(q[2], 0.0))) + wp.min(
+            wp.max(q[0], wp.max(q[1], q[2])), 0.0)
+        keep = (-BOX_HY + carve_height(p[0], p[2]) - p[1]) * LIPSCHITZ_SAFE
+        return wp.max(box, keep)
+    ball = wp.length(p) - EYES_R
+    for side in range(2):
+        y = EYE_Y * (2.0 * float(side) - 1.0)
+        # a socket: the cylinder along x through (., y, EYE_Z), from EYES_R - EYE_DEPTH outwards
+        radial = wp.sqrt((p[1] - y) * (p[1] - y) + (p[2] - EYE_Z) * (p[2] - EYE_Z)) - EYE_R
+        along = (EYES_R - EYE_DEPTH) - p[0]
+        socket = wp.min(wp.max(radial, along), 0.0) + wp.length(wp.vec2(wp.max(radial, 0.0), wp.max(along, 0.0)))
+        ball = wp.max(ball, -socket)
+    return ball
+
+
+@wp.func
 def scene_sdf(kind: int, p: wp.vec3):
+    if kind >= 5:
+        return concave_sdf(kind, p)
     if kind == 0:
         return wp.length(p) - SPHERE_R
     if kind == 1:
@@ -176,7 +236,38 @@ def scene_sdf_np(name: str, p: np.ndarray) -> np.ndarray:
         q = np.stack([np.abs(x) - BAR_HX, np.abs(y) - BAR_HY, np.abs(z - BAR_Z) - BAR_HZ], axis=-1)
         bar = np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0)
         return np.minimum(slab, bar)
+    if name in ("bowl", "vase", "carved_box", "eyes"):
+        return _concave_sdf_np(name, p)
     raise InputError(f"unknown synthetic scene {name!r}; choose one of {', '.join(SCENES)}")
+
+
+def _concave_sdf_np(name: str, p: np.ndarray) -> np.ndarray:
+    """Numpy twin of ``concave_sdf``."""
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    if name == "bowl":
+        shell = np.abs(np.linalg.norm(p - np.array([0.0, 0.0, BOWL_CZ]), axis=-1) - (BOWL_R - 0.5 * BOWL_WALL)) \
+            - 0.5 * BOWL_WALL
+        return np.maximum(shell, z - BOWL_TOP)
+    if name == "vase":
+        radius = 0.22 + 0.14 * np.cos(3.2 * (z + 0.1)) - 0.06 * np.maximum(z - 0.2, 0.0) * 5.0
+        f = (np.hypot(x, y) - radius) * LIPSCHITZ_SAFE
+        wall = np.abs(f + 0.5 * VASE_WALL * LIPSCHITZ_SAFE) - 0.5 * VASE_WALL * LIPSCHITZ_SAFE
+        floor = np.maximum(f, np.abs(z - (VASE_Z0 + 0.5 * VASE_WALL)) - 0.5 * VASE_WALL)
+        return np.maximum(np.minimum(wall, floor), np.maximum(VASE_Z0 - z, z - VASE_Z1))
+    if name == "carved_box":
+        q = np.stack([np.abs(x) - BOX_HX, np.abs(y) - BOX_HY, np.abs(z) - BOX_HZ], axis=-1)
+        box = np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0)
+        inside_face = (np.abs(x) < BOX_HX - 0.08) & (np.abs(z) < BOX_HZ - 0.08)
+        carve = CARVE_DEPTH * np.clip(0.5 + 0.6 * np.sin(9.0 * x) * np.cos(8.0 * z), 0.0, 1.0) * inside_face
+        return np.maximum(box, (-BOX_HY + carve - y) * LIPSCHITZ_SAFE)
+    ball = np.linalg.norm(p, axis=-1) - EYES_R
+    for side in range(2):
+        ey = EYE_Y * (2.0 * side - 1.0)
+        radial = np.hypot(y - ey, z - EYE_Z) - EYE_R
+        along = (EYES_R - EYE_DEPTH) - x
+        socket = np.minimum(np.maximum(radial, along), 0.0) + np.hypot(np.maximum(radial, 0.0), np.maximum(along, 0.0))
+        ball = np.maximum(ball, -socket)
+    return ball
 
 
 @dataclass
