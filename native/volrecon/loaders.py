@@ -485,11 +485,69 @@ def load_colmap(directory) -> ViewSet:
     return ViewSet(K=K, world_to_cam=E, masks=masks, images=images, bbox=bbox, names=names)
 
 
+# ---------------------------------------------------------------- NeRF synthetic (transforms.json)
+
+# Blender's camera axes (x right, y up, looking down -z) to OpenCV's (x right, y down, looking down +z).
+_BLENDER_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def load_nerf_synthetic(directory, *, split: str = "train", box=((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))) -> ViewSet:
+    """Views of a NeRF-synthetic folder: ``transforms_<split>.json`` (``camera_angle_x``, one
+    camera-to-world ``transform_matrix`` per frame, in Blender's camera axes) and RGBA photos.
+
+    The mask is the alpha: 0 (below 0.05) is background, 1 (above 0.95) object, the
+    anti-aliased edge between unknown. The default box is the data set's scene bounds.
+    """
+    import json
+
+    d = Path(directory)
+    path = d / f"transforms_{split}.json"
+    if not path.exists():
+        raise InputError(f"{path} does not exist (split {split!r})")
+    try:
+        meta = json.loads(path.read_text())
+        angle = float(meta["camera_angle_x"])
+        frames = list(meta["frames"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path}: not a NeRF transforms file ({exc})") from exc
+    if not frames:
+        raise InputError(f"{path} lists no frames")
+    if not 0.0 < angle < np.pi:
+        raise InputError(f"{path}: camera_angle_x must be in (0, pi) radians, got {angle}")
+    Ks, Es, masks, images, names = [], [], [], [], []
+    for i, frame in enumerate(frames):
+        where = f"{path.name} frame {i}"
+        try:
+            c2w = np.asarray(frame["transform_matrix"], dtype=np.float64)
+            name = str(frame["file_path"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"{where}: {exc}") from exc
+        if c2w.shape != (4, 4) or not np.all(np.isfinite(c2w)):
+            raise InputError(f"{where}: transform_matrix must be a finite 4x4 matrix")
+        photo = d / (name + ".png") if not name.lower().endswith(".png") else d / name
+        img = read_image(photo)
+        if img.shape[-1] != 4:
+            raise InputError(f"{photo} has no alpha channel: the mask comes from it")
+        h, w = img.shape[:2]
+        f = 0.5 * w / np.tan(0.5 * angle)
+        Ks.append(np.array([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]]))
+        Es.append(np.linalg.inv(c2w @ _BLENDER_TO_OPENCV))
+        alpha = img[..., 3]
+        mask = np.full(alpha.shape, 128, np.uint8)
+        mask[alpha < 0.05] = BACKGROUND
+        mask[alpha > 0.95] = OBJECT
+        masks.append(mask)
+        images.append(np.ascontiguousarray(img[..., :3], dtype=np.float32))
+        names.append(Path(name).name)
+    return ViewSet(K=np.stack(Ks), world_to_cam=np.stack(Es), masks=masks, images=images, bbox=box, names=names)
+
+
 # ---------------------------------------------------------------- dispatch
 
 
 def load_views(path_or_name, **options) -> ViewSet:
-    """Load views from a view-set folder, a Middlebury folder, a COLMAP model or ``sample:NAME``.
+    """Load views from a view-set folder, a Middlebury folder, a COLMAP model, a NeRF-synthetic
+    folder (``transforms_train.json``; option ``split``) or ``sample:NAME``.
 
     ``sample:NAME`` renders a :mod:`volrecon.synthetic` scene; options ``views`` and ``size``
     pass through (``sample:sphere`` has 36 views of 400x300 by default).
@@ -512,4 +570,7 @@ def load_views(path_or_name, **options) -> ViewSet:
         return load_middlebury(d, **options)
     if (d / "cameras.txt").exists() or (d / "sparse" / "0" / "cameras.txt").exists():
         return load_colmap(d)
-    raise InputError(f"{d} holds neither views.json, a Middlebury *_par.txt nor a COLMAP text model")
+    if any(d.glob("transforms_*.json")):
+        return load_nerf_synthetic(d, **options)
+    raise InputError(f"{d} holds neither views.json, a Middlebury *_par.txt, a COLMAP text model nor a NeRF "
+                     "transforms_*.json")

@@ -241,3 +241,13 @@ def reference_depth_error(views: ViewSet, reference: int, vertices: np.ndarray, 
             "surface_rms_pixels": float(np.sqrt(np.mean(accuracy ** 2))),
             "surface_median_pixels": float(np.median(accuracy)),
             "depth_reference_view": views.view_name(reference)}
+
+
+def held_out_silhouettes(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, device) -> dict:
+    """Silhouette IoU of a mesh drawn into views it was not made from (their masks' certain
+    pixels), min, mean and per view."""
+    from .mesh import depth_buffers
+
+    ious = silhouette_iou(views.masks, depth_buffers(views, vertices, faces, device))
+    return {"silhouette_iou_min": float(ious.min()), "silhouette_iou_mean": float(ious.mean()),
+            "silhouette_iou_per_view": [round(float(x), 5) for x in ious]}

@@ -1,5 +1,6 @@
 """Loaders, metrics and the command line."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -176,3 +177,43 @@ def test_cli_refuses_an_unwritable_output_before_working(tmp_path, capsys):
         assert main(["reconstruct", str(tmp_path / "no such views"), *extra]) == 2
         err = capsys.readouterr().err
         assert message in err and "does not exist" not in err
+
+
+def test_nerf_synthetic_lego_cameras_and_masks():
+    """The lego's held-out views (transforms_test.json): Blender camera axes turned into OpenCV,
+    masks from alpha. A hull from 10 of them draws back into the other 10."""
+    from volrecon.device import resolve_device
+
+    from ..conftest import LEGO
+
+    views = vr.load_views(LEGO, split="test")
+    assert len(views) == 20 and tuple(views.image_sizes[0]) == (400, 400)
+    m = views.masks[0]
+    assert set(np.unique(m)) <= {0, 128, 255} and 0.05 < np.mean(m == 255) < 0.6
+    # Every camera looks at the scene's centre: the origin lands inside the image, in front.
+    P = views.projection_matrices()
+    q = P[:, :, 3]
+    assert np.all(q[:, 2] > 0)
+    uv = q[:, :2] / q[:, 2:3]
+    assert np.all(np.abs(uv - 200) < 120)
+    def subset(idx):
+        idx = list(idx)
+        return dataclasses.replace(views, K=views.K[idx], world_to_cam=views.world_to_cam[idx],
+                                   masks=[views.masks[i] for i in idx], images=[views.images[i] for i in idx],
+                                   names=[views.names[i] for i in idx])
+
+    first, rest = subset(range(0, 20, 2)), subset(range(1, 20, 2))
+    run = vr.reconstruct(first, resolution=48, device=HOST, colors=False)
+    held = metrics.held_out_silhouettes(rest, run.vertices, run.faces, resolve_device(HOST))
+    assert held["silhouette_iou_min"] > 0.85 and len(held["silhouette_iou_per_view"]) == 10
+
+
+def test_nerf_synthetic_refuses_a_bad_transforms_file(tmp_path):
+    from volrecon import loaders
+
+    (tmp_path / "transforms_train.json").write_text('{"camera_angle_x": 0.7, "frames": [{"file_path": "./a"}]}')
+    with pytest.raises(vr.InputError, match="frame 0"):
+        loaders.load_nerf_synthetic(tmp_path)
+    (tmp_path / "transforms_train.json").write_text('{"frames": []}')
+    with pytest.raises(vr.InputError, match="not a NeRF transforms file"):
+        vr.load_views(tmp_path)
