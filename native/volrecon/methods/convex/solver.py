@@ -82,15 +82,17 @@ class ConvexOptions(MethodOptions):
     # (:func:`~volrecon.photo.free_space_cost`). It makes the fog that meets every ray's sum >= 1
     # cheaply inside a cavity cost what the views say; the constraint set is untouched, so the
     # threshold (12) still keeps every silhouette. 0: the paper's energy.
-    free_space_weight: float = option(0.5, low=0.0,
+    free_space_weight: float = option(1.0, low=0.0,
                                       help="cost of filling a voxel per view that saw through it, relative to "
                                            "the hull's area (0: the paper's energy)")
     free_space_skin_voxels: float = option(2.5, low=0.0,
                                            help="hull voxels this close to its boundary take no free-space cost")
     # With the free-space cost, an inflating pressure: f less balloon * (hull faces / hull
     # voxels) everywhere in the hull, as the volumetric graph cut's balloon. Without it the walls
-    # stay a fog (nothing asks them to be full, only each ray's sum to reach 1).
-    balloon: float = option(1.5, low=0.0, help="with the free-space cost: the inflating pressure, relative to "
+    # stay a fog (nothing asks them to be full, only each ray's sum to reach 1). At 64^3, balloon
+    # 1.5 with weight 0.5 cost the sphere 0.006 of IoU against the hull (its outer layer follows
+    # rho's low band inward) and 3 with 1.0 cost it 0.004; the cup at 128^3 kept 0.900 / 0.897.
+    balloon: float = option(3.0, low=0.0, help="with the free-space cost: the inflating pressure, relative to "
                                                "the hull's area")
 
     def _check(self) -> None:
