@@ -14,10 +14,14 @@ from .viewset import ViewSet
 
 def surface_field(occupancy: np.ndarray, hull_field: np.ndarray | None) -> np.ndarray:
     """Level set of the kept voxels: -0.5 in, +0.5 out, and the hull's smooth field where the
-    kept voxels meet the hull's boundary, so uncarved silhouette edges stay as smooth as the hull's."""
+    kept voxels meet the hull's boundary (on both sides of it), so uncarved silhouette edges stay
+    where the hull's are. (+0.5 outside the hull drew them up to half a voxel inside: on the NeRF
+    lego at 64^3 the test views' mean silhouette IoU was 0.9805 for graph cut, the hull's 0.9873.)"""
     field = np.where(occupancy, np.float32(-0.5), np.float32(0.5))
     if hull_field is not None:
-        field = np.where(occupancy, np.maximum(field, hull_field), field)
+        outside_hull = hull_field >= 0
+        field = np.where(occupancy, np.maximum(field, hull_field),
+                         np.where(outside_hull, np.minimum(hull_field, np.float32(1.0)), field))
     return field.astype(np.float32)
 
 
