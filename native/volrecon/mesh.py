@@ -20,9 +20,19 @@ def surface_field(occupancy: np.ndarray, hull_field: np.ndarray | None) -> np.nd
     field = np.where(occupancy, np.float32(-0.5), np.float32(0.5))
     if hull_field is not None:
         outside_hull = hull_field >= 0
-        field = np.where(occupancy, np.maximum(field, hull_field),
-                         np.where(outside_hull, np.minimum(hull_field, np.float32(1.0)), field))
+        field = np.where(occupancy, np.maximum(field, hull_field), np.where(outside_hull, hull_field, field))
     return field.astype(np.float32)
+
+
+def surface_voxels(occupancy: np.ndarray) -> np.ndarray:
+    """(n, 3) indices of the occupied voxels with an empty 6-neighbour (or on the grid's border)."""
+    occ = np.pad(np.asarray(occupancy, bool), 1)
+    inner = occ[1:-1, 1:-1, 1:-1]
+    full = inner.copy()
+    for axis in range(3):
+        for step in (-1, 1):
+            full &= np.roll(occ, step, axis=axis)[1:-1, 1:-1, 1:-1]
+    return np.argwhere(inner & ~full)
 
 
 def extract_surface(field: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:

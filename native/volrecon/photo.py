@@ -225,7 +225,7 @@ def _device_rays(plan: RayPlan, device: Device):
     return wp.array(rays, dtype=RayView, device=device.name)
 
 
-def patch_slants(plan: RayPlan, grid: Grid, hull_occupancy: np.ndarray, segment_in: np.ndarray,
+def patch_slants(plan: RayPlan, grid: Grid, hull_occupancy: np.ndarray, segment_in: np.ndarray | None,
                  options: PhotoOptions) -> np.ndarray:
     """(R, 2) per voting ray, the patch plane's depth slope per pixel of offset: the plane with
     the hull's normal where the ray enters it (``patch_plane="hull"``), or zeros (fronto-parallel).
@@ -307,7 +307,9 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     segments = ray_segments(plan, grid, occ_d, cams, rays, device)
     grey_d = wp.array(np.concatenate([g.ravel() for g in plan.grey]), dtype=wp.float32, device=dev)
     num_rays = len(plan.vote_view)
-    slants = patch_slants(plan, grid, occ, segments.numpy()[:, 0], options)
+    # The hull's entry depths come back to the host only for tilted patches.
+    entry = segments.numpy()[:, 0] if options.patch_plane == "hull" else None
+    slants = patch_slants(plan, grid, occ, entry, options)
     outs = [wp.zeros(num_rays, dtype=t, device=dev) for t in (wp.float32, wp.float32, wp.vec3, wp.float32)]
     votes = wp.zeros(grid.num_voxels, dtype=wp.int64, device=dev)
     if num_rays:
@@ -397,9 +399,9 @@ def rho_from_votes(votes: np.ndarray, *, mu: float, spread_voxels: int) -> np.nd
 # ---------------------------------------------------------------- plain reference
 
 
-def _first_segments_np(occ: np.ndarray, origin_g: np.ndarray, dir_g: np.ndarray, step_z: np.ndarray):
-    """Numpy twin of ``first_segment`` for many rays (grid-coordinate origins and directions)."""
-    dims = np.array(occ.shape, np.float64)
+def _box_spans_np(origin_g: np.ndarray, dir_g: np.ndarray, shape) -> tuple[np.ndarray, np.ndarray]:
+    """Numpy twin of ``box_entry_exit`` for many grid-coordinate rays: (z0, z1), z0 >= z1 if none."""
+    dims = np.array(shape, np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         ta = (0.0 - origin_g) / dir_g
         tb = (dims - origin_g) / dir_g
@@ -407,8 +409,12 @@ def _first_segments_np(occ: np.ndarray, origin_g: np.ndarray, dir_g: np.ndarray,
                   np.minimum(ta, tb))
     hi = np.where(np.abs(dir_g) < 1e-12, np.where((origin_g < 0) | (origin_g > dims), -np.inf, np.inf),
                   np.maximum(ta, tb))
-    z0 = np.maximum(lo.max(axis=1), 1e-6)
-    z1 = hi.min(axis=1)
+    return np.maximum(lo.max(axis=1), 1e-6), hi.min(axis=1)
+
+
+def _first_segments_np(occ: np.ndarray, origin_g: np.ndarray, dir_g: np.ndarray, step_z: np.ndarray):
+    """Numpy twin of ``first_segment`` for many rays (grid-coordinate origins and directions)."""
+    z0, z1 = _box_spans_np(origin_g, dir_g, occ.shape)
     n = len(z0)
     z_in = np.zeros(n)
     z_out = np.zeros(n)
@@ -560,13 +566,8 @@ def reference_free_space(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray,
     keep = z_best > 0
     rv, ri, z_best = rv[keep], ri[keep], z_best[keep]
     _, _, _, og, dg, step_z = _ray_geometry(plan, grid)(rv, ri)
-    dims = np.array(grid.shape, np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ta, tb = (0.0 - og) / dg, (dims - og) / dg
-    lo = np.where(np.abs(dg) < 1e-12, np.where((og < 0) | (og > dims), np.inf, -np.inf), np.minimum(ta, tb))
-    hi = np.where(np.abs(dg) < 1e-12, np.where((og < 0) | (og > dims), -np.inf, np.inf), np.maximum(ta, tb))
-    z0 = np.maximum(lo.max(axis=1), 1e-6)
-    z_end = np.minimum(z_best - options.free_margin_voxels * step_z, hi.min(axis=1))
+    z0, z1 = _box_spans_np(og, dg, grid.shape)
+    z_end = np.minimum(z_best - options.free_margin_voxels * step_z, z1)
     per_voxel = c["focal"][rv] * grid.voxel_size / (z_best * c["stride"][rv])
     weight = 0.5 / np.maximum(per_voxel ** 2, 1.0)
     steps = np.where(z0 < z_end, np.ceil((z_end - z0) / (0.5 * step_z)), 0).astype(int)

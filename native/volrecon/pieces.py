@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .grid import Grid
+from .mesh import surface_voxels
 from .sampling import project_points
 from .viewset import ViewSet
 
@@ -29,7 +30,7 @@ def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths: list[
                 tolerance: float) -> Pieces:
     """The 26-connected pieces of ``occupancy`` and, per piece, the views whose depth buffer
     (``depths``, of the result's own mesh) shows one of its surface voxels within ``tolerance``."""
-    from scipy.ndimage import binary_erosion, generate_binary_structure, label
+    from scipy.ndimage import label
 
     occ = np.asarray(occupancy, bool)
     labels, count = label(occ, structure=np.ones((3, 3, 3), bool))
@@ -38,9 +39,8 @@ def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths: list[
     seen_by = np.zeros(count, np.int64)
     if count == 0:
         return Pieces(labels=labels, count=0, seen_by=seen_by, voxels=voxels)
-    surface = occ & ~binary_erosion(occ, structure=generate_binary_structure(3, 1), border_value=0)
-    idx = np.argwhere(surface)
-    piece = labels[surface]
+    idx = surface_voxels(occ)
+    piece = labels[tuple(idx.T)]
     centres = grid.voxel_centers(idx)
     for v, P in enumerate(views.projection_matrices()):
         u, y, z, front = project_points(P, centres, z_min=0.0)

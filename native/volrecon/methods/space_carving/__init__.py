@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...mesh import surface_field
+from ...mesh import surface_field, surface_voxels
 from ...metrics import reprojection_colour_error
 from .. import memory_model
 from ..base import Method, MethodResult, RunContext, RunPlan, StageMemory, SurfaceVoxels
-from .carving import CarvingOptions, carve, colours_at, surface_voxels
+from .carving import CarvingOptions, carve, colours_at
 
 
 class SpaceCarving(Method):

@@ -20,6 +20,7 @@ import numpy as np
 from ...device import Device, launch_slabs, warp, warp_mat44
 from ...errors import InputError
 from ...grid import Grid
+from ...mesh import surface_voxels  # noqa: F401 (the sweeps' surface, as the tests read it)
 from ...options import MethodOptions, option
 from ...resident import upload_views
 from ...sampling import project_points
@@ -303,17 +304,6 @@ def colours_at(points: np.ndarray, grid: Grid, voxels: CarvedVoxels, min_cameras
         weight += w
     out = np.where(weight[:, None] > 0, total / np.maximum(weight, 1e-12)[:, None], np.array(UNSEEN_COLOUR))
     return np.clip(out, 0, 1).astype(np.float32)
-
-
-def surface_voxels(occupancy: np.ndarray) -> np.ndarray:
-    """(n, 3) indices of the kept voxels with an empty 6-neighbour (or on the grid's border)."""
-    occ = np.pad(occupancy, 1)
-    inner = occ[1:-1, 1:-1, 1:-1]
-    full = inner.copy()
-    for axis in range(3):
-        for step in (-1, 1):
-            full &= np.roll(occ, step, axis=axis)[1:-1, 1:-1, 1:-1]
-    return np.argwhere(inner & ~full)
 
 
 # ---------------------------------------------------------------- numpy reference
