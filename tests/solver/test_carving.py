@@ -27,16 +27,21 @@ def small_sphere():
 @pytest.mark.parametrize("options", [
     dict(),  # the paper's test: std per channel, from the visual hull
     dict(consistency="chi2", sigma0=0.03, min_cameras=3),
-    dict(threshold=0.2),  # looser: some voxels survive, with colours
+    dict(consistency="std", threshold=0.2),  # looser: some voxels survive, with colours
     dict(consistency="adaptive", threshold=0.12, texture_factor=1.0),  # plus the footprints' own spread
-    dict(threshold=0.2, max_view_angle_deg=60.0),  # grazing cameras left out
-], ids=["std", "chi2", "std-loose", "adaptive", "normal-angle"])
+    dict(consistency="std", threshold=0.2, max_view_angle_deg=60.0),  # grazing cameras left out
+    dict(consistency="std", threshold=0.05),  # most voxels inconsistent: the object pixels' rays keep some
+    dict(consistency="std", cover_silhouettes=False),  # the paper's sweeps alone
+], ids=["default", "chi2", "std-loose", "adaptive", "normal-angle", "covering", "no-cover"])
 def test_sweeps_match_reference(device, small_cup, options):
     views, grid, hull_occ, _ = small_cup
     opts = carving.CarvingOptions(**options)
     got = carving.carve(views, grid, hull_occ, resolve_device(device), options=opts)
     want = carving.reference_carve(views, grid, hull_occ, opts)
     assert got.report["per_sweep"] == want.report["per_sweep"]
+    assert got.report["kept_covering"] == want.report["kept_covering"]
+    if options.get("threshold") == 0.05:
+        assert got.report["kept_covering"] > 10  # the cover test ran and decided
     np.testing.assert_array_equal(got.occupancy, want.occupancy)
     np.testing.assert_array_equal(got.colour_n, want.colour_n)
     np.testing.assert_allclose(got.colour_sum, want.colour_sum, atol=1e-4)
@@ -49,7 +54,7 @@ def test_box_start_matches_reference(device, small_sphere):
     """From the box the masks are ignored; a background that changes per view carves away."""
     views, grid, _, _ = small_sphere
     views = _noisy_background(views)
-    opts = carving.CarvingOptions(start="box", threshold=0.1, min_cameras=3)
+    opts = carving.CarvingOptions(start="box", consistency="std", threshold=0.1, min_cameras=3)
     box = np.ones(grid.shape, bool)
     got = carving.carve(views, grid, box, resolve_device(device), options=opts)
     want = carving.reference_carve(views, grid, box, opts)
@@ -73,7 +78,7 @@ def test_box_start_segments_the_object(small_sphere):
     views, grid, hull_occ, _ = small_sphere
     views = _noisy_background(views)
     got = carving.carve(views, grid, np.ones(grid.shape, bool), resolve_device(HOST),
-                        options=carving.CarvingOptions(start="box", threshold=0.1, min_cameras=3))
+                        options=carving.CarvingOptions(start="box", consistency="std", threshold=0.1, min_cameras=3))
     truth = views.ground_truth.occupancy(grid)
     outside_hull = got.occupancy & ~hull_occ
     # Nearly all of the box outside the hull is carved by photo-consistency alone (2.5 % is left
@@ -122,11 +127,43 @@ def _visibility_from_shape(views, grid, occ, use_masks=True):
     return kept, seen, colours
 
 
+def _footprint_cover(views, grid, occupancy):
+    """Per view, the object pixels that the footprints of ``occupancy``'s voxels cover."""
+    centres = grid.voxel_centers(np.argwhere(occupancy))
+    focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1])
+    covered = []
+    for cam, (w, h) in enumerate(views.image_sizes):
+        u, y, z, front = project_points(views.projection_matrices()[cam], centres, z_min=0.0)
+        r = 0.5 * focal[cam] * grid.voxel_size / z
+        hit = np.zeros((h, w), bool)
+        for uu, yy, rr in zip(u[front], y[front], r[front]):
+            x0, x1, y0, y1 = carving._reference_footprint((uu, yy, 0.0), rr, (w, h))
+            hit[y0:y1 + 1, x0:x1 + 1] = True
+        covered.append(hit & (views.masks[cam] == 255))
+    return covered
+
+
+def test_object_pixels_stay_covered(small_sphere):
+    """Definition 2: every object pixel shows the shape. At a threshold that finds nearly every
+    voxel inconsistent, the sweeps alone carve the sphere away; with the cover test the kept
+    voxels' footprints still cover the object pixels the hull's covered."""
+    views, grid, hull_occ, _ = small_sphere
+    dev = resolve_device(HOST)
+    bare = carving.carve(views, grid, hull_occ, dev, options=carving.CarvingOptions(
+        consistency="std", threshold=0.03, cover_silhouettes=False))
+    kept = carving.carve(views, grid, hull_occ, dev, options=carving.CarvingOptions(consistency="std", threshold=0.03))
+    assert bare.report["kept_voxels"] < 0.02 * hull_occ.sum()
+    assert kept.report["kept_covering"] > 0 and kept.report["kept_voxels"] < 0.5 * hull_occ.sum()
+    for want, got in zip(_footprint_cover(views, grid, hull_occ), _footprint_cover(views, grid, kept.occupancy)):
+        assert not (got & ~want).any()
+        assert got.sum() >= 0.95 * want.sum(), (got.sum(), want.sum())  # measured: 0.969
+
+
 def test_photo_hull_property(small_sphere):
     """No voxel of the result is photo-inconsistent from the cameras that see it, and carving the
     result again changes nothing."""
     views, grid, hull_occ, _ = small_sphere
-    opts = carving.CarvingOptions(threshold=0.12)
+    opts = carving.CarvingOptions(consistency="std", threshold=0.12)
     dev = resolve_device(HOST)
     result = carving.carve(views, grid, hull_occ, dev, options=opts)
     assert result.report["converged"] and result.report["carved_voxels"] > 0
@@ -183,30 +220,33 @@ def test_options_are_checked(sphere_views):
 
 
 def test_middlebury_dino():
-    """The real dino photos (turntable light, sensor noise) at 64^3: 15 % keeps the silhouettes
-    (10 % still carves after 50 rounds at 96^3 and loses a fifth of them)."""
+    """The real dino photos (turntable light, sensor noise) at 64^3, defaults: the silhouettes
+    kept (mean IoU 0.982; the hull's 0.986)."""
     from ..conftest import DINO
 
     views = vr.load_views(DINO)
-    res = vr.reconstruct(views, method="space_carving", resolution=64, device=HOST, threshold=0.15)
+    res = vr.reconstruct(views, method="space_carving", resolution=64, device=HOST)
     r, m = res.report, res.report["metrics"]
     print(f"dino 64^3 space carving: kept {r['carved']['kept_voxels']} of {r['carved']['start_voxels']}, "
           f"{r['carved']['rounds']} rounds, silhouette IoU min {m['silhouette_iou_min']:.4f} mean "
           f"{m['silhouette_iou_mean']:.4f}, colour error {m['colour_error_mean']:.4f}")
     assert r["carved"]["converged"] and r["carved"]["carved_voxels"] > 0
-    assert m["silhouette_iou_mean"] > 0.93 and m["colour_error_mean"] < 0.07
+    assert m["silhouette_iou_mean"] > 0.975 and m["colour_error_mean"] < 0.07
 
 
 def test_cup_concavity_is_carved():
-    """sample:cup: the cap the hull puts over the cavity is partly carved, the walls kept
-    (64^3 from 36 views of 400x300: IoU 0.364 against the hull's 0.354, 1.6 % of true voxels lost)."""
+    """sample:cup: the cap the hull puts over the cavity is barely carved, the walls kept (64^3 from
+    36 views of 400x300, defaults: IoU 0.358 against the hull's 0.354, 0.3 % of the true voxels
+    lost, 1.8 % of the hull's air carved). Far from the issue's 0.70: see the README."""
     from volrecon.synthetic import make_scene
 
     views = make_scene("cup", views=36, size=(400, 300), device=HOST)
     hull_run = vr.reconstruct(views, method="visual_hull", resolution=64, device=HOST, colors=False)
     run = vr.reconstruct(views, method="space_carving", resolution=64, device=HOST)
     truth = views.ground_truth.occupancy(make_grid(views.box_to_world, 64))
-    print(f"cup 64^3: IoU {run.report['metrics']['iou']:.4f} (hull {hull_run.report['metrics']['iou']:.4f})")
-    assert run.report["metrics"]["iou"] > hull_run.report["metrics"]["iou"] + 0.005
-    assert (truth & ~run.occupancy).sum() < 0.03 * truth.sum()
-    assert (hull_run.occupancy & ~run.occupancy & ~truth).sum() > 0.04 * (hull_run.occupancy & ~truth).sum()
+    print(f"cup 64^3: IoU {run.report['metrics']['iou']:.4f} (hull {hull_run.report['metrics']['iou']:.4f}), true "
+          f"voxels lost {(truth & ~run.occupancy).sum() / truth.sum():.4f}, hull's air carved "
+          f"{(hull_run.occupancy & ~run.occupancy & ~truth).sum() / (hull_run.occupancy & ~truth).sum():.4f}")
+    assert run.report["metrics"]["iou"] > hull_run.report["metrics"]["iou"] + 0.002
+    assert (truth & ~run.occupancy).sum() < 0.01 * truth.sum()
+    assert (hull_run.occupancy & ~run.occupancy & ~truth).sum() > 0.01 * (hull_run.occupancy & ~truth).sum()

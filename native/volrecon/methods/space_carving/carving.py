@@ -24,7 +24,7 @@ from ...mesh import surface_voxels  # noqa: F401 (the sweeps' surface, as the te
 from ...options import MethodOptions, option
 from ...resident import upload_views
 from ...sampling import project_points
-from ...viewset import BACKGROUND, ViewSet
+from ...viewset import BACKGROUND, OBJECT, ViewSet
 
 # (axis, sign): the plane moves towards +axis (sign 1) or -axis (sign -1).
 SWEEPS = ((0, 1), (0, -1), (1, 1), (1, -1), (2, 1), (2, -1))
@@ -46,14 +46,28 @@ class CarvingOptions(MethodOptions):
     cup, air voxels' colours differ about as much (std 0.10 at 64^3). sample:cup at 128^3 from
     36 views of 1024x768: 0.15 gives IoU 0.380 (hull 0.370) and loses no true voxel; 0.14 gives
     0.388 and loses 3 % of them, 0.13 gives 0.417 and loses 24 %; 0.1 carves the walls away
-    (IoU 0.002), as 0.12 does at 96^3. 0.15 keeps the Middlebury dino's silhouettes (IoU mean
-    0.948 at 96^3; 0.42 with 0.1). With ``consistency="chi2"`` the test is the likelihood
+    (IoU 0.002), as 0.12 does at 96^3. (Those figures are of the paper's sweeps alone,
+    ``cover_silhouettes=False``, ``consistency="std"``.)
+
+    ``consistency``: "adaptive" (the default) adds to the threshold the footprints' own colour
+    spread: a voxel whose footprint holds an edge or a texture stripe may differ by more. Beside
+    "std" at 0.15, both with the cover test (64^3 from 36 views of 400x300 unless said): the NeRF
+    lego's test-view silhouette IoU 0.971 against 0.949 (hull 0.987), one piece against six;
+    the Middlebury dino at 96^3 0.984 against 0.983, one piece against three; sample:bowl two
+    pieces against 15; sample:cup IoU 0.358 against 0.368 (hull 0.354). With ``consistency="chi2"`` the test is the likelihood
     ratio of eq. (1), lambda = (K - 1) sigma^2 / sigma_0^2 (summed over the three channels),
     against the chi-square quantile ``confidence`` with 3 (K - 1) degrees of freedom;
     ``sigma0`` is the sensor noise.
 
     ``min_cameras``: a voxel seen by fewer cameras is kept. Two, because one colour is always
     consistent with itself (the Lambertian check needs K = 2, section 2.2).
+
+    ``cover_silhouettes``: Definition 2 of the paper asks every non-background pixel to be the
+    projection of a point of the shape, so a voxel that is the last one left on an object pixel's
+    ray belongs to every photo-consistent subset of the volume; keeping it keeps the photo hull.
+    The sweeps alone do not ask it, and one wrongly carved voxel exposes the next: without it
+    (std 0.15) the dino's mean silhouette IoU is 0.948 at 96^3 and the lego's test views 0.012
+    at 64^3; with it 0.983 and 0.949.
 
     ``start``: "hull" carves the visual hull (masks used: a footprint's colour is the mean of
     its unmarked non-background pixels); "box" carves the whole box from the photos alone, the masks
@@ -63,7 +77,7 @@ class CarvingOptions(MethodOptions):
 
     method_name: ClassVar[str] = "space_carving"
 
-    consistency: str = option("std", choices=CONSISTENCY,
+    consistency: str = option("adaptive", choices=CONSISTENCY,
                               help="the colour test: standard deviation per channel (std), the likelihood "
                                    "ratio of eq. (1) (chi2), or the standard deviation against the threshold "
                                    "plus the footprints' own spread (adaptive)")
@@ -77,6 +91,12 @@ class CarvingOptions(MethodOptions):
                                              "with itself)")
     start: str = option("hull", choices=STARTS, shown=True,
                         help="carve the visual hull (masks used), or the whole box from the photos alone")
+    colour_radius: float = option(0.5, low=0.0, low_open=True,
+                                  help="a view's colour of a voxel is the mean of the pixels within this many "
+                                       "voxels of its projected centre (0.5: its own footprint)")
+    cover_silhouettes: bool = option(True,
+                                     help="with masks, an inconsistent voxel that is the last one on an object "
+                                          "pixel's ray is kept (Definition 2: every object pixel shows the shape)")
     max_rounds: int = option(50, low=1, help="rounds of six sweeps at most")
     # Not in the paper: cameras more than this angle off the shape's normal at a voxel (from its
     # 3x3x3 neighbourhood) do not judge it. A grazing camera sees the voxel through the
@@ -178,11 +198,14 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     marks = wp.zeros(sv.num_pixels, dtype=wp.uint8, device=dev)
     cells = wp.zeros(max(shape[0] * shape[1], shape[1] * shape[2], shape[0] * shape[2]), dtype=wp.uint8, device=dev)
     carved = wp.zeros(len(SWEEPS), dtype=wp.int32, device=dev)  # per sweep of a round
+    kept_lone = wp.zeros(len(SWEEPS), dtype=wp.int32, device=dev)
+    cover = bool(options.cover_silhouettes and sv.use_masks)
     limits = wp.array(chi2_limits(len(views), options.confidence), dtype=wp.float32, device=dev)
     from . import kernels as k
 
     cams = k.SweepCameras()
     cams.g2w = warp_mat44(grid.grid_to_world)
+    cams.w2g = warp_mat44(np.linalg.inv(grid.grid_to_world))
     cams.voxel_size = float(grid.voxel_size)
     cams.num_views = len(views)
     cams.cameras, cams.cam_grid = sv.dv.cameras, sv.cam_grid
@@ -193,16 +216,21 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
         nb = shape[(axis + 1) % 3]
         n_cells = nb * shape[(axis + 2) % 3]
         counter = carved[s:s + 1]
+        lone_counter = kept_lone[s:s + 1]
         planes = range(lo[axis], hi[axis]) if sign > 0 else range(hi[axis] - 1, lo[axis] - 1, -1)
         for index in planes:
             plane = k.SweepPlane()
             plane.axis, plane.sign, plane.index, plane.nb = axis, sign, index, nb
             launch_slabs(k.test_plane, (n_cells,), device, lambda t0: [
                 t0, plane, cams, occupancy, sv.dv.masks, sv.use_masks, sv.images, marks, mode,
-                options.test_scale, float(options.texture_factor), options.min_cos, int(options.min_cameras), limits,
+                options.test_scale, float(options.texture_factor), options.min_cos, int(options.min_cameras),
+                float(options.colour_radius), limits,
                 colour_sum,
                 colour_sq, colour_texture, colour_n, cells],
                 cost_per_item=len(views))
+            if cover:
+                launch_slabs(k.cover_object_pixels, (n_cells,), device, lambda t0: [
+                    t0, plane, cams, occupancy, sv.dv.masks, cells, lone_counter], cost_per_item=len(views))
             launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
                 t0, plane, cams, cells, occupancy, marks, counter], cost_per_item=len(views))
 
@@ -218,7 +246,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
                 sweep(s, axis, sign, lo, hi)
             graphs.append(capture.graph)
 
-    per_round = []
+    per_round, lone_per_round = [], []
     converged = False
     start_count = int(np.count_nonzero(start))
     for r in range(int(options.max_rounds)):
@@ -227,6 +255,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
         colour_texture.zero_()
         colour_n.zero_()
         carved.zero_()
+        kept_lone.zero_()
         if graphs is None:
             lo, hi = _occupied_range(occupancy)
         for s, (axis, sign) in enumerate(SWEEPS):
@@ -240,6 +269,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
                 wp.capture_launch(graphs[s])
         counts = [int(c) for c in carved.numpy()]
         per_round.append(counts)
+        lone_per_round.append(int(kept_lone.numpy().sum()))
         if sum(counts) == 0:
             converged = True
             break
@@ -253,6 +283,9 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
         "sigma0": float(options.sigma0) if options.consistency == "chi2" else None,
         "confidence": float(options.confidence) if options.consistency == "chi2" else None,
         "min_cameras": int(options.min_cameras),
+        "cover_silhouettes": cover,
+        # inconsistent voxels kept in the last round because an object pixel's ray held nothing else
+        "kept_covering": lone_per_round[-1] if lone_per_round else 0,
         "start_voxels": start_count,
         "kept_voxels": int(np.count_nonzero(occ)),
         "carved_voxels": int(sum(map(sum, per_round))),
@@ -317,8 +350,13 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
     cams = grid.to_grid(views.camera_centers()).astype(np.float32)
     focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1]).astype(np.float32)  # as the Camera struct holds it
     use_masks = options.start == "hull"
+    cover = bool(options.cover_silhouettes and use_masks)
     limits = chi2_limits(len(views), options.confidence)
     g2w = grid.grid_to_world.astype(np.float32)
+    w2g = np.linalg.inv(grid.grid_to_world).astype(np.float32)
+    R = views.world_to_cam[:, :3, :3]
+    rays = np.einsum("vji,vjk->vik", R, np.linalg.inv(views.K)).astype(np.float32)
+    centres = views.camera_centers().astype(np.float32)
     per_round, converged = [], False
     s_sum = np.zeros(shape + (3,))
     for _ in range(int(options.max_rounds)):
@@ -327,6 +365,7 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
         s_tex = np.zeros(shape)
         s_n = np.zeros(shape, np.int32)
         counts = []
+        kept_lone = 0
         for axis, sign in SWEEPS:
             marks = [np.zeros((h, w), bool) for w, h in views.image_sizes]
             carved = 0
@@ -361,6 +400,15 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
                         s_n[tuple(v)] += 1
                     decisions.append((v, _reference_consistent(s_sum[tuple(v)], s_sq[tuple(v)], s_tex[tuple(v)],
                                                                s_n[tuple(v)], options, limits)))
+                if cover:
+                    # as the kernel: the plane's inconsistent voxels all count as carved while judged
+                    stays = occ.copy()
+                    for v, keep in decisions:
+                        stays[tuple(v)] = keep
+                    lone = [not keep and _reference_leaves_pixel_bare(v, stays, views, grid, P, g2w, w2g, rays,
+                                                                      centres, cams, focal) for v, keep in decisions]
+                    kept_lone += sum(lone)
+                    decisions = [(v, keep or bare) for (v, keep), bare in zip(decisions, lone)]
                 for v, keep in decisions:
                     if not keep:
                         occ[tuple(v)] = False
@@ -383,9 +431,53 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
             converged = True
             break
     report = {"per_sweep": per_round, "rounds": len(per_round), "converged": converged,
-              "kept_voxels": int(occ.sum())}
+              "kept_voxels": int(occ.sum()), "kept_covering": kept_lone}
     return CarvedVoxels(occupancy=occ, colour_sum=s_sum.astype(np.float32), colour_sq=s_sq.astype(np.float32),
                         colour_n=s_n, report=report)
+
+
+def _reference_leaves_pixel_bare(v, stays, views: ViewSet, grid: Grid, P, g2w, w2g, rays, centres, cams,
+                                 focal) -> bool:
+    """The cover kernel's test: whether carving ``v`` leaves an object pixel of its footprint (the
+    pixel under its centre, the footprint's sampled pixels) in some view with no voxel of
+    ``stays`` on its ray."""
+    pg = v.astype(np.float32) + np.float32(0.5)
+    pw = g2w[:3, :3] @ pg + g2w[:3, 3]
+    for cam in range(len(views)):
+        hit = _reference_pixel(P[cam], pw, views.image_sizes[cam])
+        if hit is None:
+            continue
+        x0, x1, y0, y1 = _reference_footprint(hit, 0.5 * focal[cam] * grid.voxel_size / hit[2], views.image_sizes[cam])
+        step = -(-max(x1 - x0 + 1, y1 - y0 + 1) // FOOTPRINT_SAMPLES)
+        samples = [(px, py) for py in range(y0, y1 + 1, step) for px in range(x0, x1 + 1, step)]
+        for px, py in [(int(hit[0]), int(hit[1]))] + samples:
+            if views.masks[cam][py, px] != OBJECT:
+                continue
+            ray = rays[cam] @ np.array([px + 0.5, py + 0.5, 1.0], np.float32)
+            p = w2g[:3, :3] @ (centres[cam] + ray * np.float32(hit[2])) + w2g[:3, 3]
+            d = p - cams[cam]
+            if not _reference_ray_meets(stays, v, p, d) and not _reference_ray_meets(stays, v, p, -d):
+                return True
+    return False
+
+
+def _reference_ray_meets(stays: np.ndarray, v, p: np.ndarray, d: np.ndarray) -> bool:
+    """Whether the half-line from ``p`` along ``d`` crosses a voxel of ``stays`` other than ``v``."""
+    cur = np.floor(p).astype(np.int64)
+    step = np.sign(d).astype(np.int64)
+    with np.errstate(divide="ignore"):
+        lo = cur.astype(np.float32)
+        t_max = np.where(d > 0, (lo + np.float32(1) - p) / d, np.where(d < 0, (lo - p) / d, np.float32(1e30)))
+        t_delta = np.where(d != 0, np.float32(1) / np.abs(d), np.float32(1e30)).astype(np.float32)
+    for _ in range(sum(stays.shape) + 3):
+        if np.any(cur < 0) or np.any(cur >= stays.shape):
+            return False
+        if tuple(cur) != tuple(v) and stays[tuple(cur)]:
+            return True
+        a = 0 if t_max[0] <= t_max[1] and t_max[0] <= t_max[2] else (1 if t_max[1] <= t_max[2] else 2)
+        cur[a] += step[a]
+        t_max[a] = t_max[a] + t_delta[a]
+    return False
 
 
 def _reference_normal(occ: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -10,6 +10,9 @@ test:  every surface voxel on the plane gathers the colours of the cameras in it
        Voxels on one plane cannot occlude each other for the cameras of their beams (a ray that
        leaves through a voxel's back face crosses no other voxel of its plane), so the whole
        plane is judged at once from the marks of the planes before it.
+cover: (with masks) an inconsistent voxel that is the last one left on the ray of an object
+       pixel is kept: Definition 2 asks every non-background pixel to be the projection of a
+       point of the shape, so such a voxel belongs to every photo-consistent subset.
 apply: inconsistent voxels are carved; the kept ones mark their footprint in every camera on
        the swept side of the plane, for the planes after it.
 
@@ -26,6 +29,8 @@ wp.set_module_options({"enable_backward": False})
 CELL_EMPTY = wp.constant(0)
 CELL_KEEP = wp.constant(1)
 CELL_CARVE = wp.constant(2)
+CELL_LONE = wp.constant(3)  # inconsistent, but the last voxel on an object pixel's ray: kept
+OBJECT = wp.constant(255)  # as viewset.OBJECT
 CONSISTENCY_STD = wp.constant(0)
 CONSISTENCY_CHI2 = wp.constant(1)
 CONSISTENCY_ADAPTIVE = wp.constant(2)
@@ -41,6 +46,7 @@ class SweepCameras:
     """The grid and the views as both plane launches read them."""
 
     g2w: wp.mat44
+    w2g: wp.mat44
     voxel_size: float
     num_views: int
     cameras: wp.array(dtype=Camera)  # the view set's
@@ -102,6 +108,81 @@ def occupancy_normal(occupancy: wp.array3d(dtype=wp.uint8), v: wp.vec3i):
     if length > 0.0:
         return n / length
     return n
+
+
+@wp.func
+def plane_cell(axis: int, v: wp.vec3i, nb: int):
+    """The cell of voxel ``v`` on its plane across ``axis``: plane_voxel's inverse."""
+    if axis == 0:
+        return v[2] * nb + v[1]
+    if axis == 1:
+        return v[0] * nb + v[2]
+    return v[1] * nb + v[0]
+
+
+@wp.func
+def kept_after_plane(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8), plane: SweepPlane,
+                     v: wp.vec3i):
+    """Whether voxel ``v`` stays occupied once the plane is applied: on the plane, only its
+    consistent voxels (every voxel judged inconsistent counts as carved, so the answer does not
+    depend on the order the cover test runs in)."""
+    if v[plane.axis] == plane.index:
+        return cells[plane_cell(plane.axis, v, plane.nb)] == wp.uint8(CELL_KEEP)
+    return occupancy[v[0], v[1], v[2]] != wp.uint8(0)
+
+
+@wp.func
+def ray_meets_kept_voxel(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8),
+                         plane: SweepPlane, v: wp.vec3i, p: wp.vec3, d: wp.vec3):
+    """Whether the half-line from ``p`` along ``d`` (grid coordinates) crosses a voxel other than
+    ``v`` that stays occupied: a voxel walk (Amanatides & Woo) to the grid's edge, from the
+    voxel holding ``p``."""
+    cur = wp.vec3i(int(wp.floor(p[0])), int(wp.floor(p[1])), int(wp.floor(p[2])))
+    step = wp.vec3i(0)
+    t_max = wp.vec3(1.0e30)
+    t_delta = wp.vec3(1.0e30)
+    for a in range(3):
+        if d[a] > 0.0:
+            step[a] = 1
+            t_max[a] = (float(cur[a] + 1) - p[a]) / d[a]
+            t_delta[a] = 1.0 / d[a]
+        elif d[a] < 0.0:
+            step[a] = -1
+            t_max[a] = (float(cur[a]) - p[a]) / d[a]
+            t_delta[a] = -1.0 / d[a]
+    n_steps = occupancy.shape[0] + occupancy.shape[1] + occupancy.shape[2] + 3
+    for _ in range(n_steps):
+        inside = True
+        for a in range(3):
+            if cur[a] < 0 or cur[a] >= occupancy.shape[a]:
+                inside = False
+        if not inside:
+            return False
+        if (cur[0] != v[0] or cur[1] != v[1] or cur[2] != v[2]) and kept_after_plane(occupancy, cells, plane, cur):
+            return True
+        a = int(2)
+        if t_max[0] <= t_max[1] and t_max[0] <= t_max[2]:
+            a = 0
+        elif t_max[1] <= t_max[2]:
+            a = 1
+        cur[a] = cur[a] + step[a]
+        t_max[a] = t_max[a] + t_delta[a]
+    return False
+
+
+@wp.func
+def pixel_left_bare(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8), plane: SweepPlane,
+                    cams: SweepCameras, cam: Camera, cam_grid: wp.vec3, masks: wp.array(dtype=wp.uint8),
+                    v: wp.vec3i, px: int, py: int, depth: float):
+    """Whether object pixel (px, py) of the view would show no voxel once ``v`` is carved: its
+    ray, walked both ways from the depth of ``v``, meets no other voxel that stays."""
+    if masks[cam.pixel_offset + wp.int64(py * cam.width + px)] != wp.uint8(OBJECT):
+        return False
+    ray = cam.rays * wp.vec3(float(px) + 0.5, float(py) + 0.5, 1.0)
+    p = wp.transform_point(cams.w2g, cam.centre + ray * depth)
+    d = p - cam_grid
+    return not ray_meets_kept_voxel(occupancy, cells, plane, v, p, d) and not ray_meets_kept_voxel(
+        occupancy, cells, plane, v, p, -d)
 
 
 @wp.func
@@ -234,6 +315,7 @@ def test_plane(
     texture_factor: float,
     min_cos: float,
     min_cameras: int,
+    colour_radius: float,
     chi2_limit: wp.array(dtype=wp.float32),
     colour_sum: wp.array3d(dtype=wp.vec3),
     colour_sq: wp.array3d(dtype=wp.vec3),
@@ -273,7 +355,7 @@ def test_plane(
         centre = base + wp.int64(int(x[1]) * w + int(x[0]))
         if marks[centre] != wp.uint8(0):
             continue  # a kept voxel of an earlier plane hides this one
-        fp = footprint(x[0], x[1], 0.5 * cam.focal * cams.voxel_size / x[2], w, cam.height)
+        fp = footprint(x[0], x[1], colour_radius * cam.focal * cams.voxel_size / x[2], w, cam.height)
         fc = footprint_colour(images, masks, use_masks, marks, base, w, fp, centre)
         c = wp.vec3(fc[0], fc[1], fc[2])
         s += c
@@ -291,6 +373,47 @@ def test_plane(
 
 
 @wp.kernel
+def cover_object_pixels(
+    t0: int,
+    plane: SweepPlane,
+    cams: SweepCameras,
+    occupancy: wp.array3d(dtype=wp.uint8),
+    masks: wp.array(dtype=wp.uint8),
+    cells: wp.array(dtype=wp.uint8),
+    kept_lone: wp.array(dtype=wp.int32),
+):
+    """An inconsistent voxel is kept (CELL_LONE) when, in some view, an object pixel of its
+    footprint (the pixel under its centre, and the footprint's pixels as its colour samples them)
+    would be left bare."""
+    t = t0 + wp.tid()
+    if int(cells[t]) != CELL_CARVE:
+        return
+    v = plane_voxel(plane.axis, plane.index, t, plane.nb)
+    pg = wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5)
+    pw = wp.transform_point(cams.g2w, pg)
+    for i in range(cams.num_views):
+        cam = cams.cameras[i]
+        x = pixel_in_view(cam, pw)
+        if x[2] <= 0.0:
+            continue
+        fp = footprint(x[0], x[1], 0.5 * cam.focal * cams.voxel_size / x[2], cam.width, cam.height)
+        bare = pixel_left_bare(occupancy, cells, plane, cams, cam, cams.cam_grid[i], masks, v, int(x[0]), int(x[1]),
+                               x[2])
+        step = (wp.max(fp[1] - fp[0] + 1, fp[3] - fp[2] + 1) + FOOTPRINT_SAMPLES - 1) / FOOTPRINT_SAMPLES
+        py = fp[2]
+        while py <= fp[3] and not bare:
+            px = fp[0]
+            while px <= fp[1] and not bare:
+                bare = pixel_left_bare(occupancy, cells, plane, cams, cam, cams.cam_grid[i], masks, v, px, py, x[2])
+                px += step
+            py += step
+        if bare:
+            cells[t] = wp.uint8(CELL_LONE)
+            wp.atomic_add(kept_lone, 0, 1)
+            return
+
+
+@wp.kernel
 def apply_plane(
     t0: int,
     plane: SweepPlane,
@@ -305,7 +428,7 @@ def apply_plane(
     if cell == CELL_EMPTY:
         return
     v = plane_voxel(plane.axis, plane.index, t, plane.nb)
-    if cell == CELL_CARVE:
+    if cell == CELL_CARVE:  # a CELL_LONE voxel is kept, and marks like any kept one
         occupancy[v[0], v[1], v[2]] = wp.uint8(0)
         wp.atomic_add(carved, 0, 1)
         return
