@@ -14,14 +14,34 @@ from .viewset import ViewSet
 
 def surface_field(occupancy: np.ndarray, hull_field: np.ndarray | None) -> np.ndarray:
     """Level set of the kept voxels: -0.5 in, +0.5 out, and the hull's smooth field where the
-    kept voxels meet the hull's boundary (on both sides of it), so uncarved silhouette edges stay
-    where the hull's are. (+0.5 outside the hull drew them up to half a voxel inside: on the NeRF
-    lego at 64^3 the test views' mean silhouette IoU was 0.9805 for graph cut, the hull's 0.9873.)"""
-    field = np.where(occupancy, np.float32(-0.5), np.float32(0.5))
-    if hull_field is not None:
-        outside_hull = hull_field >= 0
-        field = np.where(occupancy, np.maximum(field, hull_field), np.where(outside_hull, hull_field, field))
+    kept voxels reach the hull's boundary, so silhouette edges stay where the hull's are.
+
+    The hull's field is taken outside the hull (+0.5 there drew the edges up to half a voxel
+    inside: on the NeRF lego at 64^3 the test views' mean silhouette IoU was 0.9805 for graph
+    cut, the hull's 0.9873) and in the hull's outer layer of voxels next to a kept voxel: a
+    result one voxel inside the hull's boundary is the hull's surface quantised, and its
+    staircase left up to a voxel of every silhouette edge bare (the Middlebury dino at 96^3,
+    convex: mean silhouette IoU 0.9822 against the hull's 0.9856; 0.9847 with the outer layer).
+    """
+    occupancy = np.asarray(occupancy, bool)
+    if hull_field is None:
+        return np.where(occupancy, np.float32(-0.5), np.float32(0.5))
+    inside_hull = hull_field < 0
+    outer_layer = inside_hull & _touches(~inside_hull)
+    shown = occupancy | (outer_layer & _touches(occupancy))
+    field = np.where(shown, np.float32(-0.5), np.float32(0.5))
+    field = np.where(shown, np.maximum(field, hull_field), np.where(~inside_hull, hull_field, field))
     return field.astype(np.float32)
+
+
+def _touches(mask: np.ndarray) -> np.ndarray:
+    """Voxels with a 6-neighbour in ``mask`` (the grid's outside counts as not in it)."""
+    padded = np.pad(mask, 1)
+    out = np.zeros_like(mask)
+    for axis in range(3):
+        for step in (-1, 1):
+            out |= np.roll(padded, step, axis=axis)[1:-1, 1:-1, 1:-1]
+    return out
 
 
 def surface_voxels(occupancy: np.ndarray) -> np.ndarray:
