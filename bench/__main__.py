@@ -48,7 +48,7 @@ def _bench(args) -> int:
         counts = [int(c) for c in args.camera_counts.split(",")] if args.camera_counts else []
         records = suites.run_graph_cut(devices=devices, resolutions=resolutions, views=args.views, size=size,
                                       scene=args.scene or "relief", camera_counts=counts,
-                                      maxflow_resolution=args.maxflow_resolution)
+                                      maxflow_resolution=args.maxflow_resolution, filling=args.filling)
     else:
         raise SystemExit(f"bench --method must be visual_hull, convex, fig10, space_carving or graph_cut, "
                          f"got {args.method!r}")
@@ -72,6 +72,8 @@ def main(argv=None) -> int:
     b.add_argument("--camera-counts", default=None, help="graph_cut: view counts to compare, e.g. 5,10,20 (Fig. 15)")
     b.add_argument("--maxflow-resolution", type=int, default=None,
                    help="graph_cut: also cut one relief graph at this layout resolution with each engine")
+    b.add_argument("--filling", action="store_true",
+                   help="graph_cut: the relief zoomed in until it fills every view, and no silhouettes (masks all object)")
     b.add_argument("--cube", action="store_true",
                    help="space_carving: grow the box to a cube, so --resolutions N lays N^3 voxels")
     b.add_argument("--threshold", type=float, default=None, help="space_carving: the colour threshold")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import os
 import subprocess
@@ -15,6 +16,7 @@ from volrecon.device import resolve_device, warp
 from volrecon.errors import InputError
 from volrecon.grid import make_grid
 from volrecon.resident import upload_views
+from volrecon.viewset import OBJECT
 from volrecon.timing import StageClock, device_peak_bytes, host_peak_bytes
 
 
@@ -428,17 +430,30 @@ def bench_graph_cut(views, resolution: int, device: str, **options) -> dict:
                    options=options, **extra)
 
 
+def filling_relief(views: int, size, device: str):
+    """sample:relief zoomed in: the surface a face, a wall or a terrain would be, with no silhouette.
+
+    The cameras keep their poses; the focal length is 4 image widths (the sample's 1.6), so each
+    view sees 0.3-0.4 of the relief's 1.2 width and 96-100 % of its pixels are relief. Every mask
+    is all object, and the box is the central 0.8 x 0.8, which every view sees most of."""
+    from volrecon.synthetic import make_scene
+
+    vs = make_scene("relief", views=views, size=size, device=device, focal_scale=4.0)
+    vs = dataclasses.replace(vs, masks=[np.full_like(m, OBJECT) for m in vs.masks])
+    return vs.with_box(((-0.4, -0.4, -0.3), (0.4, 0.4, 0.2)))
+
+
 def run_graph_cut(devices=("auto",), resolutions=(64,), views: int = 12, size=(320, 240), scene: str = "relief",
-                  camera_counts=(), maxflow_resolution: int | None = None) -> list[dict]:
+                  camera_counts=(), maxflow_resolution: int | None = None, filling: bool = False) -> list[dict]:
     """The graph-cut bench: quality per resolution, the camera-count study (Fig. 15), and both
-    max-flow engines on one relief graph."""
+    max-flow engines on one relief graph. ``filling``: :func:`filling_relief` instead of ``scene``."""
     from volrecon.synthetic import make_scene
 
     records = []
     for device in devices:
         counts = list(camera_counts) or [views]
         for n in counts:
-            vs = make_scene(scene, views=n, size=size, device=device)
+            vs = filling_relief(n, size, device) if filling else make_scene(scene, views=n, size=size, device=device)
             for res in resolutions:
                 rec = bench_graph_cut(vs, res, device)
                 m, s = rec["metrics"], rec["seconds"]
@@ -448,7 +463,7 @@ def run_graph_cut(devices=("auto",), resolutions=(64,), views: int = 12, size=(3
                            f"IoU {m.get('iou', float('nan')):.3f} (hull {rec.get('baseline', {}).get('visual_hull', {}).get('iou') or float('nan'):.3f})")
                 print(f"{rec['device']:<32} {res:>4} {scene} {n} views {size[0]}x{size[1]}: cut stage {s.get('cut', 0):.2f} s, "
                       f"total {s['total']:.2f} s; {quality}", flush=True)
-                rec["scene"] = scene
+                rec["scene"] = scene + (" (filling the views, no silhouettes)" if filling else "")
                 records.append(rec)
         if maxflow_resolution:
             vs = make_scene(scene, views=views, size=size, device=device)

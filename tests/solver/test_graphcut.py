@@ -180,3 +180,19 @@ def test_cancel_during_the_cut(relief, device):
         vr.reconstruct(relief, method="graph_cut", resolution=32, device=device, progress=lambda f, s: stages.append(s),
                        cancel=lambda: bool(stages) and stages[-1] == "cut")
     assert stages[-1] == "cut"
+
+
+def test_relief_that_fills_every_view():
+    """Paris et al.'s main case, a surface with no silhouette: sample:relief zoomed in (focal 4
+    image widths, every mask object, the central 0.8 x 0.8 box), 12 views of 320x240. At 64: median
+    depth error 0.97 px, coverage 0.86 (0.45 px at 128, 0.19 px at 256: bench --filling)."""
+    import dataclasses
+
+    views = make_scene("relief", views=12, size=(320, 240), device=HOST, focal_scale=4.0)
+    views = dataclasses.replace(views, masks=[np.full_like(m, 255) for m in views.masks])
+    views = views.with_box(((-0.4, -0.4, -0.3), (0.4, 0.4, 0.2)))
+    run = vr.reconstruct(views, method="graph_cut", resolution=64, device=HOST, colors=False)
+    m = run.report["metrics"]
+    assert run.report["flow"]["formulation"] == "height_field"
+    assert m["depth_coverage"] > 0.8
+    assert m["depth_median_pixels"] < 1.2

@@ -91,9 +91,6 @@ class CarvingOptions(MethodOptions):
                                              "with itself)")
     start: str = option("hull", choices=STARTS, shown=True,
                         help="carve the visual hull (masks used), or the whole box from the photos alone")
-    colour_radius: float = option(0.5, low=0.0, low_open=True,
-                                  help="a view's colour of a voxel is the mean of the pixels within this many "
-                                       "voxels of its projected centre (0.5: its own footprint)")
     cover_silhouettes: bool = option(True,
                                      help="with masks, an inconsistent voxel that is the last one on an object "
                                           "pixel's ray is kept (Definition 2: every object pixel shows the shape)")
@@ -223,8 +220,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
             plane.axis, plane.sign, plane.index, plane.nb = axis, sign, index, nb
             launch_slabs(k.test_plane, (n_cells,), device, lambda t0: [
                 t0, plane, cams, occupancy, sv.dv.masks, sv.use_masks, sv.images, marks, mode,
-                options.test_scale, float(options.texture_factor), options.min_cos, int(options.min_cameras),
-                float(options.colour_radius), limits,
+                options.test_scale, float(options.texture_factor), options.min_cos, int(options.min_cameras), limits,
                 colour_sum,
                 colour_sq, colour_texture, colour_n, cells],
                 cost_per_item=len(views))

@@ -315,7 +315,6 @@ def test_plane(
     texture_factor: float,
     min_cos: float,
     min_cameras: int,
-    colour_radius: float,
     chi2_limit: wp.array(dtype=wp.float32),
     colour_sum: wp.array3d(dtype=wp.vec3),
     colour_sq: wp.array3d(dtype=wp.vec3),
@@ -355,7 +354,7 @@ def test_plane(
         centre = base + wp.int64(int(x[1]) * w + int(x[0]))
         if marks[centre] != wp.uint8(0):
             continue  # a kept voxel of an earlier plane hides this one
-        fp = footprint(x[0], x[1], colour_radius * cam.focal * cams.voxel_size / x[2], w, cam.height)
+        fp = footprint(x[0], x[1], 0.5 * cam.focal * cams.voxel_size / x[2], w, cam.height)
         fc = footprint_colour(images, masks, use_masks, marks, base, w, fp, centre)
         c = wp.vec3(fc[0], fc[1], fc[2])
         s += c
