@@ -164,3 +164,28 @@ def test_convex_refuses_a_solve_that_does_not_fit(cup_views, monkeypatch):
     with pytest.raises(vr.InputError, match="needs about"):
         convex.build_constraints(cup_views, grid, occ, dev, hull.check_box_in_view(cup_views, grid),
                                  options=convex.ConvexOptions())
+
+
+def test_primal_dual_twin_certifies_the_relaxed_minimum(cup_views):
+    """The certified reference (Chambolle-Pock, diagonal preconditioning): its dual value bounds
+    the relaxed minimum from below and its projected iterate from above, and they meet. The
+    project's solver, stopped by its tolerance, lands above that bound (sample:cup at 32^3 from
+    36 views of 400x300: 10.6 % above it, its threshold's IoU 0.615 against the minimiser's 0.571)."""
+    grid, cons, sol = _solve(cup_views, 16, "euclidean")
+    rays = convex.reference_rays(cup_views, grid, cons)
+    pd = convex.reference_primal_dual(sol.rho, cons.domain, rays, iterations=6000, report_every=2000)
+    assert pd.lower <= pd.upper
+    assert pd.gap < 0.01 * pd.upper, (pd.upper, pd.lower)
+    assert pd.trace[-1][2] > pd.trace[0][2]  # the bound rose as the dual converged
+    ours = convex.reference_energy(sol.u, sol.rho)
+    assert ours >= pd.lower - 1e-6 * abs(pd.lower)  # no feasible u lies below a dual bound
+    # The projected iterate meets every object ray (Proposition 3's premise).
+    sums = np.zeros(int(rays.max()) + 1)
+    flat = np.flatnonzero(cons.domain)
+    for v in range(rays.shape[0]):
+        ok = rays[v] >= 0
+        sums += np.bincount(rays[v, ok], weights=pd.u.ravel()[flat][ok], minlength=len(sums))
+    hit = np.zeros(len(sums), bool)
+    for v in range(rays.shape[0]):
+        hit[rays[v, rays[v] >= 0]] = True
+    assert sums[hit].min() >= 1.0 - 1e-3

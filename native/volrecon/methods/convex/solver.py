@@ -596,3 +596,124 @@ def reference_project(u_dom: np.ndarray, rays: np.ndarray, projection: str, *, c
         u[:] = c
         views(ray_kept)
     return u
+
+
+# ---------------------------------------------------------------- certified reference
+
+
+@dataclass
+class PrimalDualResult:
+    """A Chambolle-Pock solve of the relaxed problem: the primal iterate, the energy of its
+    projection onto the constraints (feasible: an upper bound on the relaxed minimum), the dual
+    value (a lower bound on it), and what the primal iterate itself violates."""
+
+    u: np.ndarray
+    upper: float
+    lower: float
+    violation: float  # largest thickness - ray sum over the object rays, before the projection
+    trace: list  # (iteration, upper, lower)
+
+    @property
+    def gap(self) -> float:
+        return self.upper - self.lower
+
+
+def _forward_diff(u: np.ndarray) -> np.ndarray:
+    return np.stack([_shifted(u, a, 1) - u for a in range(3)], axis=-1)
+
+
+def _backward_diff(u: np.ndarray) -> np.ndarray:
+    return np.stack([u - _shifted(u, a, -1) for a in range(3)], axis=-1)
+
+
+def _forward_diff_t(p: np.ndarray) -> np.ndarray:
+    return sum(_shifted(p[..., a], a, -1) - p[..., a] for a in range(3))
+
+
+def _backward_diff_t(q: np.ndarray) -> np.ndarray:
+    return sum(q[..., a] - _shifted(q[..., a], a, 1) for a in range(3))
+
+
+def reference_primal_dual(rho: np.ndarray, domain: np.ndarray, rays: np.ndarray, *, regional=None,
+                          thickness: float = 1.0, iterations: int = 3000, report_every: int = 250,
+                          projection_cycles: int = 20) -> PrimalDualResult:
+    """The relaxed problem solved by a method whose convergence is certified, for small grids.
+
+    Minimises :func:`reference_energy` (rho-weighted forward and backward difference norms, plus
+    sum f u) over u in [0, 1] on ``domain`` (0 off it), subject to every object ray's sum >= 
+    ``thickness``. Chambolle & Pock's primal-dual algorithm with Pock & Chambolle's diagonal
+    preconditioning (alpha = 1) on K = (D+, D-, A), A the ray sums: the dual variables of the
+    rays are the constraints' multipliers (<= 0). The dual value bounds the relaxed minimum from
+    below; the primal iterate, projected onto the constraints (Dykstra, ``projection_cycles``),
+    from above; their difference is the certificate.
+
+    Parameters
+    ----------
+    rho, domain : (nx, ny, nz) arrays
+    rays : (V, n_domain) int array
+        Per view, the object ray (block) of each domain voxel in ``np.flatnonzero(domain)``
+        order, -1 for none (:func:`reference_rays`).
+    regional : (nx, ny, nz) array, optional
+    """
+    rho = np.asarray(rho, np.float64)
+    dom = np.asarray(domain, bool)
+    f = np.zeros(rho.shape) if regional is None else np.asarray(regional, np.float64)
+    flat = np.flatnonzero(dom)
+    rays = np.asarray(rays)
+    total = int(rays.max(initial=-1)) + 1
+    ok = rays >= 0
+    voxel_of = np.broadcast_to(np.arange(len(flat)), rays.shape)[ok]
+    ray_ids = rays[ok]
+    length = np.bincount(ray_ids, minlength=total).astype(np.float64)
+    present = length > 0
+
+    def ray_sums(u):
+        return np.bincount(ray_ids, weights=u.ravel()[flat][voxel_of], minlength=total)
+
+    def ray_scatter(lam):
+        out = np.zeros(rho.size)
+        np.add.at(out, flat, np.bincount(voxel_of, weights=lam[ray_ids], minlength=len(flat)))
+        return out.reshape(rho.shape)
+
+    # Diagonal preconditioning: tau_n = 1 / (column sum of |K|), sigma_i = 1 / (row sum of |K|).
+    per_voxel = np.zeros(rho.size)
+    per_voxel[flat] = np.bincount(voxel_of, minlength=len(flat))
+    tau = np.where(dom, 1.0 / (12.0 + per_voxel.reshape(rho.shape)), 0.0)
+    sigma_grad = 0.5
+    sigma_ray = np.where(present, 1.0 / np.maximum(length, 1.0), 0.0)
+    radius = 0.5 * rho[..., None]
+
+    def clip_ball(p):
+        n = np.sqrt((p * p).sum(-1, keepdims=True))
+        return p * np.minimum(1.0, radius / np.maximum(n, 1e-300))
+
+    u = dom.astype(np.float64)
+    u_bar = u.copy()
+    p = np.zeros(rho.shape + (3,))
+    q = np.zeros(rho.shape + (3,))
+    lam = np.zeros(total)
+    trace = []
+
+    def bounds(u, p, q, lam):
+        kt = _forward_diff_t(p) + _backward_diff_t(q) + ray_scatter(lam) + f
+        lower = float(np.minimum(kt[dom], 0.0).sum() - thickness * lam[present].sum())
+        feasible = np.zeros(rho.size)
+        feasible[flat] = reference_project(u.ravel()[flat], rays, "euclidean", cycles=projection_cycles,
+                                           thickness=thickness)
+        upper = reference_energy(feasible.reshape(rho.shape), rho, f)
+        return upper, lower, feasible.reshape(rho.shape)
+
+    for it in range(1, int(iterations) + 1):
+        p = clip_ball(p + sigma_grad * _forward_diff(u_bar))
+        q = clip_ball(q + sigma_grad * _backward_diff(u_bar))
+        lam = np.minimum(lam + sigma_ray * (ray_sums(u_bar) - thickness), 0.0)
+        kt = _forward_diff_t(p) + _backward_diff_t(q) + ray_scatter(lam) + f
+        u_new = np.where(dom, np.clip(u - tau * kt, 0.0, 1.0), 0.0)
+        u_bar = 2.0 * u_new - u
+        u = u_new
+        if it % report_every == 0 or it == iterations:
+            upper, lower, _ = bounds(u, p, q, lam)
+            trace.append((it, upper, lower))
+    upper, lower, feasible = bounds(u, p, q, lam)
+    violation = float(np.maximum(thickness - ray_sums(u)[present], 0.0).max(initial=0.0))
+    return PrimalDualResult(u=feasible, upper=upper, lower=lower, violation=violation, trace=trace)
