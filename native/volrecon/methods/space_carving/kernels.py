@@ -224,6 +224,12 @@ def footprint(u: float, y: float, radius: float, width: int, height: int):
 
 
 @wp.func
+def footprint_step(fp: wp.vec4i):
+    """Pixels between the samples a footprint is read at: at most FOOTPRINT_SAMPLES per axis."""
+    return (wp.max(fp[1] - fp[0] + 1, fp[3] - fp[2] + 1) + FOOTPRINT_SAMPLES - 1) / FOOTPRINT_SAMPLES
+
+
+@wp.func
 def footprint_colour(images: wp.array(dtype=wp.vec3), masks: wp.array(dtype=wp.uint8), use_masks: int,
                      marks: wp.array(dtype=wp.uint8), base: wp.int64, width: int, fp: wp.vec4i, centre: wp.int64):
     """(r, g, b, texture): the mean colour of the footprint's unmarked object pixels (a kept voxel
@@ -231,8 +237,7 @@ def footprint_colour(images: wp.array(dtype=wp.vec3), masks: wp.array(dtype=wp.u
     the unmarked ones; without those, the (unmarked) pixel under the centre), and the variance of
     those pixels about it (largest channel): how much the colour may move with a slightly
     different footprint."""
-    span = wp.max(fp[1] - fp[0] + 1, fp[3] - fp[2] + 1)
-    step = (span + FOOTPRINT_SAMPLES - 1) / FOOTPRINT_SAMPLES
+    step = footprint_step(fp)
     open_sum = wp.vec3(0.0)
     obj_sum = wp.vec3(0.0)
     open_sq = wp.vec3(0.0)
@@ -398,7 +403,7 @@ def cover_object_pixels(
         fp = footprint(x[0], x[1], 0.5 * cam.focal * cams.voxel_size / x[2], cam.width, cam.height)
         bare = pixel_left_bare(occupancy, cells, plane, cams, cam, cams.cam_grid[i], masks, v, int(x[0]), int(x[1]),
                                x[2])
-        step = (wp.max(fp[1] - fp[0] + 1, fp[3] - fp[2] + 1) + FOOTPRINT_SAMPLES - 1) / FOOTPRINT_SAMPLES
+        step = footprint_step(fp)
         py = fp[2]
         while py <= fp[3] and not bare:
             px = fp[0]
