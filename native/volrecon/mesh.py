@@ -34,10 +34,10 @@ def surface_field(occupancy: np.ndarray, hull_field: np.ndarray | None) -> np.nd
     return field.astype(np.float32)
 
 
-def _touches(mask: np.ndarray) -> np.ndarray:
-    """Voxels with a 6-neighbour in ``mask`` (the grid's outside counts as not in it)."""
-    padded = np.pad(mask, 1)
-    out = np.zeros_like(mask)
+def _touches(mask: np.ndarray, *, outside: bool = False) -> np.ndarray:
+    """Voxels with a 6-neighbour in ``mask``; beyond the grid counts as ``outside``."""
+    padded = np.pad(np.asarray(mask, bool), 1, constant_values=outside)
+    out = np.zeros(np.shape(mask), bool)
     for axis in range(3):
         for step in (-1, 1):
             out |= np.roll(padded, step, axis=axis)[1:-1, 1:-1, 1:-1]
@@ -46,13 +46,8 @@ def _touches(mask: np.ndarray) -> np.ndarray:
 
 def surface_voxels(occupancy: np.ndarray) -> np.ndarray:
     """(n, 3) indices of the occupied voxels with an empty 6-neighbour (or on the grid's border)."""
-    occ = np.pad(np.asarray(occupancy, bool), 1)
-    inner = occ[1:-1, 1:-1, 1:-1]
-    full = inner.copy()
-    for axis in range(3):
-        for step in (-1, 1):
-            full &= np.roll(occ, step, axis=axis)[1:-1, 1:-1, 1:-1]
-    return np.argwhere(inner & ~full)
+    occ = np.asarray(occupancy, bool)
+    return np.argwhere(occ & _touches(~occ, outside=True))
 
 
 def extract_surface(field: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
