@@ -34,6 +34,7 @@ LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 
 
 MAX_NEIGHBOURS = 6  # as kernels.photo.MAX_NEIGHBOURS
+PATCH_PLANES = ("fronto", "hull", "best")
 
 
 @dataclass(frozen=True)
@@ -76,9 +77,14 @@ class PhotoOptions(MethodOptions):
     # The patch's plane: fronto-parallel to the reference view (the notes' warp), or tilted to
     # the visual hull's normal where the ray enters it. On sample:sphere at 64^3, fronto-parallel
     # rays 53-72 degrees off the normal voted a median 3.9 voxels too deep along the ray (0.24
-    # within 25 degrees): the patch's far side recedes, and the warp's best depth with it.
-    patch_plane: str = option("fronto", choices=("fronto", "hull"),
-                              help="the NCC patch's plane: fronto-parallel, or tilted to the visual hull's normal")
+    # within 25 degrees): the patch's far side recedes, and the warp's best depth with it. The
+    # hull's plane is right where the hull touches the object and wrong inside a concavity (the
+    # cup's inner walls take the cap's normal), so "best" scores both and each ray keeps the
+    # higher NCC: on sample:cup 192^3 from 300x225 the floor's underside, seen at 65 degrees from
+    # below, went from too-deep votes that carved the floor away (graph cut IoU 0.781) to 0.921.
+    patch_plane: str = option("best", choices=PATCH_PLANES,
+                              help="the NCC patch's plane: fronto-parallel, tilted to the visual hull's normal, "
+                                   "or both tried and the better NCC score kept per ray (best)")
     max_tilt_deg: float = option(70.0, low=0.0, high=89.0,
                                  help="hull patches: the tilt from fronto-parallel at most, degrees")
     free_margin_voxels: float = option(2.0, low=0.0,
@@ -234,7 +240,7 @@ def patch_slants(plan: RayPlan, grid: Grid, hull_occupancy: np.ndarray, segment_
     r0 + dx rx + dy ry, at depth z / (1 + dx gx + dy gy) with g = (n rx, n ry) / (n r0). The tilt
     is capped at ``max_tilt_deg``: near the silhouette the hull's normal is nearly across the ray."""
     num = len(plan.vote_view)
-    if options.patch_plane == "fronto" or num == 0:
+    if options.patch_plane == "fronto" or num == 0 or segment_in is None:
         return np.zeros((num, 2))
     from scipy.ndimage import gaussian_filter, map_coordinates
 
@@ -308,8 +314,7 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     grey_d = wp.array(np.concatenate([g.ravel() for g in plan.grey]), dtype=wp.float32, device=dev)
     num_rays = len(plan.vote_view)
     # The hull's entry depths come back to the host only for tilted patches.
-    entry = segments.numpy()[:, 0] if options.patch_plane == "hull" else None
-    slants = patch_slants(plan, grid, occ, entry, options)
+    entry = segments.numpy()[:, 0] if options.patch_plane != "fronto" else None
     outs = [wp.zeros(num_rays, dtype=t, device=dev) for t in (wp.float32, wp.float32, wp.vec3, wp.float32)]
     votes = wp.zeros(grid.num_voxels, dtype=wp.int64, device=dev)
     if num_rays:
@@ -320,9 +325,19 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                 wp.array(plan.pair_b.astype(np.float32), dtype=wp.vec3, device=dev),
                 grey_d, segments, w2g, dims, float(grid.voxel_size), int(options.patch_radius),
                 float(options.min_ref_std), float(options.ncc_threshold),
-                float(options.visibility_slack_voxels * grid.voxel_size),
-                wp.array(slants.astype(np.float32), dtype=wp.vec2, device=dev)] + outs
-        launch_slabs(k.vote_rays, (num_rays,), device, lambda r0: args + [r0] + tail)
+                float(options.visibility_slack_voxels * grid.voxel_size)]
+
+        def vote(slants, into):
+            slants_d = wp.array(slants.astype(np.float32), dtype=wp.vec2, device=dev)
+            launch_slabs(k.vote_rays, (num_rays,), device, lambda r0: args + [r0] + tail + [slants_d] + into)
+
+        planes = {"fronto": (None,), "hull": (entry,), "best": (None, entry)}[options.patch_plane]
+        vote(patch_slants(plan, grid, occ, planes[0], options), outs)
+        if len(planes) > 1:
+            # A second plane per ray: the ray keeps whichever found the higher NCC score.
+            other = [wp.zeros_like(a) for a in outs]
+            vote(patch_slants(plan, grid, occ, planes[1], options), other)
+            wp.launch(k.keep_better_vote, dim=num_rays, device=dev, inputs=other + outs)
         # One launch: atomics on CPU are only safe on one thread.
         wp.launch(k.scatter_votes, dim=num_rays, device=dev, inputs=[outs[2], outs[3], wp.vec3i(*grid.shape), votes])
     free = wp.zeros(grid.num_voxels, dtype=wp.int64, device=dev)
@@ -353,14 +368,34 @@ def free_space_cost(free: np.ndarray, hull_occupancy: np.ndarray, *, weight: flo
 
     The hull's area per voxel makes the cost a pressure against the surface term whatever the
     resolution, as the graph cut's balloon is."""
-    from scipy.ndimage import distance_transform_edt
+    hull, free = _free_in_hull(free, hull_occupancy)
+    deep = _deeper_than(hull, skin_voxels)
+    return np.where(deep, float(weight) * hull_area_per_voxel(hull) * free, 0.0)
 
+
+def seen_through_voxels(free: np.ndarray, hull_occupancy: np.ndarray, *, min_views: float,
+                        skin_voxels: float) -> np.ndarray:
+    """Hull voxels that at least ``min_views`` views saw through (:attr:`PhotoMap.free`), none
+    within ``skin_voxels`` of the hull's boundary (0: the skin too)."""
+    hull, free = _free_in_hull(free, hull_occupancy)
+    return hull & (free >= float(min_views)) & _deeper_than(hull, skin_voxels)
+
+
+def _free_in_hull(free, hull_occupancy):
     hull = np.asarray(hull_occupancy, bool)
     free = np.asarray(free, np.float64)
     if free.shape != hull.shape:
         raise InputError(f"free space has shape {free.shape}, the hull {hull.shape}")
-    deep = distance_transform_edt(hull) > float(skin_voxels)
-    return np.where(deep, float(weight) * hull_area_per_voxel(hull) * free, 0.0)
+    return hull, free
+
+
+def _deeper_than(hull: np.ndarray, skin_voxels: float) -> np.ndarray:
+    """Hull voxels more than ``skin_voxels`` (Euclidean, in voxels) from the nearest non-hull voxel."""
+    from scipy.ndimage import distance_transform_edt
+
+    if skin_voxels <= 0:
+        return hull
+    return distance_transform_edt(hull) > float(skin_voxels)
 
 
 def hull_area_per_voxel(hull_occupancy: np.ndarray) -> float:
@@ -475,7 +510,29 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
     occ = np.asarray(hull_occupancy, np.uint8)
     rays_of = _ray_geometry(plan, grid)
     seg_in, seg_out = reference_segments(plan, grid, occ)
-    slants = patch_slants(plan, grid, occ, seg_in, options)
+    rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
+    px, py, d, og, dg, step_z = rays_of(rv, ri)
+    z_in = seg_in[plan.segment_offset[rv] + ri]
+    best, best_s = _reference_best_samples(plan, grid, seg_in, seg_out, patch_slants(plan, grid, occ, (
+        None if options.patch_plane == "best" else seg_in), options), options)
+    if options.patch_plane == "best":
+        # As the kernels: the second plane's sample replaces the first's where its score is higher.
+        other, other_s = _reference_best_samples(plan, grid, seg_in, seg_out,
+                                                 patch_slants(plan, grid, occ, seg_in, options), options)
+        better = other > best
+        best, best_s = np.where(better, other, best), np.where(better, other_s, best_s)
+    voted = best_s >= 0
+    best_depth = np.where(voted, z_in + best_s * step_z, 0.0)
+    best_score = np.where(voted, best, 0.0)
+    per_voxel = c["focal"][rv] * grid.voxel_size / (np.where(voted, best_depth, 1.0) * c["stride"][rv])
+    weight = np.where(voted, best_score / np.maximum(per_voxel ** 2, 1.0), 0.0)
+    return best_depth, best_score, splat_trilinear(og + dg * best_depth[:, None], weight, grid.shape)
+
+
+def _reference_best_samples(plan: RayPlan, grid: Grid, seg_in, seg_out, slants, options: PhotoOptions):
+    """Per voting ray, the vote kernel's best Parzen score and its sample index (-1: no vote)."""
+    c = plan.cams
+    rays_of = _ray_geometry(plan, grid)
     rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
     n_r = len(rv)
     px, py, d, og, dg, step_z = rays_of(rv, ri)
@@ -546,12 +603,7 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
             best[better] = acc[better, 0]
             best_s[better] = s - 2
         acc = np.concatenate([acc[:, 1:], np.zeros((n_r, 1))], axis=1)
-    voted = best_s >= 0
-    best_depth = np.where(voted, z_in + best_s * step_z, 0.0)
-    best_score = np.where(voted, best, 0.0)
-    per_voxel = c["focal"][rv] * grid.voxel_size / (np.where(voted, best_depth, 1.0) * c["stride"][rv])
-    weight = np.where(voted, best_score / np.maximum(per_voxel ** 2, 1.0), 0.0)
-    return best_depth, best_score, splat_trilinear(og + dg * best_depth[:, None], weight, grid.shape)
+    return best, best_s
 
 
 def reference_free_space(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near_depth: np.ndarray,

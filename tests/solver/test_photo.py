@@ -33,8 +33,9 @@ def test_segments_match_numpy(device, cup_small):
     np.testing.assert_allclose(got[:, 1], z_out, atol=1e-4)
 
 
-@pytest.mark.parametrize("patch_voxels, patch_plane", [(2.5, "fronto"), (7.0, "fronto"), (7.0, "hull")],
-                         ids=["one-pixel-samples", "spaced-samples", "hull-tilted"])
+@pytest.mark.parametrize("patch_voxels, patch_plane",
+                         [(2.5, "fronto"), (7.0, "fronto"), (7.0, "hull"), (5.0, "best")],
+                         ids=["one-pixel-samples", "spaced-samples", "hull-tilted", "better-of-both"])
 def test_votes_match_numpy(device, cup_small, patch_voxels, patch_plane):
     views, grid, occupancy, near = cup_small
     dev = resolve_device(device)
@@ -69,6 +70,21 @@ def test_hull_tilted_patches_follow_the_hull(cup_small):
     tangent = np.linalg.norm(tilted, axis=1) * plan.cams["focal"][plan.vote_view]
     assert np.count_nonzero(tangent > 0.1) > 0.5 * len(tangent)
     assert tangent.max() <= np.tan(np.radians(60.0)) + 1e-6
+
+
+def test_best_plane_keeps_the_higher_score_per_ray(device, cup_small):
+    """patch_plane="best" is the fronto-parallel and the hull-tilted vote, per ray the one whose
+    NCC score is higher (ties stay fronto-parallel), and both planes win some rays."""
+    views, grid, occupancy, near = cup_small
+    dev = resolve_device(device)
+    maps = {plane: photo.photo_consistency(views, grid, occupancy, dev, near,
+                                           options=photo.PhotoOptions(patch_plane=plane))
+            for plane in ("fronto", "hull", "best")}
+    fronto, hull, best = maps["fronto"], maps["hull"], maps["best"]
+    tilted_wins = hull.best_score > fronto.best_score
+    assert 0.02 < tilted_wins.mean() < 0.98
+    np.testing.assert_array_equal(best.best_score, np.maximum(fronto.best_score, hull.best_score))
+    np.testing.assert_array_equal(best.best_depth, np.where(tilted_wins, hull.best_depth, fronto.best_depth))
 
 
 def test_free_space_matches_numpy(device, cup_small):

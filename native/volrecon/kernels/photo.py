@@ -303,6 +303,26 @@ def vote_rays(
 
 
 @wp.kernel
+def keep_better_vote(
+    other_depth: wp.array(dtype=wp.float32),
+    other_score: wp.array(dtype=wp.float32),
+    other_point: wp.array(dtype=wp.vec3),
+    other_weight: wp.array(dtype=wp.float32),
+    best_depth: wp.array(dtype=wp.float32),
+    best_score: wp.array(dtype=wp.float32),
+    vote_point: wp.array(dtype=wp.vec3),
+    vote_weight: wp.array(dtype=wp.float32),
+):
+    """A ray scored under two patch planes keeps the vote whose NCC score is higher."""
+    t = wp.tid()
+    if other_score[t] > best_score[t]:
+        best_depth[t] = other_depth[t]
+        best_score[t] = other_score[t]
+        vote_point[t] = other_point[t]
+        vote_weight[t] = other_weight[t]
+
+
+@wp.kernel
 def scatter_votes(vote_point: wp.array(dtype=wp.vec3), vote_weight: wp.array(dtype=wp.float32), dims: wp.vec3i,
                   votes: wp.array(dtype=wp.int64)):
     """Each vote spread trilinearly over the 8 voxels whose centres surround its point: a ray's
