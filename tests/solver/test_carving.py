@@ -50,6 +50,44 @@ def test_sweeps_match_reference(device, small_cup, options):
     assert hull_occ.sum() > got.occupancy.sum()  # something was carved: the comparison is not vacuous
 
 
+@pytest.mark.parametrize("options", [dict(consistency="std", threshold=0.2), dict(consistency="chi2", sigma0=0.05)],
+                         ids=["std", "chi2"])
+def test_seen_through_voxels_match_reference(device, small_cup, options):
+    """Voxels the stereo saw through: SEEN_DEEP ones carved whatever their colours (unless an
+    object pixel needs them), SEEN_SKIN ones judged against free_space_factor of the threshold."""
+    views, grid, hull_occ, _ = small_cup
+    rng = np.random.default_rng(3)
+    seen = np.where(hull_occ, rng.choice([carving.SEEN_NONE, carving.SEEN_SKIN, carving.SEEN_DEEP], size=grid.shape,
+                                         p=[0.6, 0.25, 0.15]), carving.SEEN_NONE).astype(np.uint8)
+    opts = carving.CarvingOptions(**options)
+    dev = resolve_device(device)
+    got = carving.carve(views, grid, hull_occ, dev, options=opts, seen_through=seen)
+    want = carving.reference_carve(views, grid, hull_occ, opts, seen_through=seen)
+    assert got.report["per_sweep"] == want.report["per_sweep"]
+    assert got.report["kept_covering"] == want.report["kept_covering"]
+    np.testing.assert_array_equal(got.occupancy, want.occupancy)
+    np.testing.assert_array_equal(got.colour_n, want.colour_n)
+    assert got.report["seen_through_voxels"] == [int(((seen == c) & hull_occ).sum())
+                                                 for c in (carving.SEEN_SKIN, carving.SEEN_DEEP)]
+    colours_alone = carving.carve(views, grid, hull_occ, dev, options=opts)
+    assert got.occupancy.sum() < colours_alone.occupancy.sum()  # the classes carved more
+
+
+def test_seen_through_classes():
+    hull = np.zeros((12, 12, 12), bool)
+    hull[2:10, 2:10, 2:10] = True
+    free = np.zeros(hull.shape)
+    free[3, 5, 5] = free[6, 6, 6] = 4.0  # one in the skin, one deep
+    free[6, 5, 5] = 2.0  # too few views
+    free[0, 0, 0] = 9.0  # off the hull
+    options = carving.CarvingOptions(free_space_views=3, free_space_skin_voxels=2.5)
+    got = carving.seen_through_classes(free, hull, options)
+    assert got.dtype == np.uint8 and got[3, 5, 5] == carving.SEEN_SKIN and got[6, 6, 6] == carving.SEEN_DEEP
+    assert np.count_nonzero(got) == 2
+    with pytest.raises(InputError, match="shape"):
+        carving.seen_through_classes(free[:-1], hull, options)
+
+
 def test_box_start_matches_reference(device, small_sphere):
     """From the box the masks are ignored; a background that changes per view carves away."""
     views, grid, _, _ = small_sphere
@@ -235,18 +273,24 @@ def test_middlebury_dino():
 
 
 def test_cup_concavity_is_carved():
-    """sample:cup: the cap the hull puts over the cavity is barely carved, the walls kept (64^3 from
-    36 views of 400x300, defaults: IoU 0.358 against the hull's 0.354, 0.3 % of the true voxels
-    lost, 1.8 % of the hull's air carved). Far from the issue's 0.70: see the README."""
+    """sample:cup at 64^3 from 36 views of 400x300. The paper's colour test alone barely carves the
+    cap the hull puts over the cavity (IoU 0.358 against the hull's 0.354); with the stereo's free
+    space (the default) 0.681, 2.2 % of the true voxels lost and 76 % of the hull's air carved."""
     from volrecon.synthetic import make_scene
 
     views = make_scene("cup", views=36, size=(400, 300), device=HOST)
     hull_run = vr.reconstruct(views, method="visual_hull", resolution=64, device=HOST, colors=False)
+    colours_alone = vr.reconstruct(views, method="space_carving", resolution=64, device=HOST, colors=False,
+                                   free_space_views=0)
     run = vr.reconstruct(views, method="space_carving", resolution=64, device=HOST)
     truth = views.ground_truth.occupancy(make_grid(views.box_to_world, 64))
-    print(f"cup 64^3: IoU {run.report['metrics']['iou']:.4f} (hull {hull_run.report['metrics']['iou']:.4f}), true "
+    air = hull_run.occupancy & ~truth
+    print(f"cup 64^3: IoU {run.report['metrics']['iou']:.4f} (colours alone "
+          f"{colours_alone.report['metrics']['iou']:.4f}, hull {hull_run.report['metrics']['iou']:.4f}), true "
           f"voxels lost {(truth & ~run.occupancy).sum() / truth.sum():.4f}, hull's air carved "
-          f"{(hull_run.occupancy & ~run.occupancy & ~truth).sum() / (hull_run.occupancy & ~truth).sum():.4f}")
-    assert run.report["metrics"]["iou"] > hull_run.report["metrics"]["iou"] + 0.002
-    assert (truth & ~run.occupancy).sum() < 0.01 * truth.sum()
-    assert (hull_run.occupancy & ~run.occupancy & ~truth).sum() > 0.01 * (hull_run.occupancy & ~truth).sum()
+          f"{(air & ~run.occupancy).sum() / air.sum():.4f}")
+    assert "photo" in run.report["seconds"] and "photo" not in colours_alone.report["seconds"]
+    assert colours_alone.report["metrics"]["iou"] < hull_run.report["metrics"]["iou"] + 0.05
+    assert run.report["metrics"]["iou"] > 0.62
+    assert (truth & ~run.occupancy).sum() < 0.04 * truth.sum()
+    assert (air & ~run.occupancy).sum() > 0.6 * air.sum()

@@ -6,9 +6,10 @@ import numpy as np
 
 from ...mesh import surface_field, surface_voxels
 from ...metrics import reprojection_colour_error
+from ...photo import photo_consistency
 from .. import memory_model
 from ..base import Method, MethodResult, RunContext, RunPlan, StageMemory, SurfaceVoxels
-from .carving import CarvingOptions, carve, colours_at
+from .carving import CarvingOptions, carve, colours_at, seen_through_classes
 
 
 class SpaceCarving(Method):
@@ -18,22 +19,34 @@ class SpaceCarving(Method):
                    "cameras that see it; a coloured model with no smoothing")
     Options = CarvingOptions
     why_photos = "it keeps the voxels whose colours agree"
-    stages = ("sweeps",)
+    stages = ("photo", "sweeps")  # the photo stage only with free_space_views
     makes_voxels = True
 
     def needs_silhouettes_for(self, cameras, options) -> bool:
         return options.start == "hull"  # from the box, the photos alone carve
 
     def memory(self, plan: RunPlan, options, *, fill: float = 1.0) -> StageMemory:
-        return memory_model.stages("space_carving", plan, fill)
+        memory = memory_model.stages("space_carving", plan, fill)
+        if not options.uses_free_space:
+            for table in (memory.cpu, memory.gpu_host, memory.gpu_device):
+                table.pop("photo", None)
+        return memory
 
     def run(self, ctx: RunContext, options) -> MethodResult:
         grid, clock, hull = ctx.grid, ctx.clock, ctx.hull
         start = hull.occupancy if options.start == "hull" else np.ones(grid.shape, bool)
+        seen, report = None, {}
+        if options.uses_free_space:
+            with clock.stage("photo"):
+                pm = photo_consistency(ctx.views, grid, hull.occupancy, ctx.device, ctx.near_depth)
+                seen = seen_through_classes(pm.free, hull.occupancy, options)
+                report["photo"] = pm.stats
+                del pm
         start_progress = len([s for s in clock.plan if s in clock.seconds]) / max(len(clock.plan), 1)
         with clock.stage("sweeps"):
-            voxels = carve(ctx.views, grid, start, ctx.device, options=options, clock=clock,
+            voxels = carve(ctx.views, grid, start, ctx.device, options=options, seen_through=seen, clock=clock,
                            progress_span=(start_progress, start_progress + 1.0 / max(len(clock.plan), 1)))
+        report["carved"] = voxels.report
         field = surface_field(voxels.occupancy, hull.field if options.start == "hull" else None)
         indices = surface_voxels(voxels.occupancy).astype(np.int32)
         means = voxels.colours()
@@ -45,5 +58,5 @@ class SpaceCarving(Method):
         def measure(vertices, faces, depths):
             return reprojection_colour_error(ctx.views, depths, colour_at, step=0.5 * grid.voxel_size)
 
-        return MethodResult(field=field, occupancy=voxels.occupancy, report={"carved": voxels.report},
+        return MethodResult(field=field, occupancy=voxels.occupancy, report=report,
                             voxels=surface, colour_at=colour_at, measure=measure)

@@ -22,6 +22,7 @@ from ...errors import InputError
 from ...grid import Grid
 from ...mesh import surface_voxels  # noqa: F401 (the sweeps' surface, as the tests read it)
 from ...options import MethodOptions, option
+from ...photo import seen_through_voxels
 from ...resident import upload_views
 from ...sampling import project_points
 from ...viewset import BACKGROUND, OBJECT, ViewSet
@@ -94,6 +95,20 @@ class CarvingOptions(MethodOptions):
     cover_silhouettes: bool = option(True,
                                      help="with masks, an inconsistent voxel that is the last one on an object "
                                           "pixel's ray is kept (Definition 2: every object pixel shows the shape)")
+    # Not in the paper: the stereo's free space (photo-consistency's rays, which saw through the
+    # hull voxels in front of their best NCC depth) as a second consistency test. A voxel that
+    # this many views saw through shows them something behind it, whatever its colours; the
+    # cover test still keeps the one an object pixel needs. On sample:cup at 128^3 the colours
+    # alone cannot tell the cavity's air from its walls (see the README).
+    free_space_views: float = option(3.0, low=0.0,
+                                     help="with masks: voxels this many views' stereo rays saw through are "
+                                          "inconsistent (0: colours alone, the paper's test)")
+    free_space_factor: float = option(0.5, low=0.0, high=1.0,
+                                      help="voxels the stereo saw through in the hull's skin are judged against "
+                                           "this share of the threshold (or of sigma0)")
+    free_space_skin_voxels: float = option(2.5, low=0.0,
+                                           help="the hull's skin, in voxels: deeper voxels the stereo saw through "
+                                                "are carved whatever their colours")
     max_rounds: int = option(50, low=1, help="rounds of six sweeps at most")
     # Not in the paper: cameras more than this angle off the shape's normal at a voxel (from its
     # 3x3x3 neighbourhood) do not judge it. A grazing camera sees the voxel through the
@@ -105,6 +120,11 @@ class CarvingOptions(MethodOptions):
     texture_factor: float = option(1.0, low=0.0,
                                    help="adaptive: how much of the footprints' own colour spread a voxel's "
                                         "colours may differ by, beyond the threshold")
+
+    @property
+    def uses_free_space(self) -> bool:
+        """Whether the run needs the photo stage's free space (carving the hull, the option on)."""
+        return self.start == "hull" and self.free_space_views > 0
 
     @property
     def min_cos(self) -> float:
@@ -157,7 +177,8 @@ class _SweepViews:
 
 
 def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, options: CarvingOptions,
-          clock=None, progress_span: tuple[float, float] = (0.0, 1.0)) -> CarvedVoxels:
+          seen_through: np.ndarray | None = None, clock=None,
+          progress_span: tuple[float, float] = (0.0, 1.0)) -> CarvedVoxels:
     """Carve ``start`` down to the photo hull of ``views``.
 
     Parameters
@@ -169,6 +190,10 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
         The initial volume (the visual hull, or the whole box); not changed.
     device : Device
     options : CarvingOptions
+    seen_through : (nx, ny, nz) uint8 array, optional
+        Voxels that stereo rays saw through (:func:`seen_through_classes`): SEEN_DEEP ones are
+        inconsistent whatever their colours (carved once they are on the surface, unless the cover
+        test keeps them), SEEN_SKIN ones judged against ``free_space_factor`` of the threshold.
     clock : StageClock, optional
         Asked for cancellation and told the progress after every sweep.
     progress_span : (start, end)
@@ -183,6 +208,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     start = np.asarray(start)
     if start.shape != tuple(grid.shape):
         raise InputError(f"start has shape {start.shape}, the grid {tuple(grid.shape)}")
+    seen = _seen_through_grid(seen_through, grid)
     wp = warp()
     dev = device.name
     sv = _SweepViews(views, grid, device, use_masks=(options.start == "hull"))
@@ -192,6 +218,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     colour_sq = wp.zeros(shape, dtype=wp.vec3, device=dev)
     colour_texture = wp.zeros(shape, dtype=wp.float32, device=dev)
     colour_n = wp.zeros(shape, dtype=wp.int32, device=dev)
+    seen_d = wp.array(seen, dtype=wp.uint8, device=dev)
     marks = wp.zeros(sv.num_pixels, dtype=wp.uint8, device=dev)
     cells = wp.zeros(max(shape[0] * shape[1], shape[1] * shape[2], shape[0] * shape[2]), dtype=wp.uint8, device=dev)
     carved = wp.zeros(len(SWEEPS), dtype=wp.int32, device=dev)  # per sweep of a round
@@ -222,7 +249,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
                 t0, plane, cams, occupancy, sv.dv.masks, sv.use_masks, sv.images, marks, mode,
                 options.test_scale, float(options.texture_factor), options.min_cos, int(options.min_cameras), limits,
                 colour_sum,
-                colour_sq, colour_texture, colour_n, cells],
+                colour_sq, colour_texture, colour_n, seen_d, float(options.free_space_factor), cells],
                 cost_per_item=len(views))
             if cover:
                 launch_slabs(k.cover_object_pixels, (n_cells,), device, lambda t0: [
@@ -283,6 +310,9 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
         # inconsistent voxels kept in the last round because an object pixel's ray held nothing else
         "kept_covering": lone_per_round[-1] if lone_per_round else 0,
         "start_voxels": start_count,
+        # start voxels the stereo saw through: in the hull's skin, and deeper
+        "seen_through_voxels": [int(np.count_nonzero((seen == c) & np.asarray(start, bool)))
+                                for c in (SEEN_SKIN, SEEN_DEEP)],
         "kept_voxels": int(np.count_nonzero(occ)),
         "carved_voxels": int(sum(map(sum, per_round))),
         "per_sweep": per_round,  # per round: carved in the +x, -x, +y, -y, +z, -z sweeps
@@ -293,6 +323,29 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     }
     return CarvedVoxels(occupancy=occ, colour_sum=colour_sum.numpy(), colour_sq=colour_sq.numpy(), colour_n=n,
                         report=report)
+
+
+SEEN_NONE, SEEN_SKIN, SEEN_DEEP = 0, 1, 2  # as kernels.carving's
+
+
+def seen_through_classes(free: np.ndarray, hull_occupancy: np.ndarray, options: CarvingOptions) -> np.ndarray:
+    """Per voxel, SEEN_DEEP where ``free_space_views`` views saw through it (photo-consistency's
+    free space) deeper than ``free_space_skin_voxels`` inside the hull, SEEN_SKIN where they did
+    in that skin, else SEEN_NONE (uint8)."""
+    seen = seen_through_voxels(free, hull_occupancy, min_views=options.free_space_views, skin_voxels=0.0)
+    deep = seen_through_voxels(free, hull_occupancy, min_views=options.free_space_views,
+                               skin_voxels=options.free_space_skin_voxels)
+    return np.where(deep, SEEN_DEEP, np.where(seen, SEEN_SKIN, SEEN_NONE)).astype(np.uint8)
+
+
+def _seen_through_grid(seen_through, grid: Grid) -> np.ndarray:
+    if seen_through is None:
+        return np.zeros(tuple(grid.shape), np.uint8)
+    seen = np.ascontiguousarray(seen_through, dtype=np.uint8)
+    if seen.shape != tuple(grid.shape) or seen.max(initial=0) > SEEN_DEEP:
+        raise InputError(f"seen_through must be a {tuple(grid.shape)} array of SEEN_NONE, SEEN_SKIN or SEEN_DEEP, "
+                         f"got shape {seen.shape}")
+    return seen
 
 
 def _occupied_range(occupancy) -> tuple[list[int], list[int]]:
@@ -338,9 +391,11 @@ def colours_at(points: np.ndarray, grid: Grid, voxels: CarvedVoxels, min_cameras
 # ---------------------------------------------------------------- numpy reference
 
 
-def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: CarvingOptions) -> CarvedVoxels:
+def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: CarvingOptions,
+                    seen_through: np.ndarray | None = None) -> CarvedVoxels:
     """Voxel by voxel, in numpy: the same multi-sweep algorithm, for tests on small grids."""
     occ = np.array(start, dtype=bool)
+    seen = _seen_through_grid(seen_through, grid)
     shape = occ.shape
     P = views.projection_matrices().astype(np.float32)
     cams = grid.to_grid(views.camera_centers()).astype(np.float32)
@@ -394,8 +449,9 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
                         s_sq[tuple(v)] += c * c
                         s_tex[tuple(v)] += texture
                         s_n[tuple(v)] += 1
-                    decisions.append((v, _reference_consistent(s_sum[tuple(v)], s_sq[tuple(v)], s_tex[tuple(v)],
-                                                               s_n[tuple(v)], options, limits)))
+                    scale = options.test_scale * (options.free_space_factor if seen[tuple(v)] == SEEN_SKIN else 1.0)
+                    decisions.append((v, seen[tuple(v)] != SEEN_DEEP and _reference_consistent(
+                        s_sum[tuple(v)], s_sq[tuple(v)], s_tex[tuple(v)], s_n[tuple(v)], options, limits, scale)))
                 if cover:
                     # as the kernel: the plane's inconsistent voxels all count as carved while judged
                     stays = occ.copy()
@@ -533,12 +589,13 @@ def _reference_colour(image: np.ndarray, mask: np.ndarray, use_masks: bool, fp, 
     return image[centre[1], centre[0]].astype(np.float64), 0.0
 
 
-def _reference_consistent(s, q, texture, n, options: CarvingOptions, limits) -> bool:
+def _reference_consistent(s, q, texture, n, options: CarvingOptions, limits, scale: float) -> bool:
+    """The kernel's test; ``scale`` is the threshold (std, adaptive) or sigma_0 (chi2) it applies."""
     if n < max(int(options.min_cameras), 2):
         return True
     var = np.maximum(q - s * s / n, 0.0) / (n - 1)
     if options.consistency == "std":
-        return bool(var.max() <= options.threshold ** 2)
+        return bool(var.max() <= scale ** 2)
     if options.consistency == "adaptive":
-        return bool(var.max() <= (options.threshold + options.texture_factor * np.sqrt(texture / n)) ** 2)
-    return bool((n - 1) * var.sum() / options.sigma0 ** 2 <= limits[n])
+        return bool(var.max() <= (scale + options.texture_factor * np.sqrt(texture / n)) ** 2)
+    return bool((n - 1) * var.sum() / max(scale ** 2, 1e-30) <= limits[n])

@@ -30,6 +30,9 @@ CELL_EMPTY = wp.constant(0)
 CELL_KEEP = wp.constant(1)
 CELL_CARVE = wp.constant(2)
 CELL_LONE = wp.constant(3)  # inconsistent, but the last voxel on an object pixel's ray: kept
+# Voxels the stereo saw through, as carving.seen_through_classes marks them.
+SEEN_SKIN = wp.constant(1)
+SEEN_DEEP = wp.constant(2)
 OBJECT = wp.constant(255)  # as viewset.OBJECT
 CONSISTENCY_STD = wp.constant(0)
 CONSISTENCY_CHI2 = wp.constant(1)
@@ -298,7 +301,7 @@ def is_consistent(s: wp.vec3, q: wp.vec3, texture: float, count: int, mode: int,
     if mode == CONSISTENCY_ADAPTIVE:
         limit = threshold + texture_factor * wp.sqrt(texture / k)
         return wp.max(var[0], wp.max(var[1], var[2])) <= limit * limit
-    lam = (k - 1.0) * (var[0] + var[1] + var[2]) / (threshold * threshold)
+    lam = (k - 1.0) * (var[0] + var[1] + var[2]) / wp.max(threshold * threshold, 1.0e-30)
     return lam <= chi2_limit[count]
 
 
@@ -325,6 +328,8 @@ def test_plane(
     colour_sq: wp.array3d(dtype=wp.vec3),
     colour_texture: wp.array3d(dtype=wp.float32),
     colour_n: wp.array3d(dtype=wp.int32),
+    seen_through: wp.array3d(dtype=wp.uint8),
+    seen_factor: float,
     cells: wp.array(dtype=wp.uint8),
 ):
     t = t0 + wp.tid()
@@ -370,7 +375,13 @@ def test_plane(
     colour_sq[v[0], v[1], v[2]] = q
     colour_texture[v[0], v[1], v[2]] = tex
     colour_n[v[0], v[1], v[2]] = n
-    if is_consistent(s, q, tex, n, mode, threshold, texture_factor, min_cameras, chi2_limit):
+    # Voxels the stereo rays saw through (SEEN_DEEP: beyond the hull's skin) show the views
+    # something behind them: carved, or in the skin judged against a tighter threshold.
+    seen = int(seen_through[v[0], v[1], v[2]])
+    scale = threshold
+    if seen == SEEN_SKIN:
+        scale = threshold * seen_factor
+    if seen != SEEN_DEEP and is_consistent(s, q, tex, n, mode, scale, texture_factor, min_cameras, chi2_limit):
         cells[t] = wp.uint8(CELL_KEEP)
     else:
         cells[t] = wp.uint8(CELL_CARVE)
