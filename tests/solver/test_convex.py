@@ -173,7 +173,8 @@ def test_primal_dual_twin_certifies_the_relaxed_minimum(cup_views):
     36 views of 400x300: 10.6 % above it, its threshold's IoU 0.615 against the minimiser's 0.571)."""
     grid, cons, sol = _solve(cup_views, 16, "euclidean")
     rays = convex.reference_rays(cup_views, grid, cons)
-    pd = convex.reference_primal_dual(sol.rho, cons.domain, rays, iterations=6000, report_every=2000)
+    # 12000: with the two-plane votes' rho the bounds were still 1.3 % apart after 6000.
+    pd = convex.reference_primal_dual(sol.rho, cons.domain, rays, iterations=12000, report_every=4000)
     assert pd.lower <= pd.upper
     assert pd.gap < 0.01 * pd.upper, (pd.upper, pd.lower)
     assert pd.trace[-1][2] > pd.trace[0][2]  # the bound rose as the dual converged

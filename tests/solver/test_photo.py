@@ -63,7 +63,7 @@ def test_hull_tilted_patches_follow_the_hull(cup_small):
     views, grid, occupancy, near = cup_small
     plan = photo.plan_rays(views, grid, near, photo.PhotoOptions())
     z_in, _ = photo.reference_segments(plan, grid, occupancy)
-    flat = photo.patch_slants(plan, grid, occupancy, z_in, photo.PhotoOptions())
+    flat = photo.patch_slants(plan, grid, occupancy, z_in, photo.PhotoOptions(patch_plane="fronto"))
     assert flat.shape == (len(plan.vote_view), 2) and not flat.any()
     options = photo.PhotoOptions(patch_plane="hull", max_tilt_deg=60.0)
     tilted = photo.patch_slants(plan, grid, occupancy, z_in, options)
