@@ -3,7 +3,10 @@
 A stray piece (a blob the photo-consistency left inside a cavity, a speck of mask noise) is seen
 by few views: the rest see the object in front of it, or nothing there. A piece counts as seen
 by a view when one of its surface voxels' centres is the nearest surface at its pixel (within a
-tolerance) in the depth buffer of the whole result.
+tolerance) in the depth buffer of the whole result. A speck is a piece that fits in 2x2x2 voxels:
+finer than the grid resolves, and next to the body it passes that tolerance in every view that
+sees the body (a lone voxel Space Carving kept beside the NeRF lego at 64^3 was "seen" by more
+than half its views).
 """
 
 from __future__ import annotations
@@ -24,21 +27,23 @@ class Pieces:
     count: int
     seen_by: np.ndarray  # (count,) views that see each piece
     voxels: np.ndarray  # (count,) voxels in each piece
+    extent: np.ndarray | None = None  # (count, 3) each piece's bounding box, in voxels
 
 
 def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths: list[np.ndarray], *,
                 tolerance: float) -> Pieces:
     """The 26-connected pieces of ``occupancy`` and, per piece, the views whose depth buffer
     (``depths``, of the result's own mesh) shows one of its surface voxels within ``tolerance``."""
-    from scipy.ndimage import label
+    from scipy.ndimage import find_objects, label
 
     occ = np.asarray(occupancy, bool)
     labels, count = label(occ, structure=np.ones((3, 3, 3), bool))
     labels = labels.astype(np.int32)
     voxels = np.bincount(labels.ravel(), minlength=count + 1)[1:]
     seen_by = np.zeros(count, np.int64)
+    extent = np.array([[s.stop - s.start for s in box] for box in find_objects(labels)], np.int64).reshape(-1, 3)
     if count == 0:
-        return Pieces(labels=labels, count=0, seen_by=seen_by, voxels=voxels)
+        return Pieces(labels=labels, count=0, seen_by=seen_by, voxels=voxels, extent=extent)
     idx = surface_voxels(occ)
     piece = labels[tuple(idx.T)]
     centres = grid.voxel_centers(idx)
@@ -51,13 +56,28 @@ def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths: list[
         seen = np.zeros(count + 1, bool)
         seen[piece[inside][nearest]] = True
         seen_by += seen[1:]
-    return Pieces(labels=labels, count=int(count), seen_by=seen_by, voxels=voxels)
+    return Pieces(labels=labels, count=int(count), seen_by=seen_by, voxels=voxels, extent=extent)
 
 
 def stray_pieces(pieces: Pieces, num_views: int) -> np.ndarray:
     """Labels of the pieces fewer than half the views see; the most-seen piece is never one."""
-    stray = np.flatnonzero(2 * pieces.seen_by < num_views) + 1
-    if len(stray) == pieces.count and pieces.count:
+    return _never_the_main_piece(pieces, np.flatnonzero(2 * pieces.seen_by < num_views) + 1)
+
+
+def speck_pieces(pieces: Pieces) -> np.ndarray:
+    """Labels of the pieces that fit in 2x2x2 voxels; the most-seen piece is never one."""
+    if pieces.extent is None or pieces.count == 0:
+        return np.zeros(0, np.int64)
+    return _never_the_main_piece(pieces, np.flatnonzero((pieces.extent <= 2).all(axis=1)) + 1)
+
+
+def pieces_to_drop(pieces: Pieces, num_views: int) -> np.ndarray:
+    """Labels of the stray pieces and the specks; the most-seen piece is never one."""
+    return _never_the_main_piece(pieces, np.union1d(stray_pieces(pieces, num_views), speck_pieces(pieces)))
+
+
+def _never_the_main_piece(pieces: Pieces, labels: np.ndarray) -> np.ndarray:
+    if len(labels) == pieces.count and pieces.count:
         best = int(np.lexsort((pieces.voxels, pieces.seen_by))[-1]) + 1
-        stray = stray[stray != best]
-    return stray
+        labels = labels[labels != best]
+    return labels

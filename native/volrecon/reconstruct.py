@@ -294,13 +294,15 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
 
 
 def _drop_stray_pieces(views, grid, dev, occupancy, field, vertices, faces, *, keep: bool):
-    """The result without the pieces fewer than half the views see (unless ``keep``), its mesh
-    again when one was dropped, the depth buffers of the mesh kept, and the pieces' report."""
+    """The result without the pieces fewer than half the views see and the specks (unless
+    ``keep``), its mesh again when one was dropped, the depth buffers of the mesh kept, and the
+    pieces' report."""
     depths = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True)
     found = pieces.find_pieces(occupancy, grid, views, depths[0], tolerance=1.5 * grid.voxel_size)
-    stray = pieces.stray_pieces(found, len(views))
-    report = {"count": found.count, "seen_by_fewer_than_half": int(len(stray)), "kept_all": keep,
-              "dropped": 0, "dropped_voxels": 0}
+    stray = pieces.pieces_to_drop(found, len(views))
+    report = {"count": found.count, "seen_by_fewer_than_half": int(len(pieces.stray_pieces(found, len(views)))),
+              "specks": int(len(pieces.speck_pieces(found))),
+              "kept_all": keep, "dropped": 0, "dropped_voxels": 0}
     if keep or len(stray) == 0:
         return occupancy, field, vertices, faces, depths, report
     gone = np.isin(found.labels, stray)

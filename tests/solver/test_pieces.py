@@ -32,6 +32,33 @@ def test_a_piece_inside_a_hollow_is_seen_by_no_view():
     np.testing.assert_array_equal(pieces.stray_pieces(found, len(views)), [inner])
 
 
+def test_a_speck_beside_the_body_is_seen_yet_dropped():
+    """A lone voxel one voxel off the sphere's surface: within the tolerance of the body's depth
+    in every view that sees that side, so no longer stray by the views alone; it fits in 2x2x2
+    voxels, so it is a speck. Pieces of 2 x 3 voxels are not."""
+    views = make_scene("sphere", views=12, size=(96, 72), device=HOST)
+    dev = resolve_device(HOST)
+    grid = make_grid(views.box_to_world, 24)
+    body = hull.visual_hull(views, grid, dev, StageClock()).occupancy
+    occupancy = body.copy()
+    top = np.argwhere(body)[np.argmax(np.argwhere(body)[:, 2])]
+    speck = (top[0], top[1], top[2] + 2)
+    assert not body[speck]
+    occupancy[speck] = True
+    vertices, faces = mesh.extract_surface(mesh.surface_field(occupancy, None), grid)
+    depths = mesh.depth_buffers(views, vertices, faces, dev)
+    found = pieces.find_pieces(occupancy, grid, views, depths, tolerance=1.5 * grid.voxel_size)
+    assert found.count == 2
+    label = found.labels[speck]
+    assert 2 * found.seen_by[label - 1] >= len(views)  # not stray by the views
+    np.testing.assert_array_equal(found.extent[label - 1], [1, 1, 1])
+    np.testing.assert_array_equal(pieces.speck_pieces(found), [label])
+    np.testing.assert_array_equal(pieces.pieces_to_drop(found, len(views)), [label])
+    bar = pieces.Pieces(labels=np.zeros((4, 4, 4), np.int32), count=2, seen_by=np.array([9, 9]),
+                        voxels=np.array([500, 6]), extent=np.array([[9, 9, 9], [2, 3, 1]]))
+    assert len(pieces.speck_pieces(bar)) == 0
+
+
 def test_the_most_seen_piece_is_never_stray():
     labels = np.zeros((4, 4, 4), np.int32)
     found = pieces.Pieces(labels=labels, count=3, seen_by=np.array([1, 2, 2]), voxels=np.array([9, 3, 5]))
@@ -41,8 +68,8 @@ def test_the_most_seen_piece_is_never_stray():
 def test_reconstruct_reports_pieces_and_keeps_them_when_asked():
     views = make_scene("torus", views=12, size=(96, 72), device=HOST)
     run = vr.reconstruct(views, resolution=24, device=HOST, colors=False)
-    assert run.report["pieces"] == {"count": 1, "seen_by_fewer_than_half": 0, "kept_all": False, "dropped": 0,
-                                    "dropped_voxels": 0}
+    assert run.report["pieces"] == {"count": 1, "seen_by_fewer_than_half": 0, "specks": 0, "kept_all": False,
+                                    "dropped": 0, "dropped_voxels": 0}
     kept = vr.reconstruct(views, resolution=24, device=HOST, colors=False, keep_pieces=True)
     assert kept.report["pieces"]["kept_all"] is True
     np.testing.assert_array_equal(kept.occupancy, run.occupancy)
