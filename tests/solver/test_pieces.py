@@ -13,18 +13,28 @@ from volrecon.timing import StageClock
 from ..conftest import HOST
 
 
-def test_a_piece_inside_a_hollow_is_seen_by_no_view():
+def _sphere_body():
+    """The visual hull of a small sphere scene: views, grid, occupancy."""
     views = make_scene("sphere", views=12, size=(96, 72), device=HOST)
-    dev = resolve_device(HOST)
     grid = make_grid(views.box_to_world, 24)
-    body = hull.visual_hull(views, grid, dev, StageClock()).occupancy
+    return views, grid, hull.visual_hull(views, grid, resolve_device(HOST), StageClock()).occupancy
+
+
+def _pieces_of(views, grid, occupancy):
+    """The pieces of ``occupancy``, seen through the depth buffers of its own mesh."""
+    dev = resolve_device(HOST)
+    vertices, faces = mesh.extract_surface(mesh.surface_field(occupancy, None), grid)
+    depths = mesh.depth_buffers(views, vertices, faces, dev)
+    return pieces.find_pieces(occupancy, grid, views, depths, tolerance=1.5 * grid.voxel_size)
+
+
+def test_a_piece_inside_a_hollow_is_seen_by_no_view():
+    views, grid, body = _sphere_body()
     occupancy = body & ~binary_erosion(body, iterations=4)  # a shell with a hollow inside
     centre = tuple(np.argwhere(body).mean(axis=0).astype(int))
     assert not occupancy[centre]
     occupancy[centre] = True
-    vertices, faces = mesh.extract_surface(mesh.surface_field(occupancy, None), grid)
-    depths = mesh.depth_buffers(views, vertices, faces, dev)
-    found = pieces.find_pieces(occupancy, grid, views, depths, tolerance=1.5 * grid.voxel_size)
+    found = _pieces_of(views, grid, occupancy)
     assert found.count == 2
     inner = found.labels[centre]
     assert found.seen_by[inner - 1] == 0 and found.voxels[inner - 1] == 1
@@ -36,18 +46,13 @@ def test_a_speck_beside_the_body_is_seen_yet_dropped():
     """A lone voxel one voxel off the sphere's surface: within the tolerance of the body's depth
     in every view that sees that side, so no longer stray by the views alone; it fits in 2x2x2
     voxels, so it is a speck. Pieces of 2 x 3 voxels are not."""
-    views = make_scene("sphere", views=12, size=(96, 72), device=HOST)
-    dev = resolve_device(HOST)
-    grid = make_grid(views.box_to_world, 24)
-    body = hull.visual_hull(views, grid, dev, StageClock()).occupancy
+    views, grid, body = _sphere_body()
     occupancy = body.copy()
     top = np.argwhere(body)[np.argmax(np.argwhere(body)[:, 2])]
     speck = (top[0], top[1], top[2] + 2)
     assert not body[speck]
     occupancy[speck] = True
-    vertices, faces = mesh.extract_surface(mesh.surface_field(occupancy, None), grid)
-    depths = mesh.depth_buffers(views, vertices, faces, dev)
-    found = pieces.find_pieces(occupancy, grid, views, depths, tolerance=1.5 * grid.voxel_size)
+    found = _pieces_of(views, grid, occupancy)
     assert found.count == 2
     label = found.labels[speck]
     assert 2 * found.seen_by[label - 1] >= len(views)  # not stray by the views
