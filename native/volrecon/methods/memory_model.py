@@ -24,66 +24,107 @@ from __future__ import annotations
 from .base import RunPlan, StageMemory
 
 # CPU: this project's 2-core machine, bench/memory.py's FIT_CASES on the tree after 451dddf.
-CPU = {'pipeline': {'carve': {'N': 4.154, 'P': 2.614, 'F': 44.102},
-              'colors': {'N': 9.935, 'P': 27.81, 'F': 29.362},
-              'mesh': {'N': 15.823, 'P': 4.895, 'F': 49.433, 'MB': 2.493},
-              'metrics': {'N': 4.492, 'P': 17.559, 'F': 41.375, 'MB': 0.271}},
- 'convex': {'carve': {'N': 0.278, 'D': 21.444, 'VD': 0.602, 'P': 1.12, 'MB': 0.168},
-            'colors': {'N': 3.916, 'D': 46.633, 'P': 28.455},
-            'constraints': {'N': 24.661, 'D': 50.493, 'VD': 4.296, 'P': 1.578},
-            'mesh': {'N': 13.179, 'D': 19.199, 'P': 4.583, 'F': 119.793},
-            'metrics': {'N': 10.693, 'D': 2.461, 'VD': 0.21, 'P': 17.258, 'MB': 1.0},
-            'optimize': {'N': 50.589, 'D': 73.905, 'VD': 4.228, 'P': 1.777},
-            'photo': {'D': 133.4, 'VD': 3.227, 'P': 10.252}},
- 'space_carving': {'carve': {'N': 11.894, 'P': 2.321},
-                   'colors': {'N': 103.019, 'P': 17.06, 'MB': 0.571},
-                   'mesh': {'N': 127.361, 'P': 16.82, 'MB': 1.299},
-                   'metrics': {'N': 90.413, 'P': 20.577, 'MB': 0.701},
-                   'photo': {'N': 76.534, 'P': 11.529},
-                   'sweeps': {'N': 65.617, 'P': 18.109}},
- 'graph_cut_volumetric': {'cut': {'N': 402.606, 'P': 0.707, 'MB': 0.549}, 'photo': {'N': 74.261, 'P': 9.155}},
- 'graph_cut_height_field': {'cut': {'L': 1020.427, 'P': 2.0}}}
+CPU = {
+    "pipeline": {
+        "carve": {"N": 4.154, "P": 2.614, "F": 44.102},
+        "colors": {"N": 9.935, "P": 27.81, "F": 29.362},
+        "mesh": {"N": 15.823, "P": 4.895, "F": 49.433, "MB": 2.493},
+        "metrics": {"N": 4.492, "P": 17.559, "F": 41.375, "MB": 0.271},
+    },
+    "convex": {
+        "carve": {"N": 0.278, "D": 21.444, "VD": 0.602, "P": 1.12, "MB": 0.168},
+        "colors": {"N": 3.916, "D": 46.633, "P": 28.455},
+        "constraints": {"N": 24.661, "D": 50.493, "VD": 4.296, "P": 1.578},
+        "mesh": {"N": 13.179, "D": 19.199, "P": 4.583, "F": 119.793},
+        "metrics": {"N": 10.693, "D": 2.461, "VD": 0.21, "P": 17.258, "MB": 1.0},
+        "optimize": {"N": 50.589, "D": 73.905, "VD": 4.228, "P": 1.777},
+        "photo": {"D": 133.4, "VD": 3.227, "P": 10.252},
+    },
+    # The carved voxels' colour sums live on until the mesh is coloured from them; the photo stage
+    # runs with free_space_views only.
+    "space_carving": {
+        "carve": {"N": 11.894, "P": 2.321},
+        "colors": {"N": 103.019, "P": 17.06, "MB": 0.571},
+        "mesh": {"N": 127.361, "P": 16.82, "MB": 1.299},
+        "metrics": {"N": 90.413, "P": 20.577, "MB": 0.701},
+        "photo": {"N": 76.534, "P": 11.529},
+        "sweeps": {"N": 65.617, "P": 18.109},
+    },
+    "graph_cut_volumetric": {
+        "cut": {"N": 402.606, "P": 0.707, "MB": 0.549},
+        "photo": {"N": 74.261, "P": 9.155},
+    },
+    # The cut stage holds each pass's consistency, its graph and the Boykov-Kolmogorov engine.
+    "graph_cut_height_field": {
+        "cut": {"L": 1020.427, "P": 2.0},
+    },
+}
 # A GPU run: an NVIDIA H200, bench/memory.py's FIT_CASES on the tree after 451dddf (the photo
-# stage scoring both patch planes, Space Carving's photo stage); records in bench/results.
-GPU_HOST = {'pipeline': {'carve': {'N': 0.034, 'MB': 0.101},
-              'colors': {'N': 9.421, 'P': 15.547, 'F': 36.202},
-              'mesh': {'N': 16.776, 'P': 4.322, 'F': 39.411, 'MB': 1.481},
-              'metrics': {'N': 6.051, 'P': 4.343, 'F': 6.096, 'MB': 1.968}},
- 'convex': {'carve': {'MB': 0.013},
-            'colors': {'D': 40.17, 'P': 15.386, 'MB': 0.316},
-            'constraints': {'N': 10.371, 'D': 59.965, 'VD': 0.085, 'P': 0.31},
-            'mesh': {'D': 25.793, 'P': 3.449, 'F': 160.26},
-            'metrics': {'N': 2.971, 'D': 3.88, 'VD': 0.696, 'P': 3.564, 'MB': 1.891},
-            'optimize': {'N': 35.472, 'D': 38.488, 'VD': 0.098, 'P': 0.309},
-            'photo': {'N': 43.693, 'D': 9.52, 'VD': 2.107, 'P': 5.776}},
- 'space_carving': {'carve': {'P': 0.061, 'MB': 0.013},
-                   'colors': {'N': 100.181, 'P': 0.897, 'MB': 6.153},
-                   'mesh': {'N': 121.991, 'P': 1.211, 'MB': 6.444},
-                   'metrics': {'N': 90.132, 'P': 5.583, 'MB': 5.137},
-                   'photo': {'N': 65.023, 'P': 5.067, 'MB': 1.982},
-                   'sweeps': {'N': 72.572, 'MB': 4.858}},
- 'graph_cut_volumetric': {'cut': {'N': 138.339, 'D': 44.634, 'P': 1.324}, 'photo': {'N': 56.483, 'P': 3.248}},
- 'graph_cut_height_field': {'cut': {'L': 421.633}}}
-GPU_DEVICE = {'pipeline': {'carve': {'N': 4.452, 'P': 2.635, 'F': 36.636},
-              'colors': {'N': 0.011, 'P': 17.04, 'F': 17.267},
-              'mesh': {'N': 0.152, 'P': 5.52, 'F': 12.576, 'MB': 0.019},
-              'metrics': {'P': 17.001, 'F': 0.0, 'MB': 0.001}},
- 'convex': {'carve': {'N': 0.817, 'D': 21.788, 'VD': 0.537, 'P': 1.194},
-            'colors': {'N': 0.404, 'D': 0.29, 'P': 17.012, 'F': 12.153, 'MB': 0.022},
-            'constraints': {'N': 1.755, 'D': 25.251, 'VD': 4.036, 'P': 1.115},
-            'mesh': {'N': 0.4, 'D': 0.226, 'P': 5.012, 'F': 12.435, 'MB': 0.02},
-            'metrics': {'N': 0.0, 'P': 17.001, 'MB': 0.001},
-            'optimize': {'N': 11.74, 'D': 55.487, 'VD': 4.059, 'P': 1.253},
-            'photo': {'N': 8.508, 'D': 48.964, 'VD': 0.438, 'P': 5.168}},
- 'space_carving': {'carve': {'N': 11.798, 'P': 2.013},
-                   'colors': {'N': 0.0, 'P': 17.002, 'MB': 0.001},
-                   'mesh': {'N': 5.177, 'P': 21.006, 'MB': 0.096},
-                   'metrics': {'N': 0.0, 'P': 17.002, 'MB': 0.001},
-                   'photo': {'N': 32.574, 'P': 5.404},
-                   'sweeps': {'N': 34.016, 'P': 14.002, 'MB': 0.002}},
- 'graph_cut_volumetric': {'cut': {'N': 72.0, 'P': 1.002, 'MB': 0.001},
-                          'photo': {'N': 29.195, 'D': 6.155, 'P': 4.992}},
- 'graph_cut_height_field': {'cut': {'L': 265.517, 'P': 11.086}}}
+# stage scoring both patch planes, Space Carving's photo stage); bench/results/memory-H200-699b752.json.
+GPU_HOST = {
+    "pipeline": {
+        "carve": {"N": 0.034, "MB": 0.101},
+        "colors": {"N": 9.421, "P": 15.547, "F": 36.202},
+        "mesh": {"N": 16.776, "P": 4.322, "F": 39.411, "MB": 1.481},
+        "metrics": {"N": 6.051, "P": 4.343, "F": 6.096, "MB": 1.968},
+    },
+    "convex": {
+        "carve": {"MB": 0.013},
+        "colors": {"D": 40.17, "P": 15.386, "MB": 0.316},
+        "constraints": {"N": 10.371, "D": 59.965, "VD": 0.085, "P": 0.31},
+        "mesh": {"D": 25.793, "P": 3.449, "F": 160.26},
+        "metrics": {"N": 2.971, "D": 3.88, "VD": 0.696, "P": 3.564, "MB": 1.891},
+        "optimize": {"N": 35.472, "D": 38.488, "VD": 0.098, "P": 0.309},
+        "photo": {"N": 43.693, "D": 9.52, "VD": 2.107, "P": 5.776},
+    },
+    "space_carving": {
+        "carve": {"P": 0.061, "MB": 0.013},
+        "colors": {"N": 100.181, "P": 0.897, "MB": 6.153},
+        "mesh": {"N": 121.991, "P": 1.211, "MB": 6.444},
+        "metrics": {"N": 90.132, "P": 5.583, "MB": 5.137},
+        "photo": {"N": 65.023, "P": 5.067, "MB": 1.982},
+        "sweeps": {"N": 72.572, "MB": 4.858},
+    },
+    "graph_cut_volumetric": {
+        "cut": {"N": 138.339, "D": 44.634, "P": 1.324},
+        "photo": {"N": 56.483, "P": 3.248},
+    },
+    "graph_cut_height_field": {
+        "cut": {"L": 421.633},
+    },
+}
+GPU_DEVICE = {
+    "pipeline": {
+        "carve": {"N": 4.452, "P": 2.635, "F": 36.636},
+        "colors": {"N": 0.011, "P": 17.04, "F": 17.267},
+        "mesh": {"N": 0.152, "P": 5.52, "F": 12.576, "MB": 0.019},
+        "metrics": {"P": 17.001, "F": 0.0, "MB": 0.001},
+    },
+    "convex": {
+        "carve": {"N": 0.817, "D": 21.788, "VD": 0.537, "P": 1.194},
+        "colors": {"N": 0.404, "D": 0.29, "P": 17.012, "F": 12.153, "MB": 0.022},
+        "constraints": {"N": 1.755, "D": 25.251, "VD": 4.036, "P": 1.115},
+        "mesh": {"N": 0.4, "D": 0.226, "P": 5.012, "F": 12.435, "MB": 0.02},
+        "metrics": {"N": 0.0, "P": 17.001, "MB": 0.001},
+        "optimize": {"N": 11.74, "D": 55.487, "VD": 4.059, "P": 1.253},
+        "photo": {"N": 8.508, "D": 48.964, "VD": 0.438, "P": 5.168},
+    },
+    "space_carving": {
+        "carve": {"N": 11.798, "P": 2.013},
+        "colors": {"N": 0.0, "P": 17.002, "MB": 0.001},
+        "mesh": {"N": 5.177, "P": 21.006, "MB": 0.096},
+        "metrics": {"N": 0.0, "P": 17.002, "MB": 0.001},
+        "photo": {"N": 32.574, "P": 5.404},
+        "sweeps": {"N": 34.016, "P": 14.002, "MB": 0.002},
+    },
+    "graph_cut_volumetric": {
+        "cut": {"N": 72.0, "P": 1.002, "MB": 0.001},
+        "photo": {"N": 29.195, "D": 6.155, "P": 4.992},
+    },
+    "graph_cut_height_field": {
+        "cut": {"L": 265.517, "P": 11.086},
+    },
+}
 
 
 def terms(plan: RunPlan, fill: float, layout_shape=None) -> dict:
