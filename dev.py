@@ -51,7 +51,9 @@ def main(argv) -> int:
         args = ["-m", "bench"] + rest
     else:
         args = rest
-    return subprocess.run([str(PY)] + args, cwd=ROOT, env=env).returncode
+    # "python" runs the user's command where the user is, so relative paths mean what they typed.
+    cwd = os.getcwd() if cmd == "python" else ROOT
+    return subprocess.run([str(PY)] + args, cwd=cwd, env=env).returncode
 
 
 if __name__ == "__main__":

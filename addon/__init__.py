@@ -2,7 +2,7 @@
 
 import bpy
 
-from . import operators, panels, preferences, properties
+from . import operators, panels, preferences, properties, render_cache
 
 CLASSES = preferences.CLASSES + operators.CLASSES + panels.CLASSES
 _cli_handle = None
@@ -25,6 +25,7 @@ def register():
     import volrecon.device
 
     properties.register()
+    render_cache.watch()
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     prefs = preferences.preferences()
@@ -48,4 +49,5 @@ def unregister():
         _cli_handle = None
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)
+    render_cache.unwatch()
     properties.unregister()

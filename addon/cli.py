@@ -17,6 +17,8 @@ from volrecon.options import add_option_flags, options_given
 from . import scene_io
 
 
+# The run finished, but the result disagrees with some views: the input is likely wrong.
+EXIT_SUSPECT_VIEWS = 3
 SOURCES = ["RENDER", "FOLDER", "BACKGROUND", "FOOTAGE"]
 MASK_MODES = ["ALPHA", "MASK_FILE", "THRESHOLD", "CHROMA", "DATABLOCK"]
 
@@ -43,8 +45,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--mask-mode", choices=MASK_MODES, default=None)
     p.add_argument("--mask", help="DATABLOCK masks: the Mask datablock's name")
     p.add_argument("--box", help="name of the box object")
-    p.add_argument("--import-colmap", metavar="DIR",
-                   help="first import this COLMAP text model's cameras with their photos (use --source BACKGROUND)")
+    p.add_argument("--import-cameras", "--import-colmap", dest="import_cameras", metavar="PATH",
+                   help="first import the cameras of this calibration folder or camera file (COLMAP, transforms.json, "
+                        "cameras.npz, cameras.sfm, cameras.xml, bundle.out, *_par.txt) with their photos as camera "
+                        "backgrounds (use --source BACKGROUND)")
     p.add_argument("--save", help="write the .blend with the result here")
     p.add_argument("--ply", help="write the mesh here")
     p.add_argument("--report", help="write the report here")
@@ -76,8 +80,16 @@ def options_of(scene, args) -> scene_io.Options:
 def run(argv) -> int:
     args = parser().parse_args(argv)
     if args.blend:
-        bpy.ops.wm.open_mainfile(filepath=str(Path(args.blend).resolve()))
-    from volrecon.loaders import check_writable
+        blend = Path(args.blend).expanduser().resolve()
+        if not blend.is_file():
+            print(f"volrecon: error: the .blend {blend} does not exist", file=sys.stderr)
+            return 2
+        try:
+            bpy.ops.wm.open_mainfile(filepath=str(blend))
+        except RuntimeError as exc:
+            print(f"volrecon: error: cannot open {blend}: {str(exc).strip()}", file=sys.stderr)
+            return 2
+    from volrecon.formats import check_writable
 
     try:  # refuse outputs that cannot be written before any work
         for path, what in ((args.ply, "mesh"), (args.report, "report"), (args.save, ".blend")):
@@ -87,8 +99,8 @@ def run(argv) -> int:
         return 2
     scene = bpy.context.scene
     try:
-        if args.import_colmap:
-            scene_io.import_colmap(scene, args.import_colmap)
+        if args.import_cameras:
+            scene_io.import_camera_model(scene, Path(args.import_cameras).expanduser().resolve())
         options = options_of(scene, args)  # checked, with the cameras, before any pixel is read
         result = scene_io.solve_scene(scene, options)
     except vr.InputError as exc:
@@ -107,7 +119,9 @@ def run(argv) -> int:
     m = report["metrics"]
     print(f"{obj.name}: {report['method']}, {report['mesh']['faces']} faces, silhouette IoU min "
           f"{m['silhouette_iou_min']:.4f}, {report['seconds']['total']:.2f} s on {report['device']}")
-    return 0
+    for warning in report.get("warnings", ()):
+        print(f"volrecon: warning: {warning}", file=sys.stderr)
+    return EXIT_SUSPECT_VIEWS if report.get("suspect_views") else 0
 
 
 def cli_command(argv) -> int:

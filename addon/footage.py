@@ -214,7 +214,7 @@ class Footage:
     def view_at(self, frame: int):
         """(K, world_to_cam, image, mask, name) of the view at ``frame``; leaves the scene there."""
         from volrecon.camera import world_to_cam_from_blender
-        from volrecon.loaders import read_image, rgb_of
+        from volrecon.formats import read_image, rgb_of
 
         self.scene.frame_set(frame)
         path = self._file(frame)

@@ -10,7 +10,7 @@ import numpy as np
 
 import volrecon as vr
 from volrecon import spline_mask
-from volrecon.loaders import chroma_key_mask, mask_from_image, read_image, threshold_mask
+from volrecon.formats.images import chroma_key_mask, mask_from_image, read_image, threshold_mask
 
 
 def photo_mask(img: np.ndarray, path: Path, options) -> np.ndarray:

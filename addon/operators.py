@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import bpy
 
@@ -90,15 +91,18 @@ def _report_warnings(operator, report: dict) -> None:
 
 
 class _ImportCameras:
-    """Import the cameras of a calibration folder, each with its photo as background image."""
+    """Cameras of a calibration folder or camera file, each with its photo as background image."""
 
     bl_options = {"REGISTER", "UNDO"}
 
-    directory: bpy.props.StringProperty(subtype="DIR_PATH")
+    def path(self) -> Path:
+        return Path(bpy.path.abspath(self.filepath))
 
     def execute(self, context):
+        path = self.path()
         try:
-            cams = self.importer(context.scene, bpy.path.abspath(self.directory))
+            # A file browser's folder pick may end in a file name that is not there: take its folder.
+            cams = scene_io.import_camera_model(context.scene, path if path.exists() else path.parent)
         except vr.InputError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -110,21 +114,38 @@ class _ImportCameras:
         return {"RUNNING_MODAL"}
 
 
-class VOLRECON_OT_import_middlebury(_ImportCameras, bpy.types.Operator):
-    """Import the cameras of a Middlebury *_par.txt folder, each with its photo as background"""
+class VOLRECON_OT_import_cameras(_ImportCameras, bpy.types.Operator):
+    """Import the cameras of a calibration (COLMAP text or binary, transforms.json, IDR/NeuS
+    cameras.npz, Meshroom cameras.sfm, Metashape cameras.xml, Bundler bundle.out, Middlebury
+    *_par.txt), each with its photo as background image"""
 
-    bl_idname = "volrecon.import_middlebury"
-    bl_label = "Import Middlebury Cameras"
-    importer = staticmethod(scene_io.import_middlebury)
+    bl_idname = "volrecon.import_cameras"
+    bl_label = "Import Cameras"
+
+    filepath: bpy.props.StringProperty(subtype="FILE_PATH")
 
 
-class VOLRECON_OT_import_colmap(_ImportCameras, bpy.types.Operator):
-    """Import the cameras of a COLMAP text model (cameras.txt, images.txt; photos in images/), each with
-    its photo as background"""
+class _ImportFolder(_ImportCameras):
+    """The folder form of Import Cameras, under the names scripts called it by before."""
+
+    directory: bpy.props.StringProperty(subtype="DIR_PATH")
+
+    def path(self) -> Path:
+        return Path(bpy.path.abspath(self.directory))
+
+
+class VOLRECON_OT_import_colmap(_ImportFolder, bpy.types.Operator):
+    """Import the cameras of a COLMAP model folder (as Import Cameras does)"""
 
     bl_idname = "volrecon.import_colmap"
     bl_label = "Import COLMAP Cameras"
-    importer = staticmethod(scene_io.import_colmap)
+
+
+class VOLRECON_OT_import_middlebury(_ImportFolder, bpy.types.Operator):
+    """Import the cameras of a Middlebury *_par.txt folder (as Import Cameras does)"""
+
+    bl_idname = "volrecon.import_middlebury"
+    bl_label = "Import Middlebury Cameras"
 
 
 class VOLRECON_OT_auto_box(bpy.types.Operator):
@@ -171,5 +192,6 @@ def report_of(obj) -> dict | None:
     return json.loads(raw) if raw else None
 
 
-CLASSES = [VOLRECON_OT_reconstruct, VOLRECON_OT_import_middlebury, VOLRECON_OT_import_colmap, VOLRECON_OT_auto_box,
+CLASSES = [VOLRECON_OT_reconstruct, VOLRECON_OT_import_cameras, VOLRECON_OT_import_colmap,
+           VOLRECON_OT_import_middlebury, VOLRECON_OT_auto_box,
            VOLRECON_OT_preview_mask]

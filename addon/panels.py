@@ -48,9 +48,7 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
                 layout.prop(s, "mask_datablock")
             layout.operator("volrecon.preview_mask", icon="MOD_MASK")
         layout.operator("volrecon.reconstruct", icon="MESH_ICOSPHERE")
-        row = layout.row(align=True)
-        row.operator("volrecon.import_colmap", text="Import COLMAP", icon="OUTLINER_OB_CAMERA")
-        row.operator("volrecon.import_middlebury", text="Import Middlebury", icon="OUTLINER_OB_CAMERA")
+        layout.operator("volrecon.import_cameras", icon="OUTLINER_OB_CAMERA")
         report = report_of(s.result)
         if report:
             box = layout.box()
@@ -69,6 +67,9 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
                 box.label(text=f"Carved {carved['carved_voxels']} of {carved['start_voxels']} voxels "
                                f"in {carved['rounds']} rounds")
             box.label(text=f"{report['seconds']['total']:.2f} s on {report['device']}")
+            for suspect in report.get("suspect_views", ()):
+                box.label(text=f"{suspect['camera']}: IoU {suspect['silhouette_iou']:.2f}, {suspect['advice']}",
+                          icon="ERROR")
 
 
 CLASSES = [VOLRECON_PT_reconstruct]

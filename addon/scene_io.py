@@ -17,8 +17,9 @@ import numpy as np
 
 import volrecon as vr
 from volrecon.camera import blender_from_intrinsics, matrix_world_from_opencv
-from volrecon.loaders import IMAGE_SUFFIXES, mask_from_image, read_image, read_middlebury_par, rgb_of
+from volrecon.formats import IMAGE_SUFFIXES, mask_from_image, read_camera_model, read_image, rgb_of
 
+from . import render_cache
 from .cameras import camera_model, matrix_of, scene_cameras
 from .masks import photo_mask
 
@@ -99,42 +100,63 @@ def boxmatrix_of(scene, box_name: str | None) -> np.ndarray | tuple:
 
 
 def iter_rendered_views(scene, cameras):
-    """Render each camera with Cycles on the CPU (film transparent); yields (index, image, mask).
+    """Each camera's render with Cycles on the CPU (film transparent); yields (index, image, mask).
 
-    Every render setting touched is put back afterwards, also on error or cancel.
+    A camera rendered before is not rendered again while it, the render settings and the scene
+    are unchanged (see ``render_cache``). volrecon's own results and box are hidden from the
+    renders. Every setting touched is put back afterwards, also on error or cancel.
     """
-    r = scene.render
-    saved = dict(camera=scene.camera, engine=r.engine, film=r.film_transparent, path=r.filepath,
-                 fmt=r.image_settings.file_format, mode=r.image_settings.color_mode,
-                 depth=r.image_settings.color_depth)
-    saved_device = scene.cycles.device if hasattr(scene, "cycles") else None
-    tmp = tempfile.mkdtemp(prefix="volrecon_")
-    try:
-        r.engine = "CYCLES"
-        scene.cycles.device = "CPU"
-        r.film_transparent = True
-        r.image_settings.file_format = "PNG"
-        r.image_settings.color_mode = "RGBA"
-        r.image_settings.color_depth = "8"
-        for i, cam in enumerate(cameras):
-            scene.camera = cam
-            r.filepath = os.path.join(tmp, f"view{i:04d}.png")
-            bpy.ops.render.render(write_still=True, scene=scene.name)
-            img = read_image(r.filepath)
-            os.remove(r.filepath)
-            yield i, img[..., :3], mask_from_image(img)
-    finally:
-        scene.camera = saved["camera"]
-        r.engine, r.film_transparent, r.filepath = saved["engine"], saved["film"], saved["path"]
-        r.image_settings.file_format = saved["fmt"]
-        r.image_settings.color_mode = saved["mode"]
-        r.image_settings.color_depth = saved["depth"]
-        if saved_device is not None:
-            scene.cycles.device = saved_device
+    todo = []
+    for i, cam in enumerate(cameras):
+        hit = render_cache.cached(scene, cam)
+        if hit is None:
+            todo.append((i, cam))
+        else:
+            yield i, hit[0], hit[1]
+    if not todo:
+        return
+    with render_cache.quiet():
+        r = scene.render
+        saved = dict(camera=scene.camera, engine=r.engine, film=r.film_transparent, path=r.filepath,
+                     fmt=r.image_settings.file_format, mode=r.image_settings.color_mode,
+                     depth=r.image_settings.color_depth)
+        saved_device = scene.cycles.device if hasattr(scene, "cycles") else None
+        hidden = [o for o in render_cache.own_objects(scene) if not o.hide_render]
+        tmp = tempfile.mkdtemp(prefix="volrecon_")
         try:
-            os.rmdir(tmp)
-        except OSError:
-            pass
+            for o in hidden:
+                o.hide_render = True
+            r.engine = "CYCLES"
+            scene.cycles.device = "CPU"
+            r.film_transparent = True
+            r.image_settings.file_format = "PNG"
+            r.image_settings.color_mode = "RGBA"
+            r.image_settings.color_depth = "8"
+            for i, cam in todo:
+                scene.camera = cam
+                r.filepath = os.path.join(tmp, f"view{i:04d}.png")
+                bpy.ops.render.render(write_still=True, scene=scene.name)
+                render_cache.renders_done += 1
+                img = read_image(r.filepath)
+                os.remove(r.filepath)
+                image, mask = img[..., :3], mask_from_image(img)
+                render_cache.keep(scene, cam, image, mask)
+                yield i, image, mask
+        finally:
+            for o in hidden:
+                o.hide_render = False
+            scene.camera = saved["camera"]
+            r.engine, r.film_transparent, r.filepath = saved["engine"], saved["film"], saved["path"]
+            r.image_settings.file_format = saved["fmt"]
+            r.image_settings.color_mode = saved["mode"]
+            r.image_settings.color_depth = saved["depth"]
+            if saved_device is not None:
+                scene.cycles.device = saved_device
+            bpy.context.view_layer.update()  # the updates of the switches above are ours, not the user's
+            try:
+                os.rmdir(tmp)
+            except OSError:
+                pass
 
 
 def _find_photo(folder: Path, name: str) -> Path:
@@ -283,7 +305,7 @@ def auto_box_object(scene, options: Options):
     """Find the box from a coarse visual hull of the views and show it as a wire cube the user can
     edit: the box object set in the settings, or a new one. The search starts from that object, or
     from the point the cameras look at."""
-    from volrecon.loaders import box_around_focus
+    from volrecon.formats.common import box_around_focus
 
     if options.box:
         region = boxmatrix_of(scene, options.box)
@@ -418,7 +440,8 @@ def import_cameras(scene, rows, collection: str) -> list:
     try:
         for name, K, E, path in rows:
             try:
-                img = bpy.data.images.load(str(path), check_existing=True)
+                img = path if isinstance(path, bpy.types.Image) else bpy.data.images.load(str(path),
+                                                                                          check_existing=True)
             except RuntimeError as exc:
                 raise vr.InputError(f"camera {name!r}: its photo {path} cannot be read ({exc})") from None
             images.append(img)
@@ -455,23 +478,39 @@ def import_cameras(scene, rows, collection: str) -> list:
     return cams
 
 
-def import_middlebury(scene, folder) -> list:
-    """Cameras of a Middlebury ``*_par.txt`` folder, each with its photo as background image."""
-    d = Path(folder)
-    pars = sorted(d.glob("*_par.txt"))
-    if not pars:
-        raise vr.InputError(f"{d} holds no Middlebury *_par.txt file")
-    rows = [(name, K, E, d / name) for name, K, E in read_middlebury_par(pars[0])]
-    return import_cameras(scene, rows, "Middlebury Cameras")
+def _undistorted_image(shot, root) -> "bpy.types.Image":
+    """The photo of a shot with lens distortion as the pinhole camera sees it, its mask (when
+    one is found) as alpha, packed into the .blend: Blender's cameras have no distortion."""
+    from volrecon.formats.distortion import undistort_view
+    from volrecon.formats.images import find_mask
+
+    img = read_image(shot.photo)
+    found = shot.mask if shot.mask is not None and Path(shot.mask).is_file() else find_mask(shot.photo, root)
+    if found is not None:
+        mask = mask_from_image(read_image(found))
+    elif img.shape[-1] == 4:
+        mask = np.where(img[..., 3] >= 0.5, 255, 0).astype(np.uint8)
+    else:
+        mask = np.full(img.shape[:2], 255, np.uint8)
+    photo, mask = undistort_view(shot.K, shot.distortion, rgb_of(img), mask)
+    h, w = mask.shape
+    image = bpy.data.images.new(f"{Path(shot.name).stem} (undistorted)", w, h, alpha=True)
+    rgba = np.concatenate([photo, (mask.astype(np.float32) / 255.0)[..., None]], axis=-1)
+    image.pixels.foreach_set(np.ascontiguousarray(rgba[::-1]).ravel())
+    image.pack()
+    return image
 
 
-def import_colmap(scene, folder) -> list:
-    """Cameras of a COLMAP text model (cameras.txt and images.txt at the top or in sparse/0/,
-    photos in images/), each with its photo as background image."""
-    from volrecon.loaders import colmap_rows
-
-    _, rows = colmap_rows(folder)
-    return import_cameras(scene, rows, "COLMAP Cameras")
+def import_camera_model(scene, path) -> list:
+    """Cameras of a folder or camera file in any format volrecon reads (see
+    ``volrecon.formats.FORMATS``), each with its photo as background image. Photos with lens
+    distortion are undistorted (their mask, when found, as alpha) and packed into the .blend."""
+    model = read_camera_model(bpy.path.abspath(str(path)))
+    rows = []
+    for shot in model.shots:
+        photo = shot.photo if shot.distortion is None else _undistorted_image(shot, model.root)
+        rows.append((shot.name, shot.K, shot.world_to_cam, photo))
+    return import_cameras(scene, rows, f"{model.format.split()[0]} Cameras")
 
 
 def run_options(options: Options, names):

@@ -59,7 +59,7 @@ def _draw_result(scene, camera, size, folder: Path) -> np.ndarray:
         r.image_settings.file_format, r.image_settings.color_mode = "PNG", "RGBA"
         r.filepath = str(folder / "result.png")
         bpy.ops.render.render(write_still=True, scene=scene.name)
-        from volrecon.loaders import read_image
+        from volrecon.formats import read_image
 
         rgba = read_image(r.filepath)
     finally:
@@ -103,12 +103,12 @@ def tracked_video(out: Path, work: Path) -> None:
 
 def photogrammetry_cameras(out: Path, work: Path) -> None:
     import volrecon as vr
-    from volrecon.loaders import save_colmap
+    from volrecon.formats import save_colmap
 
     scenes._clear()
     scene = bpy.context.scene
     model = save_colmap(vr.load_views(DINO), work / "dino colmap")
-    cams = scene_io.import_colmap(scene, model)
+    cams = scene_io.import_camera_model(scene, model)
     opts = scene_io.Options(source="BACKGROUND", mask_mode="MASK_FILE", resolution=160)
     box, _ = scene_io.auto_box_object(scene, opts)
     opts.box = box.name

@@ -7,7 +7,7 @@
 
 from .errors import Cancelled, InputError
 from .hull import auto_box
-from .loaders import load_views, save_views
+from .formats import load_views, save_views
 from .methods import get_method, methods
 from .reconstruct import METHODS, Plan, Result, memory_estimate, method_options, plan_run, reconstruct
 from .viewset import CameraSet, ViewSet

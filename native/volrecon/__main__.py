@@ -12,7 +12,7 @@ def _reconstruct(args) -> int:
     import volrecon as vr
     from volrecon import mesh, metrics
     from volrecon.grid import make_grid
-    from volrecon.loaders import check_writable
+    from volrecon.formats import check_writable
     from volrecon.options import options_given
 
     check_writable(args.out, "mesh")
@@ -49,14 +49,19 @@ def _reconstruct(args) -> int:
     summary = {k: m[k] for k in ("silhouette_iou_min", "silhouette_iou_mean", "iou", "chamfer_voxels") if k in m}
     print(json.dumps({"device": res.report["device"], "grid": res.report["grid"],
                       "seconds": round(res.report["seconds"]["total"], 3), **summary}))
-    return 0
+    for warning in res.report.get("warnings", ()):
+        print(f"volrecon: warning: {warning}", file=sys.stderr)
+    # 3: the run finished, but the result disagrees with some views (the input is likely wrong).
+    return 3 if res.report.get("suspect_views") else 0
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="volrecon", description="Volumetric reconstruction from calibrated views")
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("reconstruct", help="reconstruct a mesh from a view set")
-    r.add_argument("input", help="view-set folder (views.json), Middlebury folder, COLMAP model or sample:NAME")
+    r.add_argument("input", help="a views folder or camera file: views.json, Middlebury, COLMAP (text or binary), "
+                   "transforms.json, IDR/NeuS cameras.npz, Meshroom cameras.sfm, Metashape cameras.xml, Bundler "
+                   "bundle.out; or sample:NAME")
     r.add_argument("--method", default="visual_hull")
     r.add_argument("--projection", default=None, choices=["euclidean", "iterative"],
                    help="convex: how the silhouette constraints are kept (as --convex-projection)")

@@ -63,6 +63,143 @@ def check_box_in_view(views: ViewSet, grid: Grid) -> np.ndarray:
     return near
 
 
+# The search for where the object can be: cells per box axis at the start, and at most so many
+# halvings, while the cells to test stay under the budget (an object that fills much of its box
+# is bounded well by coarse cells; one in a vast box is small in it, and its cells few).
+OBJECT_SEARCH_CELLS = 8
+OBJECT_SEARCH_ROUNDS = 4
+OBJECT_SEARCH_BUDGET = 6000
+# Longest side of the coarse occupancy image each mask is pooled to for that search.
+OBJECT_SEARCH_PIXELS = 256
+
+
+def _pooled_masks(views: ViewSet) -> list[tuple[np.ndarray, int]]:
+    """Per view, the summed-area table of "not certainly background" over blocks of b pixels
+    (b chosen so the table is at most OBJECT_SEARCH_PIXELS on a side), and b."""
+    out = []
+    for m in views.masks:
+        h, w = m.shape
+        b = max(1, -(-max(h, w) // OBJECT_SEARCH_PIXELS))
+        hb, wb = -(-h // b), -(-w // b)
+        pad = np.zeros((hb * b, wb * b), bool)
+        pad[:h, :w] = m != BACKGROUND
+        blocks = pad.reshape(hb, b, wb, b).any(axis=(1, 3))
+        sat = np.zeros((hb + 1, wb + 1), np.int32)
+        sat[1:, 1:] = blocks.cumsum(0).cumsum(1)
+        out.append((sat, b))
+    return out
+
+
+def object_near_depth(views: ViewSet, grid: Grid) -> np.ndarray:
+    """Per view, the nearest depth at which the object can lie inside the box.
+
+    A coarse, conservative hull: the box is cut into cells, and a cell goes when some view sees
+    all of it in front, inside its image, over background only; the cells left on the boundary
+    of what is left are halved and tested again (an enclosed cell is never the nearest). The
+    nearest corner of what is left that most views see, per view, bounds the object's depth there
+    from below (inf where nothing is left: the hull is empty). A box much larger than the object,
+    or reaching close to a camera, then leaves the level of detail where the object is.
+    """
+    Pm = views.projection_matrices()
+    pooled = _pooled_masks(views)
+    sizes = views.image_sizes
+    E = views.world_to_cam
+    to_world = views.box_to_world
+    offsets = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], np.float64)
+    nearest = np.full(len(views), np.inf)
+
+    def settle(cells: np.ndarray, n: int) -> None:
+        """Fold the corners of ``cells`` (of a box cut n^3) that most views see into ``nearest``."""
+        if len(cells) == 0:
+            return
+        centres = ((cells + 0.5) * (2.0 / n) - 1.0) @ to_world[:3, :3].T + to_world[:3, 3]
+        cells = cells[_seen_by_most(views, centres)]
+        if len(cells) == 0:
+            return
+        unit = ((cells[:, None, :] + offsets[None]) * (2.0 / n) - 1.0).reshape(-1, 3)
+        depth = (unit @ to_world[:3, :3].T + to_world[:3, 3]) @ E[:, 2, :3].T + E[:, 2, 3]
+        np.minimum(nearest, depth.min(axis=0), out=nearest)
+
+    n = OBJECT_SEARCH_CELLS
+    lo = np.argwhere(np.ones((n, n, n), bool)).astype(np.float64)  # cells of the unit cube [-1, 1]^3 cut n^3
+    for round_ in range(OBJECT_SEARCH_ROUNDS + 1):
+        world = ((lo[:, None, :] + offsets[None]) * (2.0 / n) - 1.0) @ to_world[:3, :3].T + to_world[:3, 3]
+        keep = np.ones(len(lo), bool)
+        for P, (sat, b), (w, h) in zip(Pm, pooled, sizes):
+            q = world @ P[:, :3].T + P[:, 3]
+            z = q[..., 2]
+            front = np.all(z > 1e-9, axis=1)
+            safe = np.where(z > 1e-9, z, 1.0)
+            u, v = q[..., 0] / safe, q[..., 1] / safe
+            u0, u1, v0, v1 = u.min(axis=1), u.max(axis=1), v.min(axis=1), v.max(axis=1)
+            inside = front & (u0 >= 0) & (v0 >= 0) & (u1 < w) & (v1 < h)
+            c0 = np.clip(np.floor(u0 / b), 0, sat.shape[1] - 2).astype(np.int64)
+            c1 = np.clip(np.floor(u1 / b), 0, sat.shape[1] - 2).astype(np.int64) + 1
+            r0 = np.clip(np.floor(v0 / b), 0, sat.shape[0] - 2).astype(np.int64)
+            r1 = np.clip(np.floor(v1 / b), 0, sat.shape[0] - 2).astype(np.int64) + 1
+            hits = sat[r1, c1] - sat[r0, c1] - sat[r1, c0] + sat[r0, c0]
+            keep &= ~(inside & (hits == 0))
+        lo = lo[keep]
+        if len(lo) == 0:
+            break
+        idx = lo.astype(np.int64)
+        kept = np.zeros((n + 2, n + 2, n + 2), bool)
+        kept[tuple((idx + 1).T)] = True
+        enclosed = np.ones(len(lo), bool)
+        for axis in range(3):
+            for step in (-1, 1):
+                shifted = idx + 1
+                shifted[:, axis] += step
+                enclosed &= kept[tuple(shifted.T)]
+        settle(lo[enclosed], n)
+        lo = lo[~enclosed]
+        if round_ == OBJECT_SEARCH_ROUNDS or 8 * len(lo) > OBJECT_SEARCH_BUDGET:
+            break
+        lo = (lo[:, None, :] * 2 + offsets[None]).reshape(-1, 3)
+        n *= 2
+    settle(lo, n)
+    return nearest
+
+
+def _seen_by_most(views: ViewSet, points: np.ndarray) -> np.ndarray:
+    """Which points at least half the views (and two) have in front of them, inside their image:
+    what fewer see is no part of the object the result keeps (see ``pieces``)."""
+    need = max(2, (len(views) + 1) // 2)
+    count = np.zeros(len(points), np.int32)
+    for P, (w, h) in zip(views.projection_matrices(), views.image_sizes):
+        u, y, _, front = project_points(P, points, z_min=1e-9)
+        count += front & (u >= 0) & (y >= 0) & (u < w) & (y < h)
+    return count >= need
+
+
+# The methods take the object's depth over the box's only where it is this many times deeper.
+METHODS_NEAR_FACTOR = 1.5
+# Carve again when the hull shows the levels of detail should be this many levels finer.
+RECARVE_LEVELS = 2
+# Blocks of voxels the hull's occupancy is pooled to when its depth per view is taken.
+OCCUPIED_BLOCK = 4
+
+
+def occupied_near_depth(occupancy: np.ndarray, grid: Grid, views: ViewSet) -> np.ndarray:
+    """Per view, the nearest depth of the occupied voxels' blocks (OCCUPIED_BLOCK voxels on a side,
+    their corners: a bound from below within a block)."""
+    b = OCCUPIED_BLOCK
+    shape = [-(-n // b) for n in occupancy.shape]
+    pad = np.zeros([n * b for n in shape], bool)
+    pad[tuple(slice(0, n) for n in occupancy.shape)] = occupancy
+    blocks = pad.reshape(shape[0], b, shape[1], b, shape[2], b).any(axis=(1, 3, 5))
+    lo = np.argwhere(blocks).astype(np.float64) * b
+    lo = lo[_seen_by_most(views, (lo + b / 2) @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3])]
+    if len(lo) == 0:
+        return np.full(len(views), np.inf)
+    offsets = np.array([[x, y, z] for x in (0, b) for y in (0, b) for z in (0, b)], np.float64)
+    corners = np.unique((lo[:, None, :] + offsets[None]).reshape(-1, 3), axis=0)
+    world = corners @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]
+    E = views.world_to_cam
+    depth = world @ E[:, 2, :3].T + E[:, 2, 3]
+    return np.where(depth > 0, depth, np.inf).min(axis=0)
+
+
 def check_cameras_outside_box(views: ViewSet) -> None:
     """Refuse a box that holds a camera: what lies behind that camera would be carved by none of
     its pixels, and its near voxels project without bound."""
@@ -242,7 +379,7 @@ class HullField:
     field: np.ndarray
     occupancy: np.ndarray
     stats: dict
-    near_depth: np.ndarray | None = None  # per view, the grid's nearest positive depth
+    near_depth: np.ndarray | None = None  # per view, the depth the methods size rays and blocks by
 
 
 def _fill_pyramid_on_host(views: ViewSet, pyr: Pyramid, levels: np.ndarray) -> None:
@@ -324,17 +461,32 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
         ``field`` float32 level set clamped to [-1, 1] voxels (negative inside), ``occupancy``
         bool (field < 0), and ``stats`` on how many cells the coarse passes decided.
     """
-    near = check_box_in_view(views, grid)
+    box_near = near = check_box_in_view(views, grid)
     with clock.stage("upload"):
         dv = upload_views(views, device)
-    levels = coverage_levels(views, grid, near)
     with clock.stage("prepare"):
+        # Levels of detail from where the object can be, not from the box's nearest corner.
+        object_near = object_near_depth(views, grid)
+        near = np.where(np.isfinite(object_near) & (object_near > near), object_near, near)
+        levels = coverage_levels(views, grid, near)
         pyr = build_pyramid(views, dv, levels)
-    with clock.stage("carve"):
-        field_d, occ_d, (status, level_offset, level_shape, edge_views) = carve(dv, pyr, grid)
-    with clock.stage("download"):
-        field = field_d.numpy()
-        occupancy = occ_d.numpy().view(bool)
+    def carve_and_download(pyr):
+        with clock.stage("carve"):
+            field_d, occ_d, passes = carve(dv, pyr, grid)
+        with clock.stage("download"):
+            return field_d.numpy(), occ_d.numpy().view(bool), passes
+
+    field, occupancy, (status, level_offset, level_shape, edge_views) = carve_and_download(pyr)
+    if occupancy.any():
+        # Where the hull came out tells the object's depth better than the coarse search could
+        # (it keeps cells only one view sees); much finer levels there mean carving again.
+        seen_near = occupied_near_depth(occupancy, grid, views)
+        sharper = coverage_levels(views, grid, np.maximum(near, seen_near))
+        if np.any(sharper <= levels - RECARVE_LEVELS):
+            near, levels = np.maximum(near, seen_near), sharper
+            with clock.stage("prepare"):
+                pyr = build_pyramid(views, dv, levels)
+            field, occupancy, (status, level_offset, level_shape, edge_views) = carve_and_download(pyr)
     st = status.numpy()
     finest = st[level_offset[-1]:]
     sizes = cell_sizes(grid.shape)
@@ -349,7 +501,10 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
         "edge_views_mean": float(np.unpackbits(edge_views.numpy()[finest >= 2].view(np.uint8), axis=1).sum(axis=1).mean())
         if np.any(finest >= 2) else 0.0,
     }
-    return HullField(field=field, occupancy=occupancy, stats=stats, near_depth=near)
+    # The methods' ray strides and constraint blocks keep the box's depth unless the box reaches
+    # well past the object towards a camera: their tuning (issue 15) was measured so.
+    method_near = np.where(near > METHODS_NEAR_FACTOR * box_near, near, box_near)
+    return HullField(field=field, occupancy=occupancy, stats=stats, near_depth=method_near)
 
 
 # ---------------------------------------------------------------- plain reference

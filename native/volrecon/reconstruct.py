@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import hull, mesh, metrics, pieces
+from . import diagnose, hull, mesh, metrics, pieces
 from .device import cuda_devices, free_memory, is_out_of_memory, resolve_device
 from .errors import InputError
 from .grid import _format_bytes, available_host_memory, make_grid
@@ -264,6 +264,14 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
             report_metrics["chamfer_voxels"] = metrics.chamfer_voxels(vertices, faces, *truth.mesh(), grid.voxel_size)
         if result.measure is not None:
             report_metrics.update(result.measure(vertices, faces, depths))
+        per_view = report_metrics["silhouette_iou_per_view"]
+        report_metrics["per_view"] = [{"camera": str(n), "silhouette_iou": x} for n, x in zip(views.names, per_view)]
+        judged = np.ones(len(views))
+        chosen = np.arange(len(views)) if metrics_views is None else np.asarray(metrics_views, int)
+        judged[chosen] = np.asarray(per_view)[chosen]
+        suspects = diagnose.suspect_views(views, judged)
+    if suspects:
+        warnings = list(warnings) + [diagnose.warning_of(suspects)]
     clock.check_cancel()
     clock.tell("done", 1.0)
     seconds = dict(clock.seconds)
@@ -285,6 +293,8 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
     }
     if warnings:
         report["warnings"] = list(warnings)
+    if suspects:
+        report["suspect_views"] = [s.as_dict() for s in suspects]
     surface_voxels = voxel_colors = None
     if result.voxels is not None:
         surface_voxels, voxel_colors = result.voxels.indices, result.voxels.colors

@@ -8,7 +8,7 @@ import pytest
 
 import volrecon as vr
 from addon import cli, scene_io
-from volrecon.loaders import save_colmap
+from volrecon.formats import save_colmap
 from volrecon.synthetic import make_scene
 
 from ..conftest import HOST
@@ -31,7 +31,7 @@ def cup_model(tmp_path):
 def test_colmap_model_round_trips_through_blender_cameras(cup_model, empty_scene):
     views, folder = cup_model
     scene = empty_scene
-    cams = scene_io.import_colmap(scene, folder)
+    cams = scene_io.import_camera_model(scene, folder)
     assert [c.name for c in cams] == [n for n in views.names]
     bpy.context.view_layer.update()
     corners = views.box_corners()
@@ -78,5 +78,26 @@ def test_colmap_photos_of_different_sizes_are_refused(cup_model, empty_scene):
     io.imsave(folder / "images" / f"{views.names[3]}.png", np.zeros((100, 80, 3), np.uint8), check_contrast=False)
     before = sorted(o.name for o in bpy.data.objects), sorted(i.name for i in bpy.data.images)
     with pytest.raises(vr.InputError, match=r"differ in size \(320x240: .*; 80x100: cup_003"):
-        scene_io.import_colmap(empty_scene, folder)
+        scene_io.import_camera_model(empty_scene, folder)
     assert (sorted(o.name for o in bpy.data.objects), sorted(i.name for i in bpy.data.images)) == before
+
+
+def test_a_distorted_model_imports_undistorted_and_reconstructs(tmp_path, empty_scene):
+    """A COLMAP binary model with OPENCV distortion, written by pycolmap: the imported cameras'
+    backgrounds are the undistorted photos, packed, their masks as alpha; the hull from them
+    matches the pinhole scene's."""
+    from ..solver.test_formats import OPENCV_TERMS, _pycolmap_model, _write_photos
+
+    views = make_scene("cup", views=10, size=(160, 120), device=HOST)
+    _, names = _pycolmap_model(views, tmp_path, binary=True)
+    _write_photos(tmp_path / "images", views, names, terms=OPENCV_TERMS, masks_as="masks")
+    cams = scene_io.import_camera_model(empty_scene, tmp_path)
+    image = cams[0].data.background_images[0].image
+    assert image.packed_file is not None and image.name.endswith("(undistorted)")
+    opts = scene_io.Options(source="BACKGROUND", mask_mode="ALPHA", resolution=48, device=HOST)
+    imported = scene_io.gather_views(empty_scene, opts, bbox=views.box_to_world)
+    for a, b in zip(imported.masks, views.masks):
+        known = (a != 128) & (b != 128)
+        assert np.mean((a != b)[known]) < 0.02
+    result = scene_io.solve_views(imported, opts)
+    assert result.report["metrics"]["silhouette_iou_min"] > 0.9

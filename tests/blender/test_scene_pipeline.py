@@ -100,7 +100,7 @@ def test_image_folder_mask_files_and_threshold(tmp_path, empty_scene):
 
 
 def test_middlebury_import_reproduces_the_calibration(empty_scene):
-    cams = scene_io.import_middlebury(empty_scene, DINO)
+    cams = scene_io.import_camera_model(empty_scene, DINO)
     assert len(cams) == 16 and cams[0].data.background_images[0].image is not None
     ref = vr.load_views(DINO)
     bpy.context.view_layer.update()

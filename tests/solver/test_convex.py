@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import volrecon as vr
-from volrecon import hull, loaders, photo
+from volrecon import formats, hull, photo
 from volrecon.methods.convex import solver as convex
 from volrecon.device import resolve_device
 from volrecon.grid import make_grid
@@ -17,8 +17,8 @@ from ..conftest import DINO, HOST
 def _solve(views, resolution, projection, **options):
     dev = resolve_device(HOST)
     grid = make_grid(views.box_to_world, resolution)
-    occ = hull.visual_hull(views, grid, dev, StageClock(dev)).occupancy
-    near = hull.check_box_in_view(views, grid)
+    solved = hull.visual_hull(views, grid, dev, StageClock(dev))
+    occ, near = solved.occupancy, solved.near_depth
     rho = photo.photo_consistency(views, grid, occ, dev, near).rho
     opts = convex.ConvexOptions(projection=projection, **options)
     cons = convex.build_constraints(views, grid, occ, dev, near, options=opts)
@@ -85,7 +85,7 @@ def test_lowest_energy_threshold_keeps_the_silhouettes(cup_views):
 
 
 def test_proposition_3_on_the_dino():
-    views = loaders.load_views(str(DINO))
+    views = formats.load_views(str(DINO))
     grid, cons, sol = _solve(views, 40, "euclidean", max_iterations=30)
     assert check_proposition_3(views, grid, cons, sol.occupancy) > 1000
 
@@ -119,8 +119,8 @@ def test_free_space_term_carves_the_cup_and_keeps_the_silhouettes(cup_views):
     assert fused.report["metrics"]["iou"] > hull_iou + 0.15
     assert fused.report["energy"]["gap"] < 2.0
     grid = make_grid(cup_views.box_to_world, 40)
-    occ = hull.visual_hull(cup_views, grid, resolve_device(HOST), StageClock()).occupancy
-    cons = convex.build_constraints(cup_views, grid, occ, resolve_device(HOST), hull.check_box_in_view(cup_views, grid),
+    solved = hull.visual_hull(cup_views, grid, resolve_device(HOST), StageClock())
+    cons = convex.build_constraints(cup_views, grid, solved.occupancy, resolve_device(HOST), solved.near_depth,
                                     options=convex.ConvexOptions())
     check_proposition_3(cup_views, grid, cons, fused.occupancy)
 
@@ -132,8 +132,8 @@ def test_coarse_to_fine_keeps_the_silhouettes(cup_views):
     assert e["coarse"]["grid"][0] == 18 and e["coarse"]["coarse"] is None  # 36 -> 18, and no level below 16
     assert "coarse" in res.report["seconds"]
     grid = make_grid(cup_views.box_to_world, 36)
-    occ = hull.visual_hull(cup_views, grid, resolve_device(HOST), StageClock()).occupancy
-    cons = convex.build_constraints(cup_views, grid, occ, resolve_device(HOST), hull.check_box_in_view(cup_views, grid),
+    solved = hull.visual_hull(cup_views, grid, resolve_device(HOST), StageClock())
+    cons = convex.build_constraints(cup_views, grid, solved.occupancy, resolve_device(HOST), solved.near_depth,
                                     options=convex.ConvexOptions())
     check_proposition_3(cup_views, grid, cons, res.occupancy)
 

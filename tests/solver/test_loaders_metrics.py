@@ -11,7 +11,7 @@ import pytest
 import volrecon as vr
 from volrecon import metrics
 from volrecon.grid import make_grid
-from volrecon.loaders import _quat_to_rot
+from volrecon.formats.common import quat_to_rot as _quat_to_rot
 from volrecon.synthetic import make_scene
 
 from ..conftest import DINO, HOST, ROOT
@@ -28,7 +28,7 @@ def test_view_set_folder_round_trip(tmp_path, sphere_views):
 
 
 def test_colmap_text_model(tmp_path, sphere_views):
-    from volrecon.loaders import save_colmap
+    from volrecon.formats import save_colmap
 
     save_colmap(sphere_views, tmp_path)
     assert (tmp_path / "sparse" / "0" / "cameras.txt").read_text().splitlines()[1].split()[1] == "PINHOLE"
@@ -40,7 +40,7 @@ def test_colmap_text_model(tmp_path, sphere_views):
 
 
 def test_rotation_to_quaternion_and_back():
-    from volrecon.loaders import _rot_to_quat
+    from volrecon.formats.common import rot_to_quat as _rot_to_quat
 
     rng = np.random.default_rng(4)
     # Random rotations and the half-turns where the trace is -1 and w vanishes.
@@ -51,10 +51,10 @@ def test_rotation_to_quaternion_and_back():
         np.testing.assert_allclose(_quat_to_rot(*_rot_to_quat(R)), R, atol=1e-12)
 
 
-def test_colmap_distortion_is_refused(tmp_path):
-    (tmp_path / "cameras.txt").write_text("1 OPENCV 10 10 5 5 5 5 0.1 0 0 0\n")
+def test_colmap_fisheye_is_refused_by_name(tmp_path):
+    (tmp_path / "cameras.txt").write_text("1 OPENCV_FISHEYE 10 10 5 5 5 5 0.1 0 0 0\n")
     (tmp_path / "images.txt").write_text("")
-    with pytest.raises(vr.InputError, match="distortion"):
+    with pytest.raises(vr.InputError, match="OPENCV_FISHEYE"):
         vr.load_views(tmp_path)
 
 
@@ -77,7 +77,14 @@ def test_middlebury_cameras_project_the_dino_box():
 
 
 def test_unknown_folder_is_a_clear_error(tmp_path):
-    with pytest.raises(vr.InputError, match="neither views.json"):
+    with pytest.raises(vr.InputError, match="the folder is empty") as empty:
+        vr.load_views(tmp_path)
+    for looked_for in ("views.json", "_par.txt", "cameras.bin", "transforms.json", "cameras.npz", "cameras.sfm",
+                       "cameras.xml", "bundle.out"):
+        assert looked_for in str(empty.value)
+    (tmp_path / "photo.jpg").write_bytes(b"")
+    (tmp_path / "sparse").mkdir()
+    with pytest.raises(vr.InputError, match="it holds sparse/, photo.jpg"):
         vr.load_views(tmp_path)
     with pytest.raises(vr.InputError, match="does not exist"):
         vr.load_views(tmp_path / "nope")
@@ -148,7 +155,7 @@ def test_cli_reconstruct_writes_mesh_and_report(tmp_path):
 def test_chroma_key_mask_on_a_green_screen(sphere_views):
     """The sphere (its photo in grey, so no part of it shares the screen's hue) composited on a green
     screen with a stray speck of colour: the key gives back the true silhouette, its outline unknown."""
-    from volrecon.loaders import chroma_key_mask
+    from volrecon.formats.images import chroma_key_mask
 
     truth = sphere_views.masks[0] == 255
     grey = np.repeat(sphere_views.images[0].mean(axis=2, keepdims=True), 3, axis=2)
@@ -209,11 +216,12 @@ def test_nerf_synthetic_lego_cameras_and_masks():
 
 
 def test_nerf_synthetic_refuses_a_bad_transforms_file(tmp_path):
-    from volrecon import loaders
-
     (tmp_path / "transforms_train.json").write_text('{"camera_angle_x": 0.7, "frames": [{"file_path": "./a"}]}')
     with pytest.raises(vr.InputError, match="frame 0"):
-        loaders.load_nerf_synthetic(tmp_path)
+        vr.load_views(tmp_path)
     (tmp_path / "transforms_train.json").write_text('{"frames": []}')
+    with pytest.raises(vr.InputError, match="lists no frames"):
+        vr.load_views(tmp_path)
+    (tmp_path / "transforms_train.json").write_text('{"camera_angle_x": 0.7}')
     with pytest.raises(vr.InputError, match="not a NeRF transforms file"):
         vr.load_views(tmp_path)

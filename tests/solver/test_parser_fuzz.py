@@ -6,7 +6,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from volrecon.errors import InputError
-from volrecon.loaders import COLMAP_MODELS, parse_colmap_cameras, parse_colmap_images, parse_middlebury_par
+from volrecon.formats.colmap import COLMAP_MODELS, parse_colmap_cameras, parse_colmap_images
+from volrecon.formats.middlebury import parse_middlebury_par
 
 FUZZ = settings(max_examples=2500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -42,7 +43,7 @@ def test_middlebury_parser(text):
 @given(st.one_of(st.text(max_size=400), lines_of(TOKEN, 14)))
 def test_colmap_cameras_parser(text):
     cams = accepts_or_refuses(parse_colmap_cameras, text)
-    for K, w, h in (cams or {}).values():
+    for K, w, h, _ in (cams or {}).values():
         assert np.all(np.isfinite(K)) and w >= 1 and h >= 1
 
 
