@@ -105,7 +105,7 @@ def run(argv) -> int:
         result = scene_io.solve_scene(scene, options)
     except vr.InputError as exc:
         print(f"volrecon: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_SUSPECT_VIEWS if isinstance(exc, vr.EmptyResult) else 2
     obj, report = scene_io.place_result(scene, result, voxels=options.voxels), result.report
     if args.ply:
         write_ply(args.ply, result.vertices, result.faces, result.colors)

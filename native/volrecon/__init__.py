@@ -5,7 +5,7 @@
 >>> res = vr.reconstruct(views, method="visual_hull", resolution=128)
 """
 
-from .errors import Cancelled, InputError
+from .errors import Cancelled, EmptyResult, InputError
 from .hull import auto_box
 from .formats import load_views, save_views
 from .methods import get_method, methods
@@ -13,6 +13,6 @@ from .reconstruct import METHODS, Plan, Result, memory_estimate, method_options,
 from .viewset import CameraSet, ViewSet
 
 __version__ = "0.1.0"
-__all__ = ["CameraSet", "Cancelled", "InputError", "METHODS", "Plan", "Result", "ViewSet", "auto_box", "get_method",
+__all__ = ["CameraSet", "Cancelled", "EmptyResult", "InputError", "METHODS", "Plan", "Result", "ViewSet", "auto_box", "get_method",
            "load_views", "memory_estimate", "method_options", "methods", "plan_run", "reconstruct", "save_views",
            "__version__"]

@@ -78,13 +78,13 @@ def main(argv=None) -> int:
 
     add_option_flags(r, methods())
     args = p.parse_args(argv)
-    from volrecon.errors import InputError
+    from volrecon.errors import EmptyResult, InputError
 
     try:
         return _reconstruct(args)
     except InputError as exc:
         print(f"volrecon: error: {exc}", file=sys.stderr)
-        return 2
+        return 3 if isinstance(exc, EmptyResult) else 2
 
 
 if __name__ == "__main__":

@@ -180,6 +180,18 @@ def suspect_views(views: ViewSet, silhouette_ious) -> list[Suspect]:
     return [out[v] for v in ranked[:MAX_NAMED]]
 
 
+def why_empty(views: ViewSet) -> str | None:
+    """When the box cuts the object off in some views, that in words (the cameras, worst first),
+    else None."""
+    shares = [(_outside_share(views, v), v) for v in range(len(views))]
+    cut = sorted(((s, v) for s, v in shares if s >= MOSTLY_OUTSIDE), reverse=True)
+    if len(cut) < max(2, len(views) // 4):
+        return None  # one view's mask off the box is that view's fault, not the box's
+    named = ", ".join(f"{str(views.names[v])!r} ({100 * s:.0f}%)" for s, v in cut[:MAX_NAMED])
+    return (f"the box cuts the object off: in {len(cut)} of {len(views)} views most of the mask lies outside the "
+            f"reconstruction box ({named}); {ADVICE['mask_outside_box']}")
+
+
 ADVICE = {
     "mask_outside_box": "the box cuts the object off in these views: grow the box around the object, or press "
                         "Auto Box (vr.auto_box)",

@@ -15,7 +15,7 @@ import numpy as np
 
 from . import diagnose, hull, mesh, metrics, pieces
 from .device import cuda_devices, free_memory, is_out_of_memory, resolve_device
-from .errors import InputError
+from .errors import EmptyResult, InputError
 from .grid import _format_bytes, available_host_memory, make_grid
 from .methods import MethodResult, RunContext, RunPlan, get_method, memory_model, methods
 from .methods.base import MemoryEstimate
@@ -242,8 +242,8 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
                     views, grid, dev, occupancy, field, vertices, faces, keep=keep_pieces)
     if len(faces) == 0:
         if not hull_occupied or m.name == "visual_hull":
-            raise InputError(f"the visual hull is empty: no voxel lies inside every view's silhouette; "
-                             f"{hull.disagreeing_view(views)}")
+            raise EmptyResult(f"the visual hull is empty: no voxel lies inside every view's silhouette; "
+                              f"{diagnose.why_empty(views) or hull.disagreeing_view(views)}")
         raise InputError(f"the {m.name} result is empty although the visual hull is not: its photo-consistency "
                          "kept no voxel (check the photos, or loosen the method's threshold)")
     with clock.stage("colors"):

@@ -6,7 +6,9 @@ by reprojection against the format's own projection and by the hull's silhouette
 import json
 import xml.etree.ElementTree as ET
 
+import cv2  # requirements.txt: the independent reference for distortion and projection matrices
 import numpy as np
+import pycolmap  # requirements.txt: COLMAP's own writer and projection
 import pytest
 
 import volrecon as vr
@@ -15,7 +17,6 @@ from volrecon.formats.distortion import Distortion, undistort_view
 
 from ..conftest import HOST, LEGO
 
-cv2 = pytest.importorskip("cv2", reason="OpenCV (requirements.txt) is the independent reference for distortion")
 
 OPENCV_TERMS = np.array([-0.12, 0.05, 0.002, -0.001])  # k1 k2 p1 p2
 
@@ -96,7 +97,9 @@ def _masks_agree(loaded, views, *, tolerance):
 
 def _hull_silhouettes(views):
     run = vr.reconstruct(views, resolution=48, device=HOST, colors=False)
-    return run.report["metrics"]["silhouette_iou_min"]
+    m = run.report["metrics"]
+    print(f"  hull 48^3: silhouette IoU min {m['silhouette_iou_min']:.4f}, mean {m['silhouette_iou_mean']:.4f}")
+    return m["silhouette_iou_min"]
 
 
 # ---------------------------------------------------------------- distortion itself
@@ -128,7 +131,6 @@ def test_undistortion_matches_opencv(scene):
 
 
 def _pycolmap_model(views, folder, *, binary, model="OPENCV", terms=OPENCV_TERMS, points=True):
-    pycolmap = pytest.importorskip("pycolmap", reason="pycolmap (requirements.txt) writes the COLMAP models")
     rec = pycolmap.Reconstruction()
     names = [f"{n}.jpg" for n in views.names]
     for i, name in enumerate(names):
@@ -176,7 +178,6 @@ def test_colmap_model_without_points_gets_a_box_that_holds_the_object(tmp_path, 
 
 
 def test_colmap_fisheye_is_refused_naming_the_model(tmp_path, scene):
-    pycolmap = pytest.importorskip("pycolmap")
     rec = pycolmap.Reconstruction()
     rec.add_camera_with_trivial_rig(pycolmap.Camera(model="OPENCV_FISHEYE", width=160, height=120,
                                                     params=[100, 100, 80, 60, 0.1, 0, 0, 0], camera_id=1))
@@ -389,9 +390,12 @@ def test_metashape_cameras_xml(tmp_path, scene):
     model = read_camera_model(tmp_path / "cameras.xml")
     assert len(model.shots) == len(scene) and "not aligned" in model.notes[0]
     pts = _box_points(scene)
+    worst = 0.0
     for i, shot in enumerate(model.shots):
         expected = _agisoft_project(pts, chunk_R, chunk_T, chunk_s, transforms[i], sensor, w, h)
-        np.testing.assert_allclose(_ours(shot, pts), expected, atol=1e-6)
+        worst = max(worst, float(np.abs(_ours(shot, pts) - expected).max()))
+    print(f"Metashape cameras.xml: reprojection against the manual's camera model, worst {worst:.1e} px")
+    assert worst < 1e-6
     views = vr.load_views(tmp_path, device=HOST)
     _masks_agree(views, scene, tolerance=0.02)
     centre = views.box_corners().mean(0)
@@ -425,6 +429,7 @@ def test_bundler_out(tmp_path, scene):
     model = read_camera_model(tmp_path)
     assert len(model.shots) == len(scene) and "not reconstructed" in model.notes[0]
     test_pts = _box_points(scene)
+    worst = 0.0
     for i, shot in enumerate(model.shots):
         R, t = flip @ scene.world_to_cam[i][:3, :3], flip @ scene.world_to_cam[i][:3, 3]
         P = test_pts @ R.T + t
@@ -432,7 +437,9 @@ def test_bundler_out(tmp_path, scene):
         n2 = (p ** 2).sum(1, keepdims=True)
         xy = scene.K[i][0, 0] * (1 + k1 * n2 + k2 * n2 ** 2) * p
         expected = np.stack([w / 2 + xy[:, 0], h / 2 - xy[:, 1]], 1)
-        np.testing.assert_allclose(_ours(shot, test_pts), expected, atol=1e-6)
+        worst = max(worst, float(np.abs(_ours(shot, test_pts) - expected).max()))
+    print(f"Bundler bundle.out: reprojection against the manual's projection, worst {worst:.1e} px")
+    assert worst < 1e-6
     views = vr.load_views(tmp_path, device=HOST)
     _masks_agree(views, scene, tolerance=0.02)
     assert _hull_silhouettes(views) > 0.9

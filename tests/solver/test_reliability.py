@@ -57,8 +57,16 @@ def test_views_that_disagree_name_the_odd_one(views):
     masks = [m.copy() for m in views.masks]
     masks[5][:] = 0
     masks[5][:4, :4] = 255  # a corner no other view's silhouette reaches
-    with pytest.raises(vr.InputError, match=r"hull is empty.*view 'sphere_005' disagrees with the others"):
+    with pytest.raises(vr.EmptyResult, match=r"hull is empty.*view 'sphere_005' disagrees with the others"):
         vr.reconstruct(dataclasses.replace(views, masks=masks), resolution=32, device=HOST)
+
+
+def test_an_empty_hull_from_a_box_off_the_object_says_so(views):
+    lo, hi = views.box_corners().min(0), views.box_corners().max(0)
+    above = (lo + hi) / 2 + [0, 0, 0.7 * (hi - lo)[2]]  # over the sphere, where every mask is background
+    small = views.with_box((above - 0.1 * (hi - lo), above + 0.1 * (hi - lo)))
+    with pytest.raises(vr.EmptyResult, match=r"hull is empty.*the box cuts the object off.*Auto Box"):
+        vr.reconstruct(small, resolution=24, device=HOST)
 
 
 def test_missing_gpu_falls_back_to_the_cpu_with_a_warning(views, monkeypatch):
