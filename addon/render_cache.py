@@ -108,34 +108,37 @@ def quiet():
         _quiet = False
 
 
-def fingerprint(scene, cam) -> str:
-    """What one render of ``cam`` depends on besides the scene's content."""
-    r, d = scene.render, cam.data
+def scene_state(scene) -> tuple:
+    """What every render of ``scene`` depends on besides its camera: the changes noted, which
+    objects render, the render settings. Taken once per gathering of views."""
+    r = scene.render
     own = own_objects(scene)
     shown = sorted(o.name for o in scene.objects if o.type != "CAMERA" and o not in own and not o.hide_render
                    and o.visible_get())
-    parts = [scene.name, _generation.get(scene.name, 0), shown, tuple(tuple(row) for row in cam.matrix_world),
-             d.type, d.lens, d.sensor_width, d.sensor_height, d.sensor_fit, d.shift_x, d.shift_y, d.clip_start,
-             d.clip_end, r.resolution_x, r.resolution_y, r.resolution_percentage, r.pixel_aspect_x, r.pixel_aspect_y,
-             scene.frame_current, getattr(scene.cycles, "samples", None) if hasattr(scene, "cycles") else None,
-             scene.view_settings.view_transform, scene.world.name if scene.world else None]
+    return (scene.name, _generation.get(scene.name, 0), tuple(shown), r.resolution_x, r.resolution_y,
+            r.resolution_percentage, r.pixel_aspect_x, r.pixel_aspect_y, scene.frame_current,
+            getattr(scene.cycles, "samples", None) if hasattr(scene, "cycles") else None,
+            scene.view_settings.view_transform, scene.world.name if scene.world else None)
+
+
+def fingerprint(state: tuple, cam) -> str:
+    """What one render of ``cam`` depends on: the scene's state and the camera's placement and lens."""
+    d = cam.data
+    parts = [state, tuple(tuple(row) for row in cam.matrix_world), d.type, d.lens, d.sensor_width, d.sensor_height,
+             d.sensor_fit, d.shift_x, d.shift_y, d.clip_start, d.clip_end]
     return hashlib.sha1(repr(parts).encode()).hexdigest()
 
 
-def cached(scene, cam):
+def cached(scene, cam, state: tuple):
     """The (image, mask) rendered for ``cam`` while nothing it shows has changed, or None."""
     if not _watching:
         return None
     hit = _renders.get((scene.name, cam.name))
-    if hit is None or hit[0] != fingerprint(scene, cam):
+    if hit is None or hit[0] != fingerprint(state, cam):
         return None
     return hit[1], hit[2]
 
 
-def keep(scene, cam, image: np.ndarray, mask: np.ndarray) -> None:
+def keep(scene, cam, state: tuple, image: np.ndarray, mask: np.ndarray) -> None:
     if _watching:
-        _renders[(scene.name, cam.name)] = (fingerprint(scene, cam), image, mask)
-
-
-def renders_kept() -> int:
-    return len(_renders)
+        _renders[(scene.name, cam.name)] = (fingerprint(state, cam), image, mask)

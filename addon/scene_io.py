@@ -107,8 +107,9 @@ def iter_rendered_views(scene, cameras):
     renders. Every setting touched is put back afterwards, also on error or cancel.
     """
     todo = []
+    state = render_cache.scene_state(scene)
     for i, cam in enumerate(cameras):
-        hit = render_cache.cached(scene, cam)
+        hit = render_cache.cached(scene, cam, state)
         if hit is None:
             todo.append((i, cam))
         else:
@@ -140,7 +141,7 @@ def iter_rendered_views(scene, cameras):
                 img = read_image(r.filepath)
                 os.remove(r.filepath)
                 image, mask = img[..., :3], mask_from_image(img)
-                render_cache.keep(scene, cam, image, mask)
+                render_cache.keep(scene, cam, state, image, mask)
                 yield i, image, mask
         finally:
             for o in hidden:

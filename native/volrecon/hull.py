@@ -161,15 +161,19 @@ def object_near_depth(views: ViewSet, grid: Grid) -> np.ndarray:
     return nearest
 
 
+def _views_count(views: ViewSet, points: np.ndarray, *, z_min: float) -> np.ndarray:
+    """Per point, how many views have it in front of them (past ``z_min``) and inside their image."""
+    count = np.zeros(len(points), np.int32)
+    for P, (w, h) in zip(views.projection_matrices(), views.image_sizes):
+        u, y, _, front = project_points(P, points, z_min=z_min)
+        count += front & (u >= 0) & (y >= 0) & (u < w) & (y < h)
+    return count
+
+
 def _seen_by_most(views: ViewSet, points: np.ndarray) -> np.ndarray:
     """Which points at least half the views (and two) have in front of them, inside their image:
     what fewer see is no part of the object the result keeps (see ``pieces``)."""
-    need = max(2, (len(views) + 1) // 2)
-    count = np.zeros(len(points), np.int32)
-    for P, (w, h) in zip(views.projection_matrices(), views.image_sizes):
-        u, y, _, front = project_points(P, points, z_min=1e-9)
-        count += front & (u >= 0) & (y >= 0) & (u < w) & (y < h)
-    return count >= need
+    return _views_count(views, points, z_min=1e-9) >= max(2, (len(views) + 1) // 2)
 
 
 # The methods take the object's depth over the box's only where it is this many times deeper.
@@ -618,11 +622,4 @@ def auto_box(views: ViewSet, *, resolution: int = 48, margin: float = 0.05, devi
 
 def _views_seeing(views: ViewSet, grid: Grid) -> np.ndarray:
     """Per voxel, how many views have its centre in front of them and inside their image."""
-    from .sampling import project_points
-
-    centres = grid.voxel_centers().reshape(-1, 3)
-    count = np.zeros(len(centres), np.int32)
-    for P, (w, h) in zip(views.projection_matrices(), views.image_sizes):
-        u, y, _, front = project_points(P, centres, z_min=1e-6)
-        count += front & (u >= 0) & (y >= 0) & (u < w) & (y < h)
-    return count.reshape(grid.shape)
+    return _views_count(views, grid.voxel_centers().reshape(-1, 3), z_min=1e-6).reshape(grid.shape)

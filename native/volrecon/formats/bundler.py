@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import InputError
 from .common import CameraModel, Shot, check_rotation, numbers, points_box, rigid
 from .distortion import Distortion
-from .nerf import _image_size
+from .images import image_size
 
 _BUNDLER_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
 
@@ -76,7 +76,7 @@ def read_bundler(d: Path) -> CameraModel:
         photo = _photo(out.parent, photos[i])
         if not photo.is_file():
             raise InputError(f"{where}: its photo {photo} does not exist")
-        w, h = _image_size(photo)
+        w, h = image_size(photo)
         K = np.array([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]])
         shots.append(Shot(name=photo.name, K=K, world_to_cam=rigid(_BUNDLER_TO_OPENCV @ R, _BUNDLER_TO_OPENCV @ t),
                           photo=photo, distortion=Distortion.of(k=(k1, k2), where=where)))

@@ -21,7 +21,7 @@ import numpy as np
 from ..errors import InputError
 from .common import CameraModel, Shot, check_intrinsics
 from .distortion import Distortion
-from .images import IMAGE_SUFFIXES
+from .images import IMAGE_SUFFIXES, image_size
 
 # Blender's camera axes (x right, y up, looking down -z) to OpenCV's (x right, y down, looking down +z).
 BLENDER_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -46,23 +46,13 @@ def _photo_path(d: Path, file_path: str) -> Path:
     return p
 
 
-def _image_size(photo: Path) -> tuple[int, int]:
-    from PIL import Image
-
-    try:
-        with Image.open(photo) as im:
-            return im.size
-    except (OSError, ValueError) as exc:
-        raise InputError(f"cannot read image {photo}: {exc}") from None
-
-
 def _camera(keys: dict, photo: Path, where: str) -> tuple[np.ndarray, Distortion | None]:
     model = str(keys.get("camera_model", "OPENCV"))
     if "FISHEYE" in model.upper() or model.upper() == "EQUIRECTANGULAR":
         raise InputError(f"{where}: camera_model {model!r} is not one volrecon reads (OPENCV or PINHOLE); "
                          "undistort the photos first")
     try:
-        w, h = (float(keys["w"]), float(keys["h"])) if "w" in keys and "h" in keys else _image_size(photo)
+        w, h = (float(keys["w"]), float(keys["h"])) if "w" in keys and "h" in keys else image_size(photo)
         if "fl_x" in keys:
             fx = float(keys["fl_x"])
             fy = float(keys.get("fl_y", fx))
