@@ -24,7 +24,16 @@ def _bench(args) -> int:
         devices = [d.strip() for d in args.device.split(",")]
     size = tuple(int(x) for x in args.size.lower().split("x"))
     resolutions = [int(r) for r in args.resolutions.split(",")]
-    if args.method == "memory":
+    if args.peer:
+        if args.peer != "torchhull":
+            raise SystemExit(f"bench --peer must be torchhull, got {args.peer!r}")
+        from . import peer_torchhull
+
+        records = peer_torchhull.run(scenes=(args.scene or "cup,sphere").split(","),
+                                     levels=[int(x) for x in args.levels.split(",")], views=args.views, size=size,
+                                     device=devices[0] if devices[0] not in ("all", "auto") else "cuda:0",
+                                     repeats=args.repeats)
+    elif args.method == "memory":
         from . import memory
 
         records = memory.run_memory(devices=devices, cases=memory.FIT_CASES if args.fit else None)
@@ -79,6 +88,10 @@ def main(argv=None) -> int:
     b.add_argument("--threshold", type=float, default=None, help="space_carving: the colour threshold")
     b.add_argument("--fit", action="store_true",
                    help="memory: run the fitting cases and print the memory model's coefficients")
+    b.add_argument("--peer", default=None,
+                   help="torchhull: the hull with its mesh beside torchhull's on the same GPU (scenes from --scene, "
+                        "default cup,sphere; octree levels from --levels)")
+    b.add_argument("--levels", default="8,9,10,11", help="--peer: octree levels, 2^level voxels a side")
     b.add_argument("--repeats", type=int, default=5)
     b.add_argument("--no-baselines", action="store_true")
     args = b.parse_args(argv)

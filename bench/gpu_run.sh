@@ -26,6 +26,12 @@ elif [ "${1:-bench}" = short ]; then
   tail -5 "$OUT/tests_gpu.log"
   timeout "${CONVEX_SECONDS:-200}" python3 -m bench --method convex --device cuda:0 --resolutions 256 \
       --json "$OUT/bench_convex_gpu.json" 2>&1 | quiet | tee "$OUT/bench_convex_gpu.log"
+elif [ "${1:-bench}" = peer ]; then
+  # torchhull beside the band hull (issue 17): its CUDA code compiles on first import.
+  export PYTHONPATH="/tmp/torchhull-site:$PYTHONPATH"
+  timeout "${COMPILE_SECONDS:-420}" python3 -c "import torchhull; print('torchhull ready')" 2>&1 | tail -3
+  timeout "${PEER_SECONDS:-400}" python3 -m bench --peer torchhull --device cuda:0 --scene "${PEER_SCENES:-cup}" \
+      --levels "${PEER_LEVELS:-8,9,10,11}" --repeats "${PEER_REPEATS:-5}" --json "$OUT/peer_torchhull.json" 2>&1 | quiet
 elif [ "${1:-bench}" = bench ]; then
   timeout "${BENCH_SECONDS:-150}" python3 -m bench --device cuda:0 \
       --resolutions "${BENCH_RES:-128,256,512}" --repeats 20 --json "$OUT/bench_gpu.json" 2>&1 | quiet | tee "$OUT/bench_gpu.log"

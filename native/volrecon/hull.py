@@ -80,14 +80,27 @@ def _pooled_masks(views: ViewSet) -> list[tuple[np.ndarray, int]]:
     for m in views.masks:
         h, w = m.shape
         b = max(1, -(-max(h, w) // OBJECT_SEARCH_PIXELS))
-        hb, wb = -(-h // b), -(-w // b)
-        pad = np.zeros((hb * b, wb * b), bool)
-        pad[:h, :w] = m != BACKGROUND
-        blocks = pad.reshape(hb, b, wb, b).any(axis=(1, 3))
-        sat = np.zeros((hb + 1, wb + 1), np.int32)
+        blocks = _any_in_blocks(m, b)
+        sat = np.zeros((blocks.shape[0] + 1, blocks.shape[1] + 1), np.int32)
         sat[1:, 1:] = blocks.cumsum(0).cumsum(1)
         out.append((sat, b))
     return out
+
+
+def _any_in_blocks(mask: np.ndarray, b: int) -> np.ndarray:
+    """Blocks of b x b pixels that hold a pixel other than background (edge blocks padded)."""
+    h, w = mask.shape
+    hb, wb = -(-h // b), -(-w // b)
+    if b in (2, 4, 8) and w % b == 0 and BACKGROUND == 0:
+        # b neighbouring uint8 pixels read as one wider integer are non-zero together: the
+        # row-wise "any" without a pass over each pixel (a tenth of the time at 1024x768).
+        rows = np.ascontiguousarray(mask).view({2: np.uint16, 4: np.uint32, 8: np.uint64}[b]) != 0
+        pad = np.zeros((hb * b, wb), bool)
+        pad[:h] = rows
+        return pad.reshape(hb, b, wb).any(axis=1)
+    pad = np.zeros((hb * b, wb * b), bool)
+    pad[:h, :w] = mask != BACKGROUND
+    return pad.reshape(hb, b, wb, b).any(axis=(1, 3))
 
 
 def object_near_depth(views: ViewSet, grid: Grid) -> np.ndarray:
@@ -120,26 +133,36 @@ def object_near_depth(views: ViewSet, grid: Grid) -> np.ndarray:
         depth = (unit @ to_world[:3, :3].T + to_world[:3, 3]) @ E[:, 2, :3].T + E[:, 2, 3]
         np.minimum(nearest, depth.min(axis=0), out=nearest)
 
+    # Every view's blocks in one flat table, so that each round tests all views at once.
+    sat_offset = np.cumsum([0] + [sat.size for sat, _ in pooled])[:-1]
+    flat_sat = np.concatenate([sat.ravel() for sat, _ in pooled])
+    block = np.array([b for _, b in pooled], np.float64)[:, None, None]
+    cols = np.array([sat.shape[1] for sat, _ in pooled], np.int64)[:, None]
+    last_col, last_row = (cols - 2).astype(np.float64), np.array([sat.shape[0] - 2 for sat, _ in pooled],
+                                                                  np.float64)[:, None]
+    wh = np.array(sizes, np.float64)
     n = OBJECT_SEARCH_CELLS
     lo = np.argwhere(np.ones((n, n, n), bool)).astype(np.float64)  # cells of the unit cube [-1, 1]^3 cut n^3
     for round_ in range(OBJECT_SEARCH_ROUNDS + 1):
-        world = ((lo[:, None, :] + offsets[None]) * (2.0 / n) - 1.0) @ to_world[:3, :3].T + to_world[:3, 3]
-        keep = np.ones(len(lo), bool)
-        for P, (sat, b), (w, h) in zip(Pm, pooled, sizes):
-            q = world @ P[:, :3].T + P[:, 3]
-            z = q[..., 2]
-            front = np.all(z > 1e-9, axis=1)
-            safe = np.where(z > 1e-9, z, 1.0)
-            u, v = q[..., 0] / safe, q[..., 1] / safe
-            u0, u1, v0, v1 = u.min(axis=1), u.max(axis=1), v.min(axis=1), v.max(axis=1)
-            inside = front & (u0 >= 0) & (v0 >= 0) & (u1 < w) & (v1 < h)
-            c0 = np.clip(np.floor(u0 / b), 0, sat.shape[1] - 2).astype(np.int64)
-            c1 = np.clip(np.floor(u1 / b), 0, sat.shape[1] - 2).astype(np.int64) + 1
-            r0 = np.clip(np.floor(v0 / b), 0, sat.shape[0] - 2).astype(np.int64)
-            r1 = np.clip(np.floor(v1 / b), 0, sat.shape[0] - 2).astype(np.int64) + 1
-            hits = sat[r1, c1] - sat[r0, c1] - sat[r1, c0] + sat[r0, c0]
-            keep &= ~(inside & (hits == 0))
-        lo = lo[keep]
+        # Neighbouring cells share corners: project each lattice corner once.
+        corner = (lo[:, None, :] + offsets[None]).reshape(-1, 3).astype(np.int64)
+        keys, which = np.unique((corner[:, 0] * (n + 1) + corner[:, 1]) * (n + 1) + corner[:, 2], return_inverse=True)
+        lattice = np.stack([keys // ((n + 1) ** 2), keys // (n + 1) % (n + 1), keys % (n + 1)], axis=1)
+        world = (lattice * (2.0 / n) - 1.0) @ to_world[:3, :3].T + to_world[:3, 3]
+        q = np.matmul(world, Pm[:, :, :3].transpose(0, 2, 1)) + Pm[:, None, :, 3]  # (V, corners, xyz)
+        z = q[..., 2]
+        safe = np.where(z > 1e-9, z, 1.0)
+        cells_of = (len(Pm), len(lo), 8)
+        front = np.all((z > 1e-9)[:, which].reshape(cells_of), axis=2)
+        u, v = (q[..., 0] / safe)[:, which].reshape(cells_of), (q[..., 1] / safe)[:, which].reshape(cells_of)
+        u0, u1, v0, v1 = u.min(axis=2), u.max(axis=2), v.min(axis=2), v.max(axis=2)
+        inside = front & (u0 >= 0) & (v0 >= 0) & (u1 < wh[:, :1]) & (v1 < wh[:, 1:])
+        c0 = np.clip(np.floor(u0 / block[..., 0]), 0, last_col).astype(np.int64)
+        c1 = np.clip(np.floor(u1 / block[..., 0]), 0, last_col).astype(np.int64) + 1
+        r0 = np.clip(np.floor(v0 / block[..., 0]), 0, last_row).astype(np.int64) * cols + sat_offset[:, None]
+        r1 = np.clip(np.floor(v1 / block[..., 0]), 0, last_row).astype(np.int64) * cols + sat_offset[:, None] + cols
+        hits = flat_sat[r1 + c1] - flat_sat[r0 + c1] - flat_sat[r1 + c0] + flat_sat[r0 + c0]
+        lo = lo[~np.any(inside & (hits == 0), axis=0)]
         if len(lo) == 0:
             break
         idx = lo.astype(np.int64)
@@ -191,16 +214,27 @@ def occupied_near_depth(occupancy: np.ndarray, grid: Grid, views: ViewSet) -> np
     shape = [-(-n // b) for n in occupancy.shape]
     pad = np.zeros([n * b for n in shape], bool)
     pad[tuple(slice(0, n) for n in occupancy.shape)] = occupancy
-    blocks = pad.reshape(shape[0], b, shape[1], b, shape[2], b).any(axis=(1, 3, 5))
+    return blocks_near_depth(pad.reshape(shape[0], b, shape[1], b, shape[2], b).any(axis=(1, 3, 5)), grid, views)
+
+
+def blocks_near_depth(blocks: np.ndarray, grid: Grid, views: ViewSet) -> np.ndarray:
+    """Per view, the nearest depth of the marked blocks of OCCUPIED_BLOCK voxels that most views
+    see (the corners of each block: a bound from below within it); inf where none is marked."""
+    b = OCCUPIED_BLOCK
     lo = np.argwhere(blocks).astype(np.float64) * b
     lo = lo[_seen_by_most(views, (lo + b / 2) @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3])]
     if len(lo) == 0:
         return np.full(len(views), np.inf)
-    offsets = np.array([[x, y, z] for x in (0, b) for y in (0, b) for z in (0, b)], np.float64)
-    corners = np.unique((lo[:, None, :] + offsets[None]).reshape(-1, 3), axis=0)
-    world = corners @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]
     E = views.world_to_cam
-    depth = world @ E[:, 2, :3].T + E[:, 2, 3]
+    per_index = grid.grid_to_world[:3, :3].T @ E[:, 2, :3].T  # (3, V): depth per grid step
+    at_origin = grid.grid_to_world[:3, 3] @ E[:, 2, :3].T + E[:, 2, 3]
+    first = lo @ per_index + at_origin
+    nearest_corner = first + b * np.minimum(per_index, 0.0).sum(axis=0)
+    farthest_corner = first + b * np.maximum(per_index, 0.0).sum(axis=0)
+    if np.all((nearest_corner > 0) | (farthest_corner <= 0)):  # no block reaches behind a camera
+        return np.where(nearest_corner > 0, nearest_corner, np.inf).min(axis=0)
+    offsets = np.array([[x, y, z] for x in (0, b) for y in (0, b) for z in (0, b)], np.float64)
+    depth = (lo[:, None, :] + offsets[None]).reshape(-1, 3) @ per_index + at_origin
     return np.where(depth > 0, depth, np.inf).min(axis=0)
 
 
@@ -431,12 +465,32 @@ def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = Fals
     g2w = warp_mat44(grid.grid_to_world)
     field = wp.empty(shape, dtype=wp.float32, device=dev)
     view_args = [dv.num_views, pyr.cams, pyr.covers, pyr.coverage]
-    words = (dv.num_views + 31) // 32
     if brute_force:
-        no_views = wp.zeros((1, words), dtype=wp.uint32, device=dev)
+        no_views = wp.zeros((1, (dv.num_views + 31) // 32), dtype=wp.uint32, device=dev)
         launch_slabs(k.brute_force_field, shape, dv.device,
                      lambda i0: [i0, g2w, float(grid.voxel_size)] + view_args + [no_views, field])
         return field, None, None
+    status, level_offset, level_shape, edge_views = classify(dv, pyr, grid, times=times)
+    sizes, _, _, (cell_size, level_offset_d, level_shape_d) = _cell_levels(shape, dv.device)
+    occupancy = wp.empty(shape, dtype=wp.uint8, device=dev)
+    with (times or _untimed)("finalize"):
+        launch_slabs(k.finalize_field, shape, dv.device,
+                     lambda i0: [i0, len(sizes), cell_size, level_offset_d, level_shape_d, status, g2w,
+                                 float(grid.voxel_size)] + view_args + [edge_views, field, occupancy])
+    return field, occupancy, (status, level_offset, level_shape, edge_views)
+
+
+def classify(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, times: KernelTimes | None = None):
+    """The classification passes, coarse to fine: every cell's status at every level (device),
+    the levels' offsets and shapes (host), and per finest cell the views that may still matter
+    there (device bit sets)."""
+    wp = warp()
+    from .kernels import hull as k
+
+    dev = dv.device.name
+    shape = grid.shape
+    g2w = warp_mat44(grid.grid_to_world)
+    words = (dv.num_views + 31) // 32
     sizes, level_offset, level_shape, (cell_size, level_offset_d, level_shape_d) = _cell_levels(shape, dv.device)
     status = wp.empty(int(level_shape.prod(axis=1).sum()), dtype=wp.uint8, device=dev)
     # Per finest cell, the views that may matter there; the coarser passes need none.
@@ -445,15 +499,11 @@ def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = Fals
     for level in range(len(sizes)):
         finest = int(level == len(sizes) - 1)
         with step(f"classify_{sizes[level]}"):
-            wp.launch(k.classify_cells, dim=tuple(int(x) for x in level_shape[level]), device=dev,
-                      inputs=[level, cell_size, level_offset_d, level_shape_d, status, wp.vec3i(*shape), g2w,
-                              dv.num_views, pyr.cams, pyr.covers, pyr.table, finest, edge_views])
-    occupancy = wp.empty(shape, dtype=wp.uint8, device=dev)
-    with step("finalize"):
-        launch_slabs(k.finalize_field, shape, dv.device,
-                     lambda i0: [i0, len(sizes), cell_size, level_offset_d, level_shape_d, status, g2w,
-                                 float(grid.voxel_size)] + view_args + [edge_views, field, occupancy])
-    return field, occupancy, (status, level_offset, level_shape, edge_views)
+            launch_slabs(k.classify_cells, tuple(int(x) for x in level_shape[level]), dv.device,
+                         lambda a0: [a0, level, cell_size, level_offset_d, level_shape_d, status, wp.vec3i(*shape),
+                                     g2w, dv.num_views, pyr.cams, pyr.covers, pyr.table, finest, edge_views],
+                         cost_per_item=dv.num_views * sizes[level] ** 2)
+    return status, level_offset, level_shape, edge_views
 
 
 def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
@@ -465,14 +515,10 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
         ``field`` float32 level set clamped to [-1, 1] voxels (negative inside), ``occupancy``
         bool (field < 0), and ``stats`` on how many cells the coarse passes decided.
     """
-    box_near = near = check_box_in_view(views, grid)
     with clock.stage("upload"):
         dv = upload_views(views, device)
     with clock.stage("prepare"):
-        # Levels of detail from where the object can be, not from the box's nearest corner.
-        object_near = object_near_depth(views, grid)
-        near = np.where(np.isfinite(object_near) & (object_near > near), object_near, near)
-        levels = coverage_levels(views, grid, near)
+        box_near, near, levels = prepare_levels(views, grid)
         pyr = build_pyramid(views, dv, levels)
     def carve_and_download(pyr):
         with clock.stage("carve"):
@@ -482,33 +528,57 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
 
     field, occupancy, (status, level_offset, level_shape, edge_views) = carve_and_download(pyr)
     if occupancy.any():
-        # Where the hull came out tells the object's depth better than the coarse search could
-        # (it keeps cells only one view sees); much finer levels there mean carving again.
-        seen_near = occupied_near_depth(occupancy, grid, views)
-        sharper = coverage_levels(views, grid, np.maximum(near, seen_near))
-        if np.any(sharper <= levels - RECARVE_LEVELS):
-            near, levels = np.maximum(near, seen_near), sharper
+        sharper = sharper_levels(views, grid, near, levels, occupied_near_depth(occupancy, grid, views))
+        if sharper is not None:
+            near, levels = sharper
             with clock.stage("prepare"):
                 pyr = build_pyramid(views, dv, levels)
             field, occupancy, (status, level_offset, level_shape, edge_views) = carve_and_download(pyr)
-    st = status.numpy()
-    finest = st[level_offset[-1]:]
+    stats = hull_stats(grid, status.numpy()[level_offset[-1]:], edge_views.numpy(), levels)
+    return HullField(field=field, occupancy=occupancy, stats=stats, near_depth=methods_near_depth(box_near, near))
+
+
+def prepare_levels(views: ViewSet, grid: Grid):
+    """The box's nearest depth per view, the object's (where it can be), and the coverage levels
+    of detail from the latter."""
+    box_near = near = check_box_in_view(views, grid)
+    # Levels of detail from where the object can be, not from the box's nearest corner.
+    object_near = object_near_depth(views, grid)
+    near = np.where(np.isfinite(object_near) & (object_near > near), object_near, near)
+    return box_near, near, coverage_levels(views, grid, near)
+
+
+def sharper_levels(views: ViewSet, grid: Grid, near: np.ndarray, levels: np.ndarray, seen_near: np.ndarray):
+    """(near, levels) to carve again with, or None. Where the hull came out (``seen_near``, the
+    nearest depth of its blocks) tells the object's depth better than the coarse search could (it
+    keeps cells only one view sees); much finer levels there mean carving again."""
+    sharper = coverage_levels(views, grid, np.maximum(near, seen_near))
+    if np.any(sharper <= levels - RECARVE_LEVELS):
+        return np.maximum(near, seen_near), sharper
+    return None
+
+
+def methods_near_depth(box_near: np.ndarray, near: np.ndarray) -> np.ndarray:
+    """The depth the methods size rays and blocks by: the box's, unless the box reaches well past
+    the object towards a camera (their tuning, issue 15, was measured so)."""
+    return np.where(near > METHODS_NEAR_FACTOR * box_near, near, box_near)
+
+
+def hull_stats(grid: Grid, finest: np.ndarray, edge_views: np.ndarray, levels: np.ndarray) -> dict:
+    """How much the coarse passes decided: ``finest``, the finest cells' status; ``edge_views``,
+    per finest cell, the views it still projects into."""
     sizes = cell_sizes(grid.shape)
-    stats = {
+    undecided = finest >= 2
+    return {
         "cell_sizes": sizes,
-        "finest_cells_mixed": int(np.count_nonzero(finest >= 2)),
+        "finest_cells_mixed": int(np.count_nonzero(undecided)),
         "finest_cells": int(finest.size),
-        "voxels_projected_fraction": float(np.count_nonzero(finest >= 2) * (sizes[-1] ** 3)
-                                           / max(grid.num_voxels, 1)),
+        "voxels_projected_fraction": float(np.count_nonzero(undecided) * (sizes[-1] ** 3) / max(grid.num_voxels, 1)),
         "coverage_levels": levels.tolist(),
         # Views each undecided finest cell still projects into, out of all of them.
-        "edge_views_mean": float(np.unpackbits(edge_views.numpy()[finest >= 2].view(np.uint8), axis=1).sum(axis=1).mean())
-        if np.any(finest >= 2) else 0.0,
+        "edge_views_mean": float(np.unpackbits(edge_views[undecided].view(np.uint8), axis=1).sum(axis=1).mean())
+        if np.any(undecided) else 0.0,
     }
-    # The methods' ray strides and constraint blocks keep the box's depth unless the box reaches
-    # well past the object towards a camera: their tuning (issue 15) was measured so.
-    method_near = np.where(near > METHODS_NEAR_FACTOR * box_near, near, box_near)
-    return HullField(field=field, occupancy=occupancy, stats=stats, near_depth=method_near)
 
 
 # ---------------------------------------------------------------- plain reference

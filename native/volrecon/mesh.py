@@ -82,17 +82,20 @@ def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     v = np.asarray(vertices, np.float64)
     fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    n = np.zeros_like(v)
-    for c in range(3):
-        np.add.at(n, faces[:, c], fn)
+    # Sums per vertex by bincount: np.add.at takes ten times as long on a 100k-face mesh.
+    corners = np.asarray(faces, np.int64).ravel()
+    n = np.stack([np.bincount(corners, weights=np.repeat(fn[:, axis], 3), minlength=len(v)) for axis in range(3)],
+                 axis=1)
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
 
 
 def depth_buffers(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, device: Device,
-                  *, keep_on_device: bool = False):
+                  *, keep_on_device: bool = False, closed: bool = False):
     """Per view, the (H, W) depth of the nearest mesh surface (inf where the mesh is absent).
 
     With ``keep_on_device`` the flat device array is returned too, for :func:`vertex_colors`.
+    ``closed``: the mesh is closed with outward normals (as :func:`extract_surface` makes), so
+    faces turned away from a camera are skipped; the depths are the same, for half the work.
     """
     wp = warp()
     from .kernels import raster
@@ -103,7 +106,7 @@ def depth_buffers(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, devic
         verts_d = wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=device.name)
         faces_d = wp.array(np.asarray(faces, np.int32), dtype=wp.int32, device=device.name)
         launch_slabs(raster.rasterize_depth, (len(views), len(faces)), device,
-                     lambda v0: [v0, dv.cameras, verts_d, faces_d, depth])
+                     lambda v0: [v0, dv.cameras, verts_d, faces_d, int(bool(closed)), depth])
     maps = dv.per_pixel(depth.numpy())
     return (maps, depth) if keep_on_device else maps
 
@@ -128,7 +131,8 @@ def vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depth
             wp.array(vertex_normals(vertices, faces).astype(np.float32), dtype=wp.vec3, device=dev),
             float(depth_tolerance)]
     colors = wp.empty(len(vertices), dtype=wp.vec3, device=dev)
-    launch_slabs(raster.vertex_colors, (len(vertices),), device, lambda i0: [i0] + args + [colors])
+    launch_slabs(raster.vertex_colors, (len(vertices),), device, lambda i0: [i0] + args + [colors],
+                 cost_per_item=len(views))
     return np.clip(colors.numpy(), 0, 1).astype(np.float32)
 
 

@@ -25,7 +25,7 @@ from .viewset import ViewSet
 class Pieces:
     labels: np.ndarray  # (nx, ny, nz) int32: 0 outside, 1..count the piece of each voxel
     count: int
-    seen_by: np.ndarray  # (count,) views that see each piece
+    seen_by: np.ndarray | None  # (count,) views that see each piece; None for one piece (none to tell apart)
     voxels: np.ndarray  # (count,) voxels in each piece
     extent: np.ndarray | None = None  # (count, 3) each piece's bounding box, in voxels
 
@@ -40,10 +40,10 @@ def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths: list[
     labels, count = label(occ, structure=np.ones((3, 3, 3), bool))
     labels = labels.astype(np.int32)
     voxels = np.bincount(labels.ravel(), minlength=count + 1)[1:]
-    seen_by = np.zeros(count, np.int64)
     extent = np.array([[s.stop - s.start for s in box] for box in find_objects(labels)], np.int64).reshape(-1, 3)
-    if count == 0:
-        return Pieces(labels=labels, count=0, seen_by=seen_by, voxels=voxels, extent=extent)
+    if count <= 1:  # the main piece is never dropped: the views need not be asked
+        return Pieces(labels=labels, count=int(count), seen_by=None, voxels=voxels, extent=extent)
+    seen_by = np.zeros(count, np.int64)
     idx = surface_voxels(occ)
     piece = labels[tuple(idx.T)]
     centres = grid.voxel_centers(idx)
@@ -61,6 +61,8 @@ def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths: list[
 
 def stray_pieces(pieces: Pieces, num_views: int) -> np.ndarray:
     """Labels of the pieces fewer than half the views see; the most-seen piece is never one."""
+    if pieces.seen_by is None:
+        return np.zeros(0, np.int64)
     return _never_the_main_piece(pieces, np.flatnonzero(2 * pieces.seen_by < num_views) + 1)
 
 

@@ -25,6 +25,7 @@ from .viewset import CameraSet, ViewSet
 METHODS = tuple(methods())
 HULL_STAGES = ("upload", "prepare", "carve", "download")
 FINAL_STAGES = ("mesh", "colors", "metrics")
+TRUTH_STAGE = "ground_truth"  # timed, but outside "total"
 
 
 @dataclass
@@ -258,10 +259,6 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
                                          depth_tolerance=1.5 * grid.voxel_size)
     with clock.stage("metrics"):
         report_metrics = metrics.surface_report(views, depths, metrics_views)
-        if views.ground_truth is not None:
-            truth = views.ground_truth
-            report_metrics["iou"] = metrics.occupancy_iou(occupancy, truth.occupancy(grid))
-            report_metrics["chamfer_voxels"] = metrics.chamfer_voxels(vertices, faces, *truth.mesh(), grid.voxel_size)
         if result.measure is not None:
             report_metrics.update(result.measure(vertices, faces, depths))
         per_view = report_metrics["silhouette_iou_per_view"]
@@ -270,12 +267,23 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
         chosen = np.arange(len(views)) if metrics_views is None else np.asarray(metrics_views, int)
         judged[chosen] = np.asarray(per_view)[chosen]
         suspects = diagnose.suspect_views(views, judged)
+    # Scenes with a known shape (the synthetic ones, benches) are compared with it apart: the
+    # comparison is not what a user waits for, so "total" leaves it out.
+    if views.ground_truth is not None or result.against_truth is not None:
+        with clock.stage(TRUTH_STAGE):
+            if views.ground_truth is not None:
+                truth = views.ground_truth
+                report_metrics["iou"] = metrics.occupancy_iou(occupancy, truth.occupancy(grid))
+                report_metrics["chamfer_voxels"] = metrics.chamfer_voxels(vertices, faces, *truth.mesh(),
+                                                                          grid.voxel_size)
+            if result.against_truth is not None:
+                report_metrics.update(result.against_truth(vertices, faces, depths))
     if suspects:
         warnings = list(warnings) + [diagnose.warning_of(suspects)]
     clock.check_cancel()
     clock.tell("done", 1.0)
     seconds = dict(clock.seconds)
-    seconds["total"] = clock.total()
+    seconds["total"] = clock.total() - seconds.get(TRUTH_STAGE, 0.0)
     report = {
         "method": m.name,
         "device": dev.description,
@@ -307,7 +315,7 @@ def _drop_stray_pieces(views, grid, dev, occupancy, field, vertices, faces, *, k
     """The result without the pieces fewer than half the views see and the specks (unless
     ``keep``), its mesh again when one was dropped, the depth buffers of the mesh kept, and the
     pieces' report."""
-    depths = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True)
+    depths = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True, closed=True)
     found = pieces.find_pieces(occupancy, grid, views, depths[0], tolerance=1.5 * grid.voxel_size)
     stray = pieces.pieces_to_drop(found, len(views))
     report = {"count": found.count, "seen_by_fewer_than_half": int(len(pieces.stray_pieces(found, len(views)))),
@@ -320,4 +328,5 @@ def _drop_stray_pieces(views, grid, dev, occupancy, field, vertices, faces, *, k
     field = np.where(gone, np.maximum(field, np.float32(0.5)), field).astype(np.float32)
     vertices, faces = mesh.extract_surface(field, grid)
     report.update(dropped=int(len(stray)), dropped_voxels=int(gone.sum()))
-    return occupancy, field, vertices, faces, mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True), report
+    return occupancy, field, vertices, faces, mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True,
+                                                                 closed=True), report

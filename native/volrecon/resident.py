@@ -54,13 +54,18 @@ class DeviceViews:
     def images(self):
         """All photos as one flat array of RGB, view after view (uploaded on first use)."""
         if self._images is None:
-            flat = np.concatenate([im.reshape(-1, 3) for im in self.views.images]).astype(np.float32, copy=False)
-            self._images = warp().array(flat, dtype=warp().vec3, device=self.device.name)
+            self._images = _resident(self.views._flat_images.reshape(-1, 3), warp().vec3, self.device)
         return self._images
 
     def per_pixel(self, flat: np.ndarray) -> list[np.ndarray]:
         """A flat per-pixel host array cut into one (H, W) image per view."""
         return [flat[o:o + w * h].reshape(h, w) for o, (w, h) in zip(self.offsets, self.sizes)]
+
+
+def _resident(flat: np.ndarray, dtype, device: Device):
+    """A view set's flat buffer as a Warp array on ``device``: the buffer itself on the CPU (the
+    view set keeps it alive), one copy to a GPU."""
+    return warp().array(flat, dtype=dtype, device=device.name, copy=device.is_cuda)
 
 
 def upload_views(views: ViewSet, device: Device) -> DeviceViews:
@@ -77,7 +82,7 @@ def upload_views(views: ViewSet, device: Device) -> DeviceViews:
         views=views,
         num_views=len(views),
         cameras=wp.array(records, dtype=Camera, device=device.name),
-        masks=wp.array(np.concatenate([m.ravel() for m in views.masks]), dtype=wp.uint8, device=device.name),
+        masks=_resident(views._flat_masks, wp.uint8, device),
         sizes=np.array(views.image_sizes, dtype=np.int32),
         offsets=records["pixel_offset"].copy(),
     )

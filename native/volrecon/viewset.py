@@ -61,6 +61,18 @@ def box_to_world_matrix(bbox: Any) -> np.ndarray:
     raise InputError(f"bbox must be (lo, hi) or a 4x4 matrix, got an array of shape {arr.shape}")
 
 
+def _packed(arrays: list[np.ndarray], dtype) -> tuple[np.ndarray, list[np.ndarray]]:
+    """``arrays`` copied one after another into one flat buffer, and each as a view of it."""
+    flat = np.empty(sum(a.size for a in arrays), dtype)
+    views, at = [], 0
+    for a in arrays:
+        window = flat[at:at + a.size].reshape(a.shape)
+        window[...] = a
+        views.append(window)
+        at += a.size
+    return flat, views
+
+
 @dataclass
 class ViewSet:
     """A set of calibrated views of one object.
@@ -131,6 +143,12 @@ class ViewSet:
                 if bad:
                     raise InputError(f"{who}: {bad} pixel(s) of the image are NaN or infinite")
                 images.append(rgb)
+        # One buffer each for all masks and all photos, the views' arrays windows into it: the
+        # kernels read them flat, and on the CPU they then need no copy (``resident``).
+        self._flat_masks, masks = _packed(masks, np.uint8)
+        self._flat_images = None
+        if images is not None:
+            self._flat_images, images = _packed(images, np.float32)
         self.K, self.world_to_cam, self.masks, self.images = K, E, masks, images
         self.box_to_world = box_to_world_matrix(self.bbox)
         self._cameras = CameraSet(K=K, world_to_cam=E, image_sizes=self.image_sizes, box_to_world=self.box_to_world,

@@ -220,6 +220,7 @@ def coverage_from_table(v_begin: int, covers: wp.array(dtype=HullCoverage), tabl
 
 @wp.kernel
 def classify_cells(
+    a_begin: int,
     level: int,
     cell_size: wp.array(dtype=wp.int32),
     level_offset: wp.array(dtype=wp.int32),
@@ -235,6 +236,7 @@ def classify_cells(
     edge_views: wp.array2d(dtype=wp.uint32),
 ):
     a, b, c = wp.tid()
+    a = a + a_begin
     sy = level_shape[level, 1]
     sz = level_shape[level, 2]
     out = level_offset[level] + (a * sy + b) * sz + c

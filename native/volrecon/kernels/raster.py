@@ -10,6 +10,9 @@ from .common import Camera, project, sample_bilinear
 wp.set_module_options({"enable_backward": False})
 
 
+BOX_SLACK = wp.constant(1.0e-3)
+
+
 @wp.func
 def edge(ax: float, ay: float, bx: float, by: float, px: float, py: float):
     return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
@@ -21,11 +24,18 @@ def rasterize_depth(
     cams: wp.array(dtype=Camera),
     vertices: wp.array(dtype=wp.vec3),
     faces: wp.array2d(dtype=wp.int32),
+    closed: int,
     depth: wp.array(dtype=wp.float32),
 ):
     v, f = wp.tid()
     v = v + v_begin
     cam = cams[v]
+    if closed != 0:
+        # The nearest surface of a closed, outward-facing mesh is always a face turned to the
+        # camera, and those faces cover its silhouette: the others need not be drawn.
+        a = vertices[faces[f, 0]]
+        if wp.dot(wp.cross(vertices[faces[f, 1]] - a, vertices[faces[f, 2]] - a), cam.centre - a) < 0.0:
+            return
     us = wp.vec3()
     ys = wp.vec3()
     zs = wp.vec3()
@@ -38,10 +48,12 @@ def rasterize_depth(
         zs[c] = q[2]
     width = cam.width
     height = cam.height
-    x0 = wp.max(int(wp.floor(wp.min(us[0], wp.min(us[1], us[2])) - 0.5)), 0)
-    x1 = wp.min(int(wp.ceil(wp.max(us[0], wp.max(us[1], us[2])) - 0.5)), width - 1)
-    y0 = wp.max(int(wp.floor(wp.min(ys[0], wp.min(ys[1], ys[2])) - 0.5)), 0)
-    y1 = wp.min(int(wp.ceil(wp.max(ys[0], wp.max(ys[1], ys[2])) - 0.5)), height - 1)
+    # The pixels whose centres (px + 0.5) the triangle's box holds, a hair wider for rounding:
+    # a box a pixel wider each side would test twice as many pixels for nothing.
+    x0 = wp.max(int(wp.ceil(wp.min(us[0], wp.min(us[1], us[2])) - 0.5 - BOX_SLACK)), 0)
+    x1 = wp.min(int(wp.floor(wp.max(us[0], wp.max(us[1], us[2])) - 0.5 + BOX_SLACK)), width - 1)
+    y0 = wp.max(int(wp.ceil(wp.min(ys[0], wp.min(ys[1], ys[2])) - 0.5 - BOX_SLACK)), 0)
+    y1 = wp.min(int(wp.floor(wp.max(ys[0], wp.max(ys[1], ys[2])) - 0.5 + BOX_SLACK)), height - 1)
     area = edge(us[0], ys[0], us[1], ys[1], us[2], ys[2])
     if wp.abs(area) < 1.0e-12:
         return
@@ -80,6 +92,38 @@ def vertex_colors(
     n = normals[i]
     acc = wp.vec3()
     weight = float(0.0)
+    for v in range(num_views):
+        cam = cams[v]
+        # Whether the vertex faces the camera needs no memory: ask it before the depth and photo.
+        facing = wp.dot(n, wp.normalize(cam.centre - p))
+        if facing <= 0.05:
+            continue
+        q = project(cam, p)
+        z = q[2]
+        if z <= 1.0e-9:
+            continue
+        u = q[0] / z
+        yy = q[1] / z
+        w = cam.width
+        h = cam.height
+        if u < 0.0 or yy < 0.0 or u >= float(w) or yy >= float(h):
+            continue
+        base = cam.pixel_offset
+        px = wp.clamp(int(u), 0, w - 1)
+        py = wp.clamp(int(yy), 0, h - 1)
+        near = depth[base + wp.int64(py * w + px)]
+        # The nearest surface over a plus-shaped neighbourhood: vertices sit on silhouette edges.
+        near = wp.min(near, depth[base + wp.int64(py * w + wp.max(px - 1, 0))])
+        near = wp.min(near, depth[base + wp.int64(py * w + wp.min(px + 1, w - 1))])
+        near = wp.min(near, depth[base + wp.int64(wp.max(py - 1, 0) * w + px)])
+        near = wp.min(near, depth[base + wp.int64(wp.min(py + 1, h - 1) * w + px)])
+        if z <= near + depth_tolerance:
+            acc = acc + sample_bilinear(images, base, w, h, u, yy) * facing
+            weight = weight + facing
+    if weight > 0.0:
+        colors[i] = acc / weight
+        return
+    # Seen by no view: the mean over the views it projects into.
     fallback = wp.vec3()
     count = float(0.0)
     for v in range(num_views):
@@ -94,25 +138,9 @@ def vertex_colors(
         h = cam.height
         if u < 0.0 or yy < 0.0 or u >= float(w) or yy >= float(h):
             continue
-        base = cam.pixel_offset
-        c = sample_bilinear(images, base, w, h, u, yy)
-        fallback = fallback + c
+        fallback = fallback + sample_bilinear(images, cam.pixel_offset, w, h, u, yy)
         count = count + 1.0
-        px = wp.clamp(int(u), 0, w - 1)
-        py = wp.clamp(int(yy), 0, h - 1)
-        near = depth[base + wp.int64(py * w + px)]
-        # The nearest surface over a plus-shaped neighbourhood: vertices sit on silhouette edges.
-        near = wp.min(near, depth[base + wp.int64(py * w + wp.max(px - 1, 0))])
-        near = wp.min(near, depth[base + wp.int64(py * w + wp.min(px + 1, w - 1))])
-        near = wp.min(near, depth[base + wp.int64(wp.max(py - 1, 0) * w + px)])
-        near = wp.min(near, depth[base + wp.int64(wp.min(py + 1, h - 1) * w + px)])
-        facing = wp.dot(n, wp.normalize(cam.centre - p))
-        if z <= near + depth_tolerance and facing > 0.05:
-            acc = acc + c * facing
-            weight = weight + facing
-    if weight > 0.0:
-        colors[i] = acc / weight
-    elif count > 0.0:
+    if count > 0.0:
         colors[i] = fallback / count
     else:
         colors[i] = wp.vec3(0.5, 0.5, 0.5)

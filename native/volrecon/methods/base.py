@@ -92,8 +92,9 @@ class MethodResult:
     graph cut); else the pipeline meshes the zero level of ``field``. ``colour_at`` colours world
     points from the method's own voxels (Space Carving); else the pipeline colours the mesh from the
     photos. ``measure(vertices, faces, depths)`` adds method-specific metrics (``depths``: the mesh
-    drawn into every view); ``report`` holds the
-    method's sections of the report (e.g. ``{"energy": ...}``).
+    drawn into every view); ``against_truth`` takes the same arguments and compares the result with
+    the scene's known shape (empty without one), timed outside the run's total; ``report`` holds
+    the method's sections of the report (e.g. ``{"energy": ...}``).
     """
 
     field: np.ndarray
@@ -103,6 +104,7 @@ class MethodResult:
     voxels: SurfaceVoxels | None = None
     colour_at: Callable[[np.ndarray], np.ndarray] | None = None
     measure: Callable[[np.ndarray, np.ndarray, list], dict] | None = None
+    against_truth: Callable[[np.ndarray, np.ndarray, list], dict] | None = None
 
 
 @dataclass

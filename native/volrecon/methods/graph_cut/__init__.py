@@ -83,8 +83,8 @@ class GraphCut(Method):
                   "layout": list(layout.shape), "smoothing": options.smoothing, "passes": [p.report for p in passes]}
         surface = (np.concatenate(vertices).astype(np.float32), np.concatenate(faces).astype(np.int32))
 
-        def measure(vertices, faces, depths):
+        def against_truth(vertices, faces, depths):
             return reference_depth_error(views, layout.reference_cameras[0], vertices, faces, dev)
 
         return MethodResult(field=field, occupancy=occupancy, report={"flow": report}, surface=surface,
-                            measure=measure)
+                            against_truth=against_truth)

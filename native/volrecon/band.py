@@ -1,0 +1,146 @@
+"""The visual hull's surface without a dense grid: 1024^3 and 2048^3 on one GPU.
+
+The classification passes decide most finest cells (4 voxels on a side) outside or inside; the
+level set is computed only at the undecided cells' voxels (the band), and marching cubes runs
+only on the cubes whose corners differ in sign. Memory grows with the surface, not the volume:
+per finest cell a status byte, a band slot and the views bit set, and 64 floats per band cell.
+The mesh is the one :func:`volrecon.mesh.extract_surface` makes of the dense field, to rounding:
+the same level set, the same outside padding past the grid, Warp's marching cubes instead of
+scikit-image's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import hull
+from .device import Device, launch_slabs, warp, warp_mat44
+from .grid import Grid
+from .resident import upload_views
+from .timing import StageClock
+from .viewset import ViewSet
+
+CELL = 4  # the finest cells' edge in voxels (hull.cell_sizes always ends at 4)
+
+
+@dataclass
+class Band:
+    """The hull's band on a device: the status of every finest cell, the undecided ones' slots and
+    their voxels' level set."""
+
+    status: object  # wp.array uint8, every level's cells (the finest from finest_offset)
+    finest_offset: int
+    cells_shape: tuple[int, int, int]
+    band_slot: object  # wp.array int32 per finest cell: its slot among the undecided cells, or -1
+    values: object  # wp.array float32, 64 per undecided cell
+    count: int  # undecided cells
+    stats: dict
+
+
+def hull_band(views: ViewSet, grid: Grid, device: Device, clock: StageClock | None = None) -> Band:
+    """Classify the grid's cells and compute the level set in the band (carving again at finer
+    levels of detail when the hull's depth shows them needed, as :func:`hull.visual_hull` does)."""
+    clock = clock or StageClock(device)
+    with clock.stage("upload"):
+        dv = upload_views(views, device)
+    with clock.stage("prepare"):
+        _, near, levels = hull.prepare_levels(views, grid)
+        pyr = hull.build_pyramid(views, dv, levels)
+    with clock.stage("carve"):
+        band = _carve_band(dv, pyr, grid)
+    occupied = _occupied_cells(band, device)
+    if occupied.any():
+        sharper = hull.sharper_levels(views, grid, near, levels, hull.blocks_near_depth(occupied, grid, views))
+        if sharper is not None:
+            near, levels = sharper
+            with clock.stage("prepare"):
+                pyr = hull.build_pyramid(views, dv, levels)
+            with clock.stage("carve"):
+                band = _carve_band(dv, pyr, grid)
+    band.stats["coverage_levels"] = levels.tolist()
+    return band
+
+
+def _carve_band(dv, pyr, grid: Grid) -> Band:
+    wp = warp()
+    from .kernels import band as k
+
+    dev = dv.device.name
+    status, level_offset, level_shape, edge_views = hull.classify(dv, pyr, grid)
+    cells_shape = tuple(int(x) for x in level_shape[-1])
+    n_cells = int(np.prod(cells_shape))
+    finest_offset = int(level_offset[-1])
+    flags = wp.empty(n_cells, dtype=wp.int32, device=dev)
+    wp.launch(k.flag_band, dim=n_cells, device=dev, inputs=[status, finest_offset, flags])
+    slots = wp.empty(n_cells, dtype=wp.int32, device=dev)
+    wp.utils.array_scan(flags, slots, inclusive=False)
+    count = int(slots[n_cells - 1:].numpy()[0] + flags[n_cells - 1:].numpy()[0])
+    band_cells = wp.empty(max(count, 1), dtype=wp.int32, device=dev)
+    band_slot = wp.empty(n_cells, dtype=wp.int32, device=dev)
+    wp.launch(k.list_band, dim=n_cells, device=dev, inputs=[flags, slots, band_cells, band_slot])
+    values = wp.empty(max(count, 1) * CELL ** 3, dtype=wp.float32, device=dev)
+    if count:
+        launch_slabs(k.band_field, (count, CELL ** 3), dv.device,
+                     lambda b0: [b0, band_cells, wp.vec3i(*cells_shape), wp.vec3i(*grid.shape), status, finest_offset,
+                                 warp_mat44(grid.grid_to_world), float(grid.voxel_size), dv.num_views, pyr.cams,
+                                 pyr.covers, pyr.coverage, edge_views, values],
+                     cost_per_item=dv.num_views)
+    finest = status.numpy()[finest_offset:]
+    stats = hull.hull_stats(grid, finest, edge_views.numpy(), np.zeros(0, np.int32))
+    return Band(status=status, finest_offset=finest_offset, cells_shape=cells_shape, band_slot=band_slot,
+                values=values, count=count, stats=stats)
+
+
+def _occupied_cells(band: Band, device: Device) -> np.ndarray:
+    """Which finest cells hold an occupied voxel (host, cells_shape)."""
+    wp = warp()
+    from .kernels import band as k
+
+    n_cells = int(np.prod(band.cells_shape))
+    occupied = wp.empty(n_cells, dtype=wp.uint8, device=device.name)
+    wp.launch(k.occupied_cells, dim=n_cells, device=device.name,
+              inputs=[band.status, band.finest_offset, band.band_slot, band.values, occupied])
+    return occupied.numpy().view(bool).reshape(band.cells_shape)
+
+
+def band_surface(band: Band, grid: Grid, device: Device, *, keep_on_device: bool = False):
+    """The hull's surface from its band: (vertices (n, 3) float32 world, faces (m, 3) int32),
+    closed and facing outward; device arrays with ``keep_on_device``."""
+    wp = warp()
+    import warp.geometry as wg
+    from .kernels import band as k
+
+    dev = device.name
+    owners = tuple(-(-(n + 1) // CELL) for n in grid.shape)  # first corners -1 .. n - 1 on each axis
+    args = [wp.vec3i(*grid.shape), wp.vec3i(*band.cells_shape), band.status, band.finest_offset, band.band_slot,
+            band.values]
+    counts = wp.empty(owners, dtype=wp.int32, device=dev)
+    launch_slabs(k.count_cubes, owners, device, lambda o0: [o0] + args + [counts], cost_per_item=8)
+    flat = counts.flatten()
+    starts = wp.empty_like(flat)
+    wp.utils.array_scan(flat, starts, inclusive=False)
+    total = int(starts[-1:].numpy()[0] + flat[-1:].numpy()[0])
+    if total == 0:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
+    cubes = wp.empty(total, dtype=wp.vec3i, device=dev)
+    corner_values = wp.empty(8 * total, dtype=wp.float32, device=dev)
+    wp.launch(k.emit_cubes, dim=owners, device=dev,
+              inputs=args + [counts, starts.reshape(owners), cubes, corner_values])
+    vertices, indices = wg.sparse_marching_cubes_from_cells(cubes, corner_values, origin=(0.0, 0.0, 0.0),
+                                                            cell_width=1.0, threshold=0.0, device=dev)
+    wp.launch(k.to_world, dim=vertices.shape[0], device=dev, inputs=[warp_mat44(grid.grid_to_world), vertices])
+    faces = indices.reshape((-1, 3))
+    if keep_on_device:
+        return vertices, faces
+    return vertices.numpy().astype(np.float32), np.ascontiguousarray(faces.numpy(), dtype=np.int32)
+
+
+def hull_surface(views: ViewSet, grid: Grid, device: Device, clock: StageClock | None = None):
+    """The visual hull's surface, no dense grid made: (vertices, faces, band stats)."""
+    clock = clock or StageClock(device)
+    band = hull_band(views, grid, device, clock)
+    with clock.stage("mesh"):
+        vertices, faces = band_surface(band, grid, device)
+    return vertices, faces, band.stats

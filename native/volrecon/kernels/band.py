@@ -1,0 +1,222 @@
+"""Warp kernels of the hull's band: its surface without a dense grid.
+
+The classification passes leave every finest cell (4 voxels on a side) outside, inside or
+undecided. Only the undecided cells' voxels need the level set; the surface lies in them, or
+between decided cells of both kinds. Marching cubes then runs on the cubes (between voxel
+centres) whose corners differ in sign, found cell by cell.
+"""
+
+import warp as wp
+
+from .common import Camera
+from .hull import INSIDE, MIXED, MIXED_SEEN, OUTSIDE, HullCoverage, voxel_level_set
+
+wp.set_module_options({"enable_backward": False})
+
+CELL = wp.constant(wp.int32(4))  # the finest cells' edge, in voxels
+CELL_VOXELS = wp.constant(wp.int32(64))
+# Beyond the grid the field is outside, as the dense path pads it: shapes that touch the box close.
+OUTSIDE_VALUE = wp.constant(1.0)
+
+
+# ---------------------------------------------------------------- the band's voxels
+
+
+@wp.kernel
+def flag_band(status: wp.array(dtype=wp.uint8), finest_offset: int, flags: wp.array(dtype=wp.int32)):
+    c = wp.tid()
+    flags[c] = wp.where(status[finest_offset + c] >= wp.uint8(MIXED), 1, 0)
+
+
+@wp.kernel
+def list_band(flags: wp.array(dtype=wp.int32), slots: wp.array(dtype=wp.int32), band_cells: wp.array(dtype=wp.int32),
+              band_slot: wp.array(dtype=wp.int32)):
+    """The undecided cells in order, and each cell's slot in that list (-1 for decided cells)."""
+    c = wp.tid()
+    if flags[c] != 0:
+        band_cells[slots[c]] = c
+        band_slot[c] = slots[c]
+    else:
+        band_slot[c] = -1
+
+
+@wp.kernel
+def band_field(
+    b_begin: int,
+    band_cells: wp.array(dtype=wp.int32),
+    cells_shape: wp.vec3i,
+    grid_shape: wp.vec3i,
+    status: wp.array(dtype=wp.uint8),
+    finest_offset: int,
+    g2w: wp.mat44,
+    voxel_size: float,
+    num_views: int,
+    cams: wp.array(dtype=Camera),
+    covers: wp.array(dtype=HullCoverage),
+    coverage: wp.array(dtype=wp.float32),
+    edge_views: wp.array2d(dtype=wp.uint32),
+    values: wp.array(dtype=wp.float32),
+):
+    """The level set at the 64 voxels of each undecided cell (outside past the grid's end)."""
+    b, local = wp.tid()
+    b = b + b_begin
+    cell = band_cells[b]
+    cz = cell % cells_shape[2]
+    cy = (cell / cells_shape[2]) % cells_shape[1]
+    cx = cell / (cells_shape[2] * cells_shape[1])
+    i = cx * CELL + local / 16
+    j = cy * CELL + (local / 4) % 4
+    k = cz * CELL + local % 4
+    out = wp.int64(b) * wp.int64(CELL_VOXELS) + wp.int64(local)
+    if i >= grid_shape[0] or j >= grid_shape[1] or k >= grid_shape[2]:
+        values[out] = OUTSIDE_VALUE
+        return
+    seen = status[finest_offset + cell] == wp.uint8(MIXED_SEEN)
+    values[out] = voxel_level_set(g2w, float(i) + 0.5, float(j) + 0.5, float(k) + 0.5, voxel_size, num_views,
+                                  cams, covers, coverage, edge_views, cell, seen)
+
+
+@wp.kernel
+def occupied_cells(status: wp.array(dtype=wp.uint8), finest_offset: int, band_slot: wp.array(dtype=wp.int32),
+                   values: wp.array(dtype=wp.float32), occupied: wp.array(dtype=wp.uint8)):
+    """Cells holding an occupied voxel: inside ones, and undecided ones with a voxel below zero."""
+    c = wp.tid()
+    st = status[finest_offset + c]
+    hit = wp.uint8(0)
+    if st == wp.uint8(INSIDE):
+        hit = wp.uint8(1)
+    elif st >= wp.uint8(MIXED):
+        base = wp.int64(band_slot[c]) * wp.int64(CELL_VOXELS)
+        for n in range(64):
+            if values[base + wp.int64(n)] < 0.0:
+                hit = wp.uint8(1)
+    occupied[c] = hit
+
+
+# ---------------------------------------------------------------- the cubes marching cubes needs
+
+
+@wp.func
+def value_at(i: int, j: int, k: int, grid_shape: wp.vec3i, cells_shape: wp.vec3i, status: wp.array(dtype=wp.uint8),
+             finest_offset: int, band_slot: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.float32)):
+    """The hull's level set at voxel (i, j, k): +-1 in decided cells, the band's value in the others."""
+    if i < 0 or j < 0 or k < 0 or i >= grid_shape[0] or j >= grid_shape[1] or k >= grid_shape[2]:
+        return OUTSIDE_VALUE
+    cell = ((i / CELL) * cells_shape[1] + j / CELL) * cells_shape[2] + k / CELL
+    st = status[finest_offset + cell]
+    if st == wp.uint8(INSIDE):
+        return -1.0
+    if st == wp.uint8(OUTSIDE):
+        return 1.0
+    local = ((i % CELL) * CELL + j % CELL) * CELL + k % CELL
+    return values[wp.int64(band_slot[cell]) * wp.int64(CELL_VOXELS) + wp.int64(local)]
+
+
+@wp.func
+def cell_kind(cx: int, cy: int, cz: int, cells_shape: wp.vec3i, status: wp.array(dtype=wp.uint8), finest_offset: int):
+    """1 inside, 2 outside (and past the grid), 4 undecided: bits, so that a group's OR tells its mix."""
+    if cx < 0 or cy < 0 or cz < 0 or cx >= cells_shape[0] or cy >= cells_shape[1] or cz >= cells_shape[2]:
+        return 2
+    st = status[finest_offset + (cx * cells_shape[1] + cy) * cells_shape[2] + cz]
+    if st == wp.uint8(INSIDE):
+        return 1
+    if st == wp.uint8(OUTSIDE):
+        return 2
+    return 4
+
+
+@wp.func
+def cube_crosses(i: int, j: int, k: int, grid_shape: wp.vec3i, cells_shape: wp.vec3i,
+                 status: wp.array(dtype=wp.uint8), finest_offset: int, band_slot: wp.array(dtype=wp.int32),
+                 values: wp.array(dtype=wp.float32)):
+    below = int(0)
+    for dx in range(2):
+        for dy in range(2):
+            for dz in range(2):
+                if value_at(i + dx, j + dy, k + dz, grid_shape, cells_shape, status, finest_offset, band_slot,
+                            values) < 0.0:
+                    below += 1
+    return below > 0 and below < 8
+
+
+@wp.kernel
+def count_cubes(
+    o_begin: int,
+    grid_shape: wp.vec3i,
+    cells_shape: wp.vec3i,
+    status: wp.array(dtype=wp.uint8),
+    finest_offset: int,
+    band_slot: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=wp.float32),
+    counts: wp.array3d(dtype=wp.int32),
+):
+    """Per owner (a cell's worth of cubes whose first corner is voxel 4o - 1 to 4o + 2 on each
+    axis, so that the cubes reaching past the grid's start are owned too), the cubes whose corners
+    differ in sign. An owner whose eight cells are all decided alike has none."""
+    ox, oy, oz = wp.tid()
+    ox = ox + o_begin
+    mix = int(0)
+    for dx in range(2):
+        for dy in range(2):
+            for dz in range(2):
+                mix = mix | cell_kind(ox - 1 + dx, oy - 1 + dy, oz - 1 + dz, cells_shape, status, finest_offset)
+    n = int(0)
+    if mix != 1 and mix != 2:
+        for q in range(64):
+            i = ox * CELL - 1 + q / 16
+            j = oy * CELL - 1 + (q / 4) % 4
+            k = oz * CELL - 1 + q % 4
+            if i < grid_shape[0] and j < grid_shape[1] and k < grid_shape[2]:
+                if cube_crosses(i, j, k, grid_shape, cells_shape, status, finest_offset, band_slot, values):
+                    n += 1
+    counts[ox, oy, oz] = n
+
+
+@wp.kernel
+def emit_cubes(
+    grid_shape: wp.vec3i,
+    cells_shape: wp.vec3i,
+    status: wp.array(dtype=wp.uint8),
+    finest_offset: int,
+    band_slot: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=wp.float32),
+    counts: wp.array3d(dtype=wp.int32),
+    starts: wp.array3d(dtype=wp.int32),
+    cubes: wp.array(dtype=wp.vec3i),
+    corner_values: wp.array(dtype=wp.float32),
+):
+    """Each counted cube's first corner and its eight values, in Warp's marching-cubes corner order."""
+    ox, oy, oz = wp.tid()
+    if counts[ox, oy, oz] == 0:
+        return
+    out = starts[ox, oy, oz]
+    for q in range(64):
+        i = ox * CELL - 1 + q / 16
+        j = oy * CELL - 1 + (q / 4) % 4
+        k = oz * CELL - 1 + q % 4
+        if i < grid_shape[0] and j < grid_shape[1] and k < grid_shape[2]:
+            if cube_crosses(i, j, k, grid_shape, cells_shape, status, finest_offset, band_slot, values):
+                cubes[out] = wp.vec3i(i, j, k)
+                base = wp.int64(8) * wp.int64(out)
+                # Warp's corner order: (0,0,0) (1,0,0) (1,1,0) (0,1,0), then the same at z + 1.
+                for dz in range(2):
+                    at = base + wp.int64(4 * dz)
+                    corner_values[at] = value_at(i, j, k + dz, grid_shape, cells_shape, status, finest_offset,
+                                                 band_slot, values)
+                    corner_values[at + wp.int64(1)] = value_at(i + 1, j, k + dz, grid_shape, cells_shape, status,
+                                                               finest_offset, band_slot, values)
+                    corner_values[at + wp.int64(2)] = value_at(i + 1, j + 1, k + dz, grid_shape, cells_shape,
+                                                               status, finest_offset, band_slot, values)
+                    corner_values[at + wp.int64(3)] = value_at(i, j + 1, k + dz, grid_shape, cells_shape, status,
+                                                               finest_offset, band_slot, values)
+                out += 1
+
+
+@wp.kernel
+def to_world(g2w: wp.mat44, points: wp.array(dtype=wp.vec3)):
+    """Grid coordinates of voxel centres (voxel i at i) to world coordinates, in place."""
+    t = wp.tid()
+    p = points[t] + wp.vec3(0.5, 0.5, 0.5)
+    points[t] = wp.vec3(g2w[0, 0] * p[0] + g2w[0, 1] * p[1] + g2w[0, 2] * p[2] + g2w[0, 3],
+                        g2w[1, 0] * p[0] + g2w[1, 1] * p[1] + g2w[1, 2] * p[2] + g2w[1, 3],
+                        g2w[2, 0] * p[0] + g2w[2, 1] * p[1] + g2w[2, 2] * p[2] + g2w[2, 3])

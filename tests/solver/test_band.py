@@ -1,0 +1,47 @@
+"""The hull's band surface (no dense grid) against marching cubes of the dense hull."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from volrecon import band, hull, mesh, metrics
+from volrecon.device import resolve_device
+from volrecon.grid import make_grid
+from volrecon.synthetic import make_scene
+from volrecon.timing import StageClock
+
+from ..conftest import HOST
+
+
+@pytest.mark.parametrize("scene,resolution", [("cup", 48), ("torus", 61)])
+def test_band_surface_is_the_dense_hulls(device, scene, resolution):
+    views = make_scene(scene, views=12, size=(320, 240), device=HOST)
+    grid = make_grid(views.box_to_world, resolution)  # 61: cells that run past the grid's end
+    dev = resolve_device(device)
+    dense = hull.visual_hull(views, grid, dev, StageClock(dev))
+    want_v, want_f = mesh.extract_surface(dense.field, grid)
+    got_v, got_f, stats = band.hull_surface(views, grid, dev)
+    assert stats["finest_cells_mixed"] == dense.stats["finest_cells_mixed"]
+    # Every vertex of ours is one of scikit-image's (Lewiner's method adds a few inside cubes).
+    offset, _ = cKDTree(want_v).query(got_v)
+    assert offset.max() < 1e-3 * grid.voxel_size
+    assert len(want_v) - 20 <= len(got_v) <= len(want_v)
+    assert mesh.signed_volume(got_v, got_f) == pytest.approx(mesh.signed_volume(want_v, want_f), rel=1e-3)
+    # Closed: every edge is shared by exactly two faces.
+    edges = np.sort(np.concatenate([got_f[:, [0, 1]], got_f[:, [1, 2]], got_f[:, [2, 0]]]), axis=1)
+    _, uses = np.unique(edges, axis=0, return_counts=True)
+    assert np.all(uses == 2)
+    enclosed = metrics.occupancy_from_mesh(got_v.astype(np.float64), got_f, grid)
+    assert metrics.occupancy_iou(enclosed, metrics.occupancy_from_mesh(want_v.astype(np.float64), want_f, grid)) > 0.999
+
+
+def test_band_of_a_hull_touching_the_box_closes(device):
+    # A box cut through the sphere: the hull fills cells up to the grid's side.
+    views = make_scene("sphere", views=12, size=(320, 240), device=HOST).with_box(((-0.6, -0.6, -0.3), (0.6, 0.6, 0.3)))
+    grid = make_grid(views.box_to_world, 40)
+    dev = resolve_device(device)
+    dense = hull.visual_hull(views, grid, dev, StageClock(dev))
+    want_v, want_f = mesh.extract_surface(dense.field, grid)
+    got_v, got_f, _ = band.hull_surface(views, grid, dev)
+    assert len(got_f) == len(want_f)
+    assert mesh.signed_volume(got_v, got_f) == pytest.approx(mesh.signed_volume(want_v, want_f), rel=1e-3)
