@@ -33,6 +33,10 @@ def _bench(args) -> int:
                                      levels=[int(x) for x in args.levels.split(",")], views=args.views, size=size,
                                      device=devices[0] if devices[0] not in ("all", "auto") else "cuda:0",
                                      repeats=args.repeats)
+    elif args.method == "whole":
+        records = suites.run_whole(devices=devices, resolutions=resolutions, views=args.views, size=size,
+                                   scene=args.scene or "sphere", methods=args.methods.split(","),
+                                   repeats=args.repeats, baselines=not args.no_baselines)
     elif args.method == "memory":
         from . import memory
 
@@ -59,7 +63,7 @@ def _bench(args) -> int:
                                       scene=args.scene or "relief", camera_counts=counts,
                                       maxflow_resolution=args.maxflow_resolution, filling=args.filling)
     else:
-        raise SystemExit(f"bench --method must be visual_hull, convex, fig10, space_carving or graph_cut, "
+        raise SystemExit(f"bench --method must be visual_hull, convex, fig10, space_carving, graph_cut, memory or whole, "
                          f"got {args.method!r}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -77,7 +81,8 @@ def main(argv=None) -> int:
     b.add_argument("--size", default="1024x768")
     b.add_argument("--scene", default=None, help="synthetic scene (default: sphere; cup for convex and space_carving)")
     b.add_argument("--method", default="visual_hull",
-                   help="visual_hull, convex, fig10 (epsilon_p vs p), space_carving, graph_cut or memory (estimate vs peak)")
+                   help="visual_hull, convex, fig10 (epsilon_p vs p), space_carving, graph_cut, memory (estimate vs peak) "
+                        "or whole (the whole reconstruct of --methods)")
     b.add_argument("--camera-counts", default=None, help="graph_cut: view counts to compare, e.g. 5,10,20 (Fig. 15)")
     b.add_argument("--maxflow-resolution", type=int, default=None,
                    help="graph_cut: also cut one relief graph at this layout resolution with each engine")
@@ -88,6 +93,8 @@ def main(argv=None) -> int:
     b.add_argument("--threshold", type=float, default=None, help="space_carving: the colour threshold")
     b.add_argument("--fit", action="store_true",
                    help="memory: run the fitting cases and print the memory model's coefficients")
+    b.add_argument("--methods", default="visual_hull",
+                   help="--method whole: the methods to run end to end, e.g. visual_hull,convex,space_carving,graph_cut")
     b.add_argument("--peer", default=None,
                    help="torchhull: the hull with its mesh beside torchhull's on the same GPU (scenes from --scene, "
                         "default cup,sphere; octree levels from --levels)")

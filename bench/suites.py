@@ -474,3 +474,44 @@ def run_graph_cut(devices=("auto",), resolutions=(64,), views: int = 12, size=(3
                   f"nodes): consistency {rec['seconds']['consistency']:.2f} s; build + cut: {line}", flush=True)
             records.append(rec)
     return records
+
+
+def run_whole(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024, 768), scene: str = "sphere",
+              methods=("visual_hull",), repeats: int = 3, baselines: bool = True) -> list[dict]:
+    """What a user waits for: the whole ``reconstruct`` (views to mesh, colours and report) of each
+    method, with the views' device copies dropped before each run so that uploads count, and on the
+    CPU Open3D's ``carve_silhouette`` on the same masks and grid in the same run. The report's
+    ``total`` leaves out the comparison with the scene's known shape (bench-only)."""
+    import volrecon as vr
+    from volrecon.synthetic import make_scene
+
+    records = []
+    for device in devices:
+        vs = make_scene(scene, views=views, size=size, device=device)
+        for res in resolutions:
+            grid = make_grid(vs.box_to_world, res)
+            for method in methods:
+                vs._cache.clear()
+                vr.reconstruct(vs, method=method, resolution=res, device=device)  # compiles or loads the kernels
+                runs = []
+                for _ in range(repeats if method == "visual_hull" else 1):
+                    vs._cache.clear()
+                    runs.append(vr.reconstruct(vs, method=method, resolution=res, device=device).report)
+                best = min(runs, key=lambda r: r["seconds"]["total"])
+                dev = resolve_device(device)
+                rec = _record(method, dev, grid, vs, best["seconds"], scene=scene, metrics=best["metrics"],
+                              totals=[r["seconds"]["total"] for r in runs])
+                rec["peak_memory_bytes"] = best["peak_memory_bytes"]
+                if baselines and method == "visual_hull" and not dev.is_cuda:
+                    o3d = open3d_carve_seconds(vs, grid, repeats=repeats)
+                    rec["baseline"] = ({"open3d_carve_silhouette_seconds": o3d, "open3d_ratio": o3d / best["seconds"]["total"]}
+                                       if o3d is not None else {"open3d": "not installed"})
+                records.append(rec)
+                line = f"{rec['device']:<24} {method:<14} {res:>4}^3 {len(vs)} views {size[0]}x{size[1]}: total " \
+                       f"{best['seconds']['total']:.3f} s (" + ", ".join(
+                           f"{k} {v:.3f}" for k, v in best["seconds"].items() if k != "total") + ")"
+                if rec.get("baseline", {}).get("open3d_ratio"):
+                    line += f" | Open3D {rec['baseline']['open3d_carve_silhouette_seconds']:.3f} s " \
+                            f"({rec['baseline']['open3d_ratio']:.2f}x)"
+                print(line, flush=True)
+    return records

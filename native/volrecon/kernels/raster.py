@@ -61,9 +61,25 @@ def rasterize_depth(
     tol = -1.0e-6 * wp.abs(area)
     sign = wp.sign(area)
     base = cam.pixel_offset
+    # Each edge's value is affine along a row: where it crosses tol bounds the row's span, so only
+    # the pixels between the bounds (a hair wider for rounding) are tested. Edges nearly along the
+    # row would divide rounding into whole pixels: they bound nothing, and their test alone decides.
+    # Coordinates from the box's corner keep the values small, so float32 rounding stays far
+    # below the slack.
+    ox = float(x0) + 0.5
+    oy = float(y0) + 0.5
+    lo0, step0, bounds0 = edge_span(us[1] - ox, ys[1] - oy, us[2] - ox, ys[2] - oy, sign, tol)
+    lo1, step1, bounds1 = edge_span(us[2] - ox, ys[2] - oy, us[0] - ox, ys[0] - oy, sign, tol)
+    lo2, step2, bounds2 = edge_span(us[0] - ox, ys[0] - oy, us[1] - ox, ys[1] - oy, sign, tol)
     for py in range(y0, y1 + 1):
         cy = float(py) + 0.5
-        for px in range(x0, x1 + 1):
+        row = float(py - y0)
+        first = x0
+        last = x1
+        first, last = clip_span(first, last, x0, lo0 + step0 * row, bounds0)
+        first, last = clip_span(first, last, x0, lo1 + step1 * row, bounds1)
+        first, last = clip_span(first, last, x0, lo2 + step2 * row, bounds2)
+        for px in range(first, last + 1):
             cx = float(px) + 0.5
             w0 = edge(us[1], ys[1], us[2], ys[2], cx, cy) * sign
             w1 = edge(us[2], ys[2], us[0], ys[0], cx, cy) * sign
@@ -71,6 +87,36 @@ def rasterize_depth(
             if w0 >= tol and w1 >= tol and w2 >= tol:
                 inv = (w0 / zs[0] + w1 / zs[1] + w2 / zs[2]) / wp.abs(area)
                 wp.atomic_min(depth, base + wp.int64(py * width + px), 1.0 / inv)
+
+
+# Edges whose value changes less than this per pixel along a row bound no span (see above).
+SPAN_SLOPE = wp.constant(0.05)
+SPAN_SLACK = wp.constant(1.0e-3)
+
+
+@wp.func
+def edge_span(ax: float, ay: float, bx: float, by: float, sign: float, tol: float):
+    """For the edge a -> b (coordinates from the first pixel centre of the box), the pixel offset
+    along row 0 where its value reaches ``tol``, that offset's change per row, and which side it
+    bounds: 1 from below, -1 from above, 0 none."""
+    along = -(by - ay) * sign  # d value / d x
+    across = (bx - ax) * sign  # d value / d y
+    at_origin = edge(ax, ay, bx, by, 0.0, 0.0) * sign
+    if wp.abs(along) < SPAN_SLOPE:
+        return 0.0, 0.0, 0
+    side = int(1)
+    if along < 0.0:
+        side = -1
+    return (tol - at_origin) / along, -across / along, side
+
+
+@wp.func
+def clip_span(first: int, last: int, x0: int, crossing: float, bounds: int):
+    if bounds > 0:
+        first = wp.max(first, x0 + int(wp.ceil(wp.clamp(crossing - SPAN_SLACK, -1.0, 1.0e6))))
+    elif bounds < 0:
+        last = wp.min(last, x0 + int(wp.floor(wp.clamp(crossing + SPAN_SLACK, -1.0e6, 1.0e6))))
+    return first, last
 
 
 @wp.kernel

@@ -9,7 +9,7 @@ from ...metrics import reprojection_colour_error
 from ...photo import photo_consistency
 from .. import memory_model
 from ..base import Method, MethodResult, RunContext, RunPlan, StageMemory, SurfaceVoxels
-from .carving import CarvingOptions, carve, colours_at, seen_through_classes
+from .carving import CarvingOptions, carve, colour_lookup, seen_through_classes
 
 
 class SpaceCarving(Method):
@@ -52,8 +52,7 @@ class SpaceCarving(Method):
         means = voxels.colours()
         surface = SurfaceVoxels(indices=indices, colors=means[indices[:, 0], indices[:, 1], indices[:, 2]])
 
-        def colour_at(points):
-            return colours_at(points, grid, voxels)
+        colour_at = colour_lookup(grid, voxels)
 
         def measure(vertices, faces, depths):
             return reprojection_colour_error(ctx.views, depths, colour_at, step=0.5 * grid.voxel_size)

@@ -366,11 +366,21 @@ def _occupied_range(occupancy) -> tuple[list[int], list[int]]:
 def colours_at(points: np.ndarray, grid: Grid, voxels: CarvedVoxels, min_cameras: int = 1) -> np.ndarray:
     """Colour at world points: the trilinear mean of the colours of the kept, seen voxels among
     the eight around each point (grey where none of them was seen)."""
+    return colour_lookup(grid, voxels, min_cameras)(points)
+
+
+def colour_lookup(grid: Grid, voxels: CarvedVoxels, min_cameras: int = 1):
+    """:func:`colours_at` as a function of the points alone, the voxels' mean colours taken once
+    (a colour error drawn into every view asks it once per view: at 368^3 the means are 0.6 GB)."""
+    seen = voxels.occupancy & (voxels.colour_n >= min_cameras)
+    means = voxels.colours()
+    return lambda points: _trilinear_seen(points, grid, seen, means)
+
+
+def _trilinear_seen(points: np.ndarray, grid: Grid, seen: np.ndarray, means: np.ndarray) -> np.ndarray:
     g = grid.to_grid(np.asarray(points, np.float64)) - 0.5
     base = np.floor(g).astype(np.int64)
     frac = g - base
-    seen = voxels.occupancy & (voxels.colour_n >= min_cameras)
-    means = voxels.colours()
     total = np.zeros((len(g), 3))
     weight = np.zeros(len(g))
     shape = np.array(grid.shape)
