@@ -270,9 +270,9 @@ def _bk(graph: GridGraph) -> MinCut:
 # ---------------------------------------------------------------- push-relabel
 
 
-def _quantised(a: np.ndarray, scale: float) -> np.ndarray:
-    q = np.where(np.isfinite(a), np.rint(np.where(np.isfinite(a), a, 0.0) * scale), QUANT_INFINITE)
-    return q.astype(np.int64)
+def _flat_float64(a: np.ndarray, device: str):
+    """A capacity array as one flat float64 device array (no host copy when it is one already)."""
+    return warp().array(np.ascontiguousarray(a, dtype=np.float64).ravel(), dtype=warp().float64, device=device)
 
 
 def _push_relabel(graph: GridGraph, device: Device, check_cancel=None) -> MinCut:
@@ -287,34 +287,38 @@ def _push_relabel(graph: GridGraph, device: Device, check_cancel=None) -> MinCut
     # A power of two, so integer capacities stay exact.
     scale = 2.0 ** np.floor(np.log2(min(QUANT_LARGEST / largest, QUANT_TOTAL / total))) if largest > 0 else 1.0
 
-    src, snk = _quantised(graph.source, scale).ravel(), _quantised(graph.sink, scale).ravel()
-    # A node tied to both terminals sends what it can straight through.
-    through = np.minimum(src, snk)
+    # The capacities go to the device as they are and become integers there: on the host the
+    # same takes several passes over every array (7.2 s of a 12.2 s cut on the relief at 256).
     n = graph.num_nodes
     v = int(np.prod(graph.grid_shape))
     e_count = len(graph.edges)
-    forward = np.zeros((max(e_count, 1), v), np.int64)
-    backward = np.zeros((max(e_count, 1), v), np.int64)
+    dims = wp.vec3i(*[int(s) for s in graph.grid_shape])
+    scale_d, infinite = wp.float64(scale), wp.int64(QUANT_INFINITE)
+    forward = wp.zeros((max(e_count, 1), v), dtype=wp.int64, device=dev)
+    backward = wp.zeros((max(e_count, 1), v), dtype=wp.int64, device=dev)
     for i, e in enumerate(graph.edges):
-        inside = np.zeros(graph.grid_shape, bool)
-        inside[_overlap(e.offset, graph.grid_shape)[0]] = True
-        forward[i] = np.where(inside, _quantised(e.capacity, scale), 0).ravel()
-        backward[i] = np.where(inside, _quantised(e.reverse, scale), 0).ravel()
+        wp.launch(k.quantise_edge_set, dim=v, device=dev,
+                  inputs=[i, _flat_float64(e.capacity, dev), _flat_float64(e.reverse, dev), wp.vec3i(*e.offset), dims,
+                          scale_d, infinite, forward, backward])
+    excess = wp.empty(n, dtype=wp.int64, device=dev)
+    to_sink = wp.empty(n, dtype=wp.int64, device=dev)
+    sink_flow = wp.zeros(1, dtype=wp.int64, device=dev)  # starts as what the nodes send straight through
+    wp.launch(k.quantise_terminals, dim=n, device=dev,
+              inputs=[_flat_float64(graph.source, dev), _flat_float64(graph.sink, dev), scale_d, infinite, excess,
+                      to_sink, sink_flow])
 
     g = k.FlowGraph()
-    g.dims = wp.vec3i(*[int(s) for s in graph.grid_shape])
+    g.dims = dims
     g.num_voxels = v
     g.num_edge_sets = e_count
     g.tail = wp.array([e.tail for e in graph.edges] or [0], dtype=wp.int32, device=dev)
     g.head = wp.array([e.head for e in graph.edges] or [0], dtype=wp.int32, device=dev)
     g.offset = wp.array([wp.vec3i(*e.offset) for e in graph.edges] or [wp.vec3i(0, 0, 0)], dtype=wp.vec3i, device=dev)
-    g.forward = wp.array(forward, dtype=wp.int64, device=dev)
-    g.backward = wp.array(backward, dtype=wp.int64, device=dev)
-    g.to_sink = wp.array(snk - through, dtype=wp.int64, device=dev)
-    excess = wp.array(src - through, dtype=wp.int64, device=dev)
+    g.forward = forward
+    g.backward = backward
+    g.to_sink = to_sink
     height = wp.zeros(n, dtype=wp.int32, device=dev)
     spare = wp.zeros(n, dtype=wp.int32, device=dev)
-    sink_flow = wp.array([int(through.sum())], dtype=wp.int64, device=dev)
     flag = wp.zeros(1, dtype=wp.int32, device=dev)
     t1 = time.perf_counter()
 

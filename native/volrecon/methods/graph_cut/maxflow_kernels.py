@@ -74,6 +74,45 @@ def lowest_residual_neighbour(g: FlowGraph, n: int, height: wp.array(dtype=wp.in
     return lowest
 
 
+# ---------------------------------------------------------------- capacities
+
+
+@wp.func
+def quantised(c: wp.float64, scale: wp.float64, infinite: wp.int64) -> wp.int64:
+    if wp.isinf(c):
+        return infinite
+    return wp.int64(wp.rint(c * scale))
+
+
+@wp.kernel
+def quantise_edge_set(e: int, capacity: wp.array(dtype=wp.float64), reverse: wp.array(dtype=wp.float64),
+                      offset: wp.vec3i, dims: wp.vec3i, scale: wp.float64, infinite: wp.int64,
+                      forward: wp.array2d(dtype=wp.int64), backward: wp.array2d(dtype=wp.int64)):
+    """Edge set e's capacities as the engine's integers, on the device: zero where the head voxel
+    falls outside the grid (such pairs are no edges)."""
+    v = wp.tid()
+    if shifted_voxel(v, offset, dims) < 0:
+        forward[e, v] = wp.int64(0)
+        backward[e, v] = wp.int64(0)
+        return
+    forward[e, v] = quantised(capacity[v], scale, infinite)
+    backward[e, v] = quantised(reverse[v], scale, infinite)
+
+
+@wp.kernel
+def quantise_terminals(source: wp.array(dtype=wp.float64), sink: wp.array(dtype=wp.float64), scale: wp.float64,
+                       infinite: wp.int64, excess: wp.array(dtype=wp.int64), to_sink: wp.array(dtype=wp.int64),
+                       through: wp.array(dtype=wp.int64)):
+    """The terminal capacities as integers; a node tied to both sends what it can straight through."""
+    n = wp.tid()
+    s = quantised(source[n], scale, infinite)
+    t = quantised(sink[n], scale, infinite)
+    both = wp.min(s, t)
+    excess[n] = s - both
+    to_sink[n] = t - both
+    wp.atomic_add(through, 0, both)
+
+
 # ---------------------------------------------------------------- push and relabel
 
 
