@@ -143,8 +143,8 @@ def min_cut(graph: GridGraph, *, engine: str = "auto", device: str | Device = "a
     device : str or Device
         Where push-relabel runs ("auto", "cpu", "cuda:0").
     check_cancel : callable, optional
-        Called between push-relabel's global relabels; it raises to stop the run (BK runs
-        uninterrupted in C++).
+        Called between push-relabel's global relabels, and while BK cuts a large graph in a
+        process of its own (which the raise then ends); it raises to stop the run.
 
     Returns
     -------
@@ -161,7 +161,12 @@ def min_cut(graph: GridGraph, *, engine: str = "auto", device: str | Device = "a
     dev = device if isinstance(device, Device) else resolve_device(device)
     if engine == "auto":
         engine = "push_relabel" if dev.is_cuda else "bk"
-    cut = _bk(graph) if engine == "bk" else _push_relabel(graph, dev, check_cancel)
+    if engine == "bk":
+        from .bk_process import cut_in_process
+
+        cut = cut_in_process(graph, check_cancel)
+    else:
+        cut = _push_relabel(graph, dev, check_cancel)
     # Any finite cut costs at most the sum of the finite capacities; an infinite one, as either
     # engine prices it, at least twice that.
     if not np.isfinite(cut.flow) or cut.flow > 1.5 * _finite_total(graph) + 1e-9:
