@@ -32,6 +32,19 @@ elif [ "${1:-bench}" = peer ]; then
   timeout "${COMPILE_SECONDS:-420}" python3 -c "import torchhull; print('torchhull ready')" 2>&1 | tail -3
   timeout "${PEER_SECONDS:-400}" python3 -m bench --peer torchhull --device cuda:0 --scene "${PEER_SCENES:-cup}" \
       --levels "${PEER_LEVELS:-8,9,10,11}" --repeats "${PEER_REPEATS:-5}" --json "$OUT/peer_torchhull.json" 2>&1 | quiet
+elif [ "${1:-bench}" = whole ]; then
+  # Issue 17: what the user waits for on the GPU, each method's whole reconstruct (report "total").
+  for spec in ${WHOLE_SPECS:-"visual_hull:cup:256,512,1024:36:1024x768" "graph_cut:relief:256:12:640x480" \
+               "space_carving:cup:368:16:640x480" "convex:cup:256:36:1024x768"}; do
+    IFS=: read -r method scene res views size <<< "$spec"
+    timeout "${WHOLE_SECONDS:-200}" python3 -m bench --method whole --device cuda:0 --methods "$method" --scene "$scene" \
+        --resolutions "$res" --views "$views" --size "$size" --repeats 3 --json "$OUT/whole_${method}.json" 2>&1 | quiet
+  done
+elif [ "${1:-bench}" = gputests ]; then
+  # Issue 17's kernels against their references on CUDA.
+  timeout "${TEST_SECONDS:-200}" python3 -m pytest tests/solver/test_band.py tests/solver/test_raster.py \
+      tests/solver/test_hull_kernels.py tests/solver/test_maxflow.py -q -p no:cacheprovider > "$OUT/tests_gpu.log" 2>&1
+  tail -5 "$OUT/tests_gpu.log"
 elif [ "${1:-bench}" = bench ]; then
   timeout "${BENCH_SECONDS:-150}" python3 -m bench --device cuda:0 \
       --resolutions "${BENCH_RES:-128,256,512}" --repeats 20 --json "$OUT/bench_gpu.json" 2>&1 | quiet | tee "$OUT/bench_gpu.log"

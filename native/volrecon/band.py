@@ -109,13 +109,35 @@ def band_surface(band: Band, grid: Grid, device: Device, *, keep_on_device: bool
     """The hull's surface from its band: (vertices (n, 3) float32 world, faces (m, 3) int32),
     closed and facing outward; device arrays with ``keep_on_device``."""
     wp = warp()
+    empty_field = wp.empty((0, 0, 0), dtype=wp.float32, device=device.name)
+    return _marching_cubes(grid, device, band.cells_shape, band.status, band.finest_offset, band.band_slot,
+                           band.values, empty_field, keep_on_device)
+
+
+def dense_surface(field, grid: Grid, device: Device, *, keep_on_device: bool = False):
+    """The zero level of a level set on the whole grid (a device array or numpy, negative inside),
+    outside past the grid's end: what :func:`volrecon.mesh.extract_surface` makes on the host, made
+    on ``device`` (Warp's marching cubes on the cubes whose corners differ in sign)."""
+    wp = warp()
+    dev = device.name
+    if not isinstance(field, wp.array):
+        field = wp.array(np.ascontiguousarray(field, dtype=np.float32), dtype=wp.float32, device=dev)
+    cells_shape = tuple(-(-n // CELL) for n in grid.shape)
+    none_u8 = wp.empty(0, dtype=wp.uint8, device=dev)
+    none_i32 = wp.empty(0, dtype=wp.int32, device=dev)
+    none_f32 = wp.empty(0, dtype=wp.float32, device=dev)
+    return _marching_cubes(grid, device, cells_shape, none_u8, 0, none_i32, none_f32, field, keep_on_device)
+
+
+def _marching_cubes(grid: Grid, device: Device, cells_shape, status, finest_offset: int, band_slot, values, dense,
+                    keep_on_device: bool):
+    wp = warp()
     import warp.geometry as wg
     from .kernels import band as k
 
     dev = device.name
     owners = tuple(-(-(n + 1) // CELL) for n in grid.shape)  # first corners -1 .. n - 1 on each axis
-    args = [wp.vec3i(*grid.shape), wp.vec3i(*band.cells_shape), band.status, band.finest_offset, band.band_slot,
-            band.values]
+    args = [wp.vec3i(*grid.shape), wp.vec3i(*cells_shape), status, int(finest_offset), band_slot, values, dense]
     counts = wp.empty(owners, dtype=wp.int32, device=dev)
     launch_slabs(k.count_cubes, owners, device, lambda o0: [o0] + args + [counts], cost_per_item=8)
     flat = counts.flatten()

@@ -144,15 +144,39 @@ def resolve_device(requested: str = "auto") -> Device:
 SLAB_MIN_WORK = 1 << 18
 
 
-def launch_slabs(kernel, shape, device: Device, inputs_for, *, cost_per_item: int = 1) -> None:
+def launch_slabs(kernel, shape, device: Device, inputs_for, *, cost_per_item: int = 1, check_cancel=None,
+                 batch_rows: int | None = None) -> None:
     """Launch ``kernel`` over ``shape`` split into slabs along its first axis, one per CPU core.
 
     Warp runs a CPU launch on one thread and releases the GIL while it runs, so slabs on a
     thread pool use every core; on a GPU it is one launch. ``inputs_for(i_begin)`` builds the
     argument list of the slab that starts at row ``i_begin``. ``cost_per_item``: how many units
     of work one item does (e.g. the views it loops over), so that small launches of heavy items
-    still spread over the cores.
+    still spread over the cores. With ``check_cancel``, the rows go in batches of ``batch_rows``
+    and it is called before each (it raises to stop).
     """
+    nx = shape[0]
+    if check_cancel is not None and batch_rows:
+        for b0 in range(0, nx, int(batch_rows)):
+            check_cancel()
+            _launch_rows(kernel, (min(int(batch_rows), nx - b0),) + tuple(shape[1:]), device,
+                         lambda i0, b0=b0: inputs_for(b0 + i0), cost_per_item)
+        return
+    _launch_rows(kernel, shape, device, inputs_for, cost_per_item)
+
+
+def launch_in_turn(kernel, n: int, device: Device, inputs_for, *, batch: int, check_cancel=None) -> None:
+    """Launch a 1-D ``kernel`` over ``n`` items in batches, one after another on one thread (its
+    atomics are only safe so on the CPU), calling ``check_cancel`` before each batch.
+    ``inputs_for(i_begin)`` builds the arguments of the batch that starts at item ``i_begin``."""
+    wp = warp()
+    for b0 in range(0, int(n), int(batch)):
+        if check_cancel is not None:
+            check_cancel()
+        wp.launch(kernel, dim=min(int(batch), int(n) - b0), device=device.name, inputs=inputs_for(b0))
+
+
+def _launch_rows(kernel, shape, device: Device, inputs_for, cost_per_item: int) -> None:
     wp = warp()
     nx = shape[0]
     # A thread pool costs more than it saves on little work.

@@ -455,8 +455,10 @@ def _cell_levels(shape, device: Device):
     return _LEVEL_TABLES[key]
 
 
-def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = False, times: KernelTimes | None = None):
-    """Run the classification passes and the final level-set pass; returns device arrays."""
+def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = False, times: KernelTimes | None = None,
+          check_cancel=None):
+    """Run the classification passes and the final level-set pass; returns device arrays.
+    ``check_cancel`` is called between passes and between batches of the last (it raises to stop)."""
     wp = warp()
     from .kernels import hull as k
 
@@ -470,17 +472,29 @@ def carve(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, brute_force: bool = Fals
         launch_slabs(k.brute_force_field, shape, dv.device,
                      lambda i0: [i0, g2w, float(grid.voxel_size)] + view_args + [no_views, field])
         return field, None, None
-    status, level_offset, level_shape, edge_views = classify(dv, pyr, grid, times=times)
+    status, level_offset, level_shape, edge_views = classify(dv, pyr, grid, times=times, check_cancel=check_cancel)
     sizes, _, _, (cell_size, level_offset_d, level_shape_d) = _cell_levels(shape, dv.device)
     occupancy = wp.empty(shape, dtype=wp.uint8, device=dev)
     with (times or _untimed)("finalize"):
         launch_slabs(k.finalize_field, shape, dv.device,
                      lambda i0: [i0, len(sizes), cell_size, level_offset_d, level_shape_d, status, g2w,
-                                 float(grid.voxel_size)] + view_args + [edge_views, field, occupancy])
+                                 float(grid.voxel_size)] + view_args + [edge_views, field, occupancy],
+                     check_cancel=check_cancel, batch_rows=_rows_per_batch(shape, dv.device))
     return field, occupancy, (status, level_offset, level_shape, edge_views)
 
 
-def classify(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, times: KernelTimes | None = None):
+# Voxels the last pass computes between two looks at the cancel button (about 0.1 s on two CPU
+# cores at 36 views; a GPU does a 512^3 grid in milliseconds).
+CANCEL_BATCH_VOXELS_CPU = 1 << 22
+
+
+def _rows_per_batch(shape, device: Device) -> int | None:
+    if device.is_cuda:
+        return None
+    return max(1, CANCEL_BATCH_VOXELS_CPU // max(int(shape[1]) * int(shape[2]), 1))
+
+
+def classify(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, times: KernelTimes | None = None, check_cancel=None):
     """The classification passes, coarse to fine: every cell's status at every level (device),
     the levels' offsets and shapes (host), and per finest cell the views that may still matter
     there (device bit sets)."""
@@ -497,6 +511,8 @@ def classify(dv: DeviceViews, pyr: Pyramid, grid: Grid, *, times: KernelTimes | 
     edge_views = wp.empty((int(level_shape[-1].prod()), words), dtype=wp.uint32, device=dev)
     step = times or _untimed
     for level in range(len(sizes)):
+        if check_cancel is not None:
+            check_cancel()
         finest = int(level == len(sizes) - 1)
         with step(f"classify_{sizes[level]}"):
             launch_slabs(k.classify_cells, tuple(int(x) for x in level_shape[level]), dv.device,
@@ -522,7 +538,7 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
         pyr = build_pyramid(views, dv, levels)
     def carve_and_download(pyr):
         with clock.stage("carve"):
-            field_d, occ_d, passes = carve(dv, pyr, grid)
+            field_d, occ_d, passes = carve(dv, pyr, grid, check_cancel=clock.check_cancel)
         with clock.stage("download"):
             return field_d.numpy(), occ_d.numpy().view(bool), passes
 

@@ -50,13 +50,19 @@ def surface_voxels(occupancy: np.ndarray) -> np.ndarray:
     return np.argwhere(occ & _touches(~occ, outside=True))
 
 
-def extract_surface(field: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+def extract_surface(field: np.ndarray, grid: Grid, *, device: Device | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Zero level of ``field`` as a closed, outward-facing triangle mesh in world coordinates.
 
-    The field is padded with an outside value so that shapes touching the box still close.
+    The field is padded with an outside value so that shapes touching the box still close. On a
+    CUDA ``device`` Warp's marching cubes makes it there (the same vertices; scikit-image's
+    Lewiner variant adds a few inside ambiguous cubes); else scikit-image on the host.
     """
     if not np.any(field < 0):
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
+    if device is not None and device.is_cuda:
+        from .band import dense_surface
+
+        return dense_surface(field, grid, device)
     from skimage.measure import marching_cubes
 
     padded = np.pad(field.astype(np.float32), 1, constant_values=1.0)

@@ -21,7 +21,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from .device import Device, launch_slabs, warp, warp_mat44
+from .device import Device, launch_in_turn, launch_slabs, warp, warp_mat44
 from .errors import InputError
 from .grid import Grid
 from .hull import pixels_per_voxel
@@ -35,6 +35,12 @@ LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 
 MAX_NEIGHBOURS = 6  # as kernels.photo.MAX_NEIGHBOURS
 PATCH_PLANES = ("fronto", "hull", "best")
+
+
+# Rays voted between two looks at the cancel button: on the CPU (two cores) about 0.1 s of work
+# with 7x7 patches and four neighbours; on a GPU a few milliseconds.
+VOTE_BATCH_CPU = 2048
+VOTE_BATCH_GPU = 1 << 18
 
 
 @dataclass(frozen=True)
@@ -283,7 +289,8 @@ def ray_segments(plan: RayPlan, grid: Grid, occ_d, cams, rays, device: Device):
 
 
 def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, device: Device,
-                      near_depth: np.ndarray, *, options: PhotoOptions = PhotoOptions()) -> PhotoMap:
+                      near_depth: np.ndarray, *, options: PhotoOptions = PhotoOptions(),
+                      check_cancel=None) -> PhotoMap:
     """The photo-consistency map of ``views`` on ``grid``, inside ``hull_occupancy``.
 
     Parameters
@@ -293,6 +300,9 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     near_depth : (V,) array
         Nearest depth of the grid per view (sets the default ray stride).
     options : PhotoOptions
+    check_cancel : callable, optional
+        Called between batches of rays (a tenth of a second or so of work each); it raises to
+        stop the run.
 
     Returns
     -------
@@ -329,7 +339,8 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
 
         def vote(slants, into):
             slants_d = wp.array(slants.astype(np.float32), dtype=wp.vec2, device=dev)
-            launch_slabs(k.vote_rays, (num_rays,), device, lambda r0: args + [r0] + tail + [slants_d] + into)
+            launch_slabs(k.vote_rays, (num_rays,), device, lambda r0: args + [r0] + tail + [slants_d] + into,
+                         check_cancel=check_cancel, batch_rows=VOTE_BATCH_GPU if device.is_cuda else VOTE_BATCH_CPU)
 
         planes = {"fronto": (None,), "hull": (entry,), "best": (None, entry)}[options.patch_plane]
         vote(patch_slants(plan, grid, occ, planes[0], options), outs)
@@ -338,13 +349,15 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
             other = [wp.zeros_like(a) for a in outs]
             vote(patch_slants(plan, grid, occ, planes[1], options), other)
             wp.launch(k.keep_better_vote, dim=num_rays, device=dev, inputs=other + outs)
-        # One launch: atomics on CPU are only safe on one thread.
-        wp.launch(k.scatter_votes, dim=num_rays, device=dev, inputs=[outs[2], outs[3], wp.vec3i(*grid.shape), votes])
+        # Launches one after another: atomics on CPU are only safe on one thread.
+        launch_in_turn(k.scatter_votes, num_rays, device, lambda r0: [r0, outs[2], outs[3], wp.vec3i(*grid.shape), votes],
+                       batch=VOTE_BATCH_GPU if device.is_cuda else 8 * VOTE_BATCH_CPU, check_cancel=check_cancel)
     free = wp.zeros(grid.num_voxels, dtype=wp.int64, device=dev)
     if num_rays:
-        wp.launch(k.march_free_space, dim=num_rays, device=dev,
-                  inputs=[cams, rays, args[2], args[3], outs[0], occ_d, w2g, dims, float(grid.voxel_size),
-                          float(options.free_margin_voxels), free])
+        launch_in_turn(k.march_free_space, num_rays, device,
+                       lambda r0: [r0, cams, rays, args[2], args[3], outs[0], occ_d, w2g, dims, float(grid.voxel_size),
+                                   float(options.free_margin_voxels), free],
+                       batch=VOTE_BATCH_GPU if device.is_cuda else 8 * VOTE_BATCH_CPU, check_cancel=check_cancel)
     votes_h, free_h = (_fixed_grid(a, grid, device) for a in (votes, free))
     rho = rho_from_votes(votes_h, mu=options.photo_mu, spread_voxels=options.spread_voxels)
     best_depth, best_score = outs[0].numpy(), outs[1].numpy()

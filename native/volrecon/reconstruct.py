@@ -237,10 +237,10 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
         if result.surface is not None:  # an open surface, as the height-field passes make
             vertices, faces = result.surface
         else:
-            vertices, faces = mesh.extract_surface(field, grid)
+            vertices, faces = mesh.extract_surface(field, grid, device=dev)
             if len(faces):
                 occupancy, field, vertices, faces, depths, piece_report = _drop_stray_pieces(
-                    views, grid, dev, occupancy, field, vertices, faces, keep=keep_pieces)
+                    views, grid, dev, occupancy, field, vertices, faces, keep=keep_pieces, clock=clock)
     if len(faces) == 0:
         if not hull_occupied or m.name == "visual_hull":
             raise EmptyResult(f"the visual hull is empty: no voxel lies inside every view's silhouette; "
@@ -251,6 +251,7 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
         if depths is None:
             depths = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True)
         depths, depth_flat = depths
+        clock.check_cancel()
         vcolors = None
         if colors and result.colour_at is not None:
             vcolors = result.colour_at(vertices)
@@ -311,12 +312,15 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
                   voxel_colors=voxel_colors)
 
 
-def _drop_stray_pieces(views, grid, dev, occupancy, field, vertices, faces, *, keep: bool):
+def _drop_stray_pieces(views, grid, dev, occupancy, field, vertices, faces, *, keep: bool, clock):
     """The result without the pieces fewer than half the views see and the specks (unless
     ``keep``), its mesh again when one was dropped, the depth buffers of the mesh kept, and the
-    pieces' report."""
+    pieces' report. A cancel is looked for between the steps (each a fraction of the stage)."""
+    clock.check_cancel()
     depths = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True, closed=True)
+    clock.check_cancel()
     found = pieces.find_pieces(occupancy, grid, views, depths[0], tolerance=1.5 * grid.voxel_size)
+    clock.check_cancel()
     stray = pieces.pieces_to_drop(found, len(views))
     report = {"count": found.count, "seen_by_fewer_than_half": int(len(pieces.stray_pieces(found, len(views)))),
               "specks": int(len(pieces.speck_pieces(found))),
@@ -326,7 +330,7 @@ def _drop_stray_pieces(views, grid, dev, occupancy, field, vertices, faces, *, k
     gone = np.isin(found.labels, stray)
     occupancy = occupancy & ~gone
     field = np.where(gone, np.maximum(field, np.float32(0.5)), field).astype(np.float32)
-    vertices, faces = mesh.extract_surface(field, grid)
+    vertices, faces = mesh.extract_surface(field, grid, device=dev)
     report.update(dropped=int(len(stray)), dropped_voxels=int(gone.sum()))
     return occupancy, field, vertices, faces, mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True,
                                                                  closed=True), report

@@ -2,6 +2,7 @@
 how long the main thread stalls, cancelling at every stage, undo, and the mask preview."""
 
 import json
+import threading
 import time
 
 import bpy
@@ -31,19 +32,28 @@ def _photo_scene(tmp_path, *, cameras=12, size=(160, 120)):
 
 
 class _WatchedJob(SolveJob):
-    """A job that notes every stage the solver reports, and presses Esc when ``cancel_at`` begins."""
+    """A job that notes every stage the solver reports, and presses Esc when ``cancel_at`` begins,
+    or ``cancel_after`` seconds into it."""
 
-    def __init__(self, scene, options, cancel_at=None):
+    def __init__(self, scene, options, cancel_at=None, cancel_after=0.0):
         super().__init__(scene, options)
-        self.seen, self.cancel_at, self.cancelled_at = [], cancel_at, None
+        self.seen, self.cancel_at, self.cancel_after, self.cancelled_at = [], cancel_at, cancel_after, None
+        self._timer = None
 
     def _progress(self, fraction, stage):
         super()._progress(fraction, stage)
         if not self.seen or self.seen[-1] != stage:
             self.seen.append(stage)
-        if stage == self.cancel_at and self.cancelled_at is None:
-            self.cancelled_at = time.perf_counter()
-            self.cancel()
+        if stage == self.cancel_at and self.cancelled_at is None and self._timer is None:
+            if self.cancel_after > 0:
+                self._timer = threading.Timer(self.cancel_after, self._press_esc)
+                self._timer.start()
+            else:
+                self._press_esc()
+
+    def _press_esc(self):
+        self.cancelled_at = time.perf_counter()
+        self.cancel()
 
 
 def _drive(job):
@@ -80,7 +90,7 @@ def test_main_thread_stays_responsive_at_128(tmp_path, empty_scene):
 
 
 @pytest.mark.parametrize("method", ["visual_hull", "convex", "space_carving", "graph_cut"])
-def test_cancel_at_every_stage_within_a_second(tmp_path, empty_scene, method):
+def test_cancel_at_every_stage(tmp_path, empty_scene, method):
     scene = _photo_scene(tmp_path, cameras=8, size=(96, 72))
     opts = scene_io.Options(method=method, source="FOLDER", folder=str(tmp_path), resolution=40,
                             box="Reconstruction Box", method_options={"projection": "iterative"} if method == "convex" else {})
@@ -100,7 +110,34 @@ def test_cancel_at_every_stage_within_a_second(tmp_path, empty_scene, method):
         latencies[stage] = time.perf_counter() - job.cancelled_at
         assert snapshot(scene) == before and not scene.volrecon.result
     print(f"{method}: cancel latency per stage (ms): " + ", ".join(f"{s} {1000 * t:.0f}" for s, t in latencies.items()))
-    assert max(latencies.values()) < 1.0, latencies
+    assert max(latencies.values()) < CANCEL_WITHIN, latencies
+
+
+CANCEL_WITHIN = 0.3  # seconds from Esc to the job's end, the scene as it was
+
+
+@pytest.mark.parametrize("method", ["visual_hull", "convex", "space_carving", "graph_cut"])
+def test_cancel_midway_through_long_stages(tmp_path, empty_scene, method):
+    # Big enough that the photo-consistency, the cut, the sweeps and the optimisation each take
+    # well over the allowance on the CPU: Esc lands halfway through each stage that does.
+    scene = _photo_scene(tmp_path, cameras=12, size=(320, 240))
+    opts = scene_io.Options(method=method, source="FOLDER", folder=str(tmp_path), resolution=96,
+                            box="Reconstruction Box", method_options={"projection": "iterative"} if method == "convex" else {})
+    job = _WatchedJob(scene, opts)
+    assert _drive(job)[0] == FINISHED
+    seconds = json.loads(scene.volrecon.result[scene_io.REPORT_KEY])["seconds"]
+    bpy.data.objects.remove(scene.volrecon.result)
+    long_stages = {s: t for s, t in seconds.items() if s not in ("total", "ground_truth") and t > CANCEL_WITHIN}
+    before = snapshot(scene)
+    latencies = {}
+    for stage, took in long_stages.items():
+        job = _WatchedJob(scene, opts, cancel_at=stage, cancel_after=min(took / 2, 5.0))
+        assert _drive(job)[0] == CANCELLED, stage
+        latencies[stage] = time.perf_counter() - job.cancelled_at
+        assert snapshot(scene) == before and not scene.volrecon.result
+    print(f"{method} at 96^3: stages over {CANCEL_WITHIN} s: " + ", ".join(f"{s} {t:.2f} s" for s, t in long_stages.items())
+          + "; cancel latency halfway through each (ms): " + ", ".join(f"{s} {1000 * t:.0f}" for s, t in latencies.items()))
+    assert max(latencies.values(), default=0.0) < CANCEL_WITHIN, latencies
 
 
 def test_undo_after_a_run_gives_back_the_scene(empty_scene):

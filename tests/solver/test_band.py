@@ -45,3 +45,17 @@ def test_band_of_a_hull_touching_the_box_closes(device):
     got_v, got_f, _ = band.hull_surface(views, grid, dev)
     assert len(got_f) == len(want_f)
     assert mesh.signed_volume(got_v, got_f) == pytest.approx(mesh.signed_volume(want_v, want_f), rel=1e-3)
+
+
+def test_dense_surface_is_scikit_images(device):
+    # Marching cubes of a field on the whole grid, as a CUDA run meshes every method's result.
+    views = make_scene("torus", views=12, size=(320, 240), device=HOST)
+    grid = make_grid(views.box_to_world, 45)
+    dev = resolve_device(device)
+    field = hull.visual_hull(views, grid, dev, StageClock(dev)).field
+    want_v, want_f = mesh.extract_surface(field, grid)
+    got_v, got_f = band.dense_surface(field, grid, dev)
+    offset, _ = cKDTree(want_v).query(got_v)
+    assert offset.max() < 1e-3 * grid.voxel_size
+    assert len(want_v) - 20 <= len(got_v) <= len(want_v)
+    assert mesh.signed_volume(got_v, got_f) == pytest.approx(mesh.signed_volume(want_v, want_f), rel=1e-3)

@@ -98,10 +98,14 @@ def occupied_cells(status: wp.array(dtype=wp.uint8), finest_offset: int, band_sl
 
 @wp.func
 def value_at(i: int, j: int, k: int, grid_shape: wp.vec3i, cells_shape: wp.vec3i, status: wp.array(dtype=wp.uint8),
-             finest_offset: int, band_slot: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.float32)):
-    """The hull's level set at voxel (i, j, k): +-1 in decided cells, the band's value in the others."""
+             finest_offset: int, band_slot: wp.array(dtype=wp.int32), values: wp.array(dtype=wp.float32),
+             dense: wp.array3d(dtype=wp.float32)):
+    """The level set at voxel (i, j, k): from ``dense`` when it is given (a field on the whole grid);
+    else the hull's, +-1 in decided cells and the band's value in the others."""
     if i < 0 or j < 0 or k < 0 or i >= grid_shape[0] or j >= grid_shape[1] or k >= grid_shape[2]:
         return OUTSIDE_VALUE
+    if dense.shape[0] > 0:
+        return dense[i, j, k]
     cell = ((i / CELL) * cells_shape[1] + j / CELL) * cells_shape[2] + k / CELL
     st = status[finest_offset + cell]
     if st == wp.uint8(INSIDE):
@@ -114,9 +118,12 @@ def value_at(i: int, j: int, k: int, grid_shape: wp.vec3i, cells_shape: wp.vec3i
 
 @wp.func
 def cell_kind(cx: int, cy: int, cz: int, cells_shape: wp.vec3i, status: wp.array(dtype=wp.uint8), finest_offset: int):
-    """1 inside, 2 outside (and past the grid), 4 undecided: bits, so that a group's OR tells its mix."""
+    """1 inside, 2 outside (and past the grid), 4 undecided: bits, so that a group's OR tells its mix.
+    Without statuses (a dense field) every cell in the grid is undecided."""
     if cx < 0 or cy < 0 or cz < 0 or cx >= cells_shape[0] or cy >= cells_shape[1] or cz >= cells_shape[2]:
         return 2
+    if status.shape[0] == 0:
+        return 4
     st = status[finest_offset + (cx * cells_shape[1] + cy) * cells_shape[2] + cz]
     if st == wp.uint8(INSIDE):
         return 1
@@ -128,13 +135,13 @@ def cell_kind(cx: int, cy: int, cz: int, cells_shape: wp.vec3i, status: wp.array
 @wp.func
 def cube_crosses(i: int, j: int, k: int, grid_shape: wp.vec3i, cells_shape: wp.vec3i,
                  status: wp.array(dtype=wp.uint8), finest_offset: int, band_slot: wp.array(dtype=wp.int32),
-                 values: wp.array(dtype=wp.float32)):
+                 values: wp.array(dtype=wp.float32), dense: wp.array3d(dtype=wp.float32)):
     below = int(0)
     for dx in range(2):
         for dy in range(2):
             for dz in range(2):
                 if value_at(i + dx, j + dy, k + dz, grid_shape, cells_shape, status, finest_offset, band_slot,
-                            values) < 0.0:
+                            values, dense) < 0.0:
                     below += 1
     return below > 0 and below < 8
 
@@ -148,6 +155,7 @@ def count_cubes(
     finest_offset: int,
     band_slot: wp.array(dtype=wp.int32),
     values: wp.array(dtype=wp.float32),
+    dense: wp.array3d(dtype=wp.float32),
     counts: wp.array3d(dtype=wp.int32),
 ):
     """Per owner (a cell's worth of cubes whose first corner is voxel 4o - 1 to 4o + 2 on each
@@ -167,7 +175,7 @@ def count_cubes(
             j = oy * CELL - 1 + (q / 4) % 4
             k = oz * CELL - 1 + q % 4
             if i < grid_shape[0] and j < grid_shape[1] and k < grid_shape[2]:
-                if cube_crosses(i, j, k, grid_shape, cells_shape, status, finest_offset, band_slot, values):
+                if cube_crosses(i, j, k, grid_shape, cells_shape, status, finest_offset, band_slot, values, dense):
                     n += 1
     counts[ox, oy, oz] = n
 
@@ -180,6 +188,7 @@ def emit_cubes(
     finest_offset: int,
     band_slot: wp.array(dtype=wp.int32),
     values: wp.array(dtype=wp.float32),
+    dense: wp.array3d(dtype=wp.float32),
     counts: wp.array3d(dtype=wp.int32),
     starts: wp.array3d(dtype=wp.int32),
     cubes: wp.array(dtype=wp.vec3i),
@@ -195,20 +204,20 @@ def emit_cubes(
         j = oy * CELL - 1 + (q / 4) % 4
         k = oz * CELL - 1 + q % 4
         if i < grid_shape[0] and j < grid_shape[1] and k < grid_shape[2]:
-            if cube_crosses(i, j, k, grid_shape, cells_shape, status, finest_offset, band_slot, values):
+            if cube_crosses(i, j, k, grid_shape, cells_shape, status, finest_offset, band_slot, values, dense):
                 cubes[out] = wp.vec3i(i, j, k)
                 base = wp.int64(8) * wp.int64(out)
                 # Warp's corner order: (0,0,0) (1,0,0) (1,1,0) (0,1,0), then the same at z + 1.
                 for dz in range(2):
                     at = base + wp.int64(4 * dz)
                     corner_values[at] = value_at(i, j, k + dz, grid_shape, cells_shape, status, finest_offset,
-                                                 band_slot, values)
+                                                 band_slot, values, dense)
                     corner_values[at + wp.int64(1)] = value_at(i + 1, j, k + dz, grid_shape, cells_shape, status,
-                                                               finest_offset, band_slot, values)
+                                                               finest_offset, band_slot, values, dense)
                     corner_values[at + wp.int64(2)] = value_at(i + 1, j + 1, k + dz, grid_shape, cells_shape,
-                                                               status, finest_offset, band_slot, values)
+                                                               status, finest_offset, band_slot, values, dense)
                     corner_values[at + wp.int64(3)] = value_at(i, j + 1, k + dz, grid_shape, cells_shape, status,
-                                                               finest_offset, band_slot, values)
+                                                               finest_offset, band_slot, values, dense)
                 out += 1
 
 

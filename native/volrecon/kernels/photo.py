@@ -323,12 +323,12 @@ def keep_better_vote(
 
 
 @wp.kernel
-def scatter_votes(vote_point: wp.array(dtype=wp.vec3), vote_weight: wp.array(dtype=wp.float32), dims: wp.vec3i,
-                  votes: wp.array(dtype=wp.int64)):
+def scatter_votes(r_begin: int, vote_point: wp.array(dtype=wp.vec3), vote_weight: wp.array(dtype=wp.float32),
+                  dims: wp.vec3i, votes: wp.array(dtype=wp.int64)):
     """Each vote spread trilinearly over the 8 voxels whose centres surround its point: a ray's
     depth is continuous, and nearest-voxel votes alias into holes in the surface. The sums are
     fixed point (see to_fixed), so they do not depend on the order the threads add in."""
-    t = wp.tid()
+    t = wp.tid() + r_begin
     w = vote_weight[t]
     if w <= 0.0:
         return
@@ -353,6 +353,7 @@ def scatter_votes(vote_point: wp.array(dtype=wp.vec3), vote_weight: wp.array(dty
 
 @wp.kernel
 def march_free_space(
+    r_begin: int,
     cams: wp.array(dtype=Camera),
     ray_views: wp.array(dtype=RayView),
     ray_view: wp.array(dtype=wp.int32),
@@ -369,7 +370,7 @@ def march_free_space(
     depth; each step adds half the ray's weight to the hull voxel it lands in. The weight is
     1 / (rays of this view crossing a voxel there), so a voxel sums the views that see through it.
     One launch: the sums are fixed point, order-independent."""
-    t = wp.tid()
+    t = wp.tid() + r_begin
     z_best = best_depth[t]
     if z_best <= 0.0:
         return

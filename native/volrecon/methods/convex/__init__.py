@@ -81,7 +81,8 @@ def _fuse(views, grid, dev, clock, hull_field, options):
     photo_stats, regional = None, None
     if rho is None:
         with clock.stage("photo"):
-            pm = photo_consistency(views, grid, hull_field.occupancy, dev, near, options=options)
+            pm = photo_consistency(views, grid, hull_field.occupancy, dev, near, options=options,
+                                   check_cancel=clock.check_cancel)
             if options.free_space_weight > 0:
                 regional = free_space_cost(pm.free, hull_field.occupancy, weight=options.free_space_weight,
                                            skin_voxels=options.free_space_skin_voxels)

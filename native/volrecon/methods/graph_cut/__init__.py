@@ -60,7 +60,7 @@ class GraphCut(Method):
         formulation = formulation_for(views, options)
         if formulation == "volumetric":
             with clock.stage("photo"):
-                pm = photo_consistency(views, grid, hull.occupancy, dev, ctx.near_depth)
+                pm = photo_consistency(views, grid, hull.occupancy, dev, ctx.near_depth, check_cancel=clock.check_cancel)
             with clock.stage("cut"):
                 occupancy, report = volumetric_cut(pm.rho, hull.occupancy, options=options, device=dev, clock=clock,
                                                    free=pm.free)

@@ -38,7 +38,8 @@ class SpaceCarving(Method):
         seen, report = None, {}
         if options.uses_free_space:
             with clock.stage("photo"):
-                pm = photo_consistency(ctx.views, grid, hull.occupancy, ctx.device, ctx.near_depth)
+                pm = photo_consistency(ctx.views, grid, hull.occupancy, ctx.device, ctx.near_depth,
+                                       check_cancel=clock.check_cancel)
                 seen = seen_through_classes(pm.free, hull.occupancy, options)
                 report["photo"] = pm.stats
                 del pm
