@@ -139,17 +139,18 @@ def _marching_cubes(grid: Grid, device: Device, cells_shape, status, finest_offs
     owners = tuple(-(-(n + 1) // CELL) for n in grid.shape)  # first corners -1 .. n - 1 on each axis
     args = [wp.vec3i(*grid.shape), wp.vec3i(*cells_shape), status, int(finest_offset), band_slot, values, dense]
     counts = wp.empty(owners, dtype=wp.int32, device=dev)
-    launch_slabs(k.count_cubes, owners, device, lambda o0: [o0] + args + [counts], cost_per_item=8)
-    flat = counts.flatten()
-    starts = wp.empty_like(flat)
-    wp.utils.array_scan(flat, starts, inclusive=False)
-    total = int(starts[-1:].numpy()[0] + flat[-1:].numpy()[0])
+    starts = wp.empty(owners, dtype=wp.int32, device=dev)
+    no_cubes, no_values = wp.empty(0, dtype=wp.vec3i, device=dev), wp.empty(0, dtype=wp.float32, device=dev)
+    launch_slabs(k.owned_cubes, owners, device, lambda o0: [o0, 0] + args + [counts, starts, no_cubes, no_values],
+                 cost_per_item=8)
+    wp.utils.array_scan(counts.flatten(), starts.flatten(), inclusive=False)
+    total = int(starts.flatten()[-1:].numpy()[0] + counts.flatten()[-1:].numpy()[0])
     if total == 0:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
     cubes = wp.empty(total, dtype=wp.vec3i, device=dev)
     corner_values = wp.empty(8 * total, dtype=wp.float32, device=dev)
-    wp.launch(k.emit_cubes, dim=owners, device=dev,
-              inputs=args + [counts, starts.reshape(owners), cubes, corner_values])
+    launch_slabs(k.owned_cubes, owners, device, lambda o0: [o0, 1] + args + [counts, starts, cubes, corner_values],
+                 cost_per_item=8)
     vertices, indices = wg.sparse_marching_cubes_from_cells(cubes, corner_values, origin=(0.0, 0.0, 0.0),
                                                             cell_width=1.0, threshold=0.0, device=dev)
     wp.launch(k.to_world, dim=vertices.shape[0], device=dev, inputs=[warp_mat44(grid.grid_to_world), vertices])

@@ -147,41 +147,9 @@ def cube_crosses(i: int, j: int, k: int, grid_shape: wp.vec3i, cells_shape: wp.v
 
 
 @wp.kernel
-def count_cubes(
+def owned_cubes(
     o_begin: int,
-    grid_shape: wp.vec3i,
-    cells_shape: wp.vec3i,
-    status: wp.array(dtype=wp.uint8),
-    finest_offset: int,
-    band_slot: wp.array(dtype=wp.int32),
-    values: wp.array(dtype=wp.float32),
-    dense: wp.array3d(dtype=wp.float32),
-    counts: wp.array3d(dtype=wp.int32),
-):
-    """Per owner (a cell's worth of cubes whose first corner is voxel 4o - 1 to 4o + 2 on each
-    axis, so that the cubes reaching past the grid's start are owned too), the cubes whose corners
-    differ in sign. An owner whose eight cells are all decided alike has none."""
-    ox, oy, oz = wp.tid()
-    ox = ox + o_begin
-    mix = int(0)
-    for dx in range(2):
-        for dy in range(2):
-            for dz in range(2):
-                mix = mix | cell_kind(ox - 1 + dx, oy - 1 + dy, oz - 1 + dz, cells_shape, status, finest_offset)
-    n = int(0)
-    if mix != 1 and mix != 2:
-        for q in range(64):
-            i = ox * CELL - 1 + q / 16
-            j = oy * CELL - 1 + (q / 4) % 4
-            k = oz * CELL - 1 + q % 4
-            if i < grid_shape[0] and j < grid_shape[1] and k < grid_shape[2]:
-                if cube_crosses(i, j, k, grid_shape, cells_shape, status, finest_offset, band_slot, values, dense):
-                    n += 1
-    counts[ox, oy, oz] = n
-
-
-@wp.kernel
-def emit_cubes(
+    write: int,
     grid_shape: wp.vec3i,
     cells_shape: wp.vec3i,
     status: wp.array(dtype=wp.uint8),
@@ -194,31 +162,53 @@ def emit_cubes(
     cubes: wp.array(dtype=wp.vec3i),
     corner_values: wp.array(dtype=wp.float32),
 ):
-    """Each counted cube's first corner and its eight values, in Warp's marching-cubes corner order."""
+    """Per owner (a cell's worth of cubes whose first corner is voxel 4o - 1 to 4o + 2 on each
+    axis, so that the cubes reaching past the grid's start are owned too), the cubes whose corners
+    differ in sign: counted (``write`` 0), then each one's first corner and its eight values
+    written from the owner's start (``write`` 1), in Warp's marching-cubes corner order. An owner
+    whose eight cells are all decided alike has none."""
     ox, oy, oz = wp.tid()
-    if counts[ox, oy, oz] == 0:
-        return
-    out = starts[ox, oy, oz]
+    ox = ox + o_begin
+    if write != 0:
+        if counts[ox, oy, oz] == 0:
+            return
+    else:
+        mix = int(0)
+        for dx in range(2):
+            for dy in range(2):
+                for dz in range(2):
+                    mix = mix | cell_kind(ox - 1 + dx, oy - 1 + dy, oz - 1 + dz, cells_shape, status, finest_offset)
+        if mix == 1 or mix == 2:
+            counts[ox, oy, oz] = 0
+            return
+    n = int(0)
+    out = int(0)
+    if write != 0:
+        out = starts[ox, oy, oz]
     for q in range(64):
         i = ox * CELL - 1 + q / 16
         j = oy * CELL - 1 + (q / 4) % 4
         k = oz * CELL - 1 + q % 4
         if i < grid_shape[0] and j < grid_shape[1] and k < grid_shape[2]:
             if cube_crosses(i, j, k, grid_shape, cells_shape, status, finest_offset, band_slot, values, dense):
-                cubes[out] = wp.vec3i(i, j, k)
-                base = wp.int64(8) * wp.int64(out)
-                # Warp's corner order: (0,0,0) (1,0,0) (1,1,0) (0,1,0), then the same at z + 1.
-                for dz in range(2):
-                    at = base + wp.int64(4 * dz)
-                    corner_values[at] = value_at(i, j, k + dz, grid_shape, cells_shape, status, finest_offset,
-                                                 band_slot, values, dense)
-                    corner_values[at + wp.int64(1)] = value_at(i + 1, j, k + dz, grid_shape, cells_shape, status,
-                                                               finest_offset, band_slot, values, dense)
-                    corner_values[at + wp.int64(2)] = value_at(i + 1, j + 1, k + dz, grid_shape, cells_shape,
-                                                               status, finest_offset, band_slot, values, dense)
-                    corner_values[at + wp.int64(3)] = value_at(i, j + 1, k + dz, grid_shape, cells_shape, status,
-                                                               finest_offset, band_slot, values, dense)
-                out += 1
+                n += 1
+                if write != 0:
+                    cubes[out] = wp.vec3i(i, j, k)
+                    base = wp.int64(8) * wp.int64(out)
+                    # Warp's corner order: (0,0,0) (1,0,0) (1,1,0) (0,1,0), then the same at z + 1.
+                    for dz in range(2):
+                        at = base + wp.int64(4 * dz)
+                        corner_values[at] = value_at(i, j, k + dz, grid_shape, cells_shape, status, finest_offset,
+                                                     band_slot, values, dense)
+                        corner_values[at + wp.int64(1)] = value_at(i + 1, j, k + dz, grid_shape, cells_shape, status,
+                                                                   finest_offset, band_slot, values, dense)
+                        corner_values[at + wp.int64(2)] = value_at(i + 1, j + 1, k + dz, grid_shape, cells_shape,
+                                                                   status, finest_offset, band_slot, values, dense)
+                        corner_values[at + wp.int64(3)] = value_at(i, j + 1, k + dz, grid_shape, cells_shape,
+                                                                   status, finest_offset, band_slot, values, dense)
+                    out += 1
+    if write == 0:
+        counts[ox, oy, oz] = n
 
 
 @wp.kernel

@@ -119,6 +119,21 @@ def clip_span(first: int, last: int, x0: int, crossing: float, bounds: int):
     return first, last
 
 
+@wp.func
+def image_point(cam: Camera, p: wp.vec3):
+    """(u, y, depth) of world point ``p`` in the view; depth 0 when it is behind the camera or
+    outside the image."""
+    q = project(cam, p)
+    z = q[2]
+    if z <= 1.0e-9:
+        return wp.vec3(0.0, 0.0, 0.0)
+    u = q[0] / z
+    y = q[1] / z
+    if u < 0.0 or y < 0.0 or u >= float(cam.width) or y >= float(cam.height):
+        return wp.vec3(0.0, 0.0, 0.0)
+    return wp.vec3(u, y, z)
+
+
 @wp.kernel
 def vertex_colors(
     i_begin: int,
@@ -144,16 +159,14 @@ def vertex_colors(
         facing = wp.dot(n, wp.normalize(cam.centre - p))
         if facing <= 0.05:
             continue
-        q = project(cam, p)
-        z = q[2]
-        if z <= 1.0e-9:
+        q = image_point(cam, p)
+        if q[2] <= 0.0:
             continue
-        u = q[0] / z
-        yy = q[1] / z
+        u = q[0]
+        yy = q[1]
+        z = q[2]
         w = cam.width
         h = cam.height
-        if u < 0.0 or yy < 0.0 or u >= float(w) or yy >= float(h):
-            continue
         base = cam.pixel_offset
         px = wp.clamp(int(u), 0, w - 1)
         py = wp.clamp(int(yy), 0, h - 1)
@@ -174,17 +187,10 @@ def vertex_colors(
     count = float(0.0)
     for v in range(num_views):
         cam = cams[v]
-        q = project(cam, p)
-        z = q[2]
-        if z <= 1.0e-9:
+        q = image_point(cam, p)
+        if q[2] <= 0.0:
             continue
-        u = q[0] / z
-        yy = q[1] / z
-        w = cam.width
-        h = cam.height
-        if u < 0.0 or yy < 0.0 or u >= float(w) or yy >= float(h):
-            continue
-        fallback = fallback + sample_bilinear(images, cam.pixel_offset, w, h, u, yy)
+        fallback = fallback + sample_bilinear(images, cam.pixel_offset, cam.width, cam.height, q[0], q[1])
         count = count + 1.0
     if count > 0.0:
         colors[i] = fallback / count
