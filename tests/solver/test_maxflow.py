@@ -105,3 +105,45 @@ def test_push_relabel_can_be_cancelled(device):
 
     with pytest.raises(Cancelled):
         min_cut(random_graph(1), engine="push_relabel", device=device, check_cancel=stop)
+
+
+def _random_grid_graph(n: int, seed: int = 0):
+    from volrecon.methods.graph_cut.maxflow import GridGraph
+
+    rng = np.random.default_rng(seed)
+    g = GridGraph(grid_shape=(n, n, n), channels=1, source=rng.random((1, n, n, n)), sink=rng.random((1, n, n, n)))
+    for offset in ((1, 0, 0), (0, 1, 0), (0, 0, 1)):
+        g.add_edges(0, 0, offset, rng.random((n, n, n)) * 3)
+    return g
+
+
+def test_a_large_bk_cut_in_a_child_process_is_the_same_cut():
+    from volrecon.methods.graph_cut import maxflow
+
+    graph = _random_grid_graph(48)  # above BK_IN_PROCESS_NODES: cut in a child when cancellable
+    assert graph.num_nodes >= maxflow.BK_IN_PROCESS_NODES
+    here = maxflow.min_cut(graph, engine="bk")
+    there = maxflow.min_cut(graph, engine="bk", check_cancel=lambda: None)
+    assert "process" in there.seconds and "process" not in here.seconds
+    assert there.flow == here.flow
+    np.testing.assert_array_equal(there.source_side, here.source_side)
+
+
+def test_a_cancel_ends_a_long_bk_cut_at_once():
+    import time
+
+    from volrecon.errors import Cancelled
+    from volrecon.methods.graph_cut import maxflow
+
+    graph = _random_grid_graph(90)  # several seconds of cutting on two cores
+    pressed = []
+
+    def cancel():
+        if time.perf_counter() - start > 1.0:  # past the child's start, in the middle of the cut
+            pressed.append(time.perf_counter())
+            raise Cancelled("reconstruction cancelled")
+
+    start = time.perf_counter()
+    with pytest.raises(Cancelled):
+        maxflow.min_cut(graph, engine="bk", check_cancel=cancel)
+    assert time.perf_counter() - pressed[0] < 0.3

@@ -162,9 +162,7 @@ def min_cut(graph: GridGraph, *, engine: str = "auto", device: str | Device = "a
     if engine == "auto":
         engine = "push_relabel" if dev.is_cuda else "bk"
     if engine == "bk":
-        from .bk_process import cut_in_process
-
-        cut = cut_in_process(graph, check_cancel)
+        cut = _bk_cancellable(graph, check_cancel)
     else:
         cut = _push_relabel(graph, dev, check_cancel)
     # Any finite cut costs at most the sum of the finite capacities; an infinite one, as either
@@ -270,6 +268,51 @@ def _bk(graph: GridGraph) -> MinCut:
     source_side = ~np.asarray(sink_side, dtype=bool).reshape((graph.channels,) + tuple(graph.grid_shape))
     return MinCut(flow=flow, source_side=source_side, engine="bk",
                   seconds={"build": t1 - t0, "cut": t2 - t1}, report={"arcs": arcs})
+
+
+# Graphs with fewer nodes are cut in this process: BK finishes them within a cancel's allowance,
+# faster than a child Python starts (about half a second with numpy).
+BK_IN_PROCESS_NODES = 1 << 16
+
+
+def _bk_cancellable(graph: GridGraph, check_cancel=None) -> MinCut:
+    """BK, in a child process (``volrecon.worker``) when the graph is large and the caller can
+    cancel: PyMaxflow holds the interpreter while it cuts, and only a child can be ended at once."""
+    if check_cancel is None or graph.num_nodes < BK_IN_PROCESS_NODES:
+        return _bk(graph)
+    from ...worker import run_in_child
+
+    arrays = {"source": graph.source, "sink": graph.sink}
+    for i, e in enumerate(graph.edges):
+        arrays[f"capacity{i}"], arrays[f"reverse{i}"] = e.capacity, e.reverse
+    meta = {"grid_shape": list(graph.grid_shape), "channels": int(graph.channels),
+            "edges": [[e.tail, e.head, list(e.offset)] for e in graph.edges]}
+    answer, side = run_in_child(__name__, arrays, meta, (graph.num_nodes,), np.uint8, check_cancel)
+    return MinCut(flow=answer["flow"], source_side=side.astype(bool).reshape((graph.channels,) + tuple(graph.grid_shape)),
+                  engine="bk", seconds={**answer["seconds"], "process": answer["process_seconds"]},
+                  report=answer["report"])
+
+
+def _child_main() -> None:
+    """The child's side of :func:`_bk_cancellable`: the graph rebuilt over the shared arrays, cut."""
+    from ...worker import child_answer, child_inputs
+
+    t0 = time.perf_counter()
+    arrays, meta, side, opened = child_inputs()
+    graph = None
+    try:
+        graph = GridGraph(grid_shape=tuple(meta["grid_shape"]), channels=meta["channels"], source=arrays["source"],
+                          sink=arrays["sink"])
+        for i, (tail, head, offset) in enumerate(meta["edges"]):
+            graph.edges.append(EdgeSet(tail, head, tuple(offset), arrays[f"capacity{i}"], arrays[f"reverse{i}"]))
+        cut = _bk(graph)
+        side[...] = cut.source_side.ravel()
+        answer = {"flow": cut.flow, "seconds": cut.seconds, "report": cut.report,
+                  "process_seconds": time.perf_counter() - t0}
+    except Exception as exc:  # the parent raises it with its message
+        answer = {"error": f"{type(exc).__name__}: {exc}"}
+    del arrays, side, graph  # views of the shared blocks: gone before the blocks close
+    child_answer(answer, opened)
 
 
 # ---------------------------------------------------------------- push-relabel
