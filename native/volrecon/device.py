@@ -185,6 +185,7 @@ def _launch_rows(kernel, shape, device: Device, inputs_for, cost_per_item: int) 
     if workers == 1:
         wp.launch(kernel, dim=tuple(shape), device=device.name, inputs=inputs_for(0))
         return
+    _load_once(wp, kernel, device)
     bounds = np.linspace(0, nx, workers + 1).astype(int)
 
     def run(b):
@@ -193,6 +194,18 @@ def _launch_rows(kernel, shape, device: Device, inputs_for, cost_per_item: int) 
             wp.launch(kernel, dim=(int(hi - lo),) + tuple(shape[1:]), device=device.name, inputs=inputs_for(int(lo)))
 
     list(_pool(workers).map(run, range(workers)))
+
+
+_LOADED: set = set()
+
+
+def _load_once(wp, kernel, device: Device) -> None:
+    """Compile or load the kernel's module here, before the slab threads launch it: on a cold
+    kernel cache each thread would otherwise compile the module itself (5-6 s each)."""
+    key = (kernel.module.name, device.name)
+    if key not in _LOADED:
+        wp.load_module(kernel.module, device=device.name)
+        _LOADED.add(key)
 
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
