@@ -59,6 +59,7 @@ FIT_TERMS = {
     "graph_cut_height_field": ("L", "P", "MB"),
 }
 PIPELINE_STAGES = ("carve", "mesh", "colors", "metrics")
+TRUTH_STAGE = "ground_truth"  # as volrecon.reconstruct names it
 
 
 def model_of(rec: dict) -> str:
@@ -78,7 +79,8 @@ def fit(records: list[dict], side: str) -> dict:
     for model, names in FIT_TERMS.items():
         source = "visual_hull" if model == "pipeline" else model
         recs = [r for r in records if model_of(r) == source]
-        stages = sorted({s for r in recs for s in r[key]} - {"start", "done", "upload", "prepare", "download"})
+        stages = sorted({s for r in recs for s in r[key]} - {"start", "done", "upload", "prepare", "download",
+                                                             TRUTH_STAGE})
         if model != "pipeline":  # a method's own stages, and the pipeline's where it holds more than the hull
             stages = [s for s in stages if s not in PIPELINE_STAGES or model in ("space_carving", "convex")]
         for stage in stages:
@@ -242,7 +244,10 @@ def measure_here(scene: str, scene_kw: dict, method: str, resolution: int, optio
     m = vr.get_method(method)
     plan = RunPlan(cameras=views.cameras, grid=vr.grid.make_grid(views.box_to_world, resolution, check_memory=False))
     layout = m.layout_shape(plan, opts) if hasattr(m, "layout_shape") else None
-    peak = {"host": int(max(host_stages.values())), "device": int(max(device_stages.values(), default=0))}
+    # The comparison with a scene's known shape is bench-only, as it is outside the run's total.
+    counted = [s for s in host_stages if s != TRUTH_STAGE]
+    peak = {"host": int(max(host_stages[s] for s in counted)),
+            "device": int(max((device_stages[s] for s in device_stages if s != TRUTH_STAGE), default=0))}
     return {"method": method, "scene": scene, "scene_options": scene_kw, "options": options, "device": dev.description,
             "resolution": resolution, "grid": res.report["grid"], "views": len(views),
             "pixels": int(sum(w * h for w, h in views.image_sizes)), "hull_fill": hull_fill,

@@ -69,6 +69,8 @@ def check_box_in_view(views: ViewSet, grid: Grid) -> np.ndarray:
 OBJECT_SEARCH_CELLS = 8
 OBJECT_SEARCH_ROUNDS = 4
 OBJECT_SEARCH_BUDGET = 6000
+# Views whose tests of a round are held at once (memory: about a MB per view at the budget).
+OBJECT_SEARCH_VIEWS_AT_ONCE = 6
 # Longest side of the coarse occupancy image each mask is pooled to for that search.
 OBJECT_SEARCH_PIXELS = 256
 
@@ -149,20 +151,26 @@ def object_near_depth(views: ViewSet, grid: Grid) -> np.ndarray:
         keys, which = np.unique((corner[:, 0] * (n + 1) + corner[:, 1]) * (n + 1) + corner[:, 2], return_inverse=True)
         lattice = np.stack([keys // ((n + 1) ** 2), keys // (n + 1) % (n + 1), keys % (n + 1)], axis=1)
         world = (lattice * (2.0 / n) - 1.0) @ to_world[:3, :3].T + to_world[:3, 3]
-        q = np.matmul(world, Pm[:, :, :3].transpose(0, 2, 1)) + Pm[:, None, :, 3]  # (V, corners, xyz)
-        z = q[..., 2]
-        safe = np.where(z > 1e-9, z, 1.0)
-        cells_of = (len(Pm), len(lo), 8)
-        front = np.all((z > 1e-9)[:, which].reshape(cells_of), axis=2)
-        u, v = (q[..., 0] / safe)[:, which].reshape(cells_of), (q[..., 1] / safe)[:, which].reshape(cells_of)
-        u0, u1, v0, v1 = u.min(axis=2), u.max(axis=2), v.min(axis=2), v.max(axis=2)
-        inside = front & (u0 >= 0) & (v0 >= 0) & (u1 < wh[:, :1]) & (v1 < wh[:, 1:])
-        c0 = np.clip(np.floor(u0 / block[..., 0]), 0, last_col).astype(np.int64)
-        c1 = np.clip(np.floor(u1 / block[..., 0]), 0, last_col).astype(np.int64) + 1
-        r0 = np.clip(np.floor(v0 / block[..., 0]), 0, last_row).astype(np.int64) * cols + sat_offset[:, None]
-        r1 = np.clip(np.floor(v1 / block[..., 0]), 0, last_row).astype(np.int64) * cols + sat_offset[:, None] + cols
-        hits = flat_sat[r1 + c1] - flat_sat[r0 + c1] - flat_sat[r1 + c0] + flat_sat[r0 + c0]
-        lo = lo[~np.any(inside & (hits == 0), axis=0)]
+        seen_empty = np.zeros(len(lo), bool)
+        # A few views at a time: all of them at once would hold tens of MB per round.
+        for at in range(0, len(Pm), OBJECT_SEARCH_VIEWS_AT_ONCE):
+            vs = slice(at, at + OBJECT_SEARCH_VIEWS_AT_ONCE)
+            q = np.matmul(world, Pm[vs, :, :3].transpose(0, 2, 1)) + Pm[vs, None, :, 3]  # (views, corners, xyz)
+            z = q[..., 2]
+            safe = np.where(z > 1e-9, z, 1.0)
+            cells_of = (len(q), len(lo), 8)
+            front = np.all((z > 1e-9)[:, which].reshape(cells_of), axis=2)
+            u, v = (q[..., 0] / safe)[:, which].reshape(cells_of), (q[..., 1] / safe)[:, which].reshape(cells_of)
+            u0, u1, v0, v1 = u.min(axis=2), u.max(axis=2), v.min(axis=2), v.max(axis=2)
+            inside = front & (u0 >= 0) & (v0 >= 0) & (u1 < wh[vs, :1]) & (v1 < wh[vs, 1:])
+            b = block[vs, :, 0]
+            c0 = np.clip(np.floor(u0 / b), 0, last_col[vs]).astype(np.int64)
+            c1 = np.clip(np.floor(u1 / b), 0, last_col[vs]).astype(np.int64) + 1
+            r0 = np.clip(np.floor(v0 / b), 0, last_row[vs]).astype(np.int64) * cols[vs] + sat_offset[vs, None]
+            r1 = np.clip(np.floor(v1 / b), 0, last_row[vs]).astype(np.int64) * cols[vs] + sat_offset[vs, None] + cols[vs]
+            hits = flat_sat[r1 + c1] - flat_sat[r0 + c1] - flat_sat[r1 + c0] + flat_sat[r0 + c0]
+            seen_empty |= np.any(inside & (hits == 0), axis=0)
+        lo = lo[~seen_empty]
         if len(lo) == 0:
             break
         idx = lo.astype(np.int64)

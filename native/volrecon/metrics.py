@@ -158,7 +158,8 @@ def surface_report(views: ViewSet, depths: list[np.ndarray], good_views=None) ->
             "silhouette_iou_per_view": [round(float(x), 5) for x in ious]}
 
 
-def reprojection_colour_error(views: ViewSet, depths: list[np.ndarray], colour_at, *, step: float = 0.0) -> dict:
+def reprojection_colour_error(views: ViewSet, depths: list[np.ndarray], colour_at, *, step: float = 0.0,
+                              check_cancel=None) -> dict:
     """The coloured result drawn into every view against the photo, inside the masks.
 
     Each object pixel the mesh covers (finite ``depths``) is lifted to its surface point,
@@ -175,6 +176,8 @@ def reprojection_colour_error(views: ViewSet, depths: list[np.ndarray], colour_a
         return {}
     errors, total, covered, counted = [], 0.0, 0, 0
     for v, (mask, depth) in enumerate(zip(views.masks, depths)):
+        if check_cancel is not None:  # a view's lookups take tenths of a second at 368^3
+            check_cancel()
         obj = mask == OBJECT
         hit = obj & np.isfinite(depth)
         counted += int(np.count_nonzero(obj))

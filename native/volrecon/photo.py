@@ -37,9 +37,9 @@ MAX_NEIGHBOURS = 6  # as kernels.photo.MAX_NEIGHBOURS
 PATCH_PLANES = ("fronto", "hull", "best")
 
 
-# Rays voted between two looks at the cancel button: on the CPU (two cores) about 0.1 s of work
+# Rays voted between two looks at the cancel button: on the CPU (two cores) about 0.03 s of work
 # with 7x7 patches and four neighbours; on a GPU a few milliseconds.
-VOTE_BATCH_CPU = 2048
+VOTE_BATCH_CPU = 512
 VOTE_BATCH_GPU = 1 << 18
 
 
@@ -320,7 +320,10 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     occ_d = wp.array(occ, dtype=wp.uint8, device=dev)
     w2g = warp_mat44(np.linalg.inv(grid.grid_to_world))
     dims = wp.vec3i(*grid.shape)
+    check = check_cancel if check_cancel is not None else (lambda: None)
+    check()
     segments = ray_segments(plan, grid, occ_d, cams, rays, device)
+    check()
     grey_d = wp.array(np.concatenate([g.ravel() for g in plan.grey]), dtype=wp.float32, device=dev)
     num_rays = len(plan.vote_view)
     # The hull's entry depths come back to the host only for tilted patches.
@@ -347,17 +350,20 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
         if len(planes) > 1:
             # A second plane per ray: the ray keeps whichever found the higher NCC score.
             other = [wp.zeros_like(a) for a in outs]
-            vote(patch_slants(plan, grid, occ, planes[1], options), other)
+            slants = patch_slants(plan, grid, occ, planes[1], options)
+            check()
+            vote(slants, other)
             wp.launch(k.keep_better_vote, dim=num_rays, device=dev, inputs=other + outs)
         # Launches one after another: atomics on CPU are only safe on one thread.
         launch_in_turn(k.scatter_votes, num_rays, device, lambda r0: [r0, outs[2], outs[3], wp.vec3i(*grid.shape), votes],
-                       batch=VOTE_BATCH_GPU if device.is_cuda else 8 * VOTE_BATCH_CPU, check_cancel=check_cancel)
+                       batch=VOTE_BATCH_GPU if device.is_cuda else 4 * VOTE_BATCH_CPU, check_cancel=check_cancel)
     free = wp.zeros(grid.num_voxels, dtype=wp.int64, device=dev)
     if num_rays:
         launch_in_turn(k.march_free_space, num_rays, device,
                        lambda r0: [r0, cams, rays, args[2], args[3], outs[0], occ_d, w2g, dims, float(grid.voxel_size),
                                    float(options.free_margin_voxels), free],
-                       batch=VOTE_BATCH_GPU if device.is_cuda else 8 * VOTE_BATCH_CPU, check_cancel=check_cancel)
+                       batch=VOTE_BATCH_GPU if device.is_cuda else 4 * VOTE_BATCH_CPU, check_cancel=check_cancel)
+    check()
     votes_h, free_h = (_fixed_grid(a, grid, device) for a in (votes, free))
     rho = rho_from_votes(votes_h, mu=options.photo_mu, spread_voxels=options.spread_voxels)
     best_depth, best_score = outs[0].numpy(), outs[1].numpy()

@@ -27,6 +27,12 @@ class StageClock:
         self.plan = plan
         self._start = time.perf_counter()
 
+    @property
+    def cancellable(self) -> bool:
+        """Whether the caller can cancel at all (work that costs more to make cancellable, such as
+        a max-flow cut in a child process, is made so only then)."""
+        return self.cancel is not None
+
     def check_cancel(self) -> None:
         if self.cancel is not None and self.cancel():
             raise Cancelled("reconstruction cancelled")

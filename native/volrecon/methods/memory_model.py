@@ -23,40 +23,42 @@ from __future__ import annotations
 
 from .base import RunPlan, StageMemory
 
-# CPU: this project's 2-core machine, bench/memory.py's FIT_CASES on the tree after 451dddf.
+# CPU: this project's 2-core machine, bench/memory.py's FIT_CASES on the tree of issue 17 (the
+# views' masks and photos in one buffer each, read in place; the comparison with a known shape
+# outside the run).
 CPU = {
     "pipeline": {
-        "carve": {"N": 4.154, "P": 2.614, "F": 44.102},
-        "colors": {"N": 9.935, "P": 27.81, "F": 29.362},
-        "mesh": {"N": 15.823, "P": 4.895, "F": 49.433, "MB": 2.493},
-        "metrics": {"N": 4.492, "P": 17.559, "F": 41.375, "MB": 0.271},
+        "carve": {"N": 2.329, "P": 1.528, "F": 88.445},
+        "colors": {"N": 4.789, "P": 4.216, "F": 177.826, "MB": 0.233},
+        "mesh": {"N": 15.409, "P": 3.772, "F": 63.852, "MB": 1.775},
+        "metrics": {"N": 4.956, "P": 4.393, "F": 31.095},
     },
     "convex": {
-        "carve": {"N": 0.278, "D": 21.444, "VD": 0.602, "P": 1.12, "MB": 0.168},
-        "colors": {"N": 3.916, "D": 46.633, "P": 28.455},
-        "constraints": {"N": 24.661, "D": 50.493, "VD": 4.296, "P": 1.578},
-        "mesh": {"N": 13.179, "D": 19.199, "P": 4.583, "F": 119.793},
-        "metrics": {"N": 10.693, "D": 2.461, "VD": 0.21, "P": 17.258, "MB": 1.0},
-        "optimize": {"N": 50.589, "D": 73.905, "VD": 4.228, "P": 1.777},
-        "photo": {"D": 133.4, "VD": 3.227, "P": 10.252},
+        "carve": {"N": 16.454, "P": 0.435, "MB": 0.204},
+        "colors": {"N": 1.363, "D": 64.79, "VD": 0.123, "P": 3.856, "MB": 1.704},
+        "constraints": {"N": 13.154, "D": 75.845, "VD": 4.396, "P": 0.363},
+        "mesh": {"N": 3.202, "D": 36.214, "P": 3.293, "F": 138.631},
+        "metrics": {"D": 28.658, "VD": 0.223, "P": 3.924, "MB": 1.033},
+        "optimize": {"N": 39.539, "D": 97.237, "VD": 4.362, "P": 0.565},
+        "photo": {"D": 130.351, "VD": 3.007, "P": 9.448},
     },
     # The carved voxels' colour sums live on until the mesh is coloured from them; the photo stage
     # runs with free_space_views only.
     "space_carving": {
-        "carve": {"N": 11.894, "P": 2.321},
-        "colors": {"N": 103.019, "P": 17.06, "MB": 0.571},
-        "mesh": {"N": 127.361, "P": 16.82, "MB": 1.299},
-        "metrics": {"N": 90.413, "P": 20.577, "MB": 0.701},
-        "photo": {"N": 76.534, "P": 11.529},
-        "sweeps": {"N": 65.617, "P": 18.109},
+        "carve": {"N": 13.782, "P": 1.437, "MB": 0.399},
+        "colors": {"N": 75.302, "P": 3.696, "MB": 0.833},
+        "mesh": {"N": 113.886, "P": 4.0, "MB": 1.171},
+        "metrics": {"N": 45.692, "P": 8.725, "MB": 1.344},
+        "photo": {"N": 77.08, "P": 10.606},
+        "sweeps": {"N": 89.462, "P": 0.139},
     },
     "graph_cut_volumetric": {
-        "cut": {"N": 402.606, "P": 0.707, "MB": 0.549},
-        "photo": {"N": 74.261, "P": 9.155},
+        "cut": {"N": 392.028, "D": 23.915, "MB": 0.631},
+        "photo": {"N": 72.638, "D": 4.727, "P": 8.101},
     },
     # The cut stage holds each pass's consistency, its graph and the Boykov-Kolmogorov engine.
     "graph_cut_height_field": {
-        "cut": {"L": 1020.427, "P": 2.0},
+        "cut": {"L": 961.867},
     },
 }
 # A GPU run: an NVIDIA H200, bench/memory.py's FIT_CASES on the tree after 451dddf (the photo

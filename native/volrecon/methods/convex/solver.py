@@ -422,6 +422,8 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
             eps = max(float(options.epsilon), eps * 0.1)
             if eps < options.epsilon * 1.001:  # a tenth at a time lands a rounding error off
                 eps = float(options.epsilon)
+    if clock is not None:
+        clock.check_cancel()
     maxima = ray_maxima(cons, u)
     constrained = (cons.status == BLOCK_OBJECT) & (cons.counts.numpy() > 0)
     mu = float(min(maxima[constrained].min(), 0.5)) if np.any(constrained) else 0.5
@@ -437,6 +439,8 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
     if options.threshold == "lowest_energy":
         # Footnote 2: the silhouette-consistent thresholding of lowest energy, over levels <= mu.
         for level in mu * np.linspace(0.05, 1.0, 20)[:-1]:
+            if clock is not None:  # twenty energies: together a good part of the stage
+                clock.check_cancel()
             occ, e = binary_energy(float(level))
             if e < e_after:
                 occupancy, e_after, mu = occ, e, float(level)

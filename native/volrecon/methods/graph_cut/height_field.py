@@ -500,7 +500,7 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
             break
         cropped, (k_lo, k_hi) = crop_to_runs(terms, run)
         f, cut = solve_height_field(cropped, smoothing=options.smoothing, engine=options.engine, device=device,
-                                    check_cancel=clock.check_cancel if clock is not None else None)
+                                    check_cancel=clock.check_cancel if clock is not None and clock.cancellable else None)
         energy = functional(cropped, f, smoothing=options.smoothing)
         f = f + k_lo
         # A surface is an object when its voxels agree clearly (the hysteresis level of the runs);

@@ -56,7 +56,8 @@ class SpaceCarving(Method):
         colour_at = colour_lookup(grid, voxels)
 
         def measure(vertices, faces, depths):
-            return reprojection_colour_error(ctx.views, depths, colour_at, step=0.5 * grid.voxel_size)
+            return reprojection_colour_error(ctx.views, depths, colour_at, step=0.5 * grid.voxel_size,
+                                             check_cancel=clock.check_cancel)
 
         return MethodResult(field=field, occupancy=voxels.occupancy, report=report,
                             voxels=surface, colour_at=colour_at, measure=measure)
