@@ -37,6 +37,7 @@ class Band:
     values: object  # wp.array float32, 64 per undecided cell
     count: int  # undecided cells
     stats: dict
+    edge_views: object = None  # wp.array2d uint32: per finest cell, the views it still projects into
 
 
 def hull_band(views: ViewSet, grid: Grid, device: Device, clock: StageClock | None = None) -> Band:
@@ -59,7 +60,8 @@ def hull_band(views: ViewSet, grid: Grid, device: Device, clock: StageClock | No
                 pyr = hull.build_pyramid(views, dv, levels)
             with clock.stage("carve"):
                 band = _carve_band(dv, pyr, grid)
-    band.stats["coverage_levels"] = levels.tolist()
+    # Once, for the band kept: a recarve's first band needs none (at 2048^3 the views' bit sets are 1 GB).
+    band.stats = hull.hull_stats(grid, band.status.numpy()[band.finest_offset:], band.edge_views.numpy(), levels)
     return band
 
 
@@ -87,10 +89,8 @@ def _carve_band(dv, pyr, grid: Grid) -> Band:
                                  warp_mat44(grid.grid_to_world), float(grid.voxel_size), dv.num_views, pyr.cams,
                                  pyr.covers, pyr.coverage, edge_views, values],
                      cost_per_item=dv.num_views)
-    finest = status.numpy()[finest_offset:]
-    stats = hull.hull_stats(grid, finest, edge_views.numpy(), np.zeros(0, np.int32))
     return Band(status=status, finest_offset=finest_offset, cells_shape=cells_shape, band_slot=band_slot,
-                values=values, count=count, stats=stats)
+                values=values, count=count, stats={}, edge_views=edge_views)
 
 
 def _occupied_cells(band: Band, device: Device) -> np.ndarray:

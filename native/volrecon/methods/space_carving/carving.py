@@ -369,11 +369,12 @@ def colours_at(points: np.ndarray, grid: Grid, voxels: CarvedVoxels, min_cameras
     return colour_lookup(grid, voxels, min_cameras)(points)
 
 
-def colour_lookup(grid: Grid, voxels: CarvedVoxels, min_cameras: int = 1):
+def colour_lookup(grid: Grid, voxels: CarvedVoxels, min_cameras: int = 1, *, means: np.ndarray | None = None):
     """:func:`colours_at` as a function of the points alone, the voxels' mean colours taken once
-    (a colour error drawn into every view asks it once per view: at 368^3 the means are 0.6 GB)."""
+    (a colour error drawn into every view asks it once per view: at 368^3 the means are 0.6 GB);
+    ``means``: ``voxels.colours()`` when the caller has it already."""
     seen = voxels.occupancy & (voxels.colour_n >= min_cameras)
-    means = voxels.colours()
+    means = voxels.colours() if means is None else means
     return lambda points: _trilinear_seen(points, grid, seen, means)
 
 
