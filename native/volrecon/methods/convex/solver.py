@@ -255,13 +255,15 @@ class Projector:
         self.ray_kept = wp.zeros(total, dtype=wp.float32, device=dev)
         self.box_kept = wp.zeros(cons.num_domain, dtype=wp.float32, device=dev)
 
-    def _views(self, u, dykstra: int) -> None:
+    def _views(self, u, dykstra: int, check_cancel) -> None:
         wp = warp()
         from . import kernels as k
 
         c = self.cons
         dev = c.device.name
         for v in range(c.num_views):
+            if check_cancel is not None:
+                check_cancel()
             r0, nr = c.view_blocks(v)
             wp.launch(k.ray_sum, dim=c.num_domain, device=dev, inputs=[v, u, c.dom, c.ray_of, self.sums])
             wp.launch(k.ray_increments, dim=nr, device=dev,
@@ -275,16 +277,18 @@ class Projector:
         c = self.cons
         launch_slabs(k.box_project, (c.num_domain,), c.device, lambda n0: [n0, u, c.dom, self.box_kept, dykstra])
 
-    def __call__(self, u) -> None:
+    def __call__(self, u, *, check_cancel=None) -> None:
+        """Project ``u`` in place; ``check_cancel`` is called before each view's step (it raises
+        to stop, leaving ``u`` part-way, which a cancelled run throws away)."""
         if self.projection == "iterative":
-            self._views(u, 0)
+            self._views(u, 0, check_cancel)
             self._box(u, 0)
             return
         self.ray_kept.zero_()
         self.box_kept.zero_()
         for _ in range(self.cycles):
             self._box(u, 1)
-            self._views(u, 1)
+            self._views(u, 1, check_cancel)
 
 
 def _regional_args(regional, device: Device) -> list:
@@ -317,15 +321,18 @@ class ConvexSolution:
     report: dict
 
 
-def sor_sweeps(u, g, domain_d, grid: Grid, device: Device, *, omega: float, sweeps: int, regional=None) -> None:
+def sor_sweeps(u, g, domain_d, grid: Grid, device: Device, *, omega: float, sweeps: int, regional=None,
+               check_cancel=None) -> None:
     """Red-black SOR sweeps of (18) on flat device fields, clipped to [0, 1]; ``regional`` (f,
-    optional) adds sum f u to the energy."""
+    optional) adds sum f u to the energy. ``check_cancel`` is called before each sweep."""
     wp = warp()
     from . import kernels as k
 
     dims = wp.vec3i(*grid.shape)
     extra = _regional_args(regional, device)
     for _ in range(sweeps):
+        if check_cancel is not None:
+            check_cancel()
         for colour in (0, 1):
             launch_slabs(k.sor_half_sweep, grid.shape, device,
                          lambda i0, colour=colour: [i0, colour, u, g, domain_d, dims, float(omega)] + extra)
@@ -404,6 +411,8 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
     converged = False
     eps = float(options.epsilon_start or options.epsilon)
     epsilon_steps = []  # (epsilon, outer iterations done when it settled)
+    # On a loaded CPU one outer iteration of a 96^3 grid took 0.4 s: Esc is heard within it too.
+    check = clock.check_cancel if clock is not None else None
     for it in range(int(options.max_iterations)):
         if clock is not None:
             clock.check_cancel()
@@ -411,8 +420,8 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
             clock.tell("optimize", a + (b - a) * it / options.max_iterations)
         update_diffusivity(u, rho_d, g, grid, device, epsilon=eps)
         sor_sweeps(u, g, domain_d, grid, device, omega=options.omega, sweeps=int(options.sweeps_per_update),
-                   regional=regional_d)
-        project(u)
+                   regional=regional_d, check_cancel=check)
+        project(u, check_cancel=check)
         trace.append(energy(u, rho_d, grid, device, regional_d) + offset)
         if abs(trace[-2] - trace[-1]) <= options.tolerance * max(abs(trace[-2]), 1e-30):
             epsilon_steps.append((eps, it + 1))
