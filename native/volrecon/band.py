@@ -47,7 +47,7 @@ def hull_band(views: ViewSet, grid: Grid, device: Device, clock: StageClock | No
     with clock.stage("upload"):
         dv = upload_views(views, device)
     with clock.stage("prepare"):
-        _, near, levels = hull.prepare_levels(views, grid)
+        _, near, levels = hull.prepare_levels(views, grid, device)
         pyr = hull.build_pyramid(views, dv, levels)
     with clock.stage("carve"):
         band = _carve_band(dv, pyr, grid)

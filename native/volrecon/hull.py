@@ -75,18 +75,24 @@ OBJECT_SEARCH_VIEWS_AT_ONCE = 6
 OBJECT_SEARCH_PIXELS = 256
 
 
-def _pooled_masks(views: ViewSet) -> list[tuple[np.ndarray, int]]:
+def _pooled_masks(views: ViewSet) -> tuple[list[np.ndarray], np.ndarray]:
     """Per view, the summed-area table of "not certainly background" over blocks of b pixels
-    (b chosen so the table is at most OBJECT_SEARCH_PIXELS on a side), and b."""
-    out = []
+    (b chosen so the table is at most OBJECT_SEARCH_PIXELS on a side), and the b's."""
+    blocks, sizes = [], []
     for m in views.masks:
         h, w = m.shape
         b = max(1, -(-max(h, w) // OBJECT_SEARCH_PIXELS))
-        blocks = _any_in_blocks(m, b)
-        sat = np.zeros((blocks.shape[0] + 1, blocks.shape[1] + 1), np.int32)
-        sat[1:, 1:] = blocks.cumsum(0).cumsum(1)
-        out.append((sat, b))
-    return out
+        blocks.append(_any_in_blocks(m, b))
+        sizes.append(b)
+    # One cumulative sum over all the views, padded to the largest: a zero pad changes no sum
+    # inside a view, and 2 calls cost less than 72 small ones.
+    rows, cols = max(a.shape[0] for a in blocks), max(a.shape[1] for a in blocks)
+    stacked = np.zeros((len(blocks), rows + 1, cols + 1), np.int32)
+    for v, a in enumerate(blocks):
+        stacked[v, 1:a.shape[0] + 1, 1:a.shape[1] + 1] = a
+    np.cumsum(stacked, axis=1, out=stacked)
+    np.cumsum(stacked, axis=2, out=stacked)
+    return [stacked[v, :a.shape[0] + 1, :a.shape[1] + 1] for v, a in enumerate(blocks)], np.array(sizes)
 
 
 def _any_in_blocks(mask: np.ndarray, b: int) -> np.ndarray:
@@ -105,7 +111,10 @@ def _any_in_blocks(mask: np.ndarray, b: int) -> np.ndarray:
     return pad.reshape(hb, b, wb, b).any(axis=(1, 3))
 
 
-def object_near_depth(views: ViewSet, grid: Grid) -> np.ndarray:
+_CORNERS = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], np.float64)
+
+
+def object_near_depth(views: ViewSet, grid: Grid, device: Device | None = None) -> np.ndarray:
     """Per view, the nearest depth at which the object can lie inside the box.
 
     A coarse, conservative hull: the box is cut into cells, and a cell goes when some view sees
@@ -114,13 +123,16 @@ def object_near_depth(views: ViewSet, grid: Grid) -> np.ndarray:
     nearest corner of what is left that most views see, per view, bounds the object's depth there
     from below (inf where nothing is left: the hull is empty). A box much larger than the object,
     or reaching close to a camera, then leaves the level of detail where the object is.
+
+    ``device``: where the cells are tested (a Warp kernel); None tests them in numpy, the plain
+    reference (float64; the kernel's float32 keeps a cell on a hair's doubt, never lets one go
+    that numpy keeps).
     """
-    Pm = views.projection_matrices()
-    pooled = _pooled_masks(views)
-    sizes = views.image_sizes
+    tables, blocks = _pooled_masks(views)
+    seen_empty = (_cells_seen_empty_numpy(views, tables, blocks) if device is None
+                  else _cells_seen_empty_kernel(views, tables, blocks, device))
     E = views.world_to_cam
     to_world = views.box_to_world
-    offsets = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], np.float64)
     nearest = np.full(len(views), np.inf)
 
     def settle(cells: np.ndarray, n: int) -> None:
@@ -131,27 +143,81 @@ def object_near_depth(views: ViewSet, grid: Grid) -> np.ndarray:
         cells = cells[_seen_by_most(views, centres)]
         if len(cells) == 0:
             return
-        unit = ((cells[:, None, :] + offsets[None]) * (2.0 / n) - 1.0).reshape(-1, 3)
+        unit = ((cells[:, None, :] + _CORNERS[None]) * (2.0 / n) - 1.0).reshape(-1, 3)
         depth = (unit @ to_world[:3, :3].T + to_world[:3, 3]) @ E[:, 2, :3].T + E[:, 2, 3]
         np.minimum(nearest, depth.min(axis=0), out=nearest)
 
-    # Every view's blocks in one flat table, so that each round tests all views at once.
-    sat_offset = np.cumsum([0] + [sat.size for sat, _ in pooled])[:-1]
-    flat_sat = np.concatenate([sat.ravel() for sat, _ in pooled])
-    block = np.array([b for _, b in pooled], np.float64)[:, None, None]
-    cols = np.array([sat.shape[1] for sat, _ in pooled], np.int64)[:, None]
-    last_col, last_row = (cols - 2).astype(np.float64), np.array([sat.shape[0] - 2 for sat, _ in pooled],
-                                                                  np.float64)[:, None]
-    wh = np.array(sizes, np.float64)
     n = OBJECT_SEARCH_CELLS
     lo = np.argwhere(np.ones((n, n, n), bool)).astype(np.float64)  # cells of the unit cube [-1, 1]^3 cut n^3
     for round_ in range(OBJECT_SEARCH_ROUNDS + 1):
+        lo = lo[~seen_empty(lo, n)]
+        if len(lo) == 0:
+            break
+        idx = lo.astype(np.int64)
+        kept = np.zeros((n + 2, n + 2, n + 2), bool)
+        kept[tuple((idx + 1).T)] = True
+        enclosed = np.ones(len(lo), bool)
+        for axis in range(3):
+            for step in (-1, 1):
+                shifted = idx + 1
+                shifted[:, axis] += step
+                enclosed &= kept[tuple(shifted.T)]
+        settle(lo[enclosed], n)
+        lo = lo[~enclosed]
+        if round_ == OBJECT_SEARCH_ROUNDS or 8 * len(lo) > OBJECT_SEARCH_BUDGET:
+            break
+        lo = (lo[:, None, :] * 2 + _CORNERS[None]).reshape(-1, 3)
+        n *= 2
+    settle(lo, n)
+    return nearest
+
+
+def _cells_seen_empty_kernel(views: ViewSet, tables: list[np.ndarray], blocks: np.ndarray, device: Device):
+    """The cell test of :func:`object_near_depth` as a Warp kernel on ``device``."""
+    wp = warp()
+    from .kernels import hull as k
+
+    dev = device.name
+    pooled = np.zeros(len(views), dtype=np.dtype(k.PooledMask.numpy_dtype()))
+    pooled["table_offset"] = np.cumsum([0] + [t.size for t in tables])[:-1]
+    pooled["rows"], pooled["cols"] = [t.shape[0] for t in tables], [t.shape[1] for t in tables]
+    pooled["block"] = blocks
+    pooled_d = wp.array(pooled, dtype=k.PooledMask, device=dev)
+    tables_d = wp.array(np.concatenate([t.ravel() for t in tables]), dtype=wp.int32, device=dev)
+    cams = upload_views(views, device).cameras
+    unit_to_world = warp_mat44(views.box_to_world)
+
+    def seen_empty(cells: np.ndarray, n: int) -> np.ndarray:
+        cells_d = wp.array(cells.astype(np.int32), dtype=wp.vec3i, device=dev)
+        out = wp.empty(len(cells), dtype=wp.uint8, device=dev)
+        launch_slabs(k.cells_seen_empty, (len(cells),), device,
+                     lambda c0: [c0, cells_d, int(n), unit_to_world, cams, pooled_d, tables_d, len(views), out],
+                     cost_per_item=len(views))
+        return out.numpy().view(bool)
+
+    return seen_empty
+
+
+def _cells_seen_empty_numpy(views: ViewSet, tables: list[np.ndarray], blocks: np.ndarray):
+    """The cell test of :func:`object_near_depth` in numpy (float64): the plain reference."""
+    Pm = views.projection_matrices()
+    to_world = views.box_to_world
+    # Every view's blocks in one flat table, so that each round tests all views at once.
+    sat_offset = np.cumsum([0] + [t.size for t in tables])[:-1]
+    flat_sat = np.concatenate([t.ravel() for t in tables])
+    block = blocks.astype(np.float64)[:, None, None]
+    cols = np.array([t.shape[1] for t in tables], np.int64)[:, None]
+    last_col, last_row = (cols - 2).astype(np.float64), np.array([t.shape[0] - 2 for t in tables],
+                                                                  np.float64)[:, None]
+    wh = np.array(views.image_sizes, np.float64)
+
+    def seen_empty(lo: np.ndarray, n: int) -> np.ndarray:
         # Neighbouring cells share corners: project each lattice corner once.
-        corner = (lo[:, None, :] + offsets[None]).reshape(-1, 3).astype(np.int64)
+        corner = (lo[:, None, :] + _CORNERS[None]).reshape(-1, 3).astype(np.int64)
         keys, which = np.unique((corner[:, 0] * (n + 1) + corner[:, 1]) * (n + 1) + corner[:, 2], return_inverse=True)
         lattice = np.stack([keys // ((n + 1) ** 2), keys // (n + 1) % (n + 1), keys % (n + 1)], axis=1)
         world = (lattice * (2.0 / n) - 1.0) @ to_world[:3, :3].T + to_world[:3, 3]
-        seen_empty = np.zeros(len(lo), bool)
+        empty = np.zeros(len(lo), bool)
         # A few views at a time: all of them at once would hold tens of MB per round.
         for at in range(0, len(Pm), OBJECT_SEARCH_VIEWS_AT_ONCE):
             vs = slice(at, at + OBJECT_SEARCH_VIEWS_AT_ONCE)
@@ -169,27 +235,10 @@ def object_near_depth(views: ViewSet, grid: Grid) -> np.ndarray:
             r0 = np.clip(np.floor(v0 / b), 0, last_row[vs]).astype(np.int64) * cols[vs] + sat_offset[vs, None]
             r1 = np.clip(np.floor(v1 / b), 0, last_row[vs]).astype(np.int64) * cols[vs] + sat_offset[vs, None] + cols[vs]
             hits = flat_sat[r1 + c1] - flat_sat[r0 + c1] - flat_sat[r1 + c0] + flat_sat[r0 + c0]
-            seen_empty |= np.any(inside & (hits == 0), axis=0)
-        lo = lo[~seen_empty]
-        if len(lo) == 0:
-            break
-        idx = lo.astype(np.int64)
-        kept = np.zeros((n + 2, n + 2, n + 2), bool)
-        kept[tuple((idx + 1).T)] = True
-        enclosed = np.ones(len(lo), bool)
-        for axis in range(3):
-            for step in (-1, 1):
-                shifted = idx + 1
-                shifted[:, axis] += step
-                enclosed &= kept[tuple(shifted.T)]
-        settle(lo[enclosed], n)
-        lo = lo[~enclosed]
-        if round_ == OBJECT_SEARCH_ROUNDS or 8 * len(lo) > OBJECT_SEARCH_BUDGET:
-            break
-        lo = (lo[:, None, :] * 2 + offsets[None]).reshape(-1, 3)
-        n *= 2
-    settle(lo, n)
-    return nearest
+            empty |= np.any(inside & (hits == 0), axis=0)
+        return empty
+
+    return seen_empty
 
 
 def _views_count(views: ViewSet, points: np.ndarray, *, z_min: float) -> np.ndarray:
@@ -542,7 +591,7 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
     with clock.stage("upload"):
         dv = upload_views(views, device)
     with clock.stage("prepare"):
-        box_near, near, levels = prepare_levels(views, grid)
+        box_near, near, levels = prepare_levels(views, grid, device)
         pyr = build_pyramid(views, dv, levels)
     def carve_and_download(pyr):
         with clock.stage("carve"):
@@ -562,12 +611,12 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
     return HullField(field=field, occupancy=occupancy, stats=stats, near_depth=methods_near_depth(box_near, near))
 
 
-def prepare_levels(views: ViewSet, grid: Grid):
-    """The box's nearest depth per view, the object's (where it can be), and the coverage levels
-    of detail from the latter."""
+def prepare_levels(views: ViewSet, grid: Grid, device: Device):
+    """The box's nearest depth per view, the object's (where it can be, searched on ``device``),
+    and the coverage levels of detail from the latter."""
     box_near = near = check_box_in_view(views, grid)
     # Levels of detail from where the object can be, not from the box's nearest corner.
-    object_near = object_near_depth(views, grid)
+    object_near = object_near_depth(views, grid, device)
     near = np.where(np.isfinite(object_near) & (object_near > near), object_near, near)
     return box_near, near, coverage_levels(views, grid, near)
 

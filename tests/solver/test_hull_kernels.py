@@ -84,3 +84,28 @@ def test_cell_sizes_cover_grid():
     assert hull.cell_sizes((128, 128, 128)) == [16, 4]
     assert hull.cell_sizes((512, 300, 200)) == [64, 16, 4]
     assert hull.cell_sizes((20, 20, 20)) == [4]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_object_search_kernel_matches_numpy(device, seed):
+    views = _small_views(seed)
+    # A box five times the object's: the search halves its cells down to where the object is.
+    vast = ViewSet(K=views.K, world_to_cam=views.world_to_cam, masks=views.masks, images=views.images,
+                   bbox=views.box_to_world @ np.diag([5.0, 5.0, 5.0, 1.0]))
+    for vs in (views, vast):
+        tables, blocks = hull._pooled_masks(vs)
+        ref_test = hull._cells_seen_empty_numpy(vs, tables, blocks)
+        got_test = hull._cells_seen_empty_kernel(vs, tables, blocks, resolve_device(device))
+        for n in (8, 16, 32):
+            cells = np.argwhere(np.ones((n, n, n), bool)).astype(np.float64)
+            ref, got = ref_test(cells, n), got_test(cells, n)
+            # float32 may keep a cell on a hair's doubt (its box within 0.01 pixel of a block's
+            # edge: 2 cells in 749 here), never let go of one numpy keeps.
+            assert not np.any(got & ~ref)
+            assert np.count_nonzero(ref & ~got) <= max(4, ref.sum() // 50), n
+            assert 0 < ref.sum() < len(cells)
+        grid = make_grid(vs.box_to_world, 40)
+        got, ref = hull.object_near_depth(vs, grid, resolve_device(device)), hull.object_near_depth(vs, grid)
+        # Still a bound from below, and where a cell kept on doubt is the nearest, a fine cell nearer.
+        assert np.all(got <= ref * (1 + 1e-9))
+        np.testing.assert_allclose(got, ref, rtol=0.01)

@@ -1,5 +1,7 @@
 """Warp kernels of the visual hull, grouped by stage.
 
+search:   where the object can be, coarsely: a cell of the box goes when some view sees all of
+          it in front, inside its image, over pooled blocks of background only.
 prepare:  per-view non-background counts in blocks of 2^(L-1) pixels, their summed-area
           table, and coverage texels: boxes of 2^L pixels laid every block (a box-filtered
           silhouette sampled at half its width, so bilinear reconstruction stays accurate on
@@ -96,6 +98,79 @@ def coverage_at(coverage: wp.array(dtype=wp.float32), cover: HullCoverage, u: fl
     c01 = coverage[base + y1 * w + x0]
     c11 = coverage[base + y1 * w + x1]
     return bilerp(c00, c10, c01, c11, ax, ay)
+
+
+# ---------------------------------------------------------------- search
+
+
+@wp.struct
+class PooledMask:
+    """A view's summed-area table of "not certainly background" over blocks of ``block`` pixels."""
+
+    table_offset: int
+    cols: int  # the table's columns: blocks across + 1
+    rows: int
+    block: float
+
+
+# The cell's projected box is widened by this many pixels: float32 rounding may then keep a cell
+# that float64 would let go, never the reverse (the search must stay a bound from below).
+SEARCH_SLACK_PIXELS = wp.constant(1.0e-2)
+
+
+@wp.kernel
+def cells_seen_empty(
+    c_begin: int,
+    cells: wp.array(dtype=wp.vec3i),
+    cuts: int,
+    unit_to_world: wp.mat44,
+    cams: wp.array(dtype=Camera),
+    pooled: wp.array(dtype=PooledMask),
+    tables: wp.array(dtype=wp.int32),
+    num_views: int,
+    seen_empty: wp.array(dtype=wp.uint8),
+):
+    """Whether some view sees cell ``cells[t]`` of the unit cube [-1, 1]^3 cut ``cuts``^3 over
+    background only."""
+    t = wp.tid() + c_begin
+    cell = cells[t]
+    scale = 2.0 / float(cuts)
+    for v in range(num_views):
+        cam = cams[v]
+        u0 = float(1.0e30)
+        u1 = float(-1.0e30)
+        y0 = float(1.0e30)
+        y1 = float(-1.0e30)
+        front = int(1)
+        for c in range(8):
+            g = wp.vec3(float(cell[0] + c / 4) * scale - 1.0, float(cell[1] + (c / 2) % 2) * scale - 1.0,
+                        float(cell[2] + c % 2) * scale - 1.0)
+            q = project_view(cam, wp.transform_point(unit_to_world, g))
+            if q[2] <= 1.0e-9:
+                front = 0
+            else:
+                u0 = wp.min(u0, q[0] / q[2])
+                u1 = wp.max(u1, q[0] / q[2])
+                y0 = wp.min(y0, q[1] / q[2])
+                y1 = wp.max(y1, q[1] / q[2])
+        u0 -= SEARCH_SLACK_PIXELS
+        y0 -= SEARCH_SLACK_PIXELS
+        u1 += SEARCH_SLACK_PIXELS
+        y1 += SEARCH_SLACK_PIXELS
+        if front == 0 or u0 < 0.0 or y0 < 0.0 or u1 >= float(cam.width) or y1 >= float(cam.height):
+            continue
+        pm = pooled[v]
+        a0 = wp.clamp(int(wp.floor(u0 / pm.block)), 0, pm.cols - 2)
+        a1 = wp.clamp(int(wp.floor(u1 / pm.block)), 0, pm.cols - 2) + 1
+        b0 = wp.clamp(int(wp.floor(y0 / pm.block)), 0, pm.rows - 2)
+        b1 = wp.clamp(int(wp.floor(y1 / pm.block)), 0, pm.rows - 2) + 1
+        base = pm.table_offset
+        hits = (tables[base + b1 * pm.cols + a1] - tables[base + b0 * pm.cols + a1]
+                - tables[base + b1 * pm.cols + a0] + tables[base + b0 * pm.cols + a0])
+        if hits == 0:
+            seen_empty[t] = wp.uint8(1)
+            return
+    seen_empty[t] = wp.uint8(0)
 
 
 # ---------------------------------------------------------------- prepare
