@@ -95,6 +95,10 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
 
 
+# Bytes the vertices' projections may take at once (views are drawn in chunks beyond it).
+RASTER_PROJECTED_BYTES = 64 << 20
+
+
 def depth_buffers(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, device: Device,
                   *, keep_on_device: bool = False, closed: bool = False):
     """Per view, the (H, W) depth of the nearest mesh surface (inf where the mesh is absent).
@@ -107,12 +111,27 @@ def depth_buffers(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, devic
     from .kernels import raster
 
     dv = upload_views(views, device)
-    depth = wp.full(dv.num_pixels, np.inf, dtype=wp.float32, device=device.name)
+    if device.is_cuda:
+        depth = wp.full(dv.num_pixels, np.inf, dtype=wp.float32, device=device.name)
+    else:  # numpy fills in half of Warp's time, and the CPU kernel draws into that buffer itself
+        depth = wp.array(np.full(dv.num_pixels, np.inf, np.float32), dtype=wp.float32, device=device.name, copy=False)
     if len(faces):
         verts_d = wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=device.name)
         faces_d = wp.array(np.asarray(faces, np.int32), dtype=wp.int32, device=device.name)
-        launch_slabs(raster.rasterize_depth, (len(views), len(faces)), device,
-                     lambda v0: [v0, dv.cameras, verts_d, faces_d, int(bool(closed)), depth])
+        KR = np.einsum("vij,vjk->vik", views.K, views.world_to_cam[:, :3, :3])
+        facing_sign = wp.array(np.sign(np.linalg.det(KR)).astype(np.float32), dtype=wp.float32, device=device.name)
+        # The vertices' projections for as many views at a time as fit in the allowance.
+        per_view = len(vertices) * 12
+        chunk = int(max(1, min(len(views), RASTER_PROJECTED_BYTES // max(per_view, 1))))
+        projected = wp.empty(chunk * len(vertices), dtype=wp.vec3, device=device.name)
+        for c0 in range(0, len(views), chunk):
+            n = min(chunk, len(views) - c0)
+            launch_slabs(raster.project_vertices, (n, len(vertices)), device,
+                         lambda v0, c0=c0: [c0 + v0, c0, dv.cameras, verts_d, projected])
+            # CPU slabs split the views, so no two threads draw into one view.
+            launch_slabs(raster.rasterize_depth, (n, len(faces)), device,
+                         lambda v0, c0=c0: [c0 + v0, c0, dv.cameras, projected, len(vertices), faces_d, facing_sign,
+                                            int(bool(closed)), int(not device.is_cuda), depth])
     maps = dv.per_pixel(depth.numpy())
     return (maps, depth) if keep_on_device else maps
 

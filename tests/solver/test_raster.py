@@ -66,3 +66,29 @@ def test_vertex_colors_match_numpy(device):
     # float32 kernel vs float64 numpy: a vertex exactly at the depth tolerance may flip a view.
     close = np.abs(got - ref).max(axis=1) < 1e-3
     assert close.mean() > 0.99
+
+
+def test_closed_mesh_culling_keeps_every_depth(device):
+    # The cup's hull has a cavity: faces turned away from a camera lie behind nearer ones there
+    # too. Drawing only the faces turned to each camera must change no depth, in any chunking.
+    from volrecon.grid import make_grid
+    from volrecon.hull import reference_level_set, coverage_levels, check_box_in_view
+    from volrecon.synthetic import make_scene
+
+    views = make_scene("cup", views=6, size=(120, 90), device=HOST)
+    grid = make_grid(views.box_to_world, 32)
+    field = reference_level_set(views, grid, coverage_levels(views, grid, check_box_in_view(views, grid)))
+    verts, faces = mesh.extract_surface(field, grid)
+    dev = resolve_device(device)
+    every = mesh.depth_buffers(views, verts, faces, dev)
+    turned = mesh.depth_buffers(views, verts, faces, dev, closed=True)
+    saved = mesh.RASTER_PROJECTED_BYTES
+    try:
+        mesh.RASTER_PROJECTED_BYTES = 2 * len(verts) * 12  # two views' projections at a time
+        chunked = mesh.depth_buffers(views, verts, faces, dev, closed=True)
+    finally:
+        mesh.RASTER_PROJECTED_BYTES = saved
+    for a, b, c in zip(every, turned, chunked):
+        assert np.isfinite(a).sum() > 1000
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(b, c)

@@ -19,33 +19,65 @@ def edge(ax: float, ay: float, bx: float, by: float, px: float, py: float):
 
 
 @wp.kernel
-def rasterize_depth(
+def project_vertices(
     v_begin: int,
+    chunk_begin: int,
     cams: wp.array(dtype=Camera),
     vertices: wp.array(dtype=wp.vec3),
+    projected: wp.array(dtype=wp.vec3),
+):
+    """(u, y, 1 / z) of every vertex in views chunk_begin.. (1 / z = 0 behind the camera): each
+    vertex is projected once per view, not once per face that holds it."""
+    v, i = wp.tid()
+    v = v + v_begin
+    q = project(cams[v], vertices[i])
+    out = wp.vec3(0.0, 0.0, 0.0)
+    if q[2] > 1.0e-6:
+        inv_z = 1.0 / q[2]
+        out = wp.vec3(q[0] * inv_z, q[1] * inv_z, inv_z)
+    projected[(v - chunk_begin) * vertices.shape[0] + i] = out
+
+
+@wp.kernel
+def rasterize_depth(
+    v_begin: int,
+    chunk_begin: int,
+    cams: wp.array(dtype=Camera),
+    projected: wp.array(dtype=wp.vec3),
+    num_vertices: int,
     faces: wp.array2d(dtype=wp.int32),
+    facing_sign: wp.array(dtype=wp.float32),
     closed: int,
+    exclusive: int,
     depth: wp.array(dtype=wp.float32),
 ):
+    """Each face's depth (1 / z interpolated in the image) into the views' depth buffers, from
+    the vertices' projections (:func:`project_vertices`).
+
+    ``closed``: the mesh is closed with outward normals, so only faces turned to the camera are
+    drawn. A face in front of the camera is turned to it exactly when its image's signed area
+    has the sign ``facing_sign[v]`` (that of det(K R)) opposite. ``exclusive``: each view is drawn
+    by one thread (CPU slabs by view), so a plain compare and store does what the atomic minimum
+    must do where threads share a view."""
     v, f = wp.tid()
     v = v + v_begin
-    cam = cams[v]
-    if closed != 0:
-        # The nearest surface of a closed, outward-facing mesh is always a face turned to the
-        # camera, and those faces cover its silhouette: the others need not be drawn.
-        a = vertices[faces[f, 0]]
-        if wp.dot(wp.cross(vertices[faces[f, 1]] - a, vertices[faces[f, 2]] - a), cam.centre - a) < 0.0:
-            return
+    first_vertex = (v - chunk_begin) * num_vertices
     us = wp.vec3()
     ys = wp.vec3()
-    zs = wp.vec3()
+    inv_zs = wp.vec3()
     for c in range(3):
-        q = project(cam, vertices[faces[f, c]])
-        if q[2] <= 1.0e-6:
+        p = projected[first_vertex + faces[f, c]]
+        if p[2] <= 0.0:
             return
-        us[c] = q[0] / q[2]
-        ys[c] = q[1] / q[2]
-        zs[c] = q[2]
+        us[c] = p[0]
+        ys[c] = p[1]
+        inv_zs[c] = p[2]
+    area = edge(us[0], ys[0], us[1], ys[1], us[2], ys[2])
+    # The nearest surface of a closed, outward-facing mesh is always a face turned to the
+    # camera, and those faces cover its silhouette: the others need not be drawn.
+    if closed != 0 and area * facing_sign[v] > 0.0:
+        return
+    cam = cams[v]  # a struct copy: not before the face is known to be drawn
     width = cam.width
     height = cam.height
     # The pixels whose centres (px + 0.5) the triangle's box holds, a hair wider for rounding:
@@ -54,11 +86,12 @@ def rasterize_depth(
     x1 = wp.min(int(wp.floor(wp.max(us[0], wp.max(us[1], us[2])) - 0.5 + BOX_SLACK)), width - 1)
     y0 = wp.max(int(wp.ceil(wp.min(ys[0], wp.min(ys[1], ys[2])) - 0.5 - BOX_SLACK)), 0)
     y1 = wp.min(int(wp.floor(wp.max(ys[0], wp.max(ys[1], ys[2])) - 0.5 + BOX_SLACK)), height - 1)
-    area = edge(us[0], ys[0], us[1], ys[1], us[2], ys[2])
     if wp.abs(area) < 1.0e-12:
         return
     # Closed meshes must cover every pixel inside their silhouette: accept pixel centres on edges.
     tol = -1.0e-6 * wp.abs(area)
+    # Divisions hoisted out of the pixel loop: one per pixel is left.
+    inv_area = 1.0 / wp.abs(area)
     sign = wp.sign(area)
     base = cam.pixel_offset
     # Each edge's value is affine along a row: where it crosses tol bounds the row's span, so only
@@ -85,8 +118,13 @@ def rasterize_depth(
             w1 = edge(us[2], ys[2], us[0], ys[0], cx, cy) * sign
             w2 = edge(us[0], ys[0], us[1], ys[1], cx, cy) * sign
             if w0 >= tol and w1 >= tol and w2 >= tol:
-                inv = (w0 / zs[0] + w1 / zs[1] + w2 / zs[2]) / wp.abs(area)
-                wp.atomic_min(depth, base + wp.int64(py * width + px), 1.0 / inv)
+                z = 1.0 / ((w0 * inv_zs[0] + w1 * inv_zs[1] + w2 * inv_zs[2]) * inv_area)
+                at = base + wp.int64(py * width + px)
+                if exclusive != 0:
+                    if z < depth[at]:
+                        depth[at] = z
+                else:
+                    wp.atomic_min(depth, at, z)
 
 
 # Edges whose value changes less than this per pixel along a row bound no span (see above).
