@@ -269,6 +269,10 @@ def occupied_near_depth(occupancy: np.ndarray, grid: Grid, views: ViewSet) -> np
     their corners: a bound from below within a block)."""
     b = OCCUPIED_BLOCK
     shape = [-(-n // b) for n in occupancy.shape]
+    if b == 4 and all(n % b == 0 for n in occupancy.shape):
+        # Four voxels along z read as one uint32 are non-zero together (a tenth of the time).
+        along_z = np.ascontiguousarray(occupancy, dtype=bool).view(np.uint32) != 0
+        return blocks_near_depth(along_z.reshape(shape[0], b, shape[1], b, shape[2]).any(axis=(1, 3)), grid, views)
     pad = np.zeros([n * b for n in shape], bool)
     pad[tuple(slice(0, n) for n in occupancy.shape)] = occupancy
     return blocks_near_depth(pad.reshape(shape[0], b, shape[1], b, shape[2], b).any(axis=(1, 3, 5)), grid, views)
@@ -657,10 +661,19 @@ def hull_stats(grid: Grid, finest: np.ndarray, edge_views: np.ndarray, levels: n
 # ---------------------------------------------------------------- plain reference
 
 
+_BYTE_SUMS = {2: (np.uint16, np.uint16(0x0101), np.uint16(8)), 4: (np.uint32, np.uint32(0x01010101), np.uint32(24)),
+              8: (np.uint64, np.uint64(0x0101010101010101), np.uint64(56))}
+
+
 def reference_blocks(mask: np.ndarray, level: int) -> np.ndarray:
     """Non-background pixel counts in blocks of 2^(level-1) pixels; pixels past the edge count as unknown."""
     s = 1 << (level - 1)
     h, w = mask.shape
+    if s in _BYTE_SUMS and h % s == 0 and w % s == 0 and BACKGROUND == 0:
+        # s neighbouring 0/1 bytes read as one integer: a multiply adds them into its top byte.
+        wide, ones, shift = _BYTE_SUMS[s]
+        across = (np.ascontiguousarray(mask != BACKGROUND).view(wide) * ones) >> shift
+        return across.reshape(h // s, s, w // s).sum(axis=1, dtype=np.int64)
     H, W = -(-h // s) * s, -(-w // s) * s
     b = np.ones((H, W), np.uint16)
     b[:h, :w] = mask != BACKGROUND

@@ -24,6 +24,23 @@ def silhouette_iou(masks: list[np.ndarray], depths: list[np.ndarray]) -> np.ndar
     return out
 
 
+def silhouette_iou_on(views: ViewSet, depth, device) -> np.ndarray:
+    """:func:`silhouette_iou` of the flat device ``depth`` of :func:`~volrecon.mesh.depth_buffers`
+    (``keep_on_device``), counted on ``device`` in one pass over the pixels."""
+    from .device import launch_slabs, warp
+    from .kernels import raster
+    from .resident import upload_views
+
+    wp = warp()
+    dv = upload_views(views, device)
+    rows = int(dv.sizes[:, 1].max())
+    counts = wp.empty((len(views), rows, 2), dtype=wp.int32, device=device.name)
+    launch_slabs(raster.silhouette_rows, (len(views), rows), device,
+                 lambda v0: [v0, dv.cameras, dv.masks, depth, counts], cost_per_item=int(dv.sizes[:, 0].max()))
+    both, either = counts.numpy().sum(axis=1, dtype=np.int64).T
+    return np.where(either > 0, both / np.maximum(either, 1), 1.0)
+
+
 def occupancy_iou(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two boolean grids."""
     union = np.count_nonzero(a | b)
@@ -150,9 +167,10 @@ def occupancy_from_mesh(vertices: np.ndarray, faces: np.ndarray, grid: Grid) -> 
     return (np.cumsum(toggles, axis=2)[:, :, :nz] % 2).astype(bool)
 
 
-def surface_report(views: ViewSet, depths: list[np.ndarray], good_views=None) -> dict:
-    """Silhouette IoU min/mean over ``good_views`` (all by default), plus the per-view list."""
-    ious = silhouette_iou(views.masks, depths)
+def surface_report(views: ViewSet, depths: list[np.ndarray], good_views=None, *, on_device=None) -> dict:
+    """Silhouette IoU min/mean over ``good_views`` (all by default), plus the per-view list.
+    ``on_device``: (flat device depth, device) to count the IoU where the depth was drawn."""
+    ious = silhouette_iou(views.masks, depths) if on_device is None else silhouette_iou_on(views, *on_device)
     sel = np.arange(len(views)) if good_views is None else np.asarray(good_views, int)
     return {"silhouette_iou_min": float(ious[sel].min()), "silhouette_iou_mean": float(ious[sel].mean()),
             "silhouette_iou_per_view": [round(float(x), 5) for x in ious]}

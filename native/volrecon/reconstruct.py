@@ -259,7 +259,9 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
             vcolors = mesh.vertex_colors(views, vertices, faces, depth_flat, dev,
                                          depth_tolerance=1.5 * grid.voxel_size)
     with clock.stage("metrics"):
-        report_metrics = metrics.surface_report(views, depths, metrics_views)
+        # Counted where the depth was drawn on a GPU; numpy counts twice as fast as Warp on the CPU.
+        report_metrics = metrics.surface_report(views, depths, metrics_views,
+                                                on_device=(depth_flat, dev) if dev.is_cuda else None)
         if result.measure is not None:
             report_metrics.update(result.measure(vertices, faces, depths))
         per_view = report_metrics["silhouette_iou_per_view"]

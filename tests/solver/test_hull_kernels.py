@@ -109,3 +109,35 @@ def test_object_search_kernel_matches_numpy(device, seed):
         # Still a bound from below, and where a cell kept on doubt is the nearest, a fine cell nearer.
         assert np.all(got <= ref * (1 + 1e-9))
         np.testing.assert_allclose(got, ref, rtol=0.01)
+
+
+@pytest.mark.parametrize("shape", [(72, 96), (70, 90), (64, 128)])
+def test_block_counts_at_every_level_match_a_plain_sum(shape):
+    # Blocks of 2, 4 and 8 pixels that divide the image take a faster path than the others.
+    rng = np.random.default_rng(7)
+    mask = rng.choice(np.array([0, 128, 255], np.uint8), size=shape, p=[0.5, 0.2, 0.3])
+    for level in range(1, 6):
+        s = 1 << (level - 1)
+        padded = np.ones((-(-shape[0] // s) * s, -(-shape[1] // s) * s), np.int64)  # past the edge: unknown
+        padded[:shape[0], :shape[1]] = mask != 0
+        want = padded.reshape(padded.shape[0] // s, s, padded.shape[1] // s, s).sum(axis=(1, 3))
+        np.testing.assert_array_equal(hull.reference_blocks(mask, level), want)
+
+
+def test_occupied_near_depth_pools_blocks_as_a_plain_any():
+    views = _small_views(0)
+    box = views.box_to_world.copy()
+    box[:3, :3] = np.eye(3) * np.abs(box[:3, :3]).max()  # a cube about the box's centre
+    for resolution in (40, 42):  # 40^3 takes the uint32 path along z: its axes divide by 4
+        grid = make_grid(box, resolution)
+        assert grid.shape == (resolution,) * 3
+        occ = np.zeros(grid.shape, bool)
+        occ[tuple(n // 3 for n in grid.shape)] = True
+        occ[tuple(n // 2 + 1 for n in grid.shape)] = True
+        b = hull.OCCUPIED_BLOCK
+        blocks = np.zeros([-(-n // b) for n in grid.shape], bool)
+        for idx in np.argwhere(occ):
+            blocks[tuple(idx // b)] = True
+        want = hull.blocks_near_depth(blocks, grid, views)
+        assert np.isfinite(want).all()
+        np.testing.assert_array_equal(hull.occupied_near_depth(occ, grid, views), want)

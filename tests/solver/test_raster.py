@@ -92,3 +92,27 @@ def test_closed_mesh_culling_keeps_every_depth(device):
         assert np.isfinite(a).sum() > 1000
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(b, c)
+
+
+def test_silhouette_iou_on_device_matches_numpy(device):
+    from volrecon import metrics
+    from volrecon.grid import make_grid
+    from volrecon.hull import reference_level_set, coverage_levels, check_box_in_view
+    from volrecon.synthetic import make_scene
+
+    original = make_scene("cup", views=5, size=(120, 90), device=HOST)
+    grid = make_grid(original.box_to_world, 24)
+    levels = coverage_levels(original, grid, check_box_in_view(original, grid))
+    verts, faces = mesh.extract_surface(reference_level_set(original, grid, levels), grid)
+    # The mesh is the hull of the unchanged masks; unknown pixels count in neither set.
+    masks = [m.copy() for m in original.masks]
+    masks[1][20:50, 30:70] = 128
+    masks[2][:] = 0  # a view whose mask misses the object: IoU 0
+    views = ViewSet(K=original.K, world_to_cam=original.world_to_cam, masks=masks, images=original.images,
+                    bbox=original.bbox)
+    dev = resolve_device(device)
+    maps, flat = mesh.depth_buffers(views, verts, faces, dev, keep_on_device=True)
+    want = metrics.silhouette_iou(views.masks, maps)
+    got = metrics.silhouette_iou_on(views, flat, dev)
+    assert want[2] == 0.0 and 0.5 < want[0] < 1.0
+    np.testing.assert_allclose(got, want, rtol=1e-12)

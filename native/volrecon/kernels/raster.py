@@ -2,6 +2,9 @@
 
 Its coverage is the mesh's silhouette (for silhouette IoU) and its depth says which views see a
 vertex (for vertex colours).
+
+silhouette: per row of each view, the pixels where the mesh's silhouette and the mask's object
+            meet and where either is (unknown mask pixels left out of both).
 """
 
 import warp as wp
@@ -234,3 +237,36 @@ def vertex_colors(
         colors[i] = fallback / count
     else:
         colors[i] = wp.vec3(0.5, 0.5, 0.5)
+
+
+# ---------------------------------------------------------------- silhouette
+
+BACKGROUND = wp.constant(0)  # as viewset.BACKGROUND
+OBJECT = wp.constant(255)  # as viewset.OBJECT
+
+
+@wp.kernel
+def silhouette_rows(
+    v_begin: int,
+    cams: wp.array(dtype=Camera),
+    masks: wp.array(dtype=wp.uint8),
+    depth: wp.array(dtype=wp.float32),
+    counts: wp.array3d(dtype=wp.int32),
+):
+    """counts[v, row] = (intersection, union) of the drawn silhouette (finite depth) and the
+    mask's object pixels along one image row; zero past the view's last row."""
+    v, row = wp.tid()
+    v = v + v_begin
+    cam = cams[v]
+    both = int(0)
+    either = int(0)
+    if row < cam.height:
+        start = cam.pixel_offset + wp.int64(row * cam.width)
+        for x in range(cam.width):
+            m = int(masks[start + wp.int64(x)])
+            obj = wp.where(m == OBJECT, 1, 0)
+            drawn = wp.where(depth[start + wp.int64(x)] < 1.0e38, 1, 0) * wp.where(m == BACKGROUND, 1, obj)
+            both += drawn * obj
+            either += drawn | obj
+    counts[v, row, 0] = both
+    counts[v, row, 1] = either
