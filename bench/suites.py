@@ -492,7 +492,8 @@ def run_whole(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024
             grid = make_grid(vs.box_to_world, res)
             for method in methods:
                 vs._cache.clear()
-                vr.reconstruct(vs, method=method, resolution=res, device=device)  # compiles or loads the kernels
+                # Compiles or loads the kernels: a coarse grid runs the same ones in a fraction of the time.
+                vr.reconstruct(vs, method=method, resolution=min(res, 32), device=device)
                 runs = []
                 for _ in range(repeats if method == "visual_hull" else 1):
                     vs._cache.clear()
