@@ -49,16 +49,20 @@ def test_depth_buffer_matches_numpy(device):
         np.testing.assert_allclose(got[i][both], ref[both], rtol=1e-4)
 
 
-
-def test_vertex_colors_match_numpy(device):
+def _cup_hull_mesh(num_views, resolution):
+    """sample:cup's views and the mesh of their visual hull (the numpy level set)."""
     from volrecon.grid import make_grid
     from volrecon.hull import reference_level_set, coverage_levels, check_box_in_view
     from volrecon.synthetic import make_scene
 
-    views = make_scene("cup", views=9, size=(120, 90), device=HOST)
-    grid = make_grid(views.box_to_world, 32)
+    views = make_scene("cup", views=num_views, size=(120, 90), device=HOST)
+    grid = make_grid(views.box_to_world, resolution)
     field = reference_level_set(views, grid, coverage_levels(views, grid, check_box_in_view(views, grid)))
-    verts, faces = mesh.extract_surface(field, grid)
+    return views, grid, *mesh.extract_surface(field, grid)
+
+
+def test_vertex_colors_match_numpy(device):
+    views, grid, verts, faces = _cup_hull_mesh(9, 32)
     dev = resolve_device(device)
     maps, flat = mesh.depth_buffers(views, verts, faces, dev, keep_on_device=True)
     got = mesh.vertex_colors(views, verts, faces, flat, dev, depth_tolerance=1.5 * grid.voxel_size)
@@ -71,14 +75,7 @@ def test_vertex_colors_match_numpy(device):
 def test_closed_mesh_culling_keeps_every_depth(device):
     # The cup's hull has a cavity: faces turned away from a camera lie behind nearer ones there
     # too. Drawing only the faces turned to each camera must change no depth, in any chunking.
-    from volrecon.grid import make_grid
-    from volrecon.hull import reference_level_set, coverage_levels, check_box_in_view
-    from volrecon.synthetic import make_scene
-
-    views = make_scene("cup", views=6, size=(120, 90), device=HOST)
-    grid = make_grid(views.box_to_world, 32)
-    field = reference_level_set(views, grid, coverage_levels(views, grid, check_box_in_view(views, grid)))
-    verts, faces = mesh.extract_surface(field, grid)
+    views, _, verts, faces = _cup_hull_mesh(6, 32)
     dev = resolve_device(device)
     every = mesh.depth_buffers(views, verts, faces, dev)
     turned = mesh.depth_buffers(views, verts, faces, dev, closed=True)
@@ -96,14 +93,8 @@ def test_closed_mesh_culling_keeps_every_depth(device):
 
 def test_silhouette_iou_on_device_matches_numpy(device):
     from volrecon import metrics
-    from volrecon.grid import make_grid
-    from volrecon.hull import reference_level_set, coverage_levels, check_box_in_view
-    from volrecon.synthetic import make_scene
 
-    original = make_scene("cup", views=5, size=(120, 90), device=HOST)
-    grid = make_grid(original.box_to_world, 24)
-    levels = coverage_levels(original, grid, check_box_in_view(original, grid))
-    verts, faces = mesh.extract_surface(reference_level_set(original, grid, levels), grid)
+    original, _, verts, faces = _cup_hull_mesh(5, 24)
     # The mesh is the hull of the unchanged masks; unknown pixels count in neither set.
     masks = [m.copy() for m in original.masks]
     masks[1][20:50, 30:70] = 128
