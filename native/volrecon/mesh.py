@@ -65,7 +65,7 @@ def extract_surface(field: np.ndarray, grid: Grid, *, device: Device | None = No
         return dense_surface(field, grid, device)
     from skimage.measure import marching_cubes
 
-    padded = np.pad(field.astype(np.float32), 1, constant_values=1.0)
+    padded = np.pad(np.asarray(field, np.float32), 1, constant_values=1.0)  # one copy of the field, not two
     verts, faces, _, _ = marching_cubes(padded, level=0.0, allow_degenerate=False)
     # Padded index p is voxel p - 1, whose centre sits at grid coordinate p - 0.5.
     g = verts.astype(np.float64) - 0.5

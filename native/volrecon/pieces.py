@@ -38,7 +38,7 @@ def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths: list[
 
     occ = np.asarray(occupancy, bool)
     labels, count = label(occ, structure=np.ones((3, 3, 3), bool))
-    labels = labels.astype(np.int32)
+    labels = labels.astype(np.int32, copy=False)  # label gives int32 already: no second 4 GB at 1024^3
     voxels = np.bincount(labels.ravel(), minlength=count + 1)[1:]
     extent = np.array([[s.stop - s.start for s in box] for box in find_objects(labels)], np.int64).reshape(-1, 3)
     if count <= 1:  # the main piece is never dropped: the views need not be asked
