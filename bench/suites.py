@@ -480,8 +480,9 @@ def run_whole(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024
               methods=("visual_hull",), repeats: int = 3, baselines: bool = True) -> list[dict]:
     """What a user waits for: the whole ``reconstruct`` (views to mesh, colours and report) of each
     method, with the views' device copies dropped before each run so that uploads count, and on the
-    CPU Open3D's ``carve_silhouette`` on the same masks and grid in the same run. The report's
-    ``total`` leaves out the comparison with the scene's known shape (bench-only)."""
+    CPU Open3D's ``carve_silhouette`` on the same masks and grid after each hull run. The record
+    keeps the run of median total; the ratio is of the two medians. The report's ``total`` leaves
+    out the comparison with the scene's known shape (bench-only)."""
     import volrecon as vr
     from volrecon.synthetic import make_scene
 
@@ -494,23 +495,30 @@ def run_whole(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024
                 vs._cache.clear()
                 # Compiles or loads the kernels: a coarse grid runs the same ones in a fraction of the time.
                 vr.reconstruct(vs, method=method, resolution=min(res, 32), device=device)
-                runs = []
+                dev = resolve_device(device)
+                beside = baselines and method == "visual_hull" and not dev.is_cuda
+                runs, o3d_runs = [], []
+                # On the CPU Open3D runs after each of ours: this machine's speed drifts over a
+                # minute, and the ratio is of the medians of runs taken in turn.
                 for _ in range(repeats if method == "visual_hull" else 1):
                     vs._cache.clear()
                     runs.append(vr.reconstruct(vs, method=method, resolution=res, device=device).report)
-                best = min(runs, key=lambda r: r["seconds"]["total"])
-                dev = resolve_device(device)
-                rec = _record(method, dev, grid, vs, best["seconds"], scene=scene, metrics=best["metrics"],
-                              totals=[r["seconds"]["total"] for r in runs])
-                rec["peak_memory_bytes"] = best["peak_memory_bytes"]
-                if baselines and method == "visual_hull" and not dev.is_cuda:
-                    o3d = open3d_carve_seconds(vs, grid, repeats=repeats)
-                    rec["baseline"] = ({"open3d_carve_silhouette_seconds": o3d, "open3d_ratio": o3d / best["seconds"]["total"]}
+                    if beside:
+                        o3d_runs.append(open3d_carve_seconds(vs, grid))
+                totals = [r["seconds"]["total"] for r in runs]
+                median = sorted(runs, key=lambda r: r["seconds"]["total"])[len(runs) // 2]
+                rec = _record(method, dev, grid, vs, median["seconds"], scene=scene, metrics=median["metrics"],
+                              totals=totals)
+                rec["peak_memory_bytes"] = median["peak_memory_bytes"]
+                if beside:
+                    o3d = None if o3d_runs[0] is None else float(np.median(o3d_runs))
+                    rec["baseline"] = ({"open3d_carve_silhouette_seconds": o3d, "open3d_seconds_each": o3d_runs,
+                                        "open3d_ratio": o3d / float(np.median(totals))}
                                        if o3d is not None else {"open3d": "not installed"})
                 records.append(rec)
                 line = f"{rec['device']:<24} {method:<14} {res:>4}^3 {len(vs)} views {size[0]}x{size[1]}: total " \
-                       f"{best['seconds']['total']:.3f} s (" + ", ".join(
-                           f"{k} {v:.3f}" for k, v in best["seconds"].items() if k != "total") + ")"
+                       f"{median['seconds']['total']:.3f} s (median of {len(runs)}: " + ", ".join(
+                           f"{k} {v:.3f}" for k, v in median["seconds"].items() if k != "total") + ")"
                 if rec.get("baseline", {}).get("open3d_ratio"):
                     line += f" | Open3D {rec['baseline']['open3d_carve_silhouette_seconds']:.3f} s " \
                             f"({rec['baseline']['open3d_ratio']:.2f}x)"

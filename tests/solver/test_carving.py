@@ -294,3 +294,24 @@ def test_cup_concavity_is_carved():
     assert run.report["metrics"]["iou"] > 0.62
     assert (truth & ~run.occupancy).sum() < 0.04 * truth.sum()
     assert (air & ~run.occupancy).sum() > 0.6 * air.sum()
+
+
+def test_colour_lookup_kernel_matches_numpy(device):
+    # A random carved shape with colour statistics: unseen voxels, voxels seen by fewer cameras
+    # than asked, points outside the grid and on its faces.
+    rng = np.random.default_rng(5)
+    grid = make_grid(np.diag([1.5, 1.0, 0.8, 1.0]), 18)
+    shape = grid.shape
+    occ = rng.random(shape) < 0.6
+    n = np.where(occ, rng.integers(0, 5, shape), 0).astype(np.int32)
+    colour_sum = (rng.random(shape + (3,)) * n[..., None]).astype(np.float32)
+    voxels = carving.CarvedVoxels(occupancy=occ, colour_sum=colour_sum, colour_sq=colour_sum ** 2, colour_n=n, report={})
+    lo, hi = grid.corners().min(axis=0), grid.corners().max(axis=0)
+    points = rng.uniform(lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo), size=(4000, 3))
+    points[:50] = grid.corners()[rng.integers(0, 8, 50)]
+    for min_cameras in (1, 3):
+        want = carving.colour_lookup(grid, voxels, min_cameras)(points)
+        got = carving.colour_lookup(grid, voxels, min_cameras, device=resolve_device(device))(points)
+        grey = np.all(want == np.float32(carving.UNSEEN_COLOUR), axis=1)
+        assert 100 < grey.sum() < len(points) - 1000  # unseen or outside, and coloured points
+        np.testing.assert_allclose(got, want, atol=1e-4)

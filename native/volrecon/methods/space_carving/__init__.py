@@ -53,7 +53,7 @@ class SpaceCarving(Method):
         means = voxels.colours()
         surface = SurfaceVoxels(indices=indices, colors=means[indices[:, 0], indices[:, 1], indices[:, 2]])
 
-        colour_at = colour_lookup(grid, voxels, means=means)
+        colour_at = colour_lookup(grid, voxels, means=means, device=ctx.device)
 
         def measure(vertices, faces, depths):
             return reprojection_colour_error(ctx.views, depths, colour_at, step=0.5 * grid.voxel_size,

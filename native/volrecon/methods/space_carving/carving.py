@@ -369,13 +369,34 @@ def colours_at(points: np.ndarray, grid: Grid, voxels: CarvedVoxels, min_cameras
     return colour_lookup(grid, voxels, min_cameras)(points)
 
 
-def colour_lookup(grid: Grid, voxels: CarvedVoxels, min_cameras: int = 1, *, means: np.ndarray | None = None):
+def colour_lookup(grid: Grid, voxels: CarvedVoxels, min_cameras: int = 1, *, means: np.ndarray | None = None,
+                  device: Device | None = None):
     """:func:`colours_at` as a function of the points alone, the voxels' mean colours taken once
     (a colour error drawn into every view asks it once per view: at 368^3 the means are 0.6 GB);
-    ``means``: ``voxels.colours()`` when the caller has it already."""
+    ``means``: ``voxels.colours()`` when the caller has it already. With ``device`` the lookups
+    run there (a Warp kernel; the grids go there once); else numpy, the plain reference."""
     seen = voxels.occupancy & (voxels.colour_n >= min_cameras)
     means = voxels.colours() if means is None else means
-    return lambda points: _trilinear_seen(points, grid, seen, means)
+    if device is None:
+        return lambda points: _trilinear_seen(points, grid, seen, means)
+    wp = warp()
+    from . import kernels as k
+
+    dev = device.name
+    seen_d = wp.array(seen.astype(np.uint8), dtype=wp.uint8, device=dev)
+    # The CPU kernel reads the host's means in place (0.6 GB at 368^3); a GPU gets one copy.
+    means_d = wp.array(np.ascontiguousarray(means, np.float32), dtype=wp.vec3, device=dev, copy=device.is_cuda)
+    w2g = warp_mat44(np.linalg.inv(grid.grid_to_world))
+
+    def lookup(points: np.ndarray) -> np.ndarray:
+        points_d = wp.array(np.ascontiguousarray(points, np.float32).reshape(-1, 3), dtype=wp.vec3, device=dev)
+        out = wp.empty(len(points_d), dtype=wp.vec3, device=dev)
+        if len(points_d):
+            launch_slabs(k.trilinear_seen_colours, (len(points_d),), device,
+                         lambda p0: [p0, points_d, w2g, seen_d, means_d, wp.vec3(*UNSEEN_COLOUR), out])
+        return out.numpy()
+
+    return lookup
 
 
 def _trilinear_seen(points: np.ndarray, grid: Grid, seen: np.ndarray, means: np.ndarray) -> np.ndarray:

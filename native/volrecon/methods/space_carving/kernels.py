@@ -15,6 +15,8 @@ cover: (with masks) an inconsistent voxel that is the last one left on the ray o
        point of the shape, so such a voxel belongs to every photo-consistent subset.
 apply: inconsistent voxels are carved; the kept ones mark their footprint in every camera on
        the swept side of the plane, for the planes after it.
+colour: the carved shape's colour at any point: the trilinear mean of the colours of the kept,
+       seen voxels among the eight around it (vertex colours, the colour error per view).
 
 A voxel's footprint in a view is the square of pixels whose centres lie within half a projected
 voxel of its projected centre; its colour in that view is the mean of the footprint's unmarked object pixels.
@@ -463,3 +465,44 @@ def apply_plane(
         for py in range(fp[2], fp[3] + 1):
             for px in range(fp[0], fp[1] + 1):
                 marks[base + wp.int64(py * w + px)] = wp.uint8(1)
+
+
+# ---------------------------------------------------------------- colour
+
+
+@wp.kernel
+def trilinear_seen_colours(
+    p_begin: int,
+    points: wp.array(dtype=wp.vec3),
+    w2g: wp.mat44,
+    seen: wp.array3d(dtype=wp.uint8),
+    means: wp.array3d(dtype=wp.vec3),
+    unseen: wp.vec3,
+    colours: wp.array(dtype=wp.vec3),
+):
+    """As carving._trilinear_seen: a seen voxel counts even at zero trilinear weight (1e-6 more)."""
+    t = wp.tid() + p_begin
+    g = wp.transform_point(w2g, points[t]) - wp.vec3(0.5, 0.5, 0.5)
+    fx = wp.floor(g[0])
+    fy = wp.floor(g[1])
+    fz = wp.floor(g[2])
+    frac = g - wp.vec3(fx, fy, fz)
+    total = wp.vec3(0.0, 0.0, 0.0)
+    weight = float(0.0)
+    for corner in range(8):
+        ox = corner & 1
+        oy = (corner >> 1) & 1
+        oz = (corner >> 2) & 1
+        i = int(fx) + ox
+        j = int(fy) + oy
+        k = int(fz) + oz
+        if i >= 0 and j >= 0 and k >= 0 and i < seen.shape[0] and j < seen.shape[1] and k < seen.shape[2]:
+            if seen[i, j, k] != wp.uint8(0):
+                w = (wp.where(ox == 1, frac[0], 1.0 - frac[0]) * wp.where(oy == 1, frac[1], 1.0 - frac[1])
+                     * wp.where(oz == 1, frac[2], 1.0 - frac[2])) + 1.0e-6
+                total = total + means[i, j, k] * w
+                weight = weight + w
+    out = unseen
+    if weight > 0.0:
+        out = total / wp.max(weight, 1.0e-12)
+    colours[t] = wp.vec3(wp.clamp(out[0], 0.0, 1.0), wp.clamp(out[1], 0.0, 1.0), wp.clamp(out[2], 0.0, 1.0))
