@@ -284,19 +284,28 @@ def blocks_near_depth(blocks: np.ndarray, grid: Grid, views: ViewSet) -> np.ndar
     b = OCCUPIED_BLOCK
     lo = np.argwhere(blocks).astype(np.float64) * b
     lo = lo[_seen_by_most(views, (lo + b / 2) @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3])]
-    if len(lo) == 0:
-        return np.full(len(views), np.inf)
     E = views.world_to_cam
     per_index = grid.grid_to_world[:3, :3].T @ E[:, 2, :3].T  # (3, V): depth per grid step
     at_origin = grid.grid_to_world[:3, 3] @ E[:, 2, :3].T + E[:, 2, 3]
-    first = lo @ per_index + at_origin
-    nearest_corner = first + b * np.minimum(per_index, 0.0).sum(axis=0)
-    farthest_corner = first + b * np.maximum(per_index, 0.0).sum(axis=0)
-    if np.all((nearest_corner > 0) | (farthest_corner <= 0)):  # no block reaches behind a camera
-        return np.where(nearest_corner > 0, nearest_corner, np.inf).min(axis=0)
     offsets = np.array([[x, y, z] for x in (0, b) for y in (0, b) for z in (0, b)], np.float64)
-    depth = (lo[:, None, :] + offsets[None]).reshape(-1, 3) @ per_index + at_origin
-    return np.where(depth > 0, depth, np.inf).min(axis=0)
+    nearest = np.full(len(views), np.inf)
+    # Blocks a chunk at a time: a 1024^3 hull has millions of blocks, and a depth per block and
+    # view for all of them at once took gigabytes.
+    for c0 in range(0, len(lo), NEAR_DEPTH_CHUNK):
+        chunk = lo[c0:c0 + NEAR_DEPTH_CHUNK]
+        first = chunk @ per_index + at_origin
+        nearest_corner = first + b * np.minimum(per_index, 0.0).sum(axis=0)
+        farthest_corner = first + b * np.maximum(per_index, 0.0).sum(axis=0)
+        if np.all((nearest_corner > 0) | (farthest_corner <= 0)):  # no block reaches behind a camera
+            depth = nearest_corner
+        else:
+            depth = (chunk[:, None, :] + offsets[None]).reshape(-1, 3) @ per_index + at_origin
+        np.minimum(nearest, np.where(depth > 0, depth, np.inf).min(axis=0), out=nearest)
+    return nearest
+
+
+# Blocks whose depths blocks_near_depth takes at once (a few tens of MB at 36 views).
+NEAR_DEPTH_CHUNK = 1 << 16
 
 
 def check_cameras_outside_box(views: ViewSet) -> None:

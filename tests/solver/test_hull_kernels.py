@@ -141,3 +141,9 @@ def test_occupied_near_depth_pools_blocks_as_a_plain_any():
         want = hull.blocks_near_depth(blocks, grid, views)
         assert np.isfinite(want).all()
         np.testing.assert_array_equal(hull.occupied_near_depth(occ, grid, views), want)
+        saved = hull.NEAR_DEPTH_CHUNK
+        try:
+            hull.NEAR_DEPTH_CHUNK = 1  # a block at a time: the same nearest depths
+            np.testing.assert_array_equal(hull.blocks_near_depth(blocks, grid, views), want)
+        finally:
+            hull.NEAR_DEPTH_CHUNK = saved
