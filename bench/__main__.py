@@ -40,10 +40,12 @@ def _bench(args) -> int:
     elif args.method == "memory":
         from . import memory
 
-        records = memory.run_memory(devices=devices, cases=memory.FIT_CASES if args.fit else None)
+        records = memory.run_memory(devices=devices, cases=memory.FIT_CASES if args.fit else
+                                    memory.SIZE_CASES if args.sizes else None)
         if args.fit:
-            memory.fit([r for r in records if r["device"] == "cpu"], "host")
-            cuda = [r for r in records if r["device"] != "cpu"]
+            measured = [r for r in records if "error" not in r]
+            memory.fit([r for r in measured if r["device"] == "cpu"], "host")
+            cuda = [r for r in measured if r["device"] != "cpu"]
             if cuda:
                 memory.fit(cuda, "host")
                 memory.fit(cuda, "device")
@@ -91,6 +93,8 @@ def main(argv=None) -> int:
     b.add_argument("--cube", action="store_true",
                    help="space_carving: grow the box to a cube, so --resolutions N lays N^3 voxels")
     b.add_argument("--threshold", type=float, default=None, help="space_carving: the colour threshold")
+    b.add_argument("--sizes", action="store_true",
+                   help="memory: each method's peaks at 256^3 and 512^3 on the whole-run benches' views (README table)")
     b.add_argument("--fit", action="store_true",
                    help="memory: run the fitting cases and print the memory model's coefficients")
     b.add_argument("--methods", default="visual_hull",

@@ -43,8 +43,9 @@ elif [ "${1:-bench}" = whole ]; then
 elif [ "${1:-bench}" = gputests ]; then
   # Issue 17's kernels against their references on CUDA.
   timeout "${TEST_SECONDS:-200}" python3 -m pytest tests/solver/test_band.py tests/solver/test_raster.py \
-      tests/solver/test_hull_kernels.py tests/solver/test_maxflow.py -q -p no:cacheprovider > "$OUT/tests_gpu.log" 2>&1
-  tail -5 "$OUT/tests_gpu.log"
+      tests/solver/test_hull_kernels.py tests/solver/test_maxflow.py ${MORE_TESTS:-} -q -p no:cacheprovider \
+      > "$OUT/tests_gpu.log" 2>&1
+  grep -E "FAILED|ERROR|passed|failed" "$OUT/tests_gpu.log" | tail -25
 elif [ "${1:-bench}" = bench ]; then
   timeout "${BENCH_SECONDS:-150}" python3 -m bench --device cuda:0 \
       --resolutions "${BENCH_RES:-128,256,512}" --repeats 20 --json "$OUT/bench_gpu.json" 2>&1 | quiet | tee "$OUT/bench_gpu.log"
@@ -69,7 +70,11 @@ elif [ "${1:-bench}" = memory ]; then
     timeout "${FIT_SECONDS:-420}" python3 -m bench --method memory --fit --device cuda:0 \
         --json "$OUT/memory_fit_gpu.json" 2>&1 | quiet | tee "$OUT/memory_fit_gpu.log"
   fi
-  if [ -z "${MEMORY_FIT_ONLY:-}" ]; then
+  if [ -n "${MEMORY_SIZES:-}" ]; then
+    # The README's table: each method's host and GPU peaks at 256^3 and 512^3.
+    MEMORY_CASE_SECONDS="${CASE_SECONDS:-150}" timeout "${SIZES_SECONDS:-560}" python3 -m bench --method memory --sizes \
+        --device cuda:0 --json "$OUT/memory_sizes_gpu.json" 2>&1 | quiet | tee "$OUT/memory_sizes_gpu.log"
+  elif [ -z "${MEMORY_FIT_ONLY:-}" ]; then
     timeout "${CHECK_SECONDS:-200}" python3 -m bench --method memory --device cuda:0 \
         --json "$OUT/memory_gpu.json" 2>&1 | quiet | tee "$OUT/memory_gpu.log"
   fi

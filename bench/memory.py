@@ -50,6 +50,14 @@ FIT_CASES = [
     ("cup", {"views": 12, "size": [160, 120]}, "graph_cut", (40, 64, 80), {"formulation": "volumetric"}),
     ("sphere", {"views": 20, "size": [240, 180]}, "graph_cut", (56,), {"formulation": "volumetric"}),
 ]
+# The README's table: each method at 256^3 and 512^3 on the views the whole-run benches use
+# (all 256^3 runs first, so that a time limit leaves the smaller size measured for every method).
+_CUP_VIEWS = {"views": 36, "size": [1024, 768]}
+_RELIEF_VIEWS = {"views": 12, "size": [640, 480]}
+SIZE_CASES = [(scene, kw, method, (n,), {})
+              for n in (256, 512)
+              for scene, kw, method in (("cup", _CUP_VIEWS, "visual_hull"), ("relief", _RELIEF_VIEWS, "graph_cut"),
+                                        ("cup", _CUP_VIEWS, "space_carving"), ("cup", _CUP_VIEWS, "convex"))]
 # Per model of memory_model.py: the terms each stage is fitted with.
 FIT_TERMS = {
     "pipeline": ("N", "P", "F", "MB"),
@@ -272,7 +280,8 @@ def measure(case: tuple, resolution: int, device: str = "cpu") -> dict:
     code = ("import json, sys; from bench.memory import measure_here; "
             f"print('RECORD' + json.dumps(measure_here(*json.loads(sys.argv[1]))))")
     arg = json.dumps([scene, scene_kw, method, resolution, options, device])
-    r = subprocess.run([sys.executable, "-c", code, arg], capture_output=True, text=True, env=env, timeout=1800)
+    r = subprocess.run([sys.executable, "-c", code, arg], capture_output=True, text=True, env=env,
+                       timeout=float(os.environ.get("MEMORY_CASE_SECONDS", 1800)))
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RECORD")]
     if r.returncode != 0 or not lines:
         raise RuntimeError(f"memory probe failed ({r.returncode}): {r.stderr[-2000:]}")
@@ -287,7 +296,14 @@ def run_memory(devices=("cpu",), methods=None, cases=None) -> list[dict]:
             if methods and case[2] not in methods:
                 continue
             for resolution in case[3]:
-                rec = measure(case, resolution, device)
+                try:
+                    rec = measure(case, resolution, device)
+                except (RuntimeError, subprocess.TimeoutExpired) as exc:
+                    # One case that fails or runs out of time is a result; the others still run.
+                    print(f"{device:<24} {case[2]:<14} {case[0]:<7} {resolution:>4}  failed: {str(exc)[-400:]}", flush=True)
+                    records.append({"method": case[2], "scene": case[0], "resolution": resolution, "device": device,
+                                    "error": str(exc)[-2000:]})
+                    continue
                 records.append(rec)
                 line = (f"{rec['device']:<24} {rec['method']:<14} {rec['scene']:<7} {rec['resolution']:>4}  host: peak "
                         f"{rec['peak_bytes']['host'] / 1e6:8.1f} MB estimate {rec['estimate_bytes']['host'] / 1e6:8.1f} MB "

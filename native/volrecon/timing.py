@@ -11,6 +11,12 @@ from typing import Callable
 from .errors import Cancelled
 
 
+def cancel_check_of(clock: "StageClock | None"):
+    """``clock.check_cancel`` where a caller can cancel, else None: work that costs more to make
+    cancellable (a max-flow cut in a child process) is made so only when someone may cancel it."""
+    return clock.check_cancel if clock is not None and clock.cancellable else None
+
+
 class StageClock:
     """Times named stages; device work is synchronised before each clock read.
 

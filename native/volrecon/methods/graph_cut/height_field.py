@@ -32,6 +32,7 @@ from ...device import Device, launch_slabs, warp, warp_mat44
 from ...errors import InputError
 from ...options import MethodOptions, option
 from ...resident import upload_views
+from ...timing import cancel_check_of
 from .surface_graph import HeightFieldTerms, solve_height_field
 from ...viewset import ViewSet
 
@@ -500,7 +501,7 @@ def height_field_surfaces(views: ViewSet, layout: SurfaceLayout, device: Device,
             break
         cropped, (k_lo, k_hi) = crop_to_runs(terms, run)
         f, cut = solve_height_field(cropped, smoothing=options.smoothing, engine=options.engine, device=device,
-                                    check_cancel=clock.check_cancel if clock is not None and clock.cancellable else None)
+                                    check_cancel=cancel_check_of(clock))
         energy = functional(cropped, f, smoothing=options.smoothing)
         f = f + k_lo
         # A surface is an object when its voxels agree clearly (the hysteresis level of the runs);

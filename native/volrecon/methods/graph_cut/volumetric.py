@@ -8,6 +8,7 @@ import numpy as np
 from ...device import Device
 from ...errors import InputError
 from ...photo import free_space_cost, hull_area_per_voxel
+from ...timing import cancel_check_of
 from .height_field import GraphCutOptions
 
 
@@ -62,7 +63,7 @@ def volumetric_cut(rho: np.ndarray, hull_occupancy: np.ndarray, *, options: Grap
         offset = tuple(int(a == axis) for a in range(3))
         g.add_edges(0, 0, offset, 0.5 * (rho + np.roll(rho, -1, axis=axis)))
     cut = min_cut(g, engine=options.engine, device=device,
-                  check_cancel=clock.check_cancel if clock is not None and clock.cancellable else None)
+                  check_cancel=cancel_check_of(clock))
     occupancy = cut.source_side[0] & hull_occ
     report = {"formulation": "volumetric", "source": options.volumetric_source, "flow": cut.flow,
               "engine": cut.engine, "cut_seconds": cut.seconds, "kept_voxels": int(occupancy.sum()),
