@@ -617,6 +617,8 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
         sharper = sharper_levels(views, grid, near, levels, occupied_near_depth(occupancy, grid, views))
         if sharper is not None:
             near, levels = sharper
+            # The first carve's field goes before the second is made: two at once at 1024^3 is 8 GB.
+            del field, occupancy, status, edge_views
             with clock.stage("prepare"):
                 pyr = build_pyramid(views, dv, levels)
             field, occupancy, (status, level_offset, level_shape, edge_views) = carve_and_download(pyr)

@@ -53,9 +53,10 @@ def surface_voxels(occupancy: np.ndarray) -> np.ndarray:
 def extract_surface(field: np.ndarray, grid: Grid, *, device: Device | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Zero level of ``field`` as a closed, outward-facing triangle mesh in world coordinates.
 
-    The field is padded with an outside value so that shapes touching the box still close. On a
-    CUDA ``device`` Warp's marching cubes makes it there (the same vertices; scikit-image's
-    Lewiner variant adds a few inside ambiguous cubes); else scikit-image on the host.
+    The field is padded with an outside value where it touches the grid's border, so that such
+    shapes still close. On a CUDA ``device`` Warp's marching cubes makes it there (the same
+    vertices; scikit-image's Lewiner variant adds a few inside ambiguous cubes); else
+    scikit-image on the host.
     """
     if not np.any(field < 0):
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
@@ -65,15 +66,26 @@ def extract_surface(field: np.ndarray, grid: Grid, *, device: Device | None = No
         return dense_surface(field, grid, device)
     from skimage.measure import marching_cubes
 
-    padded = np.pad(np.asarray(field, np.float32), 1, constant_values=1.0)  # one copy of the field, not two
-    verts, faces, _, _ = marching_cubes(padded, level=0.0, allow_degenerate=False)
-    # Padded index p is voxel p - 1, whose centre sits at grid coordinate p - 0.5.
-    g = verts.astype(np.float64) - 0.5
+    field = np.asarray(field, np.float32)
+    if _outside_on_every_face(field):
+        # No cube between the grid's border and an outside padding changes sign: the padding
+        # would add no face, only a copy of the field (4 GB at 1024^3).
+        verts, faces, _, _ = marching_cubes(field, level=0.0, allow_degenerate=False)
+        g = verts.astype(np.float64) + 0.5  # index p is the voxel whose centre is at p + 0.5
+    else:
+        padded = np.pad(field, 1, constant_values=1.0)
+        verts, faces, _, _ = marching_cubes(padded, level=0.0, allow_degenerate=False)
+        g = verts.astype(np.float64) - 0.5  # padded index p is voxel p - 1
     world = g @ grid.grid_to_world[:3, :3].T + grid.grid_to_world[:3, 3]
     faces = faces.astype(np.int32)
     if signed_volume(world, faces) < 0:
         faces = faces[:, ::-1].copy()
     return world.astype(np.float32), np.ascontiguousarray(faces)
+
+
+def _outside_on_every_face(field: np.ndarray) -> bool:
+    """Whether every voxel on the grid's six faces is strictly outside (positive)."""
+    return all(bool((np.take(field, i, axis=a) > 0).all()) for a in range(3) for i in (0, -1))
 
 
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:

@@ -39,7 +39,7 @@ def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths: list[
     occ = np.asarray(occupancy, bool)
     labels, count = label(occ, structure=np.ones((3, 3, 3), bool))
     labels = labels.astype(np.int32, copy=False)  # label gives int32 already: no second 4 GB at 1024^3
-    voxels = np.bincount(labels.ravel(), minlength=count + 1)[1:]
+    voxels = _label_counts(labels, count)
     extent = np.array([[s.stop - s.start for s in box] for box in find_objects(labels)], np.int64).reshape(-1, 3)
     if count <= 1:  # the main piece is never dropped: the views need not be asked
         return Pieces(labels=labels, count=int(count), seen_by=None, voxels=voxels, extent=extent)
@@ -57,6 +57,20 @@ def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths: list[
         seen[piece[inside][nearest]] = True
         seen_by += seen[1:]
     return Pieces(labels=labels, count=int(count), seen_by=seen_by, voxels=voxels, extent=extent)
+
+
+# Voxels counted per slab of labels: bincount casts its input to int64, a second copy of the
+# labels at twice their size (7 GB at 1024^3) if taken whole.
+COUNT_SLAB_VOXELS = 1 << 24
+
+
+def _label_counts(labels: np.ndarray, count: int) -> np.ndarray:
+    """(count,) voxels of each label 1..count."""
+    flat = labels.reshape(-1)
+    counts = np.zeros(count + 1, np.int64)
+    for start in range(0, flat.size, COUNT_SLAB_VOXELS):
+        counts += np.bincount(flat[start:start + COUNT_SLAB_VOXELS], minlength=count + 1)
+    return counts[1:]
 
 
 def stray_pieces(pieces: Pieces, num_views: int) -> np.ndarray:

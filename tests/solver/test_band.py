@@ -6,7 +6,7 @@ from scipy.spatial import cKDTree
 
 from volrecon import band, hull, mesh, metrics
 from volrecon.device import resolve_device
-from volrecon.grid import make_grid
+from volrecon.grid import Grid, make_grid
 from volrecon.synthetic import make_scene
 from volrecon.timing import StageClock
 
@@ -59,3 +59,25 @@ def test_dense_surface_is_scikit_images(device):
     assert offset.max() < 1e-3 * grid.voxel_size
     assert len(want_v) - 20 <= len(got_v) <= len(want_v)
     assert mesh.signed_volume(got_v, got_f) == pytest.approx(mesh.signed_volume(want_v, want_f), rel=1e-3)
+
+
+def test_host_mesh_pads_only_a_field_that_reaches_the_border():
+    # Scikit-image meshes the field itself when every border voxel is outside (no padded copy,
+    # 4 GB at 1024^3): the mesh is the padded field's, face for face.
+    views = make_scene("torus", views=12, size=(320, 240), device=HOST)
+    grid = make_grid(views.box_to_world, 37)
+    field = hull.visual_hull(views, grid, resolve_device(HOST), StageClock()).field
+    assert mesh._outside_on_every_face(field)
+    got_v, got_f = mesh.extract_surface(field, grid)
+    padded = np.pad(field, 1, constant_values=1.0)
+    shift = np.eye(4)
+    shift[:3, 3] = -1.0  # the padded grid starts a voxel before the field's
+    want_v, want_f = mesh.extract_surface(padded, Grid(padded.shape, grid.grid_to_world @ shift, grid.voxel_size))
+    assert got_f.shape == want_f.shape
+    np.testing.assert_allclose(got_v[got_f], want_v[want_f], atol=1e-5 * grid.voxel_size)
+    # A field that does reach the border is padded: its mesh still closes.
+    cut = field[:, :, field.shape[2] // 2:]
+    assert not mesh._outside_on_every_face(cut)
+    v, f = mesh.extract_surface(cut, Grid(cut.shape, grid.grid_to_world, grid.voxel_size))
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    assert np.all(np.unique(edges, axis=0, return_counts=True)[1] == 2)

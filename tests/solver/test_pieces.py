@@ -78,3 +78,12 @@ def test_reconstruct_reports_pieces_and_keeps_them_when_asked():
     kept = vr.reconstruct(views, resolution=24, device=HOST, colors=False, keep_pieces=True)
     assert kept.report["pieces"]["kept_all"] is True
     np.testing.assert_array_equal(kept.occupancy, run.occupancy)
+
+
+def test_voxels_per_piece_counted_by_slabs(monkeypatch):
+    # The counts are taken a slab of labels at a time (bincount's int64 copy of every label would
+    # be 7 GB at 1024^3): slabs that split pieces give the whole-array counts.
+    rng = np.random.default_rng(3)
+    labels = rng.integers(0, 6, size=(9, 7, 5)).astype(np.int32)
+    monkeypatch.setattr(pieces, "COUNT_SLAB_VOXELS", 17)
+    assert np.array_equal(pieces._label_counts(labels, 5), np.bincount(labels.ravel(), minlength=6)[1:])
