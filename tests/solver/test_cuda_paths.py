@@ -13,7 +13,9 @@ import sys
 import pytest
 
 import volrecon as vr
+from volrecon import device as devices
 from volrecon.device import Device, resolve_device
+from volrecon.grid import available_host_memory
 from volrecon.synthetic import make_scene
 
 from ..conftest import HOST
@@ -30,7 +32,12 @@ def cuda_branches_on_the_cpu(monkeypatch):
     run = sys.modules["volrecon.reconstruct"]
     cpu = resolve_device("cpu")
     monkeypatch.setattr(run, "resolve_device", lambda spec="auto": _CpuSayingCuda(cpu.name, "cpu taking the CUDA branches"))
-    monkeypatch.setattr(run, "free_memory", lambda device: 1 << 40)  # no pool to ask on the CPU
+    # The run may plan on the host's memory (a GPU memory cap another test set must not apply).
+    def host_memory(device):
+        return available_host_memory()
+
+    monkeypatch.setattr(run, "free_memory", host_memory)
+    monkeypatch.setattr(devices, "free_memory", host_memory)  # the convex solver asks it by module
     monkeypatch.setattr(run, "device_peak_bytes", lambda device: 0)
 
 
