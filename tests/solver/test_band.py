@@ -81,3 +81,13 @@ def test_host_mesh_pads_only_a_field_that_reaches_the_border():
     v, f = mesh.extract_surface(cut, Grid(cut.shape, grid.grid_to_world, grid.voxel_size))
     edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
     assert np.all(np.unique(edges, axis=0, return_counts=True)[1] == 2)
+
+
+def test_host_mesh_of_a_field_with_no_inside_is_empty_and_one_voxel_is_not():
+    grid = Grid((6, 5, 4), np.eye(4), 1.0)
+    empty_v, empty_f = mesh.extract_surface(np.ones(grid.shape, np.float32), grid)
+    assert empty_v.shape == (0, 3) and empty_f.shape == (0, 3)
+    field = np.ones(grid.shape, np.float32)
+    field[0, 2, 1] = -1.0  # on the border: the padded branch
+    v, f = mesh.extract_surface(field, grid)
+    assert len(f) > 0 and mesh.signed_volume(v, f) > 0
