@@ -58,8 +58,9 @@ def extract_surface(field: np.ndarray, grid: Grid, *, device: Device | None = No
     vertices; scikit-image's Lewiner variant adds a few inside ambiguous cubes); else
     scikit-image on the host.
     """
-    # The minimum, not np.any(field < 0): no boolean copy of the field (1 GB at 1024^3).
-    if not np.size(field) or not float(np.min(field)) < 0:
+    # The minimum, not np.any(field < 0): no boolean copy of the field (1 GB at 1024^3). fmin
+    # passes NaNs over, as the comparison did.
+    if np.size(field) == 0 or not np.fmin.reduce(field, axis=None) < 0:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
     if device is not None and device.is_cuda:
         from .band import dense_surface
