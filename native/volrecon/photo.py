@@ -35,6 +35,12 @@ LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 
 MAX_NEIGHBOURS = 6  # as kernels.photo.MAX_NEIGHBOURS
 PATCH_PLANES = ("fronto", "hull", "best")
+SEARCHES = ("auto", "rays", "sweep")
+# Rays a side of one sweep task: its 49-sample patches share the samples of a (16 + 6)^2 window.
+SWEEP_TILE = 16
+# Sweep tasks per launch (their scratch is one slot each); on the CPU about a tenth of a second.
+SWEEP_BATCH_CPU = 64
+SWEEP_BATCH_GPU = 8192
 
 
 # Rays voted between two looks at the cancel button: on the CPU (two cores) about 0.03 s of work
@@ -95,8 +101,21 @@ class PhotoOptions(MethodOptions):
                                  help="hull patches: the tilt from fronto-parallel at most, degrees")
     free_margin_voxels: float = option(2.0, low=0.0,
                                        help="voxels before a ray's voted depth that still do not count as seen through")
+    # Both searches score the same patches with the same maxima and windows. The per-ray search
+    # warps 49 samples into each neighbour at each depth of each ray: 6.7e9 samples, 164 s on two
+    # CPU cores for sample:cup at 128^3 from 36 views of 1024x768. The sweep puts its rays on the
+    # patches' own sample lattice and depths on planes shared by a tile of rays (one plane family
+    # per tile: fronto-parallel, or the hull's normal binned), so a sample serves every patch that
+    # holds it. Its hull-tilted patches take the binned normal (bins of 1 / patch_voxels in the
+    # normal's tangent: a quarter voxel at the patch's edge at most).
+    search: str = option("auto", choices=SEARCHES,
+                         help="the depth search: each ray warps its own patches (rays), tiles of rays share "
+                              "their samples on depth planes (sweep), or sweep on the CPU and rays on a GPU (auto)")
 
     def _check(self) -> None:
+        if self.search == "sweep" and self.ray_stride is not None:
+            raise InputError(f"{self.method_name} option search='sweep' puts its rays a patch step apart: "
+                             f"ray_stride must be unset (got {self.ray_stride})")
         if self.max_angle_deg < self.min_angle_deg:
             raise InputError(f"{self.method_name} option max_angle_deg ({self.max_angle_deg}) must not be below "
                              f"min_angle_deg ({self.min_angle_deg})")
@@ -128,6 +147,14 @@ class PhotoMap:
     stats: dict
     # (nx, ny, nz) float32: the views that saw through each hull voxel (in front of their vote)
     free: np.ndarray | None = None
+
+
+def search_for(options: PhotoOptions, device: Device) -> str:
+    """The depth search a run uses: the option's, or for "auto" the sweep on the CPU (unless a
+    ray stride is set) and the per-ray search on a GPU."""
+    if options.search != "auto":
+        return options.search
+    return "rays" if device.is_cuda or options.ray_stride is not None else "sweep"
 
 
 def grey_images(views: ViewSet) -> list[np.ndarray]:
@@ -169,23 +196,31 @@ def ray_strides(views: ViewSet, grid: Grid, near_depth: np.ndarray) -> np.ndarra
     return np.maximum(1, np.floor(pixels_per_voxel(views, grid, near_depth))).astype(np.int32)
 
 
-def plan_rays(views: ViewSet, grid: Grid, near_depth: np.ndarray, options: PhotoOptions) -> RayPlan:
+def plan_rays(views: ViewSet, grid: Grid, near_depth: np.ndarray, options: PhotoOptions, *,
+              search: str = "rays") -> RayPlan:
+    """Every view's rays: for ``search="rays"`` one per stride block; for ``"sweep"`` one per
+    node of the patch's sample lattice (the stride is the patch step), only blocks whose centre
+    pixel lies in the image."""
     from .kernels.photo import MAX_NEIGHBOURS
 
     if float(options.patch_voxels) <= 0:
         raise InputError(f"patch_voxels must be positive, got {options.patch_voxels}")
     grey = grey_images(views)
-    if options.ray_stride is not None:
-        if int(options.ray_stride) < 1:
-            raise InputError(f"ray_stride must be at least 1 pixel, got {options.ray_stride}")
-        strides = np.full(len(views), int(options.ray_stride), np.int32)
-    else:
-        strides = ray_strides(views, grid, near_depth)
     patch_steps = np.maximum(1, np.round(
         options.patch_voxels * pixels_per_voxel(views, grid, near_depth) / (2 * options.patch_radius + 1))).astype(np.int32)
-    grey = [blur_to_spacing(g, int(st)) for g, st in zip(grey, patch_steps)]
     sizes = np.array(views.image_sizes, np.int64)
-    rays_shape = -(-sizes // strides[:, None])
+    if search == "sweep":
+        strides = patch_steps.copy()
+        rays_shape = (sizes - (strides // 2)[:, None] - 1) // strides[:, None] + 1
+    else:
+        if options.ray_stride is not None:
+            if int(options.ray_stride) < 1:
+                raise InputError(f"ray_stride must be at least 1 pixel, got {options.ray_stride}")
+            strides = np.full(len(views), int(options.ray_stride), np.int32)
+        else:
+            strides = ray_strides(views, grid, near_depth)
+        rays_shape = -(-sizes // strides[:, None])
+    grey = [blur_to_spacing(g, int(st)) for g, st in zip(grey, patch_steps)]
     counts = rays_shape.prod(axis=1)
     segment_offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     grey_offset = np.concatenate([[0], np.cumsum(sizes.prod(axis=1))[:-1]]).astype(np.int64)
@@ -271,6 +306,126 @@ def patch_slants(plan: RayPlan, grid: Grid, hull_occupancy: np.ndarray, segment_
     return g * np.minimum(1.0, limit / np.maximum(size, 1e-30))[:, None]
 
 
+@dataclass
+class SweepPlanes:
+    """Per voting ray (plan order), its plane family and planes in the sweep: the depth at plane
+    s is s * dc / mu (mu = m . (u, y, 1) at the ray's pixel), for s in first .. first + count - 1;
+    the tile's rays share m and dc. Equivalently the ray searches depths z0 + i dz with a patch
+    of slant g, as the per-ray search does (the numpy reference reads it so)."""
+
+    family: np.ndarray  # (R,) int: rays of one view with the same plane family share it
+    m: np.ndarray  # (R, 3)
+    mu: np.ndarray  # (R,)
+    dc: np.ndarray  # (R,) the plane spacing of the ray's task
+    first: np.ndarray  # (R,) int
+    count: np.ndarray  # (R,) int, 0 where the ray misses the hull
+    task: np.ndarray  # (R,) int: the ray's task, numbered in (view, family, tile) order
+
+    def depths(self):
+        """(z0, dz, steps, slant) per ray: the per-ray search over the same depths and patches."""
+        dz = self.dc / self.mu
+        return self.first * dz, dz, self.count, self.m[:, :2] / self.mu[:, None]
+
+
+def sweep_planes(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray, slants: np.ndarray,
+                 options: PhotoOptions, *, tilted: bool) -> SweepPlanes:
+    """The sweep's planes for every voting ray of a plan made with ``search="sweep"``.
+
+    Fronto-parallel (``tilted=False``): m = (0, 0, 1), planes of constant depth. Tilted: the
+    patch plane of ``slants`` (``patch_slants``), its normal in the camera's frame binned by its
+    tangent (bins of 1 / patch_voxels: the depth at a patch's edge within a quarter voxel of the
+    ray's own plane). The spacing dc of a tile's planes steps no ray of it more than a voxel."""
+    c = plan.cams
+    rv, ri = plan.vote_view.astype(np.int64), plan.vote_index.astype(np.int64)
+    px, py, d, _, _, _ = _ray_geometry(plan, grid)(rv, ri)
+    uv1 = np.stack([px + 0.5, py + 0.5, np.ones(len(rv))], axis=1)
+    family = np.zeros(len(rv), np.int64)
+    m = np.zeros((len(rv), 3))
+    m[:, 2] = 1.0
+    if tilted and len(rv):
+        g = np.asarray(slants, np.float64)
+        own = np.stack([g[:, 0], g[:, 1], 1.0 - g[:, 0] * uv1[:, 0] - g[:, 1] * uv1[:, 1]], axis=1)
+        normal = np.einsum("rji,rj->ri", views.K[rv], own)  # K^T m: the normal in the camera's frame
+        width = 1.0 / float(options.patch_voxels)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            key = np.round(normal[:, :2] / normal[:, 2:3] / width)
+        binned = np.concatenate([key * width, np.ones((len(rv), 1))], axis=1)
+        m_bin = np.einsum("rji,rj->ri", np.linalg.inv(views.K[rv]), binned)  # K^-T n
+        ok = (normal[:, 2] > 1e-9) & np.all(np.isfinite(key), axis=1) & (np.einsum("ri,ri->r", m_bin, uv1) > 1e-9)
+        m = np.where(ok[:, None], m_bin, own)
+        # A normal that cannot be binned keeps its own plane, as a family of one.
+        kk = np.where(ok[:, None], key, 0).astype(np.int64)
+        span = int(np.abs(kk).max(initial=0)) + 1
+        family = np.where(ok, (kk[:, 0] + span) * (2 * span + 1) + kk[:, 1] + span,
+                          (2 * span + 1) ** 2 + np.arange(len(rv)))
+    mu = np.einsum("ri,ri->r", m, uv1)
+    bx, by = ri % c["rays_w"][rv], ri // c["rays_w"][rv]
+    task_key = np.stack([rv, family, by // SWEEP_TILE, bx // SWEEP_TILE], axis=1)
+    _, task = np.unique(task_key, axis=0, return_inverse=True)
+    task = task.ravel()
+    limit = grid.voxel_size * mu / np.linalg.norm(d, axis=1)
+    dc = np.full(task.max(initial=-1) + 1, np.inf)
+    np.minimum.at(dc, task, limit)
+    dc = dc[task]
+    seg = segments[plan.segment_offset[rv] + ri]
+    hit = seg[:, 0] < seg[:, 1]
+    first = np.floor(seg[:, 0] * mu / dc).astype(np.int64)
+    count = np.where(hit, np.ceil(seg[:, 1] * mu / dc).astype(np.int64) - first, 0)
+    return SweepPlanes(family=family, m=m, mu=mu, dc=dc, first=first, count=np.maximum(count, 0), task=task)
+
+
+def sweep_votes(plan: RayPlan, planes: SweepPlanes, device: Device, kernel_args: dict, outs, *, check_cancel=None):
+    """The sweep kernel over every task of ``planes``, in batches (one scratch slot per task of a
+    batch), votes into ``outs`` (depth, score, point, weight per voting ray)."""
+    wp = warp()
+    from .kernels import photo as k
+
+    num = len(planes.task)
+    if num == 0:
+        return
+    dev = device.name
+    rv, ri = plan.vote_view.astype(np.int64), plan.vote_index.astype(np.int64)
+    rays_w = plan.cams["rays_w"][rv]
+    order = np.argsort(planes.task, kind="stable")
+    tasks = np.unique(planes.task)
+    starts = np.searchsorted(planes.task[order], tasks)
+    counts = np.diff(np.append(starts, num))
+    head = order[starts]
+    radius = int(kernel_args["radius"])
+    tile_x, tile_y = (ri[head] % rays_w[head]) // SWEEP_TILE, (ri[head] // rays_w[head]) // SWEEP_TILE
+    task_origin = np.stack([tile_x * SWEEP_TILE - radius, tile_y * SWEEP_TILE - radius], axis=1)
+    task_plane = np.concatenate([planes.m[head], planes.dc[head, None]], axis=1)
+    # Tasks in a fixed shuffled order: a batch's two slabs then get about the same work.
+    shuffle = np.random.default_rng(0).permutation(len(tasks))
+    as_i32 = lambda a, t=wp.int32: wp.array(np.ascontiguousarray(a, np.int32), dtype=t, device=dev)
+    task_arrays = [as_i32(rv[head][shuffle]), as_i32(task_origin[shuffle], wp.vec2i),
+                   wp.array(task_plane[shuffle].astype(np.float32), dtype=wp.vec4, device=dev),
+                   as_i32(np.stack([starts, counts], axis=1)[shuffle], wp.vec2i)]
+    ray_arrays = [as_i32(np.stack([ri % rays_w, ri // rays_w], axis=1)[order], wp.vec2i),
+                  as_i32(np.stack([planes.first, planes.count], axis=1)[order], wp.vec2i), as_i32(order)]
+    batch = SWEEP_BATCH_GPU if device.is_cuda else SWEEP_BATCH_CPU
+    window = SWEEP_TILE + 2 * radius
+    cells, max_rays = window * window, SWEEP_TILE * SWEEP_TILE
+    scratch = [wp.empty(batch * cells, dtype=t, device=dev) for t in (wp.float32, wp.int32, wp.int32)]
+    scratch.append(wp.empty(batch * k.MAX_NEIGHBOURS * cells, dtype=wp.float32, device=dev))
+    scratch += [wp.empty(batch * window * SWEEP_TILE, dtype=wp.vec4, device=dev),
+                wp.empty(batch * k.MAX_NEIGHBOURS * max_rays, dtype=wp.vec4, device=dev)]
+    scratch += [wp.empty(batch * max_rays, dtype=wp.vec2, device=dev),
+                wp.empty(batch * max_rays * k.MAX_NEIGHBOURS, dtype=wp.vec2, device=dev),
+                wp.empty(batch * max_rays, dtype=wp.vec3, device=dev),
+                wp.empty(batch * max_rays, dtype=wp.vec2, device=dev)]
+    a = kernel_args
+    fixed = ([a["cams"], a["rays"]] + task_arrays + ray_arrays
+             + [a["neighbours"], a["pair_a"], a["pair_b"], a["grey"], a["segments"], a["w2g"], a["voxel_size"],
+                radius, window, max_rays, a["min_ref_std"], a["ncc_threshold"], a["visibility_slack"]]
+             + scratch + list(outs))
+    for b0 in range(0, len(tasks), batch):
+        if check_cancel is not None:
+            check_cancel()
+        launch_slabs(k.sweep_votes, (min(batch, len(tasks) - b0),), device,
+                     lambda i0, b0=b0: [b0 + i0, batch] + fixed, cost_per_item=1 << 20)
+
+
 def ray_segments(plan: RayPlan, grid: Grid, occ_d, cams, rays, device: Device):
     """Device (z_in, z_out) of the first hull segment for every block of every view."""
     wp = warp()
@@ -314,7 +469,8 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     occ = np.ascontiguousarray(hull_occupancy, dtype=np.uint8)
     if occ.shape != tuple(grid.shape):
         raise InputError(f"hull occupancy has shape {occ.shape}, the grid {tuple(grid.shape)}")
-    plan = plan_rays(views, grid, near_depth, options)
+    search = search_for(options, device)
+    plan = plan_rays(views, grid, near_depth, options, search=search)
     dev = device.name
     cams, rays = upload_views(views, device).cameras, _device_rays(plan, device)
     occ_d = wp.array(occ, dtype=wp.uint8, device=dev)
@@ -326,8 +482,9 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     check()
     grey_d = wp.array(np.concatenate([g.ravel() for g in plan.grey]), dtype=wp.float32, device=dev)
     num_rays = len(plan.vote_view)
-    # The hull's entry depths come back to the host only for tilted patches.
-    entry = segments.numpy()[:, 0] if options.patch_plane != "fronto" else None
+    # The segments come back to the host for the sweep's planes and for tilted patches' entries.
+    segments_h = segments.numpy() if options.patch_plane != "fronto" or search == "sweep" else None
+    entry = segments_h[:, 0] if options.patch_plane != "fronto" else None
     outs = [wp.zeros(num_rays, dtype=t, device=dev) for t in (wp.float32, wp.float32, wp.vec3, wp.float32)]
     votes = wp.zeros(grid.num_voxels, dtype=wp.int64, device=dev)
     if num_rays:
@@ -340,19 +497,28 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                 float(options.min_ref_std), float(options.ncc_threshold),
                 float(options.visibility_slack_voxels * grid.voxel_size)]
 
-        def vote(slants, into):
+        sweep_args = dict(cams=cams, rays=rays, neighbours=tail[0], pair_a=tail[1], pair_b=tail[2], grey=grey_d,
+                          segments=segments, w2g=w2g, voxel_size=float(grid.voxel_size),
+                          radius=int(options.patch_radius), min_ref_std=float(options.min_ref_std),
+                          ncc_threshold=float(options.ncc_threshold), visibility_slack=tail[-1])
+
+        def vote(slants, into, tilted):
+            if search == "sweep":
+                planes_of_rays = sweep_planes(plan, grid, views, segments_h, slants, options, tilted=tilted)
+                sweep_votes(plan, planes_of_rays, device, sweep_args, into, check_cancel=check_cancel)
+                return
             slants_d = wp.array(slants.astype(np.float32), dtype=wp.vec2, device=dev)
             launch_slabs(k.vote_rays, (num_rays,), device, lambda r0: args + [r0] + tail + [slants_d] + into,
                          check_cancel=check_cancel, batch_rows=VOTE_BATCH_GPU if device.is_cuda else VOTE_BATCH_CPU)
 
         planes = {"fronto": (None,), "hull": (entry,), "best": (None, entry)}[options.patch_plane]
-        vote(patch_slants(plan, grid, occ, planes[0], options), outs)
+        vote(patch_slants(plan, grid, occ, planes[0], options), outs, planes[0] is not None)
         if len(planes) > 1:
             # A second plane per ray: the ray keeps whichever found the higher NCC score.
             other = [wp.zeros_like(a) for a in outs]
             slants = patch_slants(plan, grid, occ, planes[1], options)
             check()
-            vote(slants, other)
+            vote(slants, other, True)
             wp.launch(k.keep_better_vote, dim=num_rays, device=dev, inputs=other + outs)
         # Launches one after another: atomics on CPU are only safe on one thread.
         launch_in_turn(k.scatter_votes, num_rays, device, lambda r0: [r0, outs[2], outs[3], wp.vec3i(*grid.shape), votes],
@@ -372,6 +538,7 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
         "rays": int(num_rays),
         "rays_voted": int(voted),
         "ray_strides": plan.strides.tolist(),
+        "search": search,
         "neighbours_mean": float((plan.neighbours >= 0).sum(axis=1).mean()),
         "voxels_voted": int(np.count_nonzero(votes_h)),
         "rho_min": float(rho.min()),
@@ -521,35 +688,50 @@ def reference_segments(plan: RayPlan, grid: Grid, occupancy: np.ndarray):
 
 
 def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near_depth: np.ndarray,
-                    *, options: PhotoOptions = PhotoOptions()):
-    """Numpy twin of the segment and vote kernels (small sizes): per voting ray, the best depth
-    and score, and the votes grid."""
-    plan = plan_rays(views, grid, near_depth, options)
+                    *, options: PhotoOptions = PhotoOptions(), search: str = "rays"):
+    """Numpy twin of the segment and vote kernels (small sizes) for the per-ray search or the
+    sweep: per voting ray, the best depth and score, and the votes grid."""
+    plan = plan_rays(views, grid, near_depth, options, search=search)
     c = plan.cams
     occ = np.asarray(hull_occupancy, np.uint8)
     rays_of = _ray_geometry(plan, grid)
     seg_in, seg_out = reference_segments(plan, grid, occ)
     rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
     px, py, d, og, dg, step_z = rays_of(rv, ri)
-    z_in = seg_in[plan.segment_offset[rv] + ri]
-    best, best_s = _reference_best_samples(plan, grid, seg_in, seg_out, patch_slants(plan, grid, occ, (
-        None if options.patch_plane == "best" else seg_in), options), options)
+
+    def best_of(slants, tilted):
+        """(score, sample, first depth, depth step) per ray under one patch plane."""
+        if search == "sweep":
+            planes = sweep_planes(plan, grid, views, np.stack([seg_in, seg_out], axis=1), slants, options,
+                                  tilted=tilted)
+            z0, dz, steps, slant = planes.depths()
+            return _reference_best_samples(plan, grid, seg_in, seg_out, slant, options, depths=(z0, dz, steps)) + (
+                z0, dz)
+        z_in = seg_in[plan.segment_offset[rv] + ri]
+        return _reference_best_samples(plan, grid, seg_in, seg_out, slants, options) + (z_in, step_z)
+
+    first_tilted = options.patch_plane == "hull"
+    best, best_s, z0, dz = best_of(patch_slants(plan, grid, occ, seg_in if first_tilted else None, options),
+                                   first_tilted)
     if options.patch_plane == "best":
         # As the kernels: the second plane's sample replaces the first's where its score is higher.
-        other, other_s = _reference_best_samples(plan, grid, seg_in, seg_out,
-                                                 patch_slants(plan, grid, occ, seg_in, options), options)
+        other, other_s, z0_o, dz_o = best_of(patch_slants(plan, grid, occ, seg_in, options), True)
         better = other > best
         best, best_s = np.where(better, other, best), np.where(better, other_s, best_s)
+        z0, dz = np.where(better, z0_o, z0), np.where(better, dz_o, dz)
     voted = best_s >= 0
-    best_depth = np.where(voted, z_in + best_s * step_z, 0.0)
+    best_depth = np.where(voted, z0 + best_s * dz, 0.0)
     best_score = np.where(voted, best, 0.0)
     per_voxel = c["focal"][rv] * grid.voxel_size / (np.where(voted, best_depth, 1.0) * c["stride"][rv])
     weight = np.where(voted, best_score / np.maximum(per_voxel ** 2, 1.0), 0.0)
     return best_depth, best_score, splat_trilinear(og + dg * best_depth[:, None], weight, grid.shape)
 
 
-def _reference_best_samples(plan: RayPlan, grid: Grid, seg_in, seg_out, slants, options: PhotoOptions):
-    """Per voting ray, the vote kernel's best Parzen score and its sample index (-1: no vote)."""
+def _reference_best_samples(plan: RayPlan, grid: Grid, seg_in, seg_out, slants, options: PhotoOptions,
+                            depths=None):
+    """Per voting ray, the vote kernel's best Parzen score and its sample index (-1: no vote).
+    ``depths``: (first depth, depth step, steps) per ray instead of a voxel's steps from the
+    hull's entry (the sweep's planes)."""
     c = plan.cams
     rays_of = _ray_geometry(plan, grid)
     rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
@@ -557,6 +739,9 @@ def _reference_best_samples(plan: RayPlan, grid: Grid, seg_in, seg_out, slants, 
     px, py, d, og, dg, step_z = rays_of(rv, ri)
     z_in = seg_in[plan.segment_offset[rv] + ri]
     z_out = seg_out[plan.segment_offset[rv] + ri]
+    if depths is not None:
+        z_in, step_z, steps = (np.asarray(a) for a in depths)
+        z_out = np.where(steps > 0, np.inf, -np.inf)
     r = options.patch_radius
     offs = np.arange(-r, r + 1)
     dxx, dyy = np.meshgrid(offs, offs)
@@ -569,7 +754,9 @@ def _reference_best_samples(plan: RayPlan, grid: Grid, seg_in, seg_out, slants, 
     ref_mean = ref.mean(axis=1)
     ref_var = (ref * ref).mean(axis=1) - ref_mean ** 2
     active = (z_in < z_out) & (ref_var >= options.min_ref_std ** 2)
-    steps = np.where(active, np.ceil((z_out - z_in) / step_z), 0).astype(int)
+    if depths is None:
+        steps = np.ceil((z_out - z_in) / step_z)
+    steps = np.where(active, steps, 0).astype(int)
     nbs = plan.neighbours[rv]
     num_nb = (nbs >= 0).sum(axis=1)
     prev2 = np.full((n_r, nbs.shape[1]), -1.0)
@@ -626,10 +813,11 @@ def _reference_best_samples(plan: RayPlan, grid: Grid, seg_in, seg_out, slants, 
 
 
 def reference_free_space(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near_depth: np.ndarray,
-                         best_depth: np.ndarray, *, options: PhotoOptions = PhotoOptions()) -> np.ndarray:
+                         best_depth: np.ndarray, *, options: PhotoOptions = PhotoOptions(),
+                         search: str = "rays") -> np.ndarray:
     """Numpy twin of ``march_free_space``: per hull voxel, the views that saw through it, from
-    each voting ray's best depth (as :func:`photo_consistency` returns them)."""
-    plan = plan_rays(views, grid, near_depth, options)
+    each voting ray's best depth (as :func:`photo_consistency` returns them, with ``search``)."""
+    plan = plan_rays(views, grid, near_depth, options, search=search)
     c = plan.cams
     occ = np.asarray(hull_occupancy, bool)
     rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)

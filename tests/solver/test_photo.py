@@ -33,18 +33,20 @@ def test_segments_match_numpy(device, cup_small):
     np.testing.assert_allclose(got[:, 1], z_out, atol=1e-4)
 
 
+@pytest.mark.parametrize("search", ["rays", "sweep"])
 @pytest.mark.parametrize("patch_voxels, patch_plane",
                          [(2.5, "fronto"), (7.0, "fronto"), (7.0, "hull"), (5.0, "best")],
                          ids=["one-pixel-samples", "spaced-samples", "hull-tilted", "better-of-both"])
-def test_votes_match_numpy(device, cup_small, patch_voxels, patch_plane):
+def test_votes_match_numpy(device, cup_small, patch_voxels, patch_plane, search):
     views, grid, occupancy, near = cup_small
     dev = resolve_device(device)
-    options = photo.PhotoOptions(patch_voxels=patch_voxels, patch_plane=patch_plane)
-    plan = photo.plan_rays(views, grid, near, options)
+    options = photo.PhotoOptions(patch_voxels=patch_voxels, patch_plane=patch_plane, search=search)
+    plan = photo.plan_rays(views, grid, near, options, search=search)
     assert (plan.cams["patch_step"] > 1).all() == (patch_voxels > 2.5)
     pm = photo.photo_consistency(views, grid, occupancy, dev, near, options=options)
-    depth, score, votes = photo.reference_votes(views, grid, occupancy, near, options=options)
-    assert np.count_nonzero(depth) > 1000
+    assert pm.stats["search"] == search
+    depth, score, votes = photo.reference_votes(views, grid, occupancy, near, options=options, search=search)
+    assert np.count_nonzero(depth) > 900  # the sweep's rays sit a patch step apart: 994 with 7-voxel patches
     # float32 against float64 NCC: near-ties between two local maxima may pick another depth
     # (wider patches have flatter NCC peaks: 5 % of rays differ, nearly all by one sample).
     same = np.abs(pm.best_depth - depth) < 1e-3
@@ -55,6 +57,50 @@ def test_votes_match_numpy(device, cup_small, patch_voxels, patch_plane):
     assert np.mean(np.abs(pm.best_score[same] - score[same]) < 1e-3) > 0.975
     assert abs(pm.votes.sum() - votes.sum()) < 0.03 * votes.sum()
     np.testing.assert_allclose(pm.rho, photo.rho_from_votes(pm.votes, mu=options.photo_mu, spread_voxels=0))
+
+
+def test_sweep_rays_sit_on_the_patch_lattice_and_its_planes_step_a_voxel_at_most(cup_small):
+    """The sweep's rays are the patch's sample nodes (their block centres inside the image); a
+    tile's rays share one plane family; each ray's planes begin at or just before its hull entry
+    and step it a voxel at most; the tilted family keeps the hull's slant to within its bin."""
+    views, grid, occupancy, near = cup_small
+    options = photo.PhotoOptions(search="sweep", patch_voxels=5.0)
+    plan = photo.plan_rays(views, grid, near, options, search="sweep")
+    np.testing.assert_array_equal(plan.strides, plan.cams["patch_step"])
+    assert np.all((plan.rays_shape - 1) * plan.strides[:, None] + plan.strides[:, None] // 2
+                  <= np.array(views.image_sizes) - 1)
+    seg_in, seg_out = photo.reference_segments(plan, grid, occupancy)
+    segments = np.stack([seg_in, seg_out], axis=1)
+    rv, ri = plan.vote_view, plan.vote_index
+    _, _, d, _, _, _ = photo._ray_geometry(plan, grid)(rv.astype(int), ri.astype(int))
+    slants = photo.patch_slants(plan, grid, occupancy, seg_in, options)
+    for tilted in (False, True):
+        planes = photo.sweep_planes(plan, grid, views, segments, slants, options, tilted=tilted)
+        z0, dz, steps, slant = planes.depths()
+        hit = steps > 0
+        assert hit.sum() > 1000
+        z_in = seg_in[plan.segment_offset[rv] + ri]
+        assert np.all(z0[hit] <= z_in[hit] + 1e-9) and np.all(z0[hit] > z_in[hit] - dz[hit] - 1e-9)
+        assert np.all(dz * np.linalg.norm(d, axis=1) <= grid.voxel_size * (1 + 1e-9))
+        for task in np.unique(planes.task)[:50]:
+            mine = planes.task == task
+            assert len(np.unique(planes.m[mine], axis=0)) == 1 and len(np.unique(rv[mine])) == 1
+        if not tilted:
+            assert not slant.any()
+        else:
+            # The normal's tangent moved by half a bin (1 / patch_voxels) at most.
+            focal = plan.cams["focal"][rv]
+            moved = np.linalg.norm(slant - slants, axis=1) * focal
+            assert np.count_nonzero(slants.any(axis=1)) > 0.5 * len(slants)
+            assert np.percentile(moved, 95) < 0.75 / options.patch_voxels * 1.5
+
+
+def test_sweep_is_the_cpu_default_and_needs_no_ray_stride():
+    opts = photo.PhotoOptions()
+    assert photo.search_for(opts, resolve_device(HOST)) == "sweep"
+    assert photo.search_for(photo.PhotoOptions(ray_stride=3), resolve_device(HOST)) == "rays"
+    with pytest.raises(InputError, match="ray_stride"):
+        photo.PhotoOptions(search="sweep", ray_stride=3)
 
 
 def test_hull_tilted_patches_follow_the_hull(cup_small):
@@ -91,7 +137,7 @@ def test_free_space_matches_numpy(device, cup_small):
     views, grid, occupancy, near = cup_small
     pm = photo.photo_consistency(views, grid, occupancy, resolve_device(device), near)
     # The twin marches from the kernel's depths: the votes' float32/float64 near-ties stay out.
-    want = photo.reference_free_space(views, grid, occupancy, near, pm.best_depth)
+    want = photo.reference_free_space(views, grid, occupancy, near, pm.best_depth, search=pm.stats["search"])
     assert want.sum() > 100 and np.count_nonzero(want) > 200
     assert np.all(pm.free[~occupancy] == 0)  # only hull voxels gather free space
     np.testing.assert_allclose(pm.free, want, atol=2e-3)

@@ -9,6 +9,11 @@ votes:    per reference ray, depths sampled a voxel apart through its first hull
           view and scored by normalised cross-correlation. Each neighbour's local NCC maxima
           (above a threshold) are summed with a Parzen window of one sample; the ray votes for
           the depth of the global maximum, with that score.
+sweep:    the same votes on the CPU with the patch samples shared: rays sit on the patch's own
+          sample lattice, and the rays of a tile (and of one patch plane: fronto-parallel, or
+          one bin of the hull's normals) sample each neighbour once per lattice node and depth
+          plane; every patch of the tile reads its 49 samples from there instead of warping its
+          own.
 scatter:  votes land in the voxel at the winning depth.
 free:     each voting ray saw through the voxels in front of its depth: it adds its weight
           (a view's worth) to the hull voxels it crosses up to a margin before that depth.
@@ -346,6 +351,314 @@ def scatter_votes(r_begin: int, vote_point: wp.array(dtype=wp.vec3), vote_weight
             wj = wp.where((c / 2) % 2 == 1, f[1], 1.0 - f[1])
             wk = wp.where(c % 2 == 1, f[2], 1.0 - f[2])
             wp.atomic_add(votes, (i * dims[1] + j) * dims[2] + k, to_fixed(w * wi * wj * wk))
+
+
+# ---------------------------------------------------------------- sweep
+
+# A lattice node's sample where the patch plane lies behind the neighbour: the patch has no score.
+NO_SAMPLE = wp.constant(-1.0e30)
+NEVER = wp.constant(1073741824)
+
+
+@wp.func
+def window_ncc(node_sample: wp.array(dtype=wp.float32), node_ref: wp.array(dtype=wp.float32), sample_base: int,
+               ref_base: int, window: int, cx: int, cy: int, radius: int, ref_mean: float, ref_var: float):
+    """NCC of the reference patch centred on window node (cx, cy) with the neighbour samples
+    stored for the current plane (``patch_ncc`` with the samples read, not warped)."""
+    n = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    rs = float(0.0)
+    for dy in range(-radius, radius + 1):
+        row = (cy + dy) * window + cx
+        for dx in range(-radius, radius + 1):
+            s = node_sample[sample_base + row + dx]
+            if s == NO_SAMPLE:
+                return NO_SCORE
+            r = node_ref[ref_base + row + dx]
+            n += 1.0
+            s1 += s
+            s2 += s * s
+            rs += r * s
+    mean = s1 / n
+    var = s2 / n - mean * mean
+    if var < 1.0e-8:
+        return NO_SCORE
+    return (rs / n - ref_mean * mean) / wp.sqrt(ref_var * var)
+
+
+@wp.func
+def node_terms(node_sample: wp.array(dtype=wp.float32), node_ref: wp.array(dtype=wp.float32), sample_base: int,
+               ref_base: int, k: int):
+    """(sample, its square, its product with the reference, 1 if missing) of one window node."""
+    s = node_sample[sample_base + k]
+    if s == NO_SAMPLE:
+        return wp.vec4(0.0, 0.0, 0.0, 1.0)
+    return wp.vec4(s, s * s, s * node_ref[ref_base + k], 0.0)
+
+
+@wp.func
+def window_box_sums(node_sample: wp.array(dtype=wp.float32), node_ref: wp.array(dtype=wp.float32),
+                    sample_base: int, ref_base: int, window: int, radius: int, column_sums: wp.array(dtype=wp.vec4),
+                    column_base: int, box_sums: wp.array(dtype=wp.vec4), box_base: int):
+    """The node terms summed over every tile node's (2 radius + 1)^2 patch: running sums down
+    the columns, then along the rows."""
+    tile = window - 2 * radius
+    side = 2 * radius + 1
+    for x in range(window):
+        acc = wp.vec4(0.0, 0.0, 0.0, 0.0)
+        for y in range(side):
+            acc = acc + node_terms(node_sample, node_ref, sample_base, ref_base, y * window + x)
+        column_sums[column_base + x] = acc
+        for row in range(1, tile):
+            acc = acc + node_terms(node_sample, node_ref, sample_base, ref_base, (row + side - 1) * window + x) \
+                - node_terms(node_sample, node_ref, sample_base, ref_base, (row - 1) * window + x)
+            column_sums[column_base + row * window + x] = acc
+    for row in range(tile):
+        acc = wp.vec4(0.0, 0.0, 0.0, 0.0)
+        for x in range(side):
+            acc = acc + column_sums[column_base + row * window + x]
+        box_sums[box_base + row * tile] = acc
+        for col in range(1, tile):
+            acc = acc + column_sums[column_base + row * window + col + side - 1] \
+                - column_sums[column_base + row * window + col - 1]
+            box_sums[box_base + row * tile + col] = acc
+
+
+@wp.func
+def boxed_ncc(sums: wp.vec4, radius: int, ref_mean: float, ref_var: float):
+    """``window_ncc`` from a patch's box sums."""
+    if sums[3] > 0.5:
+        return NO_SCORE
+    n = float((2 * radius + 1) * (2 * radius + 1))
+    mean = sums[0] / n
+    var = sums[1] / n - mean * mean
+    if var < 1.0e-8:
+        return NO_SCORE
+    return (sums[2] / n - ref_mean * mean) / wp.sqrt(ref_var * var)
+
+
+@wp.kernel
+def sweep_votes(
+    task_begin: int,
+    batch: int,
+    cams: wp.array(dtype=Camera),
+    ray_views: wp.array(dtype=RayView),
+    task_view: wp.array(dtype=wp.int32),
+    task_origin: wp.array(dtype=wp.vec2i),
+    task_plane: wp.array(dtype=wp.vec4),
+    task_rays: wp.array(dtype=wp.vec2i),
+    ray_block: wp.array(dtype=wp.vec2i),
+    ray_span: wp.array(dtype=wp.vec2i),
+    ray_out: wp.array(dtype=wp.int32),
+    neighbours: wp.array2d(dtype=wp.int32),
+    pair_a: wp.array2d(dtype=wp.mat33),
+    pair_b: wp.array2d(dtype=wp.vec3),
+    grey: wp.array(dtype=wp.float32),
+    segments: wp.array(dtype=wp.vec2),
+    w2g: wp.mat44,
+    voxel_size: float,
+    radius: int,
+    window: int,
+    max_rays: int,
+    min_ref_std: float,
+    ncc_threshold: float,
+    visibility_slack: float,
+    node_ref: wp.array(dtype=wp.float32),
+    node_lo: wp.array(dtype=wp.int32),
+    node_hi: wp.array(dtype=wp.int32),
+    node_sample: wp.array(dtype=wp.float32),
+    column_sums: wp.array(dtype=wp.vec4),
+    box_sums: wp.array(dtype=wp.vec4),
+    ray_stats: wp.array(dtype=wp.vec2),
+    ray_prev: wp.array(dtype=wp.vec2),
+    ray_acc: wp.array(dtype=wp.vec3),
+    ray_best: wp.array(dtype=wp.vec2),
+    best_depth: wp.array(dtype=wp.float32),
+    best_score: wp.array(dtype=wp.float32),
+    vote_point: wp.array(dtype=wp.vec3),
+    vote_weight: wp.array(dtype=wp.float32),
+):
+    """One task: the rays of one tile of one view, under one family of patch planes
+    m . (u, y, 1) z = c, swept over c = s * dc. Lattice node (i, j) of the task's window (origin
+    ``task_origin`` in ray blocks) is the pixel (block * stride + stride / 2); a ray is the node
+    at its block and searches planes ``ray_span`` = (first, count) as ``vote_rays`` searches its
+    depths (the same local maxima, Parzen sums and visibility). The scratch arrays hold one slot
+    per task of a launch batch: ``batch`` tasks side by side.
+
+    Where enough of the tile's rays search a plane, each neighbour's patch sums (samples, their
+    squares, their products with the reference, and the samples missing) come from running box
+    sums over the window, a few additions a ray; otherwise each ray sums its own 49 samples."""
+    t = wp.tid() + task_begin
+    slot = t % batch
+    v = task_view[t]
+    ref = cams[v]
+    ref_ray = ray_views[v]
+    step = ref_ray.stride
+    origin_block = task_origin[t]
+    plane = task_plane[t]
+    m = wp.vec3(plane[0], plane[1], plane[2])
+    dc = plane[3]
+    first_ray = task_rays[t][0]
+    count = task_rays[t][1]
+    cells = window * window
+    ref_base = slot * cells
+    sample_base = slot * MAX_NEIGHBOURS * cells
+    state = slot * max_rays
+    tile = window - 2 * radius
+    column_base = slot * window * tile
+    box_base = slot * MAX_NEIGHBOURS * tile * tile
+    num_nb = int(0)
+    for j in range(MAX_NEIGHBOURS):
+        if neighbours[v, j] >= 0:
+            num_nb += 1
+    for k in range(cells):
+        px = (origin_block[0] + k % window) * step + step / 2
+        py = (origin_block[1] + k / window) * step + step / 2
+        node_ref[ref_base + k] = grey_at(grey, ref, px, py)
+        node_lo[ref_base + k] = NEVER
+        node_hi[ref_base + k] = -1
+        for j in range(num_nb):
+            node_sample[sample_base + j * cells + k] = 0.0  # box sums may read nodes no ray needs
+    s_lo = int(NEVER)
+    s_hi = int(-1)
+    # The window's part the task's rays cover: (x0, y0, x1, y1), exclusive.
+    x_lo = window
+    y_lo = window
+    x_hi = int(0)
+    y_hi = int(0)
+    n = float((2 * radius + 1) * (2 * radius + 1))
+    for i in range(count):
+        r = first_ray + i
+        out = ray_out[r]
+        best_depth[out] = 0.0
+        best_score[out] = 0.0
+        vote_point[out] = wp.vec3(0.0, 0.0, 0.0)
+        vote_weight[out] = 0.0
+        cx = ray_block[r][0] - origin_block[0]
+        cy = ray_block[r][1] - origin_block[1]
+        s1 = float(0.0)
+        s2 = float(0.0)
+        for dy in range(-radius, radius + 1):
+            for dx in range(-radius, radius + 1):
+                g = node_ref[ref_base + (cy + dy) * window + cx + dx]
+                s1 += g
+                s2 += g * g
+        mean = s1 / n
+        var = s2 / n - mean * mean
+        span = ray_span[r]
+        if span[1] <= 0 or var < min_ref_std * min_ref_std:
+            var = -1.0  # no search: too flat, or no hull along the ray
+        ray_stats[state + i] = wp.vec2(mean, var)
+        ray_acc[state + i] = wp.vec3(0.0, 0.0, 0.0)
+        ray_best[state + i] = wp.vec2(0.0, -1.0)
+        for j in range(MAX_NEIGHBOURS):
+            ray_prev[(state + i) * MAX_NEIGHBOURS + j] = wp.vec2(NO_SCORE, NO_SCORE)
+        if var >= 0.0:
+            last = span[0] + span[1] - 1
+            s_lo = wp.min(s_lo, span[0])
+            s_hi = wp.max(s_hi, last)
+            x_lo = wp.min(x_lo, cx - radius)
+            y_lo = wp.min(y_lo, cy - radius)
+            x_hi = wp.max(x_hi, cx + radius + 1)
+            y_hi = wp.max(y_hi, cy + radius + 1)
+            for dy in range(-radius, radius + 1):
+                for dx in range(-radius, radius + 1):
+                    k = ref_base + (cy + dy) * window + cx + dx
+                    node_lo[k] = wp.min(node_lo[k], span[0])
+                    node_hi[k] = wp.max(node_hi[k], last)
+    if s_hi < s_lo:
+        return
+    # Two planes past the last let the last real samples be maxima and be finalised.
+    for s in range(s_lo, s_hi + 3):
+        c = float(s) * dc
+        searching = int(0)
+        for i in range(count):
+            li = s - ray_span[first_ray + i][0]
+            if ray_stats[state + i][1] >= 0.0 and li >= 0 and li < ray_span[first_ray + i][1]:
+                searching += 1
+        # Running box sums cost about 4 (window + tile) additions a row; a ray's own, 49.
+        boxed = searching * (2 * radius + 1) * (2 * radius + 1) > 4 * (window + tile) * window
+        if s <= s_hi:
+            for k in range(cells):
+                kx = k % window
+                ky = k / window
+                if kx < x_lo or kx >= x_hi or ky < y_lo or ky >= y_hi:
+                    continue
+                if node_lo[ref_base + k] <= s and s <= node_hi[ref_base + k]:
+                    u = float((origin_block[0] + kx) * step + step / 2) + 0.5
+                    y = float((origin_block[1] + ky) * step + step / 2) + 0.5
+                    mu = wp.dot(m, wp.vec3(u, y, 1.0))
+                    for j in range(num_nb):
+                        value = NO_SAMPLE
+                        if mu > 1.0e-12:
+                            q = pair_b[v, j] + (pair_a[v, j] * wp.vec3(u, y, 1.0)) * (c / mu)
+                            if q[2] > 1.0e-9:
+                                nb = cams[neighbours[v, j]]
+                                value = sample_bilinear(grey, nb.pixel_offset, nb.width, nb.height, q[0] / q[2],
+                                                        q[1] / q[2])
+                        node_sample[sample_base + j * cells + k] = value
+        if boxed:
+            for j in range(num_nb):
+                window_box_sums(node_sample, node_ref, sample_base + j * cells, ref_base, window, radius,
+                                column_sums, column_base, box_sums, box_base + j * tile * tile)
+        for i in range(count):
+            r = first_ray + i
+            stats = ray_stats[state + i]
+            span = ray_span[r]
+            li = s - span[0]
+            if stats[1] >= 0.0 and li >= 0 and li < span[1] + 2:
+                pix = ray_pixel(ref, ref_ray, ray_block[r][1] * ref_ray.rays_w + ray_block[r][0])
+                u = float(pix[0]) + 0.5
+                y = float(pix[1]) + 0.5
+                z = c / wp.dot(m, wp.vec3(u, y, 1.0))
+                cx = ray_block[r][0] - origin_block[0]
+                cy = ray_block[r][1] - origin_block[1]
+                acc = ray_acc[state + i]
+                for j in range(num_nb):
+                    score = NO_SCORE
+                    if li < span[1]:
+                        nb = cams[neighbours[v, j]]
+                        nb_ray = ray_views[neighbours[v, j]]
+                        centre = pair_b[v, j] + (pair_a[v, j] * wp.vec3(u, y, 1.0)) * z
+                        if centre[2] > 1.0e-9:
+                            cu = centre[0] / centre[2]
+                            cv = centre[1] / centre[2]
+                            if cu >= 0.0 and cv >= 0.0 and cu < float(nb.width) and cv < float(nb.height):
+                                bx = wp.min(int(cu) / nb_ray.stride, nb_ray.rays_w - 1)
+                                by = wp.min(int(cv) / nb_ray.stride, nb_ray.rays_h - 1)
+                                exit_z = segments[nb_ray.segment_offset + by * nb_ray.rays_w + bx][1]
+                                if centre[2] <= exit_z + visibility_slack:
+                                    if boxed:
+                                        score = boxed_ncc(box_sums[box_base + j * tile * tile + (cy - radius) * tile
+                                                                   + cx - radius], radius, stats[0], stats[1])
+                                    else:
+                                        score = window_ncc(node_sample, node_ref, sample_base + j * cells, ref_base,
+                                                           window, cx, cy, radius, stats[0], stats[1])
+                    prev = ray_prev[(state + i) * MAX_NEIGHBOURS + j]  # (s - 2, s - 1)
+                    peak = prev[1]
+                    if peak > ncc_threshold and peak > prev[0] and peak >= score:
+                        acc = acc + wp.vec3(PARZEN_SIDE * peak, peak, PARZEN_SIDE * peak)
+                    ray_prev[(state + i) * MAX_NEIGHBOURS + j] = wp.vec2(prev[1], score)
+                # Plane li - 2 has all its contributions now.
+                best = ray_best[state + i]
+                if li >= 2 and acc[0] > best[0]:
+                    ray_best[state + i] = wp.vec2(acc[0], float(li - 2))
+                ray_acc[state + i] = wp.vec3(acc[1], acc[2], 0.0)
+    for i in range(count):
+        r = first_ray + i
+        best = ray_best[state + i]
+        if best[1] >= 0.0:
+            out = ray_out[r]
+            pix = ray_pixel(ref, ref_ray, ray_block[r][1] * ref_ray.rays_w + ray_block[r][0])
+            ray = ref.rays * wp.vec3(float(pix[0]) + 0.5, float(pix[1]) + 0.5, 1.0)
+            z_best = float(ray_span[r][0] + int(best[1])) * dc / wp.dot(m, wp.vec3(float(pix[0]) + 0.5,
+                                                                                  float(pix[1]) + 0.5, 1.0))
+            best_depth[out] = z_best
+            best_score[out] = best[0]
+            vote_point[out] = wp.transform_point(w2g, ref.centre) + wp.transform_vector(w2g, ray) * z_best
+            per_voxel = ref.focal * voxel_size / (z_best * float(step))
+            vote_weight[out] = best[0] / wp.max(per_voxel * per_voxel, 1.0)
 
 
 # ---------------------------------------------------------------- free space
