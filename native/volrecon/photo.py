@@ -38,9 +38,10 @@ PATCH_PLANES = ("fronto", "hull", "best")
 SEARCHES = ("auto", "rays", "sweep")
 # Rays a side of one sweep task: its 49-sample patches share the samples of a (16 + 6)^2 window.
 SWEEP_TILE = 16
-# Sweep tasks per launch (their scratch is one slot each); on the CPU about a tenth of a second.
-SWEEP_BATCH_CPU = 64
-SWEEP_BATCH_GPU = 8192
+# Sweep tasks per launch (their scratch is one slot each): on the CPU a tenth of a second or so
+# between looks at the cancel button (tiles of fronto-parallel patches at 128^3 take 10-20 ms).
+SWEEP_BATCH_CPU = 16
+SWEEP_BATCH_GPU = 2048  # about 125 MB of scratch
 
 
 # Rays voted between two looks at the cancel button: on the CPU (two cores) about 0.03 s of work

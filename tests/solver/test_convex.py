@@ -19,7 +19,10 @@ def _solve(views, resolution, projection, **options):
     grid = make_grid(views.box_to_world, resolution)
     solved = hull.visual_hull(views, grid, dev, StageClock(dev))
     occ, near = solved.occupancy, solved.near_depth
-    rho = photo.photo_consistency(views, grid, occ, dev, near).rho
+    # The solver's tests read the per-ray search's rho on every device: their bounds (the energy's
+    # rises, the twin's gap after 12000 iterations) were measured on it. On the sweep's rho the
+    # iterative projection rose 1.04 % in one iteration and the twin's bounds were 3.5 % apart.
+    rho = photo.photo_consistency(views, grid, occ, dev, near, options=photo.PhotoOptions(search="rays")).rho
     opts = convex.ConvexOptions(projection=projection, **options)
     cons = convex.build_constraints(views, grid, occ, dev, near, options=opts)
     return grid, cons, convex.solve(cons, rho, options=opts)
