@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from volrecon import photo
-from volrecon.device import resolve_device, warp
+from volrecon.device import available_devices, resolve_device, warp
 from volrecon.errors import InputError
 from volrecon.resident import upload_views
 from volrecon.synthetic import scene_sdf_np
@@ -97,8 +97,11 @@ def test_sweep_rays_sit_on_the_patch_lattice_and_its_planes_step_a_voxel_at_most
 
 def test_sweep_is_the_cpu_default_and_needs_no_ray_stride():
     opts = photo.PhotoOptions()
-    assert photo.search_for(opts, resolve_device(HOST)) == "sweep"
-    assert photo.search_for(photo.PhotoOptions(ray_stride=3), resolve_device(HOST)) == "rays"
+    assert photo.search_for(opts, resolve_device("cpu")) == "sweep"
+    assert photo.search_for(photo.PhotoOptions(ray_stride=3), resolve_device("cpu")) == "rays"
+    for name in available_devices():
+        if name.startswith("cuda"):
+            assert photo.search_for(opts, resolve_device(name)) == "rays"
     with pytest.raises(InputError, match="ray_stride"):
         photo.PhotoOptions(search="sweep", ray_stride=3)
 

@@ -113,6 +113,22 @@ def first_segment(occupancy: wp.array3d(dtype=wp.uint8), w2g: wp.mat44, dims: wp
 
 
 @wp.func
+def neighbour_sees(nb: Camera, nb_ray: RayView, segments: wp.array(dtype=wp.vec2), centre: wp.vec3,
+                   visibility_slack: float):
+    """Whether a neighbour sees the point it projects to (homogeneous ``centre``): inside its
+    image, and no deeper than its own ray's first hull exit (plus the slack)."""
+    if centre[2] <= 1.0e-9:
+        return False
+    cu = centre[0] / centre[2]
+    cv = centre[1] / centre[2]
+    if cu < 0.0 or cv < 0.0 or cu >= float(nb.width) or cv >= float(nb.height):
+        return False
+    bx = wp.min(int(cu) / nb_ray.stride, nb_ray.rays_w - 1)
+    by = wp.min(int(cv) / nb_ray.stride, nb_ray.rays_h - 1)
+    return centre[2] <= segments[nb_ray.segment_offset + by * nb_ray.rays_w + bx][1] + visibility_slack
+
+
+@wp.func
 def ray_pixel(cam: Camera, ray: RayView, r: int):
     """Pixel coordinates of the centre pixel of ray ``r``'s stride block."""
     bx = r % ray.rays_w
@@ -152,6 +168,17 @@ def first_segments(
 
 
 @wp.func
+def ncc_from_sums(n: float, s1: float, s2: float, rs: float, ref_mean: float, ref_var: float):
+    """NCC of n neighbour samples (their sum, sum of squares, and sum of products with the
+    reference) with a reference patch of the given mean and variance; NO_SCORE when flat."""
+    mean = s1 / n
+    var = s2 / n - mean * mean
+    if var < 1.0e-8:
+        return NO_SCORE
+    return (rs / n - ref_mean * mean) / wp.sqrt(ref_var * var)
+
+
+@wp.func
 def patch_ncc(grey: wp.array(dtype=wp.float32), ref: Camera, patch_step: int, nb: Camera, px: int, py: int, radius: int,
               ref_mean: float, ref_var: float, b: wp.vec3, q0: wp.vec3, qx: wp.vec3, qy: wp.vec3, z: float,
               slant: wp.vec2):
@@ -176,11 +203,7 @@ def patch_ncc(grey: wp.array(dtype=wp.float32), ref: Camera, patch_step: int, nb
             s1 += s
             s2 += s * s
             rs += r * s
-    mean = s1 / n
-    var = s2 / n - mean * mean
-    if var < 1.0e-8:
-        return NO_SCORE
-    return (rs / n - ref_mean * mean) / wp.sqrt(ref_var * var)
+    return ncc_from_sums(n, s1, s2, rs, ref_mean, ref_var)
 
 
 @wp.kernel
@@ -270,17 +293,9 @@ def vote_rays(
                 q0 = a * wp.vec3(u, y, 1.0)
                 qx = wp.vec3(a[0, 0], a[1, 0], a[2, 0])
                 qy = wp.vec3(a[0, 1], a[1, 1], a[2, 1])
-                centre = b + q0 * z
-                if centre[2] > 1.0e-9:
-                    cu = centre[0] / centre[2]
-                    cy = centre[1] / centre[2]
-                    if cu >= 0.0 and cy >= 0.0 and cu < float(nb.width) and cy < float(nb.height):
-                        bx = wp.min(int(cu) / nb_ray.stride, nb_ray.rays_w - 1)
-                        by = wp.min(int(cy) / nb_ray.stride, nb_ray.rays_h - 1)
-                        exit_z = segments[nb_ray.segment_offset + by * nb_ray.rays_w + bx][1]
-                        if centre[2] <= exit_z + visibility_slack:
-                            c = patch_ncc(grey, ref, ref_ray.patch_step, nb, px, py, radius, ref_mean, ref_var, b,
-                                          q0, qx, qy, z, slants[t])
+                if neighbour_sees(nb, nb_ray, segments, b + q0 * z, visibility_slack):
+                    c = patch_ncc(grey, ref, ref_ray.patch_step, nb, px, py, radius, ref_mean, ref_var, b,
+                                  q0, qx, qy, z, slants[t])
             m = prev1[j]
             if m > ncc_threshold and m > prev2[j] and m >= c:
                 acc_m2 += PARZEN_SIDE * m
@@ -380,11 +395,7 @@ def window_ncc(node_sample: wp.array(dtype=wp.float32), node_ref: wp.array(dtype
             s1 += s
             s2 += s * s
             rs += r * s
-    mean = s1 / n
-    var = s2 / n - mean * mean
-    if var < 1.0e-8:
-        return NO_SCORE
-    return (rs / n - ref_mean * mean) / wp.sqrt(ref_var * var)
+    return ncc_from_sums(n, s1, s2, rs, ref_mean, ref_var)
 
 
 @wp.func
@@ -430,12 +441,7 @@ def boxed_ncc(sums: wp.vec4, radius: int, ref_mean: float, ref_var: float):
     """``window_ncc`` from a patch's box sums."""
     if sums[3] > 0.5:
         return NO_SCORE
-    n = float((2 * radius + 1) * (2 * radius + 1))
-    mean = sums[0] / n
-    var = sums[1] / n - mean * mean
-    if var < 1.0e-8:
-        return NO_SCORE
-    return (sums[2] / n - ref_mean * mean) / wp.sqrt(ref_var * var)
+    return ncc_from_sums(float((2 * radius + 1) * (2 * radius + 1)), sums[0], sums[1], sums[2], ref_mean, ref_var)
 
 
 @wp.kernel
@@ -621,20 +627,13 @@ def sweep_votes(
                         nb = cams[neighbours[v, j]]
                         nb_ray = ray_views[neighbours[v, j]]
                         centre = pair_b[v, j] + (pair_a[v, j] * wp.vec3(u, y, 1.0)) * z
-                        if centre[2] > 1.0e-9:
-                            cu = centre[0] / centre[2]
-                            cv = centre[1] / centre[2]
-                            if cu >= 0.0 and cv >= 0.0 and cu < float(nb.width) and cv < float(nb.height):
-                                bx = wp.min(int(cu) / nb_ray.stride, nb_ray.rays_w - 1)
-                                by = wp.min(int(cv) / nb_ray.stride, nb_ray.rays_h - 1)
-                                exit_z = segments[nb_ray.segment_offset + by * nb_ray.rays_w + bx][1]
-                                if centre[2] <= exit_z + visibility_slack:
-                                    if boxed:
-                                        score = boxed_ncc(box_sums[box_base + j * tile * tile + (cy - radius) * tile
-                                                                   + cx - radius], radius, stats[0], stats[1])
-                                    else:
-                                        score = window_ncc(node_sample, node_ref, sample_base + j * cells, ref_base,
-                                                           window, cx, cy, radius, stats[0], stats[1])
+                        if neighbour_sees(nb, nb_ray, segments, centre, visibility_slack):
+                            if boxed:
+                                score = boxed_ncc(box_sums[box_base + j * tile * tile + (cy - radius) * tile
+                                                           + cx - radius], radius, stats[0], stats[1])
+                            else:
+                                score = window_ncc(node_sample, node_ref, sample_base + j * cells, ref_base,
+                                                   window, cx, cy, radius, stats[0], stats[1])
                     prev = ray_prev[(state + i) * MAX_NEIGHBOURS + j]  # (s - 2, s - 1)
                     peak = prev[1]
                     if peak > ncc_threshold and peak > prev[0] and peak >= score:
