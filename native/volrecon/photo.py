@@ -9,6 +9,11 @@ where many views agree on a surface: the scheme of Vogiatzis et al. and Hernande
 voting per ray instead of per voxel: a voxel
 gets a view's vote exactly when it holds that view's best depth.
 
+Two searches give these votes: each ray warping its own patches (``search="rays"``, the GPU's), or
+a plane sweep whose rays sit on the patches' sample lattice and share each neighbour's samples
+within a tile of rays with one patch plane (``search="sweep"``, the CPU's): see
+:func:`sweep_planes`.
+
 Visibility comes from the visual hull: a neighbour is asked about a point only when the point
 lies in the first hull segment along the neighbour's own ray (deeper means hidden behind some
 other part of the hull).
