@@ -129,6 +129,14 @@ def neighbour_sees(nb: Camera, nb_ray: RayView, segments: wp.array(dtype=wp.vec2
 
 
 @wp.func
+def rays_per_voxel(cam: Camera, voxel_size: float, z: float, stride: int):
+    """About (focal * voxel / z / stride)^2 rays of a view cross a voxel at depth z (at least 1):
+    a ray's vote weighs one over that, so each view gives a voxel one vote's worth."""
+    per_voxel = cam.focal * voxel_size / (z * float(stride))
+    return wp.max(per_voxel * per_voxel, 1.0)
+
+
+@wp.func
 def ray_pixel(cam: Camera, ray: RayView, r: int):
     """Pixel coordinates of the centre pixel of ray ``r``'s stride block."""
     bx = r % ray.rays_w
@@ -316,10 +324,7 @@ def vote_rays(
     best_depth[t] = z_best
     best_score[t] = best
     vote_point[t] = origin + direction * z_best
-    # About (focal * voxel / z / stride)^2 rays of this view cross a voxel at this depth: each
-    # view gives a voxel one vote's worth, as in the per-voxel formulation.
-    per_voxel = ref.focal * voxel_size / (z_best * float(ref_ray.stride))
-    vote_weight[t] = best / wp.max(per_voxel * per_voxel, 1.0)
+    vote_weight[t] = best / rays_per_voxel(ref, voxel_size, z_best, ref_ray.stride)
 
 
 @wp.kernel
@@ -650,14 +655,12 @@ def sweep_votes(
         if best[1] >= 0.0:
             out = ray_out[r]
             pix = ray_pixel(ref, ref_ray, ray_block[r][1] * ref_ray.rays_w + ray_block[r][0])
-            ray = ref.rays * wp.vec3(float(pix[0]) + 0.5, float(pix[1]) + 0.5, 1.0)
-            z_best = float(ray_span[r][0] + int(best[1])) * dc / wp.dot(m, wp.vec3(float(pix[0]) + 0.5,
-                                                                                  float(pix[1]) + 0.5, 1.0))
+            uv = wp.vec3(float(pix[0]) + 0.5, float(pix[1]) + 0.5, 1.0)
+            z_best = float(ray_span[r][0] + int(best[1])) * dc / wp.dot(m, uv)
             best_depth[out] = z_best
             best_score[out] = best[0]
-            vote_point[out] = wp.transform_point(w2g, ref.centre) + wp.transform_vector(w2g, ray) * z_best
-            per_voxel = ref.focal * voxel_size / (z_best * float(step))
-            vote_weight[out] = best[0] / wp.max(per_voxel * per_voxel, 1.0)
+            vote_point[out] = wp.transform_point(w2g, ref.centre) + wp.transform_vector(w2g, ref.rays * uv) * z_best
+            vote_weight[out] = best[0] / rays_per_voxel(ref, voxel_size, z_best, step)
 
 
 # ---------------------------------------------------------------- free space
@@ -698,8 +701,7 @@ def march_free_space(
     z_end = wp.min(z_best - margin_voxels * step_z, span[1])
     if span[0] >= z_end:
         return
-    per_voxel = cam.focal * voxel_size / (z_best * float(ray_v.stride))
-    w = to_fixed(0.5 / wp.max(per_voxel * per_voxel, 1.0))
+    w = to_fixed(0.5 / rays_per_voxel(cam, voxel_size, z_best, ray_v.stride))
     steps = int(wp.ceil((z_end - span[0]) / (0.5 * step_z)))
     for s in range(steps):
         z = span[0] + (float(s) + 0.5) * 0.5 * step_z
