@@ -366,8 +366,13 @@ def sweep_planes(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray
                           (2 * span + 1) ** 2 + np.arange(len(rv)))
     mu = np.einsum("ri,ri->r", m, uv1)
     bx, by = ri % c["rays_w"][rv], ri // c["rays_w"][rv]
-    task_key = np.stack([rv, family, by // SWEEP_TILE, bx // SWEEP_TILE], axis=1)
-    _, task = np.unique(task_key, axis=0, return_inverse=True)
+    # One integer per (view, family, tile row, tile column), in that order: np.unique over rows
+    # of a 4-column array sorts far slower than over one column.
+    digits = [rv, family, by // SWEEP_TILE, bx // SWEEP_TILE]
+    task_key = np.zeros(len(rv), np.int64)
+    for digit in digits:
+        task_key = task_key * (int(digit.max(initial=0)) + 1) + digit
+    _, task = np.unique(task_key, return_inverse=True)
     task = task.ravel()
     limit = grid.voxel_size * mu / np.linalg.norm(d, axis=1)
     dc = np.full(task.max(initial=-1) + 1, np.inf)
