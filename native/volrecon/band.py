@@ -34,6 +34,7 @@ class Band:
     finest_offset: int
     cells_shape: tuple[int, int, int]
     band_slot: object  # wp.array int32 per finest cell: its slot among the undecided cells, or -1
+    band_cells: object  # wp.array int32: the undecided cells, in order
     values: object  # wp.array float32, 64 per undecided cell
     count: int  # undecided cells
     stats: dict
@@ -51,17 +52,17 @@ def hull_band(views: ViewSet, grid: Grid, device: Device, clock: StageClock | No
         pyr = hull.build_pyramid(views, dv, levels)
     with clock.stage("carve"):
         band = _carve_band(dv, pyr, grid)
-    occupied = _occupied_cells(band, device)
-    if occupied.any():
-        sharper = hull.sharper_levels(views, grid, near, levels, hull.blocks_near_depth(occupied, grid, views))
+    seen_near = hull.device_blocks_near_depth(_occupied_cells(band, device), grid, dv)
+    if np.isfinite(seen_near).any():
+        sharper = hull.sharper_levels(views, grid, near, levels, seen_near)
         if sharper is not None:
             near, levels = sharper
             with clock.stage("prepare"):
                 pyr = hull.build_pyramid(views, dv, levels)
             with clock.stage("carve"):
                 band = _carve_band(dv, pyr, grid)
-    # Once, for the band kept: a recarve's first band needs none (at 2048^3 the views' bit sets are 1 GB).
-    band.stats = hull.hull_stats(grid, band.status.numpy()[band.finest_offset:], band.edge_views.numpy(), levels)
+    # Once, for the band kept: a recarve's first band needs none.
+    band.stats = hull.counted_hull_stats(grid, band.count, _edge_views_sum(band, device), levels)
     return band
 
 
@@ -90,11 +91,21 @@ def _carve_band(dv, pyr, grid: Grid) -> Band:
                                  pyr.covers, pyr.coverage, edge_views, values],
                      cost_per_item=dv.num_views)
     return Band(status=status, finest_offset=finest_offset, cells_shape=cells_shape, band_slot=band_slot,
-                values=values, count=count, stats={}, edge_views=edge_views)
+                band_cells=band_cells, values=values, count=count, stats={}, edge_views=edge_views)
+
+
+def _edge_views_sum(band: Band, device: Device) -> int:
+    wp = warp()
+    from .kernels import band as k
+
+    total = wp.zeros(1, dtype=wp.int64, device=device.name)
+    # One launch even on the CPU: its atomics are safe only so (a few ms over the band's cells).
+    wp.launch(k.edge_views_sum, dim=band.count, device=device.name, inputs=[band.band_cells, band.edge_views, total])
+    return int(total.numpy()[0])
 
 
 def _occupied_cells(band: Band, device: Device) -> np.ndarray:
-    """Which finest cells hold an occupied voxel (host, cells_shape)."""
+    """Which finest cells hold an occupied voxel (device, uint8 of cells_shape)."""
     wp = warp()
     from .kernels import band as k
 
@@ -102,7 +113,7 @@ def _occupied_cells(band: Band, device: Device) -> np.ndarray:
     occupied = wp.empty(n_cells, dtype=wp.uint8, device=device.name)
     wp.launch(k.occupied_cells, dim=n_cells, device=device.name,
               inputs=[band.status, band.finest_offset, band.band_slot, band.values, occupied])
-    return occupied.numpy().view(bool).reshape(band.cells_shape)
+    return occupied.reshape(band.cells_shape)
 
 
 def band_surface(band: Band, grid: Grid, device: Device, *, keep_on_device: bool = False):

@@ -308,6 +308,34 @@ def blocks_near_depth(blocks: np.ndarray, grid: Grid, views: ViewSet) -> np.ndar
 NEAR_DEPTH_CHUNK = 1 << 16
 
 
+def device_blocks_near_depth(blocks, grid: Grid, dv: DeviceViews) -> np.ndarray:
+    """:func:`blocks_near_depth` of blocks marked in a device array (uint8, one per block of
+    OCCUPIED_BLOCK voxels), in a kernel on the views' device: at 1024^3 numpy took seconds over
+    the hull's millions of blocks."""
+    wp = warp()
+    from .kernels import hull as k
+
+    shape = tuple(int(n) for n in blocks.shape)
+    views = dv.num_views
+    nearest = wp.full((shape[0], views), np.inf, dtype=wp.float32, device=dv.device.name)
+    launch_slabs(k.blocks_near_depth, shape, dv.device,
+                 lambda b0: [b0, blocks, float(OCCUPIED_BLOCK), warp_mat44(grid.grid_to_world), views, dv.cameras,
+                             max(2, (views + 1) // 2), nearest],
+                 cost_per_item=views)
+    return nearest.numpy().astype(np.float64).min(axis=0)
+
+
+def device_occupied_near_depth(occupancy, grid: Grid, dv: DeviceViews) -> np.ndarray:
+    """:func:`occupied_near_depth` of an occupancy grid on the device (uint8)."""
+    wp = warp()
+    from .kernels import hull as k
+
+    b = OCCUPIED_BLOCK
+    blocks = wp.empty(tuple(-(-int(n) // b) for n in occupancy.shape), dtype=wp.uint8, device=dv.device.name)
+    launch_slabs(k.occupied_blocks, blocks.shape, dv.device, lambda b0: [b0, occupancy, blocks], cost_per_item=64)
+    return device_blocks_near_depth(blocks, grid, dv)
+
+
 def check_cameras_outside_box(views: ViewSet) -> None:
     """Refuse a box that holds a camera: what lies behind that camera would be carved by none of
     its pixels, and its near voxels project without bound."""
@@ -610,18 +638,23 @@ def visual_hull(views: ViewSet, grid: Grid, device: Device, clock) -> HullField:
         with clock.stage("carve"):
             field_d, occ_d, passes = carve(dv, pyr, grid, check_cancel=clock.check_cancel)
         with clock.stage("download"):
-            return field_d.numpy(), occ_d.numpy().view(bool), passes
+            return field_d.numpy(), occ_d, passes
 
-    field, occupancy, (status, level_offset, level_shape, edge_views) = carve_and_download(pyr)
+    field, occ_d, (status, level_offset, level_shape, edge_views) = carve_and_download(pyr)
+    occupancy = occ_d.numpy().view(bool)
     if occupancy.any():
-        sharper = sharper_levels(views, grid, near, levels, occupied_near_depth(occupancy, grid, views))
+        with clock.stage("carve"):
+            seen_near = device_occupied_near_depth(occ_d, grid, dv)
+        sharper = sharper_levels(views, grid, near, levels, seen_near) if np.isfinite(seen_near).any() else None
         if sharper is not None:
             near, levels = sharper
             # The first carve's field goes before the second is made: two at once at 1024^3 is 8 GB.
-            del field, occupancy, status, edge_views
+            del field, occupancy, occ_d, status, edge_views
             with clock.stage("prepare"):
                 pyr = build_pyramid(views, dv, levels)
-            field, occupancy, (status, level_offset, level_shape, edge_views) = carve_and_download(pyr)
+            field, occ_d, (status, level_offset, level_shape, edge_views) = carve_and_download(pyr)
+            occupancy = occ_d.numpy().view(bool)
+    del occ_d
     stats = hull_stats(grid, status.numpy()[level_offset[-1]:], edge_views.numpy(), levels)
     return HullField(field=field, occupancy=occupancy, stats=stats, near_depth=methods_near_depth(box_near, near))
 
@@ -655,17 +688,23 @@ def methods_near_depth(box_near: np.ndarray, near: np.ndarray) -> np.ndarray:
 def hull_stats(grid: Grid, finest: np.ndarray, edge_views: np.ndarray, levels: np.ndarray) -> dict:
     """How much the coarse passes decided: ``finest``, the finest cells' status; ``edge_views``,
     per finest cell, the views it still projects into."""
-    sizes = cell_sizes(grid.shape)
     undecided = finest >= 2
+    return counted_hull_stats(grid, int(np.count_nonzero(undecided)),
+                              int(np.unpackbits(edge_views[undecided].view(np.uint8), axis=1).sum()), levels)
+
+
+def counted_hull_stats(grid: Grid, mixed: int, edge_views_sum: int, levels: np.ndarray) -> dict:
+    """:func:`hull_stats` from its counts: the undecided finest cells, and the views they still
+    project into summed over them."""
+    sizes = cell_sizes(grid.shape)
     return {
         "cell_sizes": sizes,
-        "finest_cells_mixed": int(np.count_nonzero(undecided)),
-        "finest_cells": int(finest.size),
-        "voxels_projected_fraction": float(np.count_nonzero(undecided) * (sizes[-1] ** 3) / max(grid.num_voxels, 1)),
+        "finest_cells_mixed": int(mixed),
+        "finest_cells": int(np.prod([-(-n // sizes[-1]) for n in grid.shape])),
+        "voxels_projected_fraction": float(mixed * (sizes[-1] ** 3) / max(grid.num_voxels, 1)),
         "coverage_levels": levels.tolist(),
         # Views each undecided finest cell still projects into, out of all of them.
-        "edge_views_mean": float(np.unpackbits(edge_views[undecided].view(np.uint8), axis=1).sum(axis=1).mean())
-        if np.any(undecided) else 0.0,
+        "edge_views_mean": float(edge_views_sum / mixed) if mixed else 0.0,
     }
 
 

@@ -21,7 +21,10 @@ def test_band_surface_is_the_dense_hulls(device, scene, resolution):
     dense = hull.visual_hull(views, grid, dev, StageClock(dev))
     want_v, want_f = mesh.extract_surface(dense.field, grid)
     got_v, got_f, stats = band.hull_surface(views, grid, dev)
-    assert stats["finest_cells_mixed"] == dense.stats["finest_cells_mixed"]
+    # The band's stats counted on the device are the dense hull's counted in numpy.
+    assert stats.keys() == dense.stats.keys() and stats["finest_cells_mixed"] > 0
+    for key, value in dense.stats.items():
+        assert stats[key] == pytest.approx(value, rel=1e-12), key
     # Every vertex of ours is one of scikit-image's (Lewiner's method adds a few inside cubes).
     offset, _ = cKDTree(want_v).query(got_v)
     assert offset.max() < 1e-3 * grid.voxel_size

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from volrecon import hull
-from volrecon.device import resolve_device
+from volrecon.device import resolve_device, warp
 from volrecon.grid import make_grid
 from volrecon.resident import upload_views
 from volrecon.synthetic import make_scene
@@ -122,6 +122,29 @@ def test_block_counts_at_every_level_match_a_plain_sum(shape):
         padded[:shape[0], :shape[1]] = mask != 0
         want = padded.reshape(padded.shape[0] // s, s, padded.shape[1] // s, s).sum(axis=(1, 3))
         np.testing.assert_array_equal(hull.reference_blocks(mask, level), want)
+
+
+@pytest.mark.parametrize("resolution,camera_inside", [(40, False), (42, False), (40, True)])
+def test_near_depth_kernels_match_numpy(device, resolution, camera_inside):
+    views = _small_views(1)
+    grid = make_grid(views.box_to_world, resolution)
+    if camera_inside:  # blocks reaching behind a camera: their corners in front only
+        E = views.world_to_cam.copy()
+        E[0, :3, 3] = -E[0, :3, :3] @ views.box_to_world[:3, 3]
+        views = ViewSet(K=views.K, world_to_cam=E, masks=views.masks, images=views.images, bbox=views.bbox)
+    rng = np.random.default_rng(resolution)
+    occ = rng.random(grid.shape) < 0.002
+    dv = upload_views(views, resolve_device(device))
+    want = hull.occupied_near_depth(occ, grid, views)
+    assert np.isfinite(want).all() and np.unique(want).size > 1
+    wp = warp()
+    got = hull.device_occupied_near_depth(wp.array(occ.astype(np.uint8), dtype=wp.uint8, device=dv.device.name),
+                                          grid, dv)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)  # float32 sums of world coordinates near 1
+    # No block marked, or none that most views see: no depth at all.
+    b = hull.OCCUPIED_BLOCK
+    none = wp.zeros(tuple(-(-n // b) for n in grid.shape), dtype=wp.uint8, device=dv.device.name)
+    assert np.isinf(hull.device_blocks_near_depth(none, grid, dv)).all()
 
 
 def test_occupied_near_depth_pools_blocks_as_a_plain_any():

@@ -77,6 +77,21 @@ def band_field(
 
 
 @wp.kernel
+def edge_views_sum(band_cells: wp.array(dtype=wp.int32), edge_views: wp.array2d(dtype=wp.uint32),
+                   total: wp.array(dtype=wp.int64)):
+    """The views the undecided cells still project into, summed over them (the hull's stats)."""
+    b = wp.tid()
+    cell = band_cells[b]
+    n = int(0)
+    for w in range(edge_views.shape[1]):
+        bits = edge_views[cell, w]
+        while bits != wp.uint32(0):
+            bits = bits & (bits - wp.uint32(1))
+            n += 1
+    wp.atomic_add(total, 0, wp.int64(n))
+
+
+@wp.kernel
 def occupied_cells(status: wp.array(dtype=wp.uint8), finest_offset: int, band_slot: wp.array(dtype=wp.int32),
                    values: wp.array(dtype=wp.float32), occupied: wp.array(dtype=wp.uint8)):
     """Cells holding an occupied voxel: inside ones, and undecided ones with a voxel below zero."""

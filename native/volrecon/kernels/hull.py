@@ -494,3 +494,75 @@ def brute_force_field(i_begin: int, g2w: wp.mat44, voxel_size: float, num_views:
     i = i + i_begin
     field[i, j, k] = voxel_level_set(g2w, float(i) + 0.5, float(j) + 0.5, float(k) + 0.5, voxel_size,
                                      num_views, cams, covers, coverage, no_views, -1, False)
+
+
+# ---------------------------------------------------------------- the hull's depth per view
+
+
+@wp.kernel
+def occupied_blocks(b_begin: int, voxels: wp.array3d(dtype=wp.uint8), blocks: wp.array3d(dtype=wp.uint8)):
+    """Blocks of 4^3 voxels holding an occupied one (voxels past the grid's end count as empty)."""
+    bx, by, bz = wp.tid()
+    bx = bx + b_begin
+    hit = wp.uint8(0)
+    for q in range(64):
+        i = bx * 4 + q / 16
+        j = by * 4 + (q / 4) % 4
+        k = bz * 4 + q % 4
+        if i < voxels.shape[0] and j < voxels.shape[1] and k < voxels.shape[2]:
+            if voxels[i, j, k] != wp.uint8(0):
+                hit = wp.uint8(1)
+    blocks[bx, by, bz] = hit
+
+
+@wp.kernel
+def blocks_near_depth(
+    b_begin: int,
+    blocks: wp.array3d(dtype=wp.uint8),
+    block: float,
+    g2w: wp.mat44,
+    num_views: int,
+    cams: wp.array(dtype=Camera),
+    most: int,
+    nearest: wp.array2d(dtype=wp.float32),
+):
+    """Per view, the nearest depth of the marked blocks (of ``block`` voxels on a side) that at
+    least ``most`` views see at their centre: a min over the block's corners in front of the view,
+    into ``nearest[bx]`` (one row per first index, so that CPU slabs never add into one row)."""
+    bx, by, bz = wp.tid()
+    bx = bx + b_begin
+    if blocks[bx, by, bz] == wp.uint8(0):
+        return
+    lo = wp.vec3(float(bx), float(by), float(bz)) * block
+    centre = grid_point(g2w, lo[0] + 0.5 * block, lo[1] + 0.5 * block, lo[2] + 0.5 * block)
+    seen = int(0)
+    for v in range(num_views):
+        cam = cams[v]
+        q = project_view(cam, centre)
+        if q[2] > 1.0e-9:
+            u = q[0] / q[2]
+            y = q[1] / q[2]
+            if u >= 0.0 and y >= 0.0 and u < float(cam.width) and y < float(cam.height):
+                seen += 1
+    if seen < most:
+        return
+    origin = grid_point(g2w, lo[0], lo[1], lo[2])
+    for v in range(num_views):
+        cam = cams[v]
+        # Depth is linear along the block's edges: its nearest corner, unless that one is behind.
+        z0 = project_view(cam, origin)[2]
+        steps = wp.vec3(0.0)
+        nearest_corner = z0
+        for a in range(3):
+            edge = wp.vec3(g2w[0, a], g2w[1, a], g2w[2, a]) * block
+            steps[a] = cam.proj[2, 0] * edge[0] + cam.proj[2, 1] * edge[1] + cam.proj[2, 2] * edge[2]
+            nearest_corner += wp.min(steps[a], 0.0)
+        depth = nearest_corner
+        if nearest_corner <= 0.0:
+            depth = float(1.0e30)
+            for c in range(8):
+                z = z0 + float(c / 4) * steps[0] + float((c / 2) % 2) * steps[1] + float(c % 2) * steps[2]
+                if z > 0.0:
+                    depth = wp.min(depth, z)
+        if depth < 1.0e30:
+            wp.atomic_min(nearest, bx, v, depth)
