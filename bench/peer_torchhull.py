@@ -77,7 +77,8 @@ def run(scenes=("cup", "sphere"), levels=(8, 9, 10, 11), views: int = 36, size=(
         truth = vs.ground_truth.occupancy(judge)
         for level in levels:
             n = 1 << level
-            grid = make_grid(cube.box_to_world, n)
+            # The band holds no dense grid: make_grid's check prices one (206 GB at 2048^3).
+            grid = make_grid(cube.box_to_world, n, check_memory=False)
 
             def ours():
                 v, f = band.band_surface(band.hull_band(cube, grid, dev), grid, dev, keep_on_device=True)

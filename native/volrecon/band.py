@@ -52,7 +52,7 @@ def hull_band(views: ViewSet, grid: Grid, device: Device, clock: StageClock | No
         pyr = hull.build_pyramid(views, dv, levels)
     with clock.stage("carve"):
         band = _carve_band(dv, pyr, grid)
-    seen_near = hull.device_blocks_near_depth(_occupied_cells(band, device), grid, dv)
+    seen_near = hull.device_blocks_near_depth(_occupied_cells(band, device), grid.grid_to_world, dv)
     if np.isfinite(seen_near).any():
         sharper = hull.sharper_levels(views, grid, near, levels, seen_near)
         if sharper is not None:

@@ -75,38 +75,36 @@ OBJECT_SEARCH_VIEWS_AT_ONCE = 6
 OBJECT_SEARCH_PIXELS = 256
 
 
+def search_levels(views: ViewSet) -> np.ndarray:
+    """Per view, the level whose blocks (2^(level-1) pixels) pool its mask to at most
+    OBJECT_SEARCH_PIXELS on a side for the object search: the hull's own block counts, so that a
+    GPU builds them with the pyramid's kernels."""
+    longest = np.array([max(m.shape) for m in views.masks], np.int64)
+    block = np.maximum(1, -(-longest // OBJECT_SEARCH_PIXELS))
+    return (1 + np.ceil(np.log2(block))).astype(np.int32)
+
+
 def _pooled_masks(views: ViewSet) -> tuple[list[np.ndarray], np.ndarray]:
-    """Per view, the summed-area table of "not certainly background" over blocks of b pixels
-    (b chosen so the table is at most OBJECT_SEARCH_PIXELS on a side), and the b's."""
-    blocks, sizes = [], []
-    for m in views.masks:
-        h, w = m.shape
-        b = max(1, -(-max(h, w) // OBJECT_SEARCH_PIXELS))
-        blocks.append(_any_in_blocks(m, b))
-        sizes.append(b)
-    # One cumulative sum over all the views, padded to the largest: a zero pad changes no sum
-    # inside a view, and 2 calls cost less than 72 small ones.
-    rows, cols = max(a.shape[0] for a in blocks), max(a.shape[1] for a in blocks)
-    stacked = np.zeros((len(blocks), rows + 1, cols + 1), np.int32)
-    for v, a in enumerate(blocks):
-        stacked[v, 1:a.shape[0] + 1, 1:a.shape[1] + 1] = a
-    np.cumsum(stacked, axis=1, out=stacked)
-    np.cumsum(stacked, axis=2, out=stacked)
-    return [stacked[v, :a.shape[0] + 1, :a.shape[1] + 1] for v, a in enumerate(blocks)], np.array(sizes)
+    """Per view, the summed-area table of non-background pixel counts in blocks of b pixels at
+    :func:`search_levels` (pixels past the edge unknown), and the b's: the search's numpy twin."""
+    blocks = (1 << (search_levels(views) - 1)).astype(np.int64)
+    # Whether a block holds any non-background pixel, not how many: the search asks only that.
+    return [reference_table(_any_in_blocks(m, int(b))) for m, b in zip(views.masks, blocks)], blocks
 
 
 def _any_in_blocks(mask: np.ndarray, b: int) -> np.ndarray:
-    """Blocks of b x b pixels that hold a pixel other than background (edge blocks padded)."""
+    """Blocks of b pixels holding a non-background pixel (pixels past the edge unknown, as in
+    :func:`reference_blocks`)."""
     h, w = mask.shape
     hb, wb = -(-h // b), -(-w // b)
     if b in (2, 4, 8) and w % b == 0 and BACKGROUND == 0:
         # b neighbouring uint8 pixels read as one wider integer are non-zero together: the
         # row-wise "any" without a pass over each pixel (a tenth of the time at 1024x768).
         rows = np.ascontiguousarray(mask).view({2: np.uint16, 4: np.uint32, 8: np.uint64}[b]) != 0
-        pad = np.zeros((hb * b, wb), bool)
+        pad = np.ones((hb * b, wb), bool)
         pad[:h] = rows
         return pad.reshape(hb, b, wb).any(axis=1)
-    pad = np.zeros((hb * b, wb * b), bool)
+    pad = np.ones((hb * b, wb * b), bool)
     pad[:h, :w] = mask != BACKGROUND
     return pad.reshape(hb, b, wb, b).any(axis=(1, 3))
 
@@ -128,24 +126,16 @@ def object_near_depth(views: ViewSet, grid: Grid, device: Device | None = None) 
     reference (float64; the kernel's float32 keeps a cell on a hair's doubt, never lets one go
     that numpy keeps).
     """
-    tables, blocks = _pooled_masks(views)
-    seen_empty = (_cells_seen_empty_numpy(views, tables, blocks) if device is None
-                  else _cells_seen_empty_kernel(views, tables, blocks, device))
-    E = views.world_to_cam
-    to_world = views.box_to_world
+    if device is None:
+        seen_empty, nearest_of = _cells_seen_empty_numpy(views, *_pooled_masks(views)), _cells_near_depth_numpy(views)
+    else:
+        seen_empty, nearest_of = _cells_seen_empty_kernel(views, device), _cells_near_depth_kernel(views, device)
     nearest = np.full(len(views), np.inf)
 
     def settle(cells: np.ndarray, n: int) -> None:
         """Fold the corners of ``cells`` (of a box cut n^3) that most views see into ``nearest``."""
-        if len(cells) == 0:
-            return
-        centres = ((cells + 0.5) * (2.0 / n) - 1.0) @ to_world[:3, :3].T + to_world[:3, 3]
-        cells = cells[_seen_by_most(views, centres)]
-        if len(cells) == 0:
-            return
-        unit = ((cells[:, None, :] + _CORNERS[None]) * (2.0 / n) - 1.0).reshape(-1, 3)
-        depth = (unit @ to_world[:3, :3].T + to_world[:3, 3]) @ E[:, 2, :3].T + E[:, 2, 3]
-        np.minimum(nearest, depth.min(axis=0), out=nearest)
+        if len(cells):
+            np.minimum(nearest, nearest_of(cells, n), out=nearest)
 
     n = OBJECT_SEARCH_CELLS
     lo = np.argwhere(np.ones((n, n, n), bool)).astype(np.float64)  # cells of the unit cube [-1, 1]^3 cut n^3
@@ -172,30 +162,80 @@ def object_near_depth(views: ViewSet, grid: Grid, device: Device | None = None) 
     return nearest
 
 
-def _cells_seen_empty_kernel(views: ViewSet, tables: list[np.ndarray], blocks: np.ndarray, device: Device):
-    """The cell test of :func:`object_near_depth` as a Warp kernel on ``device``."""
+def _cells_seen_empty_kernel(views: ViewSet, device: Device):
+    """The cell test of :func:`object_near_depth` as a Warp kernel on ``device``, over the block
+    counts the pyramid's kernels make on it."""
     wp = warp()
     from .kernels import hull as k
 
     dev = device.name
-    pooled = np.zeros(len(views), dtype=np.dtype(k.PooledMask.numpy_dtype()))
-    pooled["table_offset"] = np.cumsum([0] + [t.size for t in tables])[:-1]
-    pooled["rows"], pooled["cols"] = [t.shape[0] for t in tables], [t.shape[1] for t in tables]
-    pooled["block"] = blocks
-    pooled_d = wp.array(pooled, dtype=k.PooledMask, device=dev)
-    tables_d = wp.array(np.concatenate([t.ravel() for t in tables]), dtype=wp.int32, device=dev)
-    cams = upload_views(views, device).cameras
+    dv = upload_views(views, device)
+    covers, table = _search_tables(views, dv)
     unit_to_world = warp_mat44(views.box_to_world)
 
     def seen_empty(cells: np.ndarray, n: int) -> np.ndarray:
         cells_d = wp.array(cells.astype(np.int32), dtype=wp.vec3i, device=dev)
         out = wp.empty(len(cells), dtype=wp.uint8, device=dev)
         launch_slabs(k.cells_seen_empty, (len(cells),), device,
-                     lambda c0: [c0, cells_d, int(n), unit_to_world, cams, pooled_d, tables_d, len(views), out],
+                     lambda c0: [c0, cells_d, int(n), unit_to_world, dv.cameras, covers, table, len(views), out],
                      cost_per_item=len(views))
         return out.numpy().view(bool)
 
     return seen_empty
+
+
+def _search_tables(views: ViewSet, dv: DeviceViews):
+    """The object search's block tables on the views' device, in the pyramid's layout: a GPU
+    builds them with the pyramid's kernels; on the CPU numpy is faster (Warp's scans run on one
+    thread), and blocks that hold anything (0/1) answer the search as counts do."""
+    wp = warp()
+    from .kernels import hull as k
+
+    levels = search_levels(views)
+    if dv.device.is_cuda:
+        pyr = build_pyramid(views, dv, levels)
+        return pyr.covers, pyr.table
+    tables, _ = _pooled_masks(views)
+    covers = np.zeros(len(views), dtype=np.dtype(k.HullCoverage.numpy_dtype()))
+    covers["level"] = levels
+    covers["cov_h"], covers["cov_w"] = [t.shape[0] - 1 for t in tables], [t.shape[1] - 1 for t in tables]
+    covers["table_offset"] = np.cumsum([0] + [t.size for t in tables])[:-1]
+    dev = dv.device.name
+    return (wp.array(covers, dtype=k.HullCoverage, device=dev),
+            wp.array(np.concatenate([t.ravel() for t in tables]), dtype=wp.int32, device=dev))
+
+
+def _cells_near_depth_kernel(views: ViewSet, device: Device):
+    """The nearest corners of :func:`object_near_depth`'s cells, in the hull's depth kernel."""
+    wp = warp()
+    dv = upload_views(views, device)
+
+    def nearest_of(cells: np.ndarray, n: int) -> np.ndarray:
+        marked = np.zeros((n, n, n), np.uint8)
+        marked[tuple(cells.astype(np.int64).T)] = 1
+        lattice_to_unit = np.diag([2.0 / n, 2.0 / n, 2.0 / n, 1.0])
+        lattice_to_unit[:3, 3] = -1.0
+        return device_blocks_near_depth(wp.array(marked, dtype=wp.uint8, device=device.name),
+                                        views.box_to_world @ lattice_to_unit, dv, block=1, in_front_only=False)
+
+    return nearest_of
+
+
+def _cells_near_depth_numpy(views: ViewSet):
+    """Per view, the nearest corner of the cells (of the box cut n^3) that most views see: the
+    plain reference (a cell reaching behind a camera gives its corner there, a bound <= 0)."""
+    E = views.world_to_cam
+    to_world = views.box_to_world
+
+    def nearest_of(cells: np.ndarray, n: int) -> np.ndarray:
+        centres = ((cells + 0.5) * (2.0 / n) - 1.0) @ to_world[:3, :3].T + to_world[:3, 3]
+        cells = cells[_seen_by_most(views, centres)]
+        if len(cells) == 0:
+            return np.full(len(views), np.inf)
+        unit = ((cells[:, None, :] + _CORNERS[None]) * (2.0 / n) - 1.0).reshape(-1, 3)
+        return ((unit @ to_world[:3, :3].T + to_world[:3, 3]) @ E[:, 2, :3].T + E[:, 2, 3]).min(axis=0)
+
+    return nearest_of
 
 
 def _cells_seen_empty_numpy(views: ViewSet, tables: list[np.ndarray], blocks: np.ndarray):
@@ -308,10 +348,12 @@ def blocks_near_depth(blocks: np.ndarray, grid: Grid, views: ViewSet) -> np.ndar
 NEAR_DEPTH_CHUNK = 1 << 16
 
 
-def device_blocks_near_depth(blocks, grid: Grid, dv: DeviceViews) -> np.ndarray:
+def device_blocks_near_depth(blocks, grid_to_world: np.ndarray, dv: DeviceViews, *, block: int = OCCUPIED_BLOCK,
+                             in_front_only: bool = True) -> np.ndarray:
     """:func:`blocks_near_depth` of blocks marked in a device array (uint8, one per block of
-    OCCUPIED_BLOCK voxels), in a kernel on the views' device: at 1024^3 numpy took seconds over
-    the hull's millions of blocks."""
+    ``block`` voxels of a grid), in a kernel on the views' device: at 1024^3 numpy took seconds
+    over the hull's millions of blocks. Without ``in_front_only`` a block reaching behind a
+    camera gives its corner there (the object search's bound)."""
     wp = warp()
     from .kernels import hull as k
 
@@ -319,8 +361,8 @@ def device_blocks_near_depth(blocks, grid: Grid, dv: DeviceViews) -> np.ndarray:
     views = dv.num_views
     nearest = wp.full((shape[0], views), np.inf, dtype=wp.float32, device=dv.device.name)
     launch_slabs(k.blocks_near_depth, shape, dv.device,
-                 lambda b0: [b0, blocks, float(OCCUPIED_BLOCK), warp_mat44(grid.grid_to_world), views, dv.cameras,
-                             max(2, (views + 1) // 2), nearest],
+                 lambda b0: [b0, blocks, float(block), warp_mat44(grid_to_world), views, dv.cameras,
+                             max(2, (views + 1) // 2), int(in_front_only), nearest],
                  cost_per_item=views)
     return nearest.numpy().astype(np.float64).min(axis=0)
 
@@ -333,7 +375,7 @@ def device_occupied_near_depth(occupancy, grid: Grid, dv: DeviceViews) -> np.nda
     b = OCCUPIED_BLOCK
     blocks = wp.empty(tuple(-(-int(n) // b) for n in occupancy.shape), dtype=wp.uint8, device=dv.device.name)
     launch_slabs(k.occupied_blocks, blocks.shape, dv.device, lambda b0: [b0, occupancy, blocks], cost_per_item=64)
-    return device_blocks_near_depth(blocks, grid, dv)
+    return device_blocks_near_depth(blocks, grid.grid_to_world, dv)
 
 
 def check_cameras_outside_box(views: ViewSet) -> None:
@@ -723,20 +765,23 @@ def reference_blocks(mask: np.ndarray, level: int) -> np.ndarray:
         # s neighbouring 0/1 bytes read as one integer: a multiply adds them into its top byte.
         wide, ones, shift = _BYTE_SUMS[s]
         across = (np.ascontiguousarray(mask != BACKGROUND).view(wide) * ones) >> shift
-        return across.reshape(h // s, s, w // s).sum(axis=1, dtype=np.int64)
+        return across.reshape(h // s, s, w // s).sum(axis=1, dtype=np.int32)
     H, W = -(-h // s) * s, -(-w // s) * s
     b = np.ones((H, W), np.uint16)
     b[:h, :w] = mask != BACKGROUND
     while s > 1:  # halving by strided adds beats a reshape-sum over short axes several times
         b = b[0::2, 0::2] + b[1::2, 0::2] + b[0::2, 1::2] + b[1::2, 1::2]
         s //= 2
-    return b.astype(np.int64)
+    return b.astype(np.int32)
 
 
 def reference_table(blocks: np.ndarray) -> np.ndarray:
-    """Summed-area table of block counts, (h + 1) x (w + 1) with a zero first row and column."""
-    table = np.zeros((blocks.shape[0] + 1, blocks.shape[1] + 1), np.int64)
-    np.cumsum(np.cumsum(blocks, axis=0), axis=1, out=table[1:, 1:])
+    """Summed-area table of block counts, (h + 1) x (w + 1) with a zero first row and column
+    (int32, as the kernels keep it: the views' pixels in all are refused past 2^31)."""
+    table = np.zeros((blocks.shape[0] + 1, blocks.shape[1] + 1), np.int32)
+    inner = table[1:, 1:]
+    np.cumsum(blocks, axis=1, dtype=np.int32, out=inner)  # along rows first: a third faster
+    np.cumsum(inner, axis=0, out=inner)
     return table
 
 
@@ -745,7 +790,9 @@ def reference_coverage(mask: np.ndarray, level: int, blocks: np.ndarray | None =
     blocks = reference_blocks(mask, level) if blocks is None else blocks
     s = 1 << (level - 1)
     padded = np.pad(blocks, ((0, 1), (0, 1)), constant_values=s * s)
-    return (padded[:-1, :-1] + padded[1:, :-1] + padded[:-1, 1:] + padded[1:, 1:]) / (4.0 * s * s)
+    # float32, as the kernels keep it: sums of integers over a power of two, exact in either.
+    return (padded[:-1, :-1] + padded[1:, :-1] + padded[:-1, 1:] + padded[1:, 1:]).astype(np.float32) * np.float32(
+        1.0 / (4.0 * s * s))
 
 
 def reference_level_set(views: ViewSet, grid: Grid, levels: np.ndarray) -> np.ndarray:

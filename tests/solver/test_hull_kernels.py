@@ -95,7 +95,7 @@ def test_object_search_kernel_matches_numpy(device, seed):
     for vs in (views, vast):
         tables, blocks = hull._pooled_masks(vs)
         ref_test = hull._cells_seen_empty_numpy(vs, tables, blocks)
-        got_test = hull._cells_seen_empty_kernel(vs, tables, blocks, resolve_device(device))
+        got_test = hull._cells_seen_empty_kernel(vs, resolve_device(device))
         for n in (8, 16, 32):
             cells = np.argwhere(np.ones((n, n, n), bool)).astype(np.float64)
             ref, got = ref_test(cells, n), got_test(cells, n)
@@ -106,8 +106,9 @@ def test_object_search_kernel_matches_numpy(device, seed):
             assert 0 < ref.sum() < len(cells)
         grid = make_grid(vs.box_to_world, 40)
         got, ref = hull.object_near_depth(vs, grid, resolve_device(device)), hull.object_near_depth(vs, grid)
-        # Still a bound from below, and where a cell kept on doubt is the nearest, a fine cell nearer.
-        assert np.all(got <= ref * (1 + 1e-9))
+        # Still a bound from below (to float32's rounding), and where a cell kept on doubt is the
+        # nearest, a fine cell nearer.
+        assert np.all(got <= ref * (1 + 1e-6))
         np.testing.assert_allclose(got, ref, rtol=0.01)
 
 
@@ -141,10 +142,14 @@ def test_near_depth_kernels_match_numpy(device, resolution, camera_inside):
     got = hull.device_occupied_near_depth(wp.array(occ.astype(np.uint8), dtype=wp.uint8, device=dv.device.name),
                                           grid, dv)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)  # float32 sums of world coordinates near 1
+    # The object search's cells of the box cut n^3, a corner behind a camera included.
+    cells = np.argwhere(rng.random((16, 16, 16)) < 0.05).astype(np.float64)
+    np.testing.assert_allclose(hull._cells_near_depth_kernel(views, dv.device)(cells, 16),
+                               hull._cells_near_depth_numpy(views)(cells, 16), rtol=1e-5, atol=1e-6)
     # No block marked, or none that most views see: no depth at all.
     b = hull.OCCUPIED_BLOCK
     none = wp.zeros(tuple(-(-n // b) for n in grid.shape), dtype=wp.uint8, device=dv.device.name)
-    assert np.isinf(hull.device_blocks_near_depth(none, grid, dv)).all()
+    assert np.isinf(hull.device_blocks_near_depth(none, grid.grid_to_world, dv)).all()
 
 
 def test_occupied_near_depth_pools_blocks_as_a_plain_any():

@@ -103,16 +103,6 @@ def coverage_at(coverage: wp.array(dtype=wp.float32), cover: HullCoverage, u: fl
 # ---------------------------------------------------------------- search
 
 
-@wp.struct
-class PooledMask:
-    """A view's summed-area table of "not certainly background" over blocks of ``block`` pixels."""
-
-    table_offset: int
-    cols: int  # the table's columns: blocks across + 1
-    rows: int
-    block: float
-
-
 # The cell's projected box is widened by this many pixels: float32 rounding may then keep a cell
 # that float64 would let go, never the reverse (the search must stay a bound from below).
 SEARCH_SLACK_PIXELS = wp.constant(1.0e-2)
@@ -125,13 +115,13 @@ def cells_seen_empty(
     cuts: int,
     unit_to_world: wp.mat44,
     cams: wp.array(dtype=Camera),
-    pooled: wp.array(dtype=PooledMask),
-    tables: wp.array(dtype=wp.int32),
+    covers: wp.array(dtype=HullCoverage),
+    table: wp.array(dtype=wp.int32),
     num_views: int,
     seen_empty: wp.array(dtype=wp.uint8),
 ):
     """Whether some view sees cell ``cells[t]`` of the unit cube [-1, 1]^3 cut ``cuts``^3 over
-    background only."""
+    background only (the views' block counts at the search's levels)."""
     t = wp.tid() + c_begin
     cell = cells[t]
     scale = 2.0 / float(cuts)
@@ -159,15 +149,13 @@ def cells_seen_empty(
         y1 += SEARCH_SLACK_PIXELS
         if front == 0 or u0 < 0.0 or y0 < 0.0 or u1 >= float(cam.width) or y1 >= float(cam.height):
             continue
-        pm = pooled[v]
-        a0 = wp.clamp(int(wp.floor(u0 / pm.block)), 0, pm.cols - 2)
-        a1 = wp.clamp(int(wp.floor(u1 / pm.block)), 0, pm.cols - 2) + 1
-        b0 = wp.clamp(int(wp.floor(y0 / pm.block)), 0, pm.rows - 2)
-        b1 = wp.clamp(int(wp.floor(y1 / pm.block)), 0, pm.rows - 2) + 1
-        base = pm.table_offset
-        hits = (tables[base + b1 * pm.cols + a1] - tables[base + b0 * pm.cols + a1]
-                - tables[base + b1 * pm.cols + a0] + tables[base + b0 * pm.cols + a0])
-        if hits == 0:
+        cover = covers[v]
+        block = float(1 << (cover.level - 1))
+        a0 = wp.clamp(int(wp.floor(u0 / block)), 0, cover.cov_w - 1)
+        a1 = wp.clamp(int(wp.floor(u1 / block)), 0, cover.cov_w - 1) + 1
+        b0 = wp.clamp(int(wp.floor(y0 / block)), 0, cover.cov_h - 1)
+        b1 = wp.clamp(int(wp.floor(y1 / block)), 0, cover.cov_h - 1) + 1
+        if table_sum(table, cover, a0, b0, a1, b1) == 0:
             seen_empty[t] = wp.uint8(1)
             return
     seen_empty[t] = wp.uint8(0)
@@ -524,11 +512,13 @@ def blocks_near_depth(
     num_views: int,
     cams: wp.array(dtype=Camera),
     most: int,
+    in_front_only: int,
     nearest: wp.array2d(dtype=wp.float32),
 ):
     """Per view, the nearest depth of the marked blocks (of ``block`` voxels on a side) that at
-    least ``most`` views see at their centre: a min over the block's corners in front of the view,
-    into ``nearest[bx]`` (one row per first index, so that CPU slabs never add into one row)."""
+    least ``most`` views see at their centre: a min over the block's corners (those in front of
+    the view with ``in_front_only``), into ``nearest[bx]`` (one row per first index, so that CPU
+    slabs never add into one row)."""
     bx, by, bz = wp.tid()
     bx = bx + b_begin
     if blocks[bx, by, bz] == wp.uint8(0):
@@ -558,7 +548,7 @@ def blocks_near_depth(
             steps[a] = cam.proj[2, 0] * edge[0] + cam.proj[2, 1] * edge[1] + cam.proj[2, 2] * edge[2]
             nearest_corner += wp.min(steps[a], 0.0)
         depth = nearest_corner
-        if nearest_corner <= 0.0:
+        if nearest_corner <= 0.0 and in_front_only != 0:
             depth = float(1.0e30)
             for c in range(8):
                 z = z0 + float(c / 4) * steps[0] + float((c / 2) % 2) * steps[1] + float(c % 2) * steps[2]
