@@ -196,10 +196,7 @@ def _search_tables(views: ViewSet, dv: DeviceViews):
         pyr = build_pyramid(views, dv, levels)
         return pyr.covers, pyr.table
     tables, _ = _pooled_masks(views)
-    covers = np.zeros(len(views), dtype=np.dtype(k.HullCoverage.numpy_dtype()))
-    covers["level"] = levels
-    covers["cov_h"], covers["cov_w"] = [t.shape[0] - 1 for t in tables], [t.shape[1] - 1 for t in tables]
-    covers["table_offset"] = np.cumsum([0] + [t.size for t in tables])[:-1]
+    covers, _, _ = _pyramid_layout(dv, levels)
     dev = dv.device.name
     return (wp.array(covers, dtype=k.HullCoverage, device=dev),
             wp.array(np.concatenate([t.ravel() for t in tables]), dtype=wp.int32, device=dev))
@@ -479,6 +476,24 @@ def _untimed(name: str):
     yield
 
 
+def _pyramid_layout(dv: DeviceViews, levels: np.ndarray):
+    """Where each view's coverage texels and table lie in the pyramid's flat arrays: the
+    HullCoverage records (numpy), and the texels and table entries per view."""
+    from .kernels import hull as k
+
+    scale = (1 << (levels.astype(np.int64) - 1))
+    cov_dims = np.stack([-(-dv.sizes[:, 0] // scale), -(-dv.sizes[:, 1] // scale)], axis=1)
+    cov_counts = cov_dims[:, 0] * cov_dims[:, 1]
+    table_counts = (cov_dims[:, 0] + 1) * (cov_dims[:, 1] + 1)
+    # One structured array and one copy: building Warp structs field by field costs ~1 ms.
+    covers = np.zeros(len(levels), dtype=np.dtype(k.HullCoverage.numpy_dtype()))
+    covers["level"] = levels
+    covers["cov_offset"] = np.concatenate([[0], np.cumsum(cov_counts)[:-1]])
+    covers["cov_w"], covers["cov_h"] = cov_dims[:, 0], cov_dims[:, 1]
+    covers["table_offset"] = np.concatenate([[0], np.cumsum(table_counts)[:-1]])
+    return covers, cov_counts, table_counts
+
+
 def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray, *, times: KernelTimes | None = None,
                   kernels: bool | None = None) -> Pyramid:
     """Block counts, their summed-area table and the coverage texels at each view's level.
@@ -490,17 +505,8 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray, *, times:
     from .kernels import hull as k
 
     dev = dv.device.name
+    covers, cov_counts, table_counts = _pyramid_layout(dv, levels)
     scale = (1 << (levels.astype(np.int64) - 1))
-    cov_dims = np.stack([-(-dv.sizes[:, 0] // scale), -(-dv.sizes[:, 1] // scale)], axis=1)
-    cov_counts = cov_dims[:, 0] * cov_dims[:, 1]
-    table_counts = (cov_dims[:, 0] + 1) * (cov_dims[:, 1] + 1)
-    cov_offset = np.concatenate([[0], np.cumsum(cov_counts)[:-1]])
-    table_offset = np.concatenate([[0], np.cumsum(table_counts)[:-1]])
-    # One structured array and one copy: building Warp structs field by field costs ~1 ms.
-    covers = np.zeros(len(views), dtype=np.dtype(k.HullCoverage.numpy_dtype()))
-    covers["level"] = levels
-    covers["cov_offset"], covers["cov_w"], covers["cov_h"] = cov_offset, cov_dims[:, 0], cov_dims[:, 1]
-    covers["table_offset"] = table_offset
     pyr = Pyramid(
         cams=dv.cameras,
         covers=wp.array(covers, dtype=k.HullCoverage, device=dev),
