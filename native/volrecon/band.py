@@ -5,8 +5,9 @@ level set is computed only at the undecided cells' voxels (the band), and marchi
 only on the cubes whose corners differ in sign. Memory grows with the surface, not the volume:
 per finest cell a status byte, a band slot and the views bit set, and 64 floats per band cell.
 The mesh is the one :func:`volrecon.mesh.extract_surface` makes of the dense field, to rounding:
-the same level set, the same outside padding past the grid, Warp's marching cubes instead of
-scikit-image's.
+the same level set, the same outside padding past the grid, Warp's marching-cubes tables
+instead of scikit-image's. Vertices are shared without sorting corners: each crossing edge
+belongs to the listed cube at its lower end, found from a bit per cube of its owner.
 """
 
 from __future__ import annotations
@@ -77,12 +78,11 @@ def _carve_band(dv, pyr, grid: Grid) -> Band:
     finest_offset = int(level_offset[-1])
     flags = wp.empty(n_cells, dtype=wp.int32, device=dev)
     wp.launch(k.flag_band, dim=n_cells, device=dev, inputs=[status, finest_offset, flags])
-    slots = wp.empty(n_cells, dtype=wp.int32, device=dev)
-    wp.utils.array_scan(flags, slots, inclusive=False)
-    count = int(slots[n_cells - 1:].numpy()[0] + flags[n_cells - 1:].numpy()[0])
+    ends = wp.empty(n_cells, dtype=wp.int32, device=dev)
+    count = _inclusive_scan_total(flags, ends)
     band_cells = wp.empty(max(count, 1), dtype=wp.int32, device=dev)
     band_slot = wp.empty(n_cells, dtype=wp.int32, device=dev)
-    wp.launch(k.list_band, dim=n_cells, device=dev, inputs=[flags, slots, band_cells, band_slot])
+    wp.launch(k.list_band, dim=n_cells, device=dev, inputs=[flags, ends, band_cells, band_slot])
     values = wp.empty(max(count, 1) * CELL ** 3, dtype=wp.float32, device=dev)
     if count:
         launch_slabs(k.band_field, (count, CELL ** 3), dv.device,
@@ -143,32 +143,83 @@ def dense_surface(field, grid: Grid, device: Device, *, keep_on_device: bool = F
 def _marching_cubes(grid: Grid, device: Device, cells_shape, status, finest_offset: int, band_slot, values, dense,
                     keep_on_device: bool):
     wp = warp()
-    import warp.geometry as wg
     from .kernels import band as k
 
     dev = device.name
     owners = tuple(-(-(n + 1) // CELL) for n in grid.shape)  # first corners -1 .. n - 1 on each axis
     args = [wp.vec3i(*grid.shape), wp.vec3i(*cells_shape), status, int(finest_offset), band_slot, values, dense]
+    crossing = wp.empty(owners, dtype=wp.uint64, device=dev)
+    ends = wp.empty(owners, dtype=wp.int32, device=dev)
     counts = wp.empty(owners, dtype=wp.int32, device=dev)
-    starts = wp.empty(owners, dtype=wp.int32, device=dev)
     no_cubes, no_values = wp.empty(0, dtype=wp.vec3i, device=dev), wp.empty(0, dtype=wp.float32, device=dev)
-    launch_slabs(k.owned_cubes, owners, device, lambda o0: [o0, 0] + args + [counts, starts, no_cubes, no_values],
+    launch_slabs(k.owned_cubes, owners, device, lambda o0: [o0, 0] + args + [crossing, counts, ends, no_cubes, no_values],
                  cost_per_item=8)
-    wp.utils.array_scan(counts.flatten(), starts.flatten(), inclusive=False)
-    total = int(starts.flatten()[-1:].numpy()[0] + counts.flatten()[-1:].numpy()[0])
+    total = _inclusive_scan_total(counts.flatten(), ends.flatten())
+    del counts
     if total == 0:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
     cubes = wp.empty(total, dtype=wp.vec3i, device=dev)
     corner_values = wp.empty(8 * total, dtype=wp.float32, device=dev)
-    launch_slabs(k.owned_cubes, owners, device, lambda o0: [o0, 1] + args + [counts, starts, cubes, corner_values],
+    launch_slabs(k.owned_cubes, owners, device, lambda o0: [o0, 1] + args + [crossing, ends, ends, cubes, corner_values],
                  cost_per_item=8)
-    vertices, indices = wg.sparse_marching_cubes_from_cells(cubes, corner_values, origin=(0.0, 0.0, 0.0),
-                                                            cell_width=1.0, threshold=0.0, device=dev)
-    wp.launch(k.to_world, dim=vertices.shape[0], device=dev, inputs=[warp_mat44(grid.grid_to_world), vertices])
+    tables = _marching_cubes_tables(dev)
+    own_vertices = wp.empty(total, dtype=wp.int32, device=dev)
+    triangles = wp.empty(total, dtype=wp.int32, device=dev)
+    launch_slabs(k.cube_counts, (total,), device,
+                 lambda c0: [c0, corner_values, tables["case_tri_range"], own_vertices, triangles])
+    vertex_ends = wp.empty(total, dtype=wp.int32, device=dev)
+    triangle_ends = wp.empty(total, dtype=wp.int32, device=dev)
+    wp.utils.array_scan(own_vertices, vertex_ends, inclusive=True)
+    wp.utils.array_scan(triangles, triangle_ends, inclusive=True)
+    del own_vertices, triangles
+    last = wp.empty(2, dtype=wp.int32, device=dev)
+    wp.copy(last, vertex_ends, 0, total - 1, 1)
+    wp.copy(last, triangle_ends, 1, total - 1, 1)
+    n_vertices, n_triangles = (int(x) for x in last.numpy())
+    vertices = wp.empty(n_vertices, dtype=wp.vec3, device=dev)
+    indices = wp.empty(3 * n_triangles, dtype=wp.int32, device=dev)
+    launch_slabs(k.emit_mesh, (total,), device,
+                 lambda c0: [c0, cubes, corner_values, crossing, ends, vertex_ends, triangle_ends,
+                             tables["case_tri_range"], tables["tri_edges"], tables["edge_owner"], tables["edge_axis"],
+                             warp_mat44(grid.grid_to_world), vertices, indices],
+                 cost_per_item=16)
     faces = indices.reshape((-1, 3))
     if keep_on_device:
         return vertices, faces
     return vertices.numpy().astype(np.float32), np.ascontiguousarray(faces.numpy(), dtype=np.int32)
+
+
+def _inclusive_scan_total(counts, ends) -> int:
+    """``ends`` the inclusive scan of ``counts`` (1-D device arrays); their sum."""
+    wp = warp()
+    wp.utils.array_scan(counts, ends, inclusive=True)
+    return int(ends[-1:].numpy()[0])
+
+
+_MC_TABLES: dict = {}
+
+
+def _marching_cubes_tables(dev: str) -> dict:
+    """Warp's marching-cubes tables on ``dev``, and per cube edge the cube that owns its vertex
+    (the offset of the edge's lower end) and its axis."""
+    if dev not in _MC_TABLES:
+        wp = warp()
+        import warp.geometry as wg
+
+        mc = wg.IsoSurfaceMarchingCubes
+        corners = np.array(mc.CUBE_CORNER_OFFSETS, np.int32)
+        owner, axis = [], []
+        for a, b in mc.EDGE_TO_CORNERS:
+            step = corners[b] - corners[a]
+            axis.append(int(np.flatnonzero(step)[0]))
+            owner.append(np.minimum(corners[a], corners[b]))
+        _MC_TABLES[dev] = {
+            "case_tri_range": wp.array(np.array(mc.CASE_TO_TRI_RANGE, np.int32), dtype=wp.int32, device=dev),
+            "tri_edges": wp.array(np.array(mc.TRI_LOCAL_INDICES, np.int32), dtype=wp.int32, device=dev),
+            "edge_owner": wp.array(np.array(owner, np.int32), dtype=wp.vec3i, device=dev),
+            "edge_axis": wp.array(np.array(axis, np.int32), dtype=wp.int32, device=dev),
+        }
+    return _MC_TABLES[dev]
 
 
 def hull_surface(views: ViewSet, grid: Grid, device: Device, clock: StageClock | None = None):

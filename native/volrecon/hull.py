@@ -126,10 +126,9 @@ def object_near_depth(views: ViewSet, grid: Grid, device: Device | None = None) 
     reference (float64; the kernel's float32 keeps a cell on a hair's doubt, never lets one go
     that numpy keeps).
     """
-    if device is None:
-        seen_empty, nearest_of = _cells_seen_empty_numpy(views, *_pooled_masks(views)), _cells_near_depth_numpy(views)
-    else:
-        seen_empty, nearest_of = _cells_seen_empty_kernel(views, device), _cells_near_depth_kernel(views, device)
+    if device is not None:
+        return _object_near_depth_kernels(views, device)
+    seen_empty, nearest_of = _cells_seen_empty_numpy(views, *_pooled_masks(views)), _cells_near_depth_numpy(views)
     nearest = np.full(len(views), np.inf)
 
     def settle(cells: np.ndarray, n: int) -> None:
@@ -162,26 +161,68 @@ def object_near_depth(views: ViewSet, grid: Grid, device: Device | None = None) 
     return nearest
 
 
-def _cells_seen_empty_kernel(views: ViewSet, device: Device):
-    """The cell test of :func:`object_near_depth` as a Warp kernel on ``device``, over the block
-    counts the pyramid's kernels make on it."""
+def _object_near_depth_kernels(views: ViewSet, device: Device) -> np.ndarray:
+    """:func:`object_near_depth`'s rounds in kernels on ``device``: each round's cells marked on
+    the box cut n^3 (at most 128^3 bytes), so that a round costs the host one count."""
     wp = warp()
     from .kernels import hull as k
 
     dev = device.name
     dv = upload_views(views, device)
+    kept_of = _search_cells_kept(views, dv)
+    nearest = np.full(len(views), np.inf)
+
+    def settle(cells, n: int) -> None:
+        np.minimum(nearest, device_blocks_near_depth(cells, _search_lattice_to_world(views, n), dv, block=1,
+                                                     in_front_only=False), out=nearest)
+
+    n = OBJECT_SEARCH_CELLS
+    active = wp.ones((n, n, n), dtype=wp.uint8, device=dev)
+    for round_ in range(OBJECT_SEARCH_ROUNDS + 1):
+        kept = kept_of(active)
+        enclosed = wp.empty_like(kept)
+        boundary = wp.empty_like(kept)
+        count = wp.zeros(1, dtype=wp.int32, device=dev)
+        # One launch even on the CPU: its count's atomics are safe only so (2M cells at most).
+        wp.launch(k.search_split, dim=kept.shape, device=dev, inputs=[kept, enclosed, boundary, count])
+        settle(enclosed, n)
+        left = int(count.numpy()[0])
+        if left == 0:
+            break
+        if round_ == OBJECT_SEARCH_ROUNDS or 8 * left > OBJECT_SEARCH_BUDGET:
+            settle(boundary, n)
+            break
+        n *= 2
+        active = wp.empty((n, n, n), dtype=wp.uint8, device=dev)
+        wp.launch(k.search_halves, dim=active.shape, device=dev, inputs=[boundary, active])
+    return nearest
+
+
+def _search_lattice_to_world(views: ViewSet, n: int) -> np.ndarray:
+    """Lattice point (i, j, k) of the box cut n^3 (the search's cells' corners) to world."""
+    lattice_to_unit = np.diag([2.0 / n, 2.0 / n, 2.0 / n, 1.0])
+    lattice_to_unit[:3, 3] = -1.0
+    return views.box_to_world @ lattice_to_unit
+
+
+def _search_cells_kept(views: ViewSet, dv: DeviceViews):
+    """The object search's cell test in a kernel on the views' device, over the block counts the
+    pyramid's kernels make there: ``kept_of(active)``, the active cells (uint8 n^3 on the device)
+    that no view sees over background only."""
+    wp = warp()
+    from .kernels import hull as k
+
     covers, table = _search_tables(views, dv)
     unit_to_world = warp_mat44(views.box_to_world)
 
-    def seen_empty(cells: np.ndarray, n: int) -> np.ndarray:
-        cells_d = wp.array(cells.astype(np.int32), dtype=wp.vec3i, device=dev)
-        out = wp.empty(len(cells), dtype=wp.uint8, device=dev)
-        launch_slabs(k.cells_seen_empty, (len(cells),), device,
-                     lambda c0: [c0, cells_d, int(n), unit_to_world, dv.cameras, covers, table, len(views), out],
+    def kept_of(active):
+        kept = wp.empty_like(active)
+        launch_slabs(k.search_cells_kept, active.shape, dv.device,
+                     lambda c0: [c0, active, unit_to_world, dv.cameras, covers, table, len(views), kept],
                      cost_per_item=len(views))
-        return out.numpy().view(bool)
+        return kept
 
-    return seen_empty
+    return kept_of
 
 
 def _search_tables(views: ViewSet, dv: DeviceViews):
@@ -200,22 +241,6 @@ def _search_tables(views: ViewSet, dv: DeviceViews):
     dev = dv.device.name
     return (wp.array(covers, dtype=k.HullCoverage, device=dev),
             wp.array(np.concatenate([t.ravel() for t in tables]), dtype=wp.int32, device=dev))
-
-
-def _cells_near_depth_kernel(views: ViewSet, device: Device):
-    """The nearest corners of :func:`object_near_depth`'s cells, in the hull's depth kernel."""
-    wp = warp()
-    dv = upload_views(views, device)
-
-    def nearest_of(cells: np.ndarray, n: int) -> np.ndarray:
-        marked = np.zeros((n, n, n), np.uint8)
-        marked[tuple(cells.astype(np.int64).T)] = 1
-        lattice_to_unit = np.diag([2.0 / n, 2.0 / n, 2.0 / n, 1.0])
-        lattice_to_unit[:3, 3] = -1.0
-        return device_blocks_near_depth(wp.array(marked, dtype=wp.uint8, device=device.name),
-                                        views.box_to_world @ lattice_to_unit, dv, block=1, in_front_only=False)
-
-    return nearest_of
 
 
 def _cells_near_depth_numpy(views: ViewSet):

@@ -95,10 +95,11 @@ def test_object_search_kernel_matches_numpy(device, seed):
     for vs in (views, vast):
         tables, blocks = hull._pooled_masks(vs)
         ref_test = hull._cells_seen_empty_numpy(vs, tables, blocks)
-        got_test = hull._cells_seen_empty_kernel(vs, resolve_device(device))
+        kept_of = hull._search_cells_kept(vs, upload_views(vs, resolve_device(device)))
         for n in (8, 16, 32):
             cells = np.argwhere(np.ones((n, n, n), bool)).astype(np.float64)
-            ref, got = ref_test(cells, n), got_test(cells, n)
+            every = warp().full((n, n, n), 1, dtype=warp().uint8, device=resolve_device(device).name)
+            ref, got = ref_test(cells, n), kept_of(every).numpy().ravel() == 0
             # float32 may keep a cell on a hair's doubt (its box within 0.01 pixel of a block's
             # edge: 2 cells in 749 here), never let go of one numpy keeps.
             assert not np.any(got & ~ref)
@@ -143,9 +144,11 @@ def test_near_depth_kernels_match_numpy(device, resolution, camera_inside):
                                           grid, dv)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)  # float32 sums of world coordinates near 1
     # The object search's cells of the box cut n^3, a corner behind a camera included.
-    cells = np.argwhere(rng.random((16, 16, 16)) < 0.05).astype(np.float64)
-    np.testing.assert_allclose(hull._cells_near_depth_kernel(views, dv.device)(cells, 16),
-                               hull._cells_near_depth_numpy(views)(cells, 16), rtol=1e-5, atol=1e-6)
+    marked = rng.random((16, 16, 16)) < 0.05
+    got = hull.device_blocks_near_depth(wp.array(marked.astype(np.uint8), dtype=wp.uint8, device=dv.device.name),
+                                        hull._search_lattice_to_world(views, 16), dv, block=1, in_front_only=False)
+    np.testing.assert_allclose(got, hull._cells_near_depth_numpy(views)(np.argwhere(marked).astype(np.float64), 16),
+                               rtol=1e-5, atol=1e-6)
     # No block marked, or none that most views see: no depth at all.
     b = hull.OCCUPIED_BLOCK
     none = wp.zeros(tuple(-(-n // b) for n in grid.shape), dtype=wp.uint8, device=dv.device.name)

@@ -29,13 +29,14 @@ def flag_band(status: wp.array(dtype=wp.uint8), finest_offset: int, flags: wp.ar
 
 
 @wp.kernel
-def list_band(flags: wp.array(dtype=wp.int32), slots: wp.array(dtype=wp.int32), band_cells: wp.array(dtype=wp.int32),
+def list_band(flags: wp.array(dtype=wp.int32), ends: wp.array(dtype=wp.int32), band_cells: wp.array(dtype=wp.int32),
               band_slot: wp.array(dtype=wp.int32)):
-    """The undecided cells in order, and each cell's slot in that list (-1 for decided cells)."""
+    """The undecided cells in order (``ends``: the flags' inclusive scan), and each cell's slot in
+    that list (-1 for decided cells)."""
     c = wp.tid()
     if flags[c] != 0:
-        band_cells[slots[c]] = c
-        band_slot[c] = slots[c]
+        band_cells[ends[c] - 1] = c
+        band_slot[c] = ends[c] - 1
     else:
         band_slot[c] = -1
 
@@ -172,20 +173,24 @@ def owned_cubes(
     band_slot: wp.array(dtype=wp.int32),
     values: wp.array(dtype=wp.float32),
     dense: wp.array3d(dtype=wp.float32),
+    crossing: wp.array3d(dtype=wp.uint64),
     counts: wp.array3d(dtype=wp.int32),
-    starts: wp.array3d(dtype=wp.int32),
+    ends: wp.array3d(dtype=wp.int32),
     cubes: wp.array(dtype=wp.vec3i),
     corner_values: wp.array(dtype=wp.float32),
 ):
     """Per owner (a cell's worth of cubes whose first corner is voxel 4o - 1 to 4o + 2 on each
     axis, so that the cubes reaching past the grid's start are owned too), the cubes whose corners
-    differ in sign: counted (``write`` 0), then each one's first corner and its eight values
-    written from the owner's start (``write`` 1), in Warp's marching-cubes corner order. An owner
-    whose eight cells are all decided alike has none."""
+    differ in sign: marked in ``crossing`` (bit (x * 4 + y) * 4 + z of the owner) and counted
+    (``write`` 0), then each one's first corner and its eight values written in that order up to
+    the owner's ``ends`` (the counts' inclusive scan; ``write`` 1), in Warp's marching-cubes corner
+    order. An owner whose eight cells are all decided alike has none."""
     ox, oy, oz = wp.tid()
     ox = ox + o_begin
+    mask = wp.uint64(0)
     if write != 0:
-        if counts[ox, oy, oz] == 0:
+        mask = crossing[ox, oy, oz]
+        if mask == wp.uint64(0):
             return
     else:
         mix = int(0)
@@ -194,43 +199,144 @@ def owned_cubes(
                 for dz in range(2):
                     mix = mix | cell_kind(ox - 1 + dx, oy - 1 + dy, oz - 1 + dz, cells_shape, status, finest_offset)
         if mix == 1 or mix == 2:
+            crossing[ox, oy, oz] = wp.uint64(0)
             counts[ox, oy, oz] = 0
             return
-    n = int(0)
-    out = int(0)
-    if write != 0:
-        out = starts[ox, oy, oz]
+        for q in range(64):
+            i = ox * CELL - 1 + q / 16
+            j = oy * CELL - 1 + (q / 4) % 4
+            k = oz * CELL - 1 + q % 4
+            if i < grid_shape[0] and j < grid_shape[1] and k < grid_shape[2]:
+                if cube_crosses(i, j, k, grid_shape, cells_shape, status, finest_offset, band_slot, values, dense):
+                    mask = mask | (wp.uint64(1) << wp.uint64(q))
+        crossing[ox, oy, oz] = mask
+        counts[ox, oy, oz] = wp.bit_count(mask)
+        return
+    out = ends[ox, oy, oz] - wp.bit_count(mask)
     for q in range(64):
-        i = ox * CELL - 1 + q / 16
-        j = oy * CELL - 1 + (q / 4) % 4
-        k = oz * CELL - 1 + q % 4
-        if i < grid_shape[0] and j < grid_shape[1] and k < grid_shape[2]:
-            if cube_crosses(i, j, k, grid_shape, cells_shape, status, finest_offset, band_slot, values, dense):
-                n += 1
-                if write != 0:
-                    cubes[out] = wp.vec3i(i, j, k)
-                    base = wp.int64(8) * wp.int64(out)
-                    # Warp's corner order: (0,0,0) (1,0,0) (1,1,0) (0,1,0), then the same at z + 1.
-                    for dz in range(2):
-                        at = base + wp.int64(4 * dz)
-                        corner_values[at] = value_at(i, j, k + dz, grid_shape, cells_shape, status, finest_offset,
-                                                     band_slot, values, dense)
-                        corner_values[at + wp.int64(1)] = value_at(i + 1, j, k + dz, grid_shape, cells_shape, status,
-                                                                   finest_offset, band_slot, values, dense)
-                        corner_values[at + wp.int64(2)] = value_at(i + 1, j + 1, k + dz, grid_shape, cells_shape,
-                                                                   status, finest_offset, band_slot, values, dense)
-                        corner_values[at + wp.int64(3)] = value_at(i, j + 1, k + dz, grid_shape, cells_shape,
-                                                                   status, finest_offset, band_slot, values, dense)
-                    out += 1
-    if write == 0:
-        counts[ox, oy, oz] = n
+        if (mask >> wp.uint64(q)) & wp.uint64(1) != wp.uint64(0):
+            i = ox * CELL - 1 + q / 16
+            j = oy * CELL - 1 + (q / 4) % 4
+            k = oz * CELL - 1 + q % 4
+            cubes[out] = wp.vec3i(i, j, k)
+            base = wp.int64(8) * wp.int64(out)
+            # Warp's corner order: (0,0,0) (1,0,0) (1,1,0) (0,1,0), then the same at z + 1.
+            for dz in range(2):
+                at = base + wp.int64(4 * dz)
+                corner_values[at] = value_at(i, j, k + dz, grid_shape, cells_shape, status, finest_offset,
+                                             band_slot, values, dense)
+                corner_values[at + wp.int64(1)] = value_at(i + 1, j, k + dz, grid_shape, cells_shape, status,
+                                                           finest_offset, band_slot, values, dense)
+                corner_values[at + wp.int64(2)] = value_at(i + 1, j + 1, k + dz, grid_shape, cells_shape,
+                                                           status, finest_offset, band_slot, values, dense)
+                corner_values[at + wp.int64(3)] = value_at(i, j + 1, k + dz, grid_shape, cells_shape,
+                                                           status, finest_offset, band_slot, values, dense)
+            out += 1
+
+
+# ---------------------------------------------------------------- marching cubes on the listed cubes
+# Every edge whose ends differ in sign is the x, y or z edge at corner 0 of exactly one listed
+# cube (the cube whose first corner is the edge's lower end; it crosses, so it is listed): that
+# cube makes the edge's vertex, and the other cubes find it through the owners' bits, so vertices
+# are shared without sorting the corners.
+
+
+@wp.func
+def edges_cross(a: float, b: float):
+    return (a < 0.0) != (b < 0.0)
+
+
+@wp.func
+def cube_case(corner_values: wp.array(dtype=wp.float32), base: wp.int64):
+    """Warp's marching-cubes case: bit c for a corner at or above the level."""
+    code = int(0)
+    for c in range(8):
+        if corner_values[base + wp.int64(c)] >= 0.0:
+            code = code | (int(1) << int(c))
+    return code
+
+
+@wp.func
+def along(axis: int):
+    """The corner one step from corner 0 along ``axis`` (x, y, z: corners 1, 3, 4)."""
+    return wp.where(axis == 0, 1, wp.where(axis == 1, 3, 4))
+
+
+@wp.func
+def own_edges_before(corner_values: wp.array(dtype=wp.float32), base: wp.int64, axis: int):
+    """How many of the cube's own crossing edges (x, y, z at corner 0) come before ``axis`` (3: all)."""
+    v0 = corner_values[base]
+    n = int(0)
+    for a in range(3):
+        if a < axis and edges_cross(v0, corner_values[base + wp.int64(along(a))]):
+            n += 1
+    return n
+
+
+@wp.func
+def listed_cube(i: int, j: int, k: int, crossing: wp.array3d(dtype=wp.uint64), ends: wp.array3d(dtype=wp.int32)):
+    """The list index of crossing cube (i, j, k): its owner's end less the owner's cubes from it on."""
+    q = (((i + 1) % CELL) * CELL + (j + 1) % CELL) * CELL + (k + 1) % CELL
+    ox = (i + 1) / CELL
+    oy = (j + 1) / CELL
+    oz = (k + 1) / CELL
+    return ends[ox, oy, oz] - wp.bit_count(crossing[ox, oy, oz] >> wp.uint64(q))
 
 
 @wp.kernel
-def to_world(g2w: wp.mat44, points: wp.array(dtype=wp.vec3)):
-    """Grid coordinates of voxel centres (voxel i at i) to world coordinates, in place."""
-    t = wp.tid()
-    p = points[t] + wp.vec3(0.5, 0.5, 0.5)
-    points[t] = wp.vec3(g2w[0, 0] * p[0] + g2w[0, 1] * p[1] + g2w[0, 2] * p[2] + g2w[0, 3],
-                        g2w[1, 0] * p[0] + g2w[1, 1] * p[1] + g2w[1, 2] * p[2] + g2w[1, 3],
-                        g2w[2, 0] * p[0] + g2w[2, 1] * p[1] + g2w[2, 2] * p[2] + g2w[2, 3])
+def cube_counts(c_begin: int, corner_values: wp.array(dtype=wp.float32), case_tri_range: wp.array(dtype=wp.int32),
+                own_vertices: wp.array(dtype=wp.int32), triangles: wp.array(dtype=wp.int32)):
+    """Per listed cube, the vertices it makes (its own crossing edges) and its triangles."""
+    c = wp.tid() + c_begin
+    base = wp.int64(8) * wp.int64(c)
+    code = cube_case(corner_values, base)
+    triangles[c] = (case_tri_range[code + 1] - case_tri_range[code]) / 3
+    own_vertices[c] = own_edges_before(corner_values, base, 3)
+
+
+@wp.kernel
+def emit_mesh(
+    c_begin: int,
+    cubes: wp.array(dtype=wp.vec3i),
+    corner_values: wp.array(dtype=wp.float32),
+    crossing: wp.array3d(dtype=wp.uint64),
+    ends: wp.array3d(dtype=wp.int32),
+    vertex_ends: wp.array(dtype=wp.int32),
+    triangle_ends: wp.array(dtype=wp.int32),
+    case_tri_range: wp.array(dtype=wp.int32),
+    tri_edges: wp.array(dtype=wp.int32),
+    edge_owner: wp.array(dtype=wp.vec3i),
+    edge_axis: wp.array(dtype=wp.int32),
+    g2w: wp.mat44,
+    vertices: wp.array(dtype=wp.vec3),
+    indices: wp.array(dtype=wp.int32),
+):
+    """Per listed cube, its own vertices in axis order (world coordinates, voxel i's centre at
+    i + 0.5; placed on the edge as Warp's sparse marching cubes places them) and its triangles,
+    each corner the vertex of the cube that owns the edge (``edge_owner``: that cube's offset)."""
+    c = wp.tid() + c_begin
+    p = cubes[c]
+    base = wp.int64(8) * wp.int64(c)
+    v0 = corner_values[base]
+    lo = wp.vec3(float(p[0]), float(p[1]), float(p[2]))
+    at = vertex_ends[c] - own_edges_before(corner_values, base, 3)
+    for axis in range(3):
+        v1 = corner_values[base + wp.int64(along(axis))]
+        if edges_cross(v0, v1):
+            hi = lo + wp.vec3(wp.where(axis == 0, 1.0, 0.0), wp.where(axis == 1, 1.0, 0.0), wp.where(axis == 2, 1.0, 0.0))
+            g = wp.lerp(lo, hi, wp.clamp((0.0 - v0) / (v1 - v0), 0.0, 1.0)) + wp.vec3(0.5, 0.5, 0.5)
+            vertices[at] = wp.vec3(g2w[0, 0] * g[0] + g2w[0, 1] * g[1] + g2w[0, 2] * g[2] + g2w[0, 3],
+                                   g2w[1, 0] * g[0] + g2w[1, 1] * g[1] + g2w[1, 2] * g[2] + g2w[1, 3],
+                                   g2w[2, 0] * g[0] + g2w[2, 1] * g[1] + g2w[2, 2] * g[2] + g2w[2, 3])
+            at += 1
+    code = cube_case(corner_values, base)
+    tri_begin = case_tri_range[code]
+    n_tri = (case_tri_range[code + 1] - tri_begin) / 3
+    out = triangle_ends[c] - n_tri
+    for t in range(3 * n_tri):
+        e = tri_edges[tri_begin + t]
+        q = p + edge_owner[e]
+        owner = listed_cube(q[0], q[1], q[2], crossing, ends)
+        obase = wp.int64(8) * wp.int64(owner)
+        indices[3 * out + t] = (vertex_ends[owner] - own_edges_before(corner_values, obase, 3)
+                                + own_edges_before(corner_values, obase, edge_axis[e]))

@@ -108,22 +108,18 @@ def coverage_at(coverage: wp.array(dtype=wp.float32), cover: HullCoverage, u: fl
 SEARCH_SLACK_PIXELS = wp.constant(1.0e-2)
 
 
-@wp.kernel
-def cells_seen_empty(
-    c_begin: int,
-    cells: wp.array(dtype=wp.vec3i),
+@wp.func
+def cell_seen_empty(
+    cell: wp.vec3i,
     cuts: int,
     unit_to_world: wp.mat44,
     cams: wp.array(dtype=Camera),
     covers: wp.array(dtype=HullCoverage),
     table: wp.array(dtype=wp.int32),
     num_views: int,
-    seen_empty: wp.array(dtype=wp.uint8),
 ):
-    """Whether some view sees cell ``cells[t]`` of the unit cube [-1, 1]^3 cut ``cuts``^3 over
-    background only (the views' block counts at the search's levels)."""
-    t = wp.tid() + c_begin
-    cell = cells[t]
+    """Whether some view sees ``cell`` of the unit cube [-1, 1]^3 cut ``cuts``^3 over background
+    only (the views' block counts at the search's levels)."""
     scale = 2.0 / float(cuts)
     for v in range(num_views):
         cam = cams[v]
@@ -156,9 +152,69 @@ def cells_seen_empty(
         b0 = wp.clamp(int(wp.floor(y0 / block)), 0, cover.cov_h - 1)
         b1 = wp.clamp(int(wp.floor(y1 / block)), 0, cover.cov_h - 1) + 1
         if table_sum(table, cover, a0, b0, a1, b1) == 0:
-            seen_empty[t] = wp.uint8(1)
-            return
-    seen_empty[t] = wp.uint8(0)
+            return True
+    return False
+
+
+@wp.kernel
+def search_cells_kept(
+    c_begin: int,
+    active: wp.array3d(dtype=wp.uint8),
+    unit_to_world: wp.mat44,
+    cams: wp.array(dtype=Camera),
+    covers: wp.array(dtype=HullCoverage),
+    table: wp.array(dtype=wp.int32),
+    num_views: int,
+    kept: wp.array3d(dtype=wp.uint8),
+):
+    """The object search's test of a round: of the ``active`` cells of the box cut n^3, those
+    that no view sees over background only."""
+    i, j, k = wp.tid()
+    i = i + c_begin
+    keep = wp.uint8(0)
+    if active[i, j, k] != wp.uint8(0):
+        if not cell_seen_empty(wp.vec3i(i, j, k), active.shape[0], unit_to_world, cams, covers, table, num_views):
+            keep = wp.uint8(1)
+    kept[i, j, k] = keep
+
+
+@wp.func
+def search_kept_at(kept: wp.array3d(dtype=wp.uint8), i: int, j: int, k: int):
+    n = kept.shape[0]
+    if i < 0 or j < 0 or k < 0 or i >= n or j >= n or k >= n:
+        return False
+    return kept[i, j, k] != wp.uint8(0)
+
+
+@wp.kernel
+def search_split(
+    kept: wp.array3d(dtype=wp.uint8),
+    enclosed: wp.array3d(dtype=wp.uint8),
+    boundary: wp.array3d(dtype=wp.uint8),
+    boundary_count: wp.array(dtype=wp.int32),
+):
+    """The kept cells whose six neighbours are all kept (never the nearest: settled at this size),
+    and the others (halved in the next round), counted."""
+    i, j, k = wp.tid()
+    inner = wp.uint8(0)
+    edge = wp.uint8(0)
+    if kept[i, j, k] != wp.uint8(0):
+        if (search_kept_at(kept, i - 1, j, k) and search_kept_at(kept, i + 1, j, k)
+                and search_kept_at(kept, i, j - 1, k) and search_kept_at(kept, i, j + 1, k)
+                and search_kept_at(kept, i, j, k - 1) and search_kept_at(kept, i, j, k + 1)):
+            inner = wp.uint8(1)
+        else:
+            edge = wp.uint8(1)
+            wp.atomic_add(boundary_count, 0, 1)
+    enclosed[i, j, k] = inner
+    boundary[i, j, k] = edge
+
+
+@wp.kernel
+def search_halves(boundary: wp.array3d(dtype=wp.uint8), active: wp.array3d(dtype=wp.uint8)):
+    """The next round's cells (the box cut twice as fine): the halves of the boundary cells."""
+    i, j, k = wp.tid()
+    active[i, j, k] = boundary[i / 2, j / 2, k / 2]
 
 
 # ---------------------------------------------------------------- prepare
@@ -554,5 +610,7 @@ def blocks_near_depth(
                 z = z0 + float(c / 4) * steps[0] + float((c / 2) % 2) * steps[1] + float(c % 2) * steps[2]
                 if z > 0.0:
                     depth = wp.min(depth, z)
-        if depth < 1.0e30:
+        # Most blocks lie behind the row's nearest so far: reading first spares the atomics
+        # that a whole row of threads would otherwise queue on one address.
+        if depth < 1.0e30 and depth < nearest[bx, v]:
             wp.atomic_min(nearest, bx, v, depth)
