@@ -151,8 +151,11 @@ def _marching_cubes(grid: Grid, device: Device, cells_shape, status, finest_offs
     crossing = wp.empty(owners, dtype=wp.uint64, device=dev)
     ends = wp.empty(owners, dtype=wp.int32, device=dev)
     counts = wp.empty(owners, dtype=wp.int32, device=dev)
+    tables = _marching_cubes_tables(dev)
+    none_i32 = wp.empty(0, dtype=wp.int32, device=dev)
     no_cubes, no_values = wp.empty(0, dtype=wp.vec3i, device=dev), wp.empty(0, dtype=wp.float32, device=dev)
-    launch_slabs(k.owned_cubes, owners, device, lambda o0: [o0, 0] + args + [crossing, counts, ends, no_cubes, no_values],
+    launch_slabs(k.owned_cubes, owners, device,
+                 lambda o0: [o0, 0] + args + [crossing, counts, ends, no_cubes, no_values, none_i32, none_i32, none_i32],
                  cost_per_item=8)
     total = _inclusive_scan_total(counts.flatten(), ends.flatten())
     del counts
@@ -160,13 +163,12 @@ def _marching_cubes(grid: Grid, device: Device, cells_shape, status, finest_offs
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
     cubes = wp.empty(total, dtype=wp.vec3i, device=dev)
     corner_values = wp.empty(8 * total, dtype=wp.float32, device=dev)
-    launch_slabs(k.owned_cubes, owners, device, lambda o0: [o0, 1] + args + [crossing, ends, ends, cubes, corner_values],
-                 cost_per_item=8)
-    tables = _marching_cubes_tables(dev)
     own_vertices = wp.empty(total, dtype=wp.int32, device=dev)
     triangles = wp.empty(total, dtype=wp.int32, device=dev)
-    launch_slabs(k.cube_counts, (total,), device,
-                 lambda c0: [c0, corner_values, tables["case_tri_range"], own_vertices, triangles])
+    launch_slabs(k.owned_cubes, owners, device,
+                 lambda o0: [o0, 1] + args + [crossing, ends, ends, cubes, corner_values, tables["case_tri_range"],
+                                              own_vertices, triangles],
+                 cost_per_item=8)
     vertex_ends = wp.empty(total, dtype=wp.int32, device=dev)
     triangle_ends = wp.empty(total, dtype=wp.int32, device=dev)
     wp.utils.array_scan(own_vertices, vertex_ends, inclusive=True)

@@ -163,39 +163,37 @@ def object_near_depth(views: ViewSet, grid: Grid, device: Device | None = None) 
 
 def _object_near_depth_kernels(views: ViewSet, device: Device) -> np.ndarray:
     """:func:`object_near_depth`'s rounds in kernels on ``device``: each round's cells marked on
-    the box cut n^3 (at most 128^3 bytes), so that a round costs the host one count."""
+    the box cut n^3 (at most 128^3 bytes) and settled there, so that a round costs the host one
+    count, and the nearest corners come back once."""
     wp = warp()
     from .kernels import hull as k
 
     dev = device.name
     dv = upload_views(views, device)
     kept_of = _search_cells_kept(views, dv)
-    nearest = np.full(len(views), np.inf)
+    finest = OBJECT_SEARCH_CELLS << OBJECT_SEARCH_ROUNDS
+    nearest = wp.full((finest, len(views)), np.inf, dtype=wp.float32, device=dev)
+    most = max(2, (len(views) + 1) // 2)
 
-    def settle(cells, n: int) -> None:
-        np.minimum(nearest, device_blocks_near_depth(cells, _search_lattice_to_world(views, n), dv, block=1,
-                                                     in_front_only=False), out=nearest)
+    def settle(kept, n: int, *, enclosed: bool) -> int:
+        count = wp.zeros(1, dtype=wp.int32, device=dev)
+        wp.launch(k.search_settle, dim=kept.shape, device=dev,
+                  inputs=[kept, int(enclosed), int(not enclosed), warp_mat44(_search_lattice_to_world(views, n)),
+                          len(views), dv.cameras, most, nearest, count])
+        return count
 
     n = OBJECT_SEARCH_CELLS
-    active = wp.ones((n, n, n), dtype=wp.uint8, device=dev)
+    kept = wp.empty((0, 0, 0), dtype=wp.uint8, device=dev)
     for round_ in range(OBJECT_SEARCH_ROUNDS + 1):
-        kept = kept_of(active)
-        enclosed = wp.empty_like(kept)
-        boundary = wp.empty_like(kept)
-        count = wp.zeros(1, dtype=wp.int32, device=dev)
-        # One launch even on the CPU: its count's atomics are safe only so (2M cells at most).
-        wp.launch(k.search_split, dim=kept.shape, device=dev, inputs=[kept, enclosed, boundary, count])
-        settle(enclosed, n)
-        left = int(count.numpy()[0])
+        kept = kept_of(kept, n)
+        left = int(settle(kept, n, enclosed=True).numpy()[0])
         if left == 0:
             break
         if round_ == OBJECT_SEARCH_ROUNDS or 8 * left > OBJECT_SEARCH_BUDGET:
-            settle(boundary, n)
+            settle(kept, n, enclosed=False)
             break
         n *= 2
-        active = wp.empty((n, n, n), dtype=wp.uint8, device=dev)
-        wp.launch(k.search_halves, dim=active.shape, device=dev, inputs=[boundary, active])
-    return nearest
+    return nearest.numpy().astype(np.float64).min(axis=0)
 
 
 def _search_lattice_to_world(views: ViewSet, n: int) -> np.ndarray:
@@ -207,18 +205,19 @@ def _search_lattice_to_world(views: ViewSet, n: int) -> np.ndarray:
 
 def _search_cells_kept(views: ViewSet, dv: DeviceViews):
     """The object search's cell test in a kernel on the views' device, over the block counts the
-    pyramid's kernels make there: ``kept_of(active)``, the active cells (uint8 n^3 on the device)
-    that no view sees over background only."""
+    pyramid's kernels make there: ``kept_of(coarser, n)``, the cells of the box cut n^3 (uint8 on
+    the device) that no view sees over background only, of the halves of ``coarser``'s boundary
+    cells (of all of them when ``coarser`` is empty)."""
     wp = warp()
     from .kernels import hull as k
 
     covers, table = _search_tables(views, dv)
     unit_to_world = warp_mat44(views.box_to_world)
 
-    def kept_of(active):
-        kept = wp.empty_like(active)
-        launch_slabs(k.search_cells_kept, active.shape, dv.device,
-                     lambda c0: [c0, active, unit_to_world, dv.cameras, covers, table, len(views), kept],
+    def kept_of(coarser, n: int):
+        kept = wp.empty((n, n, n), dtype=wp.uint8, device=dv.device.name)
+        launch_slabs(k.search_cells_kept, kept.shape, dv.device,
+                     lambda c0: [c0, coarser, unit_to_world, dv.cameras, covers, table, len(views), kept],
                      cost_per_item=len(views))
         return kept
 
@@ -234,7 +233,7 @@ def _search_tables(views: ViewSet, dv: DeviceViews):
 
     levels = search_levels(views)
     if dv.device.is_cuda:
-        pyr = build_pyramid(views, dv, levels)
+        pyr = build_pyramid(views, dv, levels, coverage=False)
         return pyr.covers, pyr.table
     tables, _ = _pooled_masks(views)
     covers, _, _ = _pyramid_layout(dv, levels)
@@ -520,8 +519,9 @@ def _pyramid_layout(dv: DeviceViews, levels: np.ndarray):
 
 
 def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray, *, times: KernelTimes | None = None,
-                  kernels: bool | None = None) -> Pyramid:
-    """Block counts, their summed-area table and the coverage texels at each view's level.
+                  kernels: bool | None = None, coverage: bool = True) -> Pyramid:
+    """Block counts, their summed-area table and the coverage texels at each view's level (not
+    the texels without ``coverage``: the object search reads the table only).
 
     On the CPU numpy does this about twice as fast as Warp's one-thread launches (measured in
     the bench), so ``kernels=None`` takes numpy there and the kernels on a GPU; tests force both.
@@ -535,7 +535,7 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray, *, times:
     pyr = Pyramid(
         cams=dv.cameras,
         covers=wp.array(covers, dtype=k.HullCoverage, device=dev),
-        coverage=wp.empty(int(cov_counts.sum()), dtype=wp.float32, device=dev),
+        coverage=wp.empty(int(cov_counts.sum()) if coverage else 0, dtype=wp.float32, device=dev),
         table=wp.empty(int(table_counts.sum()), dtype=wp.int32, device=dev),
     )
     if kernels is None:
@@ -563,6 +563,8 @@ def build_pyramid(views: ViewSet, dv: DeviceViews, levels: np.ndarray, *, times:
     with step("scan_columns"):
         wp.utils.array_scan(counts, scanned, inclusive=True)
         launch_slabs(k.table_from_columns, (V, widest), dv.device, lambda v0: [v0, pyr.covers, scanned, pyr.table])
+    if not coverage:
+        return pyr
     with step("coverage"):
         launch_slabs(k.coverage_from_table, (V, widest), dv.device,
                      lambda v0: [v0, pyr.covers, pyr.table, pyr.coverage])
@@ -601,7 +603,8 @@ def _fill_pyramid_on_host(views: ViewSet, pyr: Pyramid, levels: np.ndarray) -> N
         blocks = reference_blocks(views.masks[v], int(levels[v]))
         h, w = blocks.shape
         c0, t0 = covers["cov_offset"][v], covers["table_offset"][v]
-        coverage[c0:c0 + h * w] = reference_coverage(None, int(levels[v]), blocks).ravel()
+        if coverage.size:
+            coverage[c0:c0 + h * w] = reference_coverage(None, int(levels[v]), blocks).ravel()
         table[t0:t0 + (h + 1) * (w + 1)] = reference_table(blocks).ravel()
 
     with ThreadPoolExecutor(max(1, min(os.cpu_count() or 1, len(views)))) as pool:

@@ -98,8 +98,8 @@ def test_object_search_kernel_matches_numpy(device, seed):
         kept_of = hull._search_cells_kept(vs, upload_views(vs, resolve_device(device)))
         for n in (8, 16, 32):
             cells = np.argwhere(np.ones((n, n, n), bool)).astype(np.float64)
-            every = warp().full((n, n, n), 1, dtype=warp().uint8, device=resolve_device(device).name)
-            ref, got = ref_test(cells, n), kept_of(every).numpy().ravel() == 0
+            first_round = warp().empty((0, 0, 0), dtype=warp().uint8, device=resolve_device(device).name)
+            ref, got = ref_test(cells, n), kept_of(first_round, n).numpy().ravel() == 0
             # float32 may keep a cell on a hair's doubt (its box within 0.01 pixel of a block's
             # edge: 2 cells in 749 here), never let go of one numpy keeps.
             assert not np.any(got & ~ref)

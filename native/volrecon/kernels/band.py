@@ -178,13 +178,17 @@ def owned_cubes(
     ends: wp.array3d(dtype=wp.int32),
     cubes: wp.array(dtype=wp.vec3i),
     corner_values: wp.array(dtype=wp.float32),
+    case_tri_range: wp.array(dtype=wp.int32),
+    own_vertices: wp.array(dtype=wp.int32),
+    triangles: wp.array(dtype=wp.int32),
 ):
     """Per owner (a cell's worth of cubes whose first corner is voxel 4o - 1 to 4o + 2 on each
     axis, so that the cubes reaching past the grid's start are owned too), the cubes whose corners
     differ in sign: marked in ``crossing`` (bit (x * 4 + y) * 4 + z of the owner) and counted
     (``write`` 0), then each one's first corner and its eight values written in that order up to
     the owner's ``ends`` (the counts' inclusive scan; ``write`` 1), in Warp's marching-cubes corner
-    order. An owner whose eight cells are all decided alike has none."""
+    order, with the vertices each one makes (its own crossing edges) and its triangles. An owner
+    whose eight cells are all decided alike has none."""
     ox, oy, oz = wp.tid()
     ox = ox + o_begin
     mask = wp.uint64(0)
@@ -231,6 +235,9 @@ def owned_cubes(
                                                            status, finest_offset, band_slot, values, dense)
                 corner_values[at + wp.int64(3)] = value_at(i, j + 1, k + dz, grid_shape, cells_shape,
                                                            status, finest_offset, band_slot, values, dense)
+            code = cube_case(corner_values, base)
+            triangles[out] = (case_tri_range[code + 1] - case_tri_range[code]) / 3
+            own_vertices[out] = own_edges_before(corner_values, base, 3)
             out += 1
 
 
@@ -281,17 +288,6 @@ def listed_cube(i: int, j: int, k: int, crossing: wp.array3d(dtype=wp.uint64), e
     oy = (j + 1) / CELL
     oz = (k + 1) / CELL
     return ends[ox, oy, oz] - wp.bit_count(crossing[ox, oy, oz] >> wp.uint64(q))
-
-
-@wp.kernel
-def cube_counts(c_begin: int, corner_values: wp.array(dtype=wp.float32), case_tri_range: wp.array(dtype=wp.int32),
-                own_vertices: wp.array(dtype=wp.int32), triangles: wp.array(dtype=wp.int32)):
-    """Per listed cube, the vertices it makes (its own crossing edges) and its triangles."""
-    c = wp.tid() + c_begin
-    base = wp.int64(8) * wp.int64(c)
-    code = cube_case(corner_values, base)
-    triangles[c] = (case_tri_range[code + 1] - case_tri_range[code]) / 3
-    own_vertices[c] = own_edges_before(corner_values, base, 3)
 
 
 @wp.kernel

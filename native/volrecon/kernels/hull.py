@@ -156,28 +156,6 @@ def cell_seen_empty(
     return False
 
 
-@wp.kernel
-def search_cells_kept(
-    c_begin: int,
-    active: wp.array3d(dtype=wp.uint8),
-    unit_to_world: wp.mat44,
-    cams: wp.array(dtype=Camera),
-    covers: wp.array(dtype=HullCoverage),
-    table: wp.array(dtype=wp.int32),
-    num_views: int,
-    kept: wp.array3d(dtype=wp.uint8),
-):
-    """The object search's test of a round: of the ``active`` cells of the box cut n^3, those
-    that no view sees over background only."""
-    i, j, k = wp.tid()
-    i = i + c_begin
-    keep = wp.uint8(0)
-    if active[i, j, k] != wp.uint8(0):
-        if not cell_seen_empty(wp.vec3i(i, j, k), active.shape[0], unit_to_world, cams, covers, table, num_views):
-            keep = wp.uint8(1)
-    kept[i, j, k] = keep
-
-
 @wp.func
 def search_kept_at(kept: wp.array3d(dtype=wp.uint8), i: int, j: int, k: int):
     n = kept.shape[0]
@@ -186,35 +164,66 @@ def search_kept_at(kept: wp.array3d(dtype=wp.uint8), i: int, j: int, k: int):
     return kept[i, j, k] != wp.uint8(0)
 
 
+@wp.func
+def search_enclosed(kept: wp.array3d(dtype=wp.uint8), i: int, j: int, k: int):
+    """Whether kept cell (i, j, k)'s six neighbours are all kept: it is never the nearest."""
+    return (search_kept_at(kept, i - 1, j, k) and search_kept_at(kept, i + 1, j, k)
+            and search_kept_at(kept, i, j - 1, k) and search_kept_at(kept, i, j + 1, k)
+            and search_kept_at(kept, i, j, k - 1) and search_kept_at(kept, i, j, k + 1))
+
+
 @wp.kernel
-def search_split(
+def search_cells_kept(
+    c_begin: int,
+    coarser: wp.array3d(dtype=wp.uint8),
+    unit_to_world: wp.mat44,
+    cams: wp.array(dtype=Camera),
+    covers: wp.array(dtype=HullCoverage),
+    table: wp.array(dtype=wp.int32),
+    num_views: int,
     kept: wp.array3d(dtype=wp.uint8),
-    enclosed: wp.array3d(dtype=wp.uint8),
-    boundary: wp.array3d(dtype=wp.uint8),
+):
+    """The object search's test of a round on the box cut n^3: of the cells to test (every one in
+    the first round, when ``coarser`` is empty; else the halves of the cells ``coarser`` kept on
+    its boundary), those that no view sees over background only."""
+    i, j, k = wp.tid()
+    i = i + c_begin
+    keep = wp.uint8(0)
+    tested = coarser.shape[0] == 0
+    if not tested:
+        if search_kept_at(coarser, i / 2, j / 2, k / 2):
+            tested = not search_enclosed(coarser, i / 2, j / 2, k / 2)
+    if tested:
+        if not cell_seen_empty(wp.vec3i(i, j, k), kept.shape[0], unit_to_world, cams, covers, table, num_views):
+            keep = wp.uint8(1)
+    kept[i, j, k] = keep
+
+
+@wp.kernel
+def search_settle(
+    kept: wp.array3d(dtype=wp.uint8),
+    fold_enclosed: int,
+    fold_boundary: int,
+    lattice_to_world: wp.mat44,
+    num_views: int,
+    cams: wp.array(dtype=Camera),
+    most: int,
+    nearest: wp.array2d(dtype=wp.float32),
     boundary_count: wp.array(dtype=wp.int32),
 ):
-    """The kept cells whose six neighbours are all kept (never the nearest: settled at this size),
-    and the others (halved in the next round), counted."""
+    """A round's kept cells: the enclosed ones' or the boundary ones' nearest corners folded into
+    ``nearest`` (rows per first index, as :func:`blocks_near_depth`), the boundary ones counted.
+    One launch even on the CPU: the count's atomics are safe only so (2M cells at most)."""
     i, j, k = wp.tid()
-    inner = wp.uint8(0)
-    edge = wp.uint8(0)
-    if kept[i, j, k] != wp.uint8(0):
-        if (search_kept_at(kept, i - 1, j, k) and search_kept_at(kept, i + 1, j, k)
-                and search_kept_at(kept, i, j - 1, k) and search_kept_at(kept, i, j + 1, k)
-                and search_kept_at(kept, i, j, k - 1) and search_kept_at(kept, i, j, k + 1)):
-            inner = wp.uint8(1)
-        else:
-            edge = wp.uint8(1)
-            wp.atomic_add(boundary_count, 0, 1)
-    enclosed[i, j, k] = inner
-    boundary[i, j, k] = edge
-
-
-@wp.kernel
-def search_halves(boundary: wp.array3d(dtype=wp.uint8), active: wp.array3d(dtype=wp.uint8)):
-    """The next round's cells (the box cut twice as fine): the halves of the boundary cells."""
-    i, j, k = wp.tid()
-    active[i, j, k] = boundary[i / 2, j / 2, k / 2]
+    if kept[i, j, k] == wp.uint8(0):
+        return
+    if search_enclosed(kept, i, j, k):
+        if fold_enclosed != 0:
+            fold_block_near_depth(i, j, k, 1.0, lattice_to_world, num_views, cams, most, 0, nearest)
+    else:
+        wp.atomic_add(boundary_count, 0, 1)
+        if fold_boundary != 0:
+            fold_block_near_depth(i, j, k, 1.0, lattice_to_world, num_views, cams, most, 0, nearest)
 
 
 # ---------------------------------------------------------------- prepare
@@ -559,26 +568,12 @@ def occupied_blocks(b_begin: int, voxels: wp.array3d(dtype=wp.uint8), blocks: wp
     blocks[bx, by, bz] = hit
 
 
-@wp.kernel
-def blocks_near_depth(
-    b_begin: int,
-    blocks: wp.array3d(dtype=wp.uint8),
-    block: float,
-    g2w: wp.mat44,
-    num_views: int,
-    cams: wp.array(dtype=Camera),
-    most: int,
-    in_front_only: int,
-    nearest: wp.array2d(dtype=wp.float32),
-):
-    """Per view, the nearest depth of the marked blocks (of ``block`` voxels on a side) that at
-    least ``most`` views see at their centre: a min over the block's corners (those in front of
-    the view with ``in_front_only``), into ``nearest[bx]`` (one row per first index, so that CPU
-    slabs never add into one row)."""
-    bx, by, bz = wp.tid()
-    bx = bx + b_begin
-    if blocks[bx, by, bz] == wp.uint8(0):
-        return
+@wp.func
+def fold_block_near_depth(bx: int, by: int, bz: int, block: float, g2w: wp.mat44, num_views: int,
+                          cams: wp.array(dtype=Camera), most: int, in_front_only: int,
+                          nearest: wp.array2d(dtype=wp.float32)):
+    """Block (bx, by, bz)'s nearest depth per view into ``nearest[bx]``, if at least ``most``
+    views see its centre: see :func:`blocks_near_depth`."""
     lo = wp.vec3(float(bx), float(by), float(bz)) * block
     centre = grid_point(g2w, lo[0] + 0.5 * block, lo[1] + 0.5 * block, lo[2] + 0.5 * block)
     seen = int(0)
@@ -614,3 +609,25 @@ def blocks_near_depth(
         # that a whole row of threads would otherwise queue on one address.
         if depth < 1.0e30 and depth < nearest[bx, v]:
             wp.atomic_min(nearest, bx, v, depth)
+
+
+@wp.kernel
+def blocks_near_depth(
+    b_begin: int,
+    blocks: wp.array3d(dtype=wp.uint8),
+    block: float,
+    g2w: wp.mat44,
+    num_views: int,
+    cams: wp.array(dtype=Camera),
+    most: int,
+    in_front_only: int,
+    nearest: wp.array2d(dtype=wp.float32),
+):
+    """Per view, the nearest depth of the marked blocks (of ``block`` voxels on a side) that at
+    least ``most`` views see at their centre: a min over the block's corners (those in front of
+    the view with ``in_front_only``), into ``nearest[bx]`` (one row per first index, so that CPU
+    slabs never add into one row)."""
+    bx, by, bz = wp.tid()
+    bx = bx + b_begin
+    if blocks[bx, by, bz] != wp.uint8(0):
+        fold_block_near_depth(bx, by, bz, block, g2w, num_views, cams, most, in_front_only, nearest)
