@@ -161,10 +161,12 @@ def object_near_depth(views: ViewSet, grid: Grid, device: Device | None = None) 
     return nearest
 
 
-def _object_near_depth_kernels(views: ViewSet, device: Device) -> np.ndarray:
+def _object_near_depth_kernels(views: ViewSet, device: Device, *, stop_early: bool | None = None) -> np.ndarray:
     """:func:`object_near_depth`'s rounds in kernels on ``device``: each round's cells marked on
-    the box cut n^3 (at most 128^3 bytes) and settled there, so that a round costs the host one
-    count, and the nearest corners come back once."""
+    the box cut n^3 (at most 128^3 bytes), settled there, and the search's end decided there, so
+    that a GPU runs every round without waiting on the host (the rounds after the end test no
+    cell) and the nearest corners come back once; the CPU stops at the end (``stop_early``, by
+    default on the CPU only: the two give the same depths)."""
     wp = warp()
     from .kernels import hull as k
 
@@ -173,24 +175,20 @@ def _object_near_depth_kernels(views: ViewSet, device: Device) -> np.ndarray:
     kept_of = _search_cells_kept(views, dv)
     finest = OBJECT_SEARCH_CELLS << OBJECT_SEARCH_ROUNDS
     nearest = wp.full((finest, len(views)), np.inf, dtype=wp.float32, device=dev)
+    state = wp.zeros(3, dtype=wp.int32, device=dev)
     most = max(2, (len(views) + 1) // 2)
-
-    def settle(kept, n: int, *, enclosed: bool) -> int:
-        count = wp.zeros(1, dtype=wp.int32, device=dev)
-        wp.launch(k.search_settle, dim=kept.shape, device=dev,
-                  inputs=[kept, int(enclosed), int(not enclosed), warp_mat44(_search_lattice_to_world(views, n)),
-                          len(views), dv.cameras, most, nearest, count])
-        return count
-
     n = OBJECT_SEARCH_CELLS
     kept = wp.empty((0, 0, 0), dtype=wp.uint8, device=dev)
     for round_ in range(OBJECT_SEARCH_ROUNDS + 1):
-        kept = kept_of(kept, n)
-        left = int(settle(kept, n, enclosed=True).numpy()[0])
-        if left == 0:
-            break
-        if round_ == OBJECT_SEARCH_ROUNDS or 8 * left > OBJECT_SEARCH_BUDGET:
-            settle(kept, n, enclosed=False)
+        kept = kept_of(kept, n, state)
+        settle = [kept, 0, warp_mat44(_search_lattice_to_world(views, n)), len(views), dv.cameras, most, nearest,
+                  state]
+        wp.launch(k.search_settle, dim=kept.shape, device=dev, inputs=settle)
+        wp.launch(k.search_decide, dim=1, device=dev,
+                  inputs=[state, int(round_ == OBJECT_SEARCH_ROUNDS), OBJECT_SEARCH_BUDGET])
+        settle[1] = 1
+        wp.launch(k.search_settle, dim=kept.shape, device=dev, inputs=settle)
+        if (not device.is_cuda if stop_early is None else stop_early) and state.numpy()[0]:
             break
         n *= 2
     return nearest.numpy().astype(np.float64).min(axis=0)
@@ -205,19 +203,21 @@ def _search_lattice_to_world(views: ViewSet, n: int) -> np.ndarray:
 
 def _search_cells_kept(views: ViewSet, dv: DeviceViews):
     """The object search's cell test in a kernel on the views' device, over the block counts the
-    pyramid's kernels make there: ``kept_of(coarser, n)``, the cells of the box cut n^3 (uint8 on
-    the device) that no view sees over background only, of the halves of ``coarser``'s boundary
-    cells (of all of them when ``coarser`` is empty)."""
+    pyramid's kernels make there: ``kept_of(coarser, n, state)``, the cells of the box cut n^3
+    (uint8 on the device) that no view sees over background only, of the halves of ``coarser``'s
+    boundary cells (of all of them when ``coarser`` is empty; of none once ``state`` says the
+    search ended)."""
     wp = warp()
     from .kernels import hull as k
 
     covers, table = _search_tables(views, dv)
     unit_to_world = warp_mat44(views.box_to_world)
 
-    def kept_of(coarser, n: int):
+    def kept_of(coarser, n: int, state=None):
         kept = wp.empty((n, n, n), dtype=wp.uint8, device=dv.device.name)
+        going = state if state is not None else wp.zeros(1, dtype=wp.int32, device=dv.device.name)
         launch_slabs(k.search_cells_kept, kept.shape, dv.device,
-                     lambda c0: [c0, coarser, unit_to_world, dv.cameras, covers, table, len(views), kept],
+                     lambda c0: [c0, coarser, unit_to_world, dv.cameras, covers, table, len(views), going, kept],
                      cost_per_item=len(views))
         return kept
 

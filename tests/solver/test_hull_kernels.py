@@ -111,6 +111,9 @@ def test_object_search_kernel_matches_numpy(device, seed):
         # nearest, a fine cell nearer.
         assert np.all(got <= ref * (1 + 1e-6))
         np.testing.assert_allclose(got, ref, rtol=0.01)
+        # Every round launched, as a GPU runs them (the rounds past the end test no cell).
+        np.testing.assert_array_equal(hull._object_near_depth_kernels(vs, resolve_device(device), stop_early=False),
+                                      hull._object_near_depth_kernels(vs, resolve_device(device), stop_early=True))
 
 
 @pytest.mark.parametrize("shape", [(72, 96), (70, 90), (64, 128)])

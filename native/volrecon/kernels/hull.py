@@ -181,16 +181,18 @@ def search_cells_kept(
     covers: wp.array(dtype=HullCoverage),
     table: wp.array(dtype=wp.int32),
     num_views: int,
+    state: wp.array(dtype=wp.int32),
     kept: wp.array3d(dtype=wp.uint8),
 ):
     """The object search's test of a round on the box cut n^3: of the cells to test (every one in
     the first round, when ``coarser`` is empty; else the halves of the cells ``coarser`` kept on
-    its boundary), those that no view sees over background only."""
+    its boundary; none once the search has ended, ``state[0]``), those that no view sees over
+    background only."""
     i, j, k = wp.tid()
     i = i + c_begin
     keep = wp.uint8(0)
-    tested = coarser.shape[0] == 0
-    if not tested:
+    tested = coarser.shape[0] == 0 and state[0] == 0
+    if not tested and state[0] == 0:
         if search_kept_at(coarser, i / 2, j / 2, k / 2):
             tested = not search_enclosed(coarser, i / 2, j / 2, k / 2)
     if tested:
@@ -202,28 +204,46 @@ def search_cells_kept(
 @wp.kernel
 def search_settle(
     kept: wp.array3d(dtype=wp.uint8),
-    fold_enclosed: int,
-    fold_boundary: int,
+    boundary: int,
     lattice_to_world: wp.mat44,
     num_views: int,
     cams: wp.array(dtype=Camera),
     most: int,
     nearest: wp.array2d(dtype=wp.float32),
-    boundary_count: wp.array(dtype=wp.int32),
+    state: wp.array(dtype=wp.int32),
 ):
-    """A round's kept cells: the enclosed ones' or the boundary ones' nearest corners folded into
-    ``nearest`` (rows per first index, as :func:`blocks_near_depth`), the boundary ones counted.
-    One launch even on the CPU: the count's atomics are safe only so (2M cells at most)."""
+    """A round's kept cells, their nearest corners folded into ``nearest`` (rows per first index,
+    as :func:`blocks_near_depth`): the enclosed ones', the boundary ones counted into ``state[1]``
+    (``boundary`` 0); the boundary ones', when the round ended the search with them unsettled
+    (``boundary`` 1, ``state[2]``). One launch even on the CPU: the count's atomics are safe only
+    so (2M cells at most)."""
     i, j, k = wp.tid()
     if kept[i, j, k] == wp.uint8(0):
         return
-    if search_enclosed(kept, i, j, k):
-        if fold_enclosed != 0:
+    enclosed = search_enclosed(kept, i, j, k)
+    if boundary == 0:
+        if enclosed:
             fold_block_near_depth(i, j, k, 1.0, lattice_to_world, num_views, cams, most, 0, nearest)
-    else:
-        wp.atomic_add(boundary_count, 0, 1)
-        if fold_boundary != 0:
-            fold_block_near_depth(i, j, k, 1.0, lattice_to_world, num_views, cams, most, 0, nearest)
+        else:
+            wp.atomic_add(state, 1, 1)
+    elif state[2] != 0 and not enclosed:
+        fold_block_near_depth(i, j, k, 1.0, lattice_to_world, num_views, cams, most, 0, nearest)
+
+
+@wp.kernel
+def search_decide(state: wp.array(dtype=wp.int32), last: int, budget: int):
+    """After a round's count (one thread): the search ends when no boundary cell is left, or,
+    with its boundary cells settled as they are, in the last round or when their halves would
+    pass the budget. ``state``: ended, the round's boundary count, settle the boundary."""
+    if state[0] != 0:
+        return
+    left = state[1]
+    state[1] = 0
+    if left == 0:
+        state[0] = 1
+    elif last != 0 or 8 * left > budget:
+        state[0] = 1
+        state[2] = 1
 
 
 # ---------------------------------------------------------------- prepare
