@@ -31,7 +31,7 @@ elif [ "${1:-bench}" = peer ]; then
   export PYTHONPATH="/tmp/torchhull-site:$PYTHONPATH"
   timeout "${COMPILE_SECONDS:-420}" python3 -c "import torchhull; print('torchhull ready')" 2>&1 | tail -3
   timeout "${PEER_SECONDS:-400}" python3 -m bench --peer torchhull --device cuda:0 --scene "${PEER_SCENES:-cup}" \
-      --levels "${PEER_LEVELS:-8,9,10,11}" --repeats "${PEER_REPEATS:-5}" --json "$OUT/peer_torchhull.json" 2>&1 | quiet
+      --levels "${PEER_LEVELS:-8,9,10,11}" --repeats "${PEER_REPEATS:-15}" --json "$OUT/peer_torchhull.json" 2>&1 | quiet
 elif [ "${1:-bench}" = whole ]; then
   # Issue 17: what the user waits for on the GPU, each method's whole reconstruct (report "total").
   for spec in ${WHOLE_SPECS:-"visual_hull:cup:256,512,1024:36:1024x768" "graph_cut:relief:256:12:640x480" \

@@ -3,7 +3,8 @@ hull with marching cubes) on the same card, masks, cameras and cube: ``dev.py be
 torchhull`` on the GPU machine (torchhull from ../shared/tools/torchhull-device).
 
 Each side is timed from masks resident on the device to a mesh on the device (the card
-synchronised), after a warm-up run that compiles; both meshes are then judged against the
+synchronised), after a warm-up run that compiles, the two in turn within each repeat (medians);
+both meshes are then judged against the
 scene's true shape on one evaluation lattice (IoU of the voxel centres each mesh encloses), and
 against each other. Rows: ``{"grid", "views", "volrecon_seconds", "torchhull_seconds", "iou", ...}``.
 """
@@ -43,15 +44,19 @@ def _torchhull_inputs(views, torch):
     return (torch.from_numpy(masks).cuda(), torch.from_numpy(transforms.astype(np.float32)).cuda())
 
 
-def _timed(fn, sync, repeats: int):
-    times, out = [], None
+def _timed_in_turn(sides: dict, repeats: int):
+    """Median seconds per side, the sides run in turn within each repeat (so that a busy moment
+    of the card falls on both), and each side's last output."""
+    times = {name: [] for name in sides}
+    outs = {}
     for _ in range(repeats):
-        sync()
-        t0 = time.perf_counter()
-        out = fn()
-        sync()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)), out
+        for name, (fn, sync) in sides.items():
+            sync()
+            t0 = time.perf_counter()
+            outs[name] = fn()
+            sync()
+            times[name].append(time.perf_counter() - t0)
+    return {name: float(np.median(t)) for name, t in times.items()}, outs
 
 
 def _enclosed(vertices, faces, grid) -> np.ndarray:
@@ -89,27 +94,32 @@ def run(scenes=("cup", "sphere"), levels=(8, 9, 10, 11), views: int = 36, size=(
                                              transforms_convention="opencv", unique_verts=True)
 
             row = {"scene": scene, "grid": n, "views": len(vs), "image_size": list(size)}
+            sides = {}
             try:
                 ours()  # compiles, and fills the kernel cache
-                row["volrecon_seconds"], (v, f) = _timed(ours, lambda: wp.synchronize_device(dev.name), repeats)
-                v_ours, f_ours = v.numpy(), f.numpy()
-                row["volrecon_faces"] = int(len(f_ours))
-                row["volrecon_peak_device_bytes"] = int(wp.get_mempool_used_mem_high(dev.name))
+                sides["volrecon"] = (ours, lambda: wp.synchronize_device(dev.name))
             except Exception as exc:  # a failure at one size is a result to record, not the end of the bench
                 row["volrecon_error"] = f"{type(exc).__name__}: {exc}"
-                v_ours = f_ours = None
             try:
                 theirs()
                 torch.cuda.reset_peak_memory_stats()
-                row["torchhull_seconds"], (tv, tf) = _timed(theirs, torch.cuda.synchronize, repeats)
-                v_th, f_th = tv.cpu().numpy(), tf.cpu().numpy()
-                row["torchhull_faces"] = int(len(f_th))
-                row["torchhull_peak_device_bytes"] = int(torch.cuda.max_memory_allocated())
-                del tv, tf
-                torch.cuda.empty_cache()
+                sides["torchhull"] = (theirs, torch.cuda.synchronize)
             except Exception as exc:
                 row["torchhull_error"] = f"{type(exc).__name__}: {exc}"
-                v_th = f_th = None
+            seconds, outs = _timed_in_turn(sides, repeats)
+            v_ours = f_ours = v_th = f_th = None
+            if "volrecon" in outs:
+                row["volrecon_seconds"] = seconds["volrecon"]
+                v_ours, f_ours = (a.numpy() for a in outs.pop("volrecon"))
+                row["volrecon_faces"] = int(len(f_ours))
+                # Warp's pool keeps its high-water mark for the process: the largest run so far.
+                row["volrecon_peak_device_bytes"] = int(wp.get_mempool_used_mem_high(dev.name))
+            if "torchhull" in outs:
+                row["torchhull_seconds"] = seconds["torchhull"]
+                v_th, f_th = (a.cpu().numpy() for a in outs.pop("torchhull"))
+                row["torchhull_faces"] = int(len(f_th))
+                row["torchhull_peak_device_bytes"] = int(torch.cuda.max_memory_allocated())
+                torch.cuda.empty_cache()
             occ_ours = _enclosed(v_ours, f_ours, judge) if v_ours is not None and len(f_ours) else None
             occ_th = _enclosed(v_th, f_th, judge) if v_th is not None and len(f_th) else None
             if occ_ours is not None:

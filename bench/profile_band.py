@@ -45,3 +45,13 @@ for n in [int(x) for x in (sys.argv[2] if len(sys.argv) > 2 else "256,512,1024")
     print(n, {k: (round(v, 4) if isinstance(v, float) else v) for k, v in T.items()}, flush=True)
     pr = cProfile.Profile(); pr.enable(); ours(); sync(); pr.disable()
     s = io.StringIO(); pstats.Stats(pr, stream=s).sort_stats("cumulative").print_stats(30); print(s.getvalue()[:6000])
+
+# The object search's two ways of ending, in turn on the same card: the host reading each
+# round's count (stop_early) or every round launched and the end decided on the device.
+ways = {"host_stops": True, "device_decides": False}
+times = {w: [] for w in ways}
+for _ in range(30):
+    for w, early in ways.items():
+        sync(); t0 = time.perf_counter(); hull._object_near_depth_kernels(cube, dev, stop_early=early); sync()
+        times[w].append(time.perf_counter() - t0)
+print("object search ms (median of 30, in turn):", {w: round(float(np.median(t)) * 1e3, 3) for w, t in times.items()})
