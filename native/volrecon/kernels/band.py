@@ -321,9 +321,7 @@ def emit_mesh(
         if edges_cross(v0, v1):
             hi = lo + wp.vec3(wp.where(axis == 0, 1.0, 0.0), wp.where(axis == 1, 1.0, 0.0), wp.where(axis == 2, 1.0, 0.0))
             g = wp.lerp(lo, hi, wp.clamp((0.0 - v0) / (v1 - v0), 0.0, 1.0)) + wp.vec3(0.5, 0.5, 0.5)
-            vertices[at] = wp.vec3(g2w[0, 0] * g[0] + g2w[0, 1] * g[1] + g2w[0, 2] * g[2] + g2w[0, 3],
-                                   g2w[1, 0] * g[0] + g2w[1, 1] * g[1] + g2w[1, 2] * g[2] + g2w[1, 3],
-                                   g2w[2, 0] * g[0] + g2w[2, 1] * g[1] + g2w[2, 2] * g[2] + g2w[2, 3])
+            vertices[at] = wp.transform_point(g2w, g)
             at += 1
     code = cube_case(corner_values, base)
     tri_begin = case_tri_range[code]
