@@ -36,7 +36,8 @@ def _bench(args) -> int:
     elif args.method == "whole":
         records = suites.run_whole(devices=devices, resolutions=resolutions, views=args.views, size=size,
                                    scene=args.scene or "sphere", methods=args.methods.split(","),
-                                   repeats=args.repeats, baselines=not args.no_baselines)
+                                   repeats=args.repeats, baselines=not args.no_baselines,
+                                   photo_search=args.photo_search)
     elif args.method == "memory":
         from . import memory
 
@@ -104,6 +105,8 @@ def main(argv=None) -> int:
                         "default cup,sphere; octree levels from --levels)")
     b.add_argument("--levels", default="8,9,10,11", help="--peer: octree levels, 2^level voxels a side")
     b.add_argument("--repeats", type=int, default=5)
+    b.add_argument("--photo-search", default=None,
+                   help="--method whole: the photo stage's depth search (rays or sweep) in place of the device's default")
     b.add_argument("--no-baselines", action="store_true")
     args = b.parse_args(argv)
     from volrecon.errors import InputError

@@ -40,6 +40,16 @@ elif [ "${1:-bench}" = whole ]; then
     timeout "${WHOLE_SECONDS:-200}" python3 -m bench --method whole --device cuda:0 --methods "$method" --scene "$scene" \
         --resolutions "$res" --views "$views" --size "$size" --repeats 3 --json "$OUT/whole_${method}.json" 2>&1 | quiet
   done
+elif [ "${1:-bench}" = photo_search ]; then
+  # Issue 17: the photo stage's two depth searches in turn on one card, in the whole runs it weighs most in.
+  for spec in ${PHOTO_SPECS:-"space_carving:cup:368:16:640x480" "convex:cup:256:36:1024x768"}; do
+    IFS=: read -r method scene res views size <<< "$spec"
+    for search in rays sweep; do
+      timeout "${WHOLE_SECONDS:-150}" python3 -m bench --method whole --device cuda:0 --methods "$method" --scene "$scene" \
+          --resolutions "$res" --views "$views" --size "$size" --repeats 1 --photo-search "$search" \
+          --json "$OUT/whole_${method}_${search}.json" 2>&1 | quiet
+    done
+  done
 elif [ "${1:-bench}" = gputests ]; then
   # Issue 17's kernels against their references on CUDA.
   timeout "${TEST_SECONDS:-200}" python3 -m pytest tests/solver/test_band.py tests/solver/test_raster.py \

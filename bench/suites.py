@@ -477,14 +477,31 @@ def run_graph_cut(devices=("auto",), resolutions=(64,), views: int = 12, size=(3
 
 
 def run_whole(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024, 768), scene: str = "sphere",
-              methods=("visual_hull",), repeats: int = 3, baselines: bool = True) -> list[dict]:
+              methods=("visual_hull",), repeats: int = 3, baselines: bool = True,
+              photo_search: str | None = None) -> list[dict]:
     """What a user waits for: the whole ``reconstruct`` (views to mesh, colours and report) of each
     method, with the views' device copies dropped before each run so that uploads count, and on the
     CPU Open3D's ``carve_silhouette`` on the same masks and grid after each hull run. The record
     keeps the run of median total; the ratio is of the two medians. The report's ``total`` leaves
-    out the comparison with the scene's known shape (bench-only)."""
+    out the comparison with the scene's known shape (bench-only).
+
+    ``photo_search``: the photo stage's depth search for every method that has one, in place of
+    the device's default ("rays" or "sweep": an A/B of the two on one card; Space Carving's free
+    space takes no search option of its own)."""
     import volrecon as vr
+    from volrecon import photo
     from volrecon.synthetic import make_scene
+
+    if photo_search is not None:
+        if photo_search not in photo.SEARCHES:
+            raise ValueError(f"photo_search must be one of {photo.SEARCHES}, got {photo_search!r}")
+        default_search = photo.search_for
+        photo.search_for = lambda options, device: photo_search if options.search == "auto" else \
+            default_search(options, device)
+        try:
+            return run_whole(devices, resolutions, views, size, scene, methods, repeats, baselines, None)
+        finally:
+            photo.search_for = default_search
 
     records = []
     for device in devices:
@@ -510,6 +527,7 @@ def run_whole(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024
                 rec = _record(method, dev, grid, vs, median["seconds"], scene=scene, metrics=median["metrics"],
                               totals=totals)
                 rec["peak_memory_bytes"] = median["peak_memory_bytes"]
+                rec["photo_search"] = photo.search_for(photo.PhotoOptions(), dev)
                 if beside:
                     o3d = None if o3d_runs[0] is None else float(np.median(o3d_runs))
                     rec["baseline"] = ({"open3d_carve_silhouette_seconds": o3d, "open3d_seconds_each": o3d_runs,
