@@ -35,14 +35,15 @@ def _bench(args) -> int:
                                      repeats=args.repeats)
     elif args.method == "whole":
         records = suites.run_whole(devices=devices, resolutions=resolutions, views=args.views, size=size,
-                                   scene=args.scene or "sphere", methods=args.methods.split(","),
+                                   scene=args.scene or "sphere", methods=(args.methods or "visual_hull").split(","),
                                    repeats=args.repeats, baselines=not args.no_baselines,
                                    photo_search=args.photo_search)
     elif args.method == "memory":
         from . import memory
 
         records = memory.run_memory(devices=devices, cases=memory.FIT_CASES if args.fit else
-                                    memory.SIZE_CASES if args.sizes else None)
+                                    memory.SIZE_CASES if args.sizes else None,
+                                    methods=args.methods.split(",") if args.methods else None)
         if args.fit:
             measured = [r for r in records if "error" not in r]
             memory.fit([r for r in measured if r["device"] == "cpu"], "host")
@@ -98,8 +99,9 @@ def main(argv=None) -> int:
                    help="memory: each method's peaks at 256^3 and 512^3 on the whole-run benches' views (README table)")
     b.add_argument("--fit", action="store_true",
                    help="memory: run the fitting cases and print the memory model's coefficients")
-    b.add_argument("--methods", default="visual_hull",
-                   help="--method whole: the methods to run end to end, e.g. visual_hull,convex,space_carving,graph_cut")
+    b.add_argument("--methods", default=None,
+                   help="--method whole: the methods to run end to end, e.g. visual_hull,convex,space_carving,graph_cut "
+                        "(default visual_hull); --method memory: only these methods' cases (default all)")
     b.add_argument("--peer", default=None,
                    help="torchhull: the hull with its mesh beside torchhull's on the same GPU (scenes from --scene, "
                         "default cup,sphere; octree levels from --levels)")

@@ -2,6 +2,9 @@
 # On the GPU machine (no Blender, Python 3.12, numpy 2). Results land in $OUT.
 #   bash bench/gpu_run.sh bench   visual-hull bench, then the convex bench at 256^3
 #   bash bench/gpu_run.sh tests   solver tests with the GPU as their only device, then Fig. 10
+#   bash bench/gpu_run.sh issue17   the band hull's tests, profile and torchhull beside it (one call;
+#     start torchhull's compile first, in the background, in the call that stages warp part 1)
+#   bash bench/gpu_run.sh photo_search / gcmemory   one call each
 set -uo pipefail
 export PYTHONPATH="native${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 export VOLRECON_KERNEL_CACHE=/tmp/volrecon-kernels VOLRECON_DINO="$PWD/.device/dino"
@@ -40,6 +43,19 @@ elif [ "${1:-bench}" = whole ]; then
     timeout "${WHOLE_SECONDS:-200}" python3 -m bench --method whole --device cuda:0 --methods "$method" --scene "$scene" \
         --resolutions "$res" --views "$views" --size "$size" --repeats 3 --json "$OUT/whole_${method}.json" 2>&1 | quiet
   done
+elif [ "${1:-bench}" = issue17 ]; then
+  # Issue 17's band hull in one call (under 10 minutes), after torchhull's compile has started: its
+  # tests on CUDA, its profile (the object search's two endings in turn), torchhull beside it.
+  timeout 90 python3 -m pytest tests/solver/test_band.py tests/solver/test_hull_kernels.py tests/solver/test_raster.py \
+      -q -p no:cacheprovider > "$OUT/tests_gpu.log" 2>&1
+  tail -1 "$OUT/tests_gpu.log"
+  PYTHONPATH=".:$PYTHONPATH" timeout 120 python3 bench/profile_band.py cuda:0 256,512,1024,2048 2>&1 | grep -E "^[0-9]+ |object search" \
+      | tee "$OUT/profile_band.txt"
+  PEER_SCENES="${PEER_SCENES:-cup,sphere}" PEER_SECONDS="${PEER_SECONDS:-300}" bash "$0" peer
+elif [ "${1:-bench}" = gcmemory ]; then
+  # The README's memory table's missing row: graph cut at 256^3 and 512^3 (512^3 ran past 120 s before).
+  MEMORY_CASE_SECONDS=400 timeout 560 python3 -m bench --method memory --sizes --methods graph_cut --device cuda:0 \
+      --json "$OUT/memory_graph_cut_gpu.json" 2>&1 | quiet | tee "$OUT/memory_graph_cut_gpu.log"
 elif [ "${1:-bench}" = photo_search ]; then
   # Issue 17: the photo stage's two depth searches in turn on one card, in the whole runs it weighs most in.
   for spec in ${PHOTO_SPECS:-"space_carving:cup:368:16:640x480" "convex:cup:256:36:1024x768"}; do
