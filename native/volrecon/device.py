@@ -208,12 +208,24 @@ def _load_once(wp, kernel, device: Device) -> None:
         _LOADED.add(key)
 
 
-_POOLS: dict[int, ThreadPoolExecutor] = {}
+_POOLS: dict[tuple[str, int], ThreadPoolExecutor] = {}
 
 
-def _pool(workers: int) -> ThreadPoolExecutor:
-    """One thread pool per size, kept: launches in a loop (a plane sweep) would otherwise start
-    and join threads every time."""
-    if workers not in _POOLS:
-        _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix="volrecon-slab")
-    return _POOLS[workers]
+def _pool(workers: int, purpose: str = "slab") -> ThreadPoolExecutor:
+    """One thread pool per purpose and size, kept: launches in a loop (a plane sweep) would
+    otherwise start and join threads every time. Per purpose, so that work mapped over the cores
+    may launch slabs without waiting on its own pool."""
+    key = (purpose, workers)
+    if key not in _POOLS:
+        _POOLS[key] = ThreadPoolExecutor(workers, thread_name_prefix=f"volrecon-{purpose}")
+    return _POOLS[key]
+
+
+def map_on_cores(fn, items) -> list:
+    """``[fn(x) for x in items]``, on one thread per core: per-view numpy and scipy work (filters,
+    casts) that releases the GIL in its loops."""
+    items = list(items)
+    workers = max(1, min(os.cpu_count() or 1, len(items)))
+    if workers == 1:
+        return [fn(x) for x in items]
+    return list(_pool(workers, "map").map(fn, items))

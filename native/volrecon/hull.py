@@ -7,15 +7,13 @@ every view.
 
 from __future__ import annotations
 
-import os
 import time
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 
-from .device import Device, launch_slabs, warp, warp_mat44
+from .device import Device, launch_slabs, map_on_cores, warp, warp_mat44
 from .errors import InputError
 from .grid import Grid
 from .resident import DeviceViews, upload_views
@@ -607,8 +605,7 @@ def _fill_pyramid_on_host(views: ViewSet, pyr: Pyramid, levels: np.ndarray) -> N
             coverage[c0:c0 + h * w] = reference_coverage(None, int(levels[v]), blocks).ravel()
         table[t0:t0 + (h + 1) * (w + 1)] = reference_table(blocks).ravel()
 
-    with ThreadPoolExecutor(max(1, min(os.cpu_count() or 1, len(views)))) as pool:
-        list(pool.map(one, range(len(views))))
+    map_on_cores(one, range(len(views)))
 
 
 _LEVEL_TABLES: dict = {}

@@ -26,7 +26,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from .device import Device, launch_in_turn, launch_slabs, warp, warp_mat44
+from .device import Device, launch_in_turn, launch_slabs, map_on_cores, warp, warp_mat44
 from .errors import InputError
 from .grid import Grid
 from .hull import pixels_per_voxel
@@ -226,7 +226,7 @@ def plan_rays(views: ViewSet, grid: Grid, near_depth: np.ndarray, options: Photo
         else:
             strides = ray_strides(views, grid, near_depth)
         rays_shape = -(-sizes // strides[:, None])
-    grey = [blur_to_spacing(g, int(st)) for g, st in zip(grey, patch_steps)]
+    grey = map_on_cores(lambda pair: blur_to_spacing(pair[0], int(pair[1])), zip(grey, patch_steps))
     counts = rays_shape.prod(axis=1)
     segment_offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
     grey_offset = np.concatenate([[0], np.cumsum(sizes.prod(axis=1))[:-1]]).astype(np.int64)
@@ -356,7 +356,7 @@ def sweep_planes(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray
         with np.errstate(divide="ignore", invalid="ignore"):
             key = np.round(normal[:, :2] / normal[:, 2:3] / width)
         binned = np.concatenate([key * width, np.ones((len(rv), 1))], axis=1)
-        m_bin = np.einsum("rji,rj->ri", np.linalg.inv(views.K[rv]), binned)  # K^-T n
+        m_bin = np.einsum("rji,rj->ri", np.linalg.inv(views.K)[rv], binned)  # K^-T n
         ok = (normal[:, 2] > 1e-9) & np.all(np.isfinite(key), axis=1) & (np.einsum("ri,ri->r", m_bin, uv1) > 1e-9)
         m = np.where(ok[:, None], m_bin, own)
         # A normal that cannot be binned keeps its own plane, as a family of one.
