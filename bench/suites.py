@@ -499,7 +499,8 @@ def run_whole(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024
         photo.search_for = lambda options, device: photo_search if options.search == "auto" else \
             default_search(options, device)
         try:
-            return run_whole(devices, resolutions, views, size, scene, methods, repeats, baselines, None)
+            return run_whole(devices=devices, resolutions=resolutions, views=views, size=size, scene=scene,
+                             methods=methods, repeats=repeats, baselines=baselines)
         finally:
             photo.search_for = default_search
 
@@ -527,7 +528,8 @@ def run_whole(devices=("auto",), resolutions=(128,), views: int = 36, size=(1024
                 rec = _record(method, dev, grid, vs, median["seconds"], scene=scene, metrics=median["metrics"],
                               totals=totals)
                 rec["peak_memory_bytes"] = median["peak_memory_bytes"]
-                rec["photo_search"] = photo.search_for(photo.PhotoOptions(), dev)
+                if method != "visual_hull":
+                    rec["photo_search"] = photo.search_for(photo.PhotoOptions(), dev)
                 if beside:
                     o3d = None if o3d_runs[0] is None else float(np.median(o3d_runs))
                     rec["baseline"] = ({"open3d_carve_silhouette_seconds": o3d, "open3d_seconds_each": o3d_runs,

@@ -177,15 +177,17 @@ def _object_near_depth_kernels(views: ViewSet, device: Device, *, stop_early: bo
     most = max(2, (len(views) + 1) // 2)
     n = OBJECT_SEARCH_CELLS
     kept = wp.empty((0, 0, 0), dtype=wp.uint8, device=dev)
+    def settle(kept, n: int, boundary: int) -> None:
+        wp.launch(k.search_settle, dim=kept.shape, device=dev,
+                  inputs=[kept, boundary, warp_mat44(_search_lattice_to_world(views, n)), len(views), dv.cameras,
+                          most, nearest, state])
+
     for round_ in range(OBJECT_SEARCH_ROUNDS + 1):
         kept = kept_of(kept, n, state)
-        settle = [kept, 0, warp_mat44(_search_lattice_to_world(views, n)), len(views), dv.cameras, most, nearest,
-                  state]
-        wp.launch(k.search_settle, dim=kept.shape, device=dev, inputs=settle)
+        settle(kept, n, 0)  # the enclosed cells, and the boundary ones counted
         wp.launch(k.search_decide, dim=1, device=dev,
                   inputs=[state, int(round_ == OBJECT_SEARCH_ROUNDS), OBJECT_SEARCH_BUDGET])
-        settle[1] = 1
-        wp.launch(k.search_settle, dim=kept.shape, device=dev, inputs=settle)
+        settle(kept, n, 1)  # the boundary cells, if this round ended the search
         if (not device.is_cuda if stop_early is None else stop_early) and state.numpy()[0]:
             break
         n *= 2

@@ -281,6 +281,14 @@ def own_edges_before(corner_values: wp.array(dtype=wp.float32), base: wp.int64, 
 
 
 @wp.func
+def edge_vertex(corner_values: wp.array(dtype=wp.float32), vertex_ends: wp.array(dtype=wp.int32), cube: int,
+                axis: int):
+    """The vertex on listed cube ``cube``'s own crossing edge along ``axis``."""
+    base = wp.int64(8) * wp.int64(cube)
+    return vertex_ends[cube] - own_edges_before(corner_values, base, 3) + own_edges_before(corner_values, base, axis)
+
+
+@wp.func
 def listed_cube(i: int, j: int, k: int, crossing: wp.array3d(dtype=wp.uint64), ends: wp.array3d(dtype=wp.int32)):
     """The list index of crossing cube (i, j, k): its owner's end less the owner's cubes from it on."""
     q = (((i + 1) % CELL) * CELL + (j + 1) % CELL) * CELL + (k + 1) % CELL
@@ -315,7 +323,7 @@ def emit_mesh(
     base = wp.int64(8) * wp.int64(c)
     v0 = corner_values[base]
     lo = wp.vec3(float(p[0]), float(p[1]), float(p[2]))
-    at = vertex_ends[c] - own_edges_before(corner_values, base, 3)
+    at = edge_vertex(corner_values, vertex_ends, c, 0)
     for axis in range(3):
         v1 = corner_values[base + wp.int64(along(axis))]
         if edges_cross(v0, v1):
@@ -331,6 +339,4 @@ def emit_mesh(
         e = tri_edges[tri_begin + t]
         q = p + edge_owner[e]
         owner = listed_cube(q[0], q[1], q[2], crossing, ends)
-        obase = wp.int64(8) * wp.int64(owner)
-        indices[3 * out + t] = (vertex_ends[owner] - own_edges_before(corner_values, obase, 3)
-                                + own_edges_before(corner_values, obase, edge_axis[e]))
+        indices[3 * out + t] = edge_vertex(corner_values, vertex_ends, owner, edge_axis[e])

@@ -166,7 +166,8 @@ def search_kept_at(kept: wp.array3d(dtype=wp.uint8), i: int, j: int, k: int):
 
 @wp.func
 def search_enclosed(kept: wp.array3d(dtype=wp.uint8), i: int, j: int, k: int):
-    """Whether kept cell (i, j, k)'s six neighbours are all kept: it is never the nearest."""
+    """Whether kept cell (i, j, k)'s six neighbours are all kept: settled at this size, not halved
+    (the object can come nearest only through a boundary cell)."""
     return (search_kept_at(kept, i - 1, j, k) and search_kept_at(kept, i + 1, j, k)
             and search_kept_at(kept, i, j - 1, k) and search_kept_at(kept, i, j + 1, k)
             and search_kept_at(kept, i, j, k - 1) and search_kept_at(kept, i, j, k + 1))
@@ -191,9 +192,10 @@ def search_cells_kept(
     i, j, k = wp.tid()
     i = i + c_begin
     keep = wp.uint8(0)
-    tested = coarser.shape[0] == 0 and state[0] == 0
-    if not tested and state[0] == 0:
-        if search_kept_at(coarser, i / 2, j / 2, k / 2):
+    tested = False
+    if state[0] == 0:
+        tested = coarser.shape[0] == 0
+        if not tested and search_kept_at(coarser, i / 2, j / 2, k / 2):
             tested = not search_enclosed(coarser, i / 2, j / 2, k / 2)
     if tested:
         if not cell_seen_empty(wp.vec3i(i, j, k), kept.shape[0], unit_to_world, cams, covers, table, num_views):
