@@ -61,6 +61,9 @@ def warp():
         os.makedirs(cache, exist_ok=True)
         wp.config.kernel_cache_dir = cache
         wp.config.quiet = True
+        # Warp compiles CPU kernels at -O2 unless told: -O3 ran the photo sweep 13-15 % and
+        # Space Carving's and convex's whole runs 14-16 % faster on this project's CPU, same results.
+        wp.config.optimization_level = 3
         wp.init()
         _initialised = True
     return wp

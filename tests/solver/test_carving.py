@@ -315,3 +315,24 @@ def test_colour_lookup_kernel_matches_numpy(device):
         grey = np.all(want == np.float32(carving.UNSEEN_COLOUR), axis=1)
         assert 100 < grey.sum() < len(points) - 1000  # unseen or outside, and coloured points
         np.testing.assert_allclose(got, want, atol=1e-4)
+
+
+def test_beam_views_are_the_views_some_voxel_puts_in_each_sweeps_beam():
+    """A kept voxel marks its footprint only in beam_views' views: every (sweep, view) in which
+    some voxel of the box has the view in its beam must be there, and no other (brute force over
+    the voxel centres, with the kernels' beam rule: the largest component, ties to the lowest axis)."""
+    rng = np.random.default_rng(3)
+    lo, hi = np.array([2, 1, 3]), np.array([9, 7, 8])
+    # Cameras around and inside the box, some on the diagonals where the beam changes across it.
+    cams = np.concatenate([rng.uniform(-12, 20, (40, 3)), [[5.5, 4.0, 30.0], [20.0, 20.0, 5.5], [5.5, 4.0, 5.5]]])
+    centres = np.stack(np.meshgrid(*[np.arange(a, b) + 0.5 for a, b in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 3)
+    d = cams[:, None, :] - centres[None]
+    mag = np.abs(d)
+    beam = np.where((mag[..., 0] >= mag[..., 1]) & (mag[..., 0] >= mag[..., 2]), 0,
+                    np.where(mag[..., 1] >= mag[..., 2], 1, 2))
+    expected = np.zeros((len(carving.SWEEPS), len(cams)), np.uint8)
+    for s, (axis, sign) in enumerate(carving.SWEEPS):
+        expected[s] = np.any((beam == axis) & (d[..., axis] * sign < 0), axis=1)
+    got = carving.beam_views(cams, lo, hi)
+    np.testing.assert_array_equal(got, expected)
+    assert expected.sum() > 0 and (expected == 0).sum() > 0

@@ -234,6 +234,9 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     cams.num_views = len(views)
     cams.cameras, cams.cam_grid = sv.dv.cameras, sv.cam_grid
     mode = CONSISTENCY.index(options.consistency)
+    start_lo, start_hi = _occupied_range(occupancy)
+    marking = wp.array(beam_views(grid.to_grid(views.camera_centers()), start_lo, start_hi), dtype=wp.uint8,
+                       device=dev)
 
     def sweep(s: int, axis: int, sign: int, lo, hi) -> None:
         marks.zero_()
@@ -255,14 +258,14 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
                 launch_slabs(k.cover_object_pixels, (n_cells,), device, lambda t0: [
                     t0, plane, cams, occupancy, sv.dv.masks, cells, lone_counter], cost_per_item=len(views))
             launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
-                t0, plane, cams, cells, occupancy, marks, counter], cost_per_item=len(views))
+                t0, plane, cams, marking[s], cells, occupancy, marks, counter], cost_per_item=len(views))
 
     # A sweep is hundreds of small launches; on a GPU their Python cost outweighs their work, so
     # each sweep is captured once as a CUDA graph (over the planes the start occupies: carving
     # only shrinks that range) and replayed every round.
     graphs = None
     if device.is_cuda:
-        lo, hi = _occupied_range(occupancy)
+        lo, hi = start_lo, start_hi
         graphs = []
         for s, (axis, sign) in enumerate(SWEEPS):
             with wp.ScopedCapture(device=dev, force_module_load=True) as capture:
@@ -326,6 +329,30 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
 
 
 SEEN_NONE, SEEN_SKIN, SEEN_DEEP = 0, 1, 2  # as kernels.carving's
+
+
+def beam_views(cam_grid: np.ndarray, lo, hi) -> np.ndarray:
+    """(len(SWEEPS), V) uint8: 1 where view v can be in sweep s's beam for some voxel of the
+    box of voxels ``lo`` .. ``hi`` (exclusive): the plane's side of it, and the sweep's axis the
+    largest component of its direction from the voxel (as ``kernels.beam_axis``, ties kept).
+
+    Only a beam view's marks are read (a voxel's colour in a sweep comes from its beam views),
+    so a kept voxel marks its footprint in these views alone. The direction's components vary
+    with independent coordinates of the voxel, so each is taken at its best for the beam apart:
+    the view is in the beam somewhere exactly when it is there."""
+    cam_grid = np.asarray(cam_grid, np.float64)
+    lo_c = np.asarray(lo, np.float64) + 0.5  # voxel centres
+    hi_c = np.asarray(hi, np.float64) - 0.5
+    d_lo, d_hi = cam_grid - hi_c, cam_grid - lo_c  # each component's range over the box
+    nearest_zero = np.where((d_lo <= 0) & (d_hi >= 0), 0.0, np.minimum(np.abs(d_lo), np.abs(d_hi)))
+    out = np.zeros((len(SWEEPS), len(cam_grid)), np.uint8)
+    for s, (axis, sign) in enumerate(SWEEPS):
+        # The plane has passed the camera's side where d[axis] * sign < 0: |d[axis]| at its largest there.
+        along = -sign * np.where(sign > 0, d_lo[:, axis], d_hi[:, axis])
+        others = [a for a in range(3) if a != axis]
+        ok = (along > 0) & np.all(along[:, None] >= nearest_zero[:, others], axis=1)
+        out[s] = ok
+    return out
 
 
 def seen_through_classes(free: np.ndarray, hull_occupancy: np.ndarray, options: CarvingOptions) -> np.ndarray:

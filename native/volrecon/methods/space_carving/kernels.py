@@ -435,6 +435,7 @@ def apply_plane(
     t0: int,
     plane: SweepPlane,
     cams: SweepCameras,
+    marking: wp.array(dtype=wp.uint8),
     cells: wp.array(dtype=wp.uint8),
     occupancy: wp.array3d(dtype=wp.uint8),
     marks: wp.array(dtype=wp.uint8),
@@ -452,6 +453,8 @@ def apply_plane(
     pg = wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5)
     pw = wp.transform_point(cams.g2w, pg)
     for i in range(cams.num_views):
+        if marking[i] == wp.uint8(0):
+            continue  # never in this sweep's beam: nothing reads its marks
         d = cams.cam_grid[i] - pg
         if d[plane.axis] * float(plane.sign) >= 0.0:
             continue  # the plane has not passed this camera's side yet
