@@ -170,8 +170,8 @@ class _SweepViews:
         wp = warp()
         self.dv = upload_views(views, device)
         self.num_pixels = self.dv.num_pixels
-        self.cam_grid = wp.array(grid.to_grid(views.camera_centers()).astype(np.float32), dtype=wp.vec3,
-                                 device=device.name)
+        self.cam_grid_host = grid.to_grid(views.camera_centers())
+        self.cam_grid = wp.array(self.cam_grid_host.astype(np.float32), dtype=wp.vec3, device=device.name)
         self.images = self.dv.images
         self.use_masks = int(use_masks)
 
@@ -235,8 +235,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     cams.cameras, cams.cam_grid = sv.dv.cameras, sv.cam_grid
     mode = CONSISTENCY.index(options.consistency)
     start_lo, start_hi = _occupied_range(occupancy)
-    marking = wp.array(beam_views(grid.to_grid(views.camera_centers()), start_lo, start_hi), dtype=wp.uint8,
-                       device=dev)
+    marking = wp.array(beam_views(sv.cam_grid_host, start_lo, start_hi), dtype=wp.uint8, device=dev)
 
     def sweep(s: int, axis: int, sign: int, lo, hi) -> None:
         marks.zero_()
@@ -348,7 +347,7 @@ def beam_views(cam_grid: np.ndarray, lo, hi) -> np.ndarray:
     out = np.zeros((len(SWEEPS), len(cam_grid)), np.uint8)
     for s, (axis, sign) in enumerate(SWEEPS):
         # The plane has passed the camera's side where d[axis] * sign < 0: |d[axis]| at its largest there.
-        along = -sign * np.where(sign > 0, d_lo[:, axis], d_hi[:, axis])
+        along = -d_lo[:, axis] if sign > 0 else d_hi[:, axis]
         others = [a for a in range(3) if a != axis]
         ok = (along > 0) & np.all(along[:, None] >= nearest_zero[:, others], axis=1)
         out[s] = ok
