@@ -62,7 +62,7 @@ def test_rays_and_projection_match_numpy(device, sphere_constraints_setup, proje
     dev = resolve_device(device)
     opts = convex.ConvexOptions(projection=projection, dykstra_cycles=3)
     cons = convex.build_constraints(views, grid, occ, dev, near, options=opts)
-    rays = cons.ray_of.numpy()
+    rays = cons.ray_table()
     ref_rays = convex.reference_rays(views, grid, cons)
     assert (rays >= 0).sum() > 1000
     assert np.mean(rays == ref_rays) > 0.999  # float32 projection may tip a centre over a block edge

@@ -8,9 +8,9 @@ setup:     each domain voxel's constraint ray per view (the certain-object block
            projects into), so one view's rays hold disjoint voxels.
 optimize:  diffusivities g = rho / sqrt(|grad u|^2 + eps^2) (central differences), red-black
            SOR sweeps of (18) with g_{i~j} = (g_i + g_j) / 2, clipped to [0, 1].
-project:   per view and ray, the sum of u over the ray's voxels, then one increment per ray
-           spread over its voxels (halfspace sum >= 1; Dykstra keeps the increment per ray), and
-           the box [0, 1] with a per-voxel Dykstra increment.
+project:   per view and ray (its voxels listed in one run of a flat array), the sum of u over
+           the ray's voxels, then one increment spread over them (halfspace sum >= 1; Dykstra
+           keeps the increment per ray), and the box [0, 1] with a per-voxel Dykstra increment.
 energy:    sum of rho |grad u| (mean of forward and backward differences), one partial sum
            per (i, j) column.
 resample:  a coarser grid's solution read trilinearly at this grid's voxel centres (the start of
@@ -96,13 +96,14 @@ def domain_mask(i_begin: int, hull: wp.array(dtype=wp.uint8), dims: wp.vec3i, g2
 @wp.kernel
 def assign_rays(n_begin: int, view: int, dom: wp.array(dtype=wp.int32), dims: wp.vec3i, g2w: wp.mat44,
                 cams: wp.array(dtype=Camera), blocks: wp.array(dtype=BlockView),
-                block_status: wp.array(dtype=wp.uint8), ray_of: wp.array2d(dtype=wp.int32)):
+                block_status: wp.array(dtype=wp.uint8), ray_of: wp.array(dtype=wp.int32)):
+    """One view's constraint ray (certain-object block) of each domain voxel, -1 for none."""
     t = wp.tid() + n_begin
     b = block_of_voxel(cams[view], blocks[view], g2w, voxel_ijk(dom[t], dims))
     r = NO_RAY
     if b >= 0 and block_status[b] == wp.uint8(BLOCK_OBJECT):
         r = b
-    ray_of[view, t] = r
+    ray_of[t] = r
 
 
 # ---------------------------------------------------------------- optimize
@@ -164,59 +165,71 @@ def sor_half_sweep(i_begin: int, colour: int, u: wp.array(dtype=wp.float32), g: 
 
 
 @wp.kernel
-def ray_sum(view: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
-            ray_of: wp.array2d(dtype=wp.int32), out: wp.array(dtype=wp.int64)):
-    """Per constraint ray of one view, the sum of u over its voxels (fixed point: see to_fixed)."""
+def count_ray_voxels(ray_of: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
+    """Per constraint ray of one view, its domain voxels (one thread on the CPU: atomics)."""
     t = wp.tid()
-    r = ray_of[view, t]
+    r = ray_of[t]
     if r >= 0:
-        wp.atomic_add(out, r, to_fixed(u[dom[t]]))
+        wp.atomic_add(counts, r, 1)
 
 
 @wp.kernel
-def ray_max(view: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
-            ray_of: wp.array2d(dtype=wp.int32), out: wp.array(dtype=wp.float32)):
-    """Per constraint ray of one view, the maximum of u over its voxels."""
+def list_ray_voxels(dom: wp.array(dtype=wp.int32), ray_of: wp.array(dtype=wp.int32),
+                    cursor: wp.array(dtype=wp.int32), members: wp.array(dtype=wp.int32)):
+    """Each domain voxel of one view's rays into its ray's run of ``members`` (its grid index);
+    ``cursor`` starts at each run's first slot. The order within a run does not matter: the
+    sums over it are fixed point."""
     t = wp.tid()
-    r = ray_of[view, t]
+    r = ray_of[t]
     if r >= 0:
-        wp.atomic_max(out, r, u[dom[t]])
+        members[wp.atomic_add(cursor, r, 1)] = dom[t]
+
+
+@wp.func
+def ray_total(u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32), first: int, end: int):
+    """The sum of u over a ray's voxels, in fixed point (the same whatever their order)."""
+    total = wp.int64(0)
+    for i in range(first, end):
+        total += to_fixed(u[members[i]])
+    return wp.float32(wp.float64(total) / wp.float64(FIXED_ONE))
 
 
 @wp.kernel
-def ray_increments(r_begin: int, sums: wp.array(dtype=wp.int64), counts: wp.array(dtype=wp.float32),
-                   kept: wp.array(dtype=wp.float32), dykstra: int, thickness: float,
-                   delta: wp.array(dtype=wp.float32)):
-    """Halfspace sum >= thickness (the paper's delta, in voxels) per ray, as one increment spread
-    evenly over the ray's voxels. With ``dykstra`` the ray's previous increment is taken out
-    first and the new one kept (17);
-    ``delta`` is the net change per voxel. Sums are zeroed for the next view."""
+def project_rays(r_begin: int, u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32),
+                 ray_start: wp.array(dtype=wp.int32), kept: wp.array(dtype=wp.float32), dykstra: int,
+                 thickness: float):
+    """Halfspace sum >= thickness (the paper's delta, in voxels) for one ray: one increment
+    spread evenly over the ray's voxels. With ``dykstra`` the ray's previous increment is taken
+    out first and the new one kept (17). The rays of one view hold disjoint voxels, so a view's
+    rays project in parallel."""
     r = wp.tid() + r_begin
-    n = counts[r]
-    d = float(0.0)
-    if n > 0.0:
-        q = float(0.0)
-        if dykstra != 0:
-            q = kept[r]
-        total = wp.float32(wp.float64(sums[r]) / wp.float64(FIXED_ONE))
-        a = wp.max(0.0, (thickness - (total - n * q)) / n)
-        d = a - q
-        if dykstra != 0:
-            kept[r] = a
-    delta[r] = d
-    sums[r] = wp.int64(0)
+    first = ray_start[r]
+    end = ray_start[r + 1]
+    if end == first:
+        return
+    n = float(end - first)
+    q = float(0.0)
+    if dykstra != 0:
+        q = kept[r]
+    a = wp.max(0.0, (thickness - (ray_total(u, members, first, end) - n * q)) / n)
+    d = a - q
+    if dykstra != 0:
+        kept[r] = a
+    if d != 0.0:
+        for i in range(first, end):
+            m = members[i]
+            u[m] = u[m] + d
 
 
 @wp.kernel
-def ray_apply(n_begin: int, view: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
-              ray_of: wp.array2d(dtype=wp.int32), delta: wp.array(dtype=wp.float32)):
-    t = wp.tid() + n_begin
-    r = ray_of[view, t]
-    if r >= 0:
-        d = delta[r]
-        if d != 0.0:
-            n = dom[t]
-            u[n] = u[n] + d
+def ray_max(r_begin: int, u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32),
+            ray_start: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.float32)):
+    """Per constraint ray, the maximum of u over its voxels (-1 for a ray without any)."""
+    r = wp.tid() + r_begin
+    best = float(-1.0)
+    for i in range(ray_start[r], ray_start[r + 1]):
+        best = wp.max(best, u[members[i]])
+    out[r] = best
 
 
 @wp.kernel

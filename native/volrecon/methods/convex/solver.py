@@ -128,7 +128,10 @@ class Constraints:
     status: np.ndarray  # flat over all views' blocks
     domain: np.ndarray  # (nx, ny, nz) bool
     dom: object  # device int32 flat indices of domain voxels
-    ray_of: object  # device (V, n_dom) int32 block per view, -1 for no constraint
+    # Each block's domain voxels (flat grid indices) as one run of ``members``, from
+    # ray_start[b] to ray_start[b + 1]: empty for blocks without a constraint.
+    members: object  # device int32
+    ray_start: object  # device int32, one more than the blocks
     counts: object  # device float32 domain voxels per block
     cams: object
     stats: dict
@@ -143,6 +146,17 @@ class Constraints:
 
     def view_blocks(self, v: int) -> tuple[int, int]:
         return int(self.block_offset[v]), int(self.blocks_shape[v].prod())
+
+    def ray_table(self) -> np.ndarray:
+        """(V, n_dom) host table: per view, the constraint ray (flat block) of each domain voxel
+        in ``dom`` order, -1 for none (as :func:`reference_rays` gives it)."""
+        start, members = self.ray_start.numpy().astype(np.int64), self.members.numpy()
+        dom = self.dom.numpy()
+        table = np.full((self.num_views, self.num_domain), -1, np.int64)
+        block_of_member = np.repeat(np.arange(len(start) - 1), np.diff(start))
+        view_of_block = np.searchsorted(self.block_offset, block_of_member, side="right") - 1
+        table[view_of_block, np.searchsorted(dom, members)] = block_of_member
+        return table
 
 
 def _block_views(views: ViewSet, block: np.ndarray, blocks_shape: np.ndarray, block_offset: np.ndarray, device):
@@ -175,7 +189,6 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                       near_depth: np.ndarray, *, options: ConvexOptions) -> Constraints:
     """Blocks, domain and per-view constraint rays of every domain voxel."""
     wp = warp()
-    from ...kernels import common
     from . import kernels as k
 
     dev = device.name
@@ -212,18 +225,9 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                          "background (check the masks and the box)")
     _check_memory(device, len(views), len(dom_h), grid)
     dom = wp.array(dom_h, dtype=wp.int32, device=dev)
-    ray_of = wp.empty((len(views), len(dom_h)), dtype=wp.int32, device=dev)
-    for v in range(len(views)):
-        launch_slabs(k.assign_rays, (len(dom_h),), device,
-                     lambda n0, v=v: [n0, v, dom, dims, g2w, cams, blocks, status_d, ray_of])
-    counts_fixed = wp.zeros(len(status), dtype=wp.int64, device=dev)
-    ones = wp.full(grid.num_voxels, 1.0, dtype=wp.float32, device=dev)
-    for v in range(len(views)):
-        wp.launch(k.ray_sum, dim=len(dom_h), device=dev, inputs=[v, ones, dom, ray_of, counts_fixed])
-    del ones
-    counts = wp.empty(len(status), dtype=wp.float32, device=dev)
-    wp.launch(common.fixed_to_float, dim=len(status), device=dev, inputs=[counts_fixed, counts])
-    counts_h = counts.numpy()
+    members, ray_start = _ray_members(views, dom, dims, g2w, cams, blocks, status_d, device)
+    counts_h = np.diff(ray_start.numpy()).astype(np.float32)
+    counts = wp.array(counts_h, dtype=wp.float32, device=dev)
     kept = status == BLOCK_OBJECT
     stats = {
         "block_pixels": block.tolist(),
@@ -236,7 +240,37 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
         "voxels_per_ray_mean": float(counts_h[kept & (counts_h > 0)].mean()) if np.any(kept & (counts_h > 0)) else 0.0,
     }
     return Constraints(device=device, grid=grid, block=block, blocks_shape=blocks_shape, block_offset=block_offset,
-                       status=status, domain=domain, dom=dom, ray_of=ray_of, counts=counts, cams=cams, stats=stats)
+                       status=status, domain=domain, dom=dom, members=members, ray_start=ray_start, counts=counts,
+                       cams=cams, stats=stats)
+
+
+def _ray_members(views: ViewSet, dom, dims, g2w, cams, blocks, status_d, device: Device):
+    """(members, ray_start): each certain-object block's domain voxels as one run of a flat
+    array, by a counting sort of each view's voxel-to-block table (made twice, once to count
+    and once to list, so that only one view's table is held: as much memory as the runs)."""
+    wp = warp()
+    from . import kernels as k
+
+    dev, n_dom, total = device.name, int(dom.shape[0]), int(status_d.shape[0])
+    ray_of = wp.empty(n_dom, dtype=wp.int32, device=dev)
+
+    def each_view(kernel, inputs):
+        for v in range(len(views)):
+            launch_slabs(k.assign_rays, (n_dom,), device,
+                         lambda n0, v=v: [n0, v, dom, dims, g2w, cams, blocks, status_d, ray_of])
+            wp.launch(kernel, dim=n_dom, device=dev, inputs=inputs)
+
+    counts = wp.zeros(total, dtype=wp.int32, device=dev)
+    each_view(k.count_ray_voxels, [ray_of, counts])
+    counts_h = counts.numpy().astype(np.int64)
+    if counts_h.sum() >= 2 ** 31:
+        raise InputError(f"the convex constraints hold {counts_h.sum()} voxel-ray pairs, more than a 32-bit index "
+                         "reaches: lower the resolution or use fewer views")
+    start_h = np.concatenate([[0], np.cumsum(counts_h)]).astype(np.int32)
+    cursor = wp.array(start_h[:-1], dtype=wp.int32, device=dev)
+    members = wp.empty(max(int(start_h[-1]), 1), dtype=wp.int32, device=dev)
+    each_view(k.list_ray_voxels, [dom, ray_of, cursor, members])
+    return members, wp.array(start_h, dtype=wp.int32, device=dev)
 
 
 class Projector:
@@ -249,27 +283,20 @@ class Projector:
         self.projection = projection
         self.cycles = cycles
         self.thickness = float(thickness)
-        total = len(cons.status)
-        self.sums = wp.zeros(total, dtype=wp.int64, device=dev)  # fixed point, zeroed by ray_increments
-        self.delta = wp.zeros(total, dtype=wp.float32, device=dev)
-        self.ray_kept = wp.zeros(total, dtype=wp.float32, device=dev)
+        self.ray_kept = wp.zeros(len(cons.status), dtype=wp.float32, device=dev)
         self.box_kept = wp.zeros(cons.num_domain, dtype=wp.float32, device=dev)
 
     def _views(self, u, dykstra: int, check_cancel) -> None:
-        wp = warp()
         from . import kernels as k
 
         c = self.cons
-        dev = c.device.name
         for v in range(c.num_views):
             if check_cancel is not None:
                 check_cancel()
             r0, nr = c.view_blocks(v)
-            wp.launch(k.ray_sum, dim=c.num_domain, device=dev, inputs=[v, u, c.dom, c.ray_of, self.sums])
-            wp.launch(k.ray_increments, dim=nr, device=dev,
-                      inputs=[r0, self.sums, c.counts, self.ray_kept, dykstra, self.thickness, self.delta])
-            launch_slabs(k.ray_apply, (c.num_domain,), c.device,
-                         lambda n0, v=v: [n0, v, u, c.dom, c.ray_of, self.delta])
+            launch_slabs(k.project_rays, (nr,), c.device,
+                         lambda i0, r0=r0: [r0 + i0, u, c.members, c.ray_start, self.ray_kept, dykstra, self.thickness],
+                         cost_per_item=16)
 
     def _box(self, u, dykstra: int) -> None:
         from . import kernels as k
@@ -351,10 +378,9 @@ def ray_maxima(cons: Constraints, u) -> np.ndarray:
     wp = warp()
     from . import kernels as k
 
-    dev = cons.device.name
-    maxima = wp.full(len(cons.status), -1.0, dtype=wp.float32, device=dev)
-    for v in range(cons.num_views):
-        wp.launch(k.ray_max, dim=cons.num_domain, device=dev, inputs=[v, u, cons.dom, cons.ray_of, maxima])
+    maxima = wp.empty(len(cons.status), dtype=wp.float32, device=cons.device.name)
+    launch_slabs(k.ray_max, (len(cons.status),), cons.device,
+                 lambda r0: [r0, u, cons.members, cons.ray_start, maxima])
     return maxima.numpy()
 
 
