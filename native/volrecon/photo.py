@@ -103,6 +103,17 @@ class PhotoOptions(MethodOptions):
     patch_plane: str = option("best", choices=PATCH_PLANES,
                               help="the NCC patch's plane: fronto-parallel, tilted to the visual hull's normal, "
                                    "or both tried and the better NCC score kept per ray (best)")
+    # "best" searches the hull-tilted plane only from the hull's entry to this many voxels past
+    # the fronto-parallel vote (the whole segment where that ray did not vote): the receding
+    # fronto-parallel patch errs deep, and the tilted one corrects it shallower. On sample:cup at
+    # 128^3 (36 views of 1024x768) the tilted pass then searched 41 % of its depths, and the
+    # rays' depth error to the true surface stayed: 65.9 % within a voxel against 66.1 % over
+    # the whole segment (fronto-parallel alone 52.5 %). Graph cut at 128^3, whole segment
+    # against 8 voxels: cup IoU 0.932 / 0.930 (photo stage 30.1 / 20.0 s on two cores), carved_box
+    # 0.964 / 0.963 (32.3 / 18.2 s); 4 voxels lost 0.001-0.003 more.
+    tilted_window_voxels: float = option(8.0, low=0.0,
+                                         help="best: the hull-tilted search ends this many voxels past the "
+                                              "fronto-parallel vote (0: the whole hull segment)")
     max_tilt_deg: float = option(70.0, low=0.0, high=89.0,
                                  help="hull patches: the tilt from fronto-parallel at most, degrees")
     free_margin_voxels: float = option(2.0, low=0.0,
@@ -334,13 +345,14 @@ class SweepPlanes:
 
 
 def sweep_planes(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray, slants: np.ndarray,
-                 options: PhotoOptions, *, tilted: bool) -> SweepPlanes:
+                 options: PhotoOptions, *, tilted: bool, depth_end: np.ndarray | None = None) -> SweepPlanes:
     """The sweep's planes for every voting ray of a plan made with ``search="sweep"``.
 
     Fronto-parallel (``tilted=False``): m = (0, 0, 1), planes of constant depth. Tilted: the
     patch plane of ``slants`` (``patch_slants``), its normal in the camera's frame binned by its
     tangent (bins of 1 / patch_voxels: the depth at a patch's edge within a quarter voxel of the
-    ray's own plane). The spacing dc of a tile's planes steps no ray of it more than a voxel."""
+    ray's own plane). The spacing dc of a tile's planes steps no ray of it more than a voxel.
+    ``depth_end`` (per voting ray, optional): no plane deeper than it (:func:`tilted_depth_end`)."""
     c = plan.cams
     rv, ri = plan.vote_view.astype(np.int64), plan.vote_index.astype(np.int64)
     px, py, d, _, _, _ = _ray_geometry(plan, grid)(rv, ri)
@@ -379,10 +391,23 @@ def sweep_planes(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray
     np.minimum.at(dc, task, limit)
     dc = dc[task]
     seg = segments[plan.segment_offset[rv] + ri]
-    hit = seg[:, 0] < seg[:, 1]
+    end = seg[:, 1] if depth_end is None else np.minimum(seg[:, 1], depth_end)
+    hit = seg[:, 0] < end
     first = np.floor(seg[:, 0] * mu / dc).astype(np.int64)
-    count = np.where(hit, np.ceil(seg[:, 1] * mu / dc).astype(np.int64) - first, 0)
+    count = np.where(hit, np.ceil(end * mu / dc).astype(np.int64) - first, 0)
     return SweepPlanes(family=family, m=m, mu=mu, dc=dc, first=first, count=np.maximum(count, 0), task=task)
+
+
+def tilted_depth_end(plan: RayPlan, grid: Grid, fronto_depth: np.ndarray, options: PhotoOptions) -> np.ndarray | None:
+    """Per voting ray, the depth the hull-tilted search of ``patch_plane="best"`` ends at: its
+    fronto-parallel vote ``fronto_depth`` plus ``tilted_window_voxels`` voxels along the ray (inf
+    where it did not vote); None for the whole segment."""
+    if options.tilted_window_voxels <= 0:
+        return None
+    rv, ri = plan.vote_view.astype(np.int64), plan.vote_index.astype(np.int64)
+    step_z = _ray_geometry(plan, grid)(rv, ri)[5]
+    fronto_depth = np.asarray(fronto_depth, np.float64)
+    return np.where(fronto_depth > 0, fronto_depth + float(options.tilted_window_voxels) * step_z, np.inf)
 
 
 def sweep_votes(plan: RayPlan, planes: SweepPlanes, device: Device, kernel_args: dict, outs, *, check_cancel=None):
@@ -513,13 +538,20 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                           radius=int(options.patch_radius), min_ref_std=float(options.min_ref_std),
                           ncc_threshold=float(options.ncc_threshold), visibility_slack=tail[-1])
 
-        def vote(slants, into, tilted):
+        def vote(slants, into, tilted, prior=None):
+            """One plane's search; ``prior``: the fronto-parallel pass's depths, where the
+            tilted search of "best" ends (tilted_window_voxels past them)."""
+            window = float(options.tilted_window_voxels) if prior is not None else 0.0
             if search == "sweep":
-                planes_of_rays = sweep_planes(plan, grid, views, segments_h, slants, options, tilted=tilted)
+                depth_end = tilted_depth_end(plan, grid, prior.numpy(), options) if window > 0 else None
+                planes_of_rays = sweep_planes(plan, grid, views, segments_h, slants, options, tilted=tilted,
+                                              depth_end=depth_end)
                 sweep_votes(plan, planes_of_rays, device, sweep_args, into, check_cancel=check_cancel)
                 return
             slants_d = wp.array(slants.astype(np.float32), dtype=wp.vec2, device=dev)
-            launch_slabs(k.vote_rays, (num_rays,), device, lambda r0: args + [r0] + tail + [slants_d] + into,
+            prior_d = prior if window > 0 else wp.zeros(1, dtype=wp.float32, device=dev)
+            launch_slabs(k.vote_rays, (num_rays,), device,
+                         lambda r0: args + [r0] + tail + [slants_d, prior_d, window] + into,
                          check_cancel=check_cancel, batch_rows=VOTE_BATCH_GPU if device.is_cuda else VOTE_BATCH_CPU)
 
         planes = {"fronto": (None,), "hull": (entry,), "best": (None, entry)}[options.patch_plane]
@@ -529,7 +561,7 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
             other = [wp.zeros_like(a) for a in outs]
             slants = patch_slants(plan, grid, occ, planes[1], options)
             check()
-            vote(slants, other, True)
+            vote(slants, other, True, prior=outs[0])
             wp.launch(k.keep_better_vote, dim=num_rays, device=dev, inputs=other + outs)
         # Launches one after another: atomics on CPU are only safe on one thread.
         launch_in_turn(k.scatter_votes, num_rays, device, lambda r0: [r0, outs[2], outs[3], wp.vec3i(*grid.shape), votes],
@@ -710,23 +742,27 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
     rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
     px, py, d, og, dg, step_z = rays_of(rv, ri)
 
-    def best_of(slants, tilted):
-        """(score, sample, first depth, depth step) per ray under one patch plane."""
+    def best_of(slants, tilted, depth_end=None):
+        """(score, sample, first depth, depth step) per ray under one patch plane, searched no
+        deeper than ``depth_end`` per ray (optional)."""
         if search == "sweep":
             planes = sweep_planes(plan, grid, views, np.stack([seg_in, seg_out], axis=1), slants, options,
-                                  tilted=tilted)
+                                  tilted=tilted, depth_end=depth_end)
             z0, dz, steps, slant = planes.depths()
             return _reference_best_samples(plan, grid, seg_in, seg_out, slant, options, depths=(z0, dz, steps)) + (
                 z0, dz)
         z_in = seg_in[plan.segment_offset[rv] + ri]
-        return _reference_best_samples(plan, grid, seg_in, seg_out, slants, options) + (z_in, step_z)
+        return _reference_best_samples(plan, grid, seg_in, seg_out, slants, options, depth_end=depth_end) + (
+            z_in, step_z)
 
     first_tilted = options.patch_plane == "hull"
     best, best_s, z0, dz = best_of(patch_slants(plan, grid, occ, seg_in if first_tilted else None, options),
                                    first_tilted)
     if options.patch_plane == "best":
         # As the kernels: the second plane's sample replaces the first's where its score is higher.
-        other, other_s, z0_o, dz_o = best_of(patch_slants(plan, grid, occ, seg_in, options), True)
+        fronto_depth = np.where(best_s >= 0, z0 + best_s * dz, 0.0)
+        other, other_s, z0_o, dz_o = best_of(patch_slants(plan, grid, occ, seg_in, options), True,
+                                             tilted_depth_end(plan, grid, fronto_depth, options))
         better = other > best
         best, best_s = np.where(better, other, best), np.where(better, other_s, best_s)
         z0, dz = np.where(better, z0_o, z0), np.where(better, dz_o, dz)
@@ -739,10 +775,11 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
 
 
 def _reference_best_samples(plan: RayPlan, grid: Grid, seg_in, seg_out, slants, options: PhotoOptions,
-                            depths=None):
+                            depths=None, depth_end=None):
     """Per voting ray, the vote kernel's best Parzen score and its sample index (-1: no vote).
     ``depths``: (first depth, depth step, steps) per ray instead of a voxel's steps from the
-    hull's entry (the sweep's planes)."""
+    hull's entry (the sweep's planes); ``depth_end``: per ray, the search's end where the
+    segment's would be deeper."""
     c = plan.cams
     rays_of = _ray_geometry(plan, grid)
     rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
@@ -750,6 +787,8 @@ def _reference_best_samples(plan: RayPlan, grid: Grid, seg_in, seg_out, slants, 
     px, py, d, og, dg, step_z = rays_of(rv, ri)
     z_in = seg_in[plan.segment_offset[rv] + ri]
     z_out = seg_out[plan.segment_offset[rv] + ri]
+    if depth_end is not None:
+        z_out = np.minimum(z_out, depth_end)
     if depths is not None:
         z_in, step_z, steps = (np.asarray(a) for a in depths)
         z_out = np.where(steps > 0, np.inf, -np.inf)

@@ -122,18 +122,44 @@ def test_hull_tilted_patches_follow_the_hull(cup_small):
 
 
 def test_best_plane_keeps_the_higher_score_per_ray(device, cup_small):
-    """patch_plane="best" is the fronto-parallel and the hull-tilted vote, per ray the one whose
-    NCC score is higher (ties stay fronto-parallel), and both planes win some rays."""
+    """patch_plane="best" over the whole segment is the fronto-parallel and the hull-tilted vote,
+    per ray the one whose NCC score is higher (ties stay fronto-parallel), and both planes win
+    some rays."""
     views, grid, occupancy, near = cup_small
     dev = resolve_device(device)
     maps = {plane: photo.photo_consistency(views, grid, occupancy, dev, near,
-                                           options=photo.PhotoOptions(patch_plane=plane))
+                                           options=photo.PhotoOptions(patch_plane=plane, tilted_window_voxels=0))
             for plane in ("fronto", "hull", "best")}
     fronto, hull, best = maps["fronto"], maps["hull"], maps["best"]
     tilted_wins = hull.best_score > fronto.best_score
     assert 0.02 < tilted_wins.mean() < 0.98
     np.testing.assert_array_equal(best.best_score, np.maximum(fronto.best_score, hull.best_score))
     np.testing.assert_array_equal(best.best_depth, np.where(tilted_wins, hull.best_depth, fronto.best_depth))
+
+
+@pytest.mark.parametrize("search", ["rays", "sweep"])
+def test_tilted_search_ends_a_window_past_the_fronto_parallel_vote(device, cup_small, search):
+    """With tilted_window_voxels, "best" keeps a tilted vote only from the hull's entry to that
+    many voxels past the ray's fronto-parallel vote (anywhere in the segment where that ray did
+    not vote), and still finds some deeper than the window's end would allow were it not there."""
+    views, grid, occupancy, near = cup_small
+    dev = resolve_device(device)
+    window = 2.0
+
+    def run(**kw):
+        return photo.photo_consistency(views, grid, occupancy, dev, near, options=photo.PhotoOptions(search=search, **kw))
+
+    fronto, whole, best = run(patch_plane="fronto"), run(tilted_window_voxels=0), run(tilted_window_voxels=window)
+    plan = photo.plan_rays(views, grid, near, photo.PhotoOptions(), search=search)
+    step = photo._ray_geometry(plan, grid)(plan.vote_view.astype(int), plan.vote_index.astype(int))[5]
+    tilted = best.best_score > fronto.best_score
+    voted = fronto.best_score > 0
+    assert np.count_nonzero(tilted & voted) > 100
+    # A voxel's step of slack: the sweep's planes step up to a voxel past the window's end.
+    assert np.all(best.best_depth[tilted & voted] <= fronto.best_depth[tilted & voted] + (window + 1.01) * step[tilted & voted])
+    # Without the window the tilted pass wins some rays deeper than that.
+    deeper = (whole.best_score > fronto.best_score) & voted & (whole.best_depth > fronto.best_depth + (window + 1.01) * step)
+    assert np.count_nonzero(deeper) > 0
 
 
 def test_free_space_matches_numpy(device, cup_small):

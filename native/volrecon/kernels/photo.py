@@ -234,6 +234,8 @@ def vote_rays(
     ncc_threshold: float,
     visibility_slack: float,
     slants: wp.array(dtype=wp.vec2),
+    prior_depth: wp.array(dtype=wp.float32),
+    window_voxels: float,
     best_depth: wp.array(dtype=wp.float32),
     best_score: wp.array(dtype=wp.float32),
     vote_point: wp.array(dtype=wp.vec3),
@@ -273,7 +275,12 @@ def vote_rays(
     step_z = voxel_size / wp.length(ray)
     origin = wp.transform_point(w2g, ref.centre)
     direction = wp.transform_vector(w2g, ray)
-    steps = int(wp.ceil((seg[1] - seg[0]) / step_z))
+    seg_end = seg[1]
+    # The tilted pass of "best": no deeper than window_voxels past the ray's earlier vote.
+    if window_voxels > 0.0:
+        if prior_depth[t] > 0.0:
+            seg_end = wp.min(seg_end, prior_depth[t] + window_voxels * step_z)
+    steps = wp.max(int(wp.ceil((seg_end - seg[0]) / step_z)), 0)
     num_nb = int(0)
     for j in range(MAX_NEIGHBOURS):
         if neighbours[v, j] >= 0:
