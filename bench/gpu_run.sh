@@ -5,6 +5,7 @@
 #   bash bench/gpu_run.sh issue17   the band hull's tests, profile and torchhull beside it (one call;
 #     start torchhull's compile first, in the background, in the call that stages warp part 1)
 #   bash bench/gpu_run.sh photo_search / gcmemory   one call each
+#   bash bench/gpu_run.sh changed   after kernels changed: their tests, the whole runs, torchhull at 256-512
 set -uo pipefail
 export PYTHONPATH="native${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 export VOLRECON_KERNEL_CACHE=/tmp/volrecon-kernels VOLRECON_DINO="$PWD/.device/dino"
@@ -52,6 +53,15 @@ elif [ "${1:-bench}" = issue17 ]; then
   PYTHONPATH=".:$PYTHONPATH" timeout 120 python3 bench/profile_band.py cuda:0 256,512,1024,2048 2>&1 | grep -E "^[0-9]+ |object search" \
       | tee "$OUT/profile_band.txt"
   PEER_SCENES="${PEER_SCENES:-cup,sphere}" PEER_SECONDS="${PEER_SECONDS:-300}" bash "$0" peer
+elif [ "${1:-bench}" = changed ]; then
+  # One call after kernels changed: their tests on CUDA, the whole runs they weigh in, torchhull at
+  # 256^3 and 512^3 (its compile started in the call that staged warp part 1).
+  timeout "${TEST_SECONDS:-150}" python3 -m pytest tests/solver/test_photo.py tests/solver/test_convex_kernels.py \
+      tests/solver/test_convex.py tests/solver/test_band.py -q -p no:cacheprovider > "$OUT/tests_gpu.log" 2>&1
+  grep -E "FAILED|ERROR|passed|failed" "$OUT/tests_gpu.log" | tail -12
+  WHOLE_SECONDS=140 WHOLE_SPECS="${WHOLE_SPECS:-space_carving:cup:368:16:640x480 convex:cup:256:36:1024x768}" bash "$0" whole
+  PEER_LEVELS="${PEER_LEVELS:-8,9}" PEER_SCENES="${PEER_SCENES:-cup,sphere}" PEER_SECONDS="${PEER_SECONDS:-150}" \
+      COMPILE_SECONDS="${COMPILE_SECONDS:-60}" bash "$0" peer
 elif [ "${1:-bench}" = gcmemory ]; then
   # The README's memory table's missing row: graph cut at 256^3 and 512^3 (512^3 ran past 120 s before).
   MEMORY_CASE_SECONDS=400 timeout 560 python3 -m bench --method memory --sizes --methods graph_cut --device cuda:0 \

@@ -39,8 +39,7 @@ def test_diffusivity_sor_and_energy_match_numpy(device, with_regional):
     np.testing.assert_allclose(g_d.numpy().reshape(shape), g_ref, rtol=1e-4)
     assert convex.energy(u_d, rho_d, grid, dev, f_d) == pytest.approx(
         convex.reference_energy(u.astype(np.float64), rho, regional), rel=1e-5)
-    dom_d = wp.array(domain.ravel().astype(np.uint8), dtype=wp.uint8, device=dev.name)
-    convex.sor_sweeps(u_d, g_d, dom_d, grid, dev, omega=1.3, sweeps=1, regional=f_d)
+    convex.sor_sweeps(u_d, g_d, convex.colour_classes(domain, dev), grid, dev, omega=1.3, sweeps=1, regional=f_d)
     ref = convex.reference_sor_half_sweep(u, g_ref, domain, 0, 1.3, regional)
     ref = convex.reference_sor_half_sweep(ref, g_ref, domain, 1, 1.3, regional)
     np.testing.assert_allclose(u_d.numpy().reshape(shape), ref, atol=2e-5)

@@ -7,7 +7,8 @@ projects into a certain-background block: u stays 0 off it, which is constraint 
 setup:     each domain voxel's constraint ray per view (the certain-object block its centre
            projects into), so one view's rays hold disjoint voxels.
 optimize:  diffusivities g = rho / sqrt(|grad u|^2 + eps^2) (central differences), red-black
-           SOR sweeps of (18) with g_{i~j} = (g_i + g_j) / 2, clipped to [0, 1].
+           SOR sweeps of (18) with g_{i~j} = (g_i + g_j) / 2, clipped to [0, 1], over lists of
+           one colour's domain voxels.
 project:   per view and ray (its voxels listed in one run of a flat array), the sum of u over
            the ray's voxels, then one increment spread over them (halfspace sum >= 1; Dykstra
            keeps the increment per ray), and the box [0, 1] with a per-voxel Dykstra increment.
@@ -133,18 +134,16 @@ def neighbour_pull(u: wp.array(dtype=wp.float32), g: wp.array(dtype=wp.float32),
 
 
 @wp.kernel
-def sor_half_sweep(i_begin: int, colour: int, u: wp.array(dtype=wp.float32), g: wp.array(dtype=wp.float32),
-                   domain: wp.array(dtype=wp.uint8), dims: wp.vec3i, omega: float,
-                   regional: wp.array(dtype=wp.float32), has_regional: int):
-    """One colour of (18); with a regional term f (energy + sum f u) the update solves
-    sum_j w_ij (u_i - u_j) + f_i = 0 for u_i."""
-    i, j, k = wp.tid()
-    i += i_begin
-    if (i + j + k) % 2 != colour:
-        return
-    n = (i * dims[1] + j) * dims[2] + k
-    if domain[n] == wp.uint8(0):
-        return
+def sor_update(t0: int, voxels: wp.array(dtype=wp.int32), u: wp.array(dtype=wp.float32),
+               g: wp.array(dtype=wp.float32), dims: wp.vec3i, omega: float,
+               regional: wp.array(dtype=wp.float32), has_regional: int):
+    """(18) at domain voxels of one colour (no two of them neighbours, so in any order); with a
+    regional term f (energy + sum f u) the update solves sum_j w_ij (u_i - u_j) + f_i = 0 for u_i."""
+    n = voxels[t0 + wp.tid()]
+    ijk = voxel_ijk(n, dims)
+    i = ijk[0]
+    j = ijk[1]
+    k = ijk[2]
     gi = g[n]
     acc = neighbour_pull(u, g, dims, gi, i - 1, j, k)
     acc += neighbour_pull(u, g, dims, gi, i + 1, j, k)

@@ -348,10 +348,21 @@ class ConvexSolution:
     report: dict
 
 
-def sor_sweeps(u, g, domain_d, grid: Grid, device: Device, *, omega: float, sweeps: int, regional=None,
+def colour_classes(domain: np.ndarray, device: Device) -> tuple:
+    """The red and the black domain voxels ((i + j + k) even / odd) as device lists of flat
+    indices: a half-sweep updates one list, whose voxels are never neighbours."""
+    wp = warp()
+    domain = np.asarray(domain, bool)
+    parity = np.indices(domain.shape, dtype=np.int32).sum(axis=0) % 2
+    return tuple(wp.array(np.flatnonzero((domain & (parity == c)).ravel()).astype(np.int32), dtype=wp.int32,
+                          device=device.name) for c in (0, 1))
+
+
+def sor_sweeps(u, g, colours, grid: Grid, device: Device, *, omega: float, sweeps: int, regional=None,
                check_cancel=None) -> None:
-    """Red-black SOR sweeps of (18) on flat device fields, clipped to [0, 1]; ``regional`` (f,
-    optional) adds sum f u to the energy. ``check_cancel`` is called before each sweep."""
+    """Red-black SOR sweeps of (18) on flat device fields, clipped to [0, 1], over ``colours``
+    (:func:`colour_classes` of the domain); ``regional`` (f, optional) adds sum f u to the
+    energy. ``check_cancel`` is called before each sweep."""
     wp = warp()
     from . import kernels as k
 
@@ -360,9 +371,10 @@ def sor_sweeps(u, g, domain_d, grid: Grid, device: Device, *, omega: float, swee
     for _ in range(sweeps):
         if check_cancel is not None:
             check_cancel()
-        for colour in (0, 1):
-            launch_slabs(k.sor_half_sweep, grid.shape, device,
-                         lambda i0, colour=colour: [i0, colour, u, g, domain_d, dims, float(omega)] + extra)
+        for voxels in colours:
+            if voxels.shape[0]:
+                launch_slabs(k.sor_update, (voxels.shape[0],), device,
+                             lambda t0, voxels=voxels: [t0, voxels, u, g, dims, float(omega)] + extra)
 
 
 def update_diffusivity(u, rho, g, grid: Grid, device: Device, *, epsilon: float) -> None:
@@ -430,7 +442,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
     u = wp.array(np.where(cons.domain, np.clip(start, 0.0, 1.0), 0.0).astype(np.float32).ravel(),
                  dtype=wp.float32, device=dev)
     g = wp.empty(grid.num_voxels, dtype=wp.float32, device=dev)
-    domain_d = wp.array(cons.domain.ravel().astype(np.uint8), dtype=wp.uint8, device=dev)
+    colours = colour_classes(cons.domain, device)
     project = Projector(cons, options.projection, cycles=int(options.dykstra_cycles),
                         thickness=float(options.thickness_voxels))
     trace = [energy(u, rho_d, grid, device, regional_d) + offset]
@@ -445,7 +457,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
             a, b = progress_span
             clock.tell("optimize", a + (b - a) * it / options.max_iterations)
         update_diffusivity(u, rho_d, g, grid, device, epsilon=eps)
-        sor_sweeps(u, g, domain_d, grid, device, omega=options.omega, sweeps=int(options.sweeps_per_update),
+        sor_sweeps(u, g, colours, grid, device, omega=options.omega, sweeps=int(options.sweeps_per_update),
                    regional=regional_d, check_cancel=check)
         project(u, check_cancel=check)
         trace.append(energy(u, rho_d, grid, device, regional_d) + offset)
