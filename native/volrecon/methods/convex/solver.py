@@ -353,9 +353,11 @@ def colour_classes(domain: np.ndarray, device: Device) -> tuple:
     indices: a half-sweep updates one list, whose voxels are never neighbours."""
     wp = warp()
     domain = np.asarray(domain, bool)
-    parity = np.indices(domain.shape, dtype=np.int32).sum(axis=0) % 2
-    return tuple(wp.array(np.flatnonzero((domain & (parity == c)).ravel()).astype(np.int32), dtype=wp.int32,
-                          device=device.name) for c in (0, 1))
+    flat = np.flatnonzero(domain.ravel())
+    i, rest = np.divmod(flat, domain.shape[1] * domain.shape[2])
+    j, k = np.divmod(rest, domain.shape[2])
+    odd = ((i + j + k) & 1).astype(bool)
+    return tuple(wp.array(flat[odd == bool(c)].astype(np.int32), dtype=wp.int32, device=device.name) for c in (0, 1))
 
 
 def sor_sweeps(u, g, colours, grid: Grid, device: Device, *, omega: float, sweeps: int, regional=None,
