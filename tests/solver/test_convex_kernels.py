@@ -81,6 +81,25 @@ def test_rays_and_projection_match_numpy(device, sphere_constraints_setup, proje
         assert sums[np.unique(last[last >= 0])].min() >= 1 - 1e-4
 
 
+def test_dykstra_stops_at_the_first_cycle_that_moves_nothing(device, sphere_constraints_setup):
+    """Dykstra's cycles end once one moves neither u nor a kept increment (every later one would
+    repeat it): a feasible u is left as it is after one cycle; an infeasible one takes more."""
+    wp = warp()
+    views, grid, occ, near = sphere_constraints_setup
+    dev = resolve_device(device)
+    cons = convex.build_constraints(views, grid, occ, dev, near, options=convex.ConvexOptions())
+    full = cons.domain.astype(np.float32)  # every object ray sums its voxel count >= 1, inside [0, 1]
+    u_d = wp.array(full.ravel(), dtype=wp.float32, device=dev.name)
+    project = convex.Projector(cons, "euclidean", cycles=3)
+    project(u_d)
+    assert project.cycles_run == 1
+    np.testing.assert_array_equal(u_d.numpy().reshape(grid.shape), full)
+    low = np.where(cons.domain, 0.05, 0.0).astype(np.float32)
+    project = convex.Projector(cons, "euclidean", cycles=3)
+    project(wp.array(low.ravel(), dtype=wp.float32, device=dev.name))
+    assert project.cycles_run >= 2
+
+
 def test_resample_matches_numpy(device):
     """A coarse solution read at a finer grid's voxel centres, the start of a coarse-to-fine run."""
     dev = resolve_device(device)

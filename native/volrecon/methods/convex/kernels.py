@@ -196,11 +196,11 @@ def ray_total(u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32), 
 @wp.kernel
 def project_rays(r_begin: int, u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32),
                  ray_start: wp.array(dtype=wp.int32), kept: wp.array(dtype=wp.float32), dykstra: int,
-                 thickness: float):
+                 thickness: float, changed: wp.array(dtype=wp.int32)):
     """Halfspace sum >= thickness (the paper's delta, in voxels) for one ray: one increment
     spread evenly over the ray's voxels. With ``dykstra`` the ray's previous increment is taken
-    out first and the new one kept (17). The rays of one view hold disjoint voxels, so a view's
-    rays project in parallel."""
+    out first and the new one kept (17), and ``changed[0]`` set where it moves (u moves only
+    then). The rays of one view hold disjoint voxels, so a view's rays project in parallel."""
     r = wp.tid() + r_begin
     first = ray_start[r]
     end = ray_start[r + 1]
@@ -213,6 +213,8 @@ def project_rays(r_begin: int, u: wp.array(dtype=wp.float32), members: wp.array(
     a = wp.max(0.0, (thickness - (ray_total(u, members, first, end) - n * q)) / n)
     d = a - q
     if dykstra != 0:
+        if a != q:
+            changed[0] = 1
         kept[r] = a
     if d != 0.0:
         for i in range(first, end):
@@ -233,15 +235,21 @@ def ray_max(r_begin: int, u: wp.array(dtype=wp.float32), members: wp.array(dtype
 
 @wp.kernel
 def box_project(n_begin: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype=wp.int32),
-                kept: wp.array(dtype=wp.float32), dykstra: int):
+                kept: wp.array(dtype=wp.float32), dykstra: int, changed: wp.array(dtype=wp.int32)):
+    """u clipped to [0, 1] on the domain; with ``dykstra`` the voxel's previous increment taken
+    out first and the new one kept, and ``changed[0]`` set where u or that increment moves."""
     t = wp.tid() + n_begin
     n = dom[t]
-    y = u[n]
+    before = u[n]
+    y = before
     if dykstra != 0:
         y = y - kept[t]
     c = wp.clamp(y, 0.0, 1.0)
     if dykstra != 0:
-        kept[t] = c - y
+        increment = c - y
+        if c != before or increment != kept[t]:
+            changed[0] = 1
+        kept[t] = increment
     u[n] = c
 
 

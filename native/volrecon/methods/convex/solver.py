@@ -285,6 +285,8 @@ class Projector:
         self.thickness = float(thickness)
         self.ray_kept = wp.zeros(len(cons.status), dtype=wp.float32, device=dev)
         self.box_kept = wp.zeros(cons.num_domain, dtype=wp.float32, device=dev)
+        self.changed = wp.zeros(1, dtype=wp.int32, device=dev)  # set by a Dykstra step that moved anything
+        self.cycles_run = 0  # Dykstra cycles run, over every call
 
     def _views(self, u, dykstra: int, check_cancel) -> None:
         from . import kernels as k
@@ -295,14 +297,15 @@ class Projector:
                 check_cancel()
             r0, nr = c.view_blocks(v)
             launch_slabs(k.project_rays, (nr,), c.device,
-                         lambda i0, r0=r0: [r0 + i0, u, c.members, c.ray_start, self.ray_kept, dykstra, self.thickness],
-                         cost_per_item=16)
+                         lambda i0, r0=r0: [r0 + i0, u, c.members, c.ray_start, self.ray_kept, dykstra, self.thickness,
+                                            self.changed], cost_per_item=16)
 
     def _box(self, u, dykstra: int) -> None:
         from . import kernels as k
 
         c = self.cons
-        launch_slabs(k.box_project, (c.num_domain,), c.device, lambda n0: [n0, u, c.dom, self.box_kept, dykstra])
+        launch_slabs(k.box_project, (c.num_domain,), c.device,
+                     lambda n0: [n0, u, c.dom, self.box_kept, dykstra, self.changed])
 
     def __call__(self, u, *, check_cancel=None) -> None:
         """Project ``u`` in place; ``check_cancel`` is called before each view's step (it raises
@@ -314,8 +317,14 @@ class Projector:
         self.ray_kept.zero_()
         self.box_kept.zero_()
         for _ in range(self.cycles):
+            self.changed.zero_()
             self._box(u, 1)
             self._views(u, 1, check_cancel)
+            self.cycles_run += 1
+            # A cycle is a function of (u, the kept increments): one that moved none of them
+            # leaves every later cycle nothing to do, so stopping gives the same u to the bit.
+            if not self.changed.numpy()[0]:
+                break
 
 
 def _regional_args(regional, device: Device) -> list:
@@ -496,6 +505,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
     e_before = trace[-1]
     report = {
         "projection": options.projection,
+        "dykstra_cycles_run": project.cycles_run,
         "trace": trace,
         "iterations": len(trace) - 1,
         "converged": converged,
