@@ -132,7 +132,7 @@ class Constraints:
     # ray_start[b] to ray_start[b + 1]: empty for blocks without a constraint.
     members: object  # device int32
     ray_start: object  # device int32, one more than the blocks
-    counts: object  # device float32 domain voxels per block
+    counts: np.ndarray  # (host) domain voxels per block
     cams: object
     stats: dict
 
@@ -226,8 +226,7 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     _check_memory(device, len(views), len(dom_h), grid)
     dom = wp.array(dom_h, dtype=wp.int32, device=dev)
     members, ray_start = _ray_members(views, dom, dims, g2w, cams, blocks, status_d, device)
-    counts_h = np.diff(ray_start.numpy()).astype(np.float32)
-    counts = wp.array(counts_h, dtype=wp.float32, device=dev)
+    counts_h = np.diff(ray_start.numpy())
     kept = status == BLOCK_OBJECT
     stats = {
         "block_pixels": block.tolist(),
@@ -240,7 +239,7 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
         "voxels_per_ray_mean": float(counts_h[kept & (counts_h > 0)].mean()) if np.any(kept & (counts_h > 0)) else 0.0,
     }
     return Constraints(device=device, grid=grid, block=block, blocks_shape=blocks_shape, block_offset=block_offset,
-                       status=status, domain=domain, dom=dom, members=members, ray_start=ray_start, counts=counts,
+                       status=status, domain=domain, dom=dom, members=members, ray_start=ray_start, counts=counts_h,
                        cams=cams, stats=stats)
 
 
@@ -483,7 +482,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
     if clock is not None:
         clock.check_cancel()
     maxima = ray_maxima(cons, u)
-    constrained = (cons.status == BLOCK_OBJECT) & (cons.counts.numpy() > 0)
+    constrained = (cons.status == BLOCK_OBJECT) & (cons.counts > 0)
     mu = float(min(maxima[constrained].min(), 0.5)) if np.any(constrained) else 0.5
     u_h = u.numpy().reshape(grid.shape)
 
