@@ -179,6 +179,57 @@ def launch_in_turn(kernel, n: int, device: Device, inputs_for, *, batch: int, ch
         wp.launch(kernel, dim=min(int(batch), int(n) - b0), device=device.name, inputs=inputs_for(b0))
 
 
+def launch_chunks(kernel, chunks, device: Device, inputs_for, *, check_cancel=None) -> None:
+    """Launch a 1-D ``kernel`` once per chunk ``(begin, count)`` of its items, the kernel's first
+    input being the chunk's first item. On the CPU every core takes the next chunk as it frees
+    up, so chunks of uneven work still keep the cores busy (fixed slabs wait on the slowest);
+    ``inputs_for(worker)`` builds the inputs of one worker's launches (the first is replaced), so
+    each worker may have scratch of its own. On a GPU the chunks run in turn as worker 0's.
+    ``check_cancel`` is called before each chunk (it raises to stop: the other workers stop at
+    their next chunk, and the error is raised here)."""
+    import itertools
+    import threading
+
+    wp = warp()
+    chunks = [(int(b), int(n)) for b, n in chunks if int(n) > 0]
+    if not chunks:
+        return
+    workers = 1 if device.is_cuda else max(1, min(os.cpu_count() or 1, len(chunks)))
+    _load_once(wp, kernel, device)
+    following = itertools.count()
+    lock = threading.Lock()
+    failed = threading.Event()
+
+    def work(worker: int) -> None:
+        # A recorded launch: setting two parameters costs far less than packing every input again.
+        command = None
+        while not failed.is_set():
+            with lock:
+                i = next(following)
+            if i >= len(chunks):
+                return
+            try:
+                if check_cancel is not None:
+                    check_cancel()
+                begin, count = chunks[i]
+                if command is None:
+                    command = wp.launch(kernel, dim=count, inputs=[begin] + list(inputs_for(worker))[1:],
+                                        device=device.name, record_cmd=True)
+                else:
+                    command.set_param_at_index(0, begin)
+                    command.set_dim(count)
+                command.launch()
+            except BaseException:
+                failed.set()
+                raise
+
+    if workers == 1:
+        work(0)
+        return
+    for future in [_pool(workers, "chunks").submit(work, w) for w in range(workers)]:
+        future.result()
+
+
 def _launch_rows(kernel, shape, device: Device, inputs_for, cost_per_item: int) -> None:
     wp = warp()
     nx = shape[0]

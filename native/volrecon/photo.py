@@ -26,7 +26,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from .device import Device, launch_in_turn, launch_slabs, map_on_cores, warp, warp_mat44
+from .device import Device, launch_chunks, launch_in_turn, launch_slabs, map_on_cores, warp, warp_mat44
 from .errors import InputError
 from .grid import Grid
 from .hull import pixels_per_voxel
@@ -43,9 +43,16 @@ PATCH_PLANES = ("fronto", "hull", "best")
 SEARCHES = ("auto", "rays", "sweep")
 # Rays a side of one sweep task: its 49-sample patches share the samples of a (16 + 6)^2 window.
 SWEEP_TILE = 16
-# Sweep tasks per launch (their scratch is one slot each): on the CPU a tenth of a second or so
-# between looks at the cancel button (tiles of fronto-parallel patches at 128^3 take 10-20 ms).
-SWEEP_BATCH_CPU = 16
+# Sweep tasks per launch at most (their scratch is one slot each).
+SWEEP_BATCH_CPU = 64
+# The CPU sweep's launches: about this much work each, a task's work being SWEEP_PLANE_WORK per
+# plane it sweeps plus one per plane a ray of it searches (fit to the two passes' CPU times on
+# sample:cup at 128^3: one unit is about 0.4 us, a chunk 5 ms; a tile of fronto-parallel patches
+# takes 10-20 ms, and its chunk is that one task). Each core takes the next chunk as it frees
+# up: in fixed slabs of 16 tasks a core waited on the other, the hull-tilted pass (small tasks,
+# one per tile and normal bin) using 1.5 of two cores.
+SWEEP_CHUNK_WORK = 12000
+SWEEP_PLANE_WORK = 47
 SWEEP_BATCH_GPU = 2048  # about 125 MB of scratch
 
 
@@ -431,7 +438,7 @@ def sweep_votes(plan: RayPlan, planes: SweepPlanes, device: Device, kernel_args:
     tile_x, tile_y = (ri[head] % rays_w[head]) // SWEEP_TILE, (ri[head] // rays_w[head]) // SWEEP_TILE
     task_origin = np.stack([tile_x * SWEEP_TILE - radius, tile_y * SWEEP_TILE - radius], axis=1)
     task_plane = np.concatenate([planes.m[head], planes.dc[head, None]], axis=1)
-    # Tasks in a fixed shuffled order: a batch's two slabs then get about the same work.
+    # Tasks in a fixed shuffled order: a GPU batch then holds tasks of every view and plane family.
     shuffle = np.random.default_rng(0).permutation(len(tasks))
     as_i32 = lambda a, t=wp.int32: wp.array(np.ascontiguousarray(a, np.int32), dtype=t, device=dev)
     task_arrays = [as_i32(rv[head][shuffle]), as_i32(task_origin[shuffle], wp.vec2i),
@@ -442,24 +449,46 @@ def sweep_votes(plan: RayPlan, planes: SweepPlanes, device: Device, kernel_args:
     batch = SWEEP_BATCH_GPU if device.is_cuda else SWEEP_BATCH_CPU
     window = SWEEP_TILE + 2 * radius
     cells, max_rays = window * window, SWEEP_TILE * SWEEP_TILE
-    scratch = [wp.empty(batch * cells, dtype=t, device=dev) for t in (wp.float32, wp.int32, wp.int32)]
-    scratch.append(wp.empty(batch * k.MAX_NEIGHBOURS * cells, dtype=wp.float32, device=dev))
-    scratch += [wp.empty(batch * window * SWEEP_TILE, dtype=wp.vec4, device=dev),
-                wp.empty(batch * k.MAX_NEIGHBOURS * max_rays, dtype=wp.vec4, device=dev)]
-    scratch += [wp.empty(batch * max_rays, dtype=wp.vec2, device=dev),
-                wp.empty(batch * max_rays * k.MAX_NEIGHBOURS, dtype=wp.vec2, device=dev),
-                wp.empty(batch * max_rays, dtype=wp.vec3, device=dev),
-                wp.empty(batch * max_rays, dtype=wp.vec2, device=dev)]
+
+    def scratch(_worker):
+        """One worker's scratch: a slot per task of its launches."""
+        return ([wp.empty(batch * cells, dtype=t, device=dev) for t in (wp.float32, wp.int32, wp.int32)]
+                + [wp.empty(batch * k.MAX_NEIGHBOURS * cells, dtype=wp.float32, device=dev),
+                   wp.empty(batch * window * SWEEP_TILE, dtype=wp.vec4, device=dev),
+                   wp.empty(batch * k.MAX_NEIGHBOURS * max_rays, dtype=wp.vec4, device=dev),
+                   wp.empty(batch * max_rays, dtype=wp.vec2, device=dev),
+                   wp.empty(batch * max_rays * k.MAX_NEIGHBOURS, dtype=wp.vec2, device=dev),
+                   wp.empty(batch * max_rays, dtype=wp.vec3, device=dev),
+                   wp.empty(batch * max_rays, dtype=wp.vec2, device=dev)])
+
     a = kernel_args
     fixed = ([a["cams"], a["rays"]] + task_arrays + ray_arrays
              + [a["neighbours"], a["pair_a"], a["pair_b"], a["grey"], a["segments"], a["w2g"], a["voxel_size"],
-                radius, window, max_rays, a["min_ref_std"], a["ncc_threshold"], a["visibility_slack"]]
-             + scratch + list(outs))
-    for b0 in range(0, len(tasks), batch):
-        if check_cancel is not None:
-            check_cancel()
-        launch_slabs(k.sweep_votes, (min(batch, len(tasks) - b0),), device,
-                     lambda i0, b0=b0: [b0 + i0, batch] + fixed, cost_per_item=1 << 20)
+                radius, window, max_rays, a["min_ref_std"], a["ncc_threshold"], a["visibility_slack"]])
+    launch_chunks(k.sweep_votes, _task_chunks(planes, order, starts, shuffle, batch, device), device,
+                  lambda worker: [0] + fixed + scratch(worker) + list(outs), check_cancel=check_cancel)
+
+
+def _task_chunks(planes: SweepPlanes, order, starts, shuffle, batch: int, device: Device):
+    """The sweep's launches, as (first task, tasks) in the shuffled task order: on a GPU
+    ``batch`` tasks each; on the CPU about SWEEP_CHUNK_WORK of work each (at most ``batch``
+    tasks). A task's work is about SWEEP_PLANE_WORK per plane it sweeps (its lattice samples)
+    plus one per plane a ray of it searches (fit to the CPU sweep's time on sample:cup, 128^3)."""
+    num = len(shuffle)
+    if device.is_cuda:
+        return [(b0, min(batch, num - b0)) for b0 in range(0, num, batch)]
+    first, last = planes.first[order], planes.first[order] + planes.count[order]
+    live = planes.count[order] > 0
+    lo = np.minimum.reduceat(np.where(live, first, np.iinfo(np.int64).max), starts)
+    hi = np.maximum.reduceat(np.where(live, last, -1), starts)
+    work = (SWEEP_PLANE_WORK * np.maximum(hi - lo, 0) + np.add.reduceat(planes.count[order], starts))[shuffle]
+    # Greedy cuts of the running total at multiples of the chunk's work, no chunk over ``batch``.
+    cut = np.searchsorted(np.cumsum(work), np.arange(SWEEP_CHUNK_WORK, work.sum(), SWEEP_CHUNK_WORK), side="right")
+    bounds = np.unique(np.concatenate([[0], cut, [num]]))
+    chunks = []
+    for b0, b1 in zip(bounds[:-1], bounds[1:]):
+        chunks += [(c0, min(batch, b1 - c0)) for c0 in range(b0, b1, batch)]
+    return chunks
 
 
 def ray_segments(plan: RayPlan, grid: Grid, occ_d, cams, rays, device: Device):

@@ -459,7 +459,6 @@ def boxed_ncc(sums: wp.vec4, radius: int, ref_mean: float, ref_var: float):
 @wp.kernel
 def sweep_votes(
     task_begin: int,
-    batch: int,
     cams: wp.array(dtype=Camera),
     ray_views: wp.array(dtype=RayView),
     task_view: wp.array(dtype=wp.int32),
@@ -502,13 +501,13 @@ def sweep_votes(
     ``task_origin`` in ray blocks) is the pixel (block * stride + stride / 2); a ray is the node
     at its block and searches planes ``ray_span`` = (first, count) as ``vote_rays`` searches its
     depths (the same local maxima, Parzen sums and visibility). The scratch arrays hold one slot
-    per task of a launch batch: ``batch`` tasks side by side.
+    per task of a launch, side by side.
 
     Where enough of the tile's rays search a plane, each neighbour's patch sums (samples, their
     squares, their products with the reference, and the samples missing) come from running box
     sums over the window, a few additions a ray; otherwise each ray sums its own 49 samples."""
     t = wp.tid() + task_begin
-    slot = t % batch
+    slot = wp.tid()
     v = task_view[t]
     ref = cams[v]
     ref_ray = ray_views[v]

@@ -1,0 +1,73 @@
+"""The launch helpers that spread a kernel over the CPU's cores: every item runs once, whatever
+the split, and a cancel stops the work."""
+
+import os
+import threading
+
+import numpy as np
+import pytest
+
+import volrecon as vr
+from volrecon.device import launch_chunks, resolve_device, warp
+
+wp = warp()
+
+
+@wp.kernel
+def _count_visits(begin: int, stamp: int, visits: wp.array(dtype=wp.int32), stamps: wp.array(dtype=wp.int32)):
+    i = wp.tid() + begin
+    visits[i] = visits[i] + 1  # each item belongs to one chunk: a second visit would show as 2
+    stamps[i] = stamp
+
+
+def _uneven_chunks(num: int, seed: int):
+    cuts = np.sort(np.random.default_rng(seed).choice(np.arange(1, num), size=40, replace=False))
+    bounds = np.concatenate([[0], cuts, [num]])
+    return [(int(b0), int(b1 - b0)) for b0, b1 in zip(bounds[:-1], bounds[1:])] + [(num, 0)]
+
+
+def test_every_item_of_uneven_chunks_runs_once(device):
+    dev = resolve_device(device)
+    num = 5000
+    visits = wp.zeros(num, dtype=wp.int32, device=dev.name)
+    stamps = wp.zeros(num, dtype=wp.int32, device=dev.name)
+    workers = []
+    lock = threading.Lock()
+
+    def inputs_for(worker):
+        with lock:
+            workers.append(worker)
+        return [0, 7 + worker, visits, stamps]
+
+    launch_chunks(_count_visits, _uneven_chunks(num, 0), dev, inputs_for)
+    np.testing.assert_array_equal(visits.numpy(), np.ones(num, np.int32))
+    # Each worker builds its inputs once, and every item carries its worker's own inputs.
+    assert len(workers) == len(set(workers))
+    assert set(np.unique(stamps.numpy())) <= {7 + w for w in workers}
+    if dev.is_cuda:
+        assert workers == [0]
+
+
+def test_a_cancel_stops_the_chunks_and_raises(device):
+    dev = resolve_device(device)
+    num = 5000
+    visits = wp.zeros(num, dtype=wp.int32, device=dev.name)
+    stamps = wp.zeros(num, dtype=wp.int32, device=dev.name)
+    calls = []
+    lock = threading.Lock()
+
+    def check_cancel():
+        with lock:
+            calls.append(1)
+            if len(calls) > 5:
+                raise vr.Cancelled("reconstruction cancelled")
+
+    with pytest.raises(vr.Cancelled):
+        launch_chunks(_count_visits, _uneven_chunks(num, 1), dev, lambda w: [0, 1, visits, stamps],
+                      check_cancel=check_cancel)
+    seen = visits.numpy()
+    assert set(np.unique(seen)) <= {0, 1}
+    # Five chunks of the 41 passed the check before the cancel; after it, each worker looked once
+    # at most (one raised, the others saw it at their next chunk).
+    assert 0 < np.count_nonzero(seen) < num
+    assert len(calls) <= 5 + (1 if dev.is_cuda else os.cpu_count())
