@@ -247,7 +247,12 @@ def _launch_rows(kernel, shape, device: Device, inputs_for, cost_per_item: int) 
         if hi > lo:
             wp.launch(kernel, dim=(int(hi - lo),) + tuple(shape[1:]), device=device.name, inputs=inputs_for(int(lo)))
 
-    list(_pool(workers).map(run, range(workers)))
+    # The calling thread runs the first slab: waking one thread fewer saves about a tenth of a
+    # millisecond a launch, which hundreds of small launches a sweep add up.
+    others = [_pool(workers).submit(run, b) for b in range(1, workers)]
+    run(0)
+    for other in others:
+        other.result()
 
 
 _LOADED: set = set()
