@@ -53,7 +53,7 @@ SWEEP_BATCH_CPU = 64
 # one per tile and normal bin) using 1.5 of two cores.
 SWEEP_CHUNK_WORK = 12000
 SWEEP_PLANE_WORK = 47
-SWEEP_BATCH_GPU = 2048  # about 125 MB of scratch
+SWEEP_BATCH_GPU = 2048  # about 145 MB of scratch
 
 
 # Rays voted between two looks at the cancel button: on the CPU (two cores) about 0.03 s of work
@@ -458,8 +458,8 @@ def sweep_votes(plan: RayPlan, planes: SweepPlanes, device: Device, kernel_args:
                    wp.empty(batch * k.MAX_NEIGHBOURS * max_rays, dtype=wp.vec4, device=dev),
                    wp.empty(batch * max_rays, dtype=wp.vec2, device=dev),
                    wp.empty(batch * max_rays * k.MAX_NEIGHBOURS, dtype=wp.vec2, device=dev),
-                   wp.empty(batch * max_rays, dtype=wp.vec3, device=dev),
-                   wp.empty(batch * max_rays, dtype=wp.vec2, device=dev)])
+                   wp.empty(batch * max_rays, dtype=k.vec6, device=dev),
+                   wp.empty(batch * max_rays, dtype=wp.vec3, device=dev)])
 
     a = kernel_args
     fixed = ([a["cams"], a["rays"]] + task_arrays + ray_arrays
@@ -772,8 +772,8 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
     px, py, d, og, dg, step_z = rays_of(rv, ri)
 
     def best_of(slants, tilted, depth_end=None):
-        """(score, sample, first depth, depth step) per ray under one patch plane, searched no
-        deeper than ``depth_end`` per ray (optional)."""
+        """(score, sample, refined sample, first depth, depth step) per ray under one patch
+        plane, searched no deeper than ``depth_end`` per ray (optional)."""
         if search == "sweep":
             planes = sweep_planes(plan, grid, views, np.stack([seg_in, seg_out], axis=1), slants, options,
                                   tilted=tilted, depth_end=depth_end)
@@ -785,18 +785,19 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
             z_in, step_z)
 
     first_tilted = options.patch_plane == "hull"
-    best, best_s, z0, dz = best_of(patch_slants(plan, grid, occ, seg_in if first_tilted else None, options),
-                                   first_tilted)
+    best, best_s, best_at, z0, dz = best_of(
+        patch_slants(plan, grid, occ, seg_in if first_tilted else None, options), first_tilted)
     if options.patch_plane == "best":
         # As the kernels: the second plane's sample replaces the first's where its score is higher.
-        fronto_depth = np.where(best_s >= 0, z0 + best_s * dz, 0.0)
-        other, other_s, z0_o, dz_o = best_of(patch_slants(plan, grid, occ, seg_in, options), True,
-                                             tilted_depth_end(plan, grid, fronto_depth, options))
+        fronto_depth = np.where(best_s >= 0, z0 + best_at * dz, 0.0)
+        other, other_s, other_at, z0_o, dz_o = best_of(patch_slants(plan, grid, occ, seg_in, options), True,
+                                                       tilted_depth_end(plan, grid, fronto_depth, options))
         better = other > best
         best, best_s = np.where(better, other, best), np.where(better, other_s, best_s)
+        best_at = np.where(better, other_at, best_at)
         z0, dz = np.where(better, z0_o, z0), np.where(better, dz_o, dz)
     voted = best_s >= 0
-    best_depth = np.where(voted, z0 + best_s * dz, 0.0)
+    best_depth = np.where(voted, z0 + best_at * dz, 0.0)
     best_score = np.where(voted, best, 0.0)
     per_voxel = c["focal"][rv] * grid.voxel_size / (np.where(voted, best_depth, 1.0) * c["stride"][rv])
     weight = np.where(voted, best_score / np.maximum(per_voxel ** 2, 1.0), 0.0)
@@ -805,7 +806,8 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
 
 def _reference_best_samples(plan: RayPlan, grid: Grid, seg_in, seg_out, slants, options: PhotoOptions,
                             depths=None, depth_end=None):
-    """Per voting ray, the vote kernel's best Parzen score and its sample index (-1: no vote).
+    """Per voting ray, the vote kernel's best Parzen score, its sample index (-1: no vote) and
+    the refined sample (the Parzen-weighted mean of the maxima's parabola peaks there).
     ``depths``: (first depth, depth step, steps) per ray instead of a voxel's steps from the
     hull's entry (the sweep's planes); ``depth_end``: per ray, the search's end where the
     segment's would be deeper."""
@@ -841,8 +843,10 @@ def _reference_best_samples(plan: RayPlan, grid: Grid, seg_in, seg_out, slants, 
     prev2 = np.full((n_r, nbs.shape[1]), -1.0)
     prev1 = np.full((n_r, nbs.shape[1]), -1.0)
     acc = np.zeros((n_r, 3))
+    at = np.zeros((n_r, 3))  # the Parzen sums' weighted maxima positions
     best = np.zeros(n_r)
     best_s = np.full(n_r, -1)
+    best_at = np.zeros(n_r)
     uv1 = np.stack([px + 0.5, py + 0.5, np.ones(n_r)], 1)
     for s in range(int(steps.max(initial=0)) + 2):
         z = z_in + s * step_z
@@ -878,17 +882,28 @@ def _reference_best_samples(plan: RayPlan, grid: Grid, seg_in, seg_out, slants, 
                 cval[sel[good]] = ncc[good]
             m = prev1[:, slot]
             peak = (m > options.ncc_threshold) & (m > prev2[:, slot]) & (m >= cval)
-            acc[peak, 0] += 0.60653066 * m[peak]
-            acc[peak, 1] += m[peak]
-            acc[peak, 2] += 0.60653066 * m[peak]
+            where = (s - 1) + _peak_offset(prev2[peak, slot], m[peak], cval[peak])
+            for k, weight in enumerate((0.60653066, 1.0, 0.60653066)):
+                acc[peak, k] += weight * m[peak]
+                at[peak, k] += weight * m[peak] * where
             prev2[:, slot] = prev1[:, slot]
             prev1[:, slot] = cval
         if s >= 2:
             better = acc[:, 0] > best
             best[better] = acc[better, 0]
             best_s[better] = s - 2
+            best_at[better] = at[better, 0] / acc[better, 0]
         acc = np.concatenate([acc[:, 1:], np.zeros((n_r, 1))], axis=1)
-    return best, best_s
+        at = np.concatenate([at[:, 1:], np.zeros((n_r, 1))], axis=1)
+    return best, best_s, best_at
+
+
+def _peak_offset(before, peak, after):
+    """Numpy twin of the kernels' ``peak_offset``: where the parabola through three scores peaks,
+    in samples from the middle one (0 where a side has no score)."""
+    curve = before - 2.0 * peak + after
+    ok = (before != -1.0) & (after != -1.0) & (curve < 0)
+    return np.where(ok, np.clip(0.5 * (before - after) / np.where(ok, curve, -1.0), -0.5, 0.5), 0.0)
 
 
 def reference_free_space(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near_depth: np.ndarray,

@@ -12,6 +12,15 @@ from volrecon.synthetic import scene_sdf_np
 from ..conftest import HOST
 from .conftest import scene_with_hull
 
+wp = warp()
+from volrecon.kernels.photo import peak_offset  # noqa: E402 (needs Warp, set up by warp())
+
+
+@wp.kernel
+def _peak_offsets(triples: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.float32)):
+    t = wp.tid()
+    out[t] = peak_offset(triples[t][0], triples[t][1], triples[t][2])
+
 
 @pytest.fixture(scope="module")
 def cup_small():
@@ -49,14 +58,39 @@ def test_votes_match_numpy(device, cup_small, patch_voxels, patch_plane, search)
     assert np.count_nonzero(depth) > 900  # the sweep's rays sit a patch step apart: 994 with 7-voxel patches
     # float32 against float64 NCC: near-ties between two local maxima may pick another depth
     # (wider patches have flatter NCC peaks: 5 % of rays differ, nearly all by one sample).
-    same = np.abs(pm.best_depth - depth) < 1e-3
+    rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
+    step = photo._ray_geometry(plan, grid)(rv, ri)[5]
+    error = np.abs(pm.best_depth - depth) / step
+    same = error < 0.5
     assert same.mean() > 0.93
+    # Within the sample, the depth is the maxima's parabola peaks: where a maximum is flat, or
+    # counted on one side only, float32 rounding moves it (per-ray search 0.90-0.94 of the rays
+    # within a hundredth of a sample; the sweep all of them).
+    assert np.mean(error < 0.01) > 0.88
     # ... or count one neighbour's maximum that sits on the threshold on one side only (the
     # differences are one neighbour's share, 0.3-0.9; 2.1 % of the same-depth rays with 7-voxel
     # patches since the samples start at the hull's entry).
     assert np.mean(np.abs(pm.best_score[same] - score[same]) < 1e-3) > 0.975
     assert abs(pm.votes.sum() - votes.sum()) < 0.03 * votes.sum()
     np.testing.assert_allclose(pm.rho, photo.rho_from_votes(pm.votes, mu=options.photo_mu, spread_voxels=0))
+
+
+def test_a_maximum_sits_where_the_parabola_through_its_scores_peaks(device):
+    """A vote's depth within its sample: exact for scores on a parabola, 0 where a side has no
+    score (-1) or the three are flat, never past half a sample; the kernel as its numpy twin."""
+    vertex = np.array([0.3, -0.45, 0.0, 0.5])
+    x = np.array([-1.0, 0.0, 1.0])
+    triples = 0.9 - 0.2 * (x[None, :] - vertex[:, None]) ** 2
+    np.testing.assert_allclose(photo._peak_offset(*triples.T), vertex, atol=1e-12)
+    sides = np.array([[-1.0, 0.9, 0.8], [0.8, 0.9, -1.0], [0.9, 0.9, 0.9], [0.2, 0.9, 0.95]])
+    np.testing.assert_array_equal(photo._peak_offset(*sides.T), [0.0, 0.0, 0.0, 0.5])
+    rng = np.random.default_rng(0)
+    noisy = np.concatenate([triples, sides, rng.uniform(-1, 1, (200, 3))]).astype(np.float32)
+    dev = resolve_device(device)
+    out = wp.empty(len(noisy), dtype=wp.float32, device=dev.name)
+    wp.launch(_peak_offsets, dim=len(noisy), device=dev.name,
+              inputs=[wp.array(noisy, dtype=wp.vec3, device=dev.name), out])
+    np.testing.assert_allclose(out.numpy(), photo._peak_offset(*noisy.astype(np.float64).T), atol=1e-5)
 
 
 def test_sweep_rays_sit_on_the_patch_lattice_and_its_planes_step_a_voxel_at_most(cup_small):

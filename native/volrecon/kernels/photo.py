@@ -8,7 +8,9 @@ votes:    per reference ray, depths sampled a voxel apart through its first hull
           each depth the fronto-parallel patch around the pixel is warped into each neighbour
           view and scored by normalised cross-correlation. Each neighbour's local NCC maxima
           (above a threshold) are summed with a Parzen window of one sample; the ray votes for
-          the depth of the global maximum, with that score.
+          the depth of the global maximum, with that score. The depth is refined within the
+          sample: each maximum sits where the parabola through its three scores peaks, and the
+          vote at the mean of those positions, weighted as the Parzen sum at the winning sample.
 sweep:    the same votes on the CPU with the patch samples shared: rays sit on the patch's own
           sample lattice, and the rays of a tile (and of one patch plane: fronto-parallel, or
           one bin of the hull's normals) sample each neighbour once per lattice node and depth
@@ -26,6 +28,8 @@ wp.set_module_options({"enable_backward": False})
 
 MAX_NEIGHBOURS = 6
 vec_neighbours = wp.types.vector(length=MAX_NEIGHBOURS, dtype=wp.float32)
+# Parzen sums at three samples and their sums of maxima positions (weighted alike).
+vec6 = wp.types.vector(length=6, dtype=wp.float32)
 NO_SCORE = wp.constant(-1.0)
 # Parzen window of one depth sample: weight of the samples either side of a local maximum.
 PARZEN_SIDE = wp.constant(0.60653066)  # exp(-1/2)
@@ -187,6 +191,18 @@ def ncc_from_sums(n: float, s1: float, s2: float, rs: float, ref_mean: float, re
 
 
 @wp.func
+def peak_offset(before: float, peak: float, after: float):
+    """Where the parabola through a local maximum's scores (the samples before, at and after
+    it) peaks, in samples from it (within half a sample); 0 where a side has no score."""
+    if before == NO_SCORE or after == NO_SCORE:
+        return 0.0
+    curve = before - 2.0 * peak + after
+    if curve >= 0.0:
+        return 0.0
+    return wp.clamp(0.5 * (before - after) / curve, -0.5, 0.5)
+
+
+@wp.func
 def patch_ncc(grey: wp.array(dtype=wp.float32), ref: Camera, patch_step: int, nb: Camera, px: int, py: int, radius: int,
               ref_mean: float, ref_var: float, b: wp.vec3, q0: wp.vec3, qx: wp.vec3, qy: wp.vec3, z: float,
               slant: wp.vec2):
@@ -293,8 +309,12 @@ def vote_rays(
     acc_m2 = float(0.0)  # Parzen sums at samples s-2, s-1, s
     acc_m1 = float(0.0)
     acc_0 = float(0.0)
+    at_m2 = float(0.0)  # and their sums of weight times maximum position
+    at_m1 = float(0.0)
+    at_0 = float(0.0)
     best = float(0.0)
     best_s = int(-1)
+    best_at = float(0.0)
     # Two virtual samples past the end let the last real samples be maxima and be finalised.
     for s in range(steps + 2):
         z = seg[0] + float(s) * step_z
@@ -313,21 +333,29 @@ def vote_rays(
                                   q0, qx, qy, z, slants[t])
             m = prev1[j]
             if m > ncc_threshold and m > prev2[j] and m >= c:
+                at = float(s - 1) + peak_offset(prev2[j], m, c)
                 acc_m2 += PARZEN_SIDE * m
                 acc_m1 += m
                 acc_0 += PARZEN_SIDE * m
+                at_m2 += PARZEN_SIDE * m * at
+                at_m1 += m * at
+                at_0 += PARZEN_SIDE * m * at
             prev2[j] = prev1[j]
             prev1[j] = c
         # Sample s-2 has all its contributions now.
         if s >= 2 and acc_m2 > best:
             best = acc_m2
             best_s = s - 2
+            best_at = at_m2
         acc_m2 = acc_m1
         acc_m1 = acc_0
         acc_0 = 0.0
+        at_m2 = at_m1
+        at_m1 = at_0
+        at_0 = 0.0
     if best_s < 0:
         return
-    z_best = seg[0] + float(best_s) * step_z
+    z_best = seg[0] + best_at / best * step_z
     best_depth[t] = z_best
     best_score[t] = best
     vote_point[t] = origin + direction * z_best
@@ -489,8 +517,8 @@ def sweep_votes(
     box_sums: wp.array(dtype=wp.vec4),
     ray_stats: wp.array(dtype=wp.vec2),
     ray_prev: wp.array(dtype=wp.vec2),
-    ray_acc: wp.array(dtype=wp.vec3),
-    ray_best: wp.array(dtype=wp.vec2),
+    ray_acc: wp.array(dtype=vec6),
+    ray_best: wp.array(dtype=wp.vec3),
     best_depth: wp.array(dtype=wp.float32),
     best_score: wp.array(dtype=wp.float32),
     vote_point: wp.array(dtype=wp.vec3),
@@ -567,8 +595,8 @@ def sweep_votes(
         if span[1] <= 0 or var < min_ref_std * min_ref_std:
             var = -1.0  # no search: too flat, or no hull along the ray
         ray_stats[state + i] = wp.vec2(mean, var)
-        ray_acc[state + i] = wp.vec3(0.0, 0.0, 0.0)
-        ray_best[state + i] = wp.vec2(0.0, -1.0)
+        ray_acc[state + i] = vec6(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        ray_best[state + i] = wp.vec3(0.0, -1.0, 0.0)
         for j in range(MAX_NEIGHBOURS):
             ray_prev[(state + i) * MAX_NEIGHBOURS + j] = wp.vec2(NO_SCORE, NO_SCORE)
         if var >= 0.0:
@@ -648,13 +676,15 @@ def sweep_votes(
                     prev = ray_prev[(state + i) * MAX_NEIGHBOURS + j]  # (s - 2, s - 1)
                     peak = prev[1]
                     if peak > ncc_threshold and peak > prev[0] and peak >= score:
-                        acc = acc + wp.vec3(PARZEN_SIDE * peak, peak, PARZEN_SIDE * peak)
+                        at = float(li - 1) + peak_offset(prev[0], peak, score)
+                        acc = acc + vec6(PARZEN_SIDE * peak, peak, PARZEN_SIDE * peak,
+                                         PARZEN_SIDE * peak * at, peak * at, PARZEN_SIDE * peak * at)
                     ray_prev[(state + i) * MAX_NEIGHBOURS + j] = wp.vec2(prev[1], score)
-                # Plane li - 2 has all its contributions now.
+                # Plane li - 2 has all its contributions now: (score, plane, weighted position).
                 best = ray_best[state + i]
                 if li >= 2 and acc[0] > best[0]:
-                    ray_best[state + i] = wp.vec2(acc[0], float(li - 2))
-                ray_acc[state + i] = wp.vec3(acc[1], acc[2], 0.0)
+                    ray_best[state + i] = wp.vec3(acc[0], float(li - 2), acc[3])
+                ray_acc[state + i] = vec6(acc[1], acc[2], 0.0, acc[4], acc[5], 0.0)
     for i in range(count):
         r = first_ray + i
         best = ray_best[state + i]
@@ -662,7 +692,7 @@ def sweep_votes(
             out = ray_out[r]
             pix = ray_pixel(ref, ref_ray, ray_block[r][1] * ref_ray.rays_w + ray_block[r][0])
             uv = wp.vec3(float(pix[0]) + 0.5, float(pix[1]) + 0.5, 1.0)
-            z_best = float(ray_span[r][0] + int(best[1])) * dc / wp.dot(m, uv)
+            z_best = (float(ray_span[r][0]) + best[2] / best[0]) * dc / wp.dot(m, uv)
             best_depth[out] = z_best
             best_score[out] = best[0]
             vote_point[out] = wp.transform_point(w2g, ref.centre) + wp.transform_vector(w2g, ref.rays * uv) * z_best
