@@ -26,11 +26,19 @@ def _uneven_chunks(num: int, seed: int):
     return [(int(b0), int(b1 - b0)) for b0, b1 in zip(bounds[:-1], bounds[1:])] + [(num, 0)]
 
 
-def test_every_item_of_uneven_chunks_runs_once(device):
+NUM_ITEMS = 5000
+
+
+@pytest.fixture
+def counters(device):
+    """The device, and per item its visit count and the stamp of the worker that visited it."""
     dev = resolve_device(device)
-    num = 5000
-    visits = wp.zeros(num, dtype=wp.int32, device=dev.name)
-    stamps = wp.zeros(num, dtype=wp.int32, device=dev.name)
+    return dev, *(wp.zeros(NUM_ITEMS, dtype=wp.int32, device=dev.name) for _ in range(2))
+
+
+def test_every_item_of_uneven_chunks_runs_once(counters):
+    dev, visits, stamps = counters
+    num = NUM_ITEMS
     workers = []
     lock = threading.Lock()
 
@@ -48,11 +56,9 @@ def test_every_item_of_uneven_chunks_runs_once(device):
         assert workers == [0]
 
 
-def test_a_cancel_stops_the_chunks_and_raises(device):
-    dev = resolve_device(device)
-    num = 5000
-    visits = wp.zeros(num, dtype=wp.int32, device=dev.name)
-    stamps = wp.zeros(num, dtype=wp.int32, device=dev.name)
+def test_a_cancel_stops_the_chunks_and_raises(counters):
+    dev, visits, stamps = counters
+    num = NUM_ITEMS
     calls = []
     lock = threading.Lock()
 
