@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -147,6 +148,13 @@ def resolve_device(requested: str = "auto") -> Device:
 SLAB_MIN_WORK = 1 << 18
 
 
+@functools.lru_cache(maxsize=1)
+def cpu_cores() -> int:
+    """The CPU's cores, asked once: ``os.cpu_count`` took 55 us a call here, and a convex solve
+    launches slabs some 8,000 times."""
+    return max(1, os.cpu_count() or 1)
+
+
 def launch_slabs(kernel, shape, device: Device, inputs_for, *, cost_per_item: int = 1, check_cancel=None,
                  batch_rows: int | None = None) -> None:
     """Launch ``kernel`` over ``shape`` split into slabs along its first axis, one per CPU core.
@@ -194,7 +202,7 @@ def launch_chunks(kernel, chunks, device: Device, inputs_for, *, check_cancel=No
     chunks = [(int(b), int(n)) for b, n in chunks if int(n) > 0]
     if not chunks:
         return
-    workers = 1 if device.is_cuda else max(1, min(os.cpu_count() or 1, len(chunks)))
+    workers = 1 if device.is_cuda else min(cpu_cores(), len(chunks))
     _load_once(wp, kernel, device)
     following = itertools.count()
     lock = threading.Lock()
@@ -235,12 +243,13 @@ def _launch_rows(kernel, shape, device: Device, inputs_for, cost_per_item: int) 
     nx = shape[0]
     # A thread pool costs more than it saves on little work.
     small = int(np.prod(shape, dtype=np.int64)) * int(cost_per_item) < SLAB_MIN_WORK
-    workers = 1 if device.is_cuda or small else max(1, min(os.cpu_count() or 1, nx))
+    workers = 1 if device.is_cuda or small else max(1, min(cpu_cores(), nx))
     if workers == 1:
         wp.launch(kernel, dim=tuple(shape), device=device.name, inputs=inputs_for(0))
         return
     _load_once(wp, kernel, device)
-    bounds = np.linspace(0, nx, workers + 1).astype(int)
+    # Integer bounds (np.linspace cost 80 us a launch): the slabs' sizes differ by one at most.
+    bounds = [nx * b // workers for b in range(workers + 1)]
 
     def run(b):
         lo, hi = bounds[b], bounds[b + 1]
@@ -284,7 +293,7 @@ def map_on_cores(fn, items) -> list:
     """``[fn(x) for x in items]``, on one thread per core: per-view numpy and scipy work (filters,
     casts) that releases the GIL in its loops."""
     items = list(items)
-    workers = max(1, min(os.cpu_count() or 1, len(items)))
+    workers = max(1, min(cpu_cores(), len(items)))
     if workers == 1:
         return [fn(x) for x in items]
     return list(_pool(workers, "map").map(fn, items))
