@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import functools
+import itertools
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -191,13 +193,10 @@ def launch_chunks(kernel, chunks, device: Device, inputs_for, *, check_cancel=No
     """Launch a 1-D ``kernel`` once per chunk ``(begin, count)`` of its items, the kernel's first
     input being the chunk's first item. On the CPU every core takes the next chunk as it frees
     up, so chunks of uneven work still keep the cores busy (fixed slabs wait on the slowest);
-    ``inputs_for(worker)`` builds the inputs of one worker's launches (the first is replaced), so
+    ``inputs_for(worker)`` builds the inputs after that first one for one worker's launches, so
     each worker may have scratch of its own. On a GPU the chunks run in turn as worker 0's.
     ``check_cancel`` is called before each chunk (it raises to stop: the other workers stop at
     their next chunk, and the error is raised here)."""
-    import itertools
-    import threading
-
     wp = warp()
     chunks = [(int(b), int(n)) for b, n in chunks if int(n) > 0]
     if not chunks:
@@ -221,7 +220,7 @@ def launch_chunks(kernel, chunks, device: Device, inputs_for, *, check_cancel=No
                     check_cancel()
                 begin, count = chunks[i]
                 if command is None:
-                    command = wp.launch(kernel, dim=count, inputs=[begin] + list(inputs_for(worker))[1:],
+                    command = wp.launch(kernel, dim=count, inputs=[begin] + list(inputs_for(worker)),
                                         device=device.name, record_cmd=True)
                 else:
                     command.set_param_at_index(0, begin)
@@ -259,9 +258,11 @@ def _launch_rows(kernel, shape, device: Device, inputs_for, cost_per_item: int) 
     # The calling thread runs the first slab: waking one thread fewer saves about a tenth of a
     # millisecond a launch, which hundreds of small launches a sweep add up.
     others = [_pool(workers).submit(run, b) for b in range(1, workers)]
-    run(0)
-    for other in others:
-        other.result()
+    try:
+        run(0)
+    finally:  # no slab may still be writing once this returns, or raises
+        for other in others:
+            other.result()
 
 
 _LOADED: set = set()

@@ -466,14 +466,13 @@ def sweep_votes(plan: RayPlan, planes: SweepPlanes, device: Device, kernel_args:
              + [a["neighbours"], a["pair_a"], a["pair_b"], a["grey"], a["segments"], a["w2g"], a["voxel_size"],
                 radius, window, max_rays, a["min_ref_std"], a["ncc_threshold"], a["visibility_slack"]])
     launch_chunks(k.sweep_votes, _task_chunks(planes, order, starts, shuffle, batch, device), device,
-                  lambda worker: [0] + fixed + scratch(worker) + list(outs), check_cancel=check_cancel)
+                  lambda worker: fixed + scratch(worker) + list(outs), check_cancel=check_cancel)
 
 
 def _task_chunks(planes: SweepPlanes, order, starts, shuffle, batch: int, device: Device):
     """The sweep's launches, as (first task, tasks) in the shuffled task order: on a GPU
     ``batch`` tasks each; on the CPU about SWEEP_CHUNK_WORK of work each (at most ``batch``
-    tasks). A task's work is about SWEEP_PLANE_WORK per plane it sweeps (its lattice samples)
-    plus one per plane a ray of it searches (fit to the CPU sweep's time on sample:cup, 128^3)."""
+    tasks), a task's work counted as SWEEP_PLANE_WORK says."""
     num = len(shuffle)
     if device.is_cuda:
         return [(b0, min(batch, num - b0)) for b0 in range(0, num, batch)]

@@ -45,7 +45,7 @@ def test_every_item_of_uneven_chunks_runs_once(counters):
     def inputs_for(worker):
         with lock:
             workers.append(worker)
-        return [0, 7 + worker, visits, stamps]
+        return [7 + worker, visits, stamps]
 
     launch_chunks(_count_visits, _uneven_chunks(num, 0), dev, inputs_for)
     np.testing.assert_array_equal(visits.numpy(), np.ones(num, np.int32))
@@ -69,7 +69,7 @@ def test_a_cancel_stops_the_chunks_and_raises(counters):
                 raise vr.Cancelled("reconstruction cancelled")
 
     with pytest.raises(vr.Cancelled):
-        launch_chunks(_count_visits, _uneven_chunks(num, 1), dev, lambda w: [0, 1, visits, stamps],
+        launch_chunks(_count_visits, _uneven_chunks(num, 1), dev, lambda w: [1, visits, stamps],
                       check_cancel=check_cancel)
     seen = visits.numpy()
     assert set(np.unique(seen)) <= {0, 1}
