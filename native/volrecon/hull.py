@@ -159,12 +159,13 @@ def object_near_depth(views: ViewSet, grid: Grid, device: Device | None = None) 
     return nearest
 
 
-def _object_near_depth_kernels(views: ViewSet, device: Device, *, stop_early: bool | None = None) -> np.ndarray:
+def _object_near_depth_kernels(views: ViewSet, device: Device, *, stop_early: bool = True) -> np.ndarray:
     """:func:`object_near_depth`'s rounds in kernels on ``device``: each round's cells marked on
-    the box cut n^3 (at most 128^3 bytes), settled there, and the search's end decided there, so
-    that a GPU runs every round without waiting on the host (the rounds after the end test no
-    cell) and the nearest corners come back once; the CPU stops at the end (``stop_early``, by
-    default on the CPU only: the two give the same depths)."""
+    the box cut n^3 (at most 128^3 bytes), settled there, and the search's end decided there; the
+    host reads that end after each round and stops (``stop_early``). Without it every round is
+    launched (those after the end test no cell) and the host never waits until the nearest corners
+    come back: the two give the same depths, and on an H200 stopping early measured faster
+    (1.12-1.51 ms against 1.56-1.69 ms on cup and sphere, three runs), so it is the default."""
     wp = warp()
     from .kernels import hull as k
 
@@ -188,7 +189,7 @@ def _object_near_depth_kernels(views: ViewSet, device: Device, *, stop_early: bo
         wp.launch(k.search_decide, dim=1, device=dev,
                   inputs=[state, int(round_ == OBJECT_SEARCH_ROUNDS), OBJECT_SEARCH_BUDGET])
         settle(kept, n, 1)  # the boundary cells, if this round ended the search
-        if (not device.is_cuda if stop_early is None else stop_early) and state.numpy()[0]:
+        if stop_early and state.numpy()[0]:
             break
         n *= 2
     return nearest.numpy().astype(np.float64).min(axis=0)

@@ -618,24 +618,27 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                     vote_points=outs[2].numpy(), stats=stats, free=free_h)
 
 
-def free_space_cost(free: np.ndarray, hull_occupancy: np.ndarray, *, weight: float, skin_voxels: float) -> np.ndarray:
+def free_space_cost(free: np.ndarray, hull_occupancy: np.ndarray, *, weight: float, skin_voxels: float,
+                    device: Device | None = None) -> np.ndarray:
     """The regional cost of filling each voxel: ``weight`` * (hull faces / hull voxels) per view
     that saw through it, zero within ``skin_voxels`` of the hull's boundary (rays that graze the
     hull vote a few voxels too deep, and would peel its skin off) and off the hull.
 
     The hull's area per voxel makes the cost a pressure against the surface term whatever the
-    resolution, as the graph cut's balloon is."""
+    resolution, as the graph cut's balloon is. ``device``: where the skin is measured
+    (:func:`deeper_than`)."""
     hull, free = _free_in_hull(free, hull_occupancy)
-    deep = _deeper_than(hull, skin_voxels)
+    deep = deeper_than(hull, skin_voxels, device=device)
     return np.where(deep, float(weight) * hull_area_per_voxel(hull) * free, 0.0)
 
 
 def seen_through_voxels(free: np.ndarray, hull_occupancy: np.ndarray, *, min_views: float,
-                        skin_voxels: float) -> np.ndarray:
+                        skin_voxels: float, device: Device | None = None) -> np.ndarray:
     """Hull voxels that at least ``min_views`` views saw through (:attr:`PhotoMap.free`), none
-    within ``skin_voxels`` of the hull's boundary (0: the skin too)."""
+    within ``skin_voxels`` of the hull's boundary (0: the skin too); ``device`` as in
+    :func:`deeper_than`."""
     hull, free = _free_in_hull(free, hull_occupancy)
-    return hull & (free >= float(min_views)) & _deeper_than(hull, skin_voxels)
+    return hull & (free >= float(min_views)) & deeper_than(hull, skin_voxels, device=device)
 
 
 def _free_in_hull(free, hull_occupancy):
@@ -646,13 +649,39 @@ def _free_in_hull(free, hull_occupancy):
     return hull, free
 
 
-def _deeper_than(hull: np.ndarray, skin_voxels: float) -> np.ndarray:
-    """Hull voxels more than ``skin_voxels`` (Euclidean, in voxels) from the nearest non-hull voxel."""
-    from scipy.ndimage import distance_transform_edt
+def deeper_than(hull: np.ndarray, skin_voxels: float, *, device: Device | None = None) -> np.ndarray:
+    """Hull voxels more than ``skin_voxels`` (Euclidean, in voxels) from the nearest non-hull
+    voxel of the grid (voxels past the grid do not count).
 
+    ``device``: where the distances are measured, exactly, up to the skin's reach (Warp kernels,
+    three separable passes); None: scipy's whole distance transform, the plain reference (6 s of
+    a Space Carving run's host time at 368^3, where the kernels take milliseconds on a GPU)."""
+    hull = np.asarray(hull, bool)
     if skin_voxels <= 0:
         return hull
-    return distance_transform_edt(hull) > float(skin_voxels)
+    if device is None:
+        from scipy.ndimage import distance_transform_edt
+
+        return distance_transform_edt(hull) > float(skin_voxels)
+    return _skin_squared_distance(hull, int(np.floor(skin_voxels)), device) > float(skin_voxels) ** 2
+
+
+def _skin_squared_distance(hull: np.ndarray, reach: int, device: Device) -> np.ndarray:
+    """Per voxel, the squared distance to the nearest non-hull voxel when that is at most
+    ``reach`` voxels away along each axis (so every one within ``reach`` Euclidean), else
+    larger than 3 reach^2: exact wherever a threshold of at most ``reach`` asks."""
+    wp = warp()
+    from .kernels import photo as k
+
+    dev = device.name
+    shape = hull.shape
+    hull_d = wp.array(np.ascontiguousarray(hull).view(np.uint8), dtype=wp.uint8, device=dev)
+    a = wp.empty(shape, dtype=wp.int32, device=dev)
+    b = wp.empty(shape, dtype=wp.int32, device=dev)
+    launch_slabs(k.skin_first_pass, shape, device, lambda i0: [i0, hull_d, reach, a], cost_per_item=2 * reach + 1)
+    launch_slabs(k.skin_next_pass, shape, device, lambda i0: [i0, a, 1, reach, b], cost_per_item=2 * reach + 1)
+    launch_slabs(k.skin_next_pass, shape, device, lambda i0: [i0, b, 2, reach, a], cost_per_item=2 * reach + 1)
+    return a.numpy()
 
 
 def hull_area_per_voxel(hull_occupancy: np.ndarray) -> float:

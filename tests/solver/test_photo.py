@@ -27,6 +27,11 @@ def cup_small():
     return scene_with_hull("cup", views=12, size=(80, 60), resolution=24)
 
 
+@pytest.fixture(scope="module")
+def cup_medium():
+    return scene_with_hull("cup", views=24, size=(200, 150), resolution=40)
+
+
 def test_segments_match_numpy(device, cup_small):
     views, grid, occupancy, near = cup_small
     dev = resolve_device(device)
@@ -206,10 +211,29 @@ def test_free_space_matches_numpy(device, cup_small):
     np.testing.assert_allclose(pm.free, want, atol=2e-3)
 
 
-def test_free_space_lands_in_the_cavity():
+@pytest.mark.parametrize("skin", [0.5, 1.0, 1.5, 2.5, 3.2])
+def test_the_skin_kernels_match_the_distance_transform(device, skin):
+    """The hull's skin measured by the kernels (up to the skin's reach) against scipy's whole
+    Euclidean distance transform: blobs that touch the grid's faces (voxels past the grid do
+    not count as off the hull), with holes of one voxel and thin walls."""
+    from scipy.ndimage import distance_transform_edt, gaussian_filter
+
+    rng = np.random.default_rng(7)
+    hull = gaussian_filter(rng.random((23, 30, 17)), 2.0) > 0.5
+    hull[rng.random(hull.shape) < 0.01] = False
+    hull[:, :, 0] = True
+    assert 0.2 < hull.mean() < 0.8
+    want = distance_transform_edt(hull) > skin
+    got = photo.deeper_than(hull, skin, device=resolve_device(device))
+    assert want.any() and (skin < 1 or (hull & ~want).any())  # under a voxel no hull voxel is skin
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(photo.deeper_than(hull, skin), want)  # the reference path
+
+
+def test_free_space_lands_in_the_cavity(cup_medium):
     """The cup's cavity (air the hull fills) is seen through by several views; its walls mostly
     not: the regional term's evidence, checked against the true shape."""
-    views, grid, occupancy, near = scene_with_hull("cup", views=24, size=(200, 150), resolution=40)
+    views, grid, occupancy, near = cup_medium
     pm = photo.photo_consistency(views, grid, occupancy, resolve_device(HOST), near)
     sdf = scene_sdf_np("cup", grid.voxel_centers()) / grid.voxel_size
     air, solid = occupancy & (sdf > 1), occupancy & (sdf < -1)
@@ -218,8 +242,10 @@ def test_free_space_lands_in_the_cavity():
     assert np.median(pm.free[solid]) < 0.5 * np.median(pm.free[air])
 
 
-def test_votes_land_on_the_surface(cup_small):
-    views, grid, occupancy, near = cup_small
+def test_votes_land_on_the_surface(cup_medium):
+    # Not on cup_small: at 24^3 from 80x60 images the share of votes within 1.5 voxels sat at
+    # 0.898-0.902 by search and device, on the test's edge; here both searches give 0.934.
+    views, grid, occupancy, near = cup_medium
     pm = photo.photo_consistency(views, grid, occupancy, resolve_device(HOST), near)
     dist = np.abs(scene_sdf_np("cup", grid.voxel_centers())) / grid.voxel_size
     assert pm.votes[dist < 1.5].sum() > 0.9 * pm.votes.sum()

@@ -19,6 +19,9 @@ sweep:    the same votes on the CPU with the patch samples shared: rays sit on t
 scatter:  votes land in the voxel at the winning depth.
 free:     each voting ray saw through the voxels in front of its depth: it adds its weight
           (a view's worth) to the hull voxels it crosses up to a margin before that depth.
+skin:     the squared distance from each voxel to the nearest voxel off the hull, up to a reach
+          (three separable passes of a lower envelope over 2 reach + 1 voxels): what tells the
+          free space in the hull's skin from the deeper one.
 """
 
 import warp as wp
@@ -748,3 +751,45 @@ def march_free_space(
                 j = int(wp.floor(g[1]))
                 k = int(wp.floor(g[2]))
                 wp.atomic_add(free, (i * dims[1] + j) * dims[2] + k, w)
+
+
+# ---------------------------------------------------------------- skin
+
+
+SKIN_FAR = wp.constant(1 << 30)  # no voxel off the hull within the reach
+
+
+@wp.kernel
+def skin_first_pass(i_begin: int, hull: wp.array3d(dtype=wp.uint8), reach: int, out: wp.array3d(dtype=wp.int32)):
+    """Along x: the squared offset to the nearest voxel off the hull within ``reach`` (SKIN_FAR
+    if none; voxels past the grid do not count as off it, as in scipy's distance transform)."""
+    i, j, k = wp.tid()
+    i += i_begin
+    best = SKIN_FAR
+    for d in range(-reach, reach + 1):
+        a = i + d
+        if a >= 0 and a < hull.shape[0]:
+            if hull[a, j, k] == wp.uint8(0):
+                best = wp.min(best, d * d)
+    out[i, j, k] = best
+
+
+@wp.kernel
+def skin_next_pass(i_begin: int, src: wp.array3d(dtype=wp.int32), axis: int, reach: int,
+                   out: wp.array3d(dtype=wp.int32)):
+    """Along ``axis`` (1 or 2): the least of ``src`` plus the squared offset within ``reach``."""
+    i, j, k = wp.tid()
+    i += i_begin
+    best = SKIN_FAR
+    for d in range(-reach, reach + 1):
+        jj = j
+        kk = k
+        if axis == 1:
+            jj = j + d
+        else:
+            kk = k + d
+        if jj >= 0 and jj < src.shape[1] and kk >= 0 and kk < src.shape[2]:
+            v = src[i, jj, kk]
+            if v < SKIN_FAR:
+                best = wp.min(best, v + d * d)
+    out[i, j, k] = best

@@ -85,7 +85,7 @@ def _fuse(views, grid, dev, clock, hull_field, options):
                                    check_cancel=clock.check_cancel)
             if options.free_space_weight > 0:
                 regional = free_space_cost(pm.free, hull_field.occupancy, weight=options.free_space_weight,
-                                           skin_voxels=options.free_space_skin_voxels)
+                                           skin_voxels=options.free_space_skin_voxels, device=dev)
                 regional -= options.balloon * hull_area_per_voxel(hull_field.occupancy) * hull_field.occupancy
         rho, photo_stats = pm.rho, pm.stats
     with clock.stage("constraints"):

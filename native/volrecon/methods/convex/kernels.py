@@ -184,13 +184,33 @@ def list_ray_voxels(dom: wp.array(dtype=wp.int32), ray_of: wp.array(dtype=wp.int
         members[wp.atomic_add(cursor, r, 1)] = dom[t]
 
 
+PROJECT_LANES = 32  # threads per ray on a GPU (one warp)
+
+
 @wp.func
-def ray_total(u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32), first: int, end: int):
-    """The sum of u over a ray's voxels, in fixed point (the same whatever their order)."""
+def members_fixed_sum(u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32), first: int, end: int,
+                      lane: int, lanes: int):
+    """The fixed-point sum of u over every lanes-th voxel of a ray from its lane-th: the same
+    total, to the bit, however the ray is split."""
     total = wp.int64(0)
-    for i in range(first, end):
+    for i in range(first + lane, end, lanes):
         total += to_fixed(u[members[i]])
-    return wp.float32(wp.float64(total) / wp.float64(FIXED_ONE))
+    return total
+
+
+@wp.func
+def ray_increment(total: wp.int64, n: float, q: float, thickness: float):
+    """Dykstra's new increment of a ray of n voxels whose u sums to ``total`` (fixed point),
+    with ``q`` its previous one: the least that lifts the sum without q to ``thickness``."""
+    return wp.max(0.0, (thickness - (wp.float32(wp.float64(total) / wp.float64(FIXED_ONE)) - n * q)) / n)
+
+
+@wp.func
+def add_to_members(u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32), first: int, end: int,
+                   lane: int, lanes: int, d: float):
+    for i in range(first + lane, end, lanes):
+        m = members[i]
+        u[m] = u[m] + d
 
 
 @wp.kernel
@@ -206,20 +226,44 @@ def project_rays(r_begin: int, u: wp.array(dtype=wp.float32), members: wp.array(
     end = ray_start[r + 1]
     if end == first:
         return
-    n = float(end - first)
     q = float(0.0)
     if dykstra != 0:
         q = kept[r]
-    a = wp.max(0.0, (thickness - (ray_total(u, members, first, end) - n * q)) / n)
-    d = a - q
+    a = ray_increment(members_fixed_sum(u, members, first, end, 0, 1), float(end - first), q, thickness)
     if dykstra != 0:
         if a != q:
             changed[0] = 1
         kept[r] = a
-    if d != 0.0:
-        for i in range(first, end):
-            m = members[i]
-            u[m] = u[m] + d
+    if a != q:
+        add_to_members(u, members, first, end, 0, 1, a - q)
+
+
+@wp.kernel
+def project_rays_lanes(r_begin: int, u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32),
+                       ray_start: wp.array(dtype=wp.int32), kept: wp.array(dtype=wp.float32), dykstra: int,
+                       thickness: float, changed: wp.array(dtype=wp.int32)):
+    """:func:`project_rays` on a GPU, launched tiled with a block per ray: its lanes take every
+    block_dim-th voxel, their sums added in a tile (fixed point: the same u to the bit). One
+    thread walking a ray of a few hundred voxels left the card mostly waiting on memory. Not on
+    the CPU: there a tiled kernel's scratch is one arena, which launches on several threads at
+    once overrun."""
+    r, lane = wp.tid()
+    r += r_begin
+    lanes = wp.block_dim()
+    first = ray_start[r]
+    end = ray_start[r + 1]
+    q = float(0.0)
+    if dykstra != 0:
+        q = kept[r]  # read before the sum's barrier: lane 0 writes it after
+    total = wp.tile_extract(wp.tile_sum(wp.tile(members_fixed_sum(u, members, first, end, lane, lanes))), 0)
+    if end > first:
+        a = ray_increment(total, float(end - first), q, thickness)
+        if dykstra != 0 and lane == 0:
+            if a != q:
+                changed[0] = 1
+            kept[r] = a
+        if a != q:
+            add_to_members(u, members, first, end, lane, lanes, a - q)
 
 
 @wp.kernel

@@ -288,6 +288,7 @@ class Projector:
         self.cycles_run = 0  # Dykstra cycles run, over every call
 
     def _views(self, u, dykstra: int, check_cancel) -> None:
+        wp = warp()
         from . import kernels as k
 
         c = self.cons
@@ -295,9 +296,12 @@ class Projector:
             if check_cancel is not None:
                 check_cancel()
             r0, nr = c.view_blocks(v)
-            launch_slabs(k.project_rays, (nr,), c.device,
-                         lambda i0, r0=r0: [r0 + i0, u, c.members, c.ray_start, self.ray_kept, dykstra, self.thickness,
-                                            self.changed], cost_per_item=16)
+            inputs = [u, c.members, c.ray_start, self.ray_kept, dykstra, self.thickness, self.changed]
+            if c.device.is_cuda:
+                wp.launch(k.project_rays_lanes, dim=(nr, k.PROJECT_LANES), device=c.device.name, inputs=[r0] + inputs,
+                          block_dim=k.PROJECT_LANES)
+            else:
+                launch_slabs(k.project_rays, (nr,), c.device, lambda i0, r0=r0: [r0 + i0] + inputs, cost_per_item=16)
 
     def _box(self, u, dykstra: int) -> None:
         from . import kernels as k

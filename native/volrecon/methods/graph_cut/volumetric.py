@@ -45,7 +45,7 @@ def volumetric_cut(rho: np.ndarray, hull_occupancy: np.ndarray, *, options: Grap
         if free is None:
             raise InputError("the free-space term needs the photo stage's free-space grid")
         cost = free_space_cost(free, hull_occ, weight=options.free_space_weight,
-                               skin_voxels=options.free_space_skin_voxels)
+                               skin_voxels=options.free_space_skin_voxels, device=device)
         sink[0] = np.where(hull_occ, cost, sink[0])
         charged = int(np.count_nonzero(cost))
     if options.volumetric_source == "balloon":

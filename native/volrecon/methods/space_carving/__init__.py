@@ -40,7 +40,7 @@ class SpaceCarving(Method):
             with clock.stage("photo"):
                 pm = photo_consistency(ctx.views, grid, hull.occupancy, ctx.device, ctx.near_depth,
                                        check_cancel=clock.check_cancel)
-                seen = seen_through_classes(pm.free, hull.occupancy, options)
+                seen = seen_through_classes(pm.free, hull.occupancy, options, device=ctx.device)
                 report["photo"] = pm.stats
                 del pm
         start_progress = len([s for s in clock.plan if s in clock.seconds]) / max(len(clock.plan), 1)

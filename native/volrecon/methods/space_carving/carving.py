@@ -22,7 +22,7 @@ from ...errors import InputError
 from ...grid import Grid
 from ...mesh import surface_voxels  # noqa: F401 (the sweeps' surface, as the tests read it)
 from ...options import MethodOptions, option
-from ...photo import seen_through_voxels
+from ...photo import deeper_than, seen_through_voxels
 from ...resident import upload_views
 from ...sampling import project_points
 from ...viewset import BACKGROUND, OBJECT, ViewSet
@@ -354,13 +354,13 @@ def beam_views(cam_grid: np.ndarray, lo, hi) -> np.ndarray:
     return out
 
 
-def seen_through_classes(free: np.ndarray, hull_occupancy: np.ndarray, options: CarvingOptions) -> np.ndarray:
+def seen_through_classes(free: np.ndarray, hull_occupancy: np.ndarray, options: CarvingOptions, *,
+                         device: Device | None = None) -> np.ndarray:
     """Per voxel, SEEN_DEEP where ``free_space_views`` views saw through it (photo-consistency's
     free space) deeper than ``free_space_skin_voxels`` inside the hull, SEEN_SKIN where they did
-    in that skin, else SEEN_NONE (uint8)."""
+    in that skin, else SEEN_NONE (uint8). ``device``: where the skin is measured (None: numpy)."""
     seen = seen_through_voxels(free, hull_occupancy, min_views=options.free_space_views, skin_voxels=0.0)
-    deep = seen_through_voxels(free, hull_occupancy, min_views=options.free_space_views,
-                               skin_voxels=options.free_space_skin_voxels)
+    deep = seen & deeper_than(hull_occupancy, options.free_space_skin_voxels, device=device)
     return np.where(deep, SEEN_DEEP, np.where(seen, SEEN_SKIN, SEEN_NONE)).astype(np.uint8)
 
 
