@@ -6,6 +6,7 @@
 #     start torchhull's compile first, in the background, in the call that stages warp part 1)
 #   bash bench/gpu_run.sh photo_search / gcmemory   one call each
 #   bash bench/gpu_run.sh changed   after kernels changed: their tests, the whole runs, torchhull at 256-512
+#   bash bench/gpu_run.sh kernels   GPU time per kernel inside the whole runs and the band hull
 set -uo pipefail
 export PYTHONPATH="native${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 export VOLRECON_KERNEL_CACHE=/tmp/volrecon-kernels VOLRECON_DINO="$PWD/.device/dino"
@@ -63,6 +64,12 @@ elif [ "${1:-bench}" = changed ]; then
   WHOLE_SECONDS=140 WHOLE_SPECS="${WHOLE_SPECS:-space_carving:cup:368:16:640x480 convex:cup:256:36:1024x768}" bash "$0" whole
   PEER_LEVELS="${PEER_LEVELS:-8,9}" PEER_SCENES="${PEER_SCENES:-cup,sphere}" PEER_SECONDS="${PEER_SECONDS:-150}" \
       COMPILE_SECONDS="${COMPILE_SECONDS:-60}" bash "$0" peer
+elif [ "${1:-bench}" = kernels ]; then
+  # GPU time per kernel inside whole runs (what the card does, beside what the host does), and the band hull's.
+  PYTHONPATH=".:$PYTHONPATH" timeout 120 python3 bench/band_kernel_times.py "${BAND_SCENES:-sphere,cup}" "${BAND_SIZES:-256,512}" \
+      2>&1 | quiet | tee "$OUT/band_kernel_times.txt"
+  PYTHONPATH=".:$PYTHONPATH" timeout 300 python3 bench/kernel_times.py ${KERNEL_SPECS:-convex:cup:256:36:1024x768 \
+      space_carving:cup:368:16:640x480} 2>&1 | quiet | tee "$OUT/kernel_times.txt"
 elif [ "${1:-bench}" = gcmemory ]; then
   # The README's memory table's missing row: graph cut at 256^3 and 512^3 (512^3 ran past 120 s before).
   MEMORY_CASE_SECONDS=400 timeout 560 python3 -m bench --method memory --sizes --methods graph_cut --device cuda:0 \
