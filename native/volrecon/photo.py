@@ -88,7 +88,7 @@ class PhotoOptions(MethodOptions):
     # IoU was 0.47 with mu 2 and 0.52 with mu 4 (patches of 2.5 voxels).
     photo_mu: float = option(4.0, low=0.0, low_open=True, help="rho = exp(-photo_mu * votes)")
     ray_stride: int | None = option(None, kind="int", low=1,
-                                    help="pixels between rays (None: about one voxel's footprint)")
+                                    help="pixels between rays (None: the patch's sample step, as the sweep's rays)")
     visibility_slack_voxels: float = option(2.0, low=0.0,
                                             help="how far past a neighbour's first hull segment a point still counts as seen")
     # Votes spread to the voxels within this many voxels (a grey dilation). Off by default: the
@@ -215,16 +215,16 @@ def neighbour_views(views: ViewSet, grid: Grid, *, count: int, min_angle_deg: fl
     return table
 
 
-def ray_strides(views: ViewSet, grid: Grid, near_depth: np.ndarray) -> np.ndarray:
-    """Pixels between rays per view: about one voxel's footprint at the box's nearest point."""
-    return np.maximum(1, np.floor(pixels_per_voxel(views, grid, near_depth))).astype(np.int32)
-
-
 def plan_rays(views: ViewSet, grid: Grid, near_depth: np.ndarray, options: PhotoOptions, *,
               search: str = "rays") -> RayPlan:
     """Every view's rays: for ``search="rays"`` one per stride block; for ``"sweep"`` one per
-    node of the patch's sample lattice (the stride is the patch step), only blocks whose centre
-    pixel lies in the image."""
+    node of the patch's sample lattice, only blocks whose centre pixel lies in the image. Both
+    space their rays a patch step apart (unless ``ray_stride`` is set): a voxel's footprint at
+    the box's nearest point, the spacing the per-ray search had, left voxels further away
+    crossed by no ray of a view. A vote weighs one over the rays crossing a voxel, at least
+    one, so those holes lowered the votes and the free space: on sample:cup (36 views) the
+    per-ray search's free space in the cavity was 0.54 of what rays a pixel apart give, the
+    sweep's 0.94, and convex's IoU at 128^3 0.70 against the sweep's 0.92."""
     from .kernels.photo import MAX_NEIGHBOURS
 
     if float(options.patch_voxels) <= 0:
@@ -242,7 +242,7 @@ def plan_rays(views: ViewSet, grid: Grid, near_depth: np.ndarray, options: Photo
                 raise InputError(f"ray_stride must be at least 1 pixel, got {options.ray_stride}")
             strides = np.full(len(views), int(options.ray_stride), np.int32)
         else:
-            strides = ray_strides(views, grid, near_depth)
+            strides = patch_steps.copy()
         rays_shape = -(-sizes // strides[:, None])
     grey = map_on_cores(lambda pair: blur_to_spacing(pair[0], int(pair[1])), zip(grey, patch_steps))
     counts = rays_shape.prod(axis=1)
