@@ -20,8 +20,10 @@ def _solve(views, resolution, projection, **options):
     solved = hull.visual_hull(views, grid, dev, StageClock(dev))
     occ, near = solved.occupancy, solved.near_depth
     # The solver's tests read the per-ray search's rho on every device: their bounds (the energy's
-    # rises, the twin's gap after 12000 iterations) were measured on it. On the sweep's rho the
-    # iterative projection rose 1.04 % in one iteration and the twin's bounds were 3.5 % apart.
+    # rises, the twin's gap) were measured on it. On the sweep's rho the iterative projection rose
+    # 1.04 % in one iteration and the twin's bounds were 3.5 % apart after 12000 iterations. Since
+    # the per-ray search spaces its rays a patch step apart, as the sweep does, they were 1.7 %
+    # apart after 12000, 0.77 % after 24000.
     rho = photo.photo_consistency(views, grid, occ, dev, near, options=photo.PhotoOptions(search="rays")).rho
     opts = convex.ConvexOptions(projection=projection, **options)
     cons = convex.build_constraints(views, grid, occ, dev, near, options=opts)
@@ -176,8 +178,9 @@ def test_primal_dual_twin_certifies_the_relaxed_minimum(cup_views):
     36 views of 400x300: 10.6 % above it, its threshold's IoU 0.615 against the minimiser's 0.571)."""
     grid, cons, sol = _solve(cup_views, 16, "euclidean")
     rays = convex.reference_rays(cup_views, grid, cons)
-    # 12000: with the two-plane votes' rho the bounds were still 1.3 % apart after 6000.
-    pd = convex.reference_primal_dual(sol.rho, cons.domain, rays, iterations=12000, report_every=4000)
+    # 24000: with rays a patch step apart the bounds were 1.7 % apart after 12000, 0.94 % after
+    # 20000 (with the two-plane votes' rho and rays a voxel's footprint apart, 1.3 % after 6000).
+    pd = convex.reference_primal_dual(sol.rho, cons.domain, rays, iterations=24000, report_every=4000)
     assert pd.lower <= pd.upper
     assert pd.gap < 0.01 * pd.upper, (pd.upper, pd.lower)
     assert pd.trace[-1][2] > pd.trace[0][2]  # the bound rose as the dual converged
