@@ -233,16 +233,14 @@ def plan_rays(views: ViewSet, grid: Grid, near_depth: np.ndarray, options: Photo
     patch_steps = np.maximum(1, np.round(
         options.patch_voxels * pixels_per_voxel(views, grid, near_depth) / (2 * options.patch_radius + 1))).astype(np.int32)
     sizes = np.array(views.image_sizes, np.int64)
+    strides = patch_steps.copy()
     if search == "sweep":
-        strides = patch_steps.copy()
         rays_shape = (sizes - (strides // 2)[:, None] - 1) // strides[:, None] + 1
     else:
         if options.ray_stride is not None:
             if int(options.ray_stride) < 1:
                 raise InputError(f"ray_stride must be at least 1 pixel, got {options.ray_stride}")
             strides = np.full(len(views), int(options.ray_stride), np.int32)
-        else:
-            strides = patch_steps.copy()
         rays_shape = -(-sizes // strides[:, None])
     grey = map_on_cores(lambda pair: blur_to_spacing(pair[0], int(pair[1])), zip(grey, patch_steps))
     counts = rays_shape.prod(axis=1)
