@@ -73,6 +73,20 @@ def test_seen_through_voxels_match_reference(device, small_cup, options):
     assert got.occupancy.sum() < colours_alone.occupancy.sum()  # the classes carved more
 
 
+def test_counts_hold_when_planes_carve_thousands(device, sphere_views):
+    """Every voxel of a 105^3 box seen through (SEEN_DEEP) is carved, a plane of 11025 at a
+    time, with 24 views: enough work that the CPU splits each plane over its cores. The report's
+    counts are every one of them (CPU atomics across threads lose counts, so the host counts the
+    cells there)."""
+    grid = make_grid(sphere_views.box_to_world, 105)
+    start = np.ones(grid.shape, bool)
+    seen = np.full(grid.shape, carving.SEEN_DEEP, np.uint8)
+    opts = carving.CarvingOptions(consistency="std", cover_silhouettes=False)
+    got = carving.carve(sphere_views, grid, start, resolve_device(device), options=opts, seen_through=seen)
+    assert not got.occupancy.any()
+    assert got.report["carved_voxels"] == start.size
+    assert sum(got.report["per_sweep"][0]) == start.size and got.report["converged"]
+
 def test_seen_through_classes():
     hull = np.zeros((12, 12, 12), bool)
     hull[2:10, 2:10, 2:10] = True

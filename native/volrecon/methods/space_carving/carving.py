@@ -237,6 +237,11 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     start_lo, start_hi = _occupied_range(occupancy)
     marking = wp.array(beam_views(sv.cam_grid_host, start_lo, start_hi), dtype=wp.uint8, device=dev)
 
+    # On the CPU the plane's slabs run on several threads, where Warp's atomics lose counts:
+    # there the host counts each plane's cells instead (a view of the same memory, no copy).
+    cells_host = None if device.is_cuda else cells.numpy()
+    host_carved, host_lone = np.zeros(len(SWEEPS), np.int64), np.zeros(len(SWEEPS), np.int64)
+
     def sweep(s: int, axis: int, sign: int, lo, hi) -> None:
         marks.zero_()
         nb = shape[(axis + 1) % 3]
@@ -258,6 +263,9 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
                     t0, plane, cams, occupancy, sv.dv.masks, cells, lone_counter], cost_per_item=len(views))
             launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
                 t0, plane, cams, marking[s], cells, occupancy, marks, counter], cost_per_item=len(views))
+            if cells_host is not None:
+                host_carved[s] += np.count_nonzero(cells_host[:n_cells] == CELL_CARVE)
+                host_lone[s] += np.count_nonzero(cells_host[:n_cells] == CELL_LONE)
 
     # A sweep is hundreds of small launches; on a GPU their Python cost outweighs their work, so
     # each sweep is captured once as a CUDA graph (over the planes the start occupies: carving
@@ -281,6 +289,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
         colour_n.zero_()
         carved.zero_()
         kept_lone.zero_()
+        host_carved[:], host_lone[:] = 0, 0
         if graphs is None:
             lo, hi = _occupied_range(occupancy)
         for s, (axis, sign) in enumerate(SWEEPS):
@@ -292,9 +301,9 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
                 sweep(s, axis, sign, lo, hi)
             else:
                 wp.capture_launch(graphs[s])
-        counts = [int(c) for c in carved.numpy()]
+        counts = [int(c) for c in (carved.numpy() if cells_host is None else host_carved)]
         per_round.append(counts)
-        lone_per_round.append(int(kept_lone.numpy().sum()))
+        lone_per_round.append(int((kept_lone.numpy() if cells_host is None else host_lone).sum()))
         if sum(counts) == 0:
             converged = True
             break
@@ -328,6 +337,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
 
 
 SEEN_NONE, SEEN_SKIN, SEEN_DEEP = 0, 1, 2  # as kernels.carving's
+CELL_CARVE, CELL_LONE = 2, 3  # as kernels.carving's
 
 
 def beam_views(cam_grid: np.ndarray, lo, hi) -> np.ndarray:

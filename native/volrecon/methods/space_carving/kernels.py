@@ -186,8 +186,14 @@ def pixel_left_bare(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype
     ray = cam.rays * wp.vec3(float(px) + 0.5, float(py) + 0.5, 1.0)
     p = wp.transform_point(cams.w2g, cam.centre + ray * depth)
     d = p - cam_grid
-    return not ray_meets_kept_voxel(occupancy, cells, plane, v, p, d) and not ray_meets_kept_voxel(
-        occupancy, cells, plane, v, p, -d)
+    # Warp evaluates both sides of an ``and``, so the second walk is an ``if`` of its own. The
+    # planes the sweep has not reached still hold the start's voxels: the walk towards them
+    # mostly meets one within a step, the other crosses the voxels carved before.
+    if d[plane.axis] * float(plane.sign) < 0.0:
+        d = -d
+    if ray_meets_kept_voxel(occupancy, cells, plane, v, p, d):
+        return False
+    return not ray_meets_kept_voxel(occupancy, cells, plane, v, p, -d)
 
 
 @wp.func
