@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .device import map_on_cores
 from .grid import Grid
 from .viewset import BACKGROUND, OBJECT, ViewSet
 
@@ -177,7 +178,7 @@ def surface_report(views: ViewSet, depths: list[np.ndarray], good_views=None, *,
 
 
 def reprojection_colour_error(views: ViewSet, depths: list[np.ndarray], colour_at, *, step: float = 0.0,
-                              check_cancel=None) -> dict:
+                              check_cancel=None, on_cores: bool = True) -> dict:
     """The coloured result drawn into every view against the photo, inside the masks.
 
     Each object pixel the mesh covers (finite ``depths``) is lifted to its surface point,
@@ -189,20 +190,23 @@ def reprojection_colour_error(views: ViewSet, depths: list[np.ndarray], colour_a
         ``colour_error_mean``: mean absolute difference per channel (sRGB, 0-1) over those
         pixels of all views; ``colour_error_per_view``; ``colour_error_coverage``: the share of
         object pixels the mesh covers (the others have no colour to compare).
+
+    ``on_cores``: the views on a thread per core (``colour_at`` must then be safe to call from
+    several threads at once: numpy, or Warp on the CPU); else one after another.
     """
     if views.images is None:
         return {}
-    errors, total, covered, counted = [], 0.0, 0, 0
-    for v, (mask, depth) in enumerate(zip(views.masks, depths)):
+
+    def one_view(v: int):
+        """(mean error or None, sum of the per-pixel means, pixels covered, object pixels) of view v."""
         if check_cancel is not None:  # a view's lookups take tenths of a second at 368^3
             check_cancel()
+        mask, depth = views.masks[v], depths[v]
         obj = mask == OBJECT
         hit = obj & np.isfinite(depth)
-        counted += int(np.count_nonzero(obj))
-        covered += int(np.count_nonzero(hit))
-        if not hit.any():
-            errors.append(None)
-            continue
+        counted, covered = int(np.count_nonzero(obj)), int(np.count_nonzero(hit))
+        if not covered:
+            return None, 0.0, covered, counted
         y, x = np.nonzero(hit)
         rays_cam = np.stack([x + 0.5, y + 0.5, np.ones(len(x))], axis=1) @ np.linalg.inv(views.K[v]).T
         E = views.world_to_cam[v]
@@ -210,9 +214,17 @@ def reprojection_colour_error(views: ViewSet, depths: list[np.ndarray], colour_a
         dirs = rays_cam / np.linalg.norm(rays_cam, axis=1, keepdims=True)
         world = (points_cam + step * dirs - E[:3, 3]) @ E[:3, :3]
         diff = np.abs(np.asarray(colour_at(world), np.float64) - views.images[v][y, x])
-        errors.append(round(float(diff.mean()), 5))
-        total += float(diff.mean(axis=1).sum())
-    return {"colour_error_mean": total / max(covered, 1), "colour_error_per_view": errors,
+        return round(float(diff.mean()), 5), float(diff.mean(axis=1).sum()), covered, counted
+
+    # The views on every core: their numpy work lets go of the interpreter (1.75 s on one core
+    # of two for 36 views of 1024x768 at 64^3). The sums are taken in view order, as before.
+    per_view = map_on_cores(one_view, range(len(views))) if on_cores else [one_view(v) for v in range(len(views))]
+    total, covered, counted = 0.0, 0, 0
+    for _, view_total, view_covered, view_counted in per_view:
+        total += view_total
+        covered += view_covered
+        counted += view_counted
+    return {"colour_error_mean": total / max(covered, 1), "colour_error_per_view": [e for e, _, _, _ in per_view],
             "colour_error_coverage": covered / max(counted, 1)}
 
 

@@ -87,6 +87,16 @@ def test_counts_hold_when_planes_carve_thousands(device, sphere_views):
     assert got.report["carved_voxels"] == start.size
     assert sum(got.report["per_sweep"][0]) == start.size and got.report["converged"]
 
+def test_chi2_limits_are_the_chi_square_quantiles():
+    from scipy.stats import chi2
+
+    for confidence in (0.5, 0.9, 0.99, 0.999):
+        limits = carving.chi2_limits(120, confidence)
+        k = np.arange(2, 121)
+        np.testing.assert_allclose(limits[2:], chi2.ppf(confidence, 3 * (k - 1)), rtol=1e-6)
+        assert (limits[:2] == 0).all()
+
+
 def test_seen_through_classes():
     hull = np.zeros((12, 12, 12), bool)
     hull[2:10, 2:10, 2:10] = True

@@ -57,7 +57,7 @@ class SpaceCarving(Method):
 
         def measure(vertices, faces, depths):
             return reprojection_colour_error(ctx.views, depths, colour_at, step=0.5 * grid.voxel_size,
-                                             check_cancel=clock.check_cancel)
+                                             check_cancel=clock.check_cancel, on_cores=not ctx.device.is_cuda)
 
         return MethodResult(field=field, occupancy=voxels.occupancy, report=report,
                             voxels=surface, colour_at=colour_at, measure=measure)

@@ -138,12 +138,14 @@ class CarvingOptions(MethodOptions):
 
 
 def chi2_limits(num_views: int, confidence: float) -> np.ndarray:
-    """chi2_limits[K]: the ``confidence`` quantile of chi-square with 3 (K - 1) degrees of freedom."""
-    from scipy.stats import chi2
+    """chi2_limits[K]: the ``confidence`` quantile of chi-square with 3 (K - 1) degrees of freedom,
+    2 P^-1(df / 2, confidence) with P the regularised lower incomplete gamma function (what
+    ``scipy.stats.chi2.ppf`` computes; importing scipy.stats took 0.9 s of a first run)."""
+    from scipy.special import gammaincinv
 
     limits = np.zeros(num_views + 1, np.float32)
     k = np.arange(2, num_views + 1)
-    limits[2:] = chi2.ppf(confidence, 3 * (k - 1))
+    limits[2:] = 2.0 * gammaincinv(1.5 * (k - 1), confidence)
     return limits
 
 
