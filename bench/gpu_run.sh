@@ -57,8 +57,9 @@ elif [ "${1:-bench}" = issue17 ]; then
 elif [ "${1:-bench}" = changed ]; then
   # One call after kernels changed: their tests on CUDA, the whole runs they weigh in, torchhull at
   # 256^3 and 512^3 (its compile started in the call that staged warp part 1).
-  timeout "${TEST_SECONDS:-150}" python3 -m pytest tests/solver/test_photo.py tests/solver/test_launch.py \
-      tests/solver/test_convex_kernels.py tests/solver/test_convex.py tests/solver/test_band.py -q -p no:cacheprovider \
+  timeout "${TEST_SECONDS:-200}" python3 -m pytest tests/solver/test_photo.py tests/solver/test_launch.py \
+      tests/solver/test_convex_kernels.py tests/solver/test_convex.py tests/solver/test_band.py \
+      tests/solver/test_carving.py -q -p no:cacheprovider \
       > "$OUT/tests_gpu.log" 2>&1
   grep -E "FAILED|ERROR|passed|failed" "$OUT/tests_gpu.log" | tail -12
   WHOLE_SECONDS=140 WHOLE_SPECS="${WHOLE_SPECS:-space_carving:cup:368:16:640x480 convex:cup:256:36:1024x768}" bash "$0" whole
