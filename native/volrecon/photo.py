@@ -635,13 +635,14 @@ def seen_through_voxels(free: np.ndarray, hull_occupancy: np.ndarray, *, min_vie
     """Hull voxels that at least ``min_views`` views saw through (:attr:`PhotoMap.free`), none
     within ``skin_voxels`` of the hull's boundary (0: the skin too); ``device`` as in
     :func:`deeper_than`."""
-    hull, free = _free_in_hull(free, hull_occupancy)
+    # Compared only, so in the photo stage's float32: a float64 copy was 0.4 GB at 368^3.
+    hull, free = _free_in_hull(free, hull_occupancy, np.float32)
     return hull & (free >= float(min_views)) & deeper_than(hull, skin_voxels, device=device)
 
 
-def _free_in_hull(free, hull_occupancy):
+def _free_in_hull(free, hull_occupancy, dtype=np.float64):
     hull = np.asarray(hull_occupancy, bool)
-    free = np.asarray(free, np.float64)
+    free = np.asarray(free, dtype)
     if free.shape != hull.shape:
         raise InputError(f"free space has shape {free.shape}, the hull {hull.shape}")
     return hull, free
@@ -661,25 +662,30 @@ def deeper_than(hull: np.ndarray, skin_voxels: float, *, device: Device | None =
         from scipy.ndimage import distance_transform_edt
 
         return distance_transform_edt(hull) > float(skin_voxels)
-    return _skin_squared_distance(hull, int(np.floor(skin_voxels)), device) > float(skin_voxels) ** 2
+    return _deeper_than_on(hull, float(skin_voxels), device)
 
 
-def _skin_squared_distance(hull: np.ndarray, reach: int, device: Device) -> np.ndarray:
-    """Per voxel, the squared distance to the nearest non-hull voxel when that is at most
-    ``reach`` voxels away along each axis (so every one within ``reach`` Euclidean), else
-    larger than 3 reach^2: exact wherever a threshold of at most ``reach`` asks."""
+def _deeper_than_on(hull: np.ndarray, skin_voxels: float, device: Device) -> np.ndarray:
+    """:func:`deeper_than` on ``device``. The squared distance to the nearest non-hull voxel is
+    measured where that voxel is at most ``reach = floor(skin_voxels)`` away along each axis (so
+    every one within ``reach`` Euclidean); past that it reads larger than 3 reach^2: exact for the
+    threshold. Only the answer, a byte a voxel, comes back (not the int32 distances)."""
     wp = warp()
     from .kernels import photo as k
 
     dev = device.name
     shape = hull.shape
+    reach = int(np.floor(skin_voxels))
     hull_d = wp.array(np.ascontiguousarray(hull).view(np.uint8), dtype=wp.uint8, device=dev)
     a = wp.empty(shape, dtype=wp.int32, device=dev)
     b = wp.empty(shape, dtype=wp.int32, device=dev)
     launch_slabs(k.skin_first_pass, shape, device, lambda i0: [i0, hull_d, reach, a], cost_per_item=2 * reach + 1)
     launch_slabs(k.skin_next_pass, shape, device, lambda i0: [i0, a, 1, reach, b], cost_per_item=2 * reach + 1)
     launch_slabs(k.skin_next_pass, shape, device, lambda i0: [i0, b, 2, reach, a], cost_per_item=2 * reach + 1)
-    return a.numpy()
+    # An integer squared distance d exceeds skin^2 exactly when it exceeds floor(skin^2).
+    limit = int(np.floor(skin_voxels * skin_voxels))
+    launch_slabs(k.skin_beyond, shape, device, lambda i0: [i0, a, limit, hull_d])
+    return hull_d.numpy().view(bool)
 
 
 def hull_area_per_voxel(hull_occupancy: np.ndarray) -> float:

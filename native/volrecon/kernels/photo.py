@@ -793,3 +793,13 @@ def skin_next_pass(i_begin: int, src: wp.array3d(dtype=wp.int32), axis: int, rea
             if v < SKIN_FAR:
                 best = wp.min(best, v + d * d)
     out[i, j, k] = best
+
+
+@wp.kernel
+def skin_beyond(i_begin: int, dist2: wp.array3d(dtype=wp.int32), limit: int, out: wp.array3d(dtype=wp.uint8)):
+    """1 where the squared distance exceeds ``limit``, else 0 (``out`` may be the hull's array:
+    a voxel off the hull has distance 0)."""
+    i, j, k = wp.tid()
+    i += i_begin
+    out[i, j, k] = wp.uint8(wp.where(dist2[i, j, k] > limit, 1, 0))
+
