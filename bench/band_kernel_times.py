@@ -1,12 +1,13 @@
 """The band hull on a GPU (issue 17): wall per whole run (median of 20) and GPU time per kernel.
 `python3 bench/band_kernel_times.py sphere,cup 256,512` on the GPU machine."""
-import collections, sys, time
+import sys, time
 import numpy as np
 from volrecon import band
 from volrecon.device import resolve_device, warp
 from volrecon.grid import make_grid
 from volrecon.resident import upload_views
 from volrecon.synthetic import make_scene
+from bench.gpu_timing import by_activity
 from bench.peer_torchhull import cube_of
 
 dev = resolve_device("cuda:0")
@@ -26,11 +27,8 @@ for scene in sys.argv[1].split(","):
         wp.timing_begin(cuda_filter=wp.TIMING_ALL)
         ours()
         res = wp.timing_end()
-        by = collections.defaultdict(lambda: [0, 0.0])
-        for r in res:
-            by[r.name.split("_cuda_kernel")[0][:50]][0] += 1
-            by[r.name.split("_cuda_kernel")[0][:50]][1] += r.elapsed
+        rows = by_activity(res, width=50)
         print(f"{scene} {n}: wall median {np.median(walls) * 1e3:.2f} ms (min {min(walls) * 1e3:.2f}), "
-              f"GPU activity {sum(v[1] for v in by.values()):.2f} ms in {len(res)}")
-        for k, (c, ms) in sorted(by.items(), key=lambda kv: -kv[1][1])[:14]:
+              f"GPU activity {sum(ms for _, _, ms in rows):.2f} ms in {len(res)}")
+        for k, c, ms in rows[:14]:
             print(f"   {ms:7.3f} ms {c:4d}x {k}")

@@ -1,9 +1,10 @@
 """GPU time per kernel and copy inside one whole reconstruct (issue 17): `python3 bench/kernel_times.py
 method:scene:resolution:views:WxH ...` on the GPU machine, after a warm-up at 32^3."""
-import collections, sys, time
+import sys, time
 import volrecon as vr
 from volrecon.device import warp
 from volrecon.synthetic import make_scene
+from bench.gpu_timing import by_activity
 
 wp = warp()
 for spec in sys.argv[1:]:
@@ -17,13 +18,9 @@ for spec in sys.argv[1:]:
     rep = vr.reconstruct(vs, method=method, resolution=int(res), device="cuda:0").report
     wall = time.perf_counter() - t0
     results = wp.timing_end()
-    by = collections.defaultdict(lambda: [0, 0.0])
-    for r in results:
-        key = r.name.split("_cuda_kernel")[0][:60]
-        by[key][0] += 1
-        by[key][1] += r.elapsed
-    gpu = sum(v[1] for v in by.values()) / 1e3
+    rows = by_activity(results)
+    gpu = sum(ms for _, _, ms in rows) / 1e3
     print(f"{spec}: wall {wall:.2f} s, GPU activity {gpu:.2f} s, activities {len(results)}")
     print("  stages", {k: round(v, 3) for k, v in rep["seconds"].items()})
-    for k, (n, ms) in sorted(by.items(), key=lambda kv: -kv[1][1])[:22]:
+    for k, n, ms in rows[:22]:
         print(f"  {ms / 1e3:8.3f} s {n:7d}x  {k}")
