@@ -55,6 +55,41 @@ def _reconstruct(args) -> int:
     return 3 if res.report.get("suspect_views") else 0
 
 
+def _sequence(args) -> int:
+    import volrecon as vr
+    from volrecon.options import options_given
+
+    method = vr.get_method(args.method)
+    given = options_given(args, method.name, method.Options.specs())
+    client = None
+    if args.scheduler:
+        from distributed import Client
+
+        client = Client(args.scheduler)
+
+    def progress(entry):
+        if not args.quiet:
+            detail = entry.get("error") or (f"{entry['seconds']:.2f} s, {entry['faces']} faces" if "seconds" in entry
+                                            else "already written")
+            print(f"  frame {entry['frame']}: {entry['status']} ({detail})", file=sys.stderr, flush=True)
+
+    try:
+        doc = vr.reconstruct_sequence(args.sequence, out=args.out, client=client, workers=args.workers,
+                                      method=method.name, resolution=args.resolution, device=args.device,
+                                      box=args.box, options=given, progress=progress)
+    except KeyboardInterrupt:
+        print("volrecon: stopped; the frames written so far are complete, and a second run goes on from them",
+              file=sys.stderr)
+        return 130
+    finally:
+        if client is not None:
+            client.close()
+    counts = {s: sum(1 for f in doc["frames"] if f["status"] == s) for s in ("done", "skipped", "failed")}
+    print(json.dumps({"engine": doc["engine"], "scheduler": doc["scheduler"], **counts,
+                      "sequence": str(Path(args.out) / "sequence.json")}))
+    return 4 if counts["failed"] else 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="volrecon", description="Volumetric reconstruction from calibrated views")
     sub = p.add_subparsers(dest="command", required=True)
@@ -77,10 +112,24 @@ def main(argv=None) -> int:
     from volrecon.options import add_option_flags
 
     add_option_flags(r, methods())
+    q = sub.add_parser("sequence", help="reconstruct every frame of a sequence on a Dask cluster")
+    q.add_argument("sequence", help="a folder of frames, each a views folder (or frames/<id>/ beside one views.json)")
+    q.add_argument("--out", required=True, help="folder for <frame>.ply, <frame>.json and sequence.json")
+    q.add_argument("--method", default="visual_hull")
+    q.add_argument("--resolution", type=int, default=128)
+    q.add_argument("--device", default="auto")
+    q.add_argument("--box", default="views", choices=["views", "auto", "union"],
+                   help="each frame's own box, an automatic box per frame, or one box around every frame")
+    q.add_argument("--workers", type=int, default=2, help="workers of the local cluster (without --scheduler)")
+    q.add_argument("--scheduler", help="address of a running Dask scheduler (tcp://host:8786) to run the frames on")
+    q.add_argument("--quiet", action="store_true")
+    add_option_flags(q, methods())
     args = p.parse_args(argv)
     from volrecon.errors import EmptyResult, InputError
 
     try:
+        if args.command == "sequence":
+            return _sequence(args)
         return _reconstruct(args)
     except InputError as exc:
         print(f"volrecon: error: {exc}", file=sys.stderr)

@@ -140,6 +140,11 @@ def scene_sdf(kind: int, p: wp.vec3):
 
 
 @wp.func
+def posed_sdf(kind: int, world_to_object: wp.mat44, distance_scale: float, p: wp.vec3):
+    return scene_sdf(kind, wp.transform_point(world_to_object, p)) * distance_scale
+
+
+@wp.func
 def albedo(p: wp.vec3):
     # Smooth, non-repeating colour texture so that patches correlate only at the right depth.
     a = wp.sin(17.0 * p[0] + 3.0 * wp.sin(9.0 * p[2])) * wp.sin(15.0 * p[1] + 2.0 * wp.cos(11.0 * p[0]))
@@ -156,9 +161,15 @@ def raycast_scene(
     cam_center: wp.array(dtype=wp.vec3),
     k_inv: wp.array(dtype=wp.mat33),
     light: wp.vec3,
+    world_to_object: wp.mat44,
+    distance_scale: float,
+    bound: float,
     masks: wp.array3d(dtype=wp.uint8),
     images: wp.array4d(dtype=wp.float32),
 ):
+    """``world_to_object`` moves the shape (an affine pose's inverse); ``distance_scale`` (the
+    pose's least stretch) keeps the object's distance a bound on the world's; every ray starts
+    where it enters the ball of radius ``bound`` about the origin, which holds the posed shape."""
     v, t = wp.tid()
     px = t % width
     py = t / width
@@ -167,7 +178,7 @@ def raycast_scene(
     o = cam_center[v]
     # Start where the ray enters the unit ball that holds every scene.
     b = wp.dot(o, d)
-    c = wp.dot(o, o) - 1.0
+    c = wp.dot(o, o) - bound * bound
     disc = b * b - c
     hit = bool(False)
     pos = o
@@ -176,7 +187,7 @@ def raycast_scene(
         t_end = -b + wp.sqrt(disc)
         for step in range(1000):  # grazing rays over the relief need many short steps
             pos = o + d * tt
-            dist = scene_sdf(kind, pos)
+            dist = posed_sdf(kind, world_to_object, distance_scale, pos)
             if dist < 1.0e-5:
                 hit = True
                 break
@@ -189,12 +200,14 @@ def raycast_scene(
             images[v, py, px, ch] = 0.0
         return
     e = 1.0e-4
+    w2o = world_to_object
+    s = distance_scale
     n = wp.normalize(wp.vec3(
-        scene_sdf(kind, pos + wp.vec3(e, 0.0, 0.0)) - scene_sdf(kind, pos - wp.vec3(e, 0.0, 0.0)),
-        scene_sdf(kind, pos + wp.vec3(0.0, e, 0.0)) - scene_sdf(kind, pos - wp.vec3(0.0, e, 0.0)),
-        scene_sdf(kind, pos + wp.vec3(0.0, 0.0, e)) - scene_sdf(kind, pos - wp.vec3(0.0, 0.0, e))))
+        posed_sdf(kind, w2o, s, pos + wp.vec3(e, 0.0, 0.0)) - posed_sdf(kind, w2o, s, pos - wp.vec3(e, 0.0, 0.0)),
+        posed_sdf(kind, w2o, s, pos + wp.vec3(0.0, e, 0.0)) - posed_sdf(kind, w2o, s, pos - wp.vec3(0.0, e, 0.0)),
+        posed_sdf(kind, w2o, s, pos + wp.vec3(0.0, 0.0, e)) - posed_sdf(kind, w2o, s, pos - wp.vec3(0.0, 0.0, e))))
     shade = 0.35 + 0.65 * wp.max(wp.dot(n, light), 0.0)
-    col = albedo(pos) * shade
+    col = albedo(wp.transform_point(w2o, pos)) * shade  # the texture moves with the shape
     masks[v, py, px] = wp.uint8(255)
     for ch in range(3):
         lin = wp.clamp(col[ch], 0.0, 1.0)
@@ -276,9 +289,16 @@ class AnalyticTruth:
 
     name: str
     _mesh: tuple | None = field(default=None, repr=False)
+    pose: tuple | None = None  # object-to-world, 4x4 as nested tuples (None: identity)
+
+    def _to_object(self, points: np.ndarray) -> np.ndarray:
+        if self.pose is None:
+            return points
+        inverse = np.linalg.inv(np.asarray(self.pose, np.float64))
+        return points @ inverse[:3, :3].T + inverse[:3, 3]
 
     def occupancy(self, grid) -> np.ndarray:
-        return scene_sdf_np(self.name, grid.voxel_centers()) < 0
+        return scene_sdf_np(self.name, self._to_object(grid.voxel_centers())) < 0
 
     def mesh(self, resolution: int = 192) -> tuple[np.ndarray, np.ndarray]:
         """(vertices, faces) of the zero level at a fine sampling, outward-facing."""
@@ -292,7 +312,11 @@ class AnalyticTruth:
             pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
             sdf = scene_sdf_np(self.name, pts).astype(np.float32)
             verts, faces, _, _ = marching_cubes(sdf, level=0.0, spacing=(step, step, step))
-            self._mesh = ((verts + lo).astype(np.float32), faces[:, ::-1].astype(np.int32))
+            verts = verts + lo
+            if self.pose is not None:
+                pose = np.asarray(self.pose, np.float64)
+                verts = verts @ pose[:3, :3].T + pose[:3, 3]
+            self._mesh = (verts.astype(np.float32), faces[:, ::-1].astype(np.int32))
         return self._mesh
 
 
@@ -329,7 +353,7 @@ def camera_ring(num_views: int, *, one_side: bool = False, distance: float = 3.0
 
 
 def make_scene(name: str = "sphere", *, views: int = 36, size: tuple[int, int] = (400, 300),
-               device: str = "auto", focal_scale: float = 1.6) -> ViewSet:
+               device: str = "auto", focal_scale: float = 1.6, pose: np.ndarray | None = None) -> ViewSet:
     """Render an analytic scene into a :class:`ViewSet` with ground truth.
 
     Parameters
@@ -343,12 +367,24 @@ def make_scene(name: str = "sphere", *, views: int = 36, size: tuple[int, int] =
         Where to ray-cast ("auto", "cpu", "cuda:N").
     focal_scale : float
         Focal length in units of the image width.
+    pose : (4, 4) array, optional
+        Object to world: moves, turns and stretches the shape (an affine map that keeps its
+        handedness) in front of the same cameras; the box and the truth move with it.
     """
     if name not in _KIND:
         raise InputError(f"unknown synthetic scene {name!r}; choose one of {', '.join(SCENES)}")
     if views < 1:
         raise InputError(f"a scene needs at least one view, got {views}")
     width, height = int(size[0]), int(size[1])
+    pose_matrix = np.eye(4) if pose is None else np.asarray(pose, np.float64)
+    if pose_matrix.shape != (4, 4) or not np.allclose(pose_matrix[3], (0, 0, 0, 1)) \
+            or np.linalg.det(pose_matrix[:3, :3]) <= 0:
+        raise InputError("pose must be a 4x4 affine object-to-world matrix with a positive determinant")
+    stretch = np.linalg.svd(pose_matrix[:3, :3], compute_uv=False)
+    lo, hi = (np.asarray(b, np.float64) for b in _BOXES[name])
+    corners = np.array([[(lo, hi)[c >> a & 1][a] for a in range(3)] for c in range(8)])
+    corners = corners @ pose_matrix[:3, :3].T + pose_matrix[:3, 3]
+    bound = max(1.0, float(np.linalg.norm(corners, axis=1).max()) + 0.05)
     dev = resolve_device(device)
     centres = camera_ring(views, one_side=name.startswith("relief"))
     E = np.stack([look_at(c) for c in centres])
@@ -364,8 +400,11 @@ def make_scene(name: str = "sphere", *, views: int = 36, size: tuple[int, int] =
                       wp.array(E[:, :3, :3].astype(np.float32), dtype=wp.mat33, device=dev.name),
                       wp.array(centres.astype(np.float32), dtype=wp.vec3, device=dev.name),
                       wp.array(np.linalg.inv(Ks).astype(np.float32), dtype=wp.mat33, device=dev.name),
-                      wp.vec3(*light.tolist()), masks, images])
+                      wp.vec3(*light.tolist()), wp.mat44(*np.linalg.inv(pose_matrix).astype(np.float32).ravel()),
+                      float(stretch.min()), bound, masks, images])
     m = masks.numpy()
     im = images.numpy()
-    return ViewSet(K=Ks, world_to_cam=E, masks=list(m), images=list(im), bbox=_BOXES[name],
-                   names=[f"{name}_{i:03d}" for i in range(views)], ground_truth=AnalyticTruth(name))
+    box = _BOXES[name] if pose is None else (tuple(corners.min(axis=0)), tuple(corners.max(axis=0)))
+    truth = AnalyticTruth(name, pose=None if pose is None else tuple(map(tuple, pose_matrix.tolist())))
+    return ViewSet(K=Ks, world_to_cam=E, masks=list(m), images=list(im), bbox=box,
+                   names=[f"{name}_{i:03d}" for i in range(views)], ground_truth=truth)

@@ -36,20 +36,26 @@ def save_views(views: ViewSet, directory) -> Path:
     return d
 
 
-def load_views_folder(d: Path) -> ViewSet:
-    """A folder :func:`save_views` wrote (or one written by hand to the same layout)."""
+def load_views_folder(d: Path, *, model: Path | None = None) -> ViewSet:
+    """A folder :func:`save_views` wrote (or one written by hand to the same layout). ``model``:
+    a views.json elsewhere that names the cameras and files, the files read from ``d`` (a
+    sequence's frame: one camera model, a folder of photos and masks per frame)."""
+    d = Path(d)
+    model = d / "views.json" if model is None else Path(model)
     try:
-        doc = json.loads((d / "views.json").read_text())
+        doc = json.loads(model.read_text())
     except json.JSONDecodeError as exc:
-        raise InputError(f"{d / 'views.json'} is not valid JSON: {exc}") from exc
+        raise InputError(f"{model} is not valid JSON: {exc}") from exc
+    except OSError as exc:
+        raise InputError(f"cannot read {model}: {exc}") from exc
     entries = doc.get("views")
     if not entries:
-        raise InputError(f"{d / 'views.json'} lists no views")
+        raise InputError(f"{model} lists no views")
     K, E, masks, images, names = [], [], [], [], []
     for i, e in enumerate(entries):
         for key in ("K", "world_to_cam", "mask"):
             if key not in e:
-                raise InputError(f"{d / 'views.json'}: view {i} has no {key!r}")
+                raise InputError(f"{model}: view {i} has no {key!r}")
         K.append(e["K"])
         E.append(e["world_to_cam"])
         names.append(e.get("name", f"view{i}"))
