@@ -161,7 +161,10 @@ def reconstruct_sequence(path, *, out, client=None, workers: int = 2, method: st
     out_dir.mkdir(parents=True, exist_ok=True)
     own_client = client is None
     if own_client:
-        from distributed import Client, LocalCluster
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError as exc:  # the wheel's optional extra
+            raise InputError("a sequence runs on Dask: pip install 'volrecon[sequence]' (dask and distributed)") from exc
 
         if int(workers) < 1:
             raise InputError(f"workers must be at least 1, got {workers}")
