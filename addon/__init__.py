@@ -2,7 +2,7 @@
 
 import bpy
 
-from . import operators, panels, preferences, properties, render_cache
+from . import operators, panels, preferences, properties, render_cache, sequence
 
 CLASSES = preferences.CLASSES + operators.CLASSES + panels.CLASSES
 _cli_handle = None
@@ -26,6 +26,7 @@ def register():
 
     properties.register()
     render_cache.watch()
+    sequence.watch()
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     prefs = preferences.preferences()
@@ -50,4 +51,5 @@ def unregister():
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)
     render_cache.unwatch()
+    sequence.unwatch()
     properties.unregister()

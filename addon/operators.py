@@ -187,6 +187,33 @@ class VOLRECON_OT_preview_mask(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class VOLRECON_OT_import_sequence(bpy.types.Operator):
+    """Import the meshes `volrecon sequence` wrote (a folder with sequence.json) as one object that
+    plays them, a frame each, from the scene's start frame"""
+
+    bl_idname = "volrecon.import_sequence"
+    bl_label = "Import Sequence"
+    bl_options = {"REGISTER", "UNDO"}
+
+    directory: bpy.props.StringProperty(subtype="DIR_PATH")
+
+    def execute(self, context):
+        from . import sequence
+
+        try:
+            obj = sequence.import_sequence(context.scene, Path(bpy.path.abspath(self.directory)))
+        except vr.InputError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        frames = len(json.loads(obj[sequence.SEQUENCE_KEY])["meshes"])
+        self.report({"INFO"}, f"{obj.name}: {frames} frames from frame {context.scene.frame_start}")
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+
 def report_of(obj) -> dict | None:
     raw = obj.get(scene_io.REPORT_KEY) if obj is not None else None
     return json.loads(raw) if raw else None
@@ -194,4 +221,4 @@ def report_of(obj) -> dict | None:
 
 CLASSES = [VOLRECON_OT_reconstruct, VOLRECON_OT_import_cameras, VOLRECON_OT_import_colmap,
            VOLRECON_OT_import_middlebury, VOLRECON_OT_auto_box,
-           VOLRECON_OT_preview_mask]
+           VOLRECON_OT_preview_mask, VOLRECON_OT_import_sequence]

@@ -49,6 +49,7 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
             layout.operator("volrecon.preview_mask", icon="MOD_MASK")
         layout.operator("volrecon.reconstruct", icon="MESH_ICOSPHERE")
         layout.operator("volrecon.import_cameras", icon="OUTLINER_OB_CAMERA")
+        layout.operator("volrecon.import_sequence", icon="RENDER_ANIMATION")
         report = report_of(s.result)
         if report:
             box = layout.box()

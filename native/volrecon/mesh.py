@@ -241,8 +241,9 @@ _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short":
               "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
 
 
-def read_ply(path) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices and triangles of a PLY file (ASCII or binary; polygons are fanned into triangles)."""
+def read_ply(path, *, colors: bool = False):
+    """Vertices and triangles of a PLY file (ASCII or binary; polygons are fanned into triangles).
+    With ``colors``, also the vertices' red, green and blue as floats in [0, 1] (None without them)."""
     with open(path, "rb") as f:
         if f.readline().strip() != b"ply":
             raise InputError(f"{path} is not a PLY file")
@@ -263,7 +264,9 @@ def read_ply(path) -> tuple[np.ndarray, np.ndarray]:
             elif parts[0] == "end_header":
                 break
         body = f.read()
-    verts = faces = None
+    verts = faces = rgb = None
+    vertex_props = next((props for name, _, props in elements if name == "vertex"), [])
+    rgb_scale = 255.0 if any(p[-1] == "red" and p[0] in ("uchar", "uint8") for p in vertex_props) else 1.0
     if fmt == "ascii":
         tokens = body.split()
         pos = 0
@@ -281,6 +284,8 @@ def read_ply(path) -> tuple[np.ndarray, np.ndarray]:
             if name == "vertex":
                 names = [p[-1] for p in props]
                 verts = np.array([[r[names.index(a)] for a in "xyz"] for r in rows], np.float32)
+                if all(c in names for c in ("red", "green", "blue")):
+                    rgb = np.array([[r[names.index(c)] for c in ("red", "green", "blue")] for r in rows], np.float32)
             elif name == "face":
                 faces = _fan([np.array(r[0], np.int64) for r in rows])
     else:
@@ -293,7 +298,19 @@ def read_ply(path) -> tuple[np.ndarray, np.ndarray]:
                 pos += dt.itemsize * count
                 if name == "vertex":
                     verts = np.stack([rec[a] for a in "xyz"], axis=1).astype(np.float32)
+                    if all(c in rec.dtype.names for c in ("red", "green", "blue")):
+                        rgb = np.stack([rec[c] for c in ("red", "green", "blue")], axis=1).astype(np.float32)
                 continue
+            if name == "face" and len(props) == 1 and props[0][0] == "list":
+                # Triangles only (what write_ply writes): one record each, read at once.
+                ct, it = endian + _PLY_TYPES[props[0][1]], endian + _PLY_TYPES[props[0][2]]
+                tri = np.dtype([("n", ct), ("i", it, (3,))])
+                if len(body) - pos >= tri.itemsize * count:
+                    rec = np.frombuffer(body, dtype=tri, count=count, offset=pos)
+                    if np.all(rec["n"] == 3):
+                        faces = rec["i"].astype(np.int32)
+                        pos += tri.itemsize * count
+                        continue
             polys = []
             for _ in range(count):
                 for p in props:
@@ -307,7 +324,9 @@ def read_ply(path) -> tuple[np.ndarray, np.ndarray]:
                 faces = _fan(polys)
     if verts is None or faces is None:
         raise InputError(f"{path}: PLY needs vertex and face elements")
-    return verts, faces
+    if not colors:
+        return verts, faces
+    return verts, faces, None if rgb is None else rgb / np.float32(rgb_scale)
 
 
 def _fan(polys) -> np.ndarray:
