@@ -33,6 +33,43 @@ def _wait_for_frames(out: Path, count: int, proc: subprocess.Popen, timeout: flo
         time.sleep(0.05)
 
 
+def _on_dask_cli(sequence: Path, out: Path, args) -> dict:
+    from distributed import Client
+
+    scheduler_file = out.parent / "scheduler.json"
+    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--scheduler-file",
+                               str(scheduler_file), "--host", "127.0.0.1", "--port", "0", "--dashboard-address", ":0"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        while not (scheduler_file.exists() and scheduler_file.stat().st_size):
+            time.sleep(0.1)
+        address = json.loads(scheduler_file.read_text())["address"]
+        procs += [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+                                    "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                  for _ in range(2)]
+        with Client(address) as client:
+            client.wait_for_workers(2, timeout=120)
+        subprocess.run([sys.executable, "-m", "volrecon", "sequence", str(sequence), "--out", str(out), "--scheduler",
+                        address, "--resolution", str(args.resolution), "--device", args.device, "--quiet"], check=True)
+        return _meshes(out)
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=30)
+
+
+def _frame_by_frame(sequence: Path, out: Path, args) -> dict:
+    import volrecon as vr
+    from volrecon import mesh
+
+    out.mkdir(parents=True, exist_ok=True)
+    for frame in vr.sequence_frames(sequence):
+        res = vr.reconstruct(frame.views(), resolution=args.resolution, device=args.device)
+        mesh.write_ply(out / f"{frame.id}.ply", res.vertices, res.faces, res.colors)
+    return _meshes(out)
+
+
 def main() -> int:
     import psutil
     import volrecon as vr
@@ -98,6 +135,10 @@ def main() -> int:
                             "complete": all(frame_complete(out, f"{i:04d}") for i in range(args.frames)),
                             "leftover_parts": len(list(out.glob("*.part"))),
                             "meshes_same": _meshes(out) == meshes[2]}
+    # The same sequence on `dask scheduler` and two `dask worker` processes started by hand, and
+    # frame by frame with reconstruct() in this process: the same bytes.
+    record["dask_cli"] = _on_dask_cli(sequence, work / "dask_cli", args) == meshes[2]
+    record["frame_by_frame_same"] = _frame_by_frame(sequence, work / "direct", args) == meshes[2]
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(record, indent=1))
     print(json.dumps({k: v for k, v in record.items() if k != "runs"}, indent=1))

@@ -197,3 +197,31 @@ def test_the_command_line_runs_on_a_scheduler_and_workers_started_by_dask(sample
             p.terminate()
         for p in procs:
             p.wait(timeout=30)
+
+
+def test_ctrl_c_stops_the_run_and_leaves_only_complete_frames(sample, tmp_path):
+    import os
+    import signal
+
+    folder, _ = sample
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "volrecon", "sequence", str(folder), "--out", str(out),
+                             "--workers", "1", "--resolution", "96", "--device", HOST],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+    try:
+        end = time.time() + 240
+        while not list(out.glob("*.json")) and proc.poll() is None and time.time() < end:
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stderr.read()[-2000:]
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    assert "a second run goes on from them" in err
+    reports = [p for p in out.glob("*.json") if p.name != "sequence.json"]
+    assert reports and all(frame_complete(out, p.stem) for p in reports)
+    doc = vr.reconstruct_sequence(folder, out=out, workers=1, resolution=96, device=HOST)
+    assert {f["status"] for f in doc["frames"]} <= {"done", "skipped"}
+    assert sum(f["status"] == "skipped" for f in doc["frames"]) >= len(reports)
