@@ -7,6 +7,7 @@
 #   bash bench/gpu_run.sh photo_search / gcmemory   one call each
 #   bash bench/gpu_run.sh changed   after kernels changed: their tests, the whole runs, torchhull at 256-512
 #   bash bench/gpu_run.sh kernels   GPU time per kernel inside the whole runs and the band hull
+#   bash bench/gpu_run.sh sequence  issue 18's frames per second on one GPU worker (.device/dask carried)
 set -uo pipefail
 export PYTHONPATH="native${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 export VOLRECON_KERNEL_CACHE=/tmp/volrecon-kernels VOLRECON_DINO="$PWD/.device/dino"
@@ -71,6 +72,12 @@ elif [ "${1:-bench}" = kernels ]; then
       2>&1 | quiet | tee "$OUT/band_kernel_times.txt"
   PYTHONPATH=".:$PYTHONPATH" timeout 300 python3 bench/kernel_times.py ${KERNEL_SPECS:-convex:cup:256:36:1024x768 \
       space_carving:cup:368:16:640x480} 2>&1 | quiet | tee "$OUT/kernel_times.txt"
+elif [ "${1:-bench}" = sequence ]; then
+  # Issue 18: frames per second of the hull at 256^3, 16 views, one GPU worker. Dask travels as wheels
+  # (bench/stage_dask_device.sh fills .device/dask; carry it with the call that stages warp part 1).
+  python3 -c "import glob, os, zipfile; os.makedirs('/tmp/dask-site', exist_ok=True); [zipfile.ZipFile(w).extractall('/tmp/dask-site') for w in glob.glob('.device/dask/*.whl')]"
+  PYTHONPATH="/tmp/dask-site:.:$PYTHONPATH" timeout "${SEQUENCE_SECONDS:-400}" python3 bench/sequence_gpu.py \
+      "$OUT/sequence_gpu.json" 2>&1 | quiet | grep -v "distributed\." | tail -20
 elif [ "${1:-bench}" = gcmemory ]; then
   # The README's memory table's missing row: graph cut at 256^3 and 512^3 (512^3 ran past 120 s before).
   MEMORY_CASE_SECONDS=400 timeout 560 python3 -m bench --method memory --sizes --methods graph_cut --device cuda:0 \
