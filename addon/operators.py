@@ -9,7 +9,7 @@ import bpy
 
 import volrecon as vr
 
-from . import scene_io
+from . import scene_io, sequence
 from .job import CANCELLED, FINISHED, SolveJob
 
 
@@ -198,8 +198,6 @@ class VOLRECON_OT_import_sequence(bpy.types.Operator):
     directory: bpy.props.StringProperty(subtype="DIR_PATH")
 
     def execute(self, context):
-        from . import sequence
-
         try:
             obj = sequence.import_sequence(context.scene, Path(bpy.path.abspath(self.directory)))
         except vr.InputError as exc:
@@ -214,6 +212,100 @@ class VOLRECON_OT_import_sequence(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
 
+class VOLRECON_OT_reconstruct_sequence(bpy.types.Operator):
+    """Reconstruct every frame of the Folder's sequence (subfolders of views, or frames/ beside one
+    views.json) on a local Dask cluster, then import the frames as one object that plays them"""
+
+    bl_idname = "volrecon.reconstruct_sequence"
+    bl_label = "Reconstruct Sequence"
+    bl_options = {"REGISTER", "UNDO"}
+
+    _timer = None
+    _thread = None
+
+    def _start(self, context, progress=None, cancel=None):
+        s = context.scene.volrecon
+        return sequence.run_sequence(context.scene, scene_io.Options.from_settings(s), folder=s.folder,
+                                     out=s.sequence_out, workers=s.sequence_workers, progress=progress, cancel=cancel)
+
+    def execute(self, context):
+        try:
+            obj, doc = self._start(context)
+        except vr.InputError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, _sequence_summary(obj, doc))
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        import threading
+
+        s = context.scene.volrecon
+        options = scene_io.Options.from_settings(s)
+        self._state = {"ended": 0, "total": None, "doc": None, "error": None}
+        self._cancel = threading.Event()
+        folder, out, workers = s.folder, bpy.path.abspath(s.sequence_out), s.sequence_workers
+
+        def run():  # no bpy here: the frames run on the cluster, the import waits for the main thread
+            try:
+                self._state["doc"] = vr.reconstruct_sequence(
+                    bpy.path.abspath(folder), out=out, workers=workers, method=options.method,
+                    resolution=options.resolution, device=options.device, options=dict(options.method_options),
+                    progress=lambda entry: self._state.update(ended=self._state["ended"] + 1),
+                    cancel=self._cancel.is_set)
+            except BaseException as exc:
+                self._state["error"] = exc
+
+        try:
+            self._state["total"] = len(vr.sequence_frames(bpy.path.abspath(folder)))
+        except vr.InputError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self._thread = threading.Thread(target=run, daemon=True, name="volrecon-sequence")
+        self._thread.start()
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.2, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._cancel.set()
+        elif event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        if self._thread.is_alive():
+            context.workspace.status_text_set(
+                f"volrecon: sequence, {self._state['ended']} of {self._state['total']} frames  (Esc to cancel)")
+            return {"RUNNING_MODAL"}
+        context.window_manager.event_timer_remove(self._timer)
+        context.workspace.status_text_set(None)
+        error = self._state["error"]
+        if isinstance(error, vr.Cancelled):
+            self.report({"WARNING"}, f"{error}; run again to go on from them")
+            return {"CANCELLED"}
+        if isinstance(error, vr.InputError):
+            self.report({"ERROR"}, str(error))
+            return {"CANCELLED"}
+        if error is not None:
+            raise error
+        try:
+            obj = sequence.import_sequence(context.scene, Path(bpy.path.abspath(context.scene.volrecon.sequence_out)))
+        except vr.InputError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, _sequence_summary(obj, self._state["doc"]))
+        return {"FINISHED"}
+
+
+def _sequence_summary(obj, doc: dict) -> str:
+    counts = {s: sum(1 for f in doc["frames"] if f["status"] == s) for s in ("done", "skipped", "failed")}
+    failed = [f"{f['frame']}: {f['error']}" for f in doc["frames"] if f["status"] == "failed"]
+    return (f"{obj.name}: {counts['done']} frames done, {counts['skipped']} already there, {counts['failed']} failed"
+            + (f" ({'; '.join(failed[:3])})" if failed else ""))
+
+
 def report_of(obj) -> dict | None:
     raw = obj.get(scene_io.REPORT_KEY) if obj is not None else None
     return json.loads(raw) if raw else None
@@ -221,4 +313,4 @@ def report_of(obj) -> dict | None:
 
 CLASSES = [VOLRECON_OT_reconstruct, VOLRECON_OT_import_cameras, VOLRECON_OT_import_colmap,
            VOLRECON_OT_import_middlebury, VOLRECON_OT_auto_box,
-           VOLRECON_OT_preview_mask, VOLRECON_OT_import_sequence]
+           VOLRECON_OT_preview_mask, VOLRECON_OT_import_sequence, VOLRECON_OT_reconstruct_sequence]

@@ -3,6 +3,7 @@
 import bpy
 
 from .operators import report_of
+from .sequence import is_sequence
 from .properties import METHODS, property_name, shown_options
 
 
@@ -35,6 +36,12 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
         if s.source in ("FOLDER", "BACKGROUND", "FOOTAGE"):
             if s.source == "FOLDER":
                 layout.prop(s, "folder")
+                if is_sequence(s.folder):
+                    box = layout.box()
+                    box.label(text="The folder holds a sequence of frames", icon="RENDER_ANIMATION")
+                    box.prop(s, "sequence_out")
+                    box.prop(s, "sequence_workers")
+                    box.operator("volrecon.reconstruct_sequence", icon="RENDER_ANIMATION")
             elif s.source == "FOOTAGE":
                 layout.prop(s, "frame_step")
             layout.prop(s, "mask_mode")

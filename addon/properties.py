@@ -95,6 +95,12 @@ class VOLRECON_PG_settings(bpy.types.PropertyGroup):
     selected_only: bpy.props.BoolProperty(name="Selected Cameras Only", default=False,
                                           description="Use only the selected cameras (all cameras otherwise)")
     folder: bpy.props.StringProperty(name="Folder", subtype="DIR_PATH")
+    sequence_out: bpy.props.StringProperty(name="Sequence Output", subtype="DIR_PATH", default="//sequence",
+                                           description="A sequence folder's run: where each frame's mesh and report "
+                                                       "go (a second run skips the frames already there)")
+    sequence_workers: bpy.props.IntProperty(name="Workers", default=2, min=1, soft_max=16,
+                                            description="A sequence folder's run: frames at once, each on a worker "
+                                                        "process of a local Dask cluster")
     mask_mode: bpy.props.EnumProperty(name="Masks", items=MASK_ITEMS, default="ALPHA")
     threshold: bpy.props.FloatProperty(name="Threshold", default=0.19, min=0.0, max=1.0)
     dilate: bpy.props.IntProperty(name="Dilate", default=10, min=0, soft_max=50)

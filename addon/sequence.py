@@ -56,6 +56,41 @@ def import_sequence(scene, folder, *, name: str | None = None, start_frame: int 
     return obj
 
 
+_LOOKED: dict = {}  # (folder, its mtime) -> whether it holds a sequence: the panel asks every redraw
+
+
+def is_sequence(folder: str) -> bool:
+    """Whether ``folder`` holds a sequence's frames (listed once per change of the folder)."""
+    from volrecon.sequence import sequence_frames
+
+    path = Path(bpy.path.abspath(folder)) if folder else None
+    try:
+        key = (str(path), path.stat().st_mtime_ns) if path is not None else None
+    except OSError:
+        return False
+    if key is None:
+        return False
+    if key not in _LOOKED:
+        try:
+            _LOOKED[key] = len(sequence_frames(path)) > 0
+        except (InputError, OSError):
+            _LOOKED[key] = False
+    return _LOOKED[key]
+
+
+def run_sequence(scene, options, *, folder: str, out: str, workers: int, progress=None, cancel=None):
+    """Reconstruct every frame of the sequence ``folder`` with the panel's settings (``options``,
+    a scene_io.Options) on a local Dask cluster, then import the frames as one playing object.
+    Returns (object, the sequence's listing)."""
+    import volrecon as vr
+
+    out_dir = Path(bpy.path.abspath(out))
+    doc = vr.reconstruct_sequence(Path(bpy.path.abspath(folder)), out=out_dir, workers=workers,
+                                  method=options.method, resolution=options.resolution, device=options.device,
+                                  options=dict(options.method_options), progress=progress, cancel=cancel)
+    return import_sequence(scene, out_dir), doc
+
+
 def mesh_for_frame(obj, frame: int) -> str:
     """The name of the mesh ``obj`` shows at ``frame``: the first before the start, the last after."""
     info = json.loads(obj[SEQUENCE_KEY])

@@ -123,7 +123,7 @@ def union_box(frames: list[Frame], device: str):
 
 def reconstruct_sequence(path, *, out, client=None, workers: int = 2, method: str = "visual_hull",
                          resolution: int = 128, device: str = "auto", box: str = "views",
-                         options: dict | None = None, retries: int = 1, progress=None) -> dict:
+                         options: dict | None = None, retries: int = 1, progress=None, cancel=None) -> dict:
     """Reconstruct every frame of a sequence on a Dask cluster.
 
     Parameters
@@ -144,6 +144,10 @@ def reconstruct_sequence(path, *, out, client=None, workers: int = 2, method: st
         Times a failing frame is tried again before it is recorded as failed.
     progress : callable, optional
         ``progress(entry)`` for each frame as it ends (done, skipped or failed).
+    cancel : callable, optional
+        Asked a few times a second while frames run; when it returns True the frames not yet
+        finished are cancelled and :class:`volrecon.Cancelled` is raised (the frames written so
+        far stay, complete, for a later run to skip).
 
     Returns
     -------
@@ -173,15 +177,18 @@ def reconstruct_sequence(path, *, out, client=None, workers: int = 2, method: st
         client = Client(cluster)
     try:
         return _run(client, frames, out_dir, method=method, resolution=int(resolution), device=device, box=box,
-                    options=dict(options or {}), retries=int(retries), progress=progress)
+                    options=dict(options or {}), retries=int(retries), progress=progress, cancel=cancel)
     finally:
         if own_client:
             client.close()
             cluster.close()
 
 
-def _run(client, frames, out_dir: Path, *, method, resolution, device, box, options, retries, progress) -> dict:
-    from distributed import as_completed
+def _run(client, frames, out_dir: Path, *, method, resolution, device, box, options, retries, progress,
+         cancel) -> dict:
+    from distributed import wait
+
+    from .errors import Cancelled
 
     entries = {}
     todo = []
@@ -199,16 +206,24 @@ def _run(client, frames, out_dir: Path, *, method, resolution, device, box, opti
     futures = {client.submit(run_frame, frame, str(out_dir), method, resolution, device, options, frame_box,
                              key=f"volrecon-frame-{frame.id}-{time.time_ns()}", retries=retries, pure=False): frame
                for frame in todo}
+    pending = set(futures)
     try:
-        for future in as_completed(futures):
-            frame = futures[future]
+        while pending:
+            if cancel is not None and cancel():
+                raise Cancelled("sequence cancelled; the frames written so far are complete")
             try:
-                entry = future.result()
-            except Exception as exc:  # recorded, the other frames go on
-                entry = {"frame": frame.id, "status": "failed", "error": f"{type(exc).__name__}: {exc}"}
-            entries[frame.id] = entry
-            if progress is not None:
-                progress(entry)
+                finished, pending = wait(pending, timeout=0.2, return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                continue
+            for future in sorted(finished, key=lambda f: futures[f].id):
+                frame = futures[future]
+                try:
+                    entry = future.result()
+                except Exception as exc:  # recorded, the other frames go on
+                    entry = {"frame": frame.id, "status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+                entries[frame.id] = entry
+                if progress is not None:
+                    progress(entry)
     except BaseException:
         client.cancel(list(futures))  # Ctrl-C: what is written stays, complete or not there at all
         raise

@@ -74,3 +74,64 @@ def test_a_broken_mesh_adds_nothing(written, tmp_path, empty_scene):
     with pytest.raises(RuntimeError, match="0001.ply is not a PLY file"):
         bpy.ops.volrecon.import_sequence(directory=str(broken))
     assert snapshot(empty_scene) == before
+
+
+def test_reconstruct_sequence_runs_the_folder_s_frames_and_plays_them(tmp_path, empty_scene):
+    from addon.sequence import is_sequence
+
+    write_sample_sequence(tmp_path / "in", frames=3, views=8, size=(80, 60), device="cpu")
+    s = empty_scene.volrecon
+    s.source, s.folder = "FOLDER", str(tmp_path / "in")
+    s.sequence_out, s.sequence_workers, s.resolution, s.device = str(tmp_path / "out"), 2, 24, "cpu"
+    assert is_sequence(s.folder) and not is_sequence(str(tmp_path / "in" / "0000"))
+    assert bpy.ops.volrecon.reconstruct_sequence() == {"FINISHED"}
+    doc = json.loads((tmp_path / "out" / "sequence.json").read_text())
+    assert doc["engine"] == "dask" and [f["status"] for f in doc["frames"]] == ["done"] * 3
+    [obj] = [o for o in bpy.data.objects if "volrecon_sequence" in o]
+    empty_scene.frame_set(empty_scene.frame_start + 2)
+    assert len(obj.data.polygons) == _faces(tmp_path / "out" / "0002.ply")
+    # Run again: every frame is already there, and a second object plays them.
+    assert bpy.ops.volrecon.reconstruct_sequence() == {"FINISHED"}
+    doc = json.loads((tmp_path / "out" / "sequence.json").read_text())
+    assert [f["status"] for f in doc["frames"]] == ["skipped"] * 3
+
+
+class _Layout:
+    """Records what a panel draws; every property it shows must exist."""
+
+    use_property_split = False
+
+    def __init__(self, drawn):
+        self.drawn = drawn
+
+    def prop(self, data, name, **_):
+        assert hasattr(data, name), name
+        self.drawn.append(name)
+
+    def operator(self, idname, **_):
+        self.drawn.append(idname)
+
+    def label(self, **_):
+        pass
+
+    def row(self, **_):
+        return self
+
+    def box(self):
+        return self
+
+
+def test_the_panel_offers_the_sequence_run_for_a_sequence_folder(tmp_path, empty_scene):
+    from types import SimpleNamespace
+
+    from addon.panels import VOLRECON_PT_reconstruct
+
+    write_sample_sequence(tmp_path / "in", frames=2, views=4, size=(32, 24), device="cpu")
+    s = empty_scene.volrecon
+    s.source = "FOLDER"
+    for folder, offered in ((tmp_path / "in", True), (tmp_path / "in" / "0000", False)):
+        s.folder = str(folder)
+        drawn = []
+        VOLRECON_PT_reconstruct.draw(SimpleNamespace(layout=_Layout(drawn)), SimpleNamespace(scene=empty_scene))
+        assert ("volrecon.reconstruct_sequence" in drawn) == offered
+        assert ("sequence_out" in drawn) == offered and "volrecon.import_sequence" in drawn

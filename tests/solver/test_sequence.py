@@ -225,3 +225,17 @@ def test_ctrl_c_stops_the_run_and_leaves_only_complete_frames(sample, tmp_path):
     doc = vr.reconstruct_sequence(folder, out=out, workers=1, resolution=96, device=HOST)
     assert {f["status"] for f in doc["frames"]} <= {"done", "skipped"}
     assert sum(f["status"] == "skipped" for f in doc["frames"]) >= len(reports)
+
+
+def test_a_cancel_ends_the_run_and_keeps_the_finished_frames(sample, cluster, tmp_path):
+    folder, _ = sample
+    out = tmp_path / "out"
+    ended = []
+    with pytest.raises(vr.Cancelled, match="frames written so far are complete"):
+        vr.reconstruct_sequence(folder, out=out, client=cluster, resolution=RESOLUTION, device=HOST,
+                                progress=ended.append, cancel=lambda: len(ended) >= 1)
+    assert ended and all(frame_complete(out, e["frame"]) for e in ended)
+    assert not (out / "sequence.json").exists()
+    doc = vr.reconstruct_sequence(folder, out=out, client=cluster, resolution=RESOLUTION, device=HOST)
+    assert sum(f["status"] == "skipped" for f in doc["frames"]) >= len(ended)
+    assert all(frame_complete(out, f"{i:04d}") for i in range(4))
