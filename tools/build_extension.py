@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Build the installable extension zip: manifest, the add-on, the volrecon wheel and the wheels
-it needs (warp-lang, scikit-image and its dependencies; not numpy, which Blender ships).
+it needs (warp-lang, scikit-image, PyMaxflow, dask and their dependencies; not numpy, which Blender ships).
 
     python tools/build_extension.py --out dist [--platforms linux-x64,windows-x64,macos-arm64]
 
@@ -18,8 +18,10 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# What the solver imports at run time; numpy stays Blender's own.
-RUNTIME = ["warp-lang==1.19.0", "scikit-image==0.26.0", "PyMaxflow==1.3.2"]
+# What the solver imports at run time; numpy stays Blender's own. Dask runs the panel's
+# Reconstruct Sequence (a sequence's frames on a local cluster).
+RUNTIME = ["warp-lang==1.19.0", "scikit-image==0.26.0", "PyMaxflow==1.3.2", "dask==2026.11.0",
+           "distributed==2026.11.0"]
 SKIP = {"numpy"}
 PIP_PLATFORMS = {
     "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_24_x86_64",
