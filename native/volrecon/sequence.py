@@ -173,7 +173,7 @@ def reconstruct_sequence(path, *, out, client=None, workers: int = 2, method: st
         if int(workers) < 1:
             raise InputError(f"workers must be at least 1, got {workers}")
         cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                               dashboard_address=None)
+                               dashboard_address=":0")  # any free port: two runs at once do not clash
         client = Client(cluster)
     try:
         return _run(client, frames, out_dir, method=method, resolution=int(resolution), device=device, box=box,

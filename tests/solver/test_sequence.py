@@ -199,14 +199,16 @@ def test_the_command_line_runs_on_a_scheduler_and_workers_started_by_dask(sample
             p.wait(timeout=30)
 
 
-def test_ctrl_c_stops_the_run_and_leaves_only_complete_frames(sample, tmp_path):
+def test_ctrl_c_stops_the_run_and_leaves_only_complete_frames(tmp_path):
     import os
     import signal
 
-    folder, _ = sample
+    # Sixteen frames on one worker: seconds of work left when the first one is written.
+    folder = tmp_path / "in"
+    write_sample_sequence(folder, frames=16, views=8, size=(80, 60), device=HOST)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "volrecon", "sequence", str(folder), "--out", str(out),
-                             "--workers", "1", "--resolution", "96", "--device", HOST],
+                             "--workers", "1", "--resolution", "160", "--device", HOST],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
     try:
         end = time.time() + 240
@@ -222,7 +224,8 @@ def test_ctrl_c_stops_the_run_and_leaves_only_complete_frames(sample, tmp_path):
     assert "a second run goes on from them" in err
     reports = [p for p in out.glob("*.json") if p.name != "sequence.json"]
     assert reports and all(frame_complete(out, p.stem) for p in reports)
-    doc = vr.reconstruct_sequence(folder, out=out, workers=1, resolution=96, device=HOST)
+    assert len(reports) < 16  # stopped before the end
+    doc = vr.reconstruct_sequence(folder, out=out, workers=1, resolution=160, device=HOST)
     assert {f["status"] for f in doc["frames"]} <= {"done", "skipped"}
     assert sum(f["status"] == "skipped" for f in doc["frames"]) >= len(reports)
 
