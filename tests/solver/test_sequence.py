@@ -209,7 +209,10 @@ def test_ctrl_c_stops_the_run_and_leaves_only_complete_frames(tmp_path):
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "volrecon", "sequence", str(folder), "--out", str(out),
                              "--workers", "1", "--resolution", "160", "--device", HOST],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
+                            # A job started in the background (as CI may be) ignores SIGINT, and so
+                            # would the child: give it a terminal's default, where Ctrl-C interrupts.
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         end = time.time() + 240
         while not list(out.glob("*.json")) and proc.poll() is None and time.time() < end:
