@@ -223,14 +223,11 @@ class VOLRECON_OT_reconstruct_sequence(bpy.types.Operator):
     _timer = None
     _thread = None
 
-    def _start(self, context, progress=None, cancel=None):
-        s = context.scene.volrecon
-        return sequence.run_sequence(context.scene, scene_io.Options.from_settings(s), folder=s.folder,
-                                     out=s.sequence_out, workers=s.sequence_workers, progress=progress, cancel=cancel)
-
     def execute(self, context):
+        s = context.scene.volrecon
         try:
-            obj, doc = self._start(context)
+            obj, doc = sequence.run_sequence(context.scene, scene_io.Options.from_settings(s), folder=s.folder,
+                                             out=s.sequence_out, workers=s.sequence_workers)
         except vr.InputError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -246,20 +243,20 @@ class VOLRECON_OT_reconstruct_sequence(bpy.types.Operator):
         options = scene_io.Options.from_settings(s)
         self._state = {"ended": 0, "total": None, "doc": None, "error": None}
         self._cancel = threading.Event()
-        folder, out, workers = s.folder, bpy.path.abspath(s.sequence_out), s.sequence_workers
+        folder, out = Path(bpy.path.abspath(s.folder)), Path(bpy.path.abspath(s.sequence_out))
+        workers = s.sequence_workers
 
         def run():  # no bpy here: the frames run on the cluster, the import waits for the main thread
             try:
-                self._state["doc"] = vr.reconstruct_sequence(
-                    bpy.path.abspath(folder), out=out, workers=workers, method=options.method,
-                    resolution=options.resolution, device=options.device, options=dict(options.method_options),
+                self._state["doc"] = sequence.reconstruct_frames(
+                    options, folder=folder, out=out, workers=workers,
                     progress=lambda entry: self._state.update(ended=self._state["ended"] + 1),
                     cancel=self._cancel.is_set)
             except BaseException as exc:
                 self._state["error"] = exc
 
         try:
-            self._state["total"] = len(vr.sequence_frames(bpy.path.abspath(folder)))
+            self._state["total"] = len(vr.sequence_frames(folder))
         except vr.InputError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

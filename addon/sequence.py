@@ -78,16 +78,22 @@ def is_sequence(folder: str) -> bool:
     return _LOOKED[key]
 
 
-def run_sequence(scene, options, *, folder: str, out: str, workers: int, progress=None, cancel=None):
-    """Reconstruct every frame of the sequence ``folder`` with the panel's settings (``options``,
-    a scene_io.Options) on a local Dask cluster, then import the frames as one playing object.
-    Returns (object, the sequence's listing)."""
+def reconstruct_frames(options, *, folder: Path, out: Path, workers: int, progress=None, cancel=None) -> dict:
+    """Every frame of the sequence ``folder`` with the panel's settings (``options``, a
+    scene_io.Options) on a local Dask cluster; absolute paths, no bpy (a worker thread may call
+    it). Returns the sequence's listing."""
     import volrecon as vr
 
+    return vr.reconstruct_sequence(folder, out=out, workers=workers, method=options.method,
+                                   resolution=options.resolution, device=options.device,
+                                   options=dict(options.method_options), progress=progress, cancel=cancel)
+
+
+def run_sequence(scene, options, *, folder: str, out: str, workers: int):
+    """:func:`reconstruct_frames`, then the frames imported as one playing object. Returns
+    (object, the sequence's listing)."""
     out_dir = Path(bpy.path.abspath(out))
-    doc = vr.reconstruct_sequence(Path(bpy.path.abspath(folder)), out=out_dir, workers=workers,
-                                  method=options.method, resolution=options.resolution, device=options.device,
-                                  options=dict(options.method_options), progress=progress, cancel=cancel)
+    doc = reconstruct_frames(options, folder=Path(bpy.path.abspath(folder)), out=out_dir, workers=workers)
     return import_sequence(scene, out_dir), doc
 
 

@@ -194,13 +194,14 @@ def _run(client, frames, out_dir: Path, *, method, resolution, device, box, opti
     todo = []
     for frame in frames:
         if frame_complete(out_dir, frame.id):
-            entries[frame.id] = {"frame": frame.id, "status": "skipped", "mesh": frame_outputs(out_dir, frame.id)[0].name,
-                                 "report": frame_outputs(out_dir, frame.id)[1].name}
+            mesh_path, report_path = frame_outputs(out_dir, frame.id)
+            entries[frame.id] = {"frame": frame.id, "status": "skipped", "mesh": mesh_path.name,
+                                 "report": report_path.name}
             if progress is not None:
                 progress(entries[frame.id])
         else:
             todo.append(frame)
-    frame_box = None if box == "views" else "auto" if box == "auto" else None
+    frame_box = "auto" if box == "auto" else None
     if box == "union":
         frame_box = client.submit(union_box, frames, device, pure=False).result()
     futures = {client.submit(run_frame, frame, str(out_dir), method, resolution, device, options, frame_box,
