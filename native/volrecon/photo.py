@@ -294,14 +294,62 @@ def _device_rays(plan: RayPlan, device: Device):
     return wp.array(rays, dtype=RayView, device=device.name)
 
 
+# The hull's normal at a ray's entry: the gradient of its occupancy smoothed by this Gaussian.
+SLANT_SIGMA_VOXELS = 1.5
+
+
 def patch_slants(plan: RayPlan, grid: Grid, hull_occupancy: np.ndarray, segment_in: np.ndarray | None,
-                 options: PhotoOptions) -> np.ndarray:
+                 options: PhotoOptions, *, views: ViewSet, device: Device) -> np.ndarray:
     """(R, 2) per voting ray, the patch plane's depth slope per pixel of offset: the plane with
     the hull's normal where the ray enters it (``patch_plane="hull"``), or zeros (fronto-parallel).
 
     A plane through depth z along the ray r0 with normal n holds the ray of offset (dx, dy),
     r0 + dx rx + dy ry, at depth z / (1 + dx gx + dy gy) with g = (n rx, n ry) / (n r0). The tilt
-    is capped at ``max_tilt_deg``: near the silhouette the hull's normal is nearly across the ray."""
+    is capped at ``max_tilt_deg``: near the silhouette the hull's normal is nearly across the ray.
+    ``segment_in``: each block's hull entry depth (the segments' first column); the kernels run
+    on ``device`` (:func:`reference_patch_slants` is their numpy twin)."""
+    num = len(plan.vote_view)
+    if options.patch_plane == "fronto" or num == 0 or segment_in is None:
+        return np.zeros((num, 2))
+    wp = warp()
+    from .kernels import photo as k
+
+    dev = device.name
+    occ = np.ascontiguousarray(hull_occupancy, dtype=np.uint8)
+    weights = wp.array(_gaussian_weights(SLANT_SIGMA_VOXELS), dtype=wp.float32, device=dev)
+    a = wp.empty(occ.shape, dtype=wp.float32, device=dev)
+    b = wp.empty(occ.shape, dtype=wp.float32, device=dev)
+    cost = len(weights)
+    occ_d = wp.array(occ, dtype=wp.uint8, device=dev)
+    launch_slabs(k.smooth_along, occ.shape, device, lambda i0: [i0, occ_d, 0, weights, a], cost_per_item=cost)
+    launch_slabs(k.smooth_along, occ.shape, device, lambda i0: [i0, a, 1, weights, b], cost_per_item=cost)
+    launch_slabs(k.smooth_along, occ.shape, device, lambda i0: [i0, b, 2, weights, a], cost_per_item=cost)
+    del b, occ_d
+    rv, ri = plan.vote_view.astype(np.int64), plan.vote_index.astype(np.int64)
+    z_in = wp.array(np.asarray(segment_in)[plan.segment_offset[rv] + ri].astype(np.float32), dtype=wp.float32,
+                    device=dev)
+    # World normal of a grid-space gradient: the inverse transpose of grid-to-world's linear part.
+    normal_of_gradient = wp.mat33(*np.linalg.inv(grid.grid_to_world[:3, :3]).T.ravel().tolist())
+    out = wp.empty(num, dtype=wp.vec2, device=dev)
+    args = [upload_views(views, device).cameras, _device_rays(plan, device),
+            wp.array(plan.vote_view, dtype=wp.int32, device=dev), wp.array(plan.vote_index, dtype=wp.int32, device=dev)]
+    tail = [z_in, a, warp_mat44(np.linalg.inv(grid.grid_to_world)), normal_of_gradient,
+            float(np.tan(np.radians(options.max_tilt_deg))), out]
+    launch_slabs(k.hull_slants, (num,), device, lambda r0: args + [r0] + tail, cost_per_item=64)
+    return out.numpy().astype(np.float64)
+
+
+def _gaussian_weights(sigma: float) -> np.ndarray:
+    """scipy.ndimage.gaussian_filter's taps (truncated at 4 sigma)."""
+    radius = int(4.0 * float(sigma) + 0.5)
+    x = np.arange(-radius, radius + 1, dtype=np.float64)
+    taps = np.exp(-0.5 * x * x / (float(sigma) ** 2))
+    return taps / taps.sum()
+
+
+def reference_patch_slants(plan: RayPlan, grid: Grid, hull_occupancy: np.ndarray, segment_in: np.ndarray | None,
+                           options: PhotoOptions) -> np.ndarray:
+    """Numpy twin of :func:`patch_slants` (scipy's Gaussian, gradient and trilinear reads)."""
     num = len(plan.vote_view)
     if options.patch_plane == "fronto" or num == 0 or segment_in is None:
         return np.zeros((num, 2))
@@ -311,7 +359,7 @@ def patch_slants(plan: RayPlan, grid: Grid, hull_occupancy: np.ndarray, segment_
     rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
     _, _, r0, og, dg, _ = _ray_geometry(plan, grid)(rv, ri)
     entry = og + dg * segment_in[plan.segment_offset[rv] + ri][:, None]
-    smooth = gaussian_filter(np.asarray(hull_occupancy, np.float32), sigma=1.5, mode="constant")
+    smooth = gaussian_filter(np.asarray(hull_occupancy, np.float32), sigma=SLANT_SIGMA_VOXELS, mode="constant")
     grad_g = np.stack([map_coordinates(np.gradient(smooth, axis=a), (entry - 0.5).T, order=1, mode="nearest")
                        for a in range(3)], axis=1)
     # World normal of a grid-space gradient: the inverse transpose of grid-to-world's linear part.
@@ -581,11 +629,11 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                          check_cancel=check_cancel, batch_rows=VOTE_BATCH_GPU if device.is_cuda else VOTE_BATCH_CPU)
 
         planes = {"fronto": (None,), "hull": (entry,), "best": (None, entry)}[options.patch_plane]
-        vote(patch_slants(plan, grid, occ, planes[0], options), outs, planes[0] is not None)
+        vote(patch_slants(plan, grid, occ, planes[0], options, views=views, device=device), outs, planes[0] is not None)
         if len(planes) > 1:
             # A second plane per ray: the ray keeps whichever found the higher NCC score.
             other = [wp.zeros_like(a) for a in outs]
-            slants = patch_slants(plan, grid, occ, planes[1], options)
+            slants = patch_slants(plan, grid, occ, planes[1], options, views=views, device=device)
             check()
             vote(slants, other, True, prior=outs[0])
             wp.launch(k.keep_better_vote, dim=num_rays, device=dev, inputs=other + outs)
@@ -818,11 +866,11 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
 
     first_tilted = options.patch_plane == "hull"
     best, best_s, best_at, z0, dz = best_of(
-        patch_slants(plan, grid, occ, seg_in if first_tilted else None, options), first_tilted)
+        reference_patch_slants(plan, grid, occ, seg_in if first_tilted else None, options), first_tilted)
     if options.patch_plane == "best":
         # As the kernels: the second plane's sample replaces the first's where its score is higher.
         fronto_depth = np.where(best_s >= 0, z0 + best_at * dz, 0.0)
-        other, other_s, other_at, z0_o, dz_o = best_of(patch_slants(plan, grid, occ, seg_in, options), True,
+        other, other_s, other_at, z0_o, dz_o = best_of(reference_patch_slants(plan, grid, occ, seg_in, options), True,
                                                        tilted_depth_end(plan, grid, fronto_depth, options))
         better = other > best
         best, best_s = np.where(better, other, best), np.where(better, other_s, best_s)

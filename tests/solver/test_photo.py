@@ -113,7 +113,7 @@ def test_sweep_rays_sit_on_the_patch_lattice_and_its_planes_step_a_voxel_at_most
     segments = np.stack([seg_in, seg_out], axis=1)
     rv, ri = plan.vote_view, plan.vote_index
     _, _, d, _, _, _ = photo._ray_geometry(plan, grid)(rv.astype(int), ri.astype(int))
-    slants = photo.patch_slants(plan, grid, occupancy, seg_in, options)
+    slants = photo.reference_patch_slants(plan, grid, occupancy, seg_in, options)
     for tilted in (False, True):
         planes = photo.sweep_planes(plan, grid, views, segments, slants, options, tilted=tilted)
         z0, dz, steps, slant = planes.depths()
@@ -146,19 +146,28 @@ def test_sweep_is_the_cpu_default_and_needs_no_ray_stride():
         photo.PhotoOptions(search="sweep", ray_stride=3)
 
 
-def test_hull_tilted_patches_follow_the_hull(cup_small):
+@pytest.mark.parametrize("max_tilt_deg", [60.0, 20.0])
+def test_hull_tilted_patches_follow_the_hull(device, cup_small, max_tilt_deg):
     """The tilt is the hull's: zero for fronto-parallel patches, and for the hull's plane a depth
-    slope whose tangent stays within max_tilt_deg."""
+    slope whose tangent stays within max_tilt_deg; the kernels as their numpy twin (scipy's
+    Gaussian, gradient and trilinear reads)."""
     views, grid, occupancy, near = cup_small
+    dev = resolve_device(device)
     plan = photo.plan_rays(views, grid, near, photo.PhotoOptions())
     z_in, _ = photo.reference_segments(plan, grid, occupancy)
-    flat = photo.patch_slants(plan, grid, occupancy, z_in, photo.PhotoOptions(patch_plane="fronto"))
+    flat = photo.patch_slants(plan, grid, occupancy, z_in, photo.PhotoOptions(patch_plane="fronto"), views=views,
+                              device=dev)
     assert flat.shape == (len(plan.vote_view), 2) and not flat.any()
-    options = photo.PhotoOptions(patch_plane="hull", max_tilt_deg=60.0)
-    tilted = photo.patch_slants(plan, grid, occupancy, z_in, options)
+    options = photo.PhotoOptions(patch_plane="hull", max_tilt_deg=max_tilt_deg)
+    tilted = photo.patch_slants(plan, grid, occupancy, z_in, options, views=views, device=dev)
+    want = photo.reference_patch_slants(plan, grid, occupancy, z_in, options)
     tangent = np.linalg.norm(tilted, axis=1) * plan.cams["focal"][plan.vote_view]
     assert np.count_nonzero(tangent > 0.1) > 0.5 * len(tangent)
-    assert tangent.max() <= np.tan(np.radians(60.0)) + 1e-6
+    assert tangent.max() <= np.tan(np.radians(max_tilt_deg)) * (1 + 1e-5)
+    assert np.count_nonzero((tangent > 0.99 * np.tan(np.radians(max_tilt_deg)))) > 100  # the cap binds on some
+    # float32 against float64: a slope per pixel, so a thousandth of the largest.
+    np.testing.assert_allclose(tilted, want, rtol=0, atol=1e-3 * np.abs(want).max())
+    assert np.mean(np.all(np.abs(tilted - want) <= 1e-4 * np.abs(want).max(), axis=1)) > 0.999
 
 
 def test_best_plane_keeps_the_higher_score_per_ray(device, cup_small):

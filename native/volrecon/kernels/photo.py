@@ -19,10 +19,15 @@ sweep:    the same votes on the CPU with the patch samples shared: rays sit on t
 scatter:  votes land in the voxel at the winning depth.
 free:     each voting ray saw through the voxels in front of its depth: it adds its weight
           (a view's worth) to the hull voxels it crosses up to a margin before that depth.
+slants:   the hull's normal where each voting ray enters it, as the patch plane's depth slope:
+          the occupancy smoothed by a Gaussian (three separable passes), its central-difference
+          gradient read trilinearly at the entry point.
 skin:     the squared distance from each voxel to the nearest voxel off the hull, up to a reach
           (three separable passes of a lower envelope over 2 reach + 1 voxels): what tells the
           free space in the hull's skin from the deeper one.
 """
+
+from typing import Any
 
 import warp as wp
 from .common import Camera, sample_bilinear, to_fixed
@@ -751,6 +756,113 @@ def march_free_space(
                 j = int(wp.floor(g[1]))
                 k = int(wp.floor(g[2]))
                 wp.atomic_add(free, (i * dims[1] + j) * dims[2] + k, w)
+
+
+# ---------------------------------------------------------------- slants
+
+
+@wp.kernel
+def smooth_along(i_begin: int, src: wp.array3d(dtype=Any), axis: int, weights: wp.array(dtype=wp.float32),
+                 out: wp.array3d(dtype=wp.float32)):
+    """One pass of a separable filter along ``axis``: 0 past the grid (scipy's mode "constant")."""
+    i, j, k = wp.tid()
+    i += i_begin
+    radius = (weights.shape[0] - 1) / 2
+    n = src.shape[axis]
+    at = wp.vec3i(i, j, k)
+    total = float(0.0)
+    for d in range(-radius, radius + 1):
+        a = at[axis] + d
+        if a >= 0 and a < n:
+            p = wp.vec3i(i, j, k)
+            p[axis] = a
+            total += weights[d + radius] * float(src[p[0], p[1], p[2]])
+    out[i, j, k] = total
+
+
+# Declared here, not made at the first launch: CPU slab threads making one at once raced in Warp.
+for _src in (wp.uint8, wp.float32):
+    wp.overload(smooth_along, {"src": wp.array3d(dtype=_src)})
+
+
+@wp.func
+def gradient_at(field: wp.array3d(dtype=wp.float32), i: int, j: int, k: int):
+    """numpy.gradient of ``field`` at a voxel: central differences, one-sided at the faces."""
+    g = wp.vec3()
+    at = wp.vec3i(i, j, k)
+    for a in range(3):
+        n = field.shape[a]
+        lo = wp.max(at[a] - 1, 0)
+        hi = wp.min(at[a] + 1, n - 1)
+        p = wp.vec3i(i, j, k)
+        q = wp.vec3i(i, j, k)
+        p[a] = hi
+        q[a] = lo
+        g[a] = (field[p[0], p[1], p[2]] - field[q[0], q[1], q[2]]) / float(wp.max(hi - lo, 1))
+    return g
+
+
+@wp.func
+def gradient_trilinear(field: wp.array3d(dtype=wp.float32), c: wp.vec3):
+    """The voxels' gradients read trilinearly at voxel coordinate ``c`` (the edge voxels'
+    beyond the grid: scipy's map_coordinates, order 1, mode "nearest")."""
+    base = wp.vec3i()
+    frac = wp.vec3()
+    for a in range(3):
+        n = field.shape[a]
+        x = wp.clamp(c[a], 0.0, float(n - 1))
+        b = wp.max(wp.min(int(wp.floor(x)), n - 2), 0)
+        base[a] = b
+        frac[a] = x - float(b)
+    g = wp.vec3()
+    for corner in range(8):
+        w = float(1.0)
+        p = wp.vec3i(base[0], base[1], base[2])
+        for a in range(3):
+            up = (corner >> a) & 1
+            if up == 1:
+                w *= frac[a]
+                p[a] = wp.min(p[a] + 1, field.shape[a] - 1)
+            else:
+                w *= 1.0 - frac[a]
+        if w > 0.0:
+            g += w * gradient_at(field, p[0], p[1], p[2])
+    return g
+
+
+@wp.kernel
+def hull_slants(
+    cams: wp.array(dtype=Camera),
+    ray_views: wp.array(dtype=RayView),
+    ray_view: wp.array(dtype=wp.int32),
+    ray_index: wp.array(dtype=wp.int32),
+    r_begin: int,
+    z_in: wp.array(dtype=wp.float32),
+    smooth: wp.array3d(dtype=wp.float32),
+    w2g: wp.mat44,
+    normal_of_gradient: wp.mat33,
+    max_tilt_tan: float,
+    slants: wp.array(dtype=wp.vec2),
+):
+    """Per voting ray, the depth slope per pixel of offset of the plane through its hull entry
+    (depth ``z_in``) with the hull's outward normal; 0 where the normal does not face the view;
+    the tilt capped at ``max_tilt_tan``."""
+    t = wp.tid() + r_begin
+    cam = cams[ray_view[t]]
+    pix = ray_pixel(cam, ray_views[ray_view[t]], ray_index[t])
+    r0 = cam.rays * wp.vec3(float(pix[0]) + 0.5, float(pix[1]) + 0.5, 1.0)
+    entry = wp.transform_point(w2g, cam.centre) + wp.transform_vector(w2g, r0) * z_in[t]
+    normal = -(normal_of_gradient * gradient_trilinear(smooth, entry - wp.vec3(0.5, 0.5, 0.5)))
+    n_r0 = wp.dot(normal, r0)
+    g = wp.vec2()
+    if wp.length(normal) > 1.0e-6 and n_r0 < -1.0e-9:
+        rx = wp.vec3(cam.rays[0, 0], cam.rays[1, 0], cam.rays[2, 0])
+        ry = wp.vec3(cam.rays[0, 1], cam.rays[1, 1], cam.rays[2, 1])
+        g = wp.vec2(wp.dot(normal, rx) / n_r0, wp.dot(normal, ry) / n_r0)
+        # |g| f is the tangent of the tilt from fronto-parallel (f in pixels).
+        limit = max_tilt_tan / cam.focal
+        g = g * wp.min(1.0, limit / wp.max(wp.length(g), 1.0e-30))
+    slants[t] = g
 
 
 # ---------------------------------------------------------------- skin
