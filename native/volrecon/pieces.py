@@ -15,8 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .device import Device, warp, warp_mat44
 from .grid import Grid
 from .mesh import surface_voxels
+from .resident import upload_views
 from .sampling import project_points
 from .viewset import ViewSet
 
@@ -30,13 +32,20 @@ class Pieces:
     extent: np.ndarray | None = None  # (count, 3) each piece's bounding box, in voxels
 
 
-def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths: list[np.ndarray], *,
-                tolerance: float) -> Pieces:
+def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths, *, tolerance: float,
+                device: Device | None = None) -> Pieces:
     """The 26-connected pieces of ``occupancy`` and, per piece, the views whose depth buffer
-    (``depths``, of the result's own mesh) shows one of its surface voxels within ``tolerance``."""
+    (``depths``, of the result's own mesh) shows one of its surface voxels within ``tolerance``.
+
+    ``device``: where the kernels label the pieces and ask the views, ``depths`` then being the
+    flat device depth of :func:`volrecon.mesh.depth_buffers`; None: scipy's label and numpy on
+    the host, from the per-view (H, W) buffers (the plain reference, and the CPU's path: 3 s of a
+    Space Carving run's host time at 368^3, where the kernels take milliseconds on a GPU)."""
+    occ = np.asarray(occupancy, bool)
+    if device is not None:
+        return _find_pieces_on(occ, grid, views, depths, float(tolerance), device)
     from scipy.ndimage import find_objects, label
 
-    occ = np.asarray(occupancy, bool)
     labels, count = label(occ, structure=np.ones((3, 3, 3), bool))
     labels = labels.astype(np.int32, copy=False)  # label gives int32 already: no second 4 GB at 1024^3
     voxels = _label_counts(labels, count)
@@ -57,6 +66,41 @@ def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths: list[
         seen[piece[inside][nearest]] = True
         seen_by += seen[1:]
     return Pieces(labels=labels, count=int(count), seen_by=seen_by, voxels=voxels, extent=extent)
+
+
+def _find_pieces_on(occ: np.ndarray, grid: Grid, views: ViewSet, depth, tolerance: float, device: Device) -> Pieces:
+    wp = warp()
+    from .kernels import pieces as k
+
+    dev = device.name
+    shape, n = occ.shape, occ.size
+    occ_d = wp.array(np.ascontiguousarray(occ).view(np.uint8), dtype=wp.uint8, device=dev)
+    parent = wp.empty(n, dtype=wp.int32, device=dev)
+    # One launch each, on one thread on the CPU: the joins' compare-and-swap must hold across threads.
+    wp.launch(k.pieces_start, dim=shape, inputs=[occ_d, parent], device=dev)
+    wp.launch(k.pieces_join, dim=shape, inputs=[occ_d, parent], device=dev)
+    labels = wp.empty(n, dtype=wp.int32, device=dev)
+    wp.launch(k.pieces_roots, dim=n, inputs=[parent, labels], device=dev)
+    rank = wp.empty(n, dtype=wp.int32, device=dev)
+    wp.utils.array_scan(labels, rank, inclusive=True)
+    count = int(rank[n - 1:n].numpy()[0]) if n else 0
+    wp.launch(k.pieces_number, dim=n, inputs=[parent, rank, labels], device=dev)
+    del parent, rank
+    labels = labels.reshape(shape)
+    voxels = wp.zeros(max(count, 1), dtype=wp.int64, device=dev)
+    lo = wp.full((max(count, 1), 3), np.iinfo(np.int32).max, dtype=wp.int32, device=dev)
+    hi = wp.full((max(count, 1), 3), -1, dtype=wp.int32, device=dev)
+    wp.launch(k.pieces_tally, dim=shape, inputs=[labels, voxels, lo, hi], device=dev)
+    extent = (hi.numpy() - lo.numpy() + 1).astype(np.int64)[:count]
+    voxels_h = voxels.numpy()[:count]
+    if count <= 1:
+        return Pieces(labels=labels.numpy(), count=count, seen_by=None, voxels=voxels_h, extent=extent)
+    seen = wp.zeros((count, len(views)), dtype=wp.int32, device=dev)
+    wp.launch(k.pieces_seen, dim=shape, device=dev,
+              inputs=[labels, upload_views(views, device).cameras, len(views), warp_mat44(grid.grid_to_world), depth,
+                      tolerance, seen])
+    return Pieces(labels=labels.numpy(), count=count, seen_by=seen.numpy().sum(axis=1).astype(np.int64),
+                  voxels=voxels_h, extent=extent)
 
 
 # Voxels counted per slab of labels: bincount casts its input to int64, a second copy of the

@@ -321,7 +321,9 @@ def _drop_stray_pieces(views, grid, dev, occupancy, field, vertices, faces, *, k
     clock.check_cancel()
     depths = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True, closed=True)
     clock.check_cancel()
-    found = pieces.find_pieces(occupancy, grid, views, depths[0], tolerance=1.5 * grid.voxel_size)
+    # The kernels on a GPU; on the CPU scipy's label took half the time of the kernels' one thread.
+    found = pieces.find_pieces(occupancy, grid, views, depths[1] if dev.is_cuda else depths[0],
+                               tolerance=1.5 * grid.voxel_size, device=dev if dev.is_cuda else None)
     clock.check_cancel()
     stray = pieces.pieces_to_drop(found, len(views))
     report = {"count": found.count, "seen_by_fewer_than_half": int(len(pieces.stray_pieces(found, len(views)))),

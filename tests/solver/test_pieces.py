@@ -87,3 +87,46 @@ def test_voxels_per_piece_counted_by_slabs(monkeypatch):
     labels = rng.integers(0, 6, size=(9, 7, 5)).astype(np.int32)
     monkeypatch.setattr(pieces, "COUNT_SLAB_VOXELS", 17)
     assert np.array_equal(pieces._label_counts(labels, 5), np.bincount(labels.ravel(), minlength=6)[1:])
+
+
+
+def _both_ways(views, grid, occupancy, device):
+    """The pieces of ``occupancy`` by the kernels on ``device`` and by scipy and numpy, both seen
+    through the depth buffers of its own mesh."""
+    vertices, faces = mesh.extract_surface(mesh.surface_field(occupancy, None), grid)
+    maps, depth = mesh.depth_buffers(views, vertices, faces, device, keep_on_device=True)
+    tolerance = 1.5 * grid.voxel_size
+    return (pieces.find_pieces(occupancy, grid, views, depth, tolerance=tolerance, device=device),
+            pieces.find_pieces(occupancy, grid, views, maps, tolerance=tolerance))
+
+
+def test_the_kernels_label_and_ask_the_views_as_scipy_and_numpy_do(device):
+    """The device path against the host's: random blobs (over a hundred pieces, two joined only
+    at a corner, some on the grid's faces) numbered as scipy.ndimage.label numbers them, with
+    the same sizes, boxes and views that see them; the shell with a voxel in its hollow too."""
+    from scipy.ndimage import gaussian_filter
+
+    dev = resolve_device(device)
+    views = make_scene("sphere", views=12, size=(96, 72), device=HOST)
+    grid = make_grid(views.box_to_world, 40)
+    blobs = gaussian_filter(np.random.default_rng(3).random(grid.shape), 1.0) > 0.54
+    blobs[4:8, 4:8, 4:8] = False
+    blobs[5, 5, 5] = blobs[6, 6, 6] = True  # one piece through a corner
+    got, want = _both_ways(views, grid, blobs, dev)
+    assert want.count > 100 and blobs[0].any() and blobs[:, :, -1].any()
+    assert want.labels[5, 5, 5] == want.labels[6, 6, 6] > 0
+    assert got.count == want.count
+    np.testing.assert_array_equal(got.labels, want.labels)
+    np.testing.assert_array_equal(got.voxels, want.voxels)
+    np.testing.assert_array_equal(got.extent, want.extent)
+    assert want.seen_by.min() < 6 < want.seen_by.max()  # pieces hidden behind others from half the views or more
+    np.testing.assert_array_equal(got.seen_by, want.seen_by)
+    _, small_grid, body = _sphere_body()
+    shell = body & ~binary_erosion(body, iterations=4)
+    shell[tuple(np.argwhere(body).mean(axis=0).astype(int))] = True
+    got, want = _both_ways(views, small_grid, shell, dev)
+    assert want.count == 2 and sorted(want.seen_by) == [0, len(views)]
+    np.testing.assert_array_equal(got.labels, want.labels)
+    np.testing.assert_array_equal(got.seen_by, want.seen_by)
+    one, _ = _both_ways(views, small_grid, body, dev)
+    assert one.count == 1 and one.seen_by is None and one.voxels[0] == body.sum()
