@@ -237,6 +237,29 @@ def launch_chunks(kernel, chunks, device: Device, inputs_for, *, check_cancel=No
         future.result()
 
 
+class Replay:
+    """A fixed run of launches (no host reads between them): on a GPU recorded once as a CUDA
+    graph and replayed, since Python's cost of hundreds of small launches outweighs their work;
+    on the CPU called as it is. ``record()`` must launch the same kernels on the same arrays
+    every time (its arguments are the graph's from then on)."""
+
+    def __init__(self, device: Device, record):
+        self.device = device
+        self.record = record
+        self.graph = None
+
+    def __call__(self) -> None:
+        if not self.device.is_cuda:
+            self.record()
+            return
+        wp = warp()
+        if self.graph is None:
+            with wp.ScopedCapture(device=self.device.name, force_module_load=True) as capture:
+                self.record()
+            self.graph = capture.graph
+        wp.capture_launch(self.graph)
+
+
 def _launch_rows(kernel, shape, device: Device, inputs_for, cost_per_item: int) -> None:
     wp = warp()
     nx = shape[0]

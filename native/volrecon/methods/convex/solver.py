@@ -22,7 +22,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ...device import Device, launch_slabs, warp, warp_mat44
+from ...device import Device, Replay, launch_slabs, warp, warp_mat44
 from ...errors import InputError
 from ...grid import Grid
 from ...hull import pixels_per_voxel
@@ -286,6 +286,7 @@ class Projector:
         self.box_kept = wp.zeros(cons.num_domain, dtype=wp.float32, device=dev)
         self.changed = wp.zeros(1, dtype=wp.int32, device=dev)  # set by a Dykstra step that moved anything
         self.cycles_run = 0  # Dykstra cycles run, over every call
+        self._replays = {}  # per (u, Dykstra or not): a pass's launches as one CUDA graph
 
     def _views(self, u, dykstra: int, check_cancel) -> None:
         wp = warp()
@@ -310,19 +311,41 @@ class Projector:
         launch_slabs(k.box_project, (c.num_domain,), c.device,
                      lambda n0: [n0, u, c.dom, self.box_kept, dykstra, self.changed])
 
-    def __call__(self, u, *, check_cancel=None) -> None:
-        """Project ``u`` in place; ``check_cancel`` is called before each view's step (it raises
-        to stop, leaving ``u`` part-way, which a cancelled run throws away)."""
-        if self.projection == "iterative":
+    def _pass(self, u, dykstra: int, check_cancel) -> None:
+        """One projection onto every set: (Dykstra) the box, then each view's rays, noting in
+        ``changed`` whether a kept increment moved; (iterative) the views, then the box."""
+        if dykstra:
+            self.changed.zero_()
+            self._box(u, 1)
+            self._views(u, 1, check_cancel)
+        else:
             self._views(u, 0, check_cancel)
             self._box(u, 0)
+
+    def _run_pass(self, u, dykstra: int, check_cancel) -> None:
+        if not self.cons.device.is_cuda:
+            self._pass(u, dykstra, check_cancel)
+            return
+        # A pass is a launch per view: 32,000 launches in a 256^3 solve, whose Python cost was
+        # 1.9 s of its 3.9 s on the H100 machine; replayed as a graph, cancel is heard per pass.
+        if check_cancel is not None:
+            check_cancel()
+        key = (u.ptr, dykstra)
+        if key not in self._replays:
+            self._replays[key] = Replay(self.cons.device, lambda: self._pass(u, dykstra, None))
+        self._replays[key]()
+
+    def __call__(self, u, *, check_cancel=None) -> None:
+        """Project ``u`` in place; ``check_cancel`` is called before each view's step on the CPU,
+        each pass on a GPU (it raises to stop, leaving ``u`` part-way, which a cancelled run
+        throws away)."""
+        if self.projection == "iterative":
+            self._run_pass(u, 0, check_cancel)
             return
         self.ray_kept.zero_()
         self.box_kept.zero_()
         for _ in range(self.cycles):
-            self.changed.zero_()
-            self._box(u, 1)
-            self._views(u, 1, check_cancel)
+            self._run_pass(u, 1, check_cancel)
             self.cycles_run += 1
             # A cycle is a function of (u, the kept increments): one that moved none of them
             # leaves every later cycle nothing to do, so stopping gives the same u to the bit.
@@ -465,14 +488,22 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
     epsilon_steps = []  # (epsilon, outer iterations done when it settled)
     # On a loaded CPU one outer iteration of a 96^3 grid took 0.4 s: Esc is heard within it too.
     check = clock.check_cancel if clock is not None else None
+    # On a GPU the sweeps between two diffusivity updates replay as one graph.
+    sweeps = Replay(device, lambda: sor_sweeps(u, g, colours, grid, device, omega=options.omega,
+                                               sweeps=int(options.sweeps_per_update), regional=regional_d))
     for it in range(int(options.max_iterations)):
         if clock is not None:
             clock.check_cancel()
             a, b = progress_span
             clock.tell("optimize", a + (b - a) * it / options.max_iterations)
         update_diffusivity(u, rho_d, g, grid, device, epsilon=eps)
-        sor_sweeps(u, g, colours, grid, device, omega=options.omega, sweeps=int(options.sweeps_per_update),
-                   regional=regional_d, check_cancel=check)
+        if device.is_cuda:
+            if check is not None:
+                check()
+            sweeps()
+        else:
+            sor_sweeps(u, g, colours, grid, device, omega=options.omega, sweeps=int(options.sweeps_per_update),
+                       regional=regional_d, check_cancel=check)
         project(u, check_cancel=check)
         trace.append(energy(u, rho_d, grid, device, regional_d) + offset)
         if abs(trace[-2] - trace[-1]) <= options.tolerance * max(abs(trace[-2]), 1e-30):

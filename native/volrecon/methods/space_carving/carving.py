@@ -161,8 +161,11 @@ class CarvedVoxels:
 
     def colours(self) -> np.ndarray:
         """(nx, ny, nz, 3) mean colour of each voxel (the unseen ones grey)."""
-        n = self.colour_n[..., None].astype(np.float32)
-        return np.where(n > 0, self.colour_sum / np.maximum(n, 1), np.float32(UNSEEN_COLOUR)).astype(np.float32)
+        # In place, in float32: the broadcast np.where took 1.4 s at 368^3.
+        means = np.empty(self.colour_sum.shape, np.float32)
+        np.divide(self.colour_sum, np.maximum(self.colour_n, 1).astype(np.float32)[..., None], out=means)
+        means[self.colour_n <= 0] = np.float32(UNSEEN_COLOUR)
+        return means
 
 
 class _SweepViews:
