@@ -196,3 +196,27 @@ def test_primal_dual_twin_certifies_the_relaxed_minimum(cup_views):
     for v in range(rays.shape[0]):
         hit[rays[v, rays[v] >= 0]] = True
     assert sums[hit].min() >= 1.0 - 1e-3
+
+
+@pytest.mark.parametrize("block", [1, 2, 3, 5])
+def test_block_status_is_every_pixel_of_the_block(block):
+    """A block is background when all its pixels are, object when all are, free otherwise;
+    blocks the image's edge cuts are free (the pad beyond the edge is neither)."""
+    from volrecon.methods.convex.solver import BLOCK_BACKGROUND, BLOCK_FREE, BLOCK_OBJECT, block_status
+    from volrecon.viewset import BACKGROUND, OBJECT
+
+    rng = np.random.default_rng(block)
+    mask = np.where(rng.random((23, 31)) < 0.5, OBJECT, BACKGROUND).astype(np.uint8)
+    mask[:12, :15] = OBJECT
+    mask[12:, 15:] = BACKGROUND
+    got = block_status(mask, block)
+    bh, bw = -(-23 // block), -(-31 // block)
+    assert got.shape == (bh, bw)
+    for by in range(bh):
+        for bx in range(bw):
+            tile = mask[by * block:(by + 1) * block, bx * block:(bx + 1) * block]
+            whole = tile.shape == (block, block)
+            want = (BLOCK_OBJECT if whole and (tile == OBJECT).all() else
+                    BLOCK_BACKGROUND if whole and (tile == BACKGROUND).all() else BLOCK_FREE)
+            assert got[by, bx] == want, (by, bx)
+    assert {BLOCK_OBJECT, BLOCK_BACKGROUND} <= set(np.unique(got).tolist())

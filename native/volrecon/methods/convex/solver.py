@@ -106,10 +106,17 @@ def block_status(mask: np.ndarray, block: int) -> np.ndarray:
     when every pixel is, free otherwise (also partial blocks at the border)."""
     h, w = mask.shape
     bh, bw = -(-h // block), -(-w // block)
-    padded = np.full((bh * block, bw * block), 128, np.uint8)
-    padded[:h, :w] = mask
-    tiles = padded.reshape(bh, block, bw, block)
-    lo, hi = tiles.min(axis=(1, 3)), tiles.max(axis=(1, 3))
+    if bh * block == h and bw * block == w:
+        padded = np.ascontiguousarray(mask, np.uint8)
+    else:
+        padded = np.full((bh * block, bw * block), 128, np.uint8)
+        padded[:h, :w] = mask
+    if block == 1:
+        lo = hi = padded
+    else:  # rows of blocks first, then across: one reduction over two far-apart axes was 2-4x slower
+        rows = padded.reshape(bh, block, bw * block)
+        lo = rows.min(axis=1).reshape(bh, bw, block).min(axis=2)
+        hi = rows.max(axis=1).reshape(bh, bw, block).max(axis=2)
     status = np.full((bh, bw), BLOCK_FREE, np.uint8)
     status[hi == BACKGROUND] = BLOCK_BACKGROUND
     status[lo == OBJECT] = BLOCK_OBJECT
