@@ -1,8 +1,9 @@
 """Volumetric video: every frame of a multi-camera capture reconstructed on a Dask cluster.
 
-A sequence is a folder of frames, each a views folder (:func:`volrecon.save_views` writes one):
-either its subfolders in sorted order, or, beside one camera model's ``views.json``, the folders
-``frames/<frame id>/`` holding each frame's photos and masks under the names the model gives.
+A sequence is a folder of frames: either its subfolders in sorted order, each one a views folder
+:func:`volrecon.load_views` reads (any camera format; :func:`volrecon.save_views` writes one), or,
+beside one camera model of any format, the folders ``frames/<frame id>/`` holding each frame's
+photos and masks under the names the model gives.
 
 Each frame is one task on the cluster (a GPU worker, one thread, takes one frame at a time). A
 frame's mesh and report are written under temporary names and renamed, the report last, so a
@@ -33,12 +34,15 @@ class Frame:
 
     id: str
     folder: Path  # where its photos and masks are
-    model: Path | None = None  # the shared camera model's views.json (None: the folder's own)
+    model: Path | None = None  # the folder of the shared camera model (None: the frame's own)
 
-    def views(self):
-        from .formats.views_folder import load_views_folder
+    def views(self, *, device: str = "auto"):
+        """The frame's views (``device``: where a box is searched for, when the cameras state none)."""
+        from . import formats
 
-        return load_views_folder(self.folder, model=self.model)
+        if self.model is None:
+            return formats.load_views(self.folder, device=device)
+        return formats.load_frame_views(self.model, self.folder, device=device)
 
 
 def sequence_frames(path) -> list[Frame]:
@@ -46,18 +50,18 @@ def sequence_frames(path) -> list[Frame]:
     root = Path(path)
     if not root.is_dir():
         raise InputError(f"sequence {root} is not a folder")
+    from .formats import holds_camera_model
+
     if (root / "frames").is_dir():
-        model = root / "views.json"
-        if not model.is_file():
-            raise InputError(f"sequence {root} has frames/ but no views.json beside it to name the cameras")
-        folders = sorted(d for d in (root / "frames").iterdir() if d.is_dir())
-        frames = [Frame(d.name, d, model) for d in folders]
+        if not holds_camera_model(root):
+            raise InputError(f"sequence {root} has frames/ but no camera model beside it to name the cameras "
+                             f"(views.json, transforms.json, a COLMAP sparse/ model, ...)")
+        frames = [Frame(d.name, d, root) for d in sorted(d for d in (root / "frames").iterdir() if d.is_dir())]
     else:
-        folders = sorted(d for d in root.iterdir() if d.is_dir() and (d / "views.json").is_file())
-        frames = [Frame(d.name, d) for d in folders]
+        frames = [Frame(d.name, d) for d in sorted(d for d in root.iterdir() if holds_camera_model(d))]
     if not frames:
-        raise InputError(f"sequence {root} holds no frames: subfolders each with a views.json, or frames/<id>/ "
-                         f"folders beside one views.json")
+        raise InputError(f"sequence {root} holds no frames: subfolders each with a camera model (views.json, "
+                         f"transforms.json, a COLMAP model, ...), or frames/<id>/ folders beside one camera model")
     return frames
 
 
@@ -85,7 +89,7 @@ def run_frame(frame: Frame, out: str, method: str, resolution: int, device: str,
     from .hull import auto_box
 
     started = time.perf_counter()
-    views = frame.views()
+    views = frame.views(device=device)
     if box == "auto":
         views = views.with_box(auto_box(views, device=device))
     elif box is not None:
@@ -114,7 +118,7 @@ def union_box(frames: list[Frame], device: str):
 
     corners = []
     for frame in frames:
-        m = box_to_world_matrix(auto_box(frame.views(), device=device))
+        m = box_to_world_matrix(auto_box(frame.views(device=device), device=device))
         unit = np.array([[x, y, z, 1.0] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
         corners.append((unit @ m.T)[:, :3])
     corners = np.concatenate(corners)

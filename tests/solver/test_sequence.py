@@ -111,6 +111,39 @@ def test_frames_beside_one_camera_model(sample, cluster, tmp_path):
     np.testing.assert_array_equal(got, res.vertices)
 
 
+def test_frames_in_another_camera_format(sample, cluster, tmp_path):
+    """Frames that are COLMAP models (no box stated: one found per frame), and one COLMAP model for
+    the rig with frames/<id>/ holding the photos and masks under the model's names: the meshes
+    of frame-by-frame runs on what vr.load_views and load_frame_views read."""
+    from volrecon.formats import load_frame_views, save_colmap
+
+    folder, _ = sample
+    each, rig = tmp_path / "each", tmp_path / "rig"
+    for frame_id in ("0001", "0002"):
+        save_colmap(load_views_folder(folder / frame_id), each / frame_id)
+    save_colmap(load_views_folder(folder / "0000"), rig)  # the rig's cameras (they are every frame's)
+    for frame_id in ("0001", "0002"):
+        for sub in ("images", "masks"):
+            shutil.copytree(each / frame_id / sub, rig / "frames" / f"t{frame_id}" / sub)
+    (rig / "frames" / "t0002" / "masks" / "notes").mkdir()  # not a frame's file: the names come from the model
+    shutil.rmtree(rig / "images")  # the model's own photos are not the frames'
+    for name, seq, read in (("each", each, lambda f: vr.load_views(each / f, device=HOST)),
+                            ("rig", rig, lambda f: load_frame_views(rig, rig / "frames" / f"t{f}", device=HOST))):
+        doc = vr.reconstruct_sequence(seq, out=tmp_path / f"out-{name}", client=cluster, resolution=RESOLUTION,
+                                      device=HOST)
+        assert [f["status"] for f in doc["frames"]] == ["done", "done"], doc["frames"]
+        for f, frame_id in zip(doc["frames"], ("0001", "0002")):
+            res = vr.reconstruct(read(frame_id), resolution=RESOLUTION, device=HOST)
+            path = tmp_path / f"direct-{name}-{frame_id}.ply"
+            mesh.write_ply(path, res.vertices, res.faces, res.colors)
+            assert (tmp_path / f"out-{name}" / f["mesh"]).read_bytes() == path.read_bytes()
+    views = load_frame_views(rig, rig / "frames" / "t0002", device=HOST)
+    np.testing.assert_array_equal(views.masks[2], load_views_folder(folder / "0002").masks[2])
+    (rig / "frames" / "t0001" / "images" / sorted((rig / "frames" / "t0001" / "images").iterdir())[0].name).unlink()
+    with pytest.raises(InputError, match="COLMAP image .* is not in .*t0001"):
+        load_frame_views(rig, rig / "frames" / "t0001", device=HOST)
+
+
 def test_one_box_follows_the_object_or_holds_every_frame(sample, cluster, tmp_path):
     folder, poses = sample
     auto = vr.reconstruct_sequence(folder, out=tmp_path / "auto", client=cluster, resolution=RESOLUTION,
@@ -131,7 +164,7 @@ def test_sequence_errors_name_the_folder(tmp_path):
     with pytest.raises(InputError, match="holds no frames"):
         vr.sequence_frames(tmp_path)
     (tmp_path / "frames").mkdir()
-    with pytest.raises(InputError, match="no views.json beside it"):
+    with pytest.raises(InputError, match="no camera model beside it"):
         vr.sequence_frames(tmp_path)
     with pytest.raises(InputError, match="box must be one of"):
         vr.reconstruct_sequence(tmp_path, out=tmp_path / "out", box="moving")

@@ -24,8 +24,8 @@ from .middlebury import load_middlebury, read_middlebury, read_middlebury_par
 from .nerf import read_transforms, transforms_files
 from .views_folder import load_views_folder, save_views
 
-__all__ = ["CameraModel", "FORMATS", "IMAGE_SUFFIXES", "Shot", "check_writable", "load_views", "mask_from_image",
-           "read_camera_model", "read_image", "read_middlebury_par", "rgb_of", "save_colmap", "save_views",
+__all__ = ["CameraModel", "FORMATS", "IMAGE_SUFFIXES", "Shot", "check_writable", "holds_camera_model",
+           "load_frame_views", "load_views", "mask_from_image", "read_camera_model", "read_image", "read_middlebury_par", "rgb_of", "save_colmap", "save_views",
            "views_of_model"]
 
 
@@ -66,6 +66,39 @@ FORMATS = [
     ("Metashape", "cameras.xml (a camera export)", _metashape_file),
     ("Bundler", "bundle.out with list.txt", lambda d: _first(bundle_files(d))),
 ]
+
+
+def holds_camera_model(d) -> bool:
+    """Whether the folder ``d`` holds a camera model of a format in :data:`FORMATS`."""
+    d = Path(d)
+    return d.is_dir() and any(finder(d) is not None for _, _, finder in FORMATS)
+
+
+# The formats whose readers take the photos from another folder than the model's.
+FRAME_FORMATS = ("volrecon view set", "COLMAP", "NeRF")
+
+
+def load_frame_views(model_folder_path, frame_folder, *, device: str = "auto") -> ViewSet:
+    """One frame of a capture whose cameras stay put: the camera model in ``model_folder_path``
+    (a views.json, a COLMAP model or a transforms.json), each shot's photo and mask read from
+    ``frame_folder`` under the path the model gives it. A model that states no box gets one
+    found per frame (it follows the performer)."""
+    root, frame = Path(model_folder_path), Path(frame_folder)
+    if (root / "views.json").is_file():
+        return load_views_folder(frame, model=root / "views.json")
+    for name, _, finder in FORMATS[1:]:
+        if finder(root) is None:
+            continue
+        if not name.startswith(FRAME_FORMATS):
+            raise InputError(f"{root}: a {name} model cannot name the photos of frames/{frame.name}/; give "
+                             f"each frame its own model folder, or use one of {', '.join(FRAME_FORMATS)}")
+        model = (read_colmap(root, photos_in=frame) if name.startswith("COLMAP")
+                 else read_transforms(_first(transforms_files(root)), photos_in=frame))
+        try:
+            return views_of_model(model, device=device)
+        except InputError as exc:
+            raise InputError(f"frame {frame.name}: {exc}") from None
+    raise _not_a_views_folder(root)
 
 
 def _what_is_there(d: Path) -> str:

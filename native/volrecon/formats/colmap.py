@@ -212,8 +212,9 @@ def model_folder(d: Path) -> tuple[Path, str] | None:
     return None
 
 
-def read_colmap(d: Path) -> CameraModel:
-    """The shots of a COLMAP model (text or binary), its points' box as bounds when it has points."""
+def read_colmap(d: Path, *, photos_in: Path | None = None) -> CameraModel:
+    """The shots of a COLMAP model (text or binary), its points' box as bounds when it has points;
+    the photos in ``images/`` of ``photos_in`` (default ``d``)."""
     found = model_folder(d)
     if found is None:
         raise InputError(f"{d} has no COLMAP model: cameras.txt and images.txt, or cameras.bin and images.bin "
@@ -237,15 +238,15 @@ def read_colmap(d: Path) -> CameraModel:
         if cid not in cams:
             raise InputError(f"COLMAP image {name} refers to camera {cid}, which {model.name}/cameras.{kind[:3]} "
                              "lacks")
-        photo = d / "images" / name
+        photo = Path(photos_in or d) / "images" / name
         if not photo.is_file():
-            raise InputError(f"COLMAP image {name} is not in {d / 'images'}")
+            raise InputError(f"COLMAP image {name} is not in {photo.parent}")
         K, _, _, dist = cams[cid]
         shots.append(Shot(name=name, K=K, world_to_cam=e, photo=photo, distortion=dist))
     if not shots:
         raise InputError(f"the COLMAP model in {model} lists no images")
     return CameraModel(format=f"COLMAP ({kind})", source=model, shots=shots,
-                       bounds=points_box(points) if points is not None else None, root=d)
+                       bounds=points_box(points) if points is not None else None, root=Path(photos_in or d))
 
 
 def save_colmap(views, directory) -> Path:

@@ -93,8 +93,9 @@ def _ngp_box(meta: dict, where: str):
     return (centre - half, centre + half)
 
 
-def read_transforms(path: Path, *, split: str | None = None) -> CameraModel:
-    """The shots of a transforms.json (or of ``transforms_<split>.json`` beside it)."""
+def read_transforms(path: Path, *, split: str | None = None, photos_in: Path | None = None) -> CameraModel:
+    """The shots of a transforms.json (or of ``transforms_<split>.json`` beside it); the photos and
+    masks its frames name found under ``photos_in`` (default the file's folder)."""
     path = Path(path)
     if path.is_dir():
         files = [path / f"transforms_{split}.json"] if split else transforms_files(path)
@@ -128,7 +129,7 @@ def read_transforms(path: Path, *, split: str | None = None) -> CameraModel:
         scale = np.cbrt(abs(np.linalg.det(R)))
         if scale < 1e-12 or np.abs(R.T @ R / scale ** 2 - np.eye(3)).max() > 1e-3:
             raise InputError(f"{where}: transform_matrix is not a rotation and a translation")
-        photo = _photo_path(d, name)
+        photo = _photo_path(Path(photos_in or d), name)
         if not photo.is_file():
             raise InputError(f"{where}: its photo {photo} does not exist")
         K, dist = _camera({**shared, **{k: frame[k] for k in _INTRINSIC_KEYS if k in frame}}, photo, where)
@@ -136,7 +137,7 @@ def read_transforms(path: Path, *, split: str | None = None) -> CameraModel:
         cam_to_world[:3, :3] = R / scale
         mask = frame.get("mask_path")
         shots.append(Shot(name=Path(name).name, K=K, world_to_cam=np.linalg.inv(cam_to_world @ BLENDER_TO_OPENCV),
-                          photo=photo, distortion=dist, mask=d / str(mask) if mask else None))
+                          photo=photo, distortion=dist, mask=Path(photos_in or d) / str(mask) if mask else None))
     if "aabb" in meta:
         try:
             lo, hi = np.asarray(meta["aabb"], np.float64).reshape(2, 3)
@@ -149,4 +150,4 @@ def read_transforms(path: Path, *, split: str | None = None) -> CameraModel:
         bounds = NERF_SYNTHETIC_BOX
     else:
         bounds = None
-    return CameraModel(format="transforms.json", source=path, shots=shots, bounds=bounds, root=d)
+    return CameraModel(format="transforms.json", source=path, shots=shots, bounds=bounds, root=Path(photos_in or d))
