@@ -182,13 +182,14 @@ def views_of_model(model: CameraModel, *, device: str = "auto") -> ViewSet:
     (searched from the point the cameras look at) when it states none or its box holds a camera."""
     from ..viewset import box_to_world_matrix
 
-    K, images, masks = [], [], []
-    for shot in model.shots:
+    from ..device import map_on_cores
+
+    def files_of(shot):
         photo, mask = photo_and_mask(shot.photo, root=model.root, name=shot.name, mask_path=shot.mask)
-        photo, mask = undistort_view(shot.K, shot.distortion, photo, mask)
-        K.append(shot.K)
-        images.append(photo)
-        masks.append(mask)
+        return undistort_view(shot.K, shot.distortion, photo, mask)
+
+    images, masks = (list(x) for x in zip(*map_on_cores(files_of, model.shots)))  # decoding on every core
+    K = [shot.K for shot in model.shots]
     E = model.world_to_cam
     names = [s.name for s in model.shots]
     bounds = model.bounds

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..device import map_on_cores
 from ..errors import InputError
 from ..viewset import ViewSet
 from .images import mask_from_image, read_image
@@ -51,16 +52,18 @@ def load_views_folder(d: Path, *, model: Path | None = None) -> ViewSet:
     entries = doc.get("views")
     if not entries:
         raise InputError(f"{model} lists no views")
-    K, E, masks, images, names = [], [], [], [], []
     for i, e in enumerate(entries):
         for key in ("K", "world_to_cam", "mask"):
             if key not in e:
                 raise InputError(f"{model}: view {i} has no {key!r}")
-        K.append(e["K"])
-        E.append(e["world_to_cam"])
-        names.append(e.get("name", f"view{i}"))
-        masks.append(mask_from_image(read_image(d / e["mask"])))
-        images.append(read_image(d / e["image"])[..., :3] if "image" in e else None)
+    K, E = [e["K"] for e in entries], [e["world_to_cam"] for e in entries]
+    names = [e.get("name", f"view{i}") for i, e in enumerate(entries)]
+
+    def files_of(e):
+        return mask_from_image(read_image(d / e["mask"])), read_image(d / e["image"])[..., :3] if "image" in e else None
+
+    # On every core: decoding a frame's 32 PNGs took 0.36 s of its 1.1 s on one (a sequence's GPU worker).
+    masks, images = (list(x) for x in zip(*map_on_cores(files_of, entries)))
     has_images = all(im is not None for im in images)
     bbox = doc.get("box_to_world") or doc.get("bbox")
     return ViewSet(K=K, world_to_cam=E, masks=masks, images=images if has_images else None, bbox=bbox, names=names)
