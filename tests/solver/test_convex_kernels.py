@@ -65,9 +65,6 @@ def test_rays_and_projection_match_numpy(device, sphere_constraints_setup, proje
     ref_rays = convex.reference_rays(views, grid, cons)
     assert (rays >= 0).sum() > 1000
     assert np.mean(rays == ref_rays) > 0.999  # float32 projection may tip a centre over a block edge
-    start, members = cons.ray_start.numpy(), cons.members.numpy()[:cons.ray_start.numpy()[-1]]
-    run = np.repeat(np.arange(len(start) - 1), np.diff(start))
-    assert np.all(np.diff(members)[run[1:] == run[:-1]] > 0)  # each ray's voxels in voxel order
     rng = np.random.default_rng(1)
     u = np.zeros(grid.shape, np.float32)
     u[cons.domain] = rng.random(cons.num_domain).astype(np.float32) * 0.2

@@ -176,18 +176,12 @@ def count_ray_voxels(ray_of: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp
 def list_ray_voxels(dom: wp.array(dtype=wp.int32), ray_of: wp.array(dtype=wp.int32),
                     cursor: wp.array(dtype=wp.int32), members: wp.array(dtype=wp.int32)):
     """Each domain voxel of one view's rays into its ray's run of ``members`` (its grid index);
-    ``cursor`` starts at each run's first slot (on one CPU thread, so in voxel order)."""
+    ``cursor`` starts at each run's first slot. The order within a run does not matter: the
+    sums over it are fixed point."""
     t = wp.tid()
     r = ray_of[t]
     if r >= 0:
         members[wp.atomic_add(cursor, r, 1)] = dom[t]
-
-
-@wp.kernel
-def ray_sort_keys(ray_of: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int32)):
-    """A voxel's key in the sort of one view's voxels by ray: its ray + 1, 0 for none."""
-    t = wp.tid()
-    keys[t] = ray_of[t] + 1
 
 
 PROJECT_LANES = 32  # threads per ray on a GPU (one warp)

@@ -232,7 +232,7 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                          "background (check the masks and the box)")
     _check_memory(device, len(views), len(dom_h), grid)
     dom = wp.array(dom_h, dtype=wp.int32, device=dev)
-    members, ray_start = _ray_members(views, dom, dims, g2w, cams, blocks, status_d, block_offset, device)
+    members, ray_start = _ray_members(views, dom, dims, g2w, cams, blocks, status_d, device)
     counts_h = np.diff(ray_start.numpy())
     kept = status == BLOCK_OBJECT
     stats = {
@@ -250,50 +250,32 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                        cams=cams, stats=stats)
 
 
-def _ray_members(views: ViewSet, dom, dims, g2w, cams, blocks, status_d, block_offset: np.ndarray, device: Device):
+def _ray_members(views: ViewSet, dom, dims, g2w, cams, blocks, status_d, device: Device):
     """(members, ray_start): each certain-object block's domain voxels as one run of a flat
-    array, in voxel order, by a counting sort of each view's voxel-to-block table (made twice,
-    once to count and once to list, so that only one view's table is held: as much memory as
-    the runs)."""
+    array, by a counting sort of each view's voxel-to-block table (made twice, once to count
+    and once to list, so that only one view's table is held: as much memory as the runs)."""
     wp = warp()
     from . import kernels as k
 
     dev, n_dom, total = device.name, int(dom.shape[0]), int(status_d.shape[0])
     ray_of = wp.empty(n_dom, dtype=wp.int32, device=dev)
 
-    def assign(v: int) -> None:
-        launch_slabs(k.assign_rays, (n_dom,), device, lambda n0: [n0, v, dom, dims, g2w, cams, blocks, status_d, ray_of])
+    def each_view(kernel, inputs):
+        for v in range(len(views)):
+            launch_slabs(k.assign_rays, (n_dom,), device,
+                         lambda n0, v=v: [n0, v, dom, dims, g2w, cams, blocks, status_d, ray_of])
+            wp.launch(kernel, dim=n_dom, device=dev, inputs=inputs)
 
     counts = wp.zeros(total, dtype=wp.int32, device=dev)
-    for v in range(len(views)):
-        assign(v)
-        wp.launch(k.count_ray_voxels, dim=n_dom, device=dev, inputs=[ray_of, counts])
+    each_view(k.count_ray_voxels, [ray_of, counts])
     counts_h = counts.numpy().astype(np.int64)
     if counts_h.sum() >= 2 ** 31:
         raise InputError(f"the convex constraints hold {counts_h.sum()} voxel-ray pairs, more than a 32-bit index "
                          "reaches: lower the resolution or use fewer views")
     start_h = np.concatenate([[0], np.cumsum(counts_h)]).astype(np.int32)
+    cursor = wp.array(start_h[:-1], dtype=wp.int32, device=dev)
     members = wp.empty(max(int(start_h[-1]), 1), dtype=wp.int32, device=dev)
-    if not device.is_cuda:
-        # One thread takes the voxels in order, so each run comes out in voxel order.
-        cursor = wp.array(start_h[:-1], dtype=wp.int32, device=dev)
-        for v in range(len(views)):
-            assign(v)
-            wp.launch(k.list_ray_voxels, dim=n_dom, device=dev, inputs=[dom, ray_of, cursor, members])
-        return members, wp.array(start_h, dtype=wp.int32, device=dev)
-    # On a GPU a stable sort of the view's voxels by block does it (an atomic cursor left each run
-    # in any order): a ray's lanes then read voxels that lie together.
-    keys = wp.empty(2 * n_dom, dtype=wp.int32, device=dev)
-    values = wp.empty(2 * n_dom, dtype=wp.int32, device=dev)
-    ends = np.append(block_offset, total)
-    for v in range(len(views)):
-        assign(v)
-        wp.launch(k.ray_sort_keys, dim=n_dom, device=dev, inputs=[ray_of, keys])
-        wp.copy(values, dom, count=n_dom)
-        wp.utils.radix_sort_pairs(keys, values, n_dom)
-        first, end = int(start_h[ends[v]]), int(start_h[ends[v + 1]])
-        if end > first:  # the voxels of no ray sort first
-            wp.copy(members, values, dest_offset=first, src_offset=n_dom - (end - first), count=end - first)
+    each_view(k.list_ray_voxels, [dom, ray_of, cursor, members])
     return members, wp.array(start_h, dtype=wp.int32, device=dev)
 
 
