@@ -30,7 +30,8 @@ def _reconstruct(args) -> int:
             print(f"  {fraction * 100:5.1f}%  {stage}", file=sys.stderr, flush=True)
 
     res = vr.reconstruct(views, method=method.name, resolution=args.resolution, device=args.device,
-                         progress=progress, metrics_views=good, options=options, keep_pieces=args.keep_pieces)
+                         progress=progress, metrics_views=good, options=options, keep_pieces=args.keep_pieces,
+                         faces=args.faces, max_error_voxels=args.max_error_voxels)
     if args.gt:
         gv, gf = mesh.read_ply(args.gt)
         grid = make_grid(views.box_to_world, args.resolution)
@@ -107,13 +108,16 @@ def main(argv=None) -> int:
     r.add_argument("--gt", help="ground-truth mesh .ply for IoU and chamfer")
     r.add_argument("--keep-pieces", action="store_true",
                    help="keep the result's pieces that fewer than half the views see (dropped otherwise)")
+    r.add_argument("--faces", type=int, help="decimate the mesh to about this many faces")
+    r.add_argument("--max-error", type=float, dest="max_error_voxels",
+                   help="or to the fewest faces within this surface error of the full mesh (voxels, 95th percentile)")
     r.add_argument("--quiet", action="store_true")
     from volrecon.methods import methods
     from volrecon.options import add_option_flags
 
     add_option_flags(r, methods())
     q = sub.add_parser("sequence", help="reconstruct every frame of a sequence on a Dask cluster")
-    q.add_argument("sequence", help="a folder of frames, each a views folder (or frames/<id>/ beside one views.json)")
+    q.add_argument("sequence", help="a folder of frames, each a views folder of any camera format (or frames/<id>/ beside one camera model)")
     q.add_argument("--out", required=True, help="folder for <frame>.ply, <frame>.json and sequence.json")
     q.add_argument("--method", default="visual_hull")
     q.add_argument("--resolution", type=int, default=128)

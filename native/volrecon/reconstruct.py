@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import diagnose, hull, mesh, metrics, pieces
+from . import decimate, diagnose, hull, mesh, metrics, pieces
 from .device import cuda_devices, free_memory, is_out_of_memory, resolve_device
 from .errors import EmptyResult, InputError
 from .grid import _format_bytes, available_host_memory, make_grid
@@ -25,6 +25,7 @@ from .viewset import CameraSet, ViewSet
 METHODS = tuple(methods())
 HULL_STAGES = ("upload", "prepare", "carve", "download")
 FINAL_STAGES = ("mesh", "colors", "metrics")
+DECIMATE_STAGE = "decimate"  # between the mesh and its colours, when asked for
 TRUTH_STAGE = "ground_truth"  # timed, but outside "total"
 
 
@@ -149,7 +150,7 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
                 progress: Callable[[float, str], None] | None = None,
                 cancel: Callable[[], bool] | None = None, *, options=None, colors: bool = True,
                 metrics_views=None, memory_limit: int | None = None, keep_pieces: bool = False,
-                **method_keywords) -> Result:
+                faces: int | None = None, max_error_voxels: float | None = None, **method_keywords) -> Result:
     """Reconstruct the object seen by ``views`` as a mesh.
 
     Parameters
@@ -175,6 +176,13 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     keep_pieces : bool
         Keep the result's pieces that fewer than half the views see (default: they are dropped;
         the report's ``pieces`` counts both).
+    faces : int, optional
+        Decimate the mesh to about this many faces (at most), before it is coloured and measured
+        (:func:`volrecon.decimate.decimate`; the report's ``decimation`` gives the surface error
+        against the full mesh in voxels).
+    max_error_voxels : float, optional
+        Instead of ``faces``: the fewest faces whose surface error's 95th percentile stays within
+        this many voxels.
     **method_keywords
         The same options as keywords (``projection="iterative"``), built into the method's
         Options; unknown names are refused.
@@ -196,8 +204,12 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     if m.needs_silhouettes_for(views.cameras, options):
         hull.check_masks_not_all_full(views, m.name)
     dev, warnings = _device_for_run(device, m, plan)
+    decimation = None
+    if faces is not None or max_error_voxels is not None:
+        decimation = {"target_faces": faces, "max_error_voxels": max_error_voxels}
+        decimate.check_request(**decimation)
     run = dict(views=views, plan=plan, progress=progress, cancel=cancel, colors=colors, metrics_views=metrics_views,
-               keep_pieces=bool(keep_pieces))
+               keep_pieces=bool(keep_pieces), decimation=decimation)
     try:
         return _reconstruct_on(dev, warnings=warnings, **run)
     except RuntimeError as exc:
@@ -224,10 +236,12 @@ def _device_for_run(requested, m, plan: Plan):
     return dev, []
 
 
-def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics_views, keep_pieces, warnings):
+def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics_views, keep_pieces, decimation,
+                    warnings):
     """One whole run on ``dev``."""
     m, options, grid = plan.method, plan.options, plan.grid
-    clock = StageClock(dev, progress, cancel, plan=HULL_STAGES + tuple(m.stages) + FINAL_STAGES)
+    final = FINAL_STAGES if decimation is None else FINAL_STAGES[:1] + (DECIMATE_STAGE,) + FINAL_STAGES[1:]
+    clock = StageClock(dev, progress, cancel, plan=HULL_STAGES + tuple(m.stages) + final)
     solved = hull.visual_hull(views, grid, dev, clock)
     hull_occupied = bool(solved.occupancy.any())
     ctx = RunContext(views=views, grid=grid, device=dev, clock=clock, hull=solved, near_depth=solved.near_depth)
@@ -247,6 +261,14 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
                               f"{diagnose.why_empty(views) or hull.disagreeing_view(views)}")
         raise InputError(f"the {m.name} result is empty although the visual hull is not: its photo-consistency "
                          "kept no voxel (check the photos, or loosen the method's threshold)")
+    decimation_report = None
+    if decimation is not None:
+        with clock.stage(DECIMATE_STAGE):
+            reduced = decimate.decimate(vertices, faces, voxel_size=grid.voxel_size, check_cancel=clock.check_cancel,
+                                        **decimation)
+            if len(reduced.faces) < len(faces):
+                vertices, faces, depths = reduced.vertices, reduced.faces, None  # depths drawn again
+            decimation_report = reduced.report
     with clock.stage("colors"):
         if depths is None:
             depths = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True)
@@ -302,6 +324,8 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
         "pieces": piece_report,
         **result.report,
     }
+    if decimation_report is not None:
+        report["decimation"] = decimation_report
     if warnings:
         report["warnings"] = list(warnings)
     if suspects:
