@@ -31,6 +31,7 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
         row.operator("volrecon.auto_box", text="", icon="CUBE")
         layout.prop(s, "device")
         layout.prop(s, "keep_pieces")
+        layout.prop(s, "faces")
         layout.prop(s, "source")
         layout.prop(s, "selected_only")
         if s.source in ("FOLDER", "BACKGROUND", "FOOTAGE"):

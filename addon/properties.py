@@ -91,6 +91,9 @@ class VOLRECON_PG_settings(bpy.types.PropertyGroup):
     keep_pieces: bpy.props.BoolProperty(name="Keep Stray Pieces", default=False,
                                         description="Keep the result's pieces that fewer than half the views see "
                                                     "(dropped otherwise)")
+    faces: bpy.props.IntProperty(name="Faces", default=0, min=0, soft_max=200000,
+                                 description="Decimate the mesh to about this many faces before it is coloured "
+                                             "(0 keeps every face marching cubes makes)")
     source: bpy.props.EnumProperty(name="Views", items=SOURCE_ITEMS, default="RENDER")
     selected_only: bpy.props.BoolProperty(name="Selected Cameras Only", default=False,
                                           description="Use only the selected cameras (all cameras otherwise)")

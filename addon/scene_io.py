@@ -39,6 +39,7 @@ class Options:
     resolution: int = 128
     device: str = "auto"
     keep_pieces: bool = False  # keep the pieces fewer than half the views see
+    faces: int = 0  # decimate the mesh to about this many faces (0: keep them all)
     source: str = "RENDER"
     selected_only: bool = False
     folder: str = ""
@@ -70,7 +71,7 @@ class Options:
         device = prefs.device if s.device == "auto" and prefs is not None else s.device
         return cls(method=s.method, method_options=method_options, voxels=s.voxels,
                    resolution=s.resolution, device=device, keep_pieces=s.keep_pieces,
-                   source=s.source,
+                   faces=s.faces, source=s.source,
                    selected_only=s.selected_only, folder=bpy.path.abspath(s.folder), mask_mode=s.mask_mode,
                    threshold=s.threshold, dilate=s.dilate, key_color=tuple(s.key_color), key_tolerance=s.key_tolerance,
                    frame_step=s.frame_step, mask_datablock=s.mask_datablock.name if s.mask_datablock else None,
@@ -541,7 +542,7 @@ def check_before_pixels(options: Options, cameras: vr.CameraSet):
 def solve_views(views: vr.ViewSet, options: Options, *, progress=None, cancel=None) -> vr.Result:
     return vr.reconstruct(views, method=options.method, resolution=options.resolution, device=options.device,
                           progress=progress, cancel=cancel, options=run_options(options, list(views.names)),
-                          keep_pieces=options.keep_pieces)
+                          keep_pieces=options.keep_pieces, faces=options.faces or None)
 
 
 def place_result(scene, result: vr.Result, *, voxels: str = "NONE"):

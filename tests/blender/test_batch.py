@@ -55,6 +55,7 @@ def test_batch_cli_runs_the_method_and_options_saved_in_the_blend(tmp_path, empt
     s = scene.volrecon
     s.method, s.resolution, s.space_carving_threshold, s.box = "space_carving", 24, 0.3, \
         scene.objects["Reconstruction Box"]
+    s.faces = 400
     scene_file = tmp_path / "saved.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(scene_file))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "native")])}
@@ -69,6 +70,8 @@ def test_batch_cli_runs_the_method_and_options_saved_in_the_blend(tmp_path, empt
     saved = run()
     assert saved["method"] == "space_carving" and saved["carved"]["threshold"] == pytest.approx(0.3)
     assert saved["grid"][0] == 24 or max(saved["grid"]) == 24
+    assert saved["decimation"]["target_faces"] == 400 and saved["decimation"]["faces"] <= 400
+    assert "decimation" not in run("--faces", "0")  # 0 keeps every face
     flagged = run("--space-carving-threshold", "0.2", "--resolution", "20")
     assert flagged["carved"]["threshold"] == pytest.approx(0.2) and max(flagged["grid"]) == 20
     other = run("--method", "visual_hull")
