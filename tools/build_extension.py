@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # What the solver imports at run time; numpy stays Blender's own. Dask runs the panel's
 # Reconstruct Sequence (a sequence's frames on a local cluster).
 RUNTIME = ["warp-lang==1.19.0", "scikit-image==0.26.0", "PyMaxflow==1.3.2", "fast-simplification==0.2.0",
-           "dask==2026.11.0", "distributed==2026.11.0"]
+           "xatlas==0.0.11", "dask==2026.11.0", "distributed==2026.11.0"]
 SKIP = {"numpy"}
 PIP_PLATFORMS = {
     "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_24_x86_64",

@@ -17,6 +17,8 @@ def _reconstruct(args) -> int:
 
     check_writable(args.out, "mesh")
     check_writable(args.report, "report")
+    if args.out and Path(args.out).suffix.lower() == ".obj" and args.texture is None:
+        raise vr.InputError(f"{args.out}: an OBJ is written with its texture; ask for one (--texture 4096)")
     method = vr.get_method(args.method)
     given = options_given(args, method.name, method.Options.specs())
     if args.projection is not None and method.name == "convex":
@@ -31,7 +33,7 @@ def _reconstruct(args) -> int:
 
     res = vr.reconstruct(views, method=method.name, resolution=args.resolution, device=args.device,
                          progress=progress, metrics_views=good, options=options, keep_pieces=args.keep_pieces,
-                         faces=args.faces, max_error_voxels=args.max_error_voxels)
+                         faces=args.faces, max_error_voxels=args.max_error_voxels, texture=args.texture)
     if args.gt:
         gv, gf = mesh.read_ply(args.gt)
         grid = make_grid(views.box_to_world, args.resolution)
@@ -40,7 +42,7 @@ def _reconstruct(args) -> int:
         m["chamfer_voxels"] = metrics.chamfer_voxels(res.vertices, res.faces, gv, gf, grid.voxel_size)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        mesh.write_ply(args.out, res.vertices, res.faces, res.colors)
+        write_mesh(args.out, res)
         print(f"mesh: {args.out}")
     if args.report:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
@@ -54,6 +56,21 @@ def _reconstruct(args) -> int:
         print(f"volrecon: warning: {warning}", file=sys.stderr)
     # 3: the run finished, but the result disagrees with some views (the input is likely wrong).
     return 3 if res.report.get("suspect_views") else 0
+
+
+def write_mesh(path, res) -> None:
+    """The result's mesh by the file's suffix: .ply (vertex colours), .glb (the texture, or the
+    vertex colours), .obj (with its .mtl and .png: needs the texture)."""
+    from volrecon import mesh
+    from volrecon.formats import gltf
+
+    suffix = Path(path).suffix.lower()
+    if suffix == ".glb":
+        gltf.write_glb(path, res.vertices, res.faces, colors=res.colors, uvs=res.uvs, texture=res.texture)
+    elif suffix == ".obj":
+        gltf.write_obj(path, res.vertices, res.faces, uvs=res.uvs, texture=res.texture)
+    else:
+        mesh.write_ply(path, res.vertices, res.faces, res.colors)
 
 
 def _sequence(args) -> int:
@@ -103,7 +120,7 @@ def main(argv=None) -> int:
                    help="convex: how the silhouette constraints are kept (as --convex-projection)")
     r.add_argument("--resolution", type=int, default=128)
     r.add_argument("--device", default="auto")
-    r.add_argument("--out", help="mesh .ply to write")
+    r.add_argument("--out", help="mesh to write: .ply, .glb (glTF) or .obj (with .mtl and .png; needs --texture)")
     r.add_argument("--report", help="report .json to write")
     r.add_argument("--gt", help="ground-truth mesh .ply for IoU and chamfer")
     r.add_argument("--keep-pieces", action="store_true",
@@ -111,6 +128,7 @@ def main(argv=None) -> int:
     r.add_argument("--faces", type=int, help="decimate the mesh to about this many faces")
     r.add_argument("--max-error", type=float, dest="max_error_voxels",
                    help="or to the fewest faces within this surface error of the full mesh (voxels, 95th percentile)")
+    r.add_argument("--texture", type=int, help="bake a texture of this many texels a side (256-8192) from the photos")
     r.add_argument("--quiet", action="store_true")
     from volrecon.methods import methods
     from volrecon.options import add_option_flags

@@ -169,26 +169,41 @@ def vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depth
     """
     if views.images is None or len(vertices) == 0:
         return None
+    return point_colors(views, vertices, vertex_normals(vertices, faces), depth, device,
+                        depth_tolerance=depth_tolerance)
+
+
+def point_colors(views: ViewSet, points: np.ndarray, normals: np.ndarray, depth, device: Device, *,
+                 depth_tolerance: float, by_distance: bool = False) -> np.ndarray:
+    """:func:`vertex_colors` of surface points with their normals; ``by_distance``: each view's
+    weight over its squared distance too (a texel's footprint in it)."""
     wp = warp()
     from .kernels import raster
 
     dv = upload_views(views, device)
     dev = device.name
-    args = [len(views), dv.cameras, depth, dv.images,
-            wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=dev),
-            wp.array(vertex_normals(vertices, faces).astype(np.float32), dtype=wp.vec3, device=dev),
-            float(depth_tolerance)]
-    colors = wp.empty(len(vertices), dtype=wp.vec3, device=dev)
-    launch_slabs(raster.vertex_colors, (len(vertices),), device, lambda i0: [i0] + args + [colors],
-                 cost_per_item=len(views))
+    args = [len(views), dv.cameras, depth, dv.images, wp.array(np.asarray(points, np.float32), dtype=wp.vec3, device=dev),
+            wp.array(np.asarray(normals, np.float32), dtype=wp.vec3, device=dev), float(depth_tolerance),
+            int(bool(by_distance))]
+    colors = wp.empty(len(points), dtype=wp.vec3, device=dev)
+    if len(points):
+        launch_slabs(raster.vertex_colors, (len(points),), device, lambda i0: [i0] + args + [colors],
+                     cost_per_item=len(views))
     return np.clip(colors.numpy(), 0, 1).astype(np.float32)
 
 
 def reference_vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depths: list[np.ndarray],
                             *, depth_tolerance: float) -> np.ndarray:
     """Numpy twin of the ``vertex_colors`` kernel (for tests)."""
-    v = np.asarray(vertices, np.float64)
-    normals = vertex_normals(v, faces)
+    return reference_point_colors(views, vertices, vertex_normals(np.asarray(vertices, np.float64), faces), depths,
+                                  depth_tolerance=depth_tolerance)
+
+
+def reference_point_colors(views: ViewSet, points: np.ndarray, normals: np.ndarray, depths: list[np.ndarray],
+                           *, depth_tolerance: float, by_distance: bool = False) -> np.ndarray:
+    """Numpy twin of :func:`point_colors`."""
+    v = np.asarray(points, np.float64)
+    normals = np.asarray(normals, np.float64)
     centres = views.camera_centers()
     P = views.projection_matrices()
     acc = np.zeros((len(v), 3))
@@ -211,7 +226,8 @@ def reference_vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndar
         to_cam = centres[i] - v[idx]
         to_cam /= np.linalg.norm(to_cam, axis=1, keepdims=True)
         facing = np.einsum("ij,ij->i", normals[idx], to_cam)
-        wgt = np.where((z[idx] <= near + depth_tolerance) & (facing > 0.05), facing, 0.0)
+        wgt = np.where((z[idx] <= near + depth_tolerance) & (facing > 0.05),
+                       facing / z[idx] ** 2 if by_distance else facing, 0.0)
         acc[idx] += color * wgt[:, None]
         weight[idx] += wgt
     out = np.where(weight[:, None] > 0, acc / np.maximum(weight, 1e-12)[:, None],

@@ -14,6 +14,7 @@ from typing import Callable
 import numpy as np
 
 from . import decimate, diagnose, hull, mesh, metrics, pieces
+from . import texture as texture_mod
 from .device import cuda_devices, free_memory, is_out_of_memory, resolve_device
 from .errors import EmptyResult, InputError
 from .grid import _format_bytes, available_host_memory, make_grid
@@ -26,6 +27,7 @@ METHODS = tuple(methods())
 HULL_STAGES = ("upload", "prepare", "carve", "download")
 FINAL_STAGES = ("mesh", "colors", "metrics")
 DECIMATE_STAGE = "decimate"  # between the mesh and its colours, when asked for
+TEXTURE_STAGE = "texture"  # after the colours, when asked for
 TRUTH_STAGE = "ground_truth"  # timed, but outside "total"
 
 
@@ -34,7 +36,9 @@ class Result:
     """A reconstruction: the voxel solution, its surface and what the run measured.
 
     ``surface_voxels`` (n, 3) int32 and ``voxel_colors`` (n, 3) float32: the coloured surface
-    voxels, for methods that make them (Space Carving); None otherwise.
+    voxels, for methods that make them (Space Carving); None otherwise. ``uvs`` (n, 2) float32
+    and ``texture`` (size, size, 3) float32 sRGB: the mesh's atlas and its image, when a texture
+    was asked for (:mod:`volrecon.texture`; the vertices are then split along the atlas's seams).
     """
 
     occupancy: np.ndarray
@@ -46,6 +50,8 @@ class Result:
     report: dict
     surface_voxels: np.ndarray | None = None
     voxel_colors: np.ndarray | None = None
+    uvs: np.ndarray | None = None
+    texture: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -150,7 +156,8 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
                 progress: Callable[[float, str], None] | None = None,
                 cancel: Callable[[], bool] | None = None, *, options=None, colors: bool = True,
                 metrics_views=None, memory_limit: int | None = None, keep_pieces: bool = False,
-                faces: int | None = None, max_error_voxels: float | None = None, **method_keywords) -> Result:
+                faces: int | None = None, max_error_voxels: float | None = None, texture: int | None = None,
+                **method_keywords) -> Result:
     """Reconstruct the object seen by ``views`` as a mesh.
 
     Parameters
@@ -183,6 +190,10 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     max_error_voxels : float, optional
         Instead of ``faces``: the fewest faces whose surface error's 95th percentile stays within
         this many voxels.
+    texture : int, optional
+        Bake a texture of this many texels a side (256-8192, a power of two) from the photos onto
+        a UV atlas of the mesh (:mod:`volrecon.texture`): the result's ``uvs`` and ``texture``.
+        Decimate first (``faces``): the atlas of a dense marching-cubes mesh takes long.
     **method_keywords
         The same options as keywords (``projection="iterative"``), built into the method's
         Options; unknown names are refused.
@@ -208,8 +219,12 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
     if faces is not None or max_error_voxels is not None:
         decimation = {"target_faces": faces, "max_error_voxels": max_error_voxels}
         decimate.check_request(**decimation)
+    if texture is not None:
+        texture_mod.check_size(texture)
+        if views.images is None:
+            raise InputError("a texture is baked from the photos, but this view set has masks only")
     run = dict(views=views, plan=plan, progress=progress, cancel=cancel, colors=colors, metrics_views=metrics_views,
-               keep_pieces=bool(keep_pieces), decimation=decimation)
+               keep_pieces=bool(keep_pieces), decimation=decimation, texture_size=texture)
     try:
         return _reconstruct_on(dev, warnings=warnings, **run)
     except RuntimeError as exc:
@@ -237,10 +252,12 @@ def _device_for_run(requested, m, plan: Plan):
 
 
 def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics_views, keep_pieces, decimation,
-                    warnings):
+                    texture_size, warnings):
     """One whole run on ``dev``."""
     m, options, grid = plan.method, plan.options, plan.grid
     final = FINAL_STAGES if decimation is None else FINAL_STAGES[:1] + (DECIMATE_STAGE,) + FINAL_STAGES[1:]
+    if texture_size is not None:
+        final = final[:-1] + (TEXTURE_STAGE,) + final[-1:]
     clock = StageClock(dev, progress, cancel, plan=HULL_STAGES + tuple(m.stages) + final)
     solved = hull.visual_hull(views, grid, dev, clock)
     hull_occupied = bool(solved.occupancy.any())
@@ -280,6 +297,15 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
         elif colors:
             vcolors = mesh.vertex_colors(views, vertices, faces, depth_flat, dev,
                                          depth_tolerance=1.5 * grid.voxel_size)
+    uvs = texture_image = texture_report = None
+    if texture_size is not None:
+        with clock.stage(TEXTURE_STAGE):
+            atlas = texture_mod.uv_atlas(vertices, faces, size=texture_size)
+            clock.check_cancel()
+            texture_image, texture_report = texture_mod.bake(views, atlas, depth_flat, dev,
+                                                             depth_tolerance=1.5 * grid.voxel_size)
+            vertices, faces, uvs = atlas.vertices, atlas.faces, atlas.uvs
+            vcolors = None if vcolors is None else vcolors[atlas.source_vertex]
     with clock.stage("metrics"):
         # Counted where the depth was drawn on a GPU; numpy counts twice as fast as Warp on the CPU.
         report_metrics = metrics.surface_report(views, depths, metrics_views,
@@ -326,6 +352,8 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
     }
     if decimation_report is not None:
         report["decimation"] = decimation_report
+    if texture_report is not None:
+        report["texture"] = texture_report
     if warnings:
         report["warnings"] = list(warnings)
     if suspects:
@@ -335,7 +363,7 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
         surface_voxels, voxel_colors = result.voxels.indices, result.voxels.colors
     return Result(occupancy=occupancy, field=field, grid_to_world=grid.grid_to_world.copy(),
                   vertices=vertices, faces=faces, colors=vcolors, report=report, surface_voxels=surface_voxels,
-                  voxel_colors=voxel_colors)
+                  voxel_colors=voxel_colors, uvs=uvs, texture=texture_image)
 
 
 def _drop_stray_pieces(views, grid, dev, occupancy, field, vertices, faces, *, keep: bool, clock):

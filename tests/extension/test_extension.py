@@ -27,7 +27,7 @@ def test_zip_holds_manifest_addon_and_wheels(extension_zip):
     names = zipfile.ZipFile(extension_zip).namelist()
     assert "blender_manifest.toml" in names and "__init__.py" in names and "scene_io.py" in names
     wheels = [n for n in names if n.startswith("wheels/")]
-    for needed in ("volrecon-", "warp_lang-", "scikit_image-", "scipy-", "fast_simplification-"):
+    for needed in ("volrecon-", "warp_lang-", "scikit_image-", "scipy-", "fast_simplification-", "xatlas-"):
         assert any(n.startswith("wheels/" + needed) for n in wheels), needed
     assert not any(n.startswith("wheels/numpy-") for n in wheels)
     manifest = zipfile.ZipFile(extension_zip).read("blender_manifest.toml").decode()

@@ -185,10 +185,12 @@ def vertex_colors(
     vertices: wp.array(dtype=wp.vec3),
     normals: wp.array(dtype=wp.vec3),
     depth_tolerance: float,
+    by_distance: int,
     colors: wp.array(dtype=wp.vec3),
 ):
     """Mean of the photos where a vertex is the nearest surface and faces the camera, weighted
-    by how squarely; vertices no view sees take the mean over the views they project into."""
+    by how squarely (``by_distance``: over the squared distance too, as a texel's footprint
+    shrinks); vertices no view sees take the mean over the views they project into."""
     i = wp.tid() + i_begin
     p = vertices[i]
     n = normals[i]
@@ -218,8 +220,11 @@ def vertex_colors(
         near = wp.min(near, depth[base + wp.int64(wp.max(py - 1, 0) * w + px)])
         near = wp.min(near, depth[base + wp.int64(wp.min(py + 1, h - 1) * w + px)])
         if z <= near + depth_tolerance:
-            acc = acc + sample_bilinear(images, base, w, h, u, yy) * facing
-            weight = weight + facing
+            wgt = facing
+            if by_distance != 0:
+                wgt = facing / (z * z)
+            acc = acc + sample_bilinear(images, base, w, h, u, yy) * wgt
+            weight = weight + wgt
     if weight > 0.0:
         colors[i] = acc / weight
         return

@@ -1,0 +1,125 @@
+"""The texture: an atlas of the mesh, texels placed on its faces by the kernels as by numpy, a bake
+that agrees with the vertex colours and the photos, and the glTF and OBJ files that carry it."""
+
+import json
+import struct
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import volrecon as vr
+from volrecon import mesh, texture
+from volrecon.device import resolve_device
+from volrecon.errors import InputError
+from volrecon.formats import gltf
+from volrecon.synthetic import make_scene
+
+from ..conftest import HOST
+
+
+@pytest.fixture(scope="module")
+def cup():
+    views = make_scene("cup", views=16, size=(200, 150), device=HOST)
+    return views, vr.reconstruct(views, resolution=48, device=HOST, faces=3000)
+
+
+def test_the_atlas_keeps_the_faces_and_packs_them_into_the_square(cup):
+    _, res = cup
+    atlas = texture.uv_atlas(res.vertices, res.faces, size=512)
+    assert len(atlas.faces) == len(res.faces) and len(atlas.vertices) >= len(res.vertices)
+    np.testing.assert_array_equal(atlas.vertices, res.vertices[atlas.source_vertex])
+    # The same triangles, corner for corner.
+    np.testing.assert_array_equal(atlas.source_vertex[atlas.faces], res.faces)
+    assert atlas.uvs.min() >= 0 and atlas.uvs.max() <= 1 and atlas.uvs.max() > 0.9
+
+
+def test_texels_land_on_their_faces_as_numpy_places_them(device, cup):
+    _, res = cup
+    atlas = texture.uv_atlas(res.vertices, res.faces, size=256)
+    points, normals, covered = texture.texel_points(atlas, resolve_device(device))
+    want_points, want_normals, want_covered = texture.reference_texel_points(atlas)
+    assert 0.3 < covered.mean() < 0.95
+    # A texel centre on an edge between two faces may go to either; nothing else differs.
+    assert np.mean(covered == want_covered) > 0.999
+    both = covered & want_covered
+    np.testing.assert_allclose(points[both], want_points[both], atol=1e-5)
+    same_normal = np.all(np.abs(normals[both] - want_normals[both]) < 1e-4, axis=1)
+    assert same_normal.mean() > 0.99
+
+
+def test_the_bake_agrees_with_the_vertex_colours_and_the_photos(cup):
+    views, _ = cup
+    res = vr.reconstruct(views, resolution=48, device=HOST, faces=3000, texture=512)
+    assert res.texture.shape == (512, 512, 3) and res.uvs.shape == (len(res.vertices), 2)
+    assert res.colors is not None and len(res.colors) == len(res.vertices)
+    t = res.report["texture"]
+    assert t["size"] == 512 and 0.3 < t["coverage"] < 0.95 and "texture" in res.report["seconds"]
+    at_vertices = texture.sample_texture(res.texture, res.uvs)
+    assert np.abs(at_vertices - res.colors).mean() < 0.03
+    # Drawn back into a view, the texture matches the photo where the mesh is seen.
+    dev = resolve_device(HOST)
+    atlas = texture.Atlas(res.vertices, res.faces, res.uvs, np.arange(len(res.vertices)), 512)
+    points, normals, covered = texture.texel_points(atlas, dev)
+    P = views.projection_matrices()[0]
+    q = points[covered] @ P[:, :3].T + P[:, 3]
+    u, y = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
+    facing = np.einsum("ij,ij->i", normals[covered], views.camera_centers()[0] - points[covered]) > 0
+    maps = mesh.depth_buffers(views, res.vertices, res.faces, dev)
+    h, w = maps[0].shape
+    ok = facing & (u >= 0) & (y >= 0) & (u < w) & (y < h)
+    ok[ok] &= q[ok, 2] <= maps[0][y[ok].astype(int), u[ok].astype(int)] + 0.5 * res.report["voxel_size"]
+    photo = views.images[0][y[ok].astype(int), u[ok].astype(int)]
+    assert ok.sum() > 5000 and np.abs(res.texture.reshape(-1, 3)[covered][ok] - photo).mean() < 0.06
+
+
+def _glb_chunks(path):
+    data = path.read_bytes()
+    magic, version, total = struct.unpack_from("<III", data, 0)
+    n_json, kind = struct.unpack_from("<II", data, 12)
+    doc = json.loads(data[20:20 + n_json])
+    n_bin, kind_bin = struct.unpack_from("<II", data, 20 + n_json)
+    return magic, version, total, len(data), kind, kind_bin, doc, data[28 + n_json:28 + n_json + n_bin]
+
+
+def test_the_glb_and_the_obj_hold_the_mesh_and_its_texture(cup, tmp_path):
+    views, _ = cup
+    res = vr.reconstruct(views, resolution=48, device=HOST, faces=2000, texture=256)
+    path = gltf.write_glb(tmp_path / "m.glb", res.vertices, res.faces, uvs=res.uvs, texture=res.texture)
+    magic, version, total, size, kind, kind_bin, doc, binary = _glb_chunks(path)
+    assert (magic, version, total, kind, kind_bin) == (gltf.GLB_MAGIC, 2, size, gltf.CHUNK_JSON, gltf.CHUNK_BIN)
+    prim = doc["meshes"][0]["primitives"][0]
+    pos = doc["accessors"][prim["attributes"]["POSITION"]]
+    view = doc["bufferViews"][pos["bufferView"]]
+    got = np.frombuffer(binary[view["byteOffset"]:view["byteOffset"] + view["byteLength"]], np.float32).reshape(-1, 3)
+    np.testing.assert_array_equal(got, np.stack([res.vertices[:, 0], res.vertices[:, 2], -res.vertices[:, 1]], 1))
+    assert doc["accessors"][prim["indices"]]["count"] == 3 * len(res.faces)
+    assert doc["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] == {"index": 0}
+    image = doc["bufferViews"][doc["images"][0]["bufferView"]]
+    assert binary[image["byteOffset"]:image["byteOffset"] + 8] == b"\x89PNG\r\n\x1a\n"
+    obj = gltf.write_obj(tmp_path / "m.obj", res.vertices, res.faces, uvs=res.uvs, texture=res.texture)
+    lines = obj.read_text().splitlines()
+    assert sum(line.startswith("f ") for line in lines) == len(res.faces)
+    assert (tmp_path / "m.mtl").read_text().strip().endswith("map_Kd m.png") and (tmp_path / "m.png").is_file()
+    vt = np.array([[float(x) for x in line.split()[1:]] for line in lines if line.startswith("vt ")])
+    np.testing.assert_allclose(vt[:, 1], 1 - res.uvs[:, 1], atol=1e-6)
+
+
+def test_the_command_line_writes_a_textured_glb(tmp_path):
+    out = tmp_path / "m.glb"
+    subprocess.run([sys.executable, "-m", "volrecon", "reconstruct", "sample:sphere", "--resolution", "32",
+                    "--device", HOST, "--faces", "800", "--texture", "256", "--out", str(out), "--quiet"],
+                   check=True, capture_output=True)
+    doc = _glb_chunks(out)[6]
+    assert "TEXCOORD_0" in doc["meshes"][0]["primitives"][0]["attributes"] and doc["images"]
+    bad = subprocess.run([sys.executable, "-m", "volrecon", "reconstruct", "sample:sphere", "--out",
+                          str(tmp_path / "m.obj")], capture_output=True, text=True)
+    assert bad.returncode != 0 and "--texture" in bad.stderr
+
+
+@pytest.mark.parametrize("size", [100, 0, True, 16384])
+def test_texture_sizes_outside_the_list_are_refused(cup, size):
+    views, _ = cup
+    with pytest.raises(InputError, match="texture must be one of"):
+        vr.reconstruct(views, resolution=24, device=HOST, texture=size)
