@@ -46,6 +46,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--mask", help="DATABLOCK masks: the Mask datablock's name")
     p.add_argument("--box", help="name of the box object")
     p.add_argument("--faces", type=int, help="decimate the mesh to about this many faces (0 keeps them all)")
+    p.add_argument("--texture", type=int, help="bake a texture of this many texels a side (0: vertex colours only)")
     p.add_argument("--import-cameras", "--import-colmap", dest="import_cameras", metavar="PATH",
                    help="first import the cameras of this calibration folder or camera file (COLMAP, transforms.json, "
                         "cameras.npz, cameras.sfm, cameras.xml, bundle.out, *_par.txt) with their photos as camera "
@@ -65,7 +66,8 @@ def options_of(scene, args) -> scene_io.Options:
     changes = {}
     for flag, field_name in (("resolution", "resolution"), ("device", "device"), ("source", "source"),
                              ("folder", "folder"), ("frame_step", "frame_step"), ("mask_mode", "mask_mode"),
-                             ("mask", "mask_datablock"), ("box", "box"), ("keep_pieces", "keep_pieces"), ("faces", "faces")):
+                             ("mask", "mask_datablock"), ("box", "box"), ("keep_pieces", "keep_pieces"), ("faces", "faces"),
+                             ("texture", "texture")):
         if getattr(args, flag) is not None:
             changes[field_name] = getattr(args, flag)
     method = args.method or base.method

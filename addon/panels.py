@@ -32,6 +32,7 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
         layout.prop(s, "device")
         layout.prop(s, "keep_pieces")
         layout.prop(s, "faces")
+        layout.prop(s, "texture")
         layout.prop(s, "source")
         layout.prop(s, "selected_only")
         if s.source in ("FOLDER", "BACKGROUND", "FOOTAGE"):

@@ -94,6 +94,12 @@ class VOLRECON_PG_settings(bpy.types.PropertyGroup):
     faces: bpy.props.IntProperty(name="Faces", default=0, min=0, soft_max=200000,
                                  description="Decimate the mesh to about this many faces before it is coloured "
                                              "(0 keeps every face marching cubes makes)")
+    texture: bpy.props.EnumProperty(
+        name="Texture", default="0",
+        items=[("0", "None", "Vertex colours only")] + [(str(n), f"{n // 1024}k" if n >= 1024 else str(n),
+                                                          f"Bake a {n}x{n} texture from the photos onto a UV atlas "
+                                                          "(decimate first: an atlas of a dense mesh takes long)")
+                                                         for n in (512, 1024, 2048, 4096, 8192)])
     source: bpy.props.EnumProperty(name="Views", items=SOURCE_ITEMS, default="RENDER")
     selected_only: bpy.props.BoolProperty(name="Selected Cameras Only", default=False,
                                           description="Use only the selected cameras (all cameras otherwise)")

@@ -40,6 +40,7 @@ class Options:
     device: str = "auto"
     keep_pieces: bool = False  # keep the pieces fewer than half the views see
     faces: int = 0  # decimate the mesh to about this many faces (0: keep them all)
+    texture: int = 0  # bake a texture of this many texels a side (0: vertex colours only)
     source: str = "RENDER"
     selected_only: bool = False
     folder: str = ""
@@ -71,7 +72,7 @@ class Options:
         device = prefs.device if s.device == "auto" and prefs is not None else s.device
         return cls(method=s.method, method_options=method_options, voxels=s.voxels,
                    resolution=s.resolution, device=device, keep_pieces=s.keep_pieces,
-                   faces=s.faces, source=s.source,
+                   faces=s.faces, texture=int(s.texture), source=s.source,
                    selected_only=s.selected_only, folder=bpy.path.abspath(s.folder), mask_mode=s.mask_mode,
                    threshold=s.threshold, dilate=s.dilate, key_color=tuple(s.key_color), key_tolerance=s.key_tolerance,
                    frame_step=s.frame_step, mask_datablock=s.mask_datablock.name if s.mask_datablock else None,
@@ -365,6 +366,31 @@ def _mesh_from_arrays(name: str, vertices: np.ndarray, faces: np.ndarray, colors
     return me
 
 
+def _add_texture(me, result: vr.Result, name: str) -> None:
+    """The result's atlas as the mesh's UV map and its texture as a material's base colour; the
+    image is packed into the .blend, so the file carries it."""
+    faces = np.asarray(result.faces, np.int64)
+    uv = np.asarray(result.uvs, np.float32)[faces.ravel()]
+    uv[:, 1] = 1.0 - uv[:, 1]  # Blender's v = 0 is the image's bottom row
+    layer = me.uv_layers.new(name="UVMap")
+    layer.data.foreach_set("uv", uv.ravel())
+    size = result.texture.shape[0]
+    image = bpy.data.images.new(f"{name} Texture", size, size, alpha=False)
+    rgba = np.ones((size, size, 4), np.float32)
+    rgba[..., :3] = result.texture[::-1]  # Blender's rows start at the bottom
+    image.pixels.foreach_set(rgba.ravel())
+    image.pack()
+    mat = bpy.data.materials.new(f"{name} Texture")
+    mat.use_nodes = True
+    nodes = mat.node_tree.nodes
+    bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
+    tex = nodes.new("ShaderNodeTexImage")
+    tex.image = image
+    mat.node_tree.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+    me.materials.clear()
+    me.materials.append(mat)
+
+
 def _colour_material():
     """One shared material whose base colour is the "Color" attribute (Material Preview shows it)."""
     mat = bpy.data.materials.get(COLOUR_MATERIAL)
@@ -404,6 +430,8 @@ def result_to_object(scene, result: vr.Result, *, previous=None, name: str = "Re
     """Put the result mesh in the scene: a new object in "Reconstructions", or a new mesh for
     the object a previous run made (only that object is touched)."""
     me = _mesh_from_arrays(name, result.vertices, result.faces, result.colors)
+    if result.texture is not None:
+        _add_texture(me, result, name)
     obj = _place_mesh(scene, me, name, previous)
     obj[REPORT_KEY] = json.dumps(result.report)
     return obj
@@ -542,7 +570,8 @@ def check_before_pixels(options: Options, cameras: vr.CameraSet):
 def solve_views(views: vr.ViewSet, options: Options, *, progress=None, cancel=None) -> vr.Result:
     return vr.reconstruct(views, method=options.method, resolution=options.resolution, device=options.device,
                           progress=progress, cancel=cancel, options=run_options(options, list(views.names)),
-                          keep_pieces=options.keep_pieces, faces=options.faces or None)
+                          keep_pieces=options.keep_pieces, faces=options.faces or None,
+                          texture=options.texture or None)
 
 
 def place_result(scene, result: vr.Result, *, voxels: str = "NONE"):

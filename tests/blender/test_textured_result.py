@@ -1,10 +1,12 @@
-"""The .glb the solver writes, read back by Blender's own glTF importer: the mesh where it was,
-its faces, and a material whose base colour is the baked texture."""
+"""A textured result in Blender: the .glb the solver writes read back by Blender's own glTF
+importer (the mesh where it was, its faces, its texture), and the add-on's object with the UV map
+and a material whose packed image is the bake."""
 
 import bpy
 import numpy as np
 
 import volrecon as vr
+from addon import scene_io
 from volrecon.formats import gltf
 from volrecon.synthetic import make_scene
 
@@ -38,3 +40,27 @@ def test_blenders_gltf_importer_reads_the_mesh_and_its_texture(tmp_path):
     images[0].pixels.foreach_get(pixels)
     pixels = pixels.reshape(256, 256, 4)[::-1, :, :3]
     assert np.abs(pixels - res.texture).max() < 1.0 / 255 + 1e-6
+
+
+def test_the_addon_places_the_result_with_its_uv_map_and_packed_texture(empty_scene, tmp_path):
+    views = make_scene("sphere", views=12, size=(160, 120), device=HOST)
+    options = scene_io.Options(resolution=32, device=HOST, faces=1200, texture=512)
+    res = scene_io.solve_views(views, options)
+    assert res.report["texture"]["size"] == 512 and res.report["decimation"]["faces"] <= 1200
+    obj = scene_io.place_result(empty_scene, res)
+    me = obj.data
+    assert len(me.polygons) == len(res.faces) and me.uv_layers.active is not None
+    uv = np.empty(len(me.loops) * 2, np.float32)
+    me.uv_layers.active.data.foreach_get("uv", uv)
+    uv = uv.reshape(-1, 2)
+    np.testing.assert_allclose(uv[:, 0], res.uvs[res.faces.ravel(), 0], atol=1e-6)
+    np.testing.assert_allclose(uv[:, 1], 1 - res.uvs[res.faces.ravel(), 1], atol=1e-6)
+    image = next(n.image for n in me.materials[0].node_tree.nodes if n.type == "TEX_IMAGE")
+    assert tuple(image.size) == (512, 512) and image.packed_file is not None
+    name = image.name
+    # Saved and opened again, the file carries the image.
+    path = tmp_path / "textured.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    image = bpy.data.images[name]
+    assert image.packed_file is not None and tuple(image.size) == (512, 512)
