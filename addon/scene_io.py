@@ -380,11 +380,8 @@ def _add_texture(me, result: vr.Result, name: str) -> None:
     rgba[..., :3] = result.texture[::-1]  # Blender's rows start at the bottom
     image.pixels.foreach_set(rgba.ravel())
     image.pack()
-    mat = bpy.data.materials.new(f"{name} Texture")
-    mat.use_nodes = True
-    nodes = mat.node_tree.nodes
-    bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
-    tex = nodes.new("ShaderNodeTexImage")
+    mat, bsdf = _principled_material(f"{name} Texture")
+    tex = mat.node_tree.nodes.new("ShaderNodeTexImage")
     tex.image = image
     mat.node_tree.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
     me.materials.clear()
@@ -396,15 +393,19 @@ def _colour_material():
     mat = bpy.data.materials.get(COLOUR_MATERIAL)
     if mat is not None:
         return mat
-    mat = bpy.data.materials.new(COLOUR_MATERIAL)
-    if mat.node_tree is None:
-        mat.use_nodes = True
-    nodes = mat.node_tree.nodes
-    bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
-    attr = nodes.new("ShaderNodeVertexColor")
+    mat, bsdf = _principled_material(COLOUR_MATERIAL)
+    attr = mat.node_tree.nodes.new("ShaderNodeVertexColor")
     attr.layer_name = "Color"
     mat.node_tree.links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
     return mat
+
+
+def _principled_material(name: str):
+    """A new material and its Principled BSDF (node trees are on by default in Blender 5)."""
+    mat = bpy.data.materials.new(name)
+    if mat.node_tree is None:
+        mat.use_nodes = True
+    return mat, next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
 
 
 def _place_mesh(scene, me, name: str, previous):
