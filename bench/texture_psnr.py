@@ -108,7 +108,10 @@ def main() -> int:
     p.add_argument("--faces", type=int, default=50000)
     p.add_argument("--resolution", type=int, default=192)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--keep-exposure", action="store_true", help="bake from the photos as they are (no gains)")
     args = p.parse_args()
+    if args.keep_exposure:
+        texture.EVEN_EXPOSURE_FROM = float("inf")
     dev = resolve_device(args.device)
     rows = []
     for name, baked, held in cases(36, (640, 480)):
@@ -119,7 +122,9 @@ def main() -> int:
                "faces": len(res.faces), "texture": args.texture,
                "texture_seconds": round(res.report["seconds"]["texture"], 3),
                "total_seconds": round(res.report["seconds"]["total"], 3),
-               "coverage": round(res.report["texture"]["coverage"], 4), **judge(res, held, dev),
+               "coverage": round(res.report["texture"]["coverage"], 4),
+               "exposure_gain_range": res.report["texture"].get("exposure_gain_range"),
+               "exposure_evened": not args.keep_exposure, **judge(res, held, dev),
                "wall_seconds": round(time.perf_counter() - t0, 1)}
         rows.append(row)
         print(json.dumps(row), flush=True)

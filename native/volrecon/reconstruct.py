@@ -303,7 +303,7 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
             atlas = texture_mod.uv_atlas(vertices, faces, size=texture_size)
             clock.check_cancel()
             texture_image, texture_report = texture_mod.bake(views, atlas, depth_flat, dev,
-                                                             depth_tolerance=1.5 * grid.voxel_size)
+                                                             depth_tolerance=1.5 * grid.voxel_size, depth_maps=depths)
             vertices, faces, uvs = atlas.vertices, atlas.faces, atlas.uvs
             vcolors = None if vcolors is None else vcolors[atlas.source_vertex]
     with clock.stage("metrics"):

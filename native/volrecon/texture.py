@@ -61,12 +61,28 @@ def uv_atlas(vertices: np.ndarray, faces: np.ndarray, *, size: int, padding: int
                  uvs=uvs.astype(np.float32), source_vertex=np.asarray(source, np.int64), size=size)
 
 
-def bake(views: ViewSet, atlas: Atlas, depth, device: Device, *, depth_tolerance: float) -> tuple[np.ndarray, dict]:
+def bake(views: ViewSet, atlas: Atlas, depth, device: Device, *, depth_tolerance: float,
+         depth_maps: list[np.ndarray] | None = None) -> tuple[np.ndarray, dict]:
     """The (size, size, 3) float32 sRGB texture of ``atlas`` from the views' photos, seen through
     the flat device ``depth`` of the same surface (:func:`volrecon.mesh.depth_buffers`), and its
-    report (texels covered, and of those seen by a view)."""
+    report (texels covered, the photos' exposure gains).
+
+    With ``depth_maps`` (the same buffers per view on the host) the photos' exposures are evened
+    out first (:func:`exposure_gains`), so that a brighter photo does not leave a brighter patch
+    where it sees most squarely."""
     if views.images is None:
         raise InputError("a texture is baked from the photos, but this view set has masks only")
+    report = {"size": atlas.size}
+    if depth_maps is not None:
+        from .mesh import vertex_normals
+
+        gains = exposure_gains(views, atlas.vertices, vertex_normals(atlas.vertices, atlas.faces), depth_maps,
+                               depth_tolerance=depth_tolerance)
+        report["exposure_gain_range"] = [float(gains.min()), float(gains.max())]
+        if np.abs(gains - 1.0).max() > EVEN_EXPOSURE_FROM:
+            views = ViewSet(K=views.K, world_to_cam=views.world_to_cam, masks=views.masks,
+                            images=[im / g for im, g in zip(views.images, gains.astype(np.float32))],
+                            bbox=views.box_to_world, names=views.names)
     points, normals, covered = texel_points(atlas, device)
     from .mesh import point_colors
 
@@ -75,8 +91,57 @@ def bake(views: ViewSet, atlas: Atlas, depth, device: Device, *, depth_tolerance
     colours[inside] = point_colors(views, points[inside], normals[inside], depth, device,
                                    depth_tolerance=depth_tolerance, by_distance=True)
     texture = _pad(colours.reshape(atlas.size, atlas.size, 3), covered.reshape(atlas.size, atlas.size))
-    return texture, {"size": atlas.size, "texels_covered": int(len(inside)),
-                     "coverage": float(len(inside)) / float(atlas.size * atlas.size)}
+    report.update(texels_covered=int(len(inside)), coverage=float(len(inside)) / float(atlas.size * atlas.size))
+    return texture, report
+
+
+# Gains within this of 1 leave the photos as they are.
+EVEN_EXPOSURE_FROM = 0.005
+# A view with fewer surface points seen keeps its exposure.
+EXPOSURE_MIN_POINTS = 50
+
+
+def exposure_gains(views: ViewSet, points: np.ndarray, normals: np.ndarray, depth_maps: list[np.ndarray], *,
+                   depth_tolerance: float, rounds: int = 12) -> np.ndarray:
+    """(V, 3) per view and channel, how much brighter its photo is than the others where they see
+    the same surface points: log colour = log gain (view) + log albedo (point), fitted robustly
+    (a mean over the views per point, a median over the points per view, in turn); the gains'
+    geometric mean is 1."""
+    from .sampling import bilinear, project_points
+
+    points = np.asarray(points, np.float64)
+    normals = np.asarray(normals, np.float64)
+    P, centres = views.projection_matrices(), views.camera_centers()
+    logs = np.full((len(views), len(points), 3), np.nan, np.float32)
+    for v in range(len(views)):
+        u, y, z, front = project_points(P[v], points, z_min=1e-9)
+        h, w = depth_maps[v].shape
+        idx = np.flatnonzero(front & (u >= 0) & (y >= 0) & (u < w) & (y < h))
+        to_cam = centres[v] - points[idx]
+        facing = np.einsum("ij,ij->i", normals[idx], to_cam) / np.linalg.norm(to_cam, axis=1)
+        near = depth_maps[v][y[idx].astype(int), u[idx].astype(int)]
+        idx = idx[(facing > 0.3) & (z[idx] <= near + depth_tolerance)]
+        colour = bilinear(views.images[v], np.clip(u[idx] - 0.5, 0, w - 1), np.clip(y[idx] - 0.5, 0, h - 1))
+        ok = np.all(colour > 0.02, axis=1)  # the log of a black pixel says nothing
+        if ok.sum() >= EXPOSURE_MIN_POINTS:
+            logs[v, idx[ok]] = np.log(colour[ok])
+    seen = ~np.isnan(logs[..., 0])
+    shared = seen.sum(axis=0) >= 2  # points two views or more see
+    logs = logs[:, shared]
+    gain = np.zeros((len(views), 3), np.float32)
+    if logs.shape[1] == 0:
+        return np.ones((len(views), 3))
+    import warnings
+
+    # nanmean and nanmedian warn of points or views with nothing to average: expected here.
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for _ in range(int(rounds)):
+            albedo = np.nanmean(logs - gain[:, None, :], axis=0)
+            gain = np.nanmedian(logs - albedo[None], axis=1)
+            gain = np.where(np.isnan(gain), 0.0, gain)
+            gain -= gain.mean(axis=0, keepdims=True)
+    return np.exp(gain).astype(np.float64)
 
 
 def texel_points(atlas: Atlas, device: Device) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

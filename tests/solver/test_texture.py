@@ -123,3 +123,31 @@ def test_texture_sizes_outside_the_list_are_refused(cup, size):
     views, _ = cup
     with pytest.raises(InputError, match="texture must be one of"):
         vr.reconstruct(views, resolution=24, device=HOST, texture=size)
+
+
+def test_a_brighter_photo_is_evened_out_before_the_bake(cup):
+    """Six of the sixteen photos 1.3 times brighter: their gains come out 1.3 times the others',
+    and the texture baked with the exposures evened out stays nearer the one from the true photos
+    than a bake without."""
+    views, res = cup
+    dev = resolve_device(HOST)
+    bright = vr.ViewSet(K=views.K, world_to_cam=views.world_to_cam, masks=views.masks,
+                        images=[im * (1.3 if i < 6 else 1.0) for i, im in enumerate(views.images)],
+                        bbox=views.box_to_world, names=views.names)
+    atlas = texture.uv_atlas(res.vertices, res.faces, size=256)
+    maps, depth = mesh.depth_buffers(views, atlas.vertices, atlas.faces, dev, keep_on_device=True)
+    normals = mesh.vertex_normals(atlas.vertices, atlas.faces)
+    tol = 1.5 * res.report["voxel_size"]
+    gains = texture.exposure_gains(bright, atlas.vertices, normals, maps, depth_tolerance=tol)
+    ratio = gains[:6].mean(axis=0) / gains[6:].mean(axis=0)
+    np.testing.assert_allclose(ratio, 1.3, rtol=0.03)
+    # From the true photos the gains stay near 1: what is left is the hull's misplaced surface,
+    # which shows each view a slightly different point of the cup (6 % at most here).
+    assert np.all(np.abs(texture.exposure_gains(views, atlas.vertices, normals, maps, depth_tolerance=tol) - 1) < 0.08)
+    true, _ = texture.bake(views, atlas, depth, dev, depth_tolerance=tol)
+    plain, _ = texture.bake(bright, atlas, depth, dev, depth_tolerance=tol)
+    evened, report = texture.bake(bright, atlas, depth, dev, depth_tolerance=tol, depth_maps=maps)
+    assert report["exposure_gain_range"][1] / report["exposure_gain_range"][0] > 1.2
+    # Evened, the texture keeps the others' exposure (the gains' geometric mean is 1, so a little over it).
+    scale = np.median(evened / np.maximum(true, 1e-3))
+    assert np.abs(evened / scale - true).mean() < 0.5 * np.abs(plain / np.median(plain / np.maximum(true, 1e-3)) - true).mean()
