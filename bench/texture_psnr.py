@@ -5,7 +5,8 @@
 
 Cases: the NeRF lego (baked from its 100 training views, judged on its 20 test views) and the
 synthetic cup and torus (baked from 36 views in four rings, judged on those of 20 in four rings that
-stand where no baked camera does).
+stand where no baked camera does); with --blender the Blender sample scenes (Suzanne and the
+sphere, Cycles renders from 32 cameras, every fourth held out).
 A view is drawn from the mesh's depth buffer: each pixel's surface point, the triangle it lies on
 (the nearest, exact), its barycentric weights; then the UVs (texture) or the vertex colours are
 interpolated there. PSNR is over the pixels the object's mask and the drawing share (sRGB in
@@ -83,13 +84,35 @@ def judge(res, held_out, device) -> dict:
     return {"psnr_texture": psnr(se_t / n), "psnr_vertex_colours": psnr(se_v / n), "pixels": int(n // 3)}
 
 
+def subset(views, chosen, box=None):
+    chosen = list(chosen)
+    return vr.ViewSet(K=views.K[chosen], world_to_cam=views.world_to_cam[chosen],
+                      masks=[views.masks[i] for i in chosen], images=[views.images[i] for i in chosen],
+                      bbox=views.box_to_world if box is None else box, names=[views.names[i] for i in chosen])
+
+
 def unseen(baked, candidates):
     """The candidate views whose cameras stand where none of the baked ones does."""
     far = [i for i, c in enumerate(candidates.camera_centers())
            if np.linalg.norm(baked.camera_centers() - c, axis=1).min() > 1e-3]
-    return vr.ViewSet(K=candidates.K[far], world_to_cam=candidates.world_to_cam[far],
-                      masks=[candidates.masks[i] for i in far], images=[candidates.images[i] for i in far],
-                      bbox=baked.box_to_world, names=[candidates.names[i] for i in far])
+    return subset(candidates, far, baked.box_to_world)
+
+
+def blender_cases(size):
+    """The Blender sample scenes rendered with Cycles from 32 cameras: every fourth held out."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    import bpy  # noqa: F401 (pip bpy: the Blender tier's)
+    import addon
+    from addon import scene_io
+    from sample_scenes import scenes
+
+    addon.register()  # the scenes keep the add-on's settings
+
+    for name in ("suzanne", "sphere"):
+        scene = scenes.build(name, cameras=32, size=size, samples=8)
+        views = scene_io.gather_views(scene, scene_io.Options(source="RENDER", box="Reconstruction Box"))
+        held = [i for i in range(len(views)) if i % 4 == 3]
+        yield f"blender:{name}", subset(views, [i for i in range(len(views)) if i % 4 != 3]), subset(views, held)
 
 
 def cases(views: int, size):
@@ -109,12 +132,13 @@ def main() -> int:
     p.add_argument("--resolution", type=int, default=192)
     p.add_argument("--device", default="cpu")
     p.add_argument("--keep-exposure", action="store_true", help="bake from the photos as they are (no gains)")
+    p.add_argument("--blender", action="store_true", help="the Blender sample scenes instead (needs pip bpy)")
     args = p.parse_args()
     if args.keep_exposure:
         texture.EVEN_EXPOSURE_FROM = float("inf")
     dev = resolve_device(args.device)
     rows = []
-    for name, baked, held in cases(36, (640, 480)):
+    for name, baked, held in (blender_cases((320, 240)) if args.blender else cases(36, (640, 480))):
         t0 = time.perf_counter()
         res = vr.reconstruct(baked, resolution=args.resolution, device=args.device, faces=args.faces,
                              texture=args.texture)
