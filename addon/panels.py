@@ -55,7 +55,8 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
                 layout.prop(s, "key_tolerance")
             elif s.mask_mode == "DATABLOCK":
                 layout.prop(s, "mask_datablock")
-            layout.operator("volrecon.preview_mask", icon="MOD_MASK")
+        # Render Cameras too: the active camera rendered, its alpha as the mask.
+        layout.operator("volrecon.preview_mask", icon="MOD_MASK")
         layout.operator("volrecon.reconstruct", icon="MESH_ICOSPHERE")
         layout.operator("volrecon.import_cameras", icon="OUTLINER_OB_CAMERA")
         layout.operator("volrecon.import_sequence", icon="RENDER_ANIMATION")

@@ -5,7 +5,26 @@ import bpy
 import volrecon as vr
 
 METHODS = vr.methods()
-METHOD_ITEMS = [(name, m.label, m.description) for name, m in METHODS.items()]
+# The Method menu says when to pick each (the solver's descriptions say what each computes).
+WHEN_TO_USE = {
+    "visual_hull": "Clean masks from all around: the fastest, and never loses a part any view shows; "
+                   "hollows no silhouette reveals (a cup's inside) stay filled",
+    "convex": "A closed object seen from all around, with textured photos: fills in what the silhouettes "
+              "miss and smooths the surface; slower",
+    "graph_cut": "A surface seen from one side (a relief, a facade), or a closed object with textured photos: "
+                 "a smooth surface through the photos' agreement",
+    "space_carving": "A coloured model of what the photos agree on (the photo hull): voxels, no smoothing; "
+                     "needs good colour agreement between photos",
+}
+METHOD_ITEMS = [(name, m.label, WHEN_TO_USE.get(name, m.description)) for name, m in METHODS.items()]
+# Choices whose plain names would read as something else in the panel (graph cut's "convex"
+# smoothing is not the Convex method): (method, option, choice) -> (label, description).
+CHOICE_TEXT = {
+    ("graph_cut", "smoothing", "convex"): ("Smooth Slopes", "Slopes come out smooth, without spurious steps "
+                                                            "(the paper's convex smoothness term, Fig. 5)"),
+    ("graph_cut", "smoothing", "linear"): ("Staircase", "The plain first graph: slopes may come out as "
+                                                        "staircases (Fig. 3)"),
+}
 VOXEL_ITEMS = [
     ("NONE", "None", "The surface mesh only"),
     ("POINTS", "Points", "Also a point per surface voxel, coloured"),
@@ -13,7 +32,7 @@ VOXEL_ITEMS = [
 ]
 
 DEVICE_ITEMS = [("auto", "Auto", "The preferences' device (there: CUDA when a GPU is present, else CPU)"),
-                ("cpu", "CPU", ""), ("cuda", "CUDA", "The GPU; without one, or short of its memory, the CPU with a warning")]
+                ("cpu", "CPU", "Every core of this machine's processor: always there, slower than a GPU"), ("cuda", "CUDA", "The GPU; without one, or short of its memory, the CPU with a warning")]
 SOURCE_ITEMS = [
     ("RENDER", "Render Cameras", "Render each camera with Cycles; the alpha channel is the mask"),
     ("FOLDER", "Image Folder", "Photos in a folder, matched to cameras by name"),
@@ -66,7 +85,8 @@ def _option_properties(method: str) -> dict:
                     name=f"{label} {end.upper()}", type=bpy.types.Object, poll=_is_camera,
                     description=description + " (empty: chosen for you)")
         elif meta["choices"]:
-            items = [(c, c.replace("_", " ").title(), "") for c in meta["choices"]]
+            items = [(c, *CHOICE_TEXT.get((method, name, c), (c.replace("_", " ").title(), description)))
+                     for c in meta["choices"]]
             out[prop] = bpy.props.EnumProperty(name=label, items=items, default=default, description=description)
         elif kind == "bool":
             out[prop] = bpy.props.BoolProperty(name=label, default=default, description=description)
@@ -80,14 +100,16 @@ def _option_properties(method: str) -> dict:
 
 
 class VOLRECON_PG_settings(bpy.types.PropertyGroup):
-    method: bpy.props.EnumProperty(name="Method", items=METHOD_ITEMS, default="visual_hull")
+    method: bpy.props.EnumProperty(name="Method", items=METHOD_ITEMS, default="visual_hull",
+                                   description="How the object is found from the views (hover an entry: when to use it)")
     voxels: bpy.props.EnumProperty(name="Voxels", items=VOXEL_ITEMS, default="NONE",
                                    description="Space Carving: also show the coloured voxels for inspection")
     resolution: bpy.props.IntProperty(name="Resolution", description="Voxels along the box's longest side",
                                       default=128, min=8, soft_max=512)
     box: bpy.props.PointerProperty(name="Box", type=bpy.types.Object, poll=_is_mesh,
                                    description="A cube object bounding the object to reconstruct")
-    device: bpy.props.EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
+    device: bpy.props.EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto",
+                                   description="Where the run computes")
     keep_pieces: bpy.props.BoolProperty(name="Keep Stray Pieces", default=False,
                                         description="Keep the result's pieces that fewer than half the views see "
                                                     "(dropped otherwise)")
@@ -95,24 +117,32 @@ class VOLRECON_PG_settings(bpy.types.PropertyGroup):
                                  description="Decimate the mesh to about this many faces before it is coloured "
                                              "(0 keeps every face marching cubes makes)")
     texture: bpy.props.EnumProperty(
-        name="Texture", default="0",
+        name="Texture", default="0", description="Texels a side of a texture baked from the photos",
         items=[("0", "None", "Vertex colours only")] + [(str(n), f"{n // 1024}k" if n >= 1024 else str(n),
                                                           f"Bake a {n}x{n} texture from the photos onto a UV atlas "
                                                           "(decimate first: an atlas of a dense mesh takes long)")
                                                          for n in (512, 1024, 2048, 4096, 8192)])
-    source: bpy.props.EnumProperty(name="Views", items=SOURCE_ITEMS, default="RENDER")
+    source: bpy.props.EnumProperty(name="Views", items=SOURCE_ITEMS, default="RENDER",
+                                   description="Where each camera's photo comes from")
     selected_only: bpy.props.BoolProperty(name="Selected Cameras Only", default=False,
                                           description="Use only the selected cameras (all cameras otherwise)")
-    folder: bpy.props.StringProperty(name="Folder", subtype="DIR_PATH")
+    folder: bpy.props.StringProperty(name="Folder", subtype="DIR_PATH",
+                                     description="Image Folder: the photos, matched to the cameras by name "
+                                                 "(or a sequence of frames)")
     sequence_out: bpy.props.StringProperty(name="Sequence Output", subtype="DIR_PATH", default="//sequence",
                                            description="A sequence folder's run: where each frame's mesh and report "
                                                        "go (a second run skips the frames already there)")
     sequence_workers: bpy.props.IntProperty(name="Workers", default=2, min=1, soft_max=16,
                                             description="A sequence folder's run: frames at once, each on a worker "
                                                         "process of a local Dask cluster")
-    mask_mode: bpy.props.EnumProperty(name="Masks", items=MASK_ITEMS, default="ALPHA")
-    threshold: bpy.props.FloatProperty(name="Threshold", default=0.19, min=0.0, max=1.0)
-    dilate: bpy.props.IntProperty(name="Dilate", default=10, min=0, soft_max=50)
+    mask_mode: bpy.props.EnumProperty(name="Masks", items=MASK_ITEMS, default="ALPHA",
+                                      description="Where each view's silhouette comes from")
+    threshold: bpy.props.FloatProperty(name="Threshold", default=0.19, min=0.0, max=1.0,
+                                       description="Threshold masks: a pixel is object where its brightest colour "
+                                                   "channel is above this (0 black, 1 white)")
+    dilate: bpy.props.IntProperty(name="Dilate", default=10, min=0, soft_max=50, subtype="PIXEL",
+                                  description="Threshold masks: grow the object by this many pixels, so dark "
+                                              "parts at its edge are kept (holes are filled after)")
     key_color: bpy.props.FloatVectorProperty(name="Screen Color", subtype="COLOR", size=3, min=0.0, max=1.0,
                                              default=(0.1, 0.75, 0.15),
                                              description="Chroma key: the colour of the screen behind the object")

@@ -28,3 +28,39 @@ def snapshot(scene):
     r = scene.render
     return (sorted(o.name for o in bpy.data.objects), sorted(m.name for m in bpy.data.meshes),
             scene.camera.name if scene.camera else None, r.engine, r.film_transparent, r.filepath)
+
+
+class _Layout:
+    """Records what a panel draws; every property it shows must exist."""
+
+    use_property_split = False
+
+    def __init__(self, drawn):
+        self.drawn = drawn
+
+    def prop(self, data, name, **_):
+        assert hasattr(data, name), name
+        self.drawn.append(name)
+
+    def operator(self, idname, **_):
+        self.drawn.append(idname)
+
+    def label(self, **_):
+        pass
+
+    def row(self, **_):
+        return self
+
+    def box(self):
+        return self
+
+
+def panel_rows(scene) -> list[str]:
+    """The properties and operators the Reconstruct panel draws for ``scene``, in order."""
+    from types import SimpleNamespace
+
+    from addon.panels import VOLRECON_PT_reconstruct
+
+    drawn = []
+    VOLRECON_PT_reconstruct.draw(SimpleNamespace(layout=_Layout(drawn)), SimpleNamespace(scene=scene))
+    return drawn

@@ -11,7 +11,7 @@ import volrecon as vr
 from volrecon import mesh
 from volrecon.sequence import write_sample_sequence
 
-from .conftest import snapshot
+from .conftest import panel_rows, snapshot
 
 
 @pytest.fixture(scope="module")
@@ -96,42 +96,12 @@ def test_reconstruct_sequence_runs_the_folder_s_frames_and_plays_them(tmp_path, 
     assert [f["status"] for f in doc["frames"]] == ["skipped"] * 3
 
 
-class _Layout:
-    """Records what a panel draws; every property it shows must exist."""
-
-    use_property_split = False
-
-    def __init__(self, drawn):
-        self.drawn = drawn
-
-    def prop(self, data, name, **_):
-        assert hasattr(data, name), name
-        self.drawn.append(name)
-
-    def operator(self, idname, **_):
-        self.drawn.append(idname)
-
-    def label(self, **_):
-        pass
-
-    def row(self, **_):
-        return self
-
-    def box(self):
-        return self
-
-
 def test_the_panel_offers_the_sequence_run_for_a_sequence_folder(tmp_path, empty_scene):
-    from types import SimpleNamespace
-
-    from addon.panels import VOLRECON_PT_reconstruct
-
     write_sample_sequence(tmp_path / "in", frames=2, views=4, size=(32, 24), device="cpu")
     s = empty_scene.volrecon
     s.source = "FOLDER"
     for folder, offered in ((tmp_path / "in", True), (tmp_path / "in" / "0000", False)):
         s.folder = str(folder)
-        drawn = []
-        VOLRECON_PT_reconstruct.draw(SimpleNamespace(layout=_Layout(drawn)), SimpleNamespace(scene=empty_scene))
+        drawn = panel_rows(empty_scene)
         assert ("volrecon.reconstruct_sequence" in drawn) == offered
         assert ("sequence_out" in drawn) == offered and "volrecon.import_sequence" in drawn
