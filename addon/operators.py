@@ -19,6 +19,23 @@ def _summary(report: dict) -> str:
             f"{report['seconds']['total']:.2f} s on {report['device']}")
 
 
+# The run going on in this Blender, for the panel to show (None when none is).
+_RUNNING: dict | None = None
+
+
+def running_state() -> dict | None:
+    """{"stage", "progress"} of the Reconstruct run in progress, or None."""
+    return _RUNNING
+
+
+def _show_running(context, state: dict | None) -> None:
+    global _RUNNING
+    _RUNNING = state
+    for area in getattr(context.screen, "areas", ()):
+        if area.type == "VIEW_3D":
+            area.tag_redraw()
+
+
 class VOLRECON_OT_reconstruct(bpy.types.Operator):
     """Reconstruct a mesh from the scene's cameras and their views"""
 
@@ -55,6 +72,7 @@ class VOLRECON_OT_reconstruct(bpy.types.Operator):
         wm.event_timer_remove(self._timer)
         wm.progress_end()
         context.workspace.status_text_set(None)
+        _show_running(context, None)
 
     def modal(self, context, event):
         job = self._job
@@ -82,6 +100,7 @@ class VOLRECON_OT_reconstruct(bpy.types.Operator):
             return {"FINISHED"}
         context.window_manager.progress_update(int(100 * job.progress))
         context.workspace.status_text_set(f"volrecon: {job.stage} {100 * job.progress:.0f}%  (Esc to cancel)")
+        _show_running(context, {"stage": job.stage, "progress": float(job.progress)})
         return {"RUNNING_MODAL"}
 
 
@@ -303,6 +322,52 @@ def _sequence_summary(obj, doc: dict) -> str:
             + (f" ({'; '.join(failed[:3])})" if failed else ""))
 
 
+# Resolution, faces and texture of each preset: a quick look, and the result to keep.
+PRESETS = {"DRAFT": {"resolution": 96, "faces": 20000, "texture": "0"},
+           "FINAL": {"resolution": 256, "faces": 100000, "texture": "4096"}}
+PRESET_BUTTONS = (("DRAFT", "Draft"), ("FINAL", "Final"))
+
+
+class VOLRECON_OT_apply_preset(bpy.types.Operator):
+    """Set the resolution, the face count and the texture for a quick look (Draft) or a result to keep (Final)"""
+
+    bl_idname = "volrecon.apply_preset"
+    bl_label = "Apply Preset"
+    bl_options = {"REGISTER", "UNDO"}
+
+    preset: bpy.props.EnumProperty(name="Preset", items=[
+        ("DRAFT", "Draft", "Resolution 96, 20k faces, vertex colours: seconds"),
+        ("FINAL", "Final", "Resolution 256, 100k faces, a 4k texture: minutes on a CPU")])
+
+    def execute(self, context):
+        s = context.scene.volrecon
+        for name, value in PRESETS[self.preset].items():
+            setattr(s, name, value)
+        return {"FINISHED"}
+
+
+class VOLRECON_OT_select_camera(bpy.types.Operator):
+    """Select this camera and make it the active one (to look through it: Numpad 0)"""
+
+    bl_idname = "volrecon.select_camera"
+    bl_label = "Select Camera"
+    bl_options = {"REGISTER", "UNDO"}
+
+    camera: bpy.props.StringProperty(name="Camera")
+
+    def execute(self, context):
+        cam = bpy.data.objects.get(self.camera)
+        if cam is None or cam.type != "CAMERA":
+            self.report({"ERROR"}, f"no camera named {self.camera!r} in this file")
+            return {"CANCELLED"}
+        for obj in context.view_layer.objects:
+            obj.select_set(False)
+        cam.select_set(True)
+        context.view_layer.objects.active = cam
+        context.scene.camera = cam
+        return {"FINISHED"}
+
+
 def report_of(obj) -> dict | None:
     raw = obj.get(scene_io.REPORT_KEY) if obj is not None else None
     return json.loads(raw) if raw else None
@@ -310,4 +375,5 @@ def report_of(obj) -> dict | None:
 
 CLASSES = [VOLRECON_OT_reconstruct, VOLRECON_OT_import_cameras, VOLRECON_OT_import_colmap,
            VOLRECON_OT_import_middlebury, VOLRECON_OT_auto_box,
-           VOLRECON_OT_preview_mask, VOLRECON_OT_import_sequence, VOLRECON_OT_reconstruct_sequence]
+           VOLRECON_OT_preview_mask, VOLRECON_OT_import_sequence, VOLRECON_OT_reconstruct_sequence,
+           VOLRECON_OT_apply_preset, VOLRECON_OT_select_camera]

@@ -42,11 +42,15 @@ class _Layout:
         assert hasattr(data, name), name
         self.drawn.append(name)
 
-    def operator(self, idname, **_):
-        self.drawn.append(idname)
+    def operator(self, idname, **kw):
+        self.drawn.append(idname + (f":{kw['text']}" if "text" in kw else ""))
+        return _Buttons()
 
-    def label(self, **_):
-        pass
+    def label(self, *, text="", **_):
+        self.drawn.append(f"label:{text}")
+
+    def progress(self, *, text="", **_):
+        self.drawn.append(f"progress:{text}")
 
     def row(self, **_):
         return self
@@ -55,12 +59,17 @@ class _Layout:
         return self
 
 
-def panel_rows(scene) -> list[str]:
-    """The properties and operators the Reconstruct panel draws for ``scene``, in order."""
+class _Buttons:
+    """An operator button's properties, set as a panel sets them."""
+
+
+def panel_rows(scene, panel: str = "VOLRECON_PT_reconstruct") -> list[str]:
+    """The properties, operators (":" and their text) and labels ("label:") a panel draws for
+    ``scene``, in order."""
     from types import SimpleNamespace
 
-    from addon.panels import VOLRECON_PT_reconstruct
+    from addon import panels
 
     drawn = []
-    VOLRECON_PT_reconstruct.draw(SimpleNamespace(layout=_Layout(drawn)), SimpleNamespace(scene=scene))
+    getattr(panels, panel).draw(SimpleNamespace(layout=_Layout(drawn)), SimpleNamespace(scene=scene))
     return drawn
