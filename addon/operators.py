@@ -233,7 +233,7 @@ class VOLRECON_OT_import_sequence(bpy.types.Operator):
 
 class VOLRECON_OT_reconstruct_sequence(bpy.types.Operator):
     """Reconstruct every frame of the Folder's sequence (subfolders of views, or frames/ beside one
-    views.json) on a local Dask cluster, then import the frames as one object that plays them"""
+    camera model) on a local Dask cluster, then import the frames as one object that plays them"""
 
     bl_idname = "volrecon.reconstruct_sequence"
     bl_label = "Reconstruct Sequence"

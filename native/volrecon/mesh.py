@@ -174,9 +174,10 @@ def vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depth
 
 
 def point_colors(views: ViewSet, points: np.ndarray, normals: np.ndarray, depth, device: Device, *,
-                 depth_tolerance: float, by_distance: bool = False) -> np.ndarray:
+                 depth_tolerance: float, by_distance: bool = False, gains: np.ndarray | None = None) -> np.ndarray:
     """:func:`vertex_colors` of surface points with their normals; ``by_distance``: each view's
-    weight over its squared distance too (a texel's footprint in it)."""
+    weight over its squared distance too (a texel's footprint in it); ``gains`` (V, 3): each
+    photo divided by its own (exposures evened out)."""
     wp = warp()
     from .kernels import raster
 
@@ -184,12 +185,16 @@ def point_colors(views: ViewSet, points: np.ndarray, normals: np.ndarray, depth,
     dev = device.name
     args = [len(views), dv.cameras, depth, dv.images, wp.array(np.asarray(points, np.float32), dtype=wp.vec3, device=dev),
             wp.array(np.asarray(normals, np.float32), dtype=wp.vec3, device=dev), float(depth_tolerance),
-            int(bool(by_distance))]
+            int(bool(by_distance)), wp.array(_gains_or_ones(gains, len(views)), dtype=wp.vec3, device=dev)]
     colors = wp.empty(len(points), dtype=wp.vec3, device=dev)
     if len(points):
         launch_slabs(raster.vertex_colors, (len(points),), device, lambda i0: [i0] + args + [colors],
                      cost_per_item=len(views))
     return np.clip(colors.numpy(), 0, 1).astype(np.float32)
+
+
+def _gains_or_ones(gains, num_views: int) -> np.ndarray:
+    return np.ones((num_views, 3), np.float32) if gains is None else np.asarray(gains, np.float32).reshape(num_views, 3)
 
 
 def reference_vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, depths: list[np.ndarray],
@@ -200,39 +205,48 @@ def reference_vertex_colors(views: ViewSet, vertices: np.ndarray, faces: np.ndar
 
 
 def reference_point_colors(views: ViewSet, points: np.ndarray, normals: np.ndarray, depths: list[np.ndarray],
-                           *, depth_tolerance: float, by_distance: bool = False) -> np.ndarray:
+                           *, depth_tolerance: float, by_distance: bool = False,
+                           gains: np.ndarray | None = None) -> np.ndarray:
     """Numpy twin of :func:`point_colors`."""
+    gains = _gains_or_ones(gains, len(views))
     v = np.asarray(points, np.float64)
-    normals = np.asarray(normals, np.float64)
-    centres = views.camera_centers()
-    P = views.projection_matrices()
     acc = np.zeros((len(v), 3))
     weight = np.zeros(len(v))
     fallback = np.zeros((len(v), 3))
     fallback_n = np.zeros(len(v))
     for i in range(len(views)):
-        u, y, z, front = project_points(P[i], v, z_min=1e-9)
-        h, w = views.masks[i].shape
-        idx = np.nonzero(front & (u >= 0) & (y >= 0) & (u < w) & (y < h))[0]
-        color = bilinear(views.images[i], np.clip(u[idx] - 0.5, 0, w - 1), np.clip(y[idx] - 0.5, 0, h - 1))
+        idx, color, z, near, facing = view_samples(views, i, v, normals, depths[i], plus=True)
+        color = color / gains[i]
         fallback[idx] += color
         fallback_n[idx] += 1
-        px = np.clip(u[idx].astype(int), 0, w - 1)
-        py = np.clip(y[idx].astype(int), 0, h - 1)
-        d = depths[i]
-        near = d[py, px]
-        for dx, dy in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-            near = np.minimum(near, d[np.clip(py + dy, 0, h - 1), np.clip(px + dx, 0, w - 1)])
-        to_cam = centres[i] - v[idx]
-        to_cam /= np.linalg.norm(to_cam, axis=1, keepdims=True)
-        facing = np.einsum("ij,ij->i", normals[idx], to_cam)
-        wgt = np.where((z[idx] <= near + depth_tolerance) & (facing > 0.05),
-                       facing / z[idx] ** 2 if by_distance else facing, 0.0)
+        wgt = np.where((z <= near + depth_tolerance) & (facing > 0.05), facing / z ** 2 if by_distance else facing, 0.0)
         acc[idx] += color * wgt[:, None]
         weight[idx] += wgt
     out = np.where(weight[:, None] > 0, acc / np.maximum(weight, 1e-12)[:, None],
                    np.where(fallback_n[:, None] > 0, fallback / np.maximum(fallback_n, 1)[:, None], 0.5))
     return np.clip(out, 0, 1).astype(np.float32)
+
+
+def view_samples(views: ViewSet, i: int, points: np.ndarray, normals: np.ndarray, depth: np.ndarray, *,
+                 plus: bool):
+    """Of surface ``points`` (with ``normals``), those view ``i`` projects into its image: their
+    indices, the photo's colour there (bilinear), their depth, the surface's nearest depth at
+    their pixel in ``depth`` (over the pixel and its four neighbours with ``plus``: points on a
+    silhouette edge), and how squarely they face the camera (the cosine)."""
+    points = np.asarray(points, np.float64)
+    u, y, z, front = project_points(views.projection_matrices()[i], points, z_min=1e-9)
+    h, w = depth.shape
+    idx = np.flatnonzero(front & (u >= 0) & (y >= 0) & (u < w) & (y < h))
+    color = bilinear(views.images[i], np.clip(u[idx] - 0.5, 0, w - 1), np.clip(y[idx] - 0.5, 0, h - 1))
+    px = np.clip(u[idx].astype(int), 0, w - 1)
+    py = np.clip(y[idx].astype(int), 0, h - 1)
+    near = depth[py, px]
+    if plus:
+        for dx, dy in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            near = np.minimum(near, depth[np.clip(py + dy, 0, h - 1), np.clip(px + dx, 0, w - 1)])
+    to_cam = views.camera_centers()[i] - points[idx]
+    facing = np.einsum("ij,ij->i", np.asarray(normals, np.float64)[idx], to_cam) / np.linalg.norm(to_cam, axis=1)
+    return idx, color, z[idx], near, facing
 
 
 def write_ply(path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> None:

@@ -221,8 +221,7 @@ def reconstruct(views: ViewSet, method: str = "visual_hull", resolution: int = 1
         decimate.check_request(**decimation)
     if texture is not None:
         texture_mod.check_size(texture)
-        if views.images is None:
-            raise InputError("a texture is baked from the photos, but this view set has masks only")
+        texture_mod.check_photos(views)
     run = dict(views=views, plan=plan, progress=progress, cancel=cancel, colors=colors, metrics_views=metrics_views,
                keep_pieces=bool(keep_pieces), decimation=decimation, texture_size=texture)
     try:

@@ -35,6 +35,11 @@ class Atlas:
     size: int
 
 
+def check_photos(views: ViewSet) -> None:
+    if views.images is None:
+        raise InputError("a texture is baked from the photos, but this view set has masks only")
+
+
 def check_size(size) -> int:
     if isinstance(size, bool) or size not in SIZES:
         raise InputError(f"texture must be one of {', '.join(map(str, SIZES))} texels a side, got {size!r}")
@@ -70,26 +75,23 @@ def bake(views: ViewSet, atlas: Atlas, depth, device: Device, *, depth_tolerance
     With ``depth_maps`` (the same buffers per view on the host) the photos' exposures are evened
     out first (:func:`exposure_gains`), so that a brighter photo does not leave a brighter patch
     where it sees most squarely."""
-    if views.images is None:
-        raise InputError("a texture is baked from the photos, but this view set has masks only")
-    report = {"size": atlas.size}
+    check_photos(views)
+    report, gains = {"size": atlas.size}, None
     if depth_maps is not None:
         from .mesh import vertex_normals
 
         gains = exposure_gains(views, atlas.vertices, vertex_normals(atlas.vertices, atlas.faces), depth_maps,
                                depth_tolerance=depth_tolerance)
         report["exposure_gain_range"] = [float(gains.min()), float(gains.max())]
-        if np.abs(gains - 1.0).max() > EVEN_EXPOSURE_FROM:
-            views = ViewSet(K=views.K, world_to_cam=views.world_to_cam, masks=views.masks,
-                            images=[im / g for im, g in zip(views.images, gains.astype(np.float32))],
-                            bbox=views.box_to_world, names=views.names)
+        if np.abs(gains - 1.0).max() <= EVEN_EXPOSURE_FROM:
+            gains = None
     points, normals, covered = texel_points(atlas, device)
     from .mesh import point_colors
 
     colours = np.zeros((atlas.size * atlas.size, 3), np.float32)
     inside = np.flatnonzero(covered)
     colours[inside] = point_colors(views, points[inside], normals[inside], depth, device,
-                                   depth_tolerance=depth_tolerance, by_distance=True)
+                                   depth_tolerance=depth_tolerance, by_distance=True, gains=gains)
     texture = _pad(colours.reshape(atlas.size, atlas.size, 3), covered.reshape(atlas.size, atlas.size))
     report.update(texels_covered=int(len(inside)), coverage=float(len(inside)) / float(atlas.size * atlas.size))
     return texture, report
@@ -107,21 +109,13 @@ def exposure_gains(views: ViewSet, points: np.ndarray, normals: np.ndarray, dept
     the same surface points: log colour = log gain (view) + log albedo (point), fitted robustly
     (a mean over the views per point, a median over the points per view, in turn); the gains'
     geometric mean is 1."""
-    from .sampling import bilinear, project_points
+    from .mesh import view_samples
 
-    points = np.asarray(points, np.float64)
-    normals = np.asarray(normals, np.float64)
-    P, centres = views.projection_matrices(), views.camera_centers()
     logs = np.full((len(views), len(points), 3), np.nan, np.float32)
     for v in range(len(views)):
-        u, y, z, front = project_points(P[v], points, z_min=1e-9)
-        h, w = depth_maps[v].shape
-        idx = np.flatnonzero(front & (u >= 0) & (y >= 0) & (u < w) & (y < h))
-        to_cam = centres[v] - points[idx]
-        facing = np.einsum("ij,ij->i", normals[idx], to_cam) / np.linalg.norm(to_cam, axis=1)
-        near = depth_maps[v][y[idx].astype(int), u[idx].astype(int)]
-        idx = idx[(facing > 0.3) & (z[idx] <= near + depth_tolerance)]
-        colour = bilinear(views.images[v], np.clip(u[idx] - 0.5, 0, w - 1), np.clip(y[idx] - 0.5, 0, h - 1))
+        idx, colour, z, near, facing = view_samples(views, v, points, normals, depth_maps[v], plus=False)
+        keep = (facing > 0.3) & (z <= near + depth_tolerance)
+        idx, colour = idx[keep], colour[keep]
         ok = np.all(colour > 0.02, axis=1)  # the log of a black pixel says nothing
         if ok.sum() >= EXPOSURE_MIN_POINTS:
             logs[v, idx[ok]] = np.log(colour[ok])

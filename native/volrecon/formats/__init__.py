@@ -25,7 +25,8 @@ from .nerf import read_transforms, transforms_files
 from .views_folder import load_views_folder, save_views
 
 __all__ = ["CameraModel", "FORMATS", "IMAGE_SUFFIXES", "Shot", "check_writable", "holds_camera_model",
-           "load_frame_views", "load_views", "mask_from_image", "read_camera_model", "read_image", "read_middlebury_par", "rgb_of", "save_colmap", "save_views",
+           "load_frame_views", "load_views", "mask_from_image", "read_camera_model", "read_image",
+           "read_middlebury_par", "rgb_of", "save_colmap", "save_views",
            "views_of_model"]
 
 

@@ -220,6 +220,7 @@ def read_colmap(d: Path, *, photos_in: Path | None = None) -> CameraModel:
         raise InputError(f"{d} has no COLMAP model: cameras.txt and images.txt, or cameras.bin and images.bin "
                          "(at the top, in sparse/0/ or in sparse/)")
     model, kind = found
+    photos = Path(photos_in or d)
     if kind == "text":
         cams = parse_colmap_cameras((model / "cameras.txt").read_text(errors="replace"),
                                     source=str(model / "cameras.txt"))
@@ -238,7 +239,7 @@ def read_colmap(d: Path, *, photos_in: Path | None = None) -> CameraModel:
         if cid not in cams:
             raise InputError(f"COLMAP image {name} refers to camera {cid}, which {model.name}/cameras.{kind[:3]} "
                              "lacks")
-        photo = Path(photos_in or d) / "images" / name
+        photo = photos / "images" / name
         if not photo.is_file():
             raise InputError(f"COLMAP image {name} is not in {photo.parent}")
         K, _, _, dist = cams[cid]
@@ -246,7 +247,7 @@ def read_colmap(d: Path, *, photos_in: Path | None = None) -> CameraModel:
     if not shots:
         raise InputError(f"the COLMAP model in {model} lists no images")
     return CameraModel(format=f"COLMAP ({kind})", source=model, shots=shots,
-                       bounds=points_box(points) if points is not None else None, root=Path(photos_in or d))
+                       bounds=points_box(points) if points is not None else None, root=photos)
 
 
 def save_colmap(views, directory) -> Path:

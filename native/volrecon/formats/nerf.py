@@ -105,6 +105,7 @@ def read_transforms(path: Path, *, split: str | None = None, photos_in: Path | N
     elif split:
         path = path.with_name(f"transforms_{split}.json")
     d = path.parent
+    photos = Path(photos_in or d)
     try:
         meta = json.loads(path.read_text())
         frames = list(meta["frames"])
@@ -129,7 +130,7 @@ def read_transforms(path: Path, *, split: str | None = None, photos_in: Path | N
         scale = np.cbrt(abs(np.linalg.det(R)))
         if scale < 1e-12 or np.abs(R.T @ R / scale ** 2 - np.eye(3)).max() > 1e-3:
             raise InputError(f"{where}: transform_matrix is not a rotation and a translation")
-        photo = _photo_path(Path(photos_in or d), name)
+        photo = _photo_path(photos, name)
         if not photo.is_file():
             raise InputError(f"{where}: its photo {photo} does not exist")
         K, dist = _camera({**shared, **{k: frame[k] for k in _INTRINSIC_KEYS if k in frame}}, photo, where)
@@ -137,7 +138,7 @@ def read_transforms(path: Path, *, split: str | None = None, photos_in: Path | N
         cam_to_world[:3, :3] = R / scale
         mask = frame.get("mask_path")
         shots.append(Shot(name=Path(name).name, K=K, world_to_cam=np.linalg.inv(cam_to_world @ BLENDER_TO_OPENCV),
-                          photo=photo, distortion=dist, mask=Path(photos_in or d) / str(mask) if mask else None))
+                          photo=photo, distortion=dist, mask=photos / str(mask) if mask else None))
     if "aabb" in meta:
         try:
             lo, hi = np.asarray(meta["aabb"], np.float64).reshape(2, 3)
@@ -150,4 +151,4 @@ def read_transforms(path: Path, *, split: str | None = None, photos_in: Path | N
         bounds = NERF_SYNTHETIC_BOX
     else:
         bounds = None
-    return CameraModel(format="transforms.json", source=path, shots=shots, bounds=bounds, root=Path(photos_in or d))
+    return CameraModel(format="transforms.json", source=path, shots=shots, bounds=bounds, root=photos)

@@ -186,11 +186,13 @@ def vertex_colors(
     normals: wp.array(dtype=wp.vec3),
     depth_tolerance: float,
     by_distance: int,
+    gains: wp.array(dtype=wp.vec3),
     colors: wp.array(dtype=wp.vec3),
 ):
     """Mean of the photos where a vertex is the nearest surface and faces the camera, weighted
     by how squarely (``by_distance``: over the squared distance too, as a texel's footprint
-    shrinks); vertices no view sees take the mean over the views they project into."""
+    shrinks), each photo divided by its ``gains`` (its exposure against the others'); vertices no
+    view sees take the mean over the views they project into."""
     i = wp.tid() + i_begin
     p = vertices[i]
     n = normals[i]
@@ -223,7 +225,7 @@ def vertex_colors(
             wgt = facing
             if by_distance != 0:
                 wgt = facing / (z * z)
-            acc = acc + sample_bilinear(images, base, w, h, u, yy) * wgt
+            acc = acc + wp.cw_div(sample_bilinear(images, base, w, h, u, yy), gains[v]) * wgt
             weight = weight + wgt
     if weight > 0.0:
         colors[i] = acc / weight
@@ -236,7 +238,8 @@ def vertex_colors(
         q = image_point(cam, p)
         if q[2] <= 0.0:
             continue
-        fallback = fallback + sample_bilinear(images, cam.pixel_offset, cam.width, cam.height, q[0], q[1])
+        fallback = fallback + wp.cw_div(sample_bilinear(images, cam.pixel_offset, cam.width, cam.height, q[0], q[1]),
+                                        gains[v])
         count = count + 1.0
     if count > 0.0:
         colors[i] = fallback / count
