@@ -8,6 +8,7 @@
 #   bash bench/gpu_run.sh changed   after kernels changed: their tests, the whole runs, torchhull at 256-512
 #   bash bench/gpu_run.sh kernels   GPU time per kernel inside the whole runs and the band hull
 #   bash bench/gpu_run.sh sequence  issue 18's frames per second on one GPU worker (.device/dask carried)
+#   bash bench/gpu_run.sh texture   issue 19's texture tests on CUDA and the 4k bake (.device/tex, .device/lego)
 set -uo pipefail
 export PYTHONPATH="native${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 export VOLRECON_KERNEL_CACHE=/tmp/volrecon-kernels VOLRECON_DINO="$PWD/.device/dino"
@@ -78,6 +79,16 @@ elif [ "${1:-bench}" = sequence ]; then
   python3 -c "import glob, os, zipfile; os.makedirs('/tmp/dask-site', exist_ok=True); [zipfile.ZipFile(w).extractall('/tmp/dask-site') for w in glob.glob('.device/dask/*.whl')]"
   PYTHONPATH="/tmp/dask-site:.:$PYTHONPATH" timeout "${SEQUENCE_SECONDS:-400}" python3 bench/sequence_gpu.py \
       "$OUT/sequence_gpu.json" 2>&1 | quiet | grep -v "distributed\." | tail -20
+elif [ "${1:-bench}" = texture ]; then
+  # Issue 19: the texture's tests on CUDA and the 4k bake's seconds on the GPU (lego, cup, torus).
+  # xatlas and fast-simplification travel as wheels in .device/tex, the lego in .device/lego.
+  python3 -c "import glob, os, zipfile; os.makedirs('/tmp/tex-site', exist_ok=True); [zipfile.ZipFile(w).extractall('/tmp/tex-site') for w in glob.glob('.device/tex/*.whl')]"
+  export PYTHONPATH="/tmp/tex-site:$PYTHONPATH" VOLRECON_LEGO="$PWD/.device/lego"
+  timeout "${TEST_SECONDS:-200}" python3 -m pytest tests/solver/test_texture.py tests/solver/test_raster.py \
+      tests/solver/test_decimate.py -q -p no:cacheprovider > "$OUT/tests_texture_gpu.log" 2>&1
+  grep -E "FAILED|ERROR|passed|failed" "$OUT/tests_texture_gpu.log" | tail -12
+  PYTHONPATH=".:$PYTHONPATH" timeout "${TEXTURE_SECONDS:-300}" python3 bench/texture_psnr.py "$OUT/texture_psnr_4k_gpu.json" \
+      --texture 4096 --device cuda:0 2>&1 | quiet
 elif [ "${1:-bench}" = gcmemory ]; then
   # The README's memory table's missing row: graph cut at 256^3 and 512^3 (512^3 ran past 120 s before).
   MEMORY_CASE_SECONDS=400 timeout 560 python3 -m bench --method memory --sizes --methods graph_cut --device cuda:0 \

@@ -13,6 +13,7 @@ interpolated there. PSNR is over the pixels the object's mask and the drawing sh
 [0, 1], as stored)."""
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -24,7 +25,9 @@ from volrecon import mesh, metrics, texture
 from volrecon.device import resolve_device
 from volrecon.synthetic import make_scene
 
-LEGO = Path(__file__).resolve().parents[2] / "shared" / "data" / "nerf_synthetic" / "lego_400"
+# The GPU machine gets no ../shared: a carried copy of the lego is named by VOLRECON_LEGO.
+LEGO = Path(os.environ.get("VOLRECON_LEGO", Path(__file__).resolve().parents[2] / "shared" / "data" / "nerf_synthetic"
+                          / "lego_400"))
 
 
 def _barycentric(p, a, b, c):
@@ -115,13 +118,13 @@ def blender_cases(size):
         yield f"blender:{name}", subset(views, [i for i in range(len(views)) if i % 4 != 3]), subset(views, held)
 
 
-def cases(views: int, size):
+def cases(views: int, size, device="cpu"):
     if LEGO.exists():
         yield "lego", vr.load_views(LEGO), vr.load_views(LEGO, split="test")
     for scene in ("cup", "torus"):
-        baked = make_scene(scene, views=views, size=size, device="cpu")
+        baked = make_scene(scene, views=views, size=size, device=device)
         # Four rings of five: azimuths of 72 degrees, most of them between the baked ring's.
-        yield scene, baked, unseen(baked, make_scene(scene, views=20, size=size, device="cpu"))
+        yield scene, baked, unseen(baked, make_scene(scene, views=20, size=size, device=device))
 
 
 def main() -> int:
@@ -138,7 +141,7 @@ def main() -> int:
         texture.EVEN_EXPOSURE_FROM = float("inf")
     dev = resolve_device(args.device)
     rows = []
-    for name, baked, held in (blender_cases((320, 240)) if args.blender else cases(36, (640, 480))):
+    for name, baked, held in (blender_cases((320, 240)) if args.blender else cases(36, (640, 480), args.device)):
         t0 = time.perf_counter()
         res = vr.reconstruct(baked, resolution=args.resolution, device=args.device, faces=args.faces,
                              texture=args.texture)

@@ -25,14 +25,25 @@ def cup():
     return views, vr.reconstruct(views, resolution=48, device=HOST, faces=3000)
 
 
-def test_the_atlas_keeps_the_faces_and_packs_them_into_the_square(cup):
+@pytest.mark.parametrize("piece_faces", [None, 400])
+def test_the_atlas_keeps_the_faces_and_packs_them_into_the_square(cup, monkeypatch, piece_faces):
+    """Whole, and cut into pieces of 400 faces that xatlas charts apart and packs together: the
+    same triangles, UVs in the square, and no chart lying over another."""
     _, res = cup
+    if piece_faces is not None:
+        monkeypatch.setattr(texture, "ATLAS_PIECE_FACES", piece_faces)
+        assert len(texture._atlas_pieces(res.vertices, res.faces)) >= 8
     atlas = texture.uv_atlas(res.vertices, res.faces, size=512)
     assert len(atlas.faces) == len(res.faces) and len(atlas.vertices) >= len(res.vertices)
     np.testing.assert_array_equal(atlas.vertices, res.vertices[atlas.source_vertex])
     # The same triangles, corner for corner.
     np.testing.assert_array_equal(atlas.source_vertex[atlas.faces], res.faces)
     assert atlas.uvs.min() >= 0 and atlas.uvs.max() <= 1 and atlas.uvs.max() > 0.9
+    # Charts lying over each other would cover fewer texels than their area.
+    a, b, c = (atlas.uvs[atlas.faces[:, i]].astype(np.float64) for i in range(3))
+    area = 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])).sum()
+    _, _, covered = texture.reference_texel_points(atlas)
+    assert covered.sum() > 0.9 * area * 512 ** 2
 
 
 def test_texels_land_on_their_faces_as_numpy_places_them(device, cup):
@@ -141,9 +152,10 @@ def test_a_brighter_photo_is_evened_out_before_the_bake(cup):
     gains = texture.exposure_gains(bright, atlas.vertices, normals, maps, depth_tolerance=tol)
     ratio = gains[:6].mean(axis=0) / gains[6:].mean(axis=0)
     np.testing.assert_allclose(ratio, 1.3, rtol=0.03)
-    # From the true photos the gains stay near 1: what is left is the hull's misplaced surface,
-    # which shows each view a slightly different point of the cup (6 % at most here).
-    assert np.all(np.abs(texture.exposure_gains(views, atlas.vertices, normals, maps, depth_tolerance=tol) - 1) < 0.08)
+    # From the true photos the gains stay near 1. The hull's misplaced surface shows each view a
+    # different point of the cup; the first fit alone put one view 6-10 % off here (at 40^3-64^3),
+    # the second, without the points the views disagree on, within 0.4 %.
+    assert np.all(np.abs(texture.exposure_gains(views, atlas.vertices, normals, maps, depth_tolerance=tol) - 1) < 0.02)
     true, _ = texture.bake(views, atlas, depth, dev, depth_tolerance=tol)
     plain, _ = texture.bake(bright, atlas, depth, dev, depth_tolerance=tol)
     evened, report = texture.bake(bright, atlas, depth, dev, depth_tolerance=tol, depth_maps=maps)
@@ -151,3 +163,23 @@ def test_a_brighter_photo_is_evened_out_before_the_bake(cup):
     # Evened, the texture keeps the others' exposure (the gains' geometric mean is 1, so a little over it).
     scale = np.median(evened / np.maximum(true, 1e-3))
     assert np.abs(evened / scale - true).mean() < 0.5 * np.abs(plain / np.median(plain / np.maximum(true, 1e-3)) - true).mean()
+
+
+def test_padding_gives_the_texels_beside_a_chart_its_colour():
+    """The fill around the charts: covered texels untouched, those within two texels of a chart
+    take its colour (not the other chart's, not the background), none leaves the charts' range."""
+    from scipy.ndimage import binary_dilation
+
+    tex = np.zeros((64, 64, 3), np.float32)
+    covered = np.zeros((64, 64), bool)
+    red, blue = (slice(8, 20), slice(8, 20)), (slice(40, 56), slice(30, 60))
+    covered[red], covered[blue] = True, True
+    tex[red], tex[blue] = (0.9, 0.1, 0.1), (0.1, 0.2, 0.8)
+    padded = texture._pad(tex, covered)
+    np.testing.assert_array_equal(padded[covered], tex[covered])
+    for chart, colour in ((red, (0.9, 0.1, 0.1)), (blue, (0.1, 0.2, 0.8))):
+        inside = np.zeros_like(covered)
+        inside[chart] = True
+        ring = binary_dilation(inside, iterations=2) & ~inside
+        np.testing.assert_allclose(padded[ring], np.broadcast_to(colour, (ring.sum(), 3)), atol=1e-6)
+    assert padded.min() >= 0.1 - 1e-6 and padded.max() <= 0.9 + 1e-6
