@@ -237,6 +237,16 @@ def launch_chunks(kernel, chunks, device: Device, inputs_for, *, check_cancel=No
         future.result()
 
 
+# Off, the launches a CUDA graph would record run one by one, each seen by Warp's kernel timing
+# (bench/kernel_times.py --no-graphs); the results are the same.
+RECORD_GRAPHS = True
+
+
+def graphs_on(device: Device) -> bool:
+    """Whether runs of launches on ``device`` are recorded as CUDA graphs and replayed."""
+    return device.is_cuda and RECORD_GRAPHS
+
+
 class Replay:
     """A fixed run of launches (no host reads between them): on a GPU recorded once as a CUDA
     graph and replayed, since Python's cost of hundreds of small launches outweighs their work;
@@ -249,7 +259,7 @@ class Replay:
         self.graph = None
 
     def __call__(self) -> None:
-        if not self.device.is_cuda:
+        if not graphs_on(self.device):
             self.record()
             return
         wp = warp()

@@ -17,7 +17,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ...device import Device, launch_slabs, warp, warp_mat44
+from ...device import Device, graphs_on, launch_slabs, warp, warp_mat44
 from ...errors import InputError
 from ...grid import Grid
 from ...mesh import surface_voxels  # noqa: F401 (the sweeps' surface, as the tests read it)
@@ -276,7 +276,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     # each sweep is captured once as a CUDA graph (over the planes the start occupies: carving
     # only shrinks that range) and replayed every round.
     graphs = None
-    if device.is_cuda:
+    if graphs_on(device):
         lo, hi = start_lo, start_hi
         graphs = []
         for s, (axis, sign) in enumerate(SWEEPS):

@@ -137,41 +137,92 @@ def kept_after_plane(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtyp
 
 
 @wp.func
-def ray_meets_kept_voxel(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8),
-                         plane: SweepPlane, v: wp.vec3i, p: wp.vec3, d: wp.vec3):
-    """Whether the half-line from ``p`` along ``d`` (grid coordinates) crosses a voxel other than
-    ``v`` that stays occupied: a voxel walk (Amanatides & Woo) to the grid's edge, from the
-    voxel holding ``p``."""
-    cur = wp.vec3i(int(wp.floor(p[0])), int(wp.floor(p[1])), int(wp.floor(p[2])))
-    step = wp.vec3i(0)
-    t_max = wp.vec3(1.0e30)
-    t_delta = wp.vec3(1.0e30)
-    for a in range(3):
-        if d[a] > 0.0:
-            step[a] = 1
-            t_max[a] = (float(cur[a] + 1) - p[a]) / d[a]
-            t_delta[a] = 1.0 / d[a]
-        elif d[a] < 0.0:
-            step[a] = -1
-            t_max[a] = (float(cur[a]) - p[a]) / d[a]
-            t_delta[a] = -1.0 / d[a]
+def walk_step(d: float):
+    """A voxel walk's (Amanatides & Woo) step along one axis of direction ``d``."""
+    if d > 0.0:
+        return 1
+    if d < 0.0:
+        return -1
+    return 0
+
+
+@wp.func
+def walk_first_crossing(cur: int, p: float, d: float):
+    """The ray parameter at which the walk from ``p`` (in voxel ``cur``) first leaves it along one axis."""
+    if d > 0.0:
+        return (float(cur + 1) - p) / d
+    if d < 0.0:
+        return (float(cur) - p) / d
+    return 1.0e30
+
+
+@wp.func
+def walk_crossing_step(d: float):
+    """The ray parameter between two crossings along one axis."""
+    if d != 0.0:
+        return 1.0 / wp.abs(d)
+    return 1.0e30
+
+
+@wp.func
+def walk_axis(t_max: wp.vec3):
+    """The axis whose voxel boundary the walk crosses next."""
+    if t_max[0] <= t_max[1] and t_max[0] <= t_max[2]:
+        return 0
+    if t_max[1] <= t_max[2]:
+        return 1
+    return 2
+
+
+@wp.func
+def in_grid(occupancy: wp.array3d(dtype=wp.uint8), cur: wp.vec3i):
+    return (cur[0] >= 0 and cur[1] >= 0 and cur[2] >= 0 and cur[0] < occupancy.shape[0]
+            and cur[1] < occupancy.shape[1] and cur[2] < occupancy.shape[2])
+
+
+@wp.func
+def line_meets_kept_voxel(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8),
+                          plane: SweepPlane, v: wp.vec3i, p: wp.vec3, d: wp.vec3):
+    """Whether either half-line from ``p`` (along ``d`` and along ``-d``, grid coordinates)
+    crosses a voxel other than ``v`` that stays occupied: two voxel walks (Amanatides & Woo) to
+    the grid's edge from the voxel holding ``p``, a step of each in turn, so that the answer
+    costs twice the shorter walk (one half-line mostly meets a voxel within a step or two, the
+    other may cross the whole grid)."""
+    start = wp.vec3i(int(wp.floor(p[0])), int(wp.floor(p[1])), int(wp.floor(p[2])))
+    fwd = wp.vec3i(start[0], start[1], start[2])
+    back = wp.vec3i(start[0], start[1], start[2])
+    step = wp.vec3i(walk_step(d[0]), walk_step(d[1]), walk_step(d[2]))
+    t_delta = wp.vec3(walk_crossing_step(d[0]), walk_crossing_step(d[1]), walk_crossing_step(d[2]))
+    t_fwd = wp.vec3(walk_first_crossing(start[0], p[0], d[0]), walk_first_crossing(start[1], p[1], d[1]),
+                    walk_first_crossing(start[2], p[2], d[2]))
+    t_back = wp.vec3(walk_first_crossing(start[0], p[0], -d[0]), walk_first_crossing(start[1], p[1], -d[1]),
+                     walk_first_crossing(start[2], p[2], -d[2]))
+    fwd_on = bool(True)
+    back_on = bool(True)
     n_steps = occupancy.shape[0] + occupancy.shape[1] + occupancy.shape[2] + 3
     for _ in range(n_steps):
-        inside = True
-        for a in range(3):
-            if cur[a] < 0 or cur[a] >= occupancy.shape[a]:
-                inside = False
-        if not inside:
+        if fwd_on:
+            if not in_grid(occupancy, fwd):
+                fwd_on = False
+            elif (fwd[0] != v[0] or fwd[1] != v[1] or fwd[2] != v[2]) and kept_after_plane(occupancy, cells, plane,
+                                                                                           fwd):
+                return True
+            else:
+                a = walk_axis(t_fwd)
+                fwd[a] = fwd[a] + step[a]
+                t_fwd[a] = t_fwd[a] + t_delta[a]
+        if back_on:
+            if not in_grid(occupancy, back):
+                back_on = False
+            elif (back[0] != v[0] or back[1] != v[1] or back[2] != v[2]) and kept_after_plane(occupancy, cells, plane,
+                                                                                              back):
+                return True
+            else:
+                a = walk_axis(t_back)
+                back[a] = back[a] - step[a]
+                t_back[a] = t_back[a] + t_delta[a]
+        if not fwd_on and not back_on:
             return False
-        if (cur[0] != v[0] or cur[1] != v[1] or cur[2] != v[2]) and kept_after_plane(occupancy, cells, plane, cur):
-            return True
-        a = int(2)
-        if t_max[0] <= t_max[1] and t_max[0] <= t_max[2]:
-            a = 0
-        elif t_max[1] <= t_max[2]:
-            a = 1
-        cur[a] = cur[a] + step[a]
-        t_max[a] = t_max[a] + t_delta[a]
     return False
 
 
@@ -180,20 +231,12 @@ def pixel_left_bare(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype
                     cams: SweepCameras, cam: Camera, cam_grid: wp.vec3, masks: wp.array(dtype=wp.uint8),
                     v: wp.vec3i, px: int, py: int, depth: float):
     """Whether object pixel (px, py) of the view would show no voxel once ``v`` is carved: its
-    ray, walked both ways from the depth of ``v``, meets no other voxel that stays."""
+    line, walked both ways from the depth of ``v``, meets no other voxel that stays."""
     if masks[cam.pixel_offset + wp.int64(py * cam.width + px)] != wp.uint8(OBJECT):
         return False
     ray = cam.rays * wp.vec3(float(px) + 0.5, float(py) + 0.5, 1.0)
     p = wp.transform_point(cams.w2g, cam.centre + ray * depth)
-    d = p - cam_grid
-    # Warp evaluates both sides of an ``and``, so the second walk is an ``if`` of its own. The
-    # planes the sweep has not reached still hold the start's voxels: the walk towards them
-    # mostly meets one within a step, the other crosses the voxels carved before.
-    if d[plane.axis] * float(plane.sign) < 0.0:
-        d = -d
-    if ray_meets_kept_voxel(occupancy, cells, plane, v, p, d):
-        return False
-    return not ray_meets_kept_voxel(occupancy, cells, plane, v, p, -d)
+    return not line_meets_kept_voxel(occupancy, cells, plane, v, p, p - cam_grid)
 
 
 @wp.func
