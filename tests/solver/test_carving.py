@@ -50,6 +50,20 @@ def test_sweeps_match_reference(device, small_cup, options):
     assert hull_occ.sum() > got.occupancy.sum()  # something was carved: the comparison is not vacuous
 
 
+@pytest.mark.parametrize("by_view", [True, False], ids=["thread-per-view", "thread-per-cell"])
+def test_both_cover_kernels_match_reference(device, small_cup, monkeypatch, by_view):
+    """The cover test's two kernels (a GPU's thread per cell and view, the CPU's per cell with
+    its views in turn), each on every device, against the reference, where it keeps many voxels."""
+    views, grid, hull_occ, _ = small_cup
+    monkeypatch.setattr(carving, "cover_by_view", lambda dev: by_view)
+    opts = carving.CarvingOptions(consistency="std", threshold=0.05)
+    got = carving.carve(views, grid, hull_occ, resolve_device(device), options=opts)
+    want = carving.reference_carve(views, grid, hull_occ, opts)
+    assert got.report["kept_covering"] == want.report["kept_covering"] > 10
+    assert got.report["per_sweep"] == want.report["per_sweep"]
+    np.testing.assert_array_equal(got.occupancy, want.occupancy)
+
+
 @pytest.mark.parametrize("options", [dict(consistency="std", threshold=0.2), dict(consistency="chi2", sigma0=0.05)],
                          ids=["std", "chi2"])
 def test_seen_through_voxels_match_reference(device, small_cup, options):

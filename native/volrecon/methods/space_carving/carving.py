@@ -240,6 +240,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     cams.cameras, cams.cam_grid = sv.dv.cameras, sv.cam_grid
     mode = CONSISTENCY.index(options.consistency)
     start_lo, start_hi = _occupied_range(occupancy)
+    cams.occupied_lo, cams.occupied_hi = wp.vec3i(*start_lo), wp.vec3i(*start_hi)
     marking = wp.array(beam_views(sv.cam_grid_host, start_lo, start_hi), dtype=wp.uint8, device=dev)
 
     # On the CPU the plane's slabs run on several threads, where Warp's atomics lose counts:
@@ -263,11 +264,15 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
                 colour_sum,
                 colour_sq, colour_texture, colour_n, seen_d, float(options.free_space_factor), cells],
                 cost_per_item=len(views))
-            if cover:
+            if cover and cover_by_view(device):
+                wp.launch(k.cover_object_pixels_by_view, dim=(n_cells, len(views)), device=dev,
+                          inputs=[0, plane, cams, occupancy, sv.dv.masks, cells])
+            elif cover:
                 launch_slabs(k.cover_object_pixels, (n_cells,), device, lambda t0: [
-                    t0, plane, cams, occupancy, sv.dv.masks, cells, lone_counter], cost_per_item=len(views))
+                    t0, plane, cams, occupancy, sv.dv.masks, cells], cost_per_item=len(views))
             launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
-                t0, plane, cams, marking[s], cells, occupancy, marks, counter], cost_per_item=len(views))
+                t0, plane, cams, marking[s], cells, occupancy, marks, counter, lone_counter],
+                cost_per_item=len(views))
             if cells_host is not None:
                 host_carved[s] += np.count_nonzero(cells_host[:n_cells] == CELL_CARVE)
                 host_lone[s] += np.count_nonzero(cells_host[:n_cells] == CELL_LONE)
@@ -339,6 +344,11 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     }
     return CarvedVoxels(occupancy=occ, colour_sum=colour_sum.numpy(), colour_sq=colour_sq.numpy(), colour_n=n,
                         report=report)
+
+
+def cover_by_view(device: Device) -> bool:
+    """Whether the cover test runs a thread per (cell, view) (a GPU's) or per cell (the CPU's)."""
+    return device.is_cuda
 
 
 SEEN_NONE, SEEN_SKIN, SEEN_DEEP = 0, 1, 2  # as kernels.carving's

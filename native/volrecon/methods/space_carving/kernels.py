@@ -56,6 +56,10 @@ class SweepCameras:
     num_views: int
     cameras: wp.array(dtype=Camera)  # the view set's
     cam_grid: wp.array(dtype=wp.vec3)  # camera centres in grid coordinates
+    # The start's occupied voxels lie in [occupied_lo, occupied_hi): carving only shrinks them,
+    # so a voxel walk that leaves this box meets nothing more.
+    occupied_lo: wp.vec3i
+    occupied_hi: wp.vec3i
 
 
 @wp.struct
@@ -175,17 +179,26 @@ def walk_axis(t_max: wp.vec3):
 
 
 @wp.func
-def in_grid(occupancy: wp.array3d(dtype=wp.uint8), cur: wp.vec3i):
-    return (cur[0] >= 0 and cur[1] >= 0 and cur[2] >= 0 and cur[0] < occupancy.shape[0]
-            and cur[1] < occupancy.shape[1] and cur[2] < occupancy.shape[2])
+def walk_can_meet(occupancy: wp.array3d(dtype=wp.uint8), cur: wp.vec3i, step: wp.vec3i, lo: wp.vec3i,
+                  hi: wp.vec3i):
+    """Whether a walk at voxel ``cur`` moving by ``step`` can still cross a voxel of the box
+    [lo, hi): it is inside the grid, and on no axis past the box and moving on or along it."""
+    ok = bool(True)
+    for a in range(3):
+        if cur[a] < 0 or cur[a] >= occupancy.shape[a]:
+            ok = False
+        if (cur[a] < lo[a] and step[a] <= 0) or (cur[a] >= hi[a] and step[a] >= 0):
+            ok = False
+    return ok
 
 
 @wp.func
 def line_meets_kept_voxel(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8),
-                          plane: SweepPlane, v: wp.vec3i, p: wp.vec3, d: wp.vec3):
+                          plane: SweepPlane, v: wp.vec3i, p: wp.vec3, d: wp.vec3, lo: wp.vec3i, hi: wp.vec3i):
     """Whether either half-line from ``p`` (along ``d`` and along ``-d``, grid coordinates)
-    crosses a voxel other than ``v`` that stays occupied: two voxel walks (Amanatides & Woo) to
-    the grid's edge from the voxel holding ``p``, a step of each in turn, so that the answer
+    crosses a voxel other than ``v`` that stays occupied: two voxel walks (Amanatides & Woo) from
+    the voxel holding ``p`` until they leave the grid or can no longer enter the box [lo, hi) of
+    the start's occupied voxels, a step of each in turn, so that the answer
     costs twice the shorter walk (one half-line mostly meets a voxel within a step or two, the
     other may cross the whole grid)."""
     start = wp.vec3i(int(wp.floor(p[0])), int(wp.floor(p[1])), int(wp.floor(p[2])))
@@ -202,7 +215,7 @@ def line_meets_kept_voxel(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array
     n_steps = occupancy.shape[0] + occupancy.shape[1] + occupancy.shape[2] + 3
     for _ in range(n_steps):
         if fwd_on:
-            if not in_grid(occupancy, fwd):
+            if not walk_can_meet(occupancy, fwd, step, lo, hi):
                 fwd_on = False
             elif (fwd[0] != v[0] or fwd[1] != v[1] or fwd[2] != v[2]) and kept_after_plane(occupancy, cells, plane,
                                                                                            fwd):
@@ -212,7 +225,7 @@ def line_meets_kept_voxel(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array
                 fwd[a] = fwd[a] + step[a]
                 t_fwd[a] = t_fwd[a] + t_delta[a]
         if back_on:
-            if not in_grid(occupancy, back):
+            if not walk_can_meet(occupancy, back, -step, lo, hi):
                 back_on = False
             elif (back[0] != v[0] or back[1] != v[1] or back[2] != v[2]) and kept_after_plane(occupancy, cells, plane,
                                                                                               back):
@@ -236,7 +249,8 @@ def pixel_left_bare(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype
         return False
     ray = cam.rays * wp.vec3(float(px) + 0.5, float(py) + 0.5, 1.0)
     p = wp.transform_point(cams.w2g, cam.centre + ray * depth)
-    return not line_meets_kept_voxel(occupancy, cells, plane, v, p, p - cam_grid)
+    return not line_meets_kept_voxel(occupancy, cells, plane, v, p, p - cam_grid, cams.occupied_lo,
+                                     cams.occupied_hi)
 
 
 @wp.func
@@ -438,6 +452,30 @@ def test_plane(
         cells[t] = wp.uint8(CELL_CARVE)
 
 
+@wp.func
+def leaves_pixel_bare(plane: SweepPlane, cams: SweepCameras, occupancy: wp.array3d(dtype=wp.uint8),
+                      masks: wp.array(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8), v: wp.vec3i, pw: wp.vec3,
+                      i: int):
+    """Whether carving voxel ``v`` (centre ``pw``, world) would leave an object pixel of its
+    footprint in view ``i`` bare: the pixel under its centre, and the footprint's pixels as its
+    colour samples them."""
+    cam = cams.cameras[i]
+    x = pixel_in_view(cam, pw)
+    if x[2] <= 0.0:
+        return False
+    fp = footprint(x[0], x[1], 0.5 * cam.focal * cams.voxel_size / x[2], cam.width, cam.height)
+    bare = pixel_left_bare(occupancy, cells, plane, cams, cam, cams.cam_grid[i], masks, v, int(x[0]), int(x[1]), x[2])
+    step = footprint_step(fp)
+    py = fp[2]
+    while py <= fp[3] and not bare:
+        px = fp[0]
+        while px <= fp[1] and not bare:
+            bare = pixel_left_bare(occupancy, cells, plane, cams, cam, cams.cam_grid[i], masks, v, px, py, x[2])
+            px += step
+        py += step
+    return bare
+
+
 @wp.kernel
 def cover_object_pixels(
     t0: int,
@@ -446,37 +484,42 @@ def cover_object_pixels(
     occupancy: wp.array3d(dtype=wp.uint8),
     masks: wp.array(dtype=wp.uint8),
     cells: wp.array(dtype=wp.uint8),
-    kept_lone: wp.array(dtype=wp.int32),
 ):
-    """An inconsistent voxel is kept (CELL_LONE) when, in some view, an object pixel of its
-    footprint (the pixel under its centre, and the footprint's pixels as its colour samples them)
-    would be left bare."""
+    """An inconsistent voxel is kept (CELL_LONE) when, in some view, it would leave an object
+    pixel of its footprint bare: a thread per cell, its views in turn until one is (the CPU's)."""
     t = t0 + wp.tid()
     if int(cells[t]) != CELL_CARVE:
         return
     v = plane_voxel(plane.axis, plane.index, t, plane.nb)
-    pg = wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5)
-    pw = wp.transform_point(cams.g2w, pg)
+    pw = wp.transform_point(cams.g2w, wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5))
     for i in range(cams.num_views):
-        cam = cams.cameras[i]
-        x = pixel_in_view(cam, pw)
-        if x[2] <= 0.0:
-            continue
-        fp = footprint(x[0], x[1], 0.5 * cam.focal * cams.voxel_size / x[2], cam.width, cam.height)
-        bare = pixel_left_bare(occupancy, cells, plane, cams, cam, cams.cam_grid[i], masks, v, int(x[0]), int(x[1]),
-                               x[2])
-        step = footprint_step(fp)
-        py = fp[2]
-        while py <= fp[3] and not bare:
-            px = fp[0]
-            while px <= fp[1] and not bare:
-                bare = pixel_left_bare(occupancy, cells, plane, cams, cam, cams.cam_grid[i], masks, v, px, py, x[2])
-                px += step
-            py += step
-        if bare:
+        if leaves_pixel_bare(plane, cams, occupancy, masks, cells, v, pw, i):
             cells[t] = wp.uint8(CELL_LONE)
-            wp.atomic_add(kept_lone, 0, 1)
             return
+
+
+@wp.kernel
+def cover_object_pixels_by_view(
+    t0: int,
+    plane: SweepPlane,
+    cams: SweepCameras,
+    occupancy: wp.array3d(dtype=wp.uint8),
+    masks: wp.array(dtype=wp.uint8),
+    cells: wp.array(dtype=wp.uint8),
+):
+    """:func:`cover_object_pixels` with a thread per (cell, view), a GPU's: a plane holds few
+    inconsistent voxels, each walking many lines, and a thread for all the views of one left the
+    card waiting on the longest (on the CPU the views in turn stop at the first bare one, and
+    measure faster). The walks read the plane's cells only as kept or not, so a view's thread
+    marking its voxel CELL_LONE changes no other thread's answer."""
+    t, i = wp.tid()
+    t += t0
+    if int(cells[t]) != CELL_CARVE:
+        return
+    v = plane_voxel(plane.axis, plane.index, t, plane.nb)
+    pw = wp.transform_point(cams.g2w, wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5))
+    if leaves_pixel_bare(plane, cams, occupancy, masks, cells, v, pw, i):
+        cells[t] = wp.uint8(CELL_LONE)
 
 
 @wp.kernel
@@ -489,11 +532,14 @@ def apply_plane(
     occupancy: wp.array3d(dtype=wp.uint8),
     marks: wp.array(dtype=wp.uint8),
     carved: wp.array(dtype=wp.int32),
+    kept_lone: wp.array(dtype=wp.int32),
 ):
     t = t0 + wp.tid()
     cell = int(cells[t])
     if cell == CELL_EMPTY:
         return
+    if cell == CELL_LONE:
+        wp.atomic_add(kept_lone, 0, 1)
     v = plane_voxel(plane.axis, plane.index, t, plane.nb)
     if cell == CELL_CARVE:  # a CELL_LONE voxel is kept, and marks like any kept one
         occupancy[v[0], v[1], v[2]] = wp.uint8(0)
