@@ -29,9 +29,11 @@ def surface_field(occupancy: np.ndarray, hull_field: np.ndarray | None) -> np.nd
     inside_hull = hull_field < 0
     outer_layer = inside_hull & _touches(~inside_hull)
     shown = occupancy | (outer_layer & _touches(occupancy))
-    field = np.where(shown, np.float32(-0.5), np.float32(0.5))
-    field = np.where(shown, np.maximum(field, hull_field), np.where(~inside_hull, hull_field, field))
-    return field.astype(np.float32)
+    # Outside the hull its field, inside +0.5; where shown, the hull's field up to -0.5.
+    hull_field = np.asarray(hull_field, np.float32)
+    field = np.where(inside_hull, np.float32(0.5), hull_field)
+    np.maximum(hull_field, np.float32(-0.5), out=field, where=shown)
+    return field
 
 
 def _touches(mask: np.ndarray, *, outside: bool = False) -> np.ndarray:

@@ -161,10 +161,13 @@ class CarvedVoxels:
 
     def colours(self) -> np.ndarray:
         """(nx, ny, nz, 3) mean colour of each voxel (the unseen ones grey)."""
-        # In place, in float32: the broadcast np.where took 1.4 s at 368^3.
+        # Grey everywhere, then the few seen voxels' means: at 368^3 a division over every voxel
+        # and a masked write of the unseen ones took 3.8 s on two cores.
         means = np.empty(self.colour_sum.shape, np.float32)
-        np.divide(self.colour_sum, np.maximum(self.colour_n, 1).astype(np.float32)[..., None], out=means)
-        means[self.colour_n <= 0] = np.float32(UNSEEN_COLOUR)
+        means[...] = np.asarray(UNSEEN_COLOUR, np.float32)
+        counts = self.colour_n.reshape(-1)
+        seen = np.flatnonzero(counts > 0)
+        means.reshape(-1, 3)[seen] = self.colour_sum.reshape(-1, 3)[seen] / counts[seen, None].astype(np.float32)
         return means
 
 
