@@ -190,7 +190,7 @@ EXPOSURE_OUTLIER_SPREAD = 2.5
 def _fit_gains(view_of, point_of, logs, n_views: int, n_points: int, rounds: int):
     """log colour = log gain (view) + log albedo (point) over the (view, point) pairs, sorted by
     view: a mean over the views per point, a median over the points per view, in turn; the log
-    gains' mean is 0 (views with no pairs keep 0)."""
+    gains' mean is 0, a view with no pairs counting as 0 before it."""
     # The pairs come view by view: each view's median is over one run of them.
     runs = np.bincount(view_of, minlength=n_views)
     ends = np.cumsum(runs)
@@ -203,6 +203,7 @@ def _fit_gains(view_of, point_of, logs, n_views: int, n_points: int, rounds: int
         rest = logs - albedo[point_of]
         for v in np.flatnonzero(runs):
             gain[v] = np.median(rest[ends[v] - runs[v]:ends[v]], axis=0)
+        gain[runs == 0] = 0.0
         gain -= gain.mean(axis=0, keepdims=True)
     return gain, albedo
 
