@@ -351,6 +351,8 @@ def _mesh_from_arrays(name: str, vertices: np.ndarray, faces: np.ndarray, colors
     me.loops.foreach_set("vertex_index", np.ascontiguousarray(faces, np.int32).ravel())
     me.polygons.add(m)
     me.polygons.foreach_set("loop_start", np.arange(0, 3 * m, 3, dtype=np.int32))
+    if bpy.app.version < (4, 0, 0):  # each polygon's loop count too (tools/panel_screenshot.py runs 3.4)
+        me.polygons.foreach_set("loop_total", np.full(m, 3, np.int32))
     if colors is not None:
         if np.shape(colors) != (n, 3):
             raise ValueError(f"colours have shape {np.shape(colors)}, the mesh {n} vertices")
@@ -362,7 +364,8 @@ def _mesh_from_arrays(name: str, vertices: np.ndarray, faces: np.ndarray, colors
     me.update()
     me.validate()
     if len(me.vertices) != n or len(me.polygons) != m:
-        raise RuntimeError(f"mesh lost geometry on validation: {len(me.vertices)}/{n} vertices")
+        raise RuntimeError(f"mesh lost geometry on validation: {len(me.vertices)}/{n} vertices, "
+                           f"{len(me.polygons)}/{m} faces")
     return me
 
 

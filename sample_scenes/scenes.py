@@ -20,6 +20,8 @@ def _clear():
 
 def _material(name):
     mat = bpy.data.materials.new(name)
+    if mat.node_tree is None:  # Blender before 5.0 (the panel's screenshot runs Debian's 3.4)
+        mat.use_nodes = True
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
     bsdf = nodes.get("Principled BSDF")
     noise = nodes.new("ShaderNodeTexNoise")

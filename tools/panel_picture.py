@@ -1,8 +1,9 @@
-"""Draw the add-on's sidebar panel headless, after a real run, for the README:
+"""Draw the add-on's sidebar panel's rows at full width, after a real run, for the README:
 
-    python3.11 dev.py python tools/panel_picture.py [--out docs/panel.png]
+    python3.11 dev.py python tools/panel_picture.py [--out docs/panel_rows.png]
 
-pip's bpy has no window manager, so nothing can be screenshotted. Instead each panel's own
+pip's bpy has no window manager, so nothing can be screenshotted there (tools/panel_screenshot.py
+takes a real one from a desktop Blender under Xvfb, whose sidebar cuts long texts short). Each panel's own
 ``draw()`` runs against a recording layout, on a scene that has just been reconstructed with
 the add-on's operator (the Suzanne sample scene, 16 Cycles renders, Space Carving at 96^3, 20k
 faces, a 1k texture); every row it records (property with its UI name and current value, operator with its
@@ -150,7 +151,7 @@ def _count(rows) -> int:
 
 def main() -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--out", default=str(ROOT / "docs" / "panel.png"))
+    p.add_argument("--out", default=str(ROOT / "docs" / "panel_rows.png"))
     args = p.parse_args()
     addon.register()
     bpy.ops.wm.read_homefile(use_empty=True)
