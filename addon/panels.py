@@ -59,6 +59,13 @@ class VOLRECON_PT_reconstruct(bpy.types.Panel):
         layout.operator("volrecon.import_sequence", icon="RENDER_ANIMATION")
 
 
+def _settings_layout(panel, context):
+    """The scene's settings and a sub-panel's layout, its properties split label | value."""
+    layout = panel.layout
+    layout.use_property_split = True
+    return context.scene.volrecon, layout
+
+
 class _SubPanel:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
@@ -71,9 +78,7 @@ class VOLRECON_PT_method_options(_SubPanel, bpy.types.Panel):
     bl_idname = "VOLRECON_PT_method_options"
 
     def draw(self, context):
-        s = context.scene.volrecon
-        layout = self.layout
-        layout.use_property_split = True
+        s, layout = _settings_layout(self, context)
         layout.label(text=METHODS[s.method].label)
         for name, _, meta in shown_options(s.method):
             prop = property_name(s.method, name)
@@ -88,9 +93,7 @@ class VOLRECON_PT_output(_SubPanel, bpy.types.Panel):
     bl_idname = "VOLRECON_PT_output"
 
     def draw(self, context):
-        s = context.scene.volrecon
-        layout = self.layout
-        layout.use_property_split = True
+        s, layout = _settings_layout(self, context)
         layout.prop(s, "faces")
         layout.prop(s, "texture")
         layout.prop(s, "keep_pieces")

@@ -145,6 +145,17 @@ class Painter:
         self.y += ROW
 
 
+def reconstruct_sample():
+    """The run both panel pictures show (here and tools/panel_screenshot.py): the Suzanne sample
+    scene's 16 Cycles renders, Space Carving at 96^3, 20k faces, a 1k texture, by the operator."""
+    scene = scenes.build("suzanne", cameras=16, size=(240, 180), samples=8)
+    s = scene.volrecon
+    s.method, s.resolution, s.faces, s.texture = "space_carving", 96, 20000, "1024"
+    if bpy.ops.volrecon.reconstruct() != {"FINISHED"}:
+        raise SystemExit("the reconstruction did not finish")
+    return scene
+
+
 def _count(rows) -> int:
     return sum(_count(r[1].rows) + 1 if r[0] == "box" else 1 for r in rows)
 
@@ -155,12 +166,8 @@ def main() -> int:
     args = p.parse_args()
     addon.register()
     bpy.ops.wm.read_homefile(use_empty=True)
-    scene = scenes.build("suzanne", cameras=16, size=(240, 180), samples=8)
-    bpy.ops.volrecon.apply_preset(preset="FINAL")
+    scene = reconstruct_sample()
     s = scene.volrecon
-    s.method, s.resolution, s.faces, s.texture = "space_carving", 96, 20000, "1024"
-    if bpy.ops.volrecon.reconstruct() != {"FINISHED"}:
-        raise SystemExit("the reconstruction did not finish")
     context = SimpleNamespace(scene=scene)
     drawn = []
     for panel in panels.CLASSES:

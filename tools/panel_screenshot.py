@@ -26,6 +26,7 @@ import numpy as np  # noqa: E402
 
 import addon  # noqa: E402
 from sample_scenes import scenes  # noqa: E402
+from tools.panel_picture import reconstruct_sample  # noqa: E402
 
 ARGS = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
 OUT = Path(ARGS[ARGS.index("--out") + 1]) if "--out" in ARGS else ROOT / "docs" / "panel.png"
@@ -63,11 +64,7 @@ def reconstruct() -> None:
     window, area = _view3d()
     # A timer runs without a window in its context; the scene's operators need one.
     with bpy.context.temp_override(window=window, area=area):
-        scene = scenes.build("suzanne", cameras=16, size=(240, 180), samples=8)
-        s = scene.volrecon
-        s.method, s.resolution, s.faces, s.texture = "space_carving", 96, 20000, "1024"
-        if bpy.ops.volrecon.reconstruct() != {"FINISHED"}:
-            raise SystemExit("the reconstruction did not finish")
+        reconstruct_sample()
     area.spaces.active.show_region_ui = True
     # The Item tab's panels (defined in C, they cannot be taken out) show only for an active
     # object: with none, the Reconstruct tab is the sidebar's only one.

@@ -454,11 +454,12 @@ def test_plane(
 
 @wp.func
 def leaves_pixel_bare(plane: SweepPlane, cams: SweepCameras, occupancy: wp.array3d(dtype=wp.uint8),
-                      masks: wp.array(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8), v: wp.vec3i, pw: wp.vec3,
-                      i: int):
-    """Whether carving voxel ``v`` (centre ``pw``, world) would leave an object pixel of its
-    footprint in view ``i`` bare: the pixel under its centre, and the footprint's pixels as its
-    colour samples them."""
+                      masks: wp.array(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8), t: int, i: int):
+    """Whether carving the voxel of plane cell ``t`` would leave an object pixel of its footprint
+    in view ``i`` bare: the pixel under its centre, and the footprint's pixels as its colour
+    samples them."""
+    v = plane_voxel(plane.axis, plane.index, t, plane.nb)
+    pw = wp.transform_point(cams.g2w, wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5))
     cam = cams.cameras[i]
     x = pixel_in_view(cam, pw)
     if x[2] <= 0.0:
@@ -490,10 +491,8 @@ def cover_object_pixels(
     t = t0 + wp.tid()
     if int(cells[t]) != CELL_CARVE:
         return
-    v = plane_voxel(plane.axis, plane.index, t, plane.nb)
-    pw = wp.transform_point(cams.g2w, wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5))
     for i in range(cams.num_views):
-        if leaves_pixel_bare(plane, cams, occupancy, masks, cells, v, pw, i):
+        if leaves_pixel_bare(plane, cams, occupancy, masks, cells, t, i):
             cells[t] = wp.uint8(CELL_LONE)
             return
 
@@ -516,9 +515,7 @@ def cover_object_pixels_by_view(
     t += t0
     if int(cells[t]) != CELL_CARVE:
         return
-    v = plane_voxel(plane.axis, plane.index, t, plane.nb)
-    pw = wp.transform_point(cams.g2w, wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5))
-    if leaves_pixel_bare(plane, cams, occupancy, masks, cells, v, pw, i):
+    if leaves_pixel_bare(plane, cams, occupancy, masks, cells, t, i):
         cells[t] = wp.uint8(CELL_LONE)
 
 
