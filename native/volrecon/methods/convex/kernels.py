@@ -214,18 +214,17 @@ def add_to_members(u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int
 
 
 @wp.kernel
-def project_rays(r_begin: int, u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32),
-                 ray_start: wp.array(dtype=wp.int32), kept: wp.array(dtype=wp.float32), dykstra: int,
-                 thickness: float, changed: wp.array(dtype=wp.int32)):
-    """Halfspace sum >= thickness (the paper's delta, in voxels) for one ray: one increment
-    spread evenly over the ray's voxels. With ``dykstra`` the ray's previous increment is taken
-    out first and the new one kept (17), and ``changed[0]`` set where it moves (u moves only
-    then). The rays of one view hold disjoint voxels, so a view's rays project in parallel."""
-    r = wp.tid() + r_begin
+def project_rays(t_begin: int, rays: wp.array(dtype=wp.int32), u: wp.array(dtype=wp.float32),
+                 members: wp.array(dtype=wp.int32), ray_start: wp.array(dtype=wp.int32),
+                 kept: wp.array(dtype=wp.float32), dykstra: int, thickness: float, changed: wp.array(dtype=wp.int32)):
+    """Halfspace sum >= thickness (the paper's delta, in voxels) for one ray of the list
+    ``rays`` (flat block indices of rays that hold voxels): one increment spread evenly over the
+    ray's voxels. With ``dykstra`` the ray's previous increment is taken out first and the new
+    one kept (17), and ``changed[0]`` set where it moves (u moves only then). The rays of one
+    view hold disjoint voxels, so a view's rays project in parallel."""
+    r = rays[wp.tid() + t_begin]
     first = ray_start[r]
     end = ray_start[r + 1]
-    if end == first:
-        return
     q = float(0.0)
     if dykstra != 0:
         q = kept[r]
@@ -239,16 +238,17 @@ def project_rays(r_begin: int, u: wp.array(dtype=wp.float32), members: wp.array(
 
 
 @wp.kernel
-def project_rays_lanes(r_begin: int, u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32),
-                       ray_start: wp.array(dtype=wp.int32), kept: wp.array(dtype=wp.float32), dykstra: int,
-                       thickness: float, changed: wp.array(dtype=wp.int32)):
+def project_rays_lanes(t_begin: int, rays: wp.array(dtype=wp.int32), u: wp.array(dtype=wp.float32),
+                       members: wp.array(dtype=wp.int32), ray_start: wp.array(dtype=wp.int32),
+                       kept: wp.array(dtype=wp.float32), dykstra: int, thickness: float,
+                       changed: wp.array(dtype=wp.int32)):
     """:func:`project_rays` on a GPU, launched tiled with a block per ray: its lanes take every
     block_dim-th voxel, their sums added in a tile (fixed point: the same u to the bit). One
     thread walking a ray of a few hundred voxels left the card mostly waiting on memory. Not on
     the CPU: there a tiled kernel's scratch is one arena, which launches on several threads at
     once overrun."""
-    r, lane = wp.tid()
-    r += r_begin
+    t, lane = wp.tid()
+    r = rays[t + t_begin]
     lanes = wp.block_dim()
     first = ray_start[r]
     end = ray_start[r + 1]
@@ -256,14 +256,13 @@ def project_rays_lanes(r_begin: int, u: wp.array(dtype=wp.float32), members: wp.
     if dykstra != 0:
         q = kept[r]  # read before the sum's barrier: lane 0 writes it after
     total = wp.tile_extract(wp.tile_sum(wp.tile(members_fixed_sum(u, members, first, end, lane, lanes))), 0)
-    if end > first:
-        a = ray_increment(total, float(end - first), q, thickness)
-        if dykstra != 0 and lane == 0:
-            if a != q:
-                changed[0] = 1
-            kept[r] = a
+    a = ray_increment(total, float(end - first), q, thickness)
+    if dykstra != 0 and lane == 0:
         if a != q:
-            add_to_members(u, members, first, end, lane, lanes, a - q)
+            changed[0] = 1
+        kept[r] = a
+    if a != q:
+        add_to_members(u, members, first, end, lane, lanes, a - q)
 
 
 @wp.kernel

@@ -142,6 +142,19 @@ class Constraints:
     counts: np.ndarray  # (host) domain voxels per block
     cams: object
     stats: dict
+    # The blocks whose ray holds a domain voxel, view after view (flat block indices), and
+    # where each view's run of them starts: a projection visits only these. Most blocks hold
+    # none (off the object, or not certain-object), and a launch over every block spent most
+    # of its time on them.
+    rays: object = None  # device int32
+    rays_offset: np.ndarray = None  # (V + 1,) host
+
+    def __post_init__(self):
+        if self.rays is None:
+            active = np.flatnonzero(np.asarray(self.counts) > 0).astype(np.int32)
+            self.rays_offset = np.searchsorted(active, np.append(self.block_offset, len(self.status)))
+            self.rays = warp().array(active if len(active) else np.zeros(1, np.int32), dtype=warp().int32,
+                                     device=self.device.name)
 
     @property
     def num_views(self) -> int:
@@ -151,8 +164,9 @@ class Constraints:
     def num_domain(self) -> int:
         return int(self.dom.shape[0])
 
-    def view_blocks(self, v: int) -> tuple[int, int]:
-        return int(self.block_offset[v]), int(self.blocks_shape[v].prod())
+    def view_rays(self, v: int) -> tuple[int, int]:
+        """(first, count): view ``v``'s run of :attr:`rays`."""
+        return int(self.rays_offset[v]), int(self.rays_offset[v + 1] - self.rays_offset[v])
 
     def ray_table(self) -> np.ndarray:
         """(V, n_dom) host table: per view, the constraint ray (flat block) of each domain voxel
@@ -303,13 +317,15 @@ class Projector:
         for v in range(c.num_views):
             if check_cancel is not None:
                 check_cancel()
-            r0, nr = c.view_blocks(v)
-            inputs = [u, c.members, c.ray_start, self.ray_kept, dykstra, self.thickness, self.changed]
+            t0, nr = c.view_rays(v)
+            if nr == 0:
+                continue
+            inputs = [c.rays, u, c.members, c.ray_start, self.ray_kept, dykstra, self.thickness, self.changed]
             if c.device.is_cuda:
-                wp.launch(k.project_rays_lanes, dim=(nr, k.PROJECT_LANES), device=c.device.name, inputs=[r0] + inputs,
+                wp.launch(k.project_rays_lanes, dim=(nr, k.PROJECT_LANES), device=c.device.name, inputs=[t0] + inputs,
                           block_dim=k.PROJECT_LANES)
             else:
-                launch_slabs(k.project_rays, (nr,), c.device, lambda i0, r0=r0: [r0 + i0] + inputs, cost_per_item=16)
+                launch_slabs(k.project_rays, (nr,), c.device, lambda i0, t0=t0: [t0 + i0] + inputs, cost_per_item=64)
 
     def _box(self, u, dykstra: int) -> None:
         from . import kernels as k
