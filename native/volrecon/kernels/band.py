@@ -148,18 +148,7 @@ def cell_kind(cx: int, cy: int, cz: int, cells_shape: wp.vec3i, status: wp.array
     return 4
 
 
-@wp.func
-def cube_crosses(i: int, j: int, k: int, grid_shape: wp.vec3i, cells_shape: wp.vec3i,
-                 status: wp.array(dtype=wp.uint8), finest_offset: int, band_slot: wp.array(dtype=wp.int32),
-                 values: wp.array(dtype=wp.float32), dense: wp.array3d(dtype=wp.float32)):
-    below = int(0)
-    for dx in range(2):
-        for dy in range(2):
-            for dz in range(2):
-                if value_at(i + dx, j + dy, k + dz, grid_shape, cells_shape, status, finest_offset, band_slot,
-                            values, dense) < 0.0:
-                    below += 1
-    return below > 0 and below < 8
+owner_rows = wp.types.vector(length=25, dtype=wp.int32)  # an owner's corner signs: a 5-bit z row per (x, y)
 
 
 @wp.kernel
@@ -206,12 +195,25 @@ def owned_cubes(
             crossing[ox, oy, oz] = wp.uint64(0)
             counts[ox, oy, oz] = 0
             return
+        # The owner's 5^3 corners read once (a z row of five signs per (x, y)), where each of
+        # its 64 cubes reading its own eight read most corners eight times.
+        rows = owner_rows()
+        for a in range(5):
+            for b in range(5):
+                row = int(0)
+                for c in range(5):
+                    if value_at(ox * CELL - 1 + a, oy * CELL - 1 + b, oz * CELL - 1 + c, grid_shape, cells_shape,
+                                status, finest_offset, band_slot, values, dense) < 0.0:
+                        row = row | (int(1) << c)
+                rows[a * 5 + b] = row
         for q in range(64):
-            i = ox * CELL - 1 + q / 16
-            j = oy * CELL - 1 + (q / 4) % 4
-            k = oz * CELL - 1 + q % 4
-            if i < grid_shape[0] and j < grid_shape[1] and k < grid_shape[2]:
-                if cube_crosses(i, j, k, grid_shape, cells_shape, status, finest_offset, band_slot, values, dense):
+            x = q / 16
+            y = (q / 4) % 4
+            z = q % 4
+            if ox * CELL - 1 + x < grid_shape[0] and oy * CELL - 1 + y < grid_shape[1] and oz * CELL - 1 + z < grid_shape[2]:
+                below = ((rows[x * 5 + y] >> z) & 3) | (((rows[x * 5 + y + 1] >> z) & 3) << 2)
+                below = below | (((rows[(x + 1) * 5 + y] >> z) & 3) << 4) | (((rows[(x + 1) * 5 + y + 1] >> z) & 3) << 6)
+                if below != 0 and below != 255:
                     mask = mask | (wp.uint64(1) << wp.uint64(q))
         crossing[ox, oy, oz] = mask
         counts[ox, oy, oz] = wp.bit_count(mask)

@@ -192,9 +192,20 @@ def members_fixed_sum(u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.
                       lane: int, lanes: int):
     """The fixed-point sum of u over every lanes-th voxel of a ray from its lane-th: the same
     total, to the bit, however the ray is split."""
+    # Four voxels a round, their loads issued before any is summed: a ray's lanes otherwise wait
+    # out one member-then-u load chain after another.
     total = wp.int64(0)
-    for i in range(first + lane, end, lanes):
+    i = first + lane
+    while i + 3 * lanes < end:
+        m0 = members[i]
+        m1 = members[i + lanes]
+        m2 = members[i + 2 * lanes]
+        m3 = members[i + 3 * lanes]
+        total += (to_fixed(u[m0]) + to_fixed(u[m1])) + (to_fixed(u[m2]) + to_fixed(u[m3]))
+        i += 4 * lanes
+    while i < end:
         total += to_fixed(u[members[i]])
+        i += lanes
     return total
 
 
@@ -208,9 +219,25 @@ def ray_increment(total: wp.int64, n: float, q: float, thickness: float):
 @wp.func
 def add_to_members(u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32), first: int, end: int,
                    lane: int, lanes: int, d: float):
-    for i in range(first + lane, end, lanes):
+    i = first + lane
+    while i + 3 * lanes < end:
+        m0 = members[i]
+        m1 = members[i + lanes]
+        m2 = members[i + 2 * lanes]
+        m3 = members[i + 3 * lanes]
+        u0 = u[m0]
+        u1 = u[m1]
+        u2 = u[m2]
+        u3 = u[m3]
+        u[m0] = u0 + d
+        u[m1] = u1 + d
+        u[m2] = u2 + d
+        u[m3] = u3 + d
+        i += 4 * lanes
+    while i < end:
         m = members[i]
         u[m] = u[m] + d
+        i += lanes
 
 
 @wp.kernel
