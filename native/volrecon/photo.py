@@ -184,7 +184,7 @@ def search_for(options: PhotoOptions, device: Device) -> str:
 def grey_images(views: ViewSet) -> list[np.ndarray]:
     if views.images is None:
         raise InputError("photo-consistency needs the views' photos, but the view set has none")
-    return [np.ascontiguousarray(im @ LUMA, dtype=np.float32) for im in views.images]
+    return map_on_cores(lambda im: np.ascontiguousarray(im @ LUMA, dtype=np.float32), views.images)
 
 
 def blur_to_spacing(grey: np.ndarray, spacing: int) -> np.ndarray:

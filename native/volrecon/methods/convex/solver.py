@@ -411,11 +411,13 @@ def colour_classes(domain: np.ndarray, device: Device) -> tuple:
     indices: a half-sweep updates one list, whose voxels are never neighbours."""
     wp = warp()
     domain = np.asarray(domain, bool)
-    flat = np.flatnonzero(domain.ravel())
-    i, rest = np.divmod(flat, domain.shape[1] * domain.shape[2])
-    j, k = np.divmod(rest, domain.shape[2])
-    odd = ((i + j + k) & 1).astype(bool)
-    return tuple(wp.array(flat[odd == bool(c)].astype(np.int32), dtype=wp.int32, device=device.name) for c in (0, 1))
+    nx, ny, nz = domain.shape
+    # The parity as a byte grid (broadcast sums): dividing every domain voxel's flat index back
+    # into (i, j, k) took 0.3 s at 256^3.
+    odd = ((np.arange(nx, dtype=np.uint8)[:, None, None] + np.arange(ny, dtype=np.uint8)[None, :, None]
+            + np.arange(nz, dtype=np.uint8)[None, None, :]) & np.uint8(1)).astype(bool)
+    return tuple(wp.array(np.flatnonzero(domain & (odd == bool(c))).astype(np.int32), dtype=wp.int32,
+                          device=device.name) for c in (0, 1))
 
 
 def sor_sweeps(u, g, colours, grid: Grid, device: Device, *, omega: float, sweeps: int, regional=None,
