@@ -37,8 +37,12 @@ def test_diffusivity_sor_and_energy_match_numpy(device, with_regional):
     convex.update_diffusivity(u_d, rho_d, g_d, grid, dev, epsilon=1e-3)
     g_ref = convex.reference_diffusivity(u.astype(np.float64), rho, 1e-3)
     np.testing.assert_allclose(g_d.numpy().reshape(shape), g_ref, rtol=1e-4)
-    assert convex.energy(u_d, rho_d, grid, dev, f_d) == pytest.approx(
-        convex.reference_energy(u.astype(np.float64), rho, regional), rel=1e-5)
+    e = convex.energy(u_d, rho_d, grid, dev, f_d)
+    assert e == pytest.approx(convex.reference_energy(u.astype(np.float64), rho, regional), rel=1e-5)
+    # The solver's pass that gives the energy and the next diffusivity at once: the same of both.
+    g_fused = wp.zeros(u.size, dtype=wp.float32, device=dev.name)
+    assert convex.energy(u_d, rho_d, grid, dev, f_d, diffusivity_into=g_fused, epsilon=1e-3) == e
+    np.testing.assert_array_equal(g_fused.numpy(), g_d.numpy())
     convex.sor_sweeps(u_d, g_d, convex.colour_classes(domain, dev), grid, dev, omega=1.3, sweeps=1, regional=f_d)
     ref = convex.reference_sor_half_sweep(u, g_ref, domain, 0, 1.3, regional)
     ref = convex.reference_sor_half_sweep(ref, g_ref, domain, 1, 1.3, regional)

@@ -328,26 +328,40 @@ def box_project(n_begin: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype
 
 @wp.kernel
 def energy_columns(i_begin: int, u: wp.array(dtype=wp.float32), rho: wp.array(dtype=wp.float32), dims: wp.vec3i,
-                   regional: wp.array(dtype=wp.float32), has_regional: int, out: wp.array2d(dtype=wp.float64)):
+                   regional: wp.array(dtype=wp.float32), has_regional: int, eps: float, g: wp.array(dtype=wp.float32),
+                   out: wp.array2d(dtype=wp.float64)):
     """Column sums of rho |grad u|, the mean of the forward- and backward-difference norms: a
     jump between two voxels costs the mean of their rho, whichever side holds the low value;
-    plus f u with a regional term f."""
+    plus f u with a regional term f. With ``g`` not empty, each voxel's diffusivity (as
+    :func:`diffusivity`, the same values) from the same reads: the solver's energy after an
+    iteration and the next iteration's diffusivity read the same u."""
     i, j = wp.tid()
     i += i_begin
     acc = wp.float64(0.0)
     for k in range(dims[2]):
         n = (i * dims[1] + j) * dims[2] + k
         c = u[n]
-        fx = value_at(u, dims, i + 1, j, k) - c
-        fy = value_at(u, dims, i, j + 1, k) - c
-        fz = value_at(u, dims, i, j, k + 1) - c
-        bx = c - value_at(u, dims, i - 1, j, k)
-        by = c - value_at(u, dims, i, j - 1, k)
-        bz = c - value_at(u, dims, i, j, k - 1)
+        xp = value_at(u, dims, i + 1, j, k)
+        yp = value_at(u, dims, i, j + 1, k)
+        zp = value_at(u, dims, i, j, k + 1)
+        xm = value_at(u, dims, i - 1, j, k)
+        ym = value_at(u, dims, i, j - 1, k)
+        zm = value_at(u, dims, i, j, k - 1)
+        fx = xp - c
+        fy = yp - c
+        fz = zp - c
+        bx = c - xm
+        by = c - ym
+        bz = c - zm
         norm = wp.sqrt(fx * fx + fy * fy + fz * fz) + wp.sqrt(bx * bx + by * by + bz * bz)
         acc += wp.float64(0.5 * rho[n] * norm)
         if has_regional != 0:
             acc += wp.float64(regional[n] * c)
+        if g.shape[0] > 0:
+            gx = 0.5 * (xp - xm)
+            gy = 0.5 * (yp - ym)
+            gz = 0.5 * (zp - zm)
+            g[n] = rho[n] / wp.sqrt(gx * gx + gy * gy + gz * gz + eps * eps)
     out[i, j] = acc
 
 

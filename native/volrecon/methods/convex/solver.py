@@ -383,16 +383,20 @@ def _regional_args(regional, device: Device) -> list:
     return [regional, 1]
 
 
-def energy(u, rho, grid: Grid, device: Device, regional=None) -> float:
+def energy(u, rho, grid: Grid, device: Device, regional=None, *, diffusivity_into=None, epsilon: float = 0.0) -> float:
     """sum rho |grad u| (mean of forward and backward differences, zero beyond the grid) of flat
-    device fields, plus sum f u with a regional term ``regional`` (f)."""
+    device fields, plus sum f u with a regional term ``regional`` (f). With ``diffusivity_into``
+    (a flat device field) u's diffusivity for ``epsilon`` is written there in the same pass, as
+    :func:`update_diffusivity` writes it."""
     wp = warp()
     from . import kernels as k
 
     out = wp.empty(grid.shape[:2], dtype=wp.float64, device=device.name)
     dims = wp.vec3i(*grid.shape)
     extra = _regional_args(regional, device)
-    launch_slabs(k.energy_columns, grid.shape[:2], device, lambda i0: [i0, u, rho, dims] + extra + [out])
+    g = diffusivity_into if diffusivity_into is not None else wp.empty(0, dtype=wp.float32, device=device.name)
+    launch_slabs(k.energy_columns, grid.shape[:2], device,
+                 lambda i0: [i0, u, rho, dims] + extra + [float(epsilon), g, out])
     return float(out.numpy().sum())
 
 
@@ -507,9 +511,10 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
     colours = colour_classes(cons.domain, device)
     project = Projector(cons, options.projection, cycles=int(options.dykstra_cycles),
                         thickness=float(options.thickness_voxels))
-    trace = [energy(u, rho_d, grid, device, regional_d) + offset]
-    converged = False
     eps = float(options.epsilon_start or options.epsilon)
+    # g holds the diffusivity of u for eps (the energy's pass writes it; an eps step rewrites it).
+    trace = [energy(u, rho_d, grid, device, regional_d, diffusivity_into=g, epsilon=eps) + offset]
+    converged = False
     epsilon_steps = []  # (epsilon, outer iterations done when it settled)
     # On a loaded CPU one outer iteration of a 96^3 grid took 0.4 s: Esc is heard within it too.
     check = clock.check_cancel if clock is not None else None
@@ -521,7 +526,6 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
             clock.check_cancel()
             a, b = progress_span
             clock.tell("optimize", a + (b - a) * it / options.max_iterations)
-        update_diffusivity(u, rho_d, g, grid, device, epsilon=eps)
         if device.is_cuda:
             if check is not None:
                 check()
@@ -530,7 +534,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
             sor_sweeps(u, g, colours, grid, device, omega=options.omega, sweeps=int(options.sweeps_per_update),
                        regional=regional_d, check_cancel=check)
         project(u, check_cancel=check)
-        trace.append(energy(u, rho_d, grid, device, regional_d) + offset)
+        trace.append(energy(u, rho_d, grid, device, regional_d, diffusivity_into=g, epsilon=eps) + offset)
         if abs(trace[-2] - trace[-1]) <= options.tolerance * max(abs(trace[-2]), 1e-30):
             epsilon_steps.append((eps, it + 1))
             if eps <= options.epsilon * (1 + 1e-9):
@@ -539,6 +543,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
             eps = max(float(options.epsilon), eps * 0.1)
             if eps < options.epsilon * 1.001:  # a tenth at a time lands a rounding error off
                 eps = float(options.epsilon)
+            update_diffusivity(u, rho_d, g, grid, device, epsilon=eps)
     if clock is not None:
         clock.check_cancel()
     maxima = ray_maxima(cons, u)
