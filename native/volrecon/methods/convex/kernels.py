@@ -188,20 +188,22 @@ PROJECT_LANES = 32  # threads per ray on a GPU (one warp)
 
 
 @wp.func
+def four_members(members: wp.array(dtype=wp.int32), i: int, lanes: int):
+    """A lane's next four voxels of a ray, loaded before any is used: a ray's lanes otherwise
+    wait out one member-then-u load chain after another (the projection's time on a GPU)."""
+    return wp.vec4i(members[i], members[i + lanes], members[i + 2 * lanes], members[i + 3 * lanes])
+
+
+@wp.func
 def members_fixed_sum(u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32), first: int, end: int,
                       lane: int, lanes: int):
     """The fixed-point sum of u over every lanes-th voxel of a ray from its lane-th: the same
     total, to the bit, however the ray is split."""
-    # Four voxels a round, their loads issued before any is summed: a ray's lanes otherwise wait
-    # out one member-then-u load chain after another.
     total = wp.int64(0)
     i = first + lane
     while i + 3 * lanes < end:
-        m0 = members[i]
-        m1 = members[i + lanes]
-        m2 = members[i + 2 * lanes]
-        m3 = members[i + 3 * lanes]
-        total += (to_fixed(u[m0]) + to_fixed(u[m1])) + (to_fixed(u[m2]) + to_fixed(u[m3]))
+        quad = four_members(members, i, lanes)
+        total += (to_fixed(u[quad[0]]) + to_fixed(u[quad[1]])) + (to_fixed(u[quad[2]]) + to_fixed(u[quad[3]]))
         i += 4 * lanes
     while i < end:
         total += to_fixed(u[members[i]])
@@ -221,18 +223,12 @@ def add_to_members(u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int
                    lane: int, lanes: int, d: float):
     i = first + lane
     while i + 3 * lanes < end:
-        m0 = members[i]
-        m1 = members[i + lanes]
-        m2 = members[i + 2 * lanes]
-        m3 = members[i + 3 * lanes]
-        u0 = u[m0]
-        u1 = u[m1]
-        u2 = u[m2]
-        u3 = u[m3]
-        u[m0] = u0 + d
-        u[m1] = u1 + d
-        u[m2] = u2 + d
-        u[m3] = u3 + d
+        quad = four_members(members, i, lanes)
+        before = wp.vec4(u[quad[0]], u[quad[1]], u[quad[2]], u[quad[3]])
+        u[quad[0]] = before[0] + d
+        u[quad[1]] = before[1] + d
+        u[quad[2]] = before[2] + d
+        u[quad[3]] = before[3] + d
         i += 4 * lanes
     while i < end:
         m = members[i]
