@@ -210,9 +210,12 @@ def owned_cubes(
             x = q / 16
             y = (q / 4) % 4
             z = q % 4
-            if ox * CELL - 1 + x < grid_shape[0] and oy * CELL - 1 + y < grid_shape[1] and oz * CELL - 1 + z < grid_shape[2]:
+            if ox * CELL - 1 + x < grid_shape[0] and oy * CELL - 1 + y < grid_shape[1] \
+                    and oz * CELL - 1 + z < grid_shape[2]:
+                # The cube's eight signs: two z neighbours from each of its four rows.
                 below = ((rows[x * 5 + y] >> z) & 3) | (((rows[x * 5 + y + 1] >> z) & 3) << 2)
-                below = below | (((rows[(x + 1) * 5 + y] >> z) & 3) << 4) | (((rows[(x + 1) * 5 + y + 1] >> z) & 3) << 6)
+                below = below | (((rows[(x + 1) * 5 + y] >> z) & 3) << 4)
+                below = below | (((rows[(x + 1) * 5 + y + 1] >> z) & 3) << 6)
                 if below != 0 and below != 255:
                     mask = mask | (wp.uint64(1) << wp.uint64(q))
         crossing[ox, oy, oz] = mask
