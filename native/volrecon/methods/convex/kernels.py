@@ -110,18 +110,6 @@ def assign_rays(n_begin: int, view: int, dom: wp.array(dtype=wp.int32), dims: wp
 # ---------------------------------------------------------------- optimize
 
 
-@wp.kernel
-def diffusivity(i_begin: int, u: wp.array(dtype=wp.float32), rho: wp.array(dtype=wp.float32), dims: wp.vec3i,
-                eps: float, g: wp.array(dtype=wp.float32)):
-    i, j, k = wp.tid()
-    i += i_begin
-    gx = 0.5 * (value_at(u, dims, i + 1, j, k) - value_at(u, dims, i - 1, j, k))
-    gy = 0.5 * (value_at(u, dims, i, j + 1, k) - value_at(u, dims, i, j - 1, k))
-    gz = 0.5 * (value_at(u, dims, i, j, k + 1) - value_at(u, dims, i, j, k - 1))
-    n = (i * dims[1] + j) * dims[2] + k
-    g[n] = rho[n] / wp.sqrt(gx * gx + gy * gy + gz * gz + eps * eps)
-
-
 @wp.func
 def neighbour_pull(u: wp.array(dtype=wp.float32), g: wp.array(dtype=wp.float32), dims: wp.vec3i, gi: float,
                    i: int, j: int, k: int):
@@ -328,9 +316,9 @@ def energy_columns(i_begin: int, u: wp.array(dtype=wp.float32), rho: wp.array(dt
                    out: wp.array2d(dtype=wp.float64)):
     """Column sums of rho |grad u|, the mean of the forward- and backward-difference norms: a
     jump between two voxels costs the mean of their rho, whichever side holds the low value;
-    plus f u with a regional term f. With ``g`` not empty, each voxel's diffusivity (as
-    :func:`diffusivity`, the same values) from the same reads: the solver's energy after an
-    iteration and the next iteration's diffusivity read the same u."""
+    plus f u with a regional term f. With ``g`` not empty, each voxel's diffusivity
+    rho / |central-difference gradient|_eps too, from the same reads: the solver's energy after
+    an iteration and the next iteration's diffusivity read the same u."""
     i, j = wp.tid()
     i += i_begin
     acc = wp.float64(0.0)

@@ -388,16 +388,22 @@ def energy(u, rho, grid: Grid, device: Device, regional=None, *, diffusivity_int
     device fields, plus sum f u with a regional term ``regional`` (f). With ``diffusivity_into``
     (a flat device field) u's diffusivity for ``epsilon`` is written there in the same pass, as
     :func:`update_diffusivity` writes it."""
+    return float(_energy_columns(u, rho, grid, device, regional, diffusivity_into, epsilon).numpy().sum())
+
+
+def _energy_columns(u, rho, grid: Grid, device: Device, regional, g, epsilon: float):
+    """The energy's column sums on the device (not read back), and u's diffusivity into ``g``
+    where it is given: one kernel holds both formulas."""
     wp = warp()
     from . import kernels as k
 
     out = wp.empty(grid.shape[:2], dtype=wp.float64, device=device.name)
     dims = wp.vec3i(*grid.shape)
     extra = _regional_args(regional, device)
-    g = diffusivity_into if diffusivity_into is not None else wp.empty(0, dtype=wp.float32, device=device.name)
+    g = g if g is not None else wp.empty(0, dtype=wp.float32, device=device.name)
     launch_slabs(k.energy_columns, grid.shape[:2], device,
                  lambda i0: [i0, u, rho, dims] + extra + [float(epsilon), g, out])
-    return float(out.numpy().sum())
+    return out
 
 
 @dataclass
@@ -444,11 +450,8 @@ def sor_sweeps(u, g, colours, grid: Grid, device: Device, *, omega: float, sweep
 
 
 def update_diffusivity(u, rho, g, grid: Grid, device: Device, *, epsilon: float) -> None:
-    wp = warp()
-    from . import kernels as k
-
-    dims = wp.vec3i(*grid.shape)
-    launch_slabs(k.diffusivity, grid.shape, device, lambda i0: [i0, u, rho, dims, float(epsilon), g])
+    """u's diffusivity rho / |grad u|_epsilon into ``g`` (the energy's pass, its sums unread)."""
+    _energy_columns(u, rho, grid, device, None, g, epsilon)
 
 
 def ray_maxima(cons: Constraints, u) -> np.ndarray:
