@@ -54,10 +54,15 @@ def main() -> None:
         method, scene, res, views, size = parts
         w, h = (int(x) for x in size.split("x"))
         vs = make_scene(scene, views=int(views), size=(w, h), device=args.device)
-        vr.reconstruct(vs, method=method, resolution=32, device=args.device)
+        vs.ground_truth = None  # the bench's comparison with the true shape is no part of the user's wait
+        # A warm-up at the size profiled: some kernels compile for it only.
+        vr.reconstruct(vs, method=method, resolution=int(res), device=args.device)
         vs._cache.clear()
         print(f"{spec}:")
-        profiled(lambda: vr.reconstruct(vs, method=method, resolution=int(res), device=args.device), args.top)
+        run = {}
+        profiled(lambda: run.update(r=vr.reconstruct(vs, method=method, resolution=int(res), device=args.device)),
+                 args.top)
+        print("  stages", {k: round(v, 3) for k, v in run["r"].report["seconds"].items()})
 
 
 if __name__ == "__main__":

@@ -46,12 +46,25 @@ for n in [int(x) for x in (sys.argv[2] if len(sys.argv) > 2 else "256,512,1024")
     pr = cProfile.Profile(); pr.enable(); ours(); sync(); pr.disable()
     s = io.StringIO(); pstats.Stats(pr, stream=s).sort_stats("cumulative").print_stats(30); print(s.getvalue()[:6000])
 
-# The object search's two ways of ending, in turn on the same card: the host reading each
-# round's count (stop_early) or every round launched and the end decided on the device.
-ways = {"host_stops": True, "device_decides": False}
+# The host's time over many whole runs at the first size, by function (Python's own time).
+grid = make_grid(cube.box_to_world, int((sys.argv[2] if len(sys.argv) > 2 else "256").split(",")[0]), check_memory=False)
+pr = cProfile.Profile(); pr.enable()
+for _ in range(50):
+    band.band_surface(band.hull_band(cube, grid, dev), grid, dev, keep_on_device=True)
+sync(); pr.disable()
+s = io.StringIO(); pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(40); print(s.getvalue()[:9000])
+
+# The object search's two ways of ending, and its first lattice (cells a side, rounds), in turn on
+# the same card: the host reading each round's count (stop_early) or every round launched and the
+# end decided on the device.
+ways = {f"{cells}/{rounds}/{'host' if early else 'device'}": (cells, rounds, early)
+        for cells, rounds in ((8, 4), (16, 3), (32, 2)) for early in (True, False)}
 times = {w: [] for w in ways}
+saved = hull.OBJECT_SEARCH_CELLS, hull.OBJECT_SEARCH_ROUNDS
 for _ in range(30):
-    for w, early in ways.items():
+    for w, (cells, rounds, early) in ways.items():
+        hull.OBJECT_SEARCH_CELLS, hull.OBJECT_SEARCH_ROUNDS = cells, rounds
         sync(); t0 = time.perf_counter(); hull._object_near_depth_kernels(cube, dev, stop_early=early); sync()
         times[w].append(time.perf_counter() - t0)
+hull.OBJECT_SEARCH_CELLS, hull.OBJECT_SEARCH_ROUNDS = saved
 print("object search ms (median of 30, in turn):", {w: round(float(np.median(t)) * 1e3, 3) for w, t in times.items()})
