@@ -1,8 +1,8 @@
 """Photo-consistency map rho: V -> (0, 1] by multi-view NCC depth voting.
 
 Each view's (strided) pixels cast rays through the first segment of the visual hull along
-them; at depths a voxel apart, the patch around the pixel is warped (fronto-parallel) into the
-view's nearest neighbours and scored by normalised cross-correlation. The local NCC maxima of
+them; at depths ``depth_step_voxels`` apart, the patch around the pixel is warped
+(fronto-parallel) into the view's nearest neighbours and scored by normalised cross-correlation. The local NCC maxima of
 every neighbour, summed with a one-sample Parzen window, pick the ray's best depth; the ray
 votes that score into the voxel there. rho = exp(-mu * votes): 1 where nobody votes, small
 where many views agree on a surface: the scheme of Vogiatzis et al. and Hernandez & Schmitt,
@@ -89,6 +89,18 @@ class PhotoOptions(MethodOptions):
     photo_mu: float = option(4.0, low=0.0, low_open=True, help="rho = exp(-photo_mu * votes)")
     ray_stride: int | None = option(None, kind="int", low=1,
                                     help="pixels between rays (None: the patch's sample step, as the sweep's rays)")
+    # The depth search's step along each ray. The patches span patch_voxels voxels and the photos
+    # are blurred to their sample spacing, so a neighbour's NCC changes over depths of a voxel or
+    # more (its image moves by the depth step times the sine of the angle between the views: a
+    # third of a voxel per voxel for neighbours 20 degrees apart), and each maximum's position
+    # comes from the parabola through three samples. At steps of 1, 1.5, 2 and 3 voxels:
+    # graph cut at 128^3 (36 views of 1024x768, the sweep on two CPU cores), cup IoU 0.9319 /
+    # 0.9320 / 0.9317 / 0.9299, carved_box 0.9649 / 0.9641 / 0.9635 / 0.9603; convex on the cup
+    # 0.9245 / 0.9283 / 0.9283 at 1, 1.5 and 2; the photo stage in one process 22.4-23.7 /
+    # 13.8-16.3 / 13.6-14.5 s. Convex at 256^3 on an H100 (the per-ray search): IoU 0.7286 /
+    # 0.7282 / 0.7193, chamfer 2.79 / 2.75 / 2.86 voxels, photo stage 1.55 / 1.22 / 1.20 s.
+    depth_step_voxels: float = option(1.5, low=0.0, low_open=True,
+                                      help="the depth search's step along each ray, in voxels")
     visibility_slack_voxels: float = option(2.0, low=0.0,
                                             help="how far past a neighbour's first hull segment a point still counts as seen")
     # Votes spread to the voxels within this many voxels (a grey dilation). Off by default: the
@@ -404,7 +416,8 @@ def sweep_planes(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray
     Fronto-parallel (``tilted=False``): m = (0, 0, 1), planes of constant depth. Tilted: the
     patch plane of ``slants`` (``patch_slants``), its normal in the camera's frame binned by its
     tangent (bins of 1 / patch_voxels: the depth at a patch's edge within a quarter voxel of the
-    ray's own plane). The spacing dc of a tile's planes steps no ray of it more than a voxel.
+    ray's own plane). The spacing dc of a tile's planes steps no ray of it more than
+    ``depth_step_voxels`` voxels.
     ``depth_end`` (per voting ray, optional): no plane deeper than it (:func:`tilted_depth_end`)."""
     c = plan.cams
     rv, ri = plan.vote_view.astype(np.int64), plan.vote_index.astype(np.int64)
@@ -439,7 +452,7 @@ def sweep_planes(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray
         task_key = task_key * (int(digit.max(initial=0)) + 1) + digit
     _, task = np.unique(task_key, return_inverse=True)
     task = task.ravel()
-    limit = grid.voxel_size * mu / np.linalg.norm(d, axis=1)
+    limit = float(options.depth_step_voxels) * grid.voxel_size * mu / np.linalg.norm(d, axis=1)
     dc = np.full(task.max(initial=-1) + 1, np.inf)
     np.minimum.at(dc, task, limit)
     dc = dc[task]
@@ -603,7 +616,8 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
         tail = [wp.array(plan.neighbours, dtype=wp.int32, device=dev),
                 wp.array(plan.pair_a.astype(np.float32), dtype=wp.mat33, device=dev),
                 wp.array(plan.pair_b.astype(np.float32), dtype=wp.vec3, device=dev),
-                grey_d, segments, w2g, dims, float(grid.voxel_size), int(options.patch_radius),
+                grey_d, segments, w2g, dims, float(grid.voxel_size), float(options.depth_step_voxels),
+                int(options.patch_radius),
                 float(options.min_ref_std), float(options.ncc_threshold),
                 float(options.visibility_slack_voxels * grid.voxel_size)]
 
@@ -849,7 +863,8 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
     rays_of = _ray_geometry(plan, grid)
     seg_in, seg_out = reference_segments(plan, grid, occ)
     rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
-    px, py, d, og, dg, step_z = rays_of(rv, ri)
+    px, py, d, og, dg, voxel_z = rays_of(rv, ri)
+    step_z = float(options.depth_step_voxels) * voxel_z
 
     def best_of(slants, tilted, depth_end=None):
         """(score, sample, refined sample, first depth, depth step) per ray under one patch
@@ -888,14 +903,15 @@ def _reference_best_samples(plan: RayPlan, grid: Grid, seg_in, seg_out, slants, 
                             depths=None, depth_end=None):
     """Per voting ray, the vote kernel's best Parzen score, its sample index (-1: no vote) and
     the refined sample (the Parzen-weighted mean of the maxima's parabola peaks there).
-    ``depths``: (first depth, depth step, steps) per ray instead of a voxel's steps from the
-    hull's entry (the sweep's planes); ``depth_end``: per ray, the search's end where the
-    segment's would be deeper."""
+    ``depths``: (first depth, depth step, steps) per ray instead of ``depth_step_voxels`` steps
+    from the hull's entry (the sweep's planes); ``depth_end``: per ray, the search's end where
+    the segment's would be deeper."""
     c = plan.cams
     rays_of = _ray_geometry(plan, grid)
     rv, ri = plan.vote_view.astype(int), plan.vote_index.astype(int)
     n_r = len(rv)
-    px, py, d, og, dg, step_z = rays_of(rv, ri)
+    px, py, d, og, dg, voxel_z = rays_of(rv, ri)
+    step_z = float(options.depth_step_voxels) * voxel_z
     z_in = seg_in[plan.segment_offset[rv] + ri]
     z_out = seg_out[plan.segment_offset[rv] + ri]
     if depth_end is not None:

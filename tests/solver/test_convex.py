@@ -23,8 +23,10 @@ def _solve(views, resolution, projection, **options):
     # rises, the twin's gap) were measured on it. On the sweep's rho the iterative projection rose
     # 1.04 % in one iteration and the twin's bounds were 3.5 % apart after 12000 iterations. Since
     # the per-ray search spaces its rays a patch step apart, as the sweep does, they were 1.7 %
-    # apart after 12000, 0.77 % after 24000.
-    rho = photo.photo_consistency(views, grid, occ, dev, near, options=photo.PhotoOptions(search="rays")).rho
+    # apart after 12000, 0.77 % after 24000. Its depths a voxel apart, as then: with the default
+    # 1.5 voxels the twin's bounds were 1.02 % apart after 24000 iterations.
+    rho = photo.photo_consistency(views, grid, occ, dev, near,
+                                  options=photo.PhotoOptions(search="rays", depth_step_voxels=1.0)).rho
     opts = convex.ConvexOptions(projection=projection, **options)
     cons = convex.build_constraints(views, grid, occ, dev, near, options=opts)
     return grid, cons, convex.solve(cons, rho, options=opts)

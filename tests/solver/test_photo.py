@@ -48,13 +48,16 @@ def test_segments_match_numpy(device, cup_small):
 
 
 @pytest.mark.parametrize("search", ["rays", "sweep"])
-@pytest.mark.parametrize("patch_voxels, patch_plane",
-                         [(2.5, "fronto"), (7.0, "fronto"), (7.0, "hull"), (5.0, "best")],
-                         ids=["one-pixel-samples", "spaced-samples", "hull-tilted", "better-of-both"])
-def test_votes_match_numpy(device, cup_small, patch_voxels, patch_plane, search):
+@pytest.mark.parametrize("patch_voxels, patch_plane, depth_step",
+                         [(2.5, "fronto", 2.0), (7.0, "fronto", 2.0), (7.0, "hull", 2.0), (5.0, "best", 2.0),
+                          (5.0, "best", 1.0)],
+                         ids=["one-pixel-samples", "spaced-samples", "hull-tilted", "better-of-both",
+                              "better-of-both-voxel-steps"])
+def test_votes_match_numpy(device, cup_small, patch_voxels, patch_plane, depth_step, search):
     views, grid, occupancy, near = cup_small
     dev = resolve_device(device)
-    options = photo.PhotoOptions(patch_voxels=patch_voxels, patch_plane=patch_plane, search=search)
+    options = photo.PhotoOptions(patch_voxels=patch_voxels, patch_plane=patch_plane, search=search,
+                                 depth_step_voxels=depth_step)
     plan = photo.plan_rays(views, grid, near, options, search=search)
     assert (plan.cams["patch_step"] > 1).all() == (patch_voxels > 2.5)
     pm = photo.photo_consistency(views, grid, occupancy, dev, near, options=options)
@@ -99,12 +102,14 @@ def test_a_maximum_sits_where_the_parabola_through_its_scores_peaks(device):
     np.testing.assert_allclose(out.numpy(), photo._peak_offset(*noisy.astype(np.float64).T), atol=1e-5)
 
 
-def test_sweep_rays_sit_on_the_patch_lattice_and_its_planes_step_a_voxel_at_most(cup_small):
+@pytest.mark.parametrize("depth_step", [1.0, 2.0])
+def test_sweep_rays_sit_on_the_patch_lattice_and_its_planes_step_the_depth_step_at_most(cup_small, depth_step):
     """The sweep's rays are the patch's sample nodes (their block centres inside the image); a
     tile's rays share one plane family; each ray's planes begin at or just before its hull entry
-    and step it a voxel at most; the tilted family keeps the hull's slant to within its bin."""
+    and step it ``depth_step_voxels`` at most; the tilted family keeps the hull's slant to within
+    its bin."""
     views, grid, occupancy, near = cup_small
-    options = photo.PhotoOptions(search="sweep", patch_voxels=5.0)
+    options = photo.PhotoOptions(search="sweep", patch_voxels=5.0, depth_step_voxels=depth_step)
     plan = photo.plan_rays(views, grid, near, options, search="sweep")
     np.testing.assert_array_equal(plan.strides, plan.cams["patch_step"])
     assert np.all((plan.rays_shape - 1) * plan.strides[:, None] + plan.strides[:, None] // 2
@@ -121,7 +126,9 @@ def test_sweep_rays_sit_on_the_patch_lattice_and_its_planes_step_a_voxel_at_most
         assert hit.sum() > 1000
         z_in = seg_in[plan.segment_offset[rv] + ri]
         assert np.all(z0[hit] <= z_in[hit] + 1e-9) and np.all(z0[hit] > z_in[hit] - dz[hit] - 1e-9)
-        assert np.all(dz * np.linalg.norm(d, axis=1) <= grid.voxel_size * (1 + 1e-9))
+        assert np.all(dz * np.linalg.norm(d, axis=1) <= depth_step * grid.voxel_size * (1 + 1e-9))
+        # The tile's most oblique ray takes the whole step (the spacing is the tile's smallest).
+        assert np.any(dz * np.linalg.norm(d, axis=1) > 0.999 * depth_step * grid.voxel_size)
         for task in np.unique(planes.task)[:50]:
             mine = planes.task == task
             assert len(np.unique(planes.m[mine], axis=0)) == 1 and len(np.unique(rv[mine])) == 1

@@ -4,9 +4,9 @@ segments: per view, along the ray of each (strided) pixel, the depths where it f
           first leaves the visual hull. The object lies inside the hull, so the first surface a
           ray meets lies in that first segment; a point deeper along a neighbour's ray than the
           neighbour's first exit sits behind some other part of the hull and counts as hidden.
-votes:    per reference ray, depths sampled a voxel apart through its first hull segment; at
-          each depth the fronto-parallel patch around the pixel is warped into each neighbour
-          view and scored by normalised cross-correlation. Each neighbour's local NCC maxima
+votes:    per reference ray, depths sampled depth_step_voxels apart through its first hull
+          segment; at each depth the fronto-parallel patch around the pixel is warped into each
+          neighbour view and scored by normalised cross-correlation. Each neighbour's local NCC maxima
           (above a threshold) are summed with a Parzen window of one sample; the ray votes for
           the depth of the global maximum, with that score. The depth is refined within the
           sample: each maximum sits where the parabola through its three scores peaks, and the
@@ -253,6 +253,7 @@ def vote_rays(
     w2g: wp.mat44,
     dims: wp.vec3i,
     voxel_size: float,
+    depth_step_voxels: float,
     radius: int,
     min_ref_std: float,
     ncc_threshold: float,
@@ -296,14 +297,15 @@ def vote_rays(
     u = float(px) + 0.5
     y = float(py) + 0.5
     ray = ref.rays * wp.vec3(u, y, 1.0)
-    step_z = voxel_size / wp.length(ray)
+    voxel_z = voxel_size / wp.length(ray)  # a voxel's depth along the ray
+    step_z = depth_step_voxels * voxel_z
     origin = wp.transform_point(w2g, ref.centre)
     direction = wp.transform_vector(w2g, ray)
     seg_end = seg[1]
     # The tilted pass of "best": no deeper than window_voxels past the ray's earlier vote.
     if window_voxels > 0.0:
         if prior_depth[t] > 0.0:
-            seg_end = wp.min(seg_end, prior_depth[t] + window_voxels * step_z)
+            seg_end = wp.min(seg_end, prior_depth[t] + window_voxels * voxel_z)
     steps = wp.max(int(wp.ceil((seg_end - seg[0]) / step_z)), 0)
     num_nb = int(0)
     for j in range(MAX_NEIGHBOURS):
