@@ -6,10 +6,15 @@ import numpy as np
 
 from ...mesh import surface_field, surface_voxels
 from ...metrics import reprojection_colour_error
-from ...photo import photo_consistency
+from ...photo import PhotoOptions, photo_consistency
 from .. import memory_model
 from ..base import Method, MethodResult, RunContext, RunPlan, StageMemory, SurfaceVoxels
 from .carving import CarvingOptions, carve, colour_lookup, seen_through_classes
+
+# The stereo's free space searched a voxel deep at a time: at the photo stage's 1.5 voxels (the
+# other methods' default) Space Carving's IoU on sample:cup at 128^3 (36 views of 1024x768) fell
+# from 0.828 to 0.824, for 7 s of a 62 s CPU run.
+FREE_SPACE_PHOTO = PhotoOptions(depth_step_voxels=1.0)
 
 
 class SpaceCarving(Method):
@@ -39,7 +44,7 @@ class SpaceCarving(Method):
         if options.uses_free_space:
             with clock.stage("photo"):
                 pm = photo_consistency(ctx.views, grid, hull.occupancy, ctx.device, ctx.near_depth,
-                                       check_cancel=clock.check_cancel)
+                                       options=FREE_SPACE_PHOTO, check_cancel=clock.check_cancel)
                 seen = seen_through_classes(pm.free, hull.occupancy, options, device=ctx.device)
                 report["photo"] = pm.stats
                 del pm
