@@ -55,8 +55,12 @@ def main() -> None:
         w, h = (int(x) for x in size.split("x"))
         vs = make_scene(scene, views=int(views), size=(w, h), device=args.device)
         vs.ground_truth = None  # the bench's comparison with the true shape is no part of the user's wait
-        # A warm-up at the size profiled: some kernels compile for it only.
-        vr.reconstruct(vs, method=method, resolution=int(res), device=args.device)
+        # Two warm-ups at the size profiled: a CUDA graph's capture loads every Warp module imported
+        # so far. After one warm-up, an H100 profile of convex compiled 4 modules (8 s) at its first
+        # capture, on a cold kernel cache: modules imported late in the warm-up (the first mesh
+        # imports warp.geometry's).
+        for _ in range(2):
+            vr.reconstruct(vs, method=method, resolution=int(res), device=args.device)
         vs._cache.clear()
         print(f"{spec}:")
         run = {}
