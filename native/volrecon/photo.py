@@ -497,12 +497,17 @@ def sweep_votes(plan: RayPlan, planes: SweepPlanes, device: Device, kernel_args:
     tile_x, tile_y = (ri[head] % rays_w[head]) // SWEEP_TILE, (ri[head] // rays_w[head]) // SWEEP_TILE
     task_origin = np.stack([tile_x * SWEEP_TILE - radius, tile_y * SWEEP_TILE - radius], axis=1)
     task_plane = np.concatenate([planes.m[head], planes.dc[head, None]], axis=1)
-    # Tasks in a fixed shuffled order: a GPU batch then holds tasks of every view and plane family.
-    shuffle = np.random.default_rng(0).permutation(len(tasks))
+    if device.is_cuda:
+        # Tasks in a fixed shuffled order: a GPU batch then holds tasks of every view and plane family.
+        run_order = np.random.default_rng(0).permutation(len(tasks))
+    else:
+        # A tile's tasks (its plane families) one after another, tile after tile: they read the
+        # same part of each neighbour's photo, which then stays in the core's cache.
+        run_order = np.lexsort((planes.family[head], tile_x, tile_y, rv[head]))
     as_i32 = lambda a, t=wp.int32: wp.array(np.ascontiguousarray(a, np.int32), dtype=t, device=dev)
-    task_arrays = [as_i32(rv[head][shuffle]), as_i32(task_origin[shuffle], wp.vec2i),
-                   wp.array(task_plane[shuffle].astype(np.float32), dtype=wp.vec4, device=dev),
-                   as_i32(np.stack([starts, counts], axis=1)[shuffle], wp.vec2i)]
+    task_arrays = [as_i32(rv[head][run_order]), as_i32(task_origin[run_order], wp.vec2i),
+                   wp.array(task_plane[run_order].astype(np.float32), dtype=wp.vec4, device=dev),
+                   as_i32(np.stack([starts, counts], axis=1)[run_order], wp.vec2i)]
     ray_arrays = [as_i32(np.stack([ri % rays_w, ri // rays_w], axis=1)[order], wp.vec2i),
                   as_i32(np.stack([planes.first, planes.count], axis=1)[order], wp.vec2i), as_i32(order)]
     batch = SWEEP_BATCH_GPU if device.is_cuda else SWEEP_BATCH_CPU
@@ -524,22 +529,22 @@ def sweep_votes(plan: RayPlan, planes: SweepPlanes, device: Device, kernel_args:
     fixed = ([a["cams"], a["rays"]] + task_arrays + ray_arrays
              + [a["neighbours"], a["pair_a"], a["pair_b"], a["grey"], a["segments"], a["w2g"], a["voxel_size"],
                 radius, window, max_rays, a["min_ref_std"], a["ncc_threshold"], a["visibility_slack"]])
-    launch_chunks(k.sweep_votes, _task_chunks(planes, order, starts, shuffle, batch, device), device,
+    launch_chunks(k.sweep_votes, _task_chunks(planes, order, starts, run_order, batch, device), device,
                   lambda worker: fixed + scratch(worker) + list(outs), check_cancel=check_cancel)
 
 
-def _task_chunks(planes: SweepPlanes, order, starts, shuffle, batch: int, device: Device):
-    """The sweep's launches, as (first task, tasks) in the shuffled task order: on a GPU
+def _task_chunks(planes: SweepPlanes, order, starts, run_order, batch: int, device: Device):
+    """The sweep's launches, as (first task, tasks) in the order ``run_order``: on a GPU
     ``batch`` tasks each; on the CPU about SWEEP_CHUNK_WORK of work each (at most ``batch``
     tasks), a task's work counted as SWEEP_PLANE_WORK says."""
-    num = len(shuffle)
+    num = len(run_order)
     if device.is_cuda:
         return [(b0, min(batch, num - b0)) for b0 in range(0, num, batch)]
     first, last = planes.first[order], planes.first[order] + planes.count[order]
     live = planes.count[order] > 0
     lo = np.minimum.reduceat(np.where(live, first, np.iinfo(np.int64).max), starts)
     hi = np.maximum.reduceat(np.where(live, last, -1), starts)
-    work = (SWEEP_PLANE_WORK * np.maximum(hi - lo, 0) + np.add.reduceat(planes.count[order], starts))[shuffle]
+    work = (SWEEP_PLANE_WORK * np.maximum(hi - lo, 0) + np.add.reduceat(planes.count[order], starts))[run_order]
     # Greedy cuts of the running total at multiples of the chunk's work, no chunk over ``batch``.
     cut = np.searchsorted(np.cumsum(work), np.arange(SWEEP_CHUNK_WORK, work.sum(), SWEEP_CHUNK_WORK), side="right")
     bounds = np.unique(np.concatenate([[0], cut, [num]]))

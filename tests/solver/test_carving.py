@@ -5,13 +5,39 @@ import pytest
 
 import volrecon as vr
 from volrecon.methods.space_carving import carving
-from volrecon.device import resolve_device
+from volrecon.methods.space_carving import kernels as sc_kernels
+from volrecon.device import resolve_device, warp, warp_mat44
 from volrecon.errors import InputError
 from volrecon.grid import make_grid
 from volrecon.sampling import project_points
 
 from ..conftest import HOST
 from .conftest import scene_with_hull
+
+
+wp = warp()
+
+
+@wp.kernel
+def _cover_both_ways(plane: sc_kernels.SweepPlane, cams: sc_kernels.SweepCameras,
+                     occupancy: wp.array3d(dtype=wp.uint8), masks: wp.array(dtype=wp.uint8),
+                     cells: wp.array(dtype=wp.uint8), walked: wp.array2d(dtype=wp.int32),
+                     fast: wp.array2d(dtype=wp.int32), skipped: wp.array2d(dtype=wp.int32)):
+    """Per (cell, view) of an inconsistent voxel: the cover test with every line walked, with
+    the staying slabs' shortcut, and whether the shortcut decided."""
+    t, i = wp.tid()
+    if int(cells[t]) != sc_kernels.CELL_CARVE:
+        return
+    v = sc_kernels.plane_voxel(plane.axis, plane.index, t, plane.nb)
+    walked[t, i] = int(sc_kernels.leaves_pixel_bare(plane, cams, occupancy, masks, cells, t, i, 0))
+    fast[t, i] = int(sc_kernels.leaves_pixel_bare(plane, cams, occupancy, masks, cells, t, i, 1))
+    cam = cams.cameras[i]
+    pw = wp.transform_point(cams.g2w, wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5))
+    x = sc_kernels.pixel_in_view(cam, pw)
+    if x[2] > 0.0:
+        fp = sc_kernels.footprint(x[0], x[1], 0.5 * cam.focal * cams.voxel_size / x[2], cam.width, cam.height)
+        skipped[t, i] = int(sc_kernels.footprint_rays_meet_staying_voxels(occupancy, cells, plane, cams, cam,
+                                                                           cams.cam_grid[i], v, fp, x[2]))
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +88,54 @@ def test_both_cover_kernels_match_reference(device, small_cup, monkeypatch, by_v
     assert got.report["kept_covering"] == want.report["kept_covering"] > 10
     assert got.report["per_sweep"] == want.report["per_sweep"]
     np.testing.assert_array_equal(got.occupancy, want.occupancy)
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_staying_slabs_shortcut_gives_the_walks_answer(device, small_sphere, axis):
+    """The cover test's shortcut (lines sure to meet voxels that stay are not walked) answers as
+    the walks do, for every inconsistent voxel of a middle plane and every view, and
+    decides a good share of them (else this compares nothing)."""
+    views, grid, hull_occ, _ = small_sphere
+    dev = resolve_device(device)
+    shape = tuple(int(n) for n in grid.shape)
+    occ = np.ascontiguousarray(hull_occ, np.uint8)
+    sv = carving._SweepViews(views, grid, dev, use_masks=True)
+    cams = sc_kernels.SweepCameras()
+    cams.g2w = warp_mat44(grid.grid_to_world)
+    cams.w2g = warp_mat44(np.linalg.inv(grid.grid_to_world))
+    cams.voxel_size = float(grid.voxel_size)
+    cams.num_views = len(views)
+    cams.cameras, cams.cam_grid = sv.dv.cameras, sv.cam_grid
+    lo, hi = carving._occupied_range(wp.array(occ, dtype=wp.uint8, device=dev.name))
+    cams.occupied_lo, cams.occupied_hi = wp.vec3i(*lo), wp.vec3i(*hi)
+    plane = sc_kernels.SweepPlane()
+    plane.axis, plane.sign, plane.index, plane.nb = axis, 1, shape[axis] // 2, shape[(axis + 1) % 3]
+    # The plane's surface voxels judged inconsistent, its inner ones consistent, as cells
+    # t = b + nb c (b along axis + 1, c along axis + 2: plane_voxel's order).
+    in_plane_order = lambda a: np.moveaxis(a, axis, 0)[plane.index].T if axis == 1 else np.moveaxis(a, axis, 0)[plane.index]
+    on_plane, inner = in_plane_order(occ.astype(bool)), in_plane_order(_inner_voxels(hull_occ))
+    cells_h = np.where(on_plane, np.where(inner, int(sc_kernels.CELL_KEEP), int(sc_kernels.CELL_CARVE)), 0).astype(np.uint8).T.ravel()
+    cells = wp.array(cells_h, dtype=wp.uint8, device=dev.name)
+    n_cells = cells_h.size
+    out = [wp.zeros((n_cells, len(views)), dtype=wp.int32, device=dev.name) for _ in range(3)]
+    wp.launch(_cover_both_ways, dim=(n_cells, len(views)), device=dev.name,
+              inputs=[plane, cams, wp.array(occ, dtype=wp.uint8, device=dev.name), sv.dv.masks, cells] + out)
+    walked, fast, skipped = (a.numpy() for a in out)
+    carve_cells = cells_h == int(sc_kernels.CELL_CARVE)
+    assert carve_cells.sum() > 20
+    np.testing.assert_array_equal(fast, walked)
+    assert skipped[carve_cells].mean() > 0.05, skipped[carve_cells].mean()
+    assert not walked[skipped == 1].any()
+
+
+def _inner_voxels(occ: np.ndarray) -> np.ndarray:
+    """Occupied voxels whose six neighbours are occupied (outside the grid counts as empty)."""
+    padded = np.pad(np.asarray(occ, bool), 1)
+    inner = padded[1:-1, 1:-1, 1:-1].copy()
+    for a in range(3):
+        for step in (1, -1):
+            inner &= np.roll(padded, step, axis=a)[1:-1, 1:-1, 1:-1]
+    return inner
 
 
 @pytest.mark.parametrize("options", [dict(consistency="std", threshold=0.2), dict(consistency="chi2", sigma0=0.05)],

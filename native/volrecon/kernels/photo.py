@@ -135,8 +135,11 @@ def neighbour_sees(nb: Camera, nb_ray: RayView, segments: wp.array(dtype=wp.vec2
     cv = centre[1] / centre[2]
     if cu < 0.0 or cv < 0.0 or cu >= float(nb.width) or cv >= float(nb.height):
         return False
-    bx = wp.min(int(cu) / nb_ray.stride, nb_ray.rays_w - 1)
-    by = wp.min(int(cv) / nb_ray.stride, nb_ray.rays_h - 1)
+    # The pixel's block, int(cu) / stride as a float division: exact below 2^24 (the quotient's
+    # rounding error stays under the 1 / stride to the next integer), and far faster on a CPU.
+    stride = float(nb_ray.stride)
+    bx = wp.min(int(float(int(cu)) / stride), nb_ray.rays_w - 1)
+    by = wp.min(int(float(int(cv)) / stride), nb_ray.rays_h - 1)
     return centre[2] <= segments[nb_ray.segment_offset + by * nb_ray.rays_w + bx][1] + visibility_slack
 
 
@@ -635,24 +638,25 @@ def sweep_votes(
         # Running box sums cost about 4 (window + tile) additions a row; a ray's own, 49.
         boxed = searching * (2 * radius + 1) * (2 * radius + 1) > 4 * (window + tile) * window
         if s <= s_hi:
-            for k in range(cells):
-                kx = k % window
-                ky = k / window
-                if kx < x_lo or kx >= x_hi or ky < y_lo or ky >= y_hi:
-                    continue
-                if node_lo[ref_base + k] <= s and s <= node_hi[ref_base + k]:
-                    u = float((origin_block[0] + kx) * step + step / 2) + 0.5
+            # One neighbour's photo at a time: its samples of neighbouring nodes share cache lines.
+            for j in range(num_nb):
+                nb = cams[neighbours[v, j]]
+                a = pair_a[v, j]
+                b = pair_b[v, j]
+                for ky in range(y_lo, y_hi):
                     y = float((origin_block[1] + ky) * step + step / 2) + 0.5
-                    mu = wp.dot(m, wp.vec3(u, y, 1.0))
-                    for j in range(num_nb):
-                        value = NO_SAMPLE
-                        if mu > 1.0e-12:
-                            q = pair_b[v, j] + (pair_a[v, j] * wp.vec3(u, y, 1.0)) * (c / mu)
-                            if q[2] > 1.0e-9:
-                                nb = cams[neighbours[v, j]]
-                                value = sample_bilinear(grey, nb.pixel_offset, nb.width, nb.height, q[0] / q[2],
-                                                        q[1] / q[2])
-                        node_sample[sample_base + j * cells + k] = value
+                    for kx in range(x_lo, x_hi):
+                        k = ky * window + kx
+                        if node_lo[ref_base + k] <= s and s <= node_hi[ref_base + k]:
+                            u = float((origin_block[0] + kx) * step + step / 2) + 0.5
+                            mu = wp.dot(m, wp.vec3(u, y, 1.0))
+                            value = NO_SAMPLE
+                            if mu > 1.0e-12:
+                                q = b + (a * wp.vec3(u, y, 1.0)) * (c / mu)
+                                if q[2] > 1.0e-9:
+                                    value = sample_bilinear(grey, nb.pixel_offset, nb.width, nb.height, q[0] / q[2],
+                                                            q[1] / q[2])
+                            node_sample[sample_base + j * cells + k] = value
         if boxed:
             for j in range(num_nb):
                 window_box_sums(node_sample, node_ref, sample_base + j * cells, ref_base, window, radius,
@@ -663,9 +667,9 @@ def sweep_votes(
             span = ray_span[r]
             li = s - span[0]
             if stats[1] >= 0.0 and li >= 0 and li < span[1] + 2:
-                pix = ray_pixel(ref, ref_ray, ray_block[r][1] * ref_ray.rays_w + ray_block[r][0])
-                u = float(pix[0]) + 0.5
-                y = float(pix[1]) + 0.5
+                # ray_pixel of the ray's block, without its divisions
+                u = float(wp.min(ray_block[r][0] * step + step / 2, ref.width - 1)) + 0.5
+                y = float(wp.min(ray_block[r][1] * step + step / 2, ref.height - 1)) + 0.5
                 z = c / wp.dot(m, wp.vec3(u, y, 1.0))
                 cx = ray_block[r][0] - origin_block[0]
                 cy = ray_block[r][1] - origin_block[1]

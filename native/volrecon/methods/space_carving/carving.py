@@ -272,7 +272,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
                           inputs=[0, plane, cams, occupancy, sv.dv.masks, cells])
             elif cover:
                 launch_slabs(k.cover_object_pixels, (n_cells,), device, lambda t0: [
-                    t0, plane, cams, occupancy, sv.dv.masks, cells], cost_per_item=len(views))
+                    t0, plane, cams, occupancy, sv.dv.masks, cells, COVER_SHORTCUT], cost_per_item=len(views))
             launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
                 t0, plane, cams, marking[s], cells, occupancy, marks, counter, lone_counter],
                 cost_per_item=len(views))
@@ -355,6 +355,9 @@ def cover_by_view(device: Device) -> bool:
 
 
 SEEN_NONE, SEEN_SKIN, SEEN_DEEP = 0, 1, 2  # as kernels.carving's
+# The CPU's cover test skips the walks of a view whose footprint's rays all meet voxels that
+# stay beside the voxel (the same answer: tests.solver.test_carving).
+COVER_SHORTCUT = 1
 CELL_CARVE, CELL_LONE = 2, 3  # as kernels.carving's
 
 

@@ -453,11 +453,93 @@ def test_plane(
 
 
 @wp.func
+def voxel_stays(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8), plane: SweepPlane,
+                w: wp.vec3i):
+    return is_occupied(occupancy, w[0], w[1], w[2]) and kept_after_plane(occupancy, cells, plane, w)
+
+
+@wp.func
+def footprint_rays_meet_staying_voxels(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8),
+                                       plane: SweepPlane, cams: SweepCameras, cam: Camera, cam_grid: wp.vec3,
+                                       v: wp.vec3i, fp: wp.vec4i, depth: float):
+    """Whether the lines of all the footprint's pixels are sure to meet a voxel other than ``v``
+    that stays, so that none is left bare and none needs its walk. Each line is the pixel's
+    viewing ray; it crosses the middle plane of the voxel layer beside ``v`` (along the axis the
+    view looks down most) inside the rectangle spanned by the footprint's corner pixels (a ray's
+    meeting with a plane is a projective function of the pixel: its extremes lie at corners).
+    When every voxel of that rectangle stays, the walk of :func:`line_meets_kept_voxel` meets
+    one: it starts in the grid (the points at ``depth`` lie within the corners' box), crosses
+    every voxel on the way to it, and wherever it is past the occupied box it heads into it."""
+    axis = beam_axis(wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5) - cam_grid)
+    b = (axis + 1) % 3
+    c = (axis + 2) % 3
+    p_lo = wp.vec3(1.0e30)
+    p_hi = wp.vec3(-1.0e30)
+    sign = float(0.0)
+    for corner in range(4):
+        px = fp[0]
+        if (corner & 1) != 0:
+            px = fp[1]
+        py = fp[2]
+        if (corner & 2) != 0:
+            py = fp[3]
+        ray = cam.rays * wp.vec3(float(px) + 0.5, float(py) + 0.5, 1.0)
+        p = wp.transform_point(cams.w2g, cam.centre + ray * depth)
+        p_lo = wp.min(p_lo, p)
+        p_hi = wp.max(p_hi, p)
+        d = p - cam_grid
+        if wp.abs(d[axis]) < 1.0e-6 or (corner > 0 and wp.sign(d[axis]) != sign):
+            return False
+        sign = wp.sign(d[axis])
+    margin = 0.01
+    for a in range(3):
+        if int(wp.floor(p_lo[a] - margin)) < 0 or int(wp.floor(p_hi[a] + margin)) >= occupancy.shape[a]:
+            return False
+    for side in range(-1, 2, 2):
+        layer = v[axis] + side
+        mid = float(layer) + 0.5
+        q_lo = wp.vec2(1.0e30)
+        q_hi = wp.vec2(-1.0e30)
+        for corner in range(4):
+            px = fp[0]
+            if (corner & 1) != 0:
+                px = fp[1]
+            py = fp[2]
+            if (corner & 2) != 0:
+                py = fp[3]
+            ray = cam.rays * wp.vec3(float(px) + 0.5, float(py) + 0.5, 1.0)
+            p = wp.transform_point(cams.w2g, cam.centre + ray * depth)
+            d = p - cam_grid
+            q = p + d * ((mid - p[axis]) / d[axis])
+            q_lo = wp.min(q_lo, wp.vec2(q[b], q[c]))
+            q_hi = wp.max(q_hi, wp.vec2(q[b], q[c]))
+        b0 = int(wp.floor(q_lo[0] - margin))
+        b1 = int(wp.floor(q_hi[0] + margin))
+        c0 = int(wp.floor(q_lo[1] - margin))
+        c1 = int(wp.floor(q_hi[1] + margin))
+        if (b1 - b0 + 1) * (c1 - c0 + 1) <= 16:
+            stays = bool(True)
+            for wb in range(b0, b1 + 1):
+                for wc in range(c0, c1 + 1):
+                    w = wp.vec3i(0, 0, 0)
+                    w[axis] = layer
+                    w[b] = wb
+                    w[c] = wc
+                    if stays and not voxel_stays(occupancy, cells, plane, w):
+                        stays = False
+            if stays:
+                return True
+    return False
+
+
+@wp.func
 def leaves_pixel_bare(plane: SweepPlane, cams: SweepCameras, occupancy: wp.array3d(dtype=wp.uint8),
-                      masks: wp.array(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8), t: int, i: int):
+                      masks: wp.array(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8), t: int, i: int,
+                      shortcut: int):
     """Whether carving the voxel of plane cell ``t`` would leave an object pixel of its footprint
     in view ``i`` bare: the pixel under its centre, and the footprint's pixels as its colour
-    samples them."""
+    samples them. ``shortcut``: 1 to skip the walks when the voxels beside it settle the answer
+    (:func:`footprint_rays_meet_staying_voxels`)."""
     v = plane_voxel(plane.axis, plane.index, t, plane.nb)
     pw = wp.transform_point(cams.g2w, wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5))
     cam = cams.cameras[i]
@@ -465,6 +547,9 @@ def leaves_pixel_bare(plane: SweepPlane, cams: SweepCameras, occupancy: wp.array
     if x[2] <= 0.0:
         return False
     fp = footprint(x[0], x[1], 0.5 * cam.focal * cams.voxel_size / x[2], cam.width, cam.height)
+    if shortcut != 0 and footprint_rays_meet_staying_voxels(occupancy, cells, plane, cams, cam, cams.cam_grid[i], v,
+                                                             fp, x[2]):
+        return False
     bare = pixel_left_bare(occupancy, cells, plane, cams, cam, cams.cam_grid[i], masks, v, int(x[0]), int(x[1]), x[2])
     step = footprint_step(fp)
     py = fp[2]
@@ -485,14 +570,16 @@ def cover_object_pixels(
     occupancy: wp.array3d(dtype=wp.uint8),
     masks: wp.array(dtype=wp.uint8),
     cells: wp.array(dtype=wp.uint8),
+    shortcut: int,
 ):
     """An inconsistent voxel is kept (CELL_LONE) when, in some view, it would leave an object
-    pixel of its footprint bare: a thread per cell, its views in turn until one is (the CPU's)."""
+    pixel of its footprint bare: a thread per cell, its views in turn until one is (the CPU's).
+    ``shortcut`` as :func:`leaves_pixel_bare` takes it."""
     t = t0 + wp.tid()
     if int(cells[t]) != CELL_CARVE:
         return
     for i in range(cams.num_views):
-        if leaves_pixel_bare(plane, cams, occupancy, masks, cells, t, i):
+        if leaves_pixel_bare(plane, cams, occupancy, masks, cells, t, i, shortcut):
             cells[t] = wp.uint8(CELL_LONE)
             return
 
@@ -515,7 +602,7 @@ def cover_object_pixels_by_view(
     t += t0
     if int(cells[t]) != CELL_CARVE:
         return
-    if leaves_pixel_bare(plane, cams, occupancy, masks, cells, t, i):
+    if leaves_pixel_bare(plane, cams, occupancy, masks, cells, t, i, 0):
         cells[t] = wp.uint8(CELL_LONE)
 
 
