@@ -755,6 +755,53 @@ def _deeper_than_on(hull: np.ndarray, skin_voxels: float, device: Device) -> np.
     return hull_d.numpy().view(bool)
 
 
+TIE_NUDGE = 1e-6  # coarse voxels
+
+
+def pooled_photo(votes: np.ndarray, free: np.ndarray, fine: Grid, coarse: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """A photo map's votes and free space (:class:`PhotoMap`) read on a coarser grid of the same
+    box and orientation: each fine voxel goes to the coarse voxel holding its centre (those past
+    the coarse grid to its edge voxel). Votes are summed and scaled by the voxels' area ratio (a
+    view's rays through a coarse voxel are that many more, each weighing that much less), so a
+    coarse voxel still takes about one vote per view that voted in it; free space, the views
+    that saw through a voxel, is averaged.
+
+    Returns
+    -------
+    (votes, free) : two float32 arrays of ``coarse.shape``
+    """
+    votes = np.asarray(votes, np.float64)
+    free = np.asarray(free, np.float64)
+    if votes.shape != tuple(fine.shape) or free.shape != tuple(fine.shape):
+        raise InputError(f"votes {votes.shape} and free space {free.shape} must have the fine grid's shape "
+                         f"{tuple(fine.shape)}")
+    # Both grids share the box's axes, so the map from fine voxel centres to coarse grid
+    # coordinates is affine along each axis on its own: pool one axis after another.
+    fine_to_coarse = np.linalg.inv(coarse.grid_to_world) @ fine.grid_to_world
+    if not np.allclose(fine_to_coarse[:3, :3], np.diag(np.diag(fine_to_coarse[:3, :3])), atol=1e-9):
+        raise InputError("pooled_photo needs two grids with the same axes")
+    counts = np.ones(tuple(fine.shape))
+    for axis in range(3):
+        n = fine.shape[axis]
+        at = np.arange(n) + 0.5
+        # A fine centre on a coarse voxel's face (grids whose sizes round apart by a fine voxel
+        # put every other one there) goes to the upper voxel, whatever the rounding says.
+        cell = np.floor(fine_to_coarse[axis, axis] * at + fine_to_coarse[axis, 3] + TIE_NUDGE).astype(np.int64)
+        cell = np.clip(cell, 0, coarse.shape[axis] - 1)
+        starts = np.flatnonzero(np.diff(cell, prepend=-1))  # cell is non-decreasing along the axis
+        pooled = [np.add.reduceat(a, starts, axis=axis) for a in (votes, free, counts)]
+        # Coarse voxels no fine centre falls in (none when coarse voxels are larger) stay empty.
+        full = [np.zeros(a.shape[:axis] + (coarse.shape[axis],) + a.shape[axis + 1:]) for a in pooled]
+        index = [slice(None)] * 3
+        index[axis] = cell[starts]
+        for dst, src in zip(full, pooled):
+            dst[tuple(index)] = src
+        votes, free, counts = full
+    area = (float(fine.voxel_size) / float(coarse.voxel_size)) ** 2
+    return ((votes * area).astype(np.float32),
+            np.where(counts > 0, free / np.maximum(counts, 1.0), 0.0).astype(np.float32))
+
+
 def hull_area_per_voxel(hull_occupancy: np.ndarray) -> float:
     """Voxel faces on the hull's boundary per hull voxel: about 6 / (the hull's thickness in voxels)."""
     hull = np.asarray(hull_occupancy, bool)

@@ -292,3 +292,31 @@ def test_photo_needs_images(cup_small):
     with pytest.raises(InputError, match="neighbours"):
         photo.photo_consistency(views, grid, occupancy, resolve_device(HOST), near,
                                 options=photo.PhotoOptions(neighbours=9))
+
+
+@pytest.mark.parametrize("resolution", [20, 21])
+def test_pooled_photo_matches_voxel_by_voxel_pooling(resolution):
+    """Votes and free space pooled onto the convex solver's coarse grid (half the voxels along
+    the box, rounding may shift it by part of a voxel) as each fine centre's coarse voxel says:
+    votes summed times the area ratio, free space averaged."""
+    from volrecon.grid import make_grid
+    from volrecon.viewset import box_to_world_matrix
+
+    box = box_to_world_matrix((np.array([-1.0, -0.6, -0.3]), np.array([1.0, 0.7, 0.8])))
+    fine, coarse = make_grid(box, resolution), make_grid(box, resolution // 2)
+    rng = np.random.default_rng(resolution)
+    votes = rng.random(fine.shape).astype(np.float32)
+    free = rng.integers(0, 6, fine.shape).astype(np.float32)
+    got_votes, got_free = photo.pooled_photo(votes, free, fine, coarse)
+    cell = np.clip(np.floor(coarse.to_grid(fine.voxel_centers().reshape(-1, 3)) + photo.TIE_NUDGE).astype(int), 0,
+                   np.array(coarse.shape) - 1)
+    flat = np.ravel_multi_index(cell.T, coarse.shape)
+    n = int(np.prod(coarse.shape))
+    counts = np.bincount(flat, minlength=n)
+    want_votes = np.bincount(flat, weights=votes.ravel(), minlength=n) * (fine.voxel_size / coarse.voxel_size) ** 2
+    want_free = np.bincount(flat, weights=free.ravel(), minlength=n) / np.maximum(counts, 1)
+    assert counts.min() > 0  # every coarse voxel pooled something: the comparison covers the grid
+    np.testing.assert_allclose(got_votes.ravel(), want_votes, rtol=1e-5)
+    np.testing.assert_allclose(got_free.ravel(), want_free, rtol=1e-5)
+    with pytest.raises(InputError, match="fine grid"):
+        photo.pooled_photo(votes[:-1], free, fine, coarse)

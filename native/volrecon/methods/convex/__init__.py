@@ -12,7 +12,8 @@ from ... import hull as visual_hull
 from ...errors import InputError
 from ...grid import make_grid
 from ...mesh import surface_field
-from ...photo import PhotoOptions, free_space_cost, hull_area_per_voxel, photo_consistency
+from ...photo import (PhotoOptions, free_space_cost, hull_area_per_voxel, photo_consistency, pooled_photo,
+                      rho_from_votes)
 from ...timing import StageClock
 from .. import memory_model
 from ..base import Method, MethodResult, RunContext, RunPlan, StageMemory, option
@@ -50,7 +51,7 @@ class ConvexFusion(Method):
                    "recovers concavities the silhouettes miss")
     Options = Options
     why_photos = "its photo-consistency map compares them"
-    stages = ("coarse", "photo", "constraints", "optimize")
+    stages = ("photo", "coarse", "constraints", "optimize")
 
     def needs_photos_for(self, options) -> bool:
         return options.rho is None  # a precomputed photo-consistency map stands in for the photos
@@ -70,24 +71,29 @@ class ConvexFusion(Method):
                             report=report)
 
 
-def _fuse(views, grid, dev, clock, hull_field, options):
-    """Photo-consistency, constraints and optimisation on top of the visual hull."""
+def _fuse(views, grid, dev, clock, hull_field, options, photo=None):
+    """Photo-consistency, constraints and optimisation on top of the visual hull. ``photo``:
+    (votes, free space) on this grid, pooled from a finer level's photo map (no photo stage)."""
     near = hull_field.near_depth
-    start, coarse = None, None
     rho = options.rho
-    if options.coarse_levels > 0 and rho is None and max(grid.shape) // 2 >= COARSEST_RESOLUTION:
-        with clock.stage("coarse"):
-            start, coarse = _coarse_start(views, grid, dev, clock, options)
-    photo_stats, regional = None, None
+    photo_stats, regional, votes, free = None, None, None, None
     if rho is None:
         with clock.stage("photo"):
-            pm = photo_consistency(views, grid, hull_field.occupancy, dev, near, options=options,
-                                   check_cancel=clock.check_cancel)
+            if photo is None:
+                pm = photo_consistency(views, grid, hull_field.occupancy, dev, near, options=options,
+                                       check_cancel=clock.check_cancel)
+                rho, votes, free, photo_stats = pm.rho, pm.votes, pm.free, pm.stats
+            else:
+                votes, free = photo
+                rho = rho_from_votes(votes, mu=options.photo_mu, spread_voxels=options.spread_voxels)
             if options.free_space_weight > 0:
-                regional = free_space_cost(pm.free, hull_field.occupancy, weight=options.free_space_weight,
+                regional = free_space_cost(free, hull_field.occupancy, weight=options.free_space_weight,
                                            skin_voxels=options.free_space_skin_voxels, device=dev)
                 regional -= options.balloon * hull_area_per_voxel(hull_field.occupancy) * hull_field.occupancy
-        rho, photo_stats = pm.rho, pm.stats
+    start, coarse = None, None
+    if options.coarse_levels > 0 and votes is not None and max(grid.shape) // 2 >= COARSEST_RESOLUTION:
+        with clock.stage("coarse"):
+            start, coarse = _coarse_start(views, grid, dev, clock, options, votes, free)
     with clock.stage("constraints"):
         cons = build_constraints(views, grid, hull_field.occupancy, dev, near, options=options)
     start_progress = len([s for s in clock.plan if s in clock.seconds]) / max(len(clock.plan), 1)
@@ -98,13 +104,17 @@ def _fuse(views, grid, dev, clock, hull_field, options):
     return sol, report
 
 
-def _coarse_start(views, grid, dev, clock, options):
-    """The same problem solved on a grid half as fine, read at ``grid``'s voxels, and its report."""
+def _coarse_start(views, grid, dev, clock, options, votes, free):
+    """The same problem solved on a grid half as fine, read at ``grid``'s voxels, and its report.
+    Its photo map is this grid's, pooled (:func:`~volrecon.photo.pooled_photo`): a photo stage
+    of its own took 2-4 s of a 128^3 run on two CPU cores, and the coarse solution only starts
+    this grid's optimisation."""
     coarse_grid = make_grid(views.box_to_world, max(grid.shape) // 2)
     inner = StageClock(dev, None, clock.cancel, plan=())  # its stages time into "coarse"
     coarse_hull = visual_hull.visual_hull(views, coarse_grid, dev, inner)
     sol, report = _fuse(views, coarse_grid, dev, inner, coarse_hull,
-                        replace(options, coarse_levels=options.coarse_levels - 1))
+                        replace(options, coarse_levels=options.coarse_levels - 1),
+                        photo=pooled_photo(votes, free, grid, coarse_grid))
     energy = report["energy"]
     summary = {"grid": list(coarse_grid.shape), "iterations": energy["iterations"], "gap": energy["gap"],
                "coarse": energy["coarse"]}

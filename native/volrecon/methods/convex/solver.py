@@ -31,6 +31,7 @@ from ...options import MethodOptions, option
 from ...viewset import BACKGROUND, OBJECT, ViewSet
 
 PROJECTIONS = ("euclidean", "iterative")
+STALL_ITERATIONS = 10  # updates without a lower energy that end the optimisation
 # Block status values, as the kernels read them.
 BLOCK_BACKGROUND, BLOCK_OBJECT, BLOCK_FREE = 0, 1, 2
 
@@ -518,6 +519,8 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
     # g holds the diffusivity of u for eps (the energy's pass writes it; an eps step rewrites it).
     trace = [energy(u, rho_d, grid, device, regional_d, diffusivity_into=g, epsilon=eps) + offset]
     converged = False
+    best = (trace[0], -1)  # the lowest energy since epsilon last changed, and its iteration
+    stalls = 0  # epsilon steps that ended by STALL_ITERATIONS
     epsilon_steps = []  # (epsilon, outer iterations done when it settled)
     # On a loaded CPU one outer iteration of a 96^3 grid took 0.4 s: Esc is heard within it too.
     check = clock.check_cancel if clock is not None else None
@@ -538,8 +541,15 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
                        regional=regional_d, check_cancel=check)
         project(u, check_cancel=check)
         trace.append(energy(u, rho_d, grid, device, regional_d, diffusivity_into=g, epsilon=eps) + offset)
-        if abs(trace[-2] - trace[-1]) <= options.tolerance * max(abs(trace[-2]), 1e-30):
+        if trace[-1] < best[0]:
+            best = (trace[-1], it)
+        # The decay stops: one step changes the energy by less than the tolerance, or (where the
+        # fixed point cycles instead: a coarse level of the carved box rose and fell by 0.1 % for
+        # 360 updates) no step has lowered it for STALL_ITERATIONS.
+        stalled = it - best[1] >= STALL_ITERATIONS
+        if stalled or abs(trace[-2] - trace[-1]) <= options.tolerance * max(abs(trace[-2]), 1e-30):
             epsilon_steps.append((eps, it + 1))
+            stalls += int(stalled)
             if eps <= options.epsilon * (1 + 1e-9):
                 converged = True
                 break
@@ -547,6 +557,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
             if eps < options.epsilon * 1.001:  # a tenth at a time lands a rounding error off
                 eps = float(options.epsilon)
             update_diffusivity(u, rho_d, g, grid, device, epsilon=eps)
+            best = (trace[-1], it)
     if clock is not None:
         clock.check_cancel()
     maxima = ray_maxima(cons, u)
@@ -576,6 +587,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
         "trace": trace,
         "iterations": len(trace) - 1,
         "converged": converged,
+        "stalled": stalls,  # of the epsilon steps: ended without a lower energy for STALL_ITERATIONS
         "epsilon_settled": epsilon_steps,
         "before_threshold": e_before,
         "after_threshold": e_after,
