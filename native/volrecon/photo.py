@@ -770,8 +770,8 @@ def pooled_photo(votes: np.ndarray, free: np.ndarray, fine: Grid, coarse: Grid) 
     -------
     (votes, free) : two float32 arrays of ``coarse.shape``
     """
-    votes = np.asarray(votes, np.float64)
-    free = np.asarray(free, np.float64)
+    votes = np.asarray(votes, np.float32)
+    free = np.asarray(free, np.float32)
     if votes.shape != tuple(fine.shape) or free.shape != tuple(fine.shape):
         raise InputError(f"votes {votes.shape} and free space {free.shape} must have the fine grid's shape "
                          f"{tuple(fine.shape)}")
@@ -780,7 +780,7 @@ def pooled_photo(votes: np.ndarray, free: np.ndarray, fine: Grid, coarse: Grid) 
     fine_to_coarse = np.linalg.inv(coarse.grid_to_world) @ fine.grid_to_world
     if not np.allclose(fine_to_coarse[:3, :3], np.diag(np.diag(fine_to_coarse[:3, :3])), atol=1e-9):
         raise InputError("pooled_photo needs two grids with the same axes")
-    counts = np.ones(tuple(fine.shape))
+    counts = np.ones((1, 1, 1), np.float32)  # fine voxels per coarse voxel: a product of the axes' runs
     for axis in range(3):
         n = fine.shape[axis]
         at = np.arange(n) + 0.5
@@ -789,17 +789,23 @@ def pooled_photo(votes: np.ndarray, free: np.ndarray, fine: Grid, coarse: Grid) 
         cell = np.floor(fine_to_coarse[axis, axis] * at + fine_to_coarse[axis, 3] + TIE_NUDGE).astype(np.int64)
         cell = np.clip(cell, 0, coarse.shape[axis] - 1)
         starts = np.flatnonzero(np.diff(cell, prepend=-1))  # cell is non-decreasing along the axis
-        pooled = [np.add.reduceat(a, starts, axis=axis) for a in (votes, free, counts)]
+        runs = np.zeros(coarse.shape[axis], np.float32)
+        runs[cell[starts]] = np.diff(np.append(starts, n))
+        shape = [1, 1, 1]
+        shape[axis] = coarse.shape[axis]
+        counts = counts * runs.reshape(shape)
+        pooled = [np.add.reduceat(a, starts, axis=axis) for a in (votes, free)]
         # Coarse voxels no fine centre falls in (none when coarse voxels are larger) stay empty.
-        full = [np.zeros(a.shape[:axis] + (coarse.shape[axis],) + a.shape[axis + 1:]) for a in pooled]
         index = [slice(None)] * 3
         index[axis] = cell[starts]
-        for dst, src in zip(full, pooled):
+        full = []
+        for src in pooled:
+            dst = np.zeros(src.shape[:axis] + (coarse.shape[axis],) + src.shape[axis + 1:], np.float32)
             dst[tuple(index)] = src
-        votes, free, counts = full
-    area = (float(fine.voxel_size) / float(coarse.voxel_size)) ** 2
-    return ((votes * area).astype(np.float32),
-            np.where(counts > 0, free / np.maximum(counts, 1.0), 0.0).astype(np.float32))
+            full.append(dst)
+        votes, free = full
+    area = np.float32((float(fine.voxel_size) / float(coarse.voxel_size)) ** 2)
+    return votes * area, np.where(counts > 0, free / np.maximum(counts, 1.0), 0.0).astype(np.float32)
 
 
 def hull_area_per_voxel(hull_occupancy: np.ndarray) -> float:
