@@ -72,12 +72,14 @@ class ConvexOptions(MethodOptions):
     threshold: str = option("closest", choices=("closest", "lowest_energy"),
                             help="how u is made binary: mu of (12), or the lowest-energy level below it")
     # Coarse-to-fine: solve the same problem on a grid half as fine first (recursively, this many
-    # times) and start from its solution read at this grid's voxels. The relaxed problem is
-    # convex, so the minimiser stays; the run gets there sooner: on sample:cup at 64^3 with
-    # epsilon_start=0.1, 75 updates instead of 255 reached the same IoU (at 128^3 on an H100 the
-    # tolerance stopped it at IoU 0.46 where 1338 updates from the hull reached 0.49).
-    # 0 starts from the visual hull, as the paper does.
-    coarse_levels: int = option(0, low=0, help="solve on grids this many times coarser first, each starting the next")
+    # times; its photo map is this grid's, pooled) and start from its solution read at this
+    # grid's voxels. The relaxed problem is convex, so the minimiser stays; the run gets there
+    # sooner. At 128^3 from 36 views of 1024x768 (two CPU cores), one level against none (0: from
+    # the visual hull, as the paper does): IoU cup 0.9286 / 0.9283, carved_box 0.9610 / 0.9606,
+    # torus 0.9819 / 0.9820, bowl 0.8835 / 0.8836; the cup's optimisation 2.4 + 8.5 s against
+    # 54 s, carved_box's 4.0 + 13.3 s against 13.6 s, torus 0.6 + 1.3 against 1.8, bowl 0.7 + 1.4
+    # against 3.3.
+    coarse_levels: int = option(1, low=0, help="solve on grids this many times coarser first, each starting the next")
     # A regional term from the photos (not in the paper): sum f u with f = free_space_weight *
     # (hull faces / hull voxels) per view that saw through the voxel in front of its voted depth
     # (:func:`~volrecon.photo.free_space_cost`). It makes the fog that meets every ray's sum >= 1
