@@ -6,6 +6,7 @@
 #     start torchhull's compile first, in the background, in the call that stages warp part 1)
 #   bash bench/gpu_run.sh photo_search / gcmemory   one call each
 #   bash bench/gpu_run.sh changed   after kernels changed: their tests, the whole runs, torchhull at 256-512
+#   bash bench/gpu_run.sh coarse    convex's coarse level beside none at 256^3, after the changed kernels' tests
 #   bash bench/gpu_run.sh kernels   GPU time per kernel inside the whole runs and the band hull
 #   bash bench/gpu_run.sh sequence  issue 18's frames per second on one GPU worker (.device/dask carried)
 #   bash bench/gpu_run.sh texture   issue 19's texture tests on CUDA and the 4k bake (.device/tex, .device/lego)
@@ -67,6 +68,15 @@ elif [ "${1:-bench}" = changed ]; then
   WHOLE_SECONDS=140 WHOLE_SPECS="${WHOLE_SPECS:-space_carving:cup:368:16:640x480 convex:cup:256:36:1024x768}" bash "$0" whole
   PEER_LEVELS="${PEER_LEVELS:-8,9}" PEER_SCENES="${PEER_SCENES:-cup,sphere}" PEER_SECONDS="${PEER_SECONDS:-150}" \
       COMPILE_SECONDS="${COMPILE_SECONDS:-60}" bash "$0" peer
+elif [ "${1:-bench}" = coarse ]; then
+  # Convex's coarse level beside none at 256^3, in turn, after the photo, carving and convex tests on CUDA.
+  timeout "${TEST_SECONDS:-240}" python3 -m pytest tests/solver/test_photo.py tests/solver/test_carving.py \
+      tests/solver/test_convex.py -k "not box_start" -q -p no:cacheprovider > "$OUT/tests_gpu.log" 2>&1
+  grep -E "FAILED|ERROR|passed|failed" "$OUT/tests_gpu.log" | tail -12
+  for c in 0 1 0 1; do
+    PYTHONPATH=".:$PYTHONPATH" timeout 120 python3 bench/whole_ab.py "c$c" convex:cup:256:36:1024x768 2 cuda:0 \
+        coarse_levels=$c ${TRUTH:-} 2>&1 | grep tree | tee -a "$OUT/convex_coarse.jsonl"
+  done
 elif [ "${1:-bench}" = kernels ]; then
   # GPU time per kernel inside whole runs (what the card does, beside what the host does), and the band hull's.
   PYTHONPATH=".:$PYTHONPATH" timeout 120 python3 bench/band_kernel_times.py "${BAND_SCENES:-sphere,cup}" "${BAND_SIZES:-256,512}" \

@@ -6,7 +6,7 @@ import pytest
 import volrecon as vr
 from volrecon.methods.space_carving import carving
 from volrecon.methods.space_carving import kernels as sc_kernels
-from volrecon.device import resolve_device, warp, warp_mat44
+from volrecon.device import resolve_device, warp
 from volrecon.errors import InputError
 from volrecon.grid import make_grid
 from volrecon.sampling import project_points
@@ -100,14 +100,7 @@ def test_staying_slabs_shortcut_gives_the_walks_answer(device, small_sphere, axi
     shape = tuple(int(n) for n in grid.shape)
     occ = np.ascontiguousarray(hull_occ, np.uint8)
     sv = carving._SweepViews(views, grid, dev, use_masks=True)
-    cams = sc_kernels.SweepCameras()
-    cams.g2w = warp_mat44(grid.grid_to_world)
-    cams.w2g = warp_mat44(np.linalg.inv(grid.grid_to_world))
-    cams.voxel_size = float(grid.voxel_size)
-    cams.num_views = len(views)
-    cams.cameras, cams.cam_grid = sv.dv.cameras, sv.cam_grid
-    lo, hi = carving._occupied_range(wp.array(occ, dtype=wp.uint8, device=dev.name))
-    cams.occupied_lo, cams.occupied_hi = wp.vec3i(*lo), wp.vec3i(*hi)
+    cams = sv.sweep_cameras(grid, *carving._occupied_range(wp.array(occ, dtype=wp.uint8, device=dev.name)))
     plane = sc_kernels.SweepPlane()
     plane.axis, plane.sign, plane.index, plane.nb = axis, 1, shape[axis] // 2, shape[(axis + 1) % 3]
     # The plane's surface voxels judged inconsistent, its inner ones consistent, as cells

@@ -182,6 +182,21 @@ class _SweepViews:
         self.cam_grid = wp.array(self.cam_grid_host.astype(np.float32), dtype=wp.vec3, device=device.name)
         self.images = self.dv.images
         self.use_masks = int(use_masks)
+        self.num_views = len(views)
+
+    def sweep_cameras(self, grid: Grid, occupied_lo, occupied_hi):
+        """The kernels' SweepCameras, the start's occupied voxels in [occupied_lo, occupied_hi)."""
+        from . import kernels as k
+
+        wp = warp()
+        cams = k.SweepCameras()
+        cams.g2w = warp_mat44(grid.grid_to_world)
+        cams.w2g = warp_mat44(np.linalg.inv(grid.grid_to_world))
+        cams.voxel_size = float(grid.voxel_size)
+        cams.num_views = self.num_views
+        cams.cameras, cams.cam_grid = self.dv.cameras, self.cam_grid
+        cams.occupied_lo, cams.occupied_hi = wp.vec3i(*occupied_lo), wp.vec3i(*occupied_hi)
+        return cams
 
 
 def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, options: CarvingOptions,
@@ -235,15 +250,9 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     limits = wp.array(chi2_limits(len(views), options.confidence), dtype=wp.float32, device=dev)
     from . import kernels as k
 
-    cams = k.SweepCameras()
-    cams.g2w = warp_mat44(grid.grid_to_world)
-    cams.w2g = warp_mat44(np.linalg.inv(grid.grid_to_world))
-    cams.voxel_size = float(grid.voxel_size)
-    cams.num_views = len(views)
-    cams.cameras, cams.cam_grid = sv.dv.cameras, sv.cam_grid
     mode = CONSISTENCY.index(options.consistency)
     start_lo, start_hi = _occupied_range(occupancy)
-    cams.occupied_lo, cams.occupied_hi = wp.vec3i(*start_lo), wp.vec3i(*start_hi)
+    cams = sv.sweep_cameras(grid, start_lo, start_hi)
     marking = wp.array(beam_views(sv.cam_grid_host, start_lo, start_hi), dtype=wp.uint8, device=dev)
 
     # On the CPU the plane's slabs run on several threads, where Warp's atomics lose counts:

@@ -459,6 +459,20 @@ def voxel_stays(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype=wp.
 
 
 @wp.func
+def footprint_corner_point(cams: SweepCameras, cam: Camera, fp: wp.vec4i, corner: int, depth: float):
+    """Grid coordinates of the point at ``depth`` on the ray of corner pixel ``corner`` (bit 0:
+    right, bit 1: bottom) of footprint ``fp``, as :func:`pixel_left_bare` places its points."""
+    px = fp[0]
+    if (corner & 1) != 0:
+        px = fp[1]
+    py = fp[2]
+    if (corner & 2) != 0:
+        py = fp[3]
+    ray = cam.rays * wp.vec3(float(px) + 0.5, float(py) + 0.5, 1.0)
+    return wp.transform_point(cams.w2g, cam.centre + ray * depth)
+
+
+@wp.func
 def footprint_rays_meet_staying_voxels(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8),
                                        plane: SweepPlane, cams: SweepCameras, cam: Camera, cam_grid: wp.vec3,
                                        v: wp.vec3i, fp: wp.vec4i, depth: float):
@@ -477,14 +491,7 @@ def footprint_rays_meet_staying_voxels(occupancy: wp.array3d(dtype=wp.uint8), ce
     p_hi = wp.vec3(-1.0e30)
     sign = float(0.0)
     for corner in range(4):
-        px = fp[0]
-        if (corner & 1) != 0:
-            px = fp[1]
-        py = fp[2]
-        if (corner & 2) != 0:
-            py = fp[3]
-        ray = cam.rays * wp.vec3(float(px) + 0.5, float(py) + 0.5, 1.0)
-        p = wp.transform_point(cams.w2g, cam.centre + ray * depth)
+        p = footprint_corner_point(cams, cam, fp, corner, depth)
         p_lo = wp.min(p_lo, p)
         p_hi = wp.max(p_hi, p)
         d = p - cam_grid
@@ -501,14 +508,7 @@ def footprint_rays_meet_staying_voxels(occupancy: wp.array3d(dtype=wp.uint8), ce
         q_lo = wp.vec2(1.0e30)
         q_hi = wp.vec2(-1.0e30)
         for corner in range(4):
-            px = fp[0]
-            if (corner & 1) != 0:
-                px = fp[1]
-            py = fp[2]
-            if (corner & 2) != 0:
-                py = fp[3]
-            ray = cam.rays * wp.vec3(float(px) + 0.5, float(py) + 0.5, 1.0)
-            p = wp.transform_point(cams.w2g, cam.centre + ray * depth)
+            p = footprint_corner_point(cams, cam, fp, corner, depth)
             d = p - cam_grid
             q = p + d * ((mid - p[axis]) / d[axis])
             q_lo = wp.min(q_lo, wp.vec2(q[b], q[c]))
