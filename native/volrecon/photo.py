@@ -53,7 +53,10 @@ SWEEP_BATCH_CPU = 64
 # one per tile and normal bin) using 1.5 of two cores.
 SWEEP_CHUNK_WORK = 12000
 SWEEP_PLANE_WORK = 47
-SWEEP_BATCH_GPU = 2048  # about 145 MB of scratch
+SWEEP_BATCH_GPU = 2048  # about 240 MB of scratch
+# Planes a CPU sweep task samples together (see kernels.photo.sweep_votes); a GPU's thread
+# samples one at a time, its scratch for 2048 tasks.
+SWEEP_PLANE_BATCH_CPU = 4
 
 
 # Rays voted between two looks at the cancel button: on the CPU (two cores) about 0.03 s of work
@@ -511,13 +514,15 @@ def sweep_votes(plan: RayPlan, planes: SweepPlanes, device: Device, kernel_args:
     ray_arrays = [as_i32(np.stack([ri % rays_w, ri // rays_w], axis=1)[order], wp.vec2i),
                   as_i32(np.stack([planes.first, planes.count], axis=1)[order], wp.vec2i), as_i32(order)]
     batch = SWEEP_BATCH_GPU if device.is_cuda else SWEEP_BATCH_CPU
+    plane_batch = 1 if device.is_cuda else SWEEP_PLANE_BATCH_CPU
     window = SWEEP_TILE + 2 * radius
     cells, max_rays = window * window, SWEEP_TILE * SWEEP_TILE
 
     def scratch(_worker):
         """One worker's scratch: a slot per task of its launches."""
         return ([wp.empty(batch * cells, dtype=t, device=dev) for t in (wp.float32, wp.int32, wp.int32)]
-                + [wp.empty(batch * k.MAX_NEIGHBOURS * cells, dtype=wp.float32, device=dev),
+                + [wp.empty(batch * k.MAX_NEIGHBOURS * plane_batch * cells, dtype=wp.float32, device=dev),
+                   wp.empty(batch * k.MAX_NEIGHBOURS * cells, dtype=wp.vec4, device=dev),
                    wp.empty(batch * window * SWEEP_TILE, dtype=wp.vec4, device=dev),
                    wp.empty(batch * k.MAX_NEIGHBOURS * max_rays, dtype=wp.vec4, device=dev),
                    wp.empty(batch * max_rays, dtype=wp.vec2, device=dev),
@@ -528,7 +533,7 @@ def sweep_votes(plan: RayPlan, planes: SweepPlanes, device: Device, kernel_args:
     a = kernel_args
     fixed = ([a["cams"], a["rays"]] + task_arrays + ray_arrays
              + [a["neighbours"], a["pair_a"], a["pair_b"], a["grey"], a["segments"], a["w2g"], a["voxel_size"],
-                radius, window, max_rays, a["min_ref_std"], a["ncc_threshold"], a["visibility_slack"]])
+                radius, window, max_rays, plane_batch, a["min_ref_std"], a["ncc_threshold"], a["visibility_slack"]])
     launch_chunks(k.sweep_votes, _task_chunks(planes, order, starts, run_order, batch, device), device,
                   lambda worker: fixed + scratch(worker) + list(outs), check_cancel=check_cancel)
 

@@ -84,6 +84,23 @@ def test_votes_match_numpy(device, cup_small, patch_voxels, patch_plane, depth_s
     np.testing.assert_allclose(pm.rho, photo.rho_from_votes(pm.votes, mu=options.photo_mu, spread_voxels=0))
 
 
+@pytest.mark.parametrize("plane_batch", [1, 3])
+def test_sweep_votes_do_not_depend_on_how_many_planes_sample_together(cup_small, monkeypatch, plane_batch):
+    """A GPU's sweep samples one plane at a time, the CPU's several: the same votes, up to the
+    float rounding of running box sums over nodes no ray reads (their samples are of other planes)."""
+    views, grid, occupancy, near = cup_small
+    cpu = resolve_device("cpu")
+    options = photo.PhotoOptions(search="sweep", patch_plane="best", depth_step_voxels=1.0)
+    assert photo.SWEEP_PLANE_BATCH_CPU != plane_batch
+    default = photo.photo_consistency(views, grid, occupancy, cpu, near, options=options)
+    monkeypatch.setattr(photo, "SWEEP_PLANE_BATCH_CPU", plane_batch)
+    other = photo.photo_consistency(views, grid, occupancy, cpu, near, options=options)
+    assert np.count_nonzero(default.best_depth) > 900
+    np.testing.assert_array_equal(default.best_depth > 0, other.best_depth > 0)
+    assert np.mean(np.abs(default.best_depth - other.best_depth) < 1e-4 * np.max(default.best_depth)) > 0.99
+    np.testing.assert_allclose(default.votes.sum(), other.votes.sum(), rtol=1e-3)
+
+
 def test_a_maximum_sits_where_the_parabola_through_its_scores_peaks(device):
     """A vote's depth within its sample: exact for scores on a parabola, 0 where a side has no
     score (-1) or the three are flat, never past half a sample; the kernel as its numpy twin."""

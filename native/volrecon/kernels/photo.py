@@ -38,6 +38,7 @@ MAX_NEIGHBOURS = 6
 vec_neighbours = wp.types.vector(length=MAX_NEIGHBOURS, dtype=wp.float32)
 # Parzen sums at three samples and their sums of maxima positions (weighted alike).
 vec6 = wp.types.vector(length=6, dtype=wp.float32)
+vec_neighbours_int = wp.types.vector(length=MAX_NEIGHBOURS, dtype=wp.int32)
 NO_SCORE = wp.constant(-1.0)
 # Parzen window of one depth sample: weight of the samples either side of a local maximum.
 PARZEN_SIDE = wp.constant(0.60653066)  # exp(-1/2)
@@ -129,18 +130,26 @@ def neighbour_sees(nb: Camera, nb_ray: RayView, segments: wp.array(dtype=wp.vec2
                    visibility_slack: float):
     """Whether a neighbour sees the point it projects to (homogeneous ``centre``): inside its
     image, and no deeper than its own ray's first hull exit (plus the slack)."""
+    return sees_in_blocks(float(nb.width), float(nb.height), float(nb_ray.stride), nb_ray.rays_w, nb_ray.rays_h,
+                          nb_ray.segment_offset, segments, centre, visibility_slack)
+
+
+@wp.func
+def sees_in_blocks(width: float, height: float, stride: float, rays_w: int, rays_h: int, segment_offset: int,
+                   segments: wp.array(dtype=wp.vec2), centre: wp.vec3, visibility_slack: float):
+    """``neighbour_sees`` from the neighbour's image size and ray blocks: a kernel that asks
+    for every ray and plane keeps these beside it rather than copy the Camera each time."""
     if centre[2] <= 1.0e-9:
         return False
     cu = centre[0] / centre[2]
     cv = centre[1] / centre[2]
-    if cu < 0.0 or cv < 0.0 or cu >= float(nb.width) or cv >= float(nb.height):
+    if cu < 0.0 or cv < 0.0 or cu >= width or cv >= height:
         return False
     # The pixel's block, int(cu) / stride as a float division: exact below 2^24 (the quotient's
     # rounding error stays under the 1 / stride to the next integer), and far faster on a CPU.
-    stride = float(nb_ray.stride)
-    bx = wp.min(int(float(int(cu)) / stride), nb_ray.rays_w - 1)
-    by = wp.min(int(float(int(cv)) / stride), nb_ray.rays_h - 1)
-    return centre[2] <= segments[nb_ray.segment_offset + by * nb_ray.rays_w + bx][1] + visibility_slack
+    bx = wp.min(int(float(int(cu)) / stride), rays_w - 1)
+    by = wp.min(int(float(int(cv)) / stride), rays_h - 1)
+    return centre[2] <= segments[segment_offset + by * rays_w + bx][1] + visibility_slack
 
 
 @wp.func
@@ -455,10 +464,12 @@ def window_ncc(node_sample: wp.array(dtype=wp.float32), node_ref: wp.array(dtype
 def node_terms(node_sample: wp.array(dtype=wp.float32), node_ref: wp.array(dtype=wp.float32), sample_base: int,
                ref_base: int, k: int):
     """(sample, its square, its product with the reference, 1 if missing) of one window node."""
+    # Without a branch: a vec4 chosen between two returns went through the stack, whose
+    # two float stores and one wide load stalled the box sums on store forwarding (perf).
     s = node_sample[sample_base + k]
-    if s == NO_SAMPLE:
-        return wp.vec4(0.0, 0.0, 0.0, 1.0)
-    return wp.vec4(s, s * s, s * node_ref[ref_base + k], 0.0)
+    missing = s == NO_SAMPLE
+    v = wp.where(missing, 0.0, s)
+    return wp.vec4(v, v * v, v * node_ref[ref_base + k], wp.where(missing, 1.0, 0.0))
 
 
 @wp.func
@@ -519,6 +530,7 @@ def sweep_votes(
     radius: int,
     window: int,
     max_rays: int,
+    plane_batch: int,
     min_ref_std: float,
     ncc_threshold: float,
     visibility_slack: float,
@@ -526,6 +538,7 @@ def sweep_votes(
     node_lo: wp.array(dtype=wp.int32),
     node_hi: wp.array(dtype=wp.int32),
     node_sample: wp.array(dtype=wp.float32),
+    node_warp: wp.array(dtype=wp.vec4),
     column_sums: wp.array(dtype=wp.vec4),
     box_sums: wp.array(dtype=wp.vec4),
     ray_stats: wp.array(dtype=wp.vec2),
@@ -561,23 +574,50 @@ def sweep_votes(
     count = task_rays[t][1]
     cells = window * window
     ref_base = slot * cells
-    sample_base = slot * MAX_NEIGHBOURS * cells
+    warp_base = slot * MAX_NEIGHBOURS * cells
+    sample_base = warp_base * plane_batch
     state = slot * max_rays
     tile = window - 2 * radius
     column_base = slot * window * tile
     box_base = slot * MAX_NEIGHBOURS * tile * tile
     num_nb = int(0)
+    # Each neighbour's image size and ray blocks, read once: the visibility test runs for every
+    # ray, plane and neighbour, and a Camera copied there each time stalled it (perf).
+    nb_width = vec_neighbours()
+    nb_height = vec_neighbours()
+    nb_stride = vec_neighbours()
+    nb_rays_w = vec_neighbours_int()
+    nb_rays_h = vec_neighbours_int()
+    nb_segments = vec_neighbours_int()
     for j in range(MAX_NEIGHBOURS):
         if neighbours[v, j] >= 0:
             num_nb += 1
+            nb_view = neighbours[v, j]
+            nb_width[j] = float(cams[nb_view].width)
+            nb_height[j] = float(cams[nb_view].height)
+            nb_stride[j] = float(ray_views[nb_view].stride)
+            nb_rays_w[j] = ray_views[nb_view].rays_w
+            nb_rays_h[j] = ray_views[nb_view].rays_h
+            nb_segments[j] = ray_views[nb_view].segment_offset
     for k in range(cells):
         px = (origin_block[0] + k % window) * step + step / 2
         py = (origin_block[1] + k / window) * step + step / 2
         node_ref[ref_base + k] = grey_at(grey, ref, px, py)
         node_lo[ref_base + k] = NEVER
         node_hi[ref_base + k] = -1
+        # The node's point on plane c is the neighbour's homogeneous pixel b + w c, w the same on
+        # every plane: w = (a (u, y, 1)) / mu, its fourth part 1 where the plane meets the node's ray.
+        uy1 = wp.vec3(float(px) + 0.5, float(py) + 0.5, 1.0)
+        mu = wp.dot(m, uy1)
         for j in range(num_nb):
-            node_sample[sample_base + j * cells + k] = 0.0  # box sums may read nodes no ray needs
+            for p in range(plane_batch):
+                # Box sums may read nodes no ray needs.
+                node_sample[sample_base + (j * plane_batch + p) * cells + k] = 0.0
+            w = wp.vec4(0.0, 0.0, 0.0, 0.0)
+            if mu > 1.0e-12:
+                aw = (pair_a[v, j] * uy1) / mu
+                w = wp.vec4(aw[0], aw[1], aw[2], 1.0)
+            node_warp[warp_base + j * cells + k] = w
     s_lo = int(NEVER)
     s_hi = int(-1)
     # The window's part the task's rays cover: (x0, y0, x1, y1), exclusive.
@@ -627,78 +667,82 @@ def sweep_votes(
                     node_hi[k] = wp.max(node_hi[k], last)
     if s_hi < s_lo:
         return
-    # Two planes past the last let the last real samples be maxima and be finalised.
-    for s in range(s_lo, s_hi + 3):
-        c = float(s) * dc
-        searching = int(0)
-        for i in range(count):
-            li = s - ray_span[first_ray + i][0]
-            if ray_stats[state + i][1] >= 0.0 and li >= 0 and li < ray_span[first_ray + i][1]:
-                searching += 1
-        # Running box sums cost about 4 (window + tile) additions a row; a ray's own, 49.
-        boxed = searching * (2 * radius + 1) * (2 * radius + 1) > 4 * (window + tile) * window
-        if s <= s_hi:
-            # One neighbour's photo at a time: its samples of neighbouring nodes share cache lines.
+    # Two planes past the last let the last real samples be maxima and be finalised. The planes
+    # go in batches of plane_batch: each neighbour samples a node on all of them in turn, so the
+    # part of its photo they read stays in the core's first cache from plane to plane.
+    for s0 in range(s_lo, s_hi + 3, plane_batch):
+        if s0 <= s_hi:
             for j in range(num_nb):
                 nb = cams[neighbours[v, j]]
-                a = pair_a[v, j]
                 b = pair_b[v, j]
                 for ky in range(y_lo, y_hi):
-                    y = float((origin_block[1] + ky) * step + step / 2) + 0.5
                     for kx in range(x_lo, x_hi):
                         k = ky * window + kx
-                        if node_lo[ref_base + k] <= s and s <= node_hi[ref_base + k]:
-                            u = float((origin_block[0] + kx) * step + step / 2) + 0.5
-                            mu = wp.dot(m, wp.vec3(u, y, 1.0))
-                            value = NO_SAMPLE
-                            if mu > 1.0e-12:
-                                q = b + (a * wp.vec3(u, y, 1.0)) * (c / mu)
-                                if q[2] > 1.0e-9:
-                                    value = sample_bilinear(grey, nb.pixel_offset, nb.width, nb.height, q[0] / q[2],
-                                                            q[1] / q[2])
-                            node_sample[sample_base + j * cells + k] = value
-        if boxed:
-            for j in range(num_nb):
-                window_box_sums(node_sample, node_ref, sample_base + j * cells, ref_base, window, radius,
-                                column_sums, column_base, box_sums, box_base + j * tile * tile)
-        for i in range(count):
-            r = first_ray + i
-            stats = ray_stats[state + i]
-            span = ray_span[r]
-            li = s - span[0]
-            if stats[1] >= 0.0 and li >= 0 and li < span[1] + 2:
-                # ray_pixel of the ray's block, without its divisions
-                u = float(wp.min(ray_block[r][0] * step + step / 2, ref.width - 1)) + 0.5
-                y = float(wp.min(ray_block[r][1] * step + step / 2, ref.height - 1)) + 0.5
-                z = c / wp.dot(m, wp.vec3(u, y, 1.0))
-                cx = ray_block[r][0] - origin_block[0]
-                cy = ray_block[r][1] - origin_block[1]
-                acc = ray_acc[state + i]
+                        k_lo = node_lo[ref_base + k]
+                        k_hi = wp.min(node_hi[ref_base + k], s_hi)
+                        w = node_warp[warp_base + j * cells + k]
+                        for p in range(plane_batch):
+                            s = s0 + p
+                            if k_lo <= s and s <= k_hi:
+                                value = NO_SAMPLE
+                                if w[3] > 0.0:
+                                    q = b + wp.vec3(w[0], w[1], w[2]) * (float(s) * dc)
+                                    if q[2] > 1.0e-9:
+                                        value = sample_bilinear(grey, nb.pixel_offset, nb.width, nb.height,
+                                                                q[0] / q[2], q[1] / q[2])
+                                node_sample[sample_base + (j * plane_batch + p) * cells + k] = value
+        for p in range(wp.min(plane_batch, s_hi + 3 - s0)):
+            s = s0 + p
+            c = float(s) * dc
+            searching = int(0)
+            for i in range(count):
+                li = s - ray_span[first_ray + i][0]
+                if ray_stats[state + i][1] >= 0.0 and li >= 0 and li < ray_span[first_ray + i][1]:
+                    searching += 1
+            # Running box sums cost about 4 (window + tile) additions a row; a ray's own, 49.
+            boxed = searching * (2 * radius + 1) * (2 * radius + 1) > 4 * (window + tile) * window
+            if boxed:
                 for j in range(num_nb):
-                    score = NO_SCORE
-                    if li < span[1]:
-                        nb = cams[neighbours[v, j]]
-                        nb_ray = ray_views[neighbours[v, j]]
-                        centre = pair_b[v, j] + (pair_a[v, j] * wp.vec3(u, y, 1.0)) * z
-                        if neighbour_sees(nb, nb_ray, segments, centre, visibility_slack):
-                            if boxed:
-                                score = boxed_ncc(box_sums[box_base + j * tile * tile + (cy - radius) * tile
-                                                           + cx - radius], radius, stats[0], stats[1])
-                            else:
-                                score = window_ncc(node_sample, node_ref, sample_base + j * cells, ref_base,
-                                                   window, cx, cy, radius, stats[0], stats[1])
-                    prev = ray_prev[(state + i) * MAX_NEIGHBOURS + j]  # (s - 2, s - 1)
-                    peak = prev[1]
-                    if peak > ncc_threshold and peak > prev[0] and peak >= score:
-                        at = float(li - 1) + peak_offset(prev[0], peak, score)
-                        acc = acc + vec6(PARZEN_SIDE * peak, peak, PARZEN_SIDE * peak,
-                                         PARZEN_SIDE * peak * at, peak * at, PARZEN_SIDE * peak * at)
-                    ray_prev[(state + i) * MAX_NEIGHBOURS + j] = wp.vec2(prev[1], score)
-                # Plane li - 2 has all its contributions now: (score, plane, weighted position).
-                best = ray_best[state + i]
-                if li >= 2 and acc[0] > best[0]:
-                    ray_best[state + i] = wp.vec3(acc[0], float(li - 2), acc[3])
-                ray_acc[state + i] = vec6(acc[1], acc[2], 0.0, acc[4], acc[5], 0.0)
+                    window_box_sums(node_sample, node_ref, sample_base + (j * plane_batch + p) * cells, ref_base,
+                                    window, radius, column_sums, column_base, box_sums, box_base + j * tile * tile)
+            for i in range(count):
+                r = first_ray + i
+                stats = ray_stats[state + i]
+                span = ray_span[r]
+                li = s - span[0]
+                if stats[1] >= 0.0 and li >= 0 and li < span[1] + 2:
+                    # ray_pixel of the ray's block, without its divisions
+                    u = float(wp.min(ray_block[r][0] * step + step / 2, ref.width - 1)) + 0.5
+                    y = float(wp.min(ray_block[r][1] * step + step / 2, ref.height - 1)) + 0.5
+                    z = c / wp.dot(m, wp.vec3(u, y, 1.0))
+                    cx = ray_block[r][0] - origin_block[0]
+                    cy = ray_block[r][1] - origin_block[1]
+                    acc = ray_acc[state + i]
+                    for j in range(num_nb):
+                        score = NO_SCORE
+                        if li < span[1]:
+                            centre = pair_b[v, j] + (pair_a[v, j] * wp.vec3(u, y, 1.0)) * z
+                            if sees_in_blocks(nb_width[j], nb_height[j], nb_stride[j], nb_rays_w[j], nb_rays_h[j],
+                                              nb_segments[j], segments, centre, visibility_slack):
+                                if boxed:
+                                    score = boxed_ncc(box_sums[box_base + j * tile * tile + (cy - radius) * tile
+                                                               + cx - radius], radius, stats[0], stats[1])
+                                else:
+                                    score = window_ncc(node_sample, node_ref,
+                                                       sample_base + (j * plane_batch + p) * cells, ref_base, window,
+                                                       cx, cy, radius, stats[0], stats[1])
+                        prev = ray_prev[(state + i) * MAX_NEIGHBOURS + j]  # (s - 2, s - 1)
+                        peak = prev[1]
+                        if peak > ncc_threshold and peak > prev[0] and peak >= score:
+                            at = float(li - 1) + peak_offset(prev[0], peak, score)
+                            acc = acc + vec6(PARZEN_SIDE * peak, peak, PARZEN_SIDE * peak,
+                                             PARZEN_SIDE * peak * at, peak * at, PARZEN_SIDE * peak * at)
+                        ray_prev[(state + i) * MAX_NEIGHBOURS + j] = wp.vec2(prev[1], score)
+                    # Plane li - 2 has all its contributions now: (score, plane, weighted position).
+                    best = ray_best[state + i]
+                    if li >= 2 and acc[0] > best[0]:
+                        ray_best[state + i] = wp.vec3(acc[0], float(li - 2), acc[3])
+                    ray_acc[state + i] = vec6(acc[1], acc[2], 0.0, acc[4], acc[5], 0.0)
     for i in range(count):
         r = first_ray + i
         best = ray_best[state + i]
