@@ -474,30 +474,39 @@ def node_terms(node_sample: wp.array(dtype=wp.float32), node_ref: wp.array(dtype
 
 @wp.func
 def window_box_sums(node_sample: wp.array(dtype=wp.float32), node_ref: wp.array(dtype=wp.float32),
-                    sample_base: int, ref_base: int, window: int, radius: int, column_sums: wp.array(dtype=wp.vec4),
-                    column_base: int, box_sums: wp.array(dtype=wp.vec4), box_base: int):
-    """The node terms summed over every tile node's (2 radius + 1)^2 patch: running sums down
-    the columns, then along the rows."""
+                    sample_base: int, ref_base: int, window: int, radius: int, x_lo: int, y_lo: int, x_hi: int,
+                    y_hi: int, column_sums: wp.array(dtype=wp.vec4), column_base: int, box_sums: wp.array(dtype=wp.vec4),
+                    box_base: int):
+    """The node terms summed over the (2 radius + 1)^2 patch of every tile node whose patch lies
+    in the window's part [x_lo, x_hi) x [y_lo, y_hi): running sums down the columns, then along
+    the rows (``box_sums_cost`` additions)."""
     tile = window - 2 * radius
     side = 2 * radius + 1
-    for x in range(window):
+    for x in range(x_lo, x_hi):
         acc = wp.vec4(0.0, 0.0, 0.0, 0.0)
-        for y in range(side):
+        for y in range(y_lo, y_lo + side):
             acc = acc + node_terms(node_sample, node_ref, sample_base, ref_base, y * window + x)
-        column_sums[column_base + x] = acc
-        for row in range(1, tile):
+        column_sums[column_base + y_lo * window + x] = acc
+        for row in range(y_lo + 1, y_hi - side + 1):
             acc = acc + node_terms(node_sample, node_ref, sample_base, ref_base, (row + side - 1) * window + x) \
                 - node_terms(node_sample, node_ref, sample_base, ref_base, (row - 1) * window + x)
             column_sums[column_base + row * window + x] = acc
-    for row in range(tile):
+    for row in range(y_lo, y_hi - side + 1):
         acc = wp.vec4(0.0, 0.0, 0.0, 0.0)
-        for x in range(side):
+        for x in range(x_lo, x_lo + side):
             acc = acc + column_sums[column_base + row * window + x]
-        box_sums[box_base + row * tile] = acc
-        for col in range(1, tile):
+        box_sums[box_base + row * tile + x_lo] = acc
+        for col in range(x_lo + 1, x_hi - side + 1):
             acc = acc + column_sums[column_base + row * window + col + side - 1] \
                 - column_sums[column_base + row * window + col - 1]
             box_sums[box_base + row * tile + col] = acc
+
+
+@wp.func
+def box_sums_cost(x_lo: int, y_lo: int, x_hi: int, y_hi: int, radius: int):
+    """About the additions ``window_box_sums`` makes over that part: four per node and column
+    step, four per node and row step."""
+    return 4 * (x_hi - x_lo) * (2 * (y_hi - y_lo) - 2 * radius)
 
 
 @wp.func
@@ -699,12 +708,13 @@ def sweep_votes(
                 li = s - ray_span[first_ray + i][0]
                 if ray_stats[state + i][1] >= 0.0 and li >= 0 and li < ray_span[first_ray + i][1]:
                     searching += 1
-            # Running box sums cost about 4 (window + tile) additions a row; a ray's own, 49.
-            boxed = searching * (2 * radius + 1) * (2 * radius + 1) > 4 * (window + tile) * window
+            # Running box sums over the part of the window the rays cover, or each ray its own 49.
+            boxed = searching * (2 * radius + 1) * (2 * radius + 1) > box_sums_cost(x_lo, y_lo, x_hi, y_hi, radius)
             if boxed:
                 for j in range(num_nb):
                     window_box_sums(node_sample, node_ref, sample_base + (j * plane_batch + p) * cells, ref_base,
-                                    window, radius, column_sums, column_base, box_sums, box_base + j * tile * tile)
+                                    window, radius, x_lo, y_lo, x_hi, y_hi, column_sums, column_base, box_sums,
+                                    box_base + j * tile * tile)
             for i in range(count):
                 r = first_ray + i
                 stats = ray_stats[state + i]
