@@ -517,6 +517,34 @@ def boxed_ncc(sums: wp.vec4, radius: int, ref_mean: float, ref_var: float):
     return ncc_from_sums(float((2 * radius + 1) * (2 * radius + 1)), sums[0], sums[1], sums[2], ref_mean, ref_var)
 
 
+@wp.func
+def init_node(k: int, origin_block: wp.vec2i, window: int, step: int, grey: wp.array(dtype=wp.float32), ref: Camera,
+              m: wp.vec3, v: int, num_nb: int, plane_batch: int, cells: int, pair_a: wp.array2d(dtype=wp.mat33),
+              ref_base: int, sample_base: int, warp_base: int, node_ref: wp.array(dtype=wp.float32),
+              node_lo: wp.array(dtype=wp.int32), node_hi: wp.array(dtype=wp.int32),
+              node_sample: wp.array(dtype=wp.float32), node_warp: wp.array(dtype=wp.vec4)):
+    """A sweep task's window node ``k`` before its planes: the reference's grey there, no plane
+    asked for yet, and its warp into each neighbour."""
+    px = (origin_block[0] + k % window) * step + step / 2
+    py = (origin_block[1] + k / window) * step + step / 2
+    node_ref[ref_base + k] = grey_at(grey, ref, px, py)
+    node_lo[ref_base + k] = NEVER
+    node_hi[ref_base + k] = -1
+    # The node's point on plane c is the neighbour's homogeneous pixel b + w c, w the same on
+    # every plane: w = (a (u, y, 1)) / mu, its fourth part 1 where the plane meets the node's ray.
+    uy1 = wp.vec3(float(px) + 0.5, float(py) + 0.5, 1.0)
+    mu = wp.dot(m, uy1)
+    for j in range(num_nb):
+        for p in range(plane_batch):
+            # Box sums may read nodes no ray needs.
+            node_sample[sample_base + (j * plane_batch + p) * cells + k] = 0.0
+        w = wp.vec4(0.0, 0.0, 0.0, 0.0)
+        if mu > 1.0e-12:
+            aw = (pair_a[v, j] * uy1) / mu
+            w = wp.vec4(aw[0], aw[1], aw[2], 1.0)
+        node_warp[warp_base + j * cells + k] = w
+
+
 @wp.kernel
 def sweep_votes(
     task_begin: int,
@@ -608,28 +636,26 @@ def sweep_votes(
             nb_rays_w[j] = ray_views[nb_view].rays_w
             nb_rays_h[j] = ray_views[nb_view].rays_h
             nb_segments[j] = ray_views[nb_view].segment_offset
-    for k in range(cells):
-        px = (origin_block[0] + k % window) * step + step / 2
-        py = (origin_block[1] + k / window) * step + step / 2
-        node_ref[ref_base + k] = grey_at(grey, ref, px, py)
-        node_lo[ref_base + k] = NEVER
-        node_hi[ref_base + k] = -1
-        # The node's point on plane c is the neighbour's homogeneous pixel b + w c, w the same on
-        # every plane: w = (a (u, y, 1)) / mu, its fourth part 1 where the plane meets the node's ray.
-        uy1 = wp.vec3(float(px) + 0.5, float(py) + 0.5, 1.0)
-        mu = wp.dot(m, uy1)
-        for j in range(num_nb):
-            for p in range(plane_batch):
-                # Box sums may read nodes no ray needs.
-                node_sample[sample_base + (j * plane_batch + p) * cells + k] = 0.0
-            w = wp.vec4(0.0, 0.0, 0.0, 0.0)
-            if mu > 1.0e-12:
-                aw = (pair_a[v, j] * uy1) / mu
-                w = wp.vec4(aw[0], aw[1], aw[2], 1.0)
-            node_warp[warp_base + j * cells + k] = w
+    # The window's part the patches of the rays that meet the hull cover: (x0, y0, x1, y1),
+    # exclusive. Nothing reads the rest (a hull-tilted task often holds a few rays).
+    x_lo = window
+    y_lo = window
+    x_hi = int(0)
+    y_hi = int(0)
+    for i in range(count):
+        r = first_ray + i
+        if ray_span[r][1] > 0:
+            x_lo = wp.min(x_lo, ray_block[r][0] - origin_block[0] - radius)
+            y_lo = wp.min(y_lo, ray_block[r][1] - origin_block[1] - radius)
+            x_hi = wp.max(x_hi, ray_block[r][0] - origin_block[0] + radius + 1)
+            y_hi = wp.max(y_hi, ray_block[r][1] - origin_block[1] + radius + 1)
+    for k_row in range(y_lo, y_hi):
+        for k_col in range(x_lo, x_hi):
+            init_node(k_row * window + k_col, origin_block, window, step, grey, ref, m, v, num_nb, plane_batch, cells,
+                      pair_a, ref_base, sample_base, warp_base, node_ref, node_lo, node_hi, node_sample, node_warp)
     s_lo = int(NEVER)
     s_hi = int(-1)
-    # The window's part the task's rays cover: (x0, y0, x1, y1), exclusive.
+    # The part the rays that search cover.
     x_lo = window
     y_lo = window
     x_hi = int(0)
@@ -644,18 +670,21 @@ def sweep_votes(
         vote_weight[out] = 0.0
         cx = ray_block[r][0] - origin_block[0]
         cy = ray_block[r][1] - origin_block[1]
-        s1 = float(0.0)
-        s2 = float(0.0)
-        for dy in range(-radius, radius + 1):
-            for dx in range(-radius, radius + 1):
-                g = node_ref[ref_base + (cy + dy) * window + cx + dx]
-                s1 += g
-                s2 += g * g
-        mean = s1 / n
-        var = s2 / n - mean * mean
         span = ray_span[r]
-        if span[1] <= 0 or var < min_ref_std * min_ref_std:
-            var = -1.0  # no search: too flat, or no hull along the ray
+        mean = float(0.0)
+        var = float(-1.0)  # no search: no hull along the ray, or too flat a patch
+        if span[1] > 0:
+            s1 = float(0.0)
+            s2 = float(0.0)
+            for dy in range(-radius, radius + 1):
+                for dx in range(-radius, radius + 1):
+                    g = node_ref[ref_base + (cy + dy) * window + cx + dx]
+                    s1 += g
+                    s2 += g * g
+            mean = s1 / n
+            var = s2 / n - mean * mean
+            if var < min_ref_std * min_ref_std:
+                var = -1.0
         ray_stats[state + i] = wp.vec2(mean, var)
         ray_acc[state + i] = vec6(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         ray_best[state + i] = wp.vec3(0.0, -1.0, 0.0)
