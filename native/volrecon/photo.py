@@ -54,9 +54,10 @@ SWEEP_BATCH_CPU = 64
 SWEEP_CHUNK_WORK = 12000
 SWEEP_PLANE_WORK = 47
 SWEEP_BATCH_GPU = 2048  # about 240 MB of scratch
-# Planes a CPU sweep task samples together (see kernels.photo.sweep_votes); a GPU's thread
-# samples one at a time, its scratch for 2048 tasks.
+# Planes a sweep task samples together (see kernels.photo.sweep_votes): on the CPU so that a
+# neighbour's pixels stay in the core's cache; a GPU's thread one at a time (scratch for 2048 tasks).
 SWEEP_PLANE_BATCH_CPU = 4
+SWEEP_PLANE_BATCH_GPU = 1
 
 
 # Rays voted between two looks at the cancel button: on the CPU (two cores) about 0.03 s of work
@@ -514,7 +515,7 @@ def sweep_votes(plan: RayPlan, planes: SweepPlanes, device: Device, kernel_args:
     ray_arrays = [as_i32(np.stack([ri % rays_w, ri // rays_w], axis=1)[order], wp.vec2i),
                   as_i32(np.stack([planes.first, planes.count], axis=1)[order], wp.vec2i), as_i32(order)]
     batch = SWEEP_BATCH_GPU if device.is_cuda else SWEEP_BATCH_CPU
-    plane_batch = 1 if device.is_cuda else SWEEP_PLANE_BATCH_CPU
+    plane_batch = SWEEP_PLANE_BATCH_GPU if device.is_cuda else SWEEP_PLANE_BATCH_CPU
     window = SWEEP_TILE + 2 * radius
     cells, max_rays = window * window, SWEEP_TILE * SWEEP_TILE
 

@@ -85,20 +85,21 @@ def test_votes_match_numpy(device, cup_small, patch_voxels, patch_plane, depth_s
 
 
 @pytest.mark.parametrize("plane_batch", [1, 3])
-def test_sweep_votes_do_not_depend_on_how_many_planes_sample_together(cup_small, monkeypatch, plane_batch):
+def test_sweep_votes_do_not_depend_on_how_many_planes_sample_together(device, cup_small, monkeypatch, plane_batch):
     """A GPU's sweep samples one plane at a time, the CPU's several: the same votes, up to the
     float rounding of running box sums over nodes no ray reads (their samples are of other planes)."""
     views, grid, occupancy, near = cup_small
-    cpu = resolve_device("cpu")
+    dev = resolve_device(device)
+    setting = "SWEEP_PLANE_BATCH_GPU" if dev.is_cuda else "SWEEP_PLANE_BATCH_CPU"
+    other = plane_batch if plane_batch != getattr(photo, setting) else 4  # always another batch than the default
     options = photo.PhotoOptions(search="sweep", patch_plane="best", depth_step_voxels=1.0)
-    assert photo.SWEEP_PLANE_BATCH_CPU != plane_batch
-    default = photo.photo_consistency(views, grid, occupancy, cpu, near, options=options)
-    monkeypatch.setattr(photo, "SWEEP_PLANE_BATCH_CPU", plane_batch)
-    other = photo.photo_consistency(views, grid, occupancy, cpu, near, options=options)
+    default = photo.photo_consistency(views, grid, occupancy, dev, near, options=options)
+    monkeypatch.setattr(photo, setting, other)
+    changed = photo.photo_consistency(views, grid, occupancy, dev, near, options=options)
     assert np.count_nonzero(default.best_depth) > 900
-    np.testing.assert_array_equal(default.best_depth > 0, other.best_depth > 0)
-    assert np.mean(np.abs(default.best_depth - other.best_depth) < 1e-4 * np.max(default.best_depth)) > 0.99
-    np.testing.assert_allclose(default.votes.sum(), other.votes.sum(), rtol=1e-3)
+    np.testing.assert_array_equal(default.best_depth > 0, changed.best_depth > 0)
+    assert np.mean(np.abs(default.best_depth - changed.best_depth) < 1e-4 * np.max(default.best_depth)) > 0.99
+    np.testing.assert_allclose(default.votes.sum(), changed.votes.sum(), rtol=1e-3)
 
 
 def test_a_maximum_sits_where_the_parabola_through_its_scores_peaks(device):
