@@ -717,7 +717,7 @@ def sweep_votes(
                     for kx in range(x_lo, x_hi):
                         k = ky * window + kx
                         k_lo = node_lo[ref_base + k]
-                        k_hi = wp.min(node_hi[ref_base + k], s_hi)
+                        k_hi = node_hi[ref_base + k]
                         w = node_warp[warp_base + j * cells + k]
                         for p in range(plane_batch):
                             s = s0 + p
