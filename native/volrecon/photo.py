@@ -43,7 +43,7 @@ PATCH_PLANES = ("fronto", "hull", "best")
 SEARCHES = ("auto", "rays", "sweep")
 # Rays a side of one sweep task: its 49-sample patches share the samples of a (16 + 6)^2 window.
 SWEEP_TILE = 16
-# Sweep tasks per launch at most (their scratch is one slot each).
+# Sweep tasks per launch at most (on a GPU their scratch is one slot each).
 SWEEP_BATCH_CPU = 64
 # The CPU sweep's launches: about this much work each, a task's work being SWEEP_PLANE_WORK per
 # plane it sweeps plus one per plane a ray of it searches (fit to the two passes' CPU times on
@@ -516,25 +516,27 @@ def sweep_votes(plan: RayPlan, planes: SweepPlanes, device: Device, kernel_args:
                   as_i32(np.stack([planes.first, planes.count], axis=1)[order], wp.vec2i), as_i32(order)]
     batch = SWEEP_BATCH_GPU if device.is_cuda else SWEEP_BATCH_CPU
     plane_batch = SWEEP_PLANE_BATCH_GPU if device.is_cuda else SWEEP_PLANE_BATCH_CPU
+    slots = batch if device.is_cuda else 1
     window = SWEEP_TILE + 2 * radius
     cells, max_rays = window * window, SWEEP_TILE * SWEEP_TILE
 
     def scratch(_worker):
-        """One worker's scratch: a slot per task of its launches."""
-        return ([wp.empty(batch * cells, dtype=t, device=dev) for t in (wp.float32, wp.int32, wp.int32)]
-                + [wp.empty(batch * k.MAX_NEIGHBOURS * plane_batch * cells, dtype=wp.float32, device=dev),
-                   wp.empty(batch * k.MAX_NEIGHBOURS * cells, dtype=wp.vec4, device=dev),
-                   wp.empty(batch * window * SWEEP_TILE, dtype=wp.vec4, device=dev),
-                   wp.empty(batch * k.MAX_NEIGHBOURS * max_rays, dtype=wp.vec4, device=dev),
-                   wp.empty(batch * max_rays, dtype=wp.vec2, device=dev),
-                   wp.empty(batch * max_rays * k.MAX_NEIGHBOURS, dtype=wp.vec2, device=dev),
-                   wp.empty(batch * max_rays, dtype=k.vec6, device=dev),
-                   wp.empty(batch * max_rays, dtype=wp.vec3, device=dev)])
+        """One worker's scratch: on a GPU a slot per task of a launch; on the CPU one, its
+        launch's tasks running one after another (and the slot staying in the core's cache)."""
+        return ([wp.empty(slots * cells, dtype=t, device=dev) for t in (wp.float32, wp.int32, wp.int32)]
+                + [wp.empty(slots * k.MAX_NEIGHBOURS * plane_batch * cells, dtype=wp.float32, device=dev),
+                   wp.empty(slots * k.MAX_NEIGHBOURS * cells, dtype=wp.vec4, device=dev),
+                   wp.empty(slots * window * SWEEP_TILE, dtype=wp.vec4, device=dev),
+                   wp.empty(slots * k.MAX_NEIGHBOURS * max_rays, dtype=wp.vec4, device=dev),
+                   wp.empty(slots * max_rays, dtype=wp.vec2, device=dev),
+                   wp.empty(slots * max_rays * k.MAX_NEIGHBOURS, dtype=wp.vec2, device=dev),
+                   wp.empty(slots * max_rays, dtype=k.vec6, device=dev),
+                   wp.empty(slots * max_rays, dtype=wp.vec3, device=dev)])
 
     a = kernel_args
     fixed = ([a["cams"], a["rays"]] + task_arrays + ray_arrays
              + [a["neighbours"], a["pair_a"], a["pair_b"], a["grey"], a["segments"], a["w2g"], a["voxel_size"],
-                radius, window, max_rays, plane_batch, a["min_ref_std"], a["ncc_threshold"], a["visibility_slack"]])
+                radius, window, max_rays, slots, plane_batch, a["min_ref_std"], a["ncc_threshold"], a["visibility_slack"]])
     launch_chunks(k.sweep_votes, _task_chunks(planes, order, starts, run_order, batch, device), device,
                   lambda worker: fixed + scratch(worker) + list(outs), check_cancel=check_cancel)
 

@@ -567,6 +567,7 @@ def sweep_votes(
     radius: int,
     window: int,
     max_rays: int,
+    slots: int,
     plane_batch: int,
     min_ref_std: float,
     ncc_threshold: float,
@@ -598,7 +599,8 @@ def sweep_votes(
     squares, their products with the reference, and the samples missing) come from running box
     sums over the window, a few additions a ray; otherwise each ray sums its own 49 samples."""
     t = wp.tid() + task_begin
-    slot = wp.tid()
+    # A GPU's threads each hold a slot; the CPU runs a launch's tasks one after another in one slot.
+    slot = wp.tid() % slots
     v = task_view[t]
     ref = cams[v]
     ref_ray = ray_views[v]
