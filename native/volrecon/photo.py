@@ -536,7 +536,8 @@ def sweep_votes(plan: RayPlan, planes: SweepPlanes, device: Device, kernel_args:
     a = kernel_args
     fixed = ([a["cams"], a["rays"]] + task_arrays + ray_arrays
              + [a["neighbours"], a["pair_a"], a["pair_b"], a["grey"], a["segments"], a["w2g"], a["voxel_size"],
-                radius, window, max_rays, slots, plane_batch, a["min_ref_std"], a["ncc_threshold"], a["visibility_slack"]])
+                radius, window, max_rays, slots, plane_batch, a["min_ref_std"], a["ncc_threshold"],
+                a["visibility_slack"]])
     launch_chunks(k.sweep_votes, _task_chunks(planes, order, starts, run_order, batch, device), device,
                   lambda worker: fixed + scratch(worker) + list(outs), check_cancel=check_cancel)
 

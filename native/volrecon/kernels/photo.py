@@ -475,8 +475,8 @@ def node_terms(node_sample: wp.array(dtype=wp.float32), node_ref: wp.array(dtype
 @wp.func
 def window_box_sums(node_sample: wp.array(dtype=wp.float32), node_ref: wp.array(dtype=wp.float32),
                     sample_base: int, ref_base: int, window: int, radius: int, x_lo: int, y_lo: int, x_hi: int,
-                    y_hi: int, column_sums: wp.array(dtype=wp.vec4), column_base: int, box_sums: wp.array(dtype=wp.vec4),
-                    box_base: int):
+                    y_hi: int, column_sums: wp.array(dtype=wp.vec4), column_base: int,
+                    box_sums: wp.array(dtype=wp.vec4), box_base: int):
     """The node terms summed over the (2 radius + 1)^2 patch of every tile node whose patch lies
     in the window's part [x_lo, x_hi) x [y_lo, y_hi): running sums down the columns, then along
     the rows (``box_sums_cost`` additions)."""
