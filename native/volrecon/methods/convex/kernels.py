@@ -111,14 +111,35 @@ def assign_rays(n_begin: int, view: int, dom: wp.array(dtype=wp.int32), dims: wp
 
 
 @wp.func
+def neighbour_pull_at(u: wp.array(dtype=wp.float32), g: wp.array(dtype=wp.float32), gi: float, n: int,
+                      inside: bool):
+    """(g_{i~j} u_j, g_{i~j}) of the neighbour at flat index ``n``; beyond the grid (``inside``
+    false) u = 0 and g_j = g_i."""
+    if not inside:
+        return wp.vec2(0.0, gi)
+    w = 0.5 * (gi + g[n])
+    return wp.vec2(w * u[n], w)
+
+
+@wp.func
+def sor_value(un: float, acc: wp.vec2, omega: float, regional: wp.array(dtype=wp.float32), has_regional: int,
+              n: int):
+    """(18)'s new u at voxel n from its neighbours' (sum w u_j, sum w), clipped to [0, 1]."""
+    new = (1.0 - omega) * un
+    if acc[1] > 0.0:
+        pull = acc[0]
+        if has_regional != 0:
+            pull -= regional[n]
+        new += omega * pull / acc[1]
+    return wp.clamp(new, 0.0, 1.0)
+
+
+@wp.func
 def neighbour_pull(u: wp.array(dtype=wp.float32), g: wp.array(dtype=wp.float32), dims: wp.vec3i, gi: float,
                    i: int, j: int, k: int):
     """(g_{i~j} u_j, g_{i~j}) of one neighbour; beyond the grid u = 0 and g_j = g_i."""
-    if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
-        return wp.vec2(0.0, gi)
-    n = (i * dims[1] + j) * dims[2] + k
-    w = 0.5 * (gi + g[n])
-    return wp.vec2(w * u[n], w)
+    inside = i >= 0 and j >= 0 and k >= 0 and i < dims[0] and j < dims[1] and k < dims[2]
+    return neighbour_pull_at(u, g, gi, (i * dims[1] + j) * dims[2] + k, inside)
 
 
 @wp.kernel
@@ -139,13 +160,40 @@ def sor_update(t0: int, voxels: wp.array(dtype=wp.int32), u: wp.array(dtype=wp.f
     acc += neighbour_pull(u, g, dims, gi, i, j + 1, k)
     acc += neighbour_pull(u, g, dims, gi, i, j, k - 1)
     acc += neighbour_pull(u, g, dims, gi, i, j, k + 1)
-    new = (1.0 - omega) * u[n]
-    if acc[1] > 0.0:
-        pull = acc[0]
-        if has_regional != 0:
-            pull -= regional[n]
-        new += omega * pull / acc[1]
-    u[n] = wp.clamp(new, 0.0, 1.0)
+    u[n] = sor_value(u[n], acc, omega, regional, has_regional, n)
+
+
+@wp.kernel
+def sor_columns(c_begin: int, columns: wp.array(dtype=wp.vec3i), colour: int, domain: wp.array(dtype=wp.uint8),
+                u: wp.array(dtype=wp.float32), g: wp.array(dtype=wp.float32), dims: wp.vec3i, omega: float,
+                regional: wp.array(dtype=wp.float32), has_regional: int):
+    """:func:`sor_update` on the CPU, a thread per column (i, j) of the domain: ``columns`` holds
+    (i * ny + j, first k, last k + 1) of its domain voxels, and the thread updates every other
+    voxel of that range, those of ``colour``, that lie in the domain. Walking a column in memory
+    order with i and j known measured twice as fast as a voxel list's index arithmetic and
+    gathers (the same u: no two voxels of one colour are neighbours)."""
+    col = columns[c_begin + wp.tid()]
+    i = col[0] / dims[1]
+    j = col[0] % dims[1]
+    k = col[1]
+    if (i + j + k) % 2 != colour:
+        k += 1
+    sx = dims[1] * dims[2]
+    sy = dims[2]
+    base = col[0] * dims[2]
+    while k < col[2]:
+        n = base + k
+        if domain[n] != wp.uint8(0):
+            gi = g[n]
+            acc = wp.vec2(0.0, 0.0)
+            acc += neighbour_pull_at(u, g, gi, n - sx, i > 0)
+            acc += neighbour_pull_at(u, g, gi, n + sx, i + 1 < dims[0])
+            acc += neighbour_pull_at(u, g, gi, n - sy, j > 0)
+            acc += neighbour_pull_at(u, g, gi, n + sy, j + 1 < dims[1])
+            acc += neighbour_pull_at(u, g, gi, n - 1, k > 0)
+            acc += neighbour_pull_at(u, g, gi, n + 1, k + 1 < dims[2])
+            u[n] = sor_value(u[n], acc, omega, regional, has_regional, n)
+        k += 2
 
 
 # ---------------------------------------------------------------- project

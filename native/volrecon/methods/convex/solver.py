@@ -419,23 +419,47 @@ class ConvexSolution:
     report: dict
 
 
-def colour_classes(domain: np.ndarray, device: Device) -> tuple:
-    """The red and the black domain voxels ((i + j + k) even / odd) as device lists of flat
-    indices: a half-sweep updates one list, whose voxels are never neighbours."""
+@dataclass
+class RedBlack:
+    """The domain's voxels in the order red-black SOR visits them on one device.
+
+    A GPU takes the red and the black voxels ((i + j + k) even / odd) as two lists of flat
+    indices, a thread per voxel. The CPU takes the domain's (i, j) columns, each as (i * ny + j,
+    first k, last k + 1) of its domain voxels, with the domain as bytes: a thread walks one
+    column's voxels of a colour.
+    """
+
+    colours: tuple | None  # (red, black) device int32 lists, on a GPU
+    columns: object | None  # device vec3i, on the CPU
+    domain: object | None  # device uint8 over the grid, on the CPU
+
+
+def colour_classes(domain: np.ndarray, device: Device) -> RedBlack:
+    """The red and the black domain voxels as ``device``'s SOR half-sweeps read them
+    (:class:`RedBlack`); a half-sweep updates one colour, whose voxels are never neighbours."""
     wp = warp()
     domain = np.asarray(domain, bool)
     nx, ny, nz = domain.shape
+    if not device.is_cuda:
+        by_column = domain.reshape(nx * ny, nz)
+        filled = by_column.any(axis=1)
+        first = np.argmax(by_column, axis=1)
+        end = nz - np.argmax(by_column[:, ::-1], axis=1)
+        columns = np.stack([np.flatnonzero(filled), first[filled], end[filled]], axis=1).astype(np.int32)
+        return RedBlack(colours=None, columns=wp.array(columns.reshape(-1, 3), dtype=wp.vec3i, device=device.name),
+                        domain=wp.array(domain.ravel().view(np.uint8), dtype=wp.uint8, device=device.name))
     # The parity as a byte grid (broadcast sums): dividing every domain voxel's flat index back
     # into (i, j, k) took 0.3 s at 256^3.
     odd = ((np.arange(nx, dtype=np.uint8)[:, None, None] + np.arange(ny, dtype=np.uint8)[None, :, None]
             + np.arange(nz, dtype=np.uint8)[None, None, :]) & np.uint8(1)).astype(bool)
-    return tuple(wp.array(np.flatnonzero(domain & (odd == bool(c))).astype(np.int32), dtype=wp.int32,
-                          device=device.name) for c in (0, 1))
+    return RedBlack(colours=tuple(wp.array(np.flatnonzero(domain & (odd == bool(c))).astype(np.int32),
+                                           dtype=wp.int32, device=device.name) for c in (0, 1)),
+                    columns=None, domain=None)
 
 
-def sor_sweeps(u, g, colours, grid: Grid, device: Device, *, omega: float, sweeps: int, regional=None,
+def sor_sweeps(u, g, order: RedBlack, grid: Grid, device: Device, *, omega: float, sweeps: int, regional=None,
                check_cancel=None) -> None:
-    """Red-black SOR sweeps of (18) on flat device fields, clipped to [0, 1], over ``colours``
+    """Red-black SOR sweeps of (18) on flat device fields, clipped to [0, 1], in ``order``
     (:func:`colour_classes` of the domain); ``regional`` (f, optional) adds sum f u to the
     energy. ``check_cancel`` is called before each sweep."""
     wp = warp()
@@ -446,7 +470,14 @@ def sor_sweeps(u, g, colours, grid: Grid, device: Device, *, omega: float, sweep
     for _ in range(sweeps):
         if check_cancel is not None:
             check_cancel()
-        for voxels in colours:
+        if order.columns is not None:
+            for colour in (0, 1):
+                if order.columns.shape[0]:
+                    launch_slabs(k.sor_columns, (order.columns.shape[0],), device,
+                                 lambda c0, colour=colour: [c0, order.columns, colour, order.domain, u, g, dims,
+                                                            float(omega)] + extra, cost_per_item=dims[2])
+            continue
+        for voxels in order.colours:
             if voxels.shape[0]:
                 launch_slabs(k.sor_update, (voxels.shape[0],), device,
                              lambda t0, voxels=voxels: [t0, voxels, u, g, dims, float(omega)] + extra)
