@@ -249,7 +249,7 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                          "background (check the masks and the box)")
     _check_memory(device, len(views), len(dom_h), grid)
     dom = wp.array(dom_h, dtype=wp.int32, device=dev)
-    members, ray_start = _ray_members(views, dom, dims, g2w, cams, blocks, status_d, device)
+    members, ray_start = _ray_members(views, dom, dims, g2w, cams, blocks, status_d, block_offset, device)
     counts_h = np.diff(ray_start.numpy())
     kept = status == BLOCK_OBJECT
     stats = {
@@ -267,33 +267,39 @@ def build_constraints(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
                        cams=cams, stats=stats)
 
 
-def _ray_members(views: ViewSet, dom, dims, g2w, cams, blocks, status_d, device: Device):
+def _ray_members(views: ViewSet, dom, dims, g2w, cams, blocks, status_d, block_offset: np.ndarray, device: Device):
     """(members, ray_start): each certain-object block's domain voxels as one run of a flat
-    array, by a counting sort of each view's voxel-to-block table (made twice, once to count
-    and once to list, so that only one view's table is held: as much memory as the runs)."""
+    array, by a counting sort of each view's voxel-to-block table in turn. A view's blocks come
+    after the earlier views' in the flat block order, so its runs start where theirs end: one
+    table is made and held at a time, and ``members`` is made for the most it can take, each
+    domain voxel once per view (inside the hull nearly every one meets an object block in
+    every view: 99 % of that on sample:cup at 128^3). Making each table twice, once to count
+    and once to list, took half the constraints' time."""
     wp = warp()
     from . import kernels as k
 
     dev, n_dom, total = device.name, int(dom.shape[0]), int(status_d.shape[0])
+    most = len(views) * n_dom
+    if most >= 2 ** 31:
+        raise InputError(f"the convex constraints may hold {most} voxel-ray pairs (each of {n_dom} domain voxels in "
+                         f"each of {len(views)} views), more than a 32-bit index reaches: lower the resolution or "
+                         "use fewer views")
     ray_of = wp.empty(n_dom, dtype=wp.int32, device=dev)
-
-    def each_view(kernel, inputs):
-        for v in range(len(views)):
-            launch_slabs(k.assign_rays, (n_dom,), device,
-                         lambda n0, v=v: [n0, v, dom, dims, g2w, cams, blocks, status_d, ray_of])
-            wp.launch(kernel, dim=n_dom, device=dev, inputs=inputs)
-
     counts = wp.zeros(total, dtype=wp.int32, device=dev)
-    each_view(k.count_ray_voxels, [ray_of, counts])
-    counts_h = counts.numpy().astype(np.int64)
-    if counts_h.sum() >= 2 ** 31:
-        raise InputError(f"the convex constraints hold {counts_h.sum()} voxel-ray pairs, more than a 32-bit index "
-                         "reaches: lower the resolution or use fewer views")
-    start_h = np.concatenate([[0], np.cumsum(counts_h)]).astype(np.int32)
-    cursor = wp.array(start_h[:-1], dtype=wp.int32, device=dev)
-    members = wp.empty(max(int(start_h[-1]), 1), dtype=wp.int32, device=dev)
-    each_view(k.list_ray_voxels, [dom, ray_of, cursor, members])
-    return members, wp.array(start_h, dtype=wp.int32, device=dev)
+    cursor = wp.empty(total, dtype=wp.int32, device=dev)
+    members = wp.empty(max(most, 1), dtype=wp.int32, device=dev)
+    start_h = np.zeros(total + 1, np.int64)
+    bounds = np.append(np.asarray(block_offset, np.int64), total)
+    for v in range(len(views)):
+        b0, b1 = int(bounds[v]), int(bounds[v + 1])
+        launch_slabs(k.assign_rays, (n_dom,), device,
+                     lambda n0, v=v: [n0, v, dom, dims, g2w, cams, blocks, status_d, ray_of])
+        wp.launch(k.count_ray_voxels, dim=n_dom, device=dev, inputs=[ray_of, counts])
+        start_h[b0 + 1:b1 + 1] = start_h[b0] + np.cumsum(counts[b0:b1].numpy(), dtype=np.int64)
+        wp.copy(cursor[b0:b1], wp.array(start_h[b0:b1].astype(np.int32), dtype=wp.int32, device=dev))
+        wp.launch(k.list_ray_voxels, dim=n_dom, device=dev, inputs=[dom, ray_of, cursor, members])
+    used = int(start_h[-1])
+    return members[:max(used, 1)], wp.array(start_h.astype(np.int32), dtype=wp.int32, device=dev)
 
 
 class Projector:
