@@ -125,18 +125,24 @@ RASTER_PROJECTED_BYTES = 64 << 20
 
 
 def depth_buffers(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, device: Device,
-                  *, keep_on_device: bool = False, closed: bool = False):
+                  *, keep_on_device: bool = False, closed: bool = False, reuse=None):
     """Per view, the (H, W) depth of the nearest mesh surface (inf where the mesh is absent).
 
     With ``keep_on_device`` the flat device array is returned too, for :func:`vertex_colors`.
     ``closed``: the mesh is closed with outward normals (as :func:`extract_surface` makes), so
     faces turned away from a camera are skipped; the depths are the same, for half the work.
+    ``reuse``: a flat device array an earlier call returned, drawn into again (the maps it gave
+    are then overwritten): on the CPU a new buffer's first touch of each page took 0.14 s of the
+    0.46 s of 36 views of 1024x768.
     """
     wp = warp()
     from .kernels import raster
 
     dv = upload_views(views, device)
-    if device.is_cuda:
+    if reuse is not None and reuse.shape[0] == dv.num_pixels:
+        depth = reuse
+        depth.fill_(np.inf)
+    elif device.is_cuda:
         depth = wp.full(dv.num_pixels, np.inf, dtype=wp.float32, device=device.name)
     else:  # numpy fills in half of Warp's time, and the CPU kernel draws into that buffer itself
         depth = wp.array(np.full(dv.num_pixels, np.inf, np.float32), dtype=wp.float32, device=device.name, copy=False)

@@ -392,4 +392,4 @@ def _drop_stray_pieces(views, grid, dev, occupancy, field, vertices, faces, *, k
     vertices, faces = mesh.extract_surface(field, grid, device=dev)
     report.update(dropped=int(len(stray)), dropped_voxels=int(gone.sum()))
     return occupancy, field, vertices, faces, mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True,
-                                                                 closed=True), report
+                                                                 closed=True, reuse=depths[1]), report

@@ -49,6 +49,20 @@ def test_depth_buffer_matches_numpy(device):
         np.testing.assert_allclose(got[i][both], ref[both], rtol=1e-4)
 
 
+def test_a_reused_depth_buffer_draws_what_a_new_one_does(device):
+    """A buffer drawn into again (the mesh after its stray pieces are dropped) holds nothing of
+    the first mesh: the same depths as a new buffer, inf where the second mesh is absent."""
+    dev = resolve_device(device)
+    views, grid, vertices, faces = _cup_hull_mesh(4, 24)
+    half = faces[vertices[faces[:, 0], 2] > np.median(vertices[:, 2])]  # the upper part of the mesh
+    _, first = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True)
+    again = mesh.depth_buffers(views, vertices, half, dev, reuse=first)
+    fresh = mesh.depth_buffers(views, vertices, half, dev)
+    for got, want, whole in zip(again, fresh, mesh.depth_buffers(views, vertices, faces, dev)):
+        assert np.isinf(want).sum() > np.isinf(whole).sum()  # the second mesh leaves pixels bare
+        np.testing.assert_array_equal(got, want)
+
+
 def _cup_hull_mesh(num_views, resolution):
     """sample:cup's views and the mesh of their visual hull (the numpy level set)."""
     from volrecon.grid import make_grid
