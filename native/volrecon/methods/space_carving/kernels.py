@@ -473,62 +473,99 @@ def footprint_corner_point(cams: SweepCameras, cam: Camera, fp: wp.vec4i, corner
 
 
 @wp.func
+def layer_rectangle_stays(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8),
+                          plane: SweepPlane, cams: SweepCameras, p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, p3: wp.vec3,
+                          cam_grid: wp.vec3, axis: int, layer: int):
+    """Whether every voxel of layer ``layer`` across ``axis`` that the lines from ``cam_grid``
+    through the corner points p0..p3 cross its middle plane in stays: 1 yes, 0 no, -1 when that
+    rectangle spans more than 16 voxels or lies off the start's occupied box (no later layer
+    on that side is worth trying)."""
+    b = (axis + 1) % 3
+    c = (axis + 2) % 3
+    mid = float(layer) + 0.5
+    q_lo = wp.vec2(1.0e30)
+    q_hi = wp.vec2(-1.0e30)
+    for corner in range(4):
+        p = p0
+        if corner == 1:
+            p = p1
+        elif corner == 2:
+            p = p2
+        elif corner == 3:
+            p = p3
+        d = p - cam_grid
+        q = p + d * ((mid - p[axis]) / d[axis])
+        q_lo = wp.min(q_lo, wp.vec2(q[b], q[c]))
+        q_hi = wp.max(q_hi, wp.vec2(q[b], q[c]))
+    margin = 0.01
+    b0 = int(wp.floor(q_lo[0] - margin))
+    b1 = int(wp.floor(q_hi[0] + margin))
+    c0 = int(wp.floor(q_lo[1] - margin))
+    c1 = int(wp.floor(q_hi[1] + margin))
+    if (b1 - b0 + 1) * (c1 - c0 + 1) > 16:
+        return -1
+    if b1 < cams.occupied_lo[b] or b0 >= cams.occupied_hi[b] or c1 < cams.occupied_lo[c] or c0 >= cams.occupied_hi[c]:
+        return -1
+    for wb in range(b0, b1 + 1):
+        for wc in range(c0, c1 + 1):
+            w = wp.vec3i(0, 0, 0)
+            w[axis] = layer
+            w[b] = wb
+            w[c] = wc
+            if not voxel_stays(occupancy, cells, plane, w):
+                return 0
+    return 1
+
+
+@wp.func
 def footprint_rays_meet_staying_voxels(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8),
                                        plane: SweepPlane, cams: SweepCameras, cam: Camera, cam_grid: wp.vec3,
                                        v: wp.vec3i, fp: wp.vec4i, depth: float):
     """Whether the lines of all the footprint's pixels are sure to meet a voxel other than ``v``
     that stays, so that none is left bare and none needs its walk. Each line is the pixel's
-    viewing ray; it crosses the middle plane of the voxel layer beside ``v`` (along the axis the
-    view looks down most) inside the rectangle spanned by the footprint's corner pixels (a ray's
-    meeting with a plane is a projective function of the pixel: its extremes lie at corners).
-    When every voxel of that rectangle stays, the walk of :func:`line_meets_kept_voxel` meets
+    viewing ray; it crosses the middle plane of each voxel layer across the axis the view looks
+    down most inside the rectangle spanned by the footprint's corner pixels (a ray's meeting
+    with a plane is a projective function of the pixel: its extremes lie at corners). When every
+    voxel of that rectangle stays in some layer, the walk of :func:`line_meets_kept_voxel` meets
     one: it starts in the grid (the points at ``depth`` lie within the corners' box), crosses
-    every voxel on the way to it, and wherever it is past the occupied box it heads into it."""
+    every voxel on the way to it, and wherever it is past the occupied box it heads into it.
+    The layers are tried outwards from ``v`` on both sides in turn: the one beside it mostly
+    answers, and where the voxels around ``v`` are carved with it (a cavity's air, a plane at a
+    time), a wall further along the lines does."""
     axis = beam_axis(wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5) - cam_grid)
-    b = (axis + 1) % 3
-    c = (axis + 2) % 3
-    p_lo = wp.vec3(1.0e30)
-    p_hi = wp.vec3(-1.0e30)
-    sign = float(0.0)
-    for corner in range(4):
-        p = footprint_corner_point(cams, cam, fp, corner, depth)
-        p_lo = wp.min(p_lo, p)
-        p_hi = wp.max(p_hi, p)
-        d = p - cam_grid
-        if wp.abs(d[axis]) < 1.0e-6 or (corner > 0 and wp.sign(d[axis]) != sign):
-            return False
-        sign = wp.sign(d[axis])
+    p0 = footprint_corner_point(cams, cam, fp, 0, depth)
+    p1 = footprint_corner_point(cams, cam, fp, 1, depth)
+    p2 = footprint_corner_point(cams, cam, fp, 2, depth)
+    p3 = footprint_corner_point(cams, cam, fp, 3, depth)
+    p_lo = wp.min(wp.min(p0, p1), wp.min(p2, p3))
+    p_hi = wp.max(wp.max(p0, p1), wp.max(p2, p3))
+    s0 = (p0 - cam_grid)[axis]
+    s1 = (p1 - cam_grid)[axis]
+    s2 = (p2 - cam_grid)[axis]
+    s3 = (p3 - cam_grid)[axis]
+    if wp.abs(s0) < 1.0e-6 or wp.abs(s1) < 1.0e-6 or wp.abs(s2) < 1.0e-6 or wp.abs(s3) < 1.0e-6:
+        return False
+    if wp.sign(s1) != wp.sign(s0) or wp.sign(s2) != wp.sign(s0) or wp.sign(s3) != wp.sign(s0):
+        return False
     margin = 0.01
     for a in range(3):
         if int(wp.floor(p_lo[a] - margin)) < 0 or int(wp.floor(p_hi[a] + margin)) >= occupancy.shape[a]:
             return False
-    for side in range(-1, 2, 2):
-        layer = v[axis] + side
-        mid = float(layer) + 0.5
-        q_lo = wp.vec2(1.0e30)
-        q_hi = wp.vec2(-1.0e30)
-        for corner in range(4):
-            p = footprint_corner_point(cams, cam, fp, corner, depth)
-            d = p - cam_grid
-            q = p + d * ((mid - p[axis]) / d[axis])
-            q_lo = wp.min(q_lo, wp.vec2(q[b], q[c]))
-            q_hi = wp.max(q_hi, wp.vec2(q[b], q[c]))
-        b0 = int(wp.floor(q_lo[0] - margin))
-        b1 = int(wp.floor(q_hi[0] + margin))
-        c0 = int(wp.floor(q_lo[1] - margin))
-        c1 = int(wp.floor(q_hi[1] + margin))
-        if (b1 - b0 + 1) * (c1 - c0 + 1) <= 16:
-            stays = bool(True)
-            for wb in range(b0, b1 + 1):
-                for wc in range(c0, c1 + 1):
-                    w = wp.vec3i(0, 0, 0)
-                    w[axis] = layer
-                    w[b] = wb
-                    w[c] = wc
-                    if stays and not voxel_stays(occupancy, cells, plane, w):
-                        stays = False
-            if stays:
+    lo = cams.occupied_lo[axis]
+    hi = cams.occupied_hi[axis]
+    below = v[axis] - 1
+    above = v[axis] + 1
+    while below >= lo or above < hi:
+        if below >= lo:
+            r = layer_rectangle_stays(occupancy, cells, plane, cams, p0, p1, p2, p3, cam_grid, axis, below)
+            if r == 1:
                 return True
+            below = wp.where(r < 0, lo - 1, below - 1)
+        if above < hi:
+            r = layer_rectangle_stays(occupancy, cells, plane, cams, p0, p1, p2, p3, cam_grid, axis, above)
+            if r == 1:
+                return True
+            above = wp.where(r < 0, hi, above + 1)
     return False
 
 
