@@ -279,7 +279,9 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
             if cover and cover_by_view(device):
                 wp.launch(k.cover_object_pixels_by_view, dim=(n_cells, len(views)), device=dev,
                           inputs=[0, plane, cams, occupancy, sv.dv.masks, cells])
-            elif cover:
+            elif cover and (cells_host is None or np.any(cells_host[:n_cells] == CELL_CARVE)):
+                # (On the CPU a plane without an inconsistent voxel skips the launch: in the late
+                # rounds most planes, and a launch on two threads costs 0.3 ms before any work.)
                 launch_slabs(k.cover_object_pixels, (n_cells,), device, lambda t0: [
                     t0, plane, cams, occupancy, sv.dv.masks, cells, COVER_SHORTCUT], cost_per_item=len(views))
             launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
