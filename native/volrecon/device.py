@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 import os
+import queue
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -274,7 +276,7 @@ def _launch_rows(kernel, shape, device: Device, inputs_for, cost_per_item: int) 
     wp = warp()
     nx = shape[0]
     # A thread pool costs more than it saves on little work.
-    small = int(np.prod(shape, dtype=np.int64)) * int(cost_per_item) < SLAB_MIN_WORK
+    small = math.prod(int(n) for n in shape) * int(cost_per_item) < SLAB_MIN_WORK
     workers = 1 if device.is_cuda or small else max(1, min(cpu_cores(), nx))
     if workers == 1:
         wp.launch(kernel, dim=tuple(shape), device=device.name, inputs=inputs_for(0))
@@ -290,12 +292,52 @@ def _launch_rows(kernel, shape, device: Device, inputs_for, cost_per_item: int) 
 
     # The calling thread runs the first slab: waking one thread fewer saves about a tenth of a
     # millisecond a launch, which hundreds of small launches a sweep add up.
-    others = [_pool(workers).submit(run, b) for b in range(1, workers)]
+    done = queue.SimpleQueue()
+    helpers = _slab_helpers(workers - 1)
+    for b in range(1, workers):
+        helpers.put((run, b, done))
+    error = None
     try:
         run(0)
-    finally:  # no slab may still be writing once this returns, or raises
-        for other in others:
-            other.result()
+    except BaseException as exc:  # noqa: BLE001 (raised below, once no slab is still writing)
+        error = exc
+    for _ in range(1, workers):
+        failed = done.get()
+        error = error if error is not None else failed
+    if error is not None:
+        raise error
+
+
+_HELPERS: dict[int, queue.SimpleQueue] = {}
+_HELPERS_LOCK = threading.Lock()
+
+
+def _slab_helpers(count: int) -> queue.SimpleQueue:
+    """The queue that ``count`` kept threads take slab launches from, each a (function, slab,
+    queue) whose queue gets None or the error when the slab is done. A queue and a thread per
+    core, not a thread pool's futures: with two cores a pool's hand-off took 0.25 ms of a
+    launch's 0.28 ms (Python's locks and conditions), a plain queue's 0.14 ms; a convex solve
+    launches slabs 6,000 times, Space Carving 24,000 times. Slabs never launch slabs, so a
+    helper never waits on another, and callers on several threads at once share them."""
+    with _HELPERS_LOCK:
+        if count not in _HELPERS:
+            jobs = queue.SimpleQueue()
+            for n in range(count):
+                threading.Thread(target=_serve_slabs, args=(jobs,), daemon=True,
+                                 name=f"volrecon-slab-{count}-{n}").start()
+            _HELPERS[count] = jobs
+        return _HELPERS[count]
+
+
+def _serve_slabs(jobs: queue.SimpleQueue) -> None:
+    while True:
+        run, slab, done = jobs.get()
+        try:
+            run(slab)
+        except BaseException as exc:  # noqa: BLE001 (handed to the caller, which raises it)
+            done.put(exc)
+        else:
+            done.put(None)
 
 
 _LOADED: set = set()

@@ -77,3 +77,50 @@ def test_a_cancel_stops_the_chunks_and_raises(counters):
     # at most (one raised, the others saw it at their next chunk).
     assert 0 < np.count_nonzero(seen) < num
     assert len(calls) <= 5 + (1 if dev.is_cuda else os.cpu_count())
+
+
+@pytest.mark.parametrize("cores", [2, 3, 5])
+def test_every_item_of_the_slabs_runs_once_from_several_callers_at_once(counters, monkeypatch, cores):
+    """Slabs on the kept helper threads: each item once, for any number of cores, while three
+    callers launch at once (the helpers answer each caller's own slabs)."""
+    import volrecon.device as device_module
+
+    dev, visits, stamps = counters
+    monkeypatch.setattr(device_module, "cpu_cores", lambda: cores)
+    monkeypatch.setattr(device_module, "SLAB_MIN_WORK", 1)
+    parts = np.array_split(np.arange(NUM_ITEMS), 3)
+
+    def launch(part):
+        for _ in range(20):
+            device_module.launch_slabs(_count_visits, (len(part),), dev,
+                                       lambda i0, part=part: [int(part[0]) + i0, 1, visits, stamps])
+
+    callers = [threading.Thread(target=launch, args=(part,)) for part in parts]
+    for caller in callers:
+        caller.start()
+    for caller in callers:
+        caller.join()
+    np.testing.assert_array_equal(visits.numpy(), np.full(NUM_ITEMS, 20, np.int32))
+
+
+def test_a_slab_that_fails_raises_once_every_slab_is_done(counters, monkeypatch):
+    """An error in a helper's slab reaches the caller, after the caller's own slab has run."""
+    import volrecon.device as device_module
+
+    dev, visits, stamps = counters
+    monkeypatch.setattr(device_module, "cpu_cores", lambda: 3)
+    monkeypatch.setattr(device_module, "SLAB_MIN_WORK", 1)
+
+    def inputs_for(i0):
+        if i0 > 0 and i0 >= NUM_ITEMS // 2:
+            raise ValueError(f"slab at {i0}")
+        return [i0, 1, visits, stamps]
+
+    if dev.is_cuda:  # one launch, with the first slab's inputs: nothing fails
+        device_module.launch_slabs(_count_visits, (NUM_ITEMS,), dev, inputs_for)
+        assert visits.numpy().sum() == NUM_ITEMS
+        return
+    with pytest.raises(ValueError, match="slab at 3333"):
+        device_module.launch_slabs(_count_visits, (NUM_ITEMS,), dev, inputs_for)
+    seen = visits.numpy()  # slabs from 0, 1666 and 3333: the first two ran
+    np.testing.assert_array_equal(seen, (np.arange(NUM_ITEMS) < 3333).astype(np.int32))
