@@ -334,10 +334,14 @@ def _serve_slabs(jobs: queue.SimpleQueue) -> None:
         run, slab, done = jobs.get()
         try:
             run(slab)
+            outcome = None
         except BaseException as exc:  # noqa: BLE001 (handed to the caller, which raises it)
-            done.put(exc)
-        else:
-            done.put(None)
+            outcome = exc
+        # Nothing of the launch may outlive it here: its inputs (a 4 GB field at 1024^3) would
+        # stay alive while the thread waits for the next one.
+        del run
+        done.put(outcome)
+        del done, outcome
 
 
 _LOADED: set = set()

@@ -124,3 +124,30 @@ def test_a_slab_that_fails_raises_once_every_slab_is_done(counters, monkeypatch)
         device_module.launch_slabs(_count_visits, (NUM_ITEMS,), dev, inputs_for)
     seen = visits.numpy()  # slabs from 0, 1666 and 3333: the first two ran
     np.testing.assert_array_equal(seen, (np.arange(NUM_ITEMS) < 3333).astype(np.int32))
+
+
+def test_the_helper_threads_keep_nothing_of_a_launch(counters, monkeypatch):
+    """Once a slab launch returns, no helper thread holds its inputs: a kept reference would keep
+    a launch's arrays (a 4 GB field at 1024^3) alive until the next launch."""
+    import gc
+    import weakref
+
+    import volrecon.device as device_module
+
+    dev, _, _ = counters
+    monkeypatch.setattr(device_module, "cpu_cores", lambda: 3)
+    monkeypatch.setattr(device_module, "SLAB_MIN_WORK", 1)
+
+    class Inputs:  # what the slabs' inputs hang from
+        def __init__(self):
+            self.visits = wp.zeros(NUM_ITEMS, dtype=wp.int32, device=dev.name)
+            self.stamps = wp.zeros(NUM_ITEMS, dtype=wp.int32, device=dev.name)
+
+    held = Inputs()
+    alive = weakref.ref(held)
+    device_module.launch_slabs(_count_visits, (NUM_ITEMS,), dev,
+                               lambda i0, inputs=held: [i0, 1, inputs.visits, inputs.stamps])
+    assert held.visits.numpy().sum() == NUM_ITEMS
+    del held
+    gc.collect()
+    assert alive() is None
