@@ -359,10 +359,10 @@ def _load_once(wp, kernel, device: Device) -> None:
 _POOLS: dict[tuple[str, int], ThreadPoolExecutor] = {}
 
 
-def _pool(workers: int, purpose: str = "slab") -> ThreadPoolExecutor:
-    """One thread pool per purpose and size, kept: launches in a loop (a plane sweep) would
-    otherwise start and join threads every time. Per purpose, so that work mapped over the cores
-    may launch slabs without waiting on its own pool."""
+def _pool(workers: int, purpose: str) -> ThreadPoolExecutor:
+    """One thread pool per purpose and size, kept: launches in a loop would otherwise start and
+    join threads every time. Per purpose, so that work mapped over the cores may launch slabs
+    (on :func:`_slab_helpers`' threads) and chunks without waiting on its own pool."""
     key = (purpose, workers)
     if key not in _POOLS:
         _POOLS[key] = ThreadPoolExecutor(workers, thread_name_prefix=f"volrecon-{purpose}")

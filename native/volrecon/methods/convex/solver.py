@@ -481,7 +481,7 @@ def sor_sweeps(u, g, order: RedBlack, grid: Grid, device: Device, *, omega: floa
                 if order.columns.shape[0]:
                     launch_slabs(k.sor_columns, (order.columns.shape[0],), device,
                                  lambda c0, colour=colour: [c0, order.columns, colour, order.domain, u, g, dims,
-                                                            float(omega)] + extra, cost_per_item=dims[2])
+                                                            float(omega)] + extra, cost_per_item=int(grid.shape[2]))
             continue
         for voxels in order.colours:
             if voxels.shape[0]:
