@@ -12,7 +12,7 @@ from .sampling import bilinear, project_points
 from .viewset import ViewSet
 
 
-def surface_field(occupancy: np.ndarray, hull_field: np.ndarray | None) -> np.ndarray:
+def surface_field(occupancy: np.ndarray, hull_field: np.ndarray | None, *, device: Device | None = None) -> np.ndarray:
     """Level set of the kept voxels: -0.5 in, +0.5 out, and the hull's smooth field where the
     kept voxels reach the hull's boundary, so silhouette edges stay where the hull's are.
 
@@ -22,10 +22,15 @@ def surface_field(occupancy: np.ndarray, hull_field: np.ndarray | None) -> np.nd
     result one voxel inside the hull's boundary is the hull's surface quantised, and its
     staircase left up to a voxel of every silhouette edge bare (the Middlebury dino at 96^3,
     convex: mean silhouette IoU 0.9822 against the hull's 0.9856; 0.9847 with the outer layer).
+
+    On a CUDA ``device`` a Warp kernel makes it there; else numpy (at 368^3 on two CPU cores the
+    kernel took as long as numpy's passes, 0.5 s).
     """
     occupancy = np.asarray(occupancy, bool)
     if hull_field is None:
         return np.where(occupancy, np.float32(-0.5), np.float32(0.5))
+    if device is not None and device.is_cuda:
+        return surface_field_on(occupancy, hull_field, device)
     inside_hull = hull_field < 0
     outer_layer = inside_hull & _touches(~inside_hull)
     shown = occupancy | (outer_layer & _touches(occupancy))
@@ -55,10 +60,43 @@ def _touches(mask: np.ndarray, *, outside: bool = False) -> np.ndarray:
     return out
 
 
-def surface_voxels(occupancy: np.ndarray) -> np.ndarray:
-    """(n, 3) indices of the occupied voxels with an empty 6-neighbour (or on the grid's border)."""
+def surface_voxels(occupancy: np.ndarray, *, device: Device | None = None) -> np.ndarray:
+    """(n, 3) indices of the occupied voxels with an empty 6-neighbour (or on the grid's border),
+    in C order. On a CUDA ``device`` a Warp kernel flags them there; else numpy (at 368^3 on two
+    CPU cores 0.24 s, the kernel 0.48 s)."""
     occ = np.asarray(occupancy, bool)
+    if device is not None and device.is_cuda:
+        return surface_voxels_on(occ, device)
     return np.argwhere(occ & _touches(~occ, outside=True))
+
+
+def surface_field_on(occupancy: np.ndarray, hull_field: np.ndarray, device: Device) -> np.ndarray:
+    """:func:`surface_field` with a hull field, by the Warp kernel on ``device`` (any device: the tests')."""
+    from .kernels import surface
+
+    return _voxel_kernel(surface.level_set, device, occupancy, np.asarray(hull_field, np.float32), out_dtype=np.float32)
+
+
+def surface_voxels_on(occupancy: np.ndarray, device: Device) -> np.ndarray:
+    """:func:`surface_voxels` by the Warp kernel on ``device`` (any device: the tests')."""
+    from .kernels import surface
+
+    # nonzero over bools: over the same bytes as uint8 it took twice as long.
+    flags = _voxel_kernel(surface.surface_flags, device, occupancy, out_dtype=np.uint8).view(bool)
+    return np.stack(np.unravel_index(np.flatnonzero(flags), flags.shape), axis=1)
+
+
+def _voxel_kernel(kernel, device: Device, occupancy: np.ndarray, *grids: np.ndarray, out_dtype) -> np.ndarray:
+    """A kernel of ``kernels.surface`` over every voxel: the occupancy (bool) and ``grids`` in,
+    one grid out, on the host. The CPU reads the host arrays in place; a GPU gets a copy."""
+    wp = warp()
+    dev = device.name
+    as_uint8 = np.ascontiguousarray(occupancy, bool).view(np.uint8)
+    inputs = [wp.array(a, device=dev, copy=device.is_cuda)
+              for a in (as_uint8,) + tuple(np.ascontiguousarray(g) for g in grids)]
+    out = wp.empty(occupancy.shape, dtype=wp.dtype_from_numpy(np.dtype(out_dtype)), device=dev)
+    launch_slabs(kernel, occupancy.shape, device, lambda i0: [i0] + inputs + [out], cost_per_item=6)
+    return out.numpy()
 
 
 def extract_surface(field: np.ndarray, grid: Grid, *, device: Device | None = None) -> tuple[np.ndarray, np.ndarray]:

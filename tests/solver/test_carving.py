@@ -325,7 +325,7 @@ def test_photo_hull_property(small_sphere):
         assert len(colours) == result.colour_n[v], v  # the sweeps saw it from exactly these cameras
         if len(colours) >= opts.min_cameras:
             assert np.std(colours, axis=0, ddof=1).max() <= opts.threshold + 1e-6, v
-            np.testing.assert_allclose(np.mean(colours, axis=0), result.colours()[v], atol=1e-5)
+            np.testing.assert_allclose(np.mean(colours, axis=0), result.mean_colours(np.array([v]))[0], atol=1e-5)
             checked += 1
     assert checked > 100
 

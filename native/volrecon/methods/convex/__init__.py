@@ -67,7 +67,8 @@ class ConvexFusion(Method):
         # The mesh is the kept voxels' level set, with the hull's smooth field where they meet the
         # hull: mu - u is quantised to voxels at the silhouettes (the Middlebury dino at 96^3 lost
         # 0.011 of its mean silhouette IoU to it, though Proposition 3 held).
-        return MethodResult(field=surface_field(sol.occupancy, ctx.hull.field), occupancy=sol.occupancy,
+        return MethodResult(field=surface_field(sol.occupancy, ctx.hull.field, device=ctx.device),
+                            occupancy=sol.occupancy,
                             report=report)
 
 

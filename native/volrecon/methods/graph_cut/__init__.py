@@ -64,7 +64,7 @@ class GraphCut(Method):
             with clock.stage("cut"):
                 occupancy, report = volumetric_cut(pm.rho, hull.occupancy, options=options, device=dev, clock=clock,
                                                    free=pm.free)
-            return MethodResult(field=surface_field(occupancy, hull.field), occupancy=occupancy,
+            return MethodResult(field=surface_field(occupancy, hull.field, device=dev), occupancy=occupancy,
                                 report={"flow": report, "photo": pm.stats})
         with clock.stage("cut"):  # the consistency of each pass is part of it
             layout = surface_layout(views, max(grid.shape), reference=options.reference_cameras)

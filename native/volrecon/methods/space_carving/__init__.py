@@ -53,12 +53,10 @@ class SpaceCarving(Method):
             voxels = carve(ctx.views, grid, start, ctx.device, options=options, seen_through=seen, clock=clock,
                            progress_span=(start_progress, start_progress + 1.0 / max(len(clock.plan), 1)))
         report["carved"] = voxels.report
-        field = surface_field(voxels.occupancy, hull.field if options.start == "hull" else None)
-        indices = surface_voxels(voxels.occupancy).astype(np.int32)
-        means = voxels.colours()
-        surface = SurfaceVoxels(indices=indices, colors=means[indices[:, 0], indices[:, 1], indices[:, 2]])
-
-        colour_at = colour_lookup(grid, voxels, means=means, device=ctx.device)
+        field = surface_field(voxels.occupancy, hull.field if options.start == "hull" else None, device=ctx.device)
+        indices = surface_voxels(voxels.occupancy, device=ctx.device).astype(np.int32)
+        surface = SurfaceVoxels(indices=indices, colors=voxels.mean_colours(indices))
+        colour_at = colour_lookup(grid, voxels, device=ctx.device)
 
         def measure(vertices, faces, depths):
             return reprojection_colour_error(ctx.views, depths, colour_at, step=0.5 * grid.voxel_size,

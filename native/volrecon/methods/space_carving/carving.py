@@ -159,15 +159,15 @@ class CarvedVoxels:
     colour_n: np.ndarray  # (nx, ny, nz) int32: cameras that saw the voxel in the last round
     report: dict
 
-    def colours(self) -> np.ndarray:
-        """(nx, ny, nz, 3) mean colour of each voxel (the unseen ones grey)."""
-        # Grey everywhere, then the few seen voxels' means: at 368^3 a division over every voxel
-        # and a masked write of the unseen ones took 3.8 s on two cores.
-        means = np.empty(self.colour_sum.shape, np.float32)
+    def mean_colours(self, indices: np.ndarray) -> np.ndarray:
+        """(n, 3) mean colour of the voxels at ``indices`` (n, 3), grey where no camera saw one.
+        Only there: at 368^3 a grid of every voxel's mean is 0.6 GB, and filling it took 1.8 s."""
+        idx = tuple(np.asarray(indices, np.int64).reshape(-1, 3).T)
+        counts = self.colour_n[idx]
+        means = np.empty((len(counts), 3), np.float32)
         means[...] = np.asarray(UNSEEN_COLOUR, np.float32)
-        counts = self.colour_n.reshape(-1)
-        seen = np.flatnonzero(counts > 0)
-        means.reshape(-1, 3)[seen] = self.colour_sum.reshape(-1, 3)[seen] / counts[seen, None].astype(np.float32)
+        seen = counts > 0
+        means[seen] = self.colour_sum[idx][seen] / counts[seen, None].astype(np.float32)
         return means
 
 
@@ -437,23 +437,23 @@ def colours_at(points: np.ndarray, grid: Grid, voxels: CarvedVoxels, min_cameras
     return colour_lookup(grid, voxels, min_cameras)(points)
 
 
-def colour_lookup(grid: Grid, voxels: CarvedVoxels, min_cameras: int = 1, *, means: np.ndarray | None = None,
-                  device: Device | None = None):
-    """:func:`colours_at` as a function of the points alone, the voxels' mean colours taken once
-    (a colour error drawn into every view asks it once per view: at 368^3 the means are 0.6 GB);
-    ``means``: ``voxels.colours()`` when the caller has it already. With ``device`` the lookups
-    run there (a Warp kernel; the grids go there once); else numpy, the plain reference."""
-    seen = voxels.occupancy & (voxels.colour_n >= min_cameras)
-    means = voxels.colours() if means is None else means
+def colour_lookup(grid: Grid, voxels: CarvedVoxels, min_cameras: int = 1, *, device: Device | None = None):
+    """:func:`colours_at` as a function of the points alone (a colour error drawn into every
+    view asks it once per view). Each voxel's mean comes from its sums where a point needs it:
+    no grid of means (0.6 GB at 368^3). With ``device`` the lookups run there (a Warp kernel;
+    the grids go there once, and the CPU reads the host's in place); else numpy, the plain
+    reference."""
     if device is None:
-        return lambda points: _trilinear_seen(points, grid, seen, means)
+        return lambda points: _trilinear_seen(points, grid, voxels, min_cameras)
     wp = warp()
     from . import kernels as k
 
     dev = device.name
-    seen_d = wp.array(seen.astype(np.uint8), dtype=wp.uint8, device=dev)
-    # The CPU kernel reads the host's means in place (0.6 GB at 368^3); a GPU gets one copy.
-    means_d = wp.array(np.ascontiguousarray(means, np.float32), dtype=wp.vec3, device=dev, copy=device.is_cuda)
+    grids = [wp.array(np.ascontiguousarray(voxels.occupancy, bool).view(np.uint8), dtype=wp.uint8, device=dev,
+                      copy=device.is_cuda),
+             wp.array(np.ascontiguousarray(voxels.colour_n, np.int32), dtype=wp.int32, device=dev, copy=device.is_cuda),
+             wp.array(np.ascontiguousarray(voxels.colour_sum, np.float32), dtype=wp.vec3, device=dev,
+                      copy=device.is_cuda)]
     w2g = warp_mat44(np.linalg.inv(grid.grid_to_world))
 
     def lookup(points: np.ndarray) -> np.ndarray:
@@ -461,13 +461,13 @@ def colour_lookup(grid: Grid, voxels: CarvedVoxels, min_cameras: int = 1, *, mea
         out = wp.empty(len(points_d), dtype=wp.vec3, device=dev)
         if len(points_d):
             launch_slabs(k.trilinear_seen_colours, (len(points_d),), device,
-                         lambda p0: [p0, points_d, w2g, seen_d, means_d, wp.vec3(*UNSEEN_COLOUR), out])
+                         lambda p0: [p0, points_d, w2g] + grids + [int(min_cameras), wp.vec3(*UNSEEN_COLOUR), out])
         return out.numpy()
 
     return lookup
 
 
-def _trilinear_seen(points: np.ndarray, grid: Grid, seen: np.ndarray, means: np.ndarray) -> np.ndarray:
+def _trilinear_seen(points: np.ndarray, grid: Grid, voxels: CarvedVoxels, min_cameras: int) -> np.ndarray:
     g = grid.to_grid(np.asarray(points, np.float64)) - 0.5
     base = np.floor(g).astype(np.int64)
     frac = g - base
@@ -479,10 +479,13 @@ def _trilinear_seen(points: np.ndarray, grid: Grid, seen: np.ndarray, means: np.
         idx = base + off
         w = np.prod(np.where(off, frac, 1 - frac), axis=1)
         inside = np.all((idx >= 0) & (idx < shape), axis=1)
-        ii = np.where(inside[:, None], idx, 0)
-        ok = inside & seen[ii[:, 0], ii[:, 1], ii[:, 2]]
+        ii = tuple(np.where(inside[:, None], idx, 0).T)
+        counts = voxels.colour_n[ii]
+        ok = inside & voxels.occupancy[ii] & (counts >= min_cameras)
         w = np.where(ok, w + 1e-6, 0.0)  # a seen voxel counts even at zero trilinear weight
-        total += w[:, None] * means[ii[:, 0], ii[:, 1], ii[:, 2]]
+        means = np.where(counts[:, None] > 0, voxels.colour_sum[ii] / np.maximum(counts, 1)[:, None].astype(np.float32),
+                         np.asarray(UNSEEN_COLOUR, np.float32))
+        total += w[:, None] * means
         weight += w
     out = np.where(weight[:, None] > 0, total / np.maximum(weight, 1e-12)[:, None], np.array(UNSEEN_COLOUR))
     return np.clip(out, 0, 1).astype(np.float32)

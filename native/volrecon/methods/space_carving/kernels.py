@@ -694,12 +694,15 @@ def trilinear_seen_colours(
     p_begin: int,
     points: wp.array(dtype=wp.vec3),
     w2g: wp.mat44,
-    seen: wp.array3d(dtype=wp.uint8),
-    means: wp.array3d(dtype=wp.vec3),
+    occupancy: wp.array3d(dtype=wp.uint8),
+    colour_n: wp.array3d(dtype=wp.int32),
+    colour_sum: wp.array3d(dtype=wp.vec3),
+    min_cameras: int,
     unseen: wp.vec3,
     colours: wp.array(dtype=wp.vec3),
 ):
-    """As carving._trilinear_seen: a seen voxel counts even at zero trilinear weight (1e-6 more)."""
+    """As carving._trilinear_seen: the kept voxels seen by ``min_cameras`` cameras, each its mean
+    colour; a seen voxel counts even at zero trilinear weight (1e-6 more)."""
     t = wp.tid() + p_begin
     g = wp.transform_point(w2g, points[t]) - wp.vec3(0.5, 0.5, 0.5)
     fx = wp.floor(g[0])
@@ -715,11 +718,16 @@ def trilinear_seen_colours(
         i = int(fx) + ox
         j = int(fy) + oy
         k = int(fz) + oz
-        if i >= 0 and j >= 0 and k >= 0 and i < seen.shape[0] and j < seen.shape[1] and k < seen.shape[2]:
-            if seen[i, j, k] != wp.uint8(0):
+        inside = i >= 0 and j >= 0 and k >= 0
+        if inside and i < occupancy.shape[0] and j < occupancy.shape[1] and k < occupancy.shape[2]:
+            count = colour_n[i, j, k]
+            if occupancy[i, j, k] != wp.uint8(0) and count >= min_cameras:
+                mean = unseen
+                if count > 0:
+                    mean = colour_sum[i, j, k] / float(count)
                 w = (wp.where(ox == 1, frac[0], 1.0 - frac[0]) * wp.where(oy == 1, frac[1], 1.0 - frac[1])
                      * wp.where(oz == 1, frac[2], 1.0 - frac[2])) + 1.0e-6
-                total = total + means[i, j, k] * w
+                total = total + mean * w
                 weight = weight + w
     out = unseen
     if weight > 0.0:
