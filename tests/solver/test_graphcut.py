@@ -74,6 +74,26 @@ def test_layout_has_the_constant_footprint(relief):
     np.testing.assert_allclose(layout.indices(layout.points(*ijk.T)), ijk, atol=1e-9)
 
 
+def test_occupancy_behind_kernel_matches_numpy(relief, device):
+    """The voxels behind two passes' heights in their domains: the kernel against numpy, on a
+    grid that reaches past the layout's columns on some sides."""
+    from volrecon.grid import make_grid
+
+    layout = gc.surface_layout(relief, 24)
+    grid = make_grid(relief.box_to_world @ np.diag([1.4, 1.4, 1.4, 1.0]), 28)
+    rng = np.random.default_rng(3)
+    nx, ny, nz = layout.shape
+    passes = [gc.SurfacePass(height=rng.uniform(-1, nz, (nx, ny)), cut_height=None, domain=rng.random((nx, ny)) < 0.7,
+                             chi=(None, None), vertices=None, faces=None) for _ in range(2)]
+    want = gc.occupancy_behind(grid, layout, passes)
+    got = gc.occupancy_behind_on(grid, layout, passes, resolve_device(device))
+    assert got.shape == want.shape and 0.1 < want.mean() < 0.9
+    column = np.rint(layout.indices(grid.voxel_centers().reshape(-1, 3))[:, :2])
+    assert np.any((column < 0) | (column >= [nx, ny]))  # voxels off the layout's columns
+    assert np.count_nonzero(got != want) <= 2  # float64 in both; a tie may round apart
+    assert not gc.occupancy_behind(grid, layout, []).any()
+
+
 def test_formulation_follows_the_cameras(relief):
     assert gc.separating_frame(relief) is not None
     cup = make_scene("cup", views=12, size=(96, 72), device=HOST)

@@ -72,7 +72,7 @@ class GraphCut(Method):
         if not passes:
             raise InputError("graph_cut found no photo-consistent surface: no voxel's colours agree below "
                              f"consistency_threshold={options.consistency_threshold} in {options.min_views}+ views")
-        occupancy = occupancy_behind(grid, layout, passes)
+        occupancy = occupancy_behind(grid, layout, passes, device=dev)
         field = np.where(occupancy, np.float32(-0.5), np.float32(0.5))
         vertices, faces, base = [], [], 0
         for p in passes:

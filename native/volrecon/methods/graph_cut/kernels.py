@@ -6,6 +6,7 @@ consistency: every voxel of the surface layout (planes of constant depth from th
              skipped, and the colours of the others, in HSV, give its photo-consistency: the
              spread of their HSV-cone coordinates (S V cos H, S V sin H, V), which treats hue as
              the angle it is.
+occupancy: the regular grid's voxels behind a pass's surface, as the result's occupancy.
 """
 
 import warp as wp
@@ -118,3 +119,39 @@ def consistency(
     mean = q_sum / float(n)
     c_out[i, j, k] = wp.sqrt(wp.max(q_sq / float(n) - wp.dot(mean, mean), 0.0))
     colour_out[i, j, k] = rgb_sum / float(n)
+
+
+# ---------------------------------------------------------------- occupancy
+
+
+@wp.kernel
+def behind_passes(
+    i_begin: int,
+    local_first: wp.vec3d,
+    local_step_i: wp.vec3d,
+    local_step_j: wp.vec3d,
+    local_step_k: wp.vec3d,
+    layout_first: wp.vec3d,
+    layout_step: wp.vec3d,
+    domains: wp.array3d(dtype=wp.uint8),
+    heights: wp.array3d(dtype=wp.float64),
+    occupancy: wp.array3d(dtype=wp.uint8),
+):
+    """As height_field.occupancy_behind, in float64 as numpy: grid voxel (i, j, k)'s centre in
+    the layout's frame (local = first + i step_i + j step_j + k step_k), its layout column
+    (rounded) and depth, and whether it lies at or behind some pass's height in that pass's domain."""
+    i, j, k = wp.tid()
+    i += i_begin
+    local = local_first + local_step_i * wp.float64(i) + local_step_j * wp.float64(j) + local_step_k * wp.float64(k)
+    d = local[2]
+    column_i = wp.round((local[0] / d - layout_first[0]) / layout_step[0])
+    column_j = wp.round((local[1] / d - layout_first[1]) / layout_step[1])
+    depth = (d - layout_first[2]) / layout_step[2]
+    behind = wp.uint8(0)
+    ci = int(column_i)
+    cj = int(column_j)
+    if column_i >= wp.float64(0.0) and column_j >= wp.float64(0.0) and ci < domains.shape[1] and cj < domains.shape[2]:
+        for p in range(domains.shape[0]):
+            if domains[p, ci, cj] != wp.uint8(0) and depth >= heights[p, ci, cj]:
+                behind = wp.uint8(1)
+    occupancy[i, j, k] = behind
