@@ -1,5 +1,5 @@
 """Temporary: where the band hull's time goes on a GPU (issue 17)."""
-import cProfile, pstats, sys, time, io
+import cProfile, os, pstats, sys, time, io
 import numpy as np
 from volrecon import band, hull
 from volrecon.device import resolve_device, warp
@@ -10,7 +10,7 @@ from bench.peer_torchhull import cube_of
 
 dev = resolve_device(sys.argv[1] if len(sys.argv) > 1 else "cuda:0")
 wp = warp()
-vs = make_scene("cup", views=36, size=(1024, 768), device=dev.name)
+vs = make_scene(os.environ.get("SCENE", "cup"), views=36, size=(1024, 768), device=dev.name)
 corner, side = cube_of(vs)
 cube = vs.with_box((corner, corner + side))
 upload_views(cube, dev)
