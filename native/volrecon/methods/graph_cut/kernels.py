@@ -148,9 +148,11 @@ def behind_passes(
     column_j = wp.round((local[1] / d - layout_first[1]) / layout_step[1])
     depth = (d - layout_first[2]) / layout_step[2]
     behind = wp.uint8(0)
-    ci = int(column_i)
-    cj = int(column_j)
-    if column_i >= wp.float64(0.0) and column_j >= wp.float64(0.0) and ci < domains.shape[1] and cj < domains.shape[2]:
+    # Compared as floats before any cast: a centre level with the layout's origin divides by zero.
+    if (column_i >= wp.float64(0.0) and column_j >= wp.float64(0.0) and column_i < wp.float64(domains.shape[1])
+            and column_j < wp.float64(domains.shape[2])):
+        ci = int(column_i)
+        cj = int(column_j)
         for p in range(domains.shape[0]):
             if domains[p, ci, cj] != wp.uint8(0) and depth >= heights[p, ci, cj]:
                 behind = wp.uint8(1)
