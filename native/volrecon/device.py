@@ -79,6 +79,13 @@ def warp_mat44(m: np.ndarray):
     return warp().mat44(*np.asarray(m, np.float32).ravel().tolist())
 
 
+def host_array_on(a: np.ndarray, device: "Device", dtype=None):
+    """A contiguous host array as a Warp array on ``device``: the array itself on the CPU (the
+    caller keeps it alive; no copy of a grid that may be gigabytes), one copy to a GPU."""
+    typed = {} if dtype is None else {"dtype": dtype}  # Warp infers it from numpy's
+    return warp().array(a, device=device.name, copy=device.is_cuda, **typed)
+
+
 @dataclass(frozen=True)
 class Device:
     """A resolved compute device: ``name`` is what Warp takes, ``description`` what reports say."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .device import Device, launch_slabs, warp
+from .device import Device, host_array_on, launch_slabs, warp
 from .errors import InputError
 from .grid import Grid
 from .resident import upload_views
@@ -90,11 +90,9 @@ def _voxel_kernel(kernel, device: Device, occupancy: np.ndarray, *grids: np.ndar
     """A kernel of ``kernels.surface`` over every voxel: the occupancy (bool) and ``grids`` in,
     one grid out, on the host. The CPU reads the host arrays in place; a GPU gets a copy."""
     wp = warp()
-    dev = device.name
     as_uint8 = np.ascontiguousarray(occupancy, bool).view(np.uint8)
-    inputs = [wp.array(a, device=dev, copy=device.is_cuda)
-              for a in (as_uint8,) + tuple(np.ascontiguousarray(g) for g in grids)]
-    out = wp.empty(occupancy.shape, dtype=wp.dtype_from_numpy(np.dtype(out_dtype)), device=dev)
+    inputs = [host_array_on(a, device) for a in (as_uint8,) + tuple(np.ascontiguousarray(g) for g in grids)]
+    out = wp.empty(occupancy.shape, dtype=wp.dtype_from_numpy(np.dtype(out_dtype)), device=device.name)
     launch_slabs(kernel, occupancy.shape, device, lambda i0: [i0] + inputs + [out], cost_per_item=6)
     return out.numpy()
 

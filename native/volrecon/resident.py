@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .device import Device, warp
+from .device import Device, host_array_on, warp
 from .viewset import ViewSet
 
 
@@ -54,18 +54,12 @@ class DeviceViews:
     def images(self):
         """All photos as one flat array of RGB, view after view (uploaded on first use)."""
         if self._images is None:
-            self._images = _resident(self.views._flat_images.reshape(-1, 3), warp().vec3, self.device)
+            self._images = host_array_on(self.views._flat_images.reshape(-1, 3), self.device, warp().vec3)
         return self._images
 
     def per_pixel(self, flat: np.ndarray) -> list[np.ndarray]:
         """A flat per-pixel host array cut into one (H, W) image per view."""
         return [flat[o:o + w * h].reshape(h, w) for o, (w, h) in zip(self.offsets, self.sizes)]
-
-
-def _resident(flat: np.ndarray, dtype, device: Device):
-    """A view set's flat buffer as a Warp array on ``device``: the buffer itself on the CPU (the
-    view set keeps it alive), one copy to a GPU."""
-    return warp().array(flat, dtype=dtype, device=device.name, copy=device.is_cuda)
 
 
 def upload_views(views: ViewSet, device: Device) -> DeviceViews:
@@ -82,7 +76,7 @@ def upload_views(views: ViewSet, device: Device) -> DeviceViews:
         views=views,
         num_views=len(views),
         cameras=wp.array(records, dtype=Camera, device=device.name),
-        masks=_resident(views._flat_masks, wp.uint8, device),
+        masks=host_array_on(views._flat_masks, device, wp.uint8),
         sizes=np.array(views.image_sizes, dtype=np.int32),
         offsets=records["pixel_offset"].copy(),
     )

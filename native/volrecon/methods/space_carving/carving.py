@@ -17,7 +17,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ...device import Device, graphs_on, launch_slabs, warp, warp_mat44
+from ...device import Device, graphs_on, host_array_on, launch_slabs, warp, warp_mat44
 from ...errors import InputError
 from ...grid import Grid
 from ...mesh import surface_voxels  # noqa: F401 (the sweeps' surface, as the tests read it)
@@ -449,11 +449,9 @@ def colour_lookup(grid: Grid, voxels: CarvedVoxels, min_cameras: int = 1, *, dev
     from . import kernels as k
 
     dev = device.name
-    grids = [wp.array(np.ascontiguousarray(voxels.occupancy, bool).view(np.uint8), dtype=wp.uint8, device=dev,
-                      copy=device.is_cuda),
-             wp.array(np.ascontiguousarray(voxels.colour_n, np.int32), dtype=wp.int32, device=dev, copy=device.is_cuda),
-             wp.array(np.ascontiguousarray(voxels.colour_sum, np.float32), dtype=wp.vec3, device=dev,
-                      copy=device.is_cuda)]
+    grids = [host_array_on(np.ascontiguousarray(voxels.occupancy, bool).view(np.uint8), device, wp.uint8),
+             host_array_on(np.ascontiguousarray(voxels.colour_n, np.int32), device, wp.int32),
+             host_array_on(np.ascontiguousarray(voxels.colour_sum, np.float32), device, wp.vec3)]
     w2g = warp_mat44(np.linalg.inv(grid.grid_to_world))
 
     def lookup(points: np.ndarray) -> np.ndarray:
