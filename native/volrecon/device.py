@@ -81,7 +81,7 @@ def warp_mat44(m: np.ndarray):
 
 def host_array_on(a: np.ndarray, device: "Device", dtype=None):
     """A contiguous host array as a Warp array on ``device``: the array itself on the CPU (the
-    caller keeps it alive; no copy of a grid that may be gigabytes), one copy to a GPU."""
+    Warp array holds a reference to it; no copy of a grid that may be gigabytes), one copy to a GPU."""
     typed = {} if dtype is None else {"dtype": dtype}  # Warp infers it from numpy's
     return warp().array(a, device=device.name, copy=device.is_cuda, **typed)
 
