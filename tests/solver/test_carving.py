@@ -121,6 +121,59 @@ def test_staying_slabs_shortcut_gives_the_walks_answer(device, small_sphere, axi
     assert not walked[skipped == 1].any()
 
 
+@pytest.mark.parametrize("axis, sign", [(0, 1), (1, -1), (2, 1)])
+def test_hidden_voxels_mark_nothing(device, small_sphere, axis, sign):
+    """One plane applied on fresh marks: the kept voxels mark their footprints in the views on
+    the swept side, except those whose near block on the plane and the planes before it all
+    stays (the reference's test); those hidden voxels would have marked pixels of their own."""
+    views, grid, hull_occ, _ = small_sphere
+    dev = resolve_device(device)
+    shape = tuple(int(n) for n in grid.shape)
+    sv = carving._SweepViews(views, grid, dev, use_masks=True)
+    occ_d = wp.array(np.ascontiguousarray(hull_occ, np.uint8), dtype=wp.uint8, device=dev.name)
+    cams = sv.sweep_cameras(grid, *carving._occupied_range(occ_d))
+    plane = sc_kernels.SweepPlane()
+    plane.axis, plane.sign, plane.index, plane.nb = axis, sign, shape[axis] // 2, shape[(axis + 1) % 3]
+    on_plane = [v for v in np.argwhere(hull_occ) if v[axis] == plane.index]
+    cells_h = np.zeros(shape[(axis + 1) % 3] * shape[(axis + 2) % 3], np.uint8)
+    for v in on_plane:
+        b, c = v[(axis + 1) % 3], v[(axis + 2) % 3]
+        cells_h[c * plane.nb + b] = int(sc_kernels.CELL_KEEP)  # every voxel of the plane consistent
+    marks = wp.zeros(sv.num_pixels, dtype=wp.uint8, device=dev.name)
+    counters = [wp.zeros(1, dtype=wp.int32, device=dev.name) for _ in range(2)]
+    wp.launch(sc_kernels.apply_plane, dim=len(cells_h), device=dev.name,
+              inputs=[0, plane, cams, wp.ones(len(views), dtype=wp.uint8, device=dev.name),
+                      wp.array(cells_h, dtype=wp.uint8, device=dev.name), occ_d, marks] + counters)
+
+    P = views.projection_matrices().astype(np.float32)  # as reference_carve takes them
+    focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1]).astype(np.float32)
+    cam_grid = grid.to_grid(views.camera_centers()).astype(np.float32)
+    g2w = grid.grid_to_world.astype(np.float32)
+
+    def reference_marks(hidden_ones_mark: bool) -> np.ndarray:
+        marks_h = [np.zeros((h, w), np.uint8) for w, h in views.image_sizes]
+        for v in on_plane:
+            if not hidden_ones_mark and carving._reference_hidden(hull_occ, v, axis, sign):
+                continue
+            pg = v.astype(np.float32) + np.float32(0.5)
+            pw = g2w[:3, :3] @ pg + g2w[:3, 3]
+            for cam in range(len(views)):
+                if (cam_grid[cam][axis] - pg[axis]) * sign >= 0:
+                    continue
+                hit = carving._reference_pixel(P[cam], pw, views.image_sizes[cam])
+                if hit is not None:
+                    x0, x1, y0, y1 = carving._reference_footprint(hit, 0.5 * focal[cam] * grid.voxel_size / hit[2],
+                                                                  views.image_sizes[cam])
+                    marks_h[cam][y0:y1 + 1, x0:x1 + 1] = 1
+        return np.concatenate([m.ravel() for m in marks_h])
+
+    hidden = sum(carving._reference_hidden(hull_occ, v, axis, sign) for v in on_plane)
+    assert 0 < hidden < len(on_plane)
+    want = reference_marks(hidden_ones_mark=False)
+    np.testing.assert_array_equal(marks.numpy(), want)
+    assert want.sum() < reference_marks(hidden_ones_mark=True).sum()  # the hidden voxels had pixels of their own
+
+
 def _inner_voxels(occ: np.ndarray) -> np.ndarray:
     """Occupied voxels whose six neighbours are occupied (outside the grid counts as empty)."""
     padded = np.pad(np.asarray(occ, bool), 1)

@@ -370,6 +370,7 @@ SEEN_NONE, SEEN_SKIN, SEEN_DEEP = 0, 1, 2  # as kernels.carving's
 # stay beside the voxel (the same answer: tests.solver.test_carving).
 COVER_SHORTCUT = 1
 CELL_CARVE, CELL_LONE = 2, 3  # as kernels.carving's
+HIDDEN_REACH = 2  # as kernels.carving's
 
 
 def beam_views(cam_grid: np.ndarray, lo, hi) -> np.ndarray:
@@ -553,11 +554,11 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
                     scale = options.test_scale * (options.free_space_factor if seen[tuple(v)] == SEEN_SKIN else 1.0)
                     decisions.append((v, seen[tuple(v)] != SEEN_DEEP and _reference_consistent(
                         s_sum[tuple(v)], s_sq[tuple(v)], s_tex[tuple(v)], s_n[tuple(v)], options, limits, scale)))
+                # as the kernels: the plane's inconsistent voxels all count as carved while judged
+                stays = occ.copy()
+                for v, keep in decisions:
+                    stays[tuple(v)] = keep
                 if cover:
-                    # as the kernel: the plane's inconsistent voxels all count as carved while judged
-                    stays = occ.copy()
-                    for v, keep in decisions:
-                        stays[tuple(v)] = keep
                     lone = [not keep and _reference_leaves_pixel_bare(v, stays, views, grid, P, g2w, w2g, rays,
                                                                       centres, cams, focal) for v, keep in decisions]
                     kept_lone += sum(lone)
@@ -566,6 +567,8 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
                     if not keep:
                         occ[tuple(v)] = False
                         carved += 1
+                        continue
+                    if _reference_hidden(stays, v, axis, sign):
                         continue
                     pg = v.astype(np.float32) + np.float32(0.5)
                     pw = g2w[:3, :3] @ pg + g2w[:3, 3]
@@ -587,6 +590,21 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
               "kept_voxels": int(occ.sum()), "kept_covering": kept_lone}
     return CarvedVoxels(occupancy=occ, colour_sum=s_sum.astype(np.float32), colour_sq=s_sq.astype(np.float32),
                         colour_n=s_n, report=report)
+
+
+def _reference_hidden(stays: np.ndarray, v, axis: int, sign: int, reach: int = HIDDEN_REACH) -> bool:
+    """The apply kernel's test: every voxel within ``reach`` of ``v`` on its plane and the
+    ``reach`` planes before it stays (``stays``: the plane as judged, before the cover test), the
+    block inside the grid."""
+    v = np.asarray(v)
+    if np.any(v - reach < 0) or np.any(v + reach >= stays.shape):
+        return False
+    lo, hi = v - reach, v + reach + 1
+    if sign > 0:
+        lo[axis], hi[axis] = v[axis] - reach, v[axis] + 1
+    else:
+        lo[axis], hi[axis] = v[axis], v[axis] + reach + 1
+    return bool(stays[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].all())
 
 
 def _reference_leaves_pixel_bare(v, stays, views: ViewSet, grid: Grid, P, g2w, w2g, rays, centres, cams,

@@ -41,6 +41,13 @@ CONSISTENCY_CHI2 = wp.constant(1)
 CONSISTENCY_ADAPTIVE = wp.constant(2)
 # At most this many samples per footprint axis are read for a colour (marking reads them all).
 FOOTPRINT_SAMPLES = wp.constant(8)
+# A kept voxel marks nothing when the voxels this near it on its plane and the planes before it
+# all stay (see hidden_behind_kept_voxels). At 128^3 from 36 views of 1024x768, two voxels kept
+# every voxel of sample:cup, carved_box and bowl, and the torus's IoU (0.9816 against 0.9815,
+# 6 of 204,661 voxels differ). One was too near: the torus 0.9783, the bowl 0.8716 against
+# 0.8752. The footprints are squares of half a projected voxel: a line through a corner of the
+# voxel in front can miss its square, and the next voxel's catches it.
+HIDDEN_REACH = wp.constant(2)
 
 
 # ---------------------------------------------------------------- helpers
@@ -643,6 +650,38 @@ def cover_object_pixels_by_view(
         cells[t] = wp.uint8(CELL_LONE)
 
 
+@wp.func
+def hidden_behind_kept_voxels(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.array(dtype=wp.uint8),
+                              plane: SweepPlane, v: wp.vec3i):
+    """Whether every voxel within HIDDEN_REACH of kept voxel ``v`` on its plane and on the
+    HIDDEN_REACH planes before it stays (on its plane: judged consistent), the whole block inside
+    the grid. Its lines to the cameras on the swept side cross those voxels first, and they have
+    marked (or, on its plane, mark now) the pixels its footprint would."""
+    r = HIDDEN_REACH
+    for a in range(3):
+        if v[a] - r < 0 or v[a] + r >= occupancy.shape[a]:
+            return False
+    ax = plane.axis
+    back = wp.vec3i(0, 0, 0)
+    along_b = wp.vec3i(0, 0, 0)
+    along_c = wp.vec3i(0, 0, 0)
+    back[ax] = -plane.sign
+    along_b[(ax + 1) % 3] = 1
+    along_c[(ax + 2) % 3] = 1
+    t = plane_cell(ax, v, plane.nb)
+    for c in range(-r, r + 1):
+        for b in range(-r, r + 1):
+            if cells[t + c * plane.nb + b] != wp.uint8(CELL_KEEP):
+                return False
+    for a in range(1, r + 1):
+        for c in range(-r, r + 1):
+            for b in range(-r, r + 1):
+                w = v + back * a + along_b * b + along_c * c
+                if occupancy[w[0], w[1], w[2]] == wp.uint8(0):
+                    return False
+    return True
+
+
 @wp.kernel
 def apply_plane(
     t0: int,
@@ -666,6 +705,8 @@ def apply_plane(
         occupancy[v[0], v[1], v[2]] = wp.uint8(0)
         wp.atomic_add(carved, 0, 1)
         return
+    if hidden_behind_kept_voxels(occupancy, cells, plane, v):
+        return  # (most of the shape: marking their footprints was most of a sweep's time)
     pg = wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5)
     pw = wp.transform_point(cams.g2w, pg)
     for i in range(cams.num_views):
