@@ -62,8 +62,9 @@ def small_sphere():
 def test_sweeps_match_reference(device, small_cup, options):
     views, grid, hull_occ, _ = small_cup
     opts = carving.CarvingOptions(**options)
-    got = carving.carve(views, grid, hull_occ, resolve_device(device), options=opts)
-    want = carving.reference_carve(views, grid, hull_occ, opts)
+    dev = resolve_device(device)
+    got = carving.carve(views, grid, hull_occ, dev, options=opts)
+    want = carving.reference_carve(views, grid, hull_occ, opts, skip_hidden=carving.skips_hidden_marks(dev))
     assert got.report["per_sweep"] == want.report["per_sweep"]
     assert got.report["kept_covering"] == want.report["kept_covering"]
     if options.get("threshold") == 0.05:
@@ -83,8 +84,9 @@ def test_both_cover_kernels_match_reference(device, small_cup, monkeypatch, by_v
     views, grid, hull_occ, _ = small_cup
     monkeypatch.setattr(carving, "cover_by_view", lambda dev: by_view)
     opts = carving.CarvingOptions(consistency="std", threshold=0.05)
-    got = carving.carve(views, grid, hull_occ, resolve_device(device), options=opts)
-    want = carving.reference_carve(views, grid, hull_occ, opts)
+    dev = resolve_device(device)
+    got = carving.carve(views, grid, hull_occ, dev, options=opts)
+    want = carving.reference_carve(views, grid, hull_occ, opts, skip_hidden=carving.skips_hidden_marks(dev))
     assert got.report["kept_covering"] == want.report["kept_covering"] > 10
     assert got.report["per_sweep"] == want.report["per_sweep"]
     np.testing.assert_array_equal(got.occupancy, want.occupancy)
@@ -124,8 +126,8 @@ def test_staying_slabs_shortcut_gives_the_walks_answer(device, small_sphere, axi
 @pytest.mark.parametrize("axis, sign", [(0, 1), (1, -1), (2, 1)])
 def test_hidden_voxels_mark_nothing(device, small_sphere, axis, sign):
     """One plane applied on fresh marks: the kept voxels mark their footprints in the views on
-    the swept side, except those whose near block on the plane and the planes before it all
-    stays (the reference's test); those hidden voxels would have marked pixels of their own."""
+    the swept side; with skip_hidden, except those whose near block on the plane and the planes
+    before it all stays (the reference's test). Those hidden voxels had pixels of their own."""
     views, grid, hull_occ, _ = small_sphere
     dev = resolve_device(device)
     shape = tuple(int(n) for n in grid.shape)
@@ -139,11 +141,15 @@ def test_hidden_voxels_mark_nothing(device, small_sphere, axis, sign):
     for v in on_plane:
         b, c = v[(axis + 1) % 3], v[(axis + 2) % 3]
         cells_h[c * plane.nb + b] = int(sc_kernels.CELL_KEEP)  # every voxel of the plane consistent
-    marks = wp.zeros(sv.num_pixels, dtype=wp.uint8, device=dev.name)
-    counters = [wp.zeros(1, dtype=wp.int32, device=dev.name) for _ in range(2)]
-    wp.launch(sc_kernels.apply_plane, dim=len(cells_h), device=dev.name,
-              inputs=[0, plane, cams, wp.ones(len(views), dtype=wp.uint8, device=dev.name),
-                      wp.array(cells_h, dtype=wp.uint8, device=dev.name), occ_d, marks] + counters)
+    cells_d = wp.array(cells_h, dtype=wp.uint8, device=dev.name)
+    every_view = wp.ones(len(views), dtype=wp.uint8, device=dev.name)
+
+    def kernel_marks(skip_hidden: int) -> np.ndarray:
+        marks = wp.zeros(sv.num_pixels, dtype=wp.uint8, device=dev.name)
+        counters = [wp.zeros(1, dtype=wp.int32, device=dev.name) for _ in range(2)]
+        wp.launch(sc_kernels.apply_plane, dim=len(cells_h), device=dev.name,
+                  inputs=[0, plane, cams, every_view, cells_d, occ_d, marks] + counters + [skip_hidden])
+        return marks.numpy()
 
     P = views.projection_matrices().astype(np.float32)  # as reference_carve takes them
     focal = np.sqrt(views.K[:, 0, 0] * views.K[:, 1, 1]).astype(np.float32)
@@ -169,9 +175,10 @@ def test_hidden_voxels_mark_nothing(device, small_sphere, axis, sign):
 
     hidden = sum(carving._reference_hidden(hull_occ, v, axis, sign) for v in on_plane)
     assert 0 < hidden < len(on_plane)
-    want = reference_marks(hidden_ones_mark=False)
-    np.testing.assert_array_equal(marks.numpy(), want)
-    assert want.sum() < reference_marks(hidden_ones_mark=True).sum()  # the hidden voxels had pixels of their own
+    want_skipped, want_all = reference_marks(hidden_ones_mark=False), reference_marks(hidden_ones_mark=True)
+    np.testing.assert_array_equal(kernel_marks(1), want_skipped)
+    np.testing.assert_array_equal(kernel_marks(0), want_all)
+    assert want_skipped.sum() < want_all.sum()  # the hidden voxels had pixels of their own
 
 
 def _inner_voxels(occ: np.ndarray) -> np.ndarray:
@@ -196,7 +203,7 @@ def test_seen_through_voxels_match_reference(device, small_cup, options):
     opts = carving.CarvingOptions(**options)
     dev = resolve_device(device)
     got = carving.carve(views, grid, hull_occ, dev, options=opts, seen_through=seen)
-    want = carving.reference_carve(views, grid, hull_occ, opts, seen_through=seen)
+    want = carving.reference_carve(views, grid, hull_occ, opts, seen_through=seen, skip_hidden=carving.skips_hidden_marks(dev))
     assert got.report["per_sweep"] == want.report["per_sweep"]
     assert got.report["kept_covering"] == want.report["kept_covering"]
     np.testing.assert_array_equal(got.occupancy, want.occupancy)
@@ -252,8 +259,9 @@ def test_box_start_matches_reference(device, small_sphere):
     views = _noisy_background(views)
     opts = carving.CarvingOptions(start="box", consistency="std", threshold=0.1, min_cameras=3)
     box = np.ones(grid.shape, bool)
-    got = carving.carve(views, grid, box, resolve_device(device), options=opts)
-    want = carving.reference_carve(views, grid, box, opts)
+    dev = resolve_device(device)
+    got = carving.carve(views, grid, box, dev, options=opts)
+    want = carving.reference_carve(views, grid, box, opts, skip_hidden=carving.skips_hidden_marks(dev))
     np.testing.assert_array_equal(got.occupancy, want.occupancy)
     assert got.report["per_sweep"] == want.report["per_sweep"]
 

@@ -247,6 +247,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     carved = wp.zeros(len(SWEEPS), dtype=wp.int32, device=dev)  # per sweep of a round
     kept_lone = wp.zeros(len(SWEEPS), dtype=wp.int32, device=dev)
     cover = bool(options.cover_silhouettes and sv.use_masks)
+    skip_hidden = int(skips_hidden_marks(device))
     limits = wp.array(chi2_limits(len(views), options.confidence), dtype=wp.float32, device=dev)
     from . import kernels as k
 
@@ -285,7 +286,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
                 launch_slabs(k.cover_object_pixels, (n_cells,), device, lambda t0: [
                     t0, plane, cams, occupancy, sv.dv.masks, cells, COVER_SHORTCUT], cost_per_item=len(views))
             launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
-                t0, plane, cams, marking[s], cells, occupancy, marks, counter, lone_counter],
+                t0, plane, cams, marking[s], cells, occupancy, marks, counter, lone_counter, skip_hidden],
                 cost_per_item=len(views))
             if cells_host is not None:
                 host_carved[s] += np.count_nonzero(cells_host[:n_cells] == CELL_CARVE)
@@ -358,6 +359,15 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     }
     return CarvedVoxels(occupancy=occ, colour_sum=colour_sum.numpy(), colour_sq=colour_sq.numpy(), colour_n=n,
                         report=report)
+
+
+def skips_hidden_marks(device: Device) -> bool:
+    """Whether kept voxels hidden behind others skip marking their footprints
+    (``kernels.hidden_behind_kept_voxels``): on the CPU, where marking the whole shape's footprints
+    was most of a sweep's time (sample:cup at 128^3, 36 views of 1024x768: the sweeps 19.0 s
+    against 21.9 s, the same voxels). On an H100 the test cost more than the marks it saved
+    (Space Carving 368^3 x 16: the sweeps 5.19-5.42 s against 4.69-4.97 s)."""
+    return not device.is_cuda
 
 
 def cover_by_view(device: Device) -> bool:
@@ -494,8 +504,9 @@ def _trilinear_seen(points: np.ndarray, grid: Grid, voxels: CarvedVoxels, min_ca
 
 
 def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: CarvingOptions,
-                    seen_through: np.ndarray | None = None) -> CarvedVoxels:
-    """Voxel by voxel, in numpy: the same multi-sweep algorithm, for tests on small grids."""
+                    seen_through: np.ndarray | None = None, *, skip_hidden: bool = True) -> CarvedVoxels:
+    """Voxel by voxel, in numpy: the same multi-sweep algorithm, for tests on small grids.
+    ``skip_hidden``: as :func:`skips_hidden_marks` answers for the device compared with."""
     occ = np.array(start, dtype=bool)
     seen = _seen_through_grid(seen_through, grid)
     shape = occ.shape
@@ -568,7 +579,7 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
                         occ[tuple(v)] = False
                         carved += 1
                         continue
-                    if _reference_hidden(stays, v, axis, sign):
+                    if skip_hidden and _reference_hidden(stays, v, axis, sign):
                         continue
                     pg = v.astype(np.float32) + np.float32(0.5)
                     pw = g2w[:3, :3] @ pg + g2w[:3, 3]

@@ -41,8 +41,8 @@ CONSISTENCY_CHI2 = wp.constant(1)
 CONSISTENCY_ADAPTIVE = wp.constant(2)
 # At most this many samples per footprint axis are read for a colour (marking reads them all).
 FOOTPRINT_SAMPLES = wp.constant(8)
-# A kept voxel marks nothing when the voxels this near it on its plane and the planes before it
-# all stay (see hidden_behind_kept_voxels). At 128^3 from 36 views of 1024x768, two voxels kept
+# A kept voxel may mark nothing when the voxels this near it on its plane and the planes before
+# it all stay (see hidden_behind_kept_voxels). At 128^3 from 36 views of 1024x768, two voxels kept
 # every voxel of sample:cup, carved_box and bowl, and the torus's IoU (0.9816 against 0.9815,
 # 6 of 204,661 voxels differ). One was too near: the torus 0.9783, the bowl 0.8716 against
 # 0.8752. The footprints are squares of half a projected voxel: a line through a corner of the
@@ -693,7 +693,11 @@ def apply_plane(
     marks: wp.array(dtype=wp.uint8),
     carved: wp.array(dtype=wp.int32),
     kept_lone: wp.array(dtype=wp.int32),
+    skip_hidden: int,
 ):
+    """Carves the plane's inconsistent voxels; the kept ones mark their footprints in the views
+    on the swept side, those :func:`hidden_behind_kept_voxels` finds hidden excepted when
+    ``skip_hidden`` is 1."""
     t = t0 + wp.tid()
     cell = int(cells[t])
     if cell == CELL_EMPTY:
@@ -705,8 +709,8 @@ def apply_plane(
         occupancy[v[0], v[1], v[2]] = wp.uint8(0)
         wp.atomic_add(carved, 0, 1)
         return
-    if hidden_behind_kept_voxels(occupancy, cells, plane, v):
-        return  # (most of the shape: marking their footprints was most of a sweep's time)
+    if skip_hidden != 0 and hidden_behind_kept_voxels(occupancy, cells, plane, v):
+        return
     pg = wp.vec3(float(v[0]) + 0.5, float(v[1]) + 0.5, float(v[2]) + 0.5)
     pw = wp.transform_point(cams.g2w, pg)
     for i in range(cams.num_views):
