@@ -26,7 +26,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from .device import Device, launch_chunks, launch_in_turn, launch_slabs, map_on_cores, warp, warp_mat44
+from .device import Device, host_array_on, launch_chunks, launch_in_turn, launch_slabs, map_on_cores, warp, warp_mat44
 from .errors import InputError
 from .grid import Grid
 from .hull import pixels_per_voxel
@@ -767,13 +767,17 @@ def _deeper_than_on(hull: np.ndarray, skin_voxels: float, device: Device) -> np.
 TIE_NUDGE = 1e-6  # coarse voxels
 
 
-def pooled_photo(votes: np.ndarray, free: np.ndarray, fine: Grid, coarse: Grid) -> tuple[np.ndarray, np.ndarray]:
+def pooled_photo(votes: np.ndarray, free: np.ndarray, fine: Grid, coarse: Grid, *,
+                 device: Device | None = None) -> tuple[np.ndarray, np.ndarray]:
     """A photo map's votes and free space (:class:`PhotoMap`) read on a coarser grid of the same
     box and orientation: each fine voxel goes to the coarse voxel holding its centre (those past
     the coarse grid to its edge voxel). Votes are summed and scaled by the voxels' area ratio (a
     view's rays through a coarse voxel are that many more, each weighing that much less), so a
     coarse voxel still takes about one vote per view that voted in it; free space, the views
     that saw through a voxel, is averaged.
+
+    ``device``: where the pooling runs (a kernel; a GPU's host spent 0.5 s of a convex 256^3 run
+    in numpy's); None: numpy, the plain reference.
 
     Returns
     -------
@@ -789,32 +793,54 @@ def pooled_photo(votes: np.ndarray, free: np.ndarray, fine: Grid, coarse: Grid) 
     fine_to_coarse = np.linalg.inv(coarse.grid_to_world) @ fine.grid_to_world
     if not np.allclose(fine_to_coarse[:3, :3], np.diag(np.diag(fine_to_coarse[:3, :3])), atol=1e-9):
         raise InputError("pooled_photo needs two grids with the same axes")
+    runs = [_coarse_runs(fine_to_coarse, axis, int(fine.shape[axis]), int(coarse.shape[axis])) for axis in range(3)]
+    area = np.float32((float(fine.voxel_size) / float(coarse.voxel_size)) ** 2)
+    if device is not None:
+        return _pooled_on(votes, free, runs, area, device)
     counts = np.ones((1, 1, 1), np.float32)  # fine voxels per coarse voxel: a product of the axes' runs
-    for axis in range(3):
-        n = fine.shape[axis]
-        at = np.arange(n) + 0.5
-        # A fine centre on a coarse voxel's face (grids whose sizes round apart by a fine voxel
-        # put every other one there) goes to the upper voxel, whatever the rounding says.
-        cell = np.floor(fine_to_coarse[axis, axis] * at + fine_to_coarse[axis, 3] + TIE_NUDGE).astype(np.int64)
-        cell = np.clip(cell, 0, coarse.shape[axis] - 1)
-        starts = np.flatnonzero(np.diff(cell, prepend=-1))  # cell is non-decreasing along the axis
-        runs = np.zeros(coarse.shape[axis], np.float32)
-        runs[cell[starts]] = np.diff(np.append(starts, n))
+    for axis, (first, count) in enumerate(runs):
         shape = [1, 1, 1]
-        shape[axis] = coarse.shape[axis]
-        counts = counts * runs.reshape(shape)
-        pooled = [np.add.reduceat(a, starts, axis=axis) for a in (votes, free)]
+        shape[axis] = len(count)
+        counts = counts * count.astype(np.float32).reshape(shape)
+        filled = np.flatnonzero(count)
+        pooled = [np.add.reduceat(a, first[filled], axis=axis) for a in (votes, free)]
         # Coarse voxels no fine centre falls in (none when coarse voxels are larger) stay empty.
         index = [slice(None)] * 3
-        index[axis] = cell[starts]
+        index[axis] = filled
         full = []
         for src in pooled:
-            dst = np.zeros(src.shape[:axis] + (coarse.shape[axis],) + src.shape[axis + 1:], np.float32)
+            dst = np.zeros(src.shape[:axis] + (len(count),) + src.shape[axis + 1:], np.float32)
             dst[tuple(index)] = src
             full.append(dst)
         votes, free = full
-    area = np.float32((float(fine.voxel_size) / float(coarse.voxel_size)) ** 2)
     return votes * area, np.where(counts > 0, free / np.maximum(counts, 1.0), 0.0).astype(np.float32)
+
+
+def _coarse_runs(fine_to_coarse: np.ndarray, axis: int, n_fine: int, n_coarse: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per coarse voxel along ``axis``: its first fine voxel and how many fine centres it holds
+    (the fine voxels go to the coarse voxels in order)."""
+    at = np.arange(n_fine) + 0.5
+    # A fine centre on a coarse voxel's face (grids whose sizes round apart by a fine voxel
+    # put every other one there) goes to the upper voxel, whatever the rounding says.
+    cell = np.floor(fine_to_coarse[axis, axis] * at + fine_to_coarse[axis, 3] + TIE_NUDGE).astype(np.int64)
+    cell = np.clip(cell, 0, n_coarse - 1)
+    count = np.bincount(cell, minlength=n_coarse).astype(np.int32)
+    first = (np.cumsum(count) - count).astype(np.int32)
+    return first, count
+
+
+def _pooled_on(votes: np.ndarray, free: np.ndarray, runs, area: np.float32, device: Device):
+    wp = warp()
+    from .kernels import photo as k
+
+    dev = device.name
+    shape = tuple(len(count) for _, count in runs)
+    tables = [host_array_on(np.ascontiguousarray(a, np.int32), device, wp.int32) for run in runs for a in run]
+    fine = [host_array_on(np.ascontiguousarray(a, np.float32), device, wp.float32) for a in (votes, free)]
+    out = [wp.empty(shape, dtype=wp.float32, device=dev) for _ in range(2)]
+    launch_slabs(k.pool_to_coarse, shape, device, lambda i0: [i0] + fine + tables + [float(area)] + out,
+                 cost_per_item=8)
+    return out[0].numpy(), out[1].numpy()
 
 
 def hull_area_per_voxel(hull_occupancy: np.ndarray) -> float:

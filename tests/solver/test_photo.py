@@ -313,10 +313,10 @@ def test_photo_needs_images(cup_small):
 
 
 @pytest.mark.parametrize("resolution", [20, 21])
-def test_pooled_photo_matches_voxel_by_voxel_pooling(resolution):
+def test_pooled_photo_matches_voxel_by_voxel_pooling(device, resolution):
     """Votes and free space pooled onto the convex solver's coarse grid (half the voxels along
     the box, rounding may shift it by part of a voxel) as each fine centre's coarse voxel says:
-    votes summed times the area ratio, free space averaged."""
+    votes summed times the area ratio, free space averaged; in numpy and in the kernel."""
     from volrecon.grid import make_grid
     from volrecon.viewset import box_to_world_matrix
 
@@ -325,7 +325,8 @@ def test_pooled_photo_matches_voxel_by_voxel_pooling(resolution):
     rng = np.random.default_rng(resolution)
     votes = rng.random(fine.shape).astype(np.float32)
     free = rng.integers(0, 6, fine.shape).astype(np.float32)
-    got_votes, got_free = photo.pooled_photo(votes, free, fine, coarse)
+    got = [photo.pooled_photo(votes, free, fine, coarse),
+           photo.pooled_photo(votes, free, fine, coarse, device=resolve_device(device))]
     cell = np.clip(np.floor(coarse.to_grid(fine.voxel_centers().reshape(-1, 3)) + photo.TIE_NUDGE).astype(int), 0,
                    np.array(coarse.shape) - 1)
     flat = np.ravel_multi_index(cell.T, coarse.shape)
@@ -334,7 +335,9 @@ def test_pooled_photo_matches_voxel_by_voxel_pooling(resolution):
     want_votes = np.bincount(flat, weights=votes.ravel(), minlength=n) * (fine.voxel_size / coarse.voxel_size) ** 2
     want_free = np.bincount(flat, weights=free.ravel(), minlength=n) / np.maximum(counts, 1)
     assert counts.min() > 0  # every coarse voxel pooled something: the comparison covers the grid
-    np.testing.assert_allclose(got_votes.ravel(), want_votes, rtol=1e-5)
-    np.testing.assert_allclose(got_free.ravel(), want_free, rtol=1e-5)
+    for got_votes, got_free in got:
+        np.testing.assert_allclose(got_votes.ravel(), want_votes, rtol=1e-5)
+        np.testing.assert_allclose(got_free.ravel(), want_free, rtol=1e-5)
+    np.testing.assert_allclose(got[1][0], got[0][0], rtol=1e-6)  # the same sums in the same order
     with pytest.raises(InputError, match="fine grid"):
         photo.pooled_photo(votes[:-1], free, fine, coarse)

@@ -22,6 +22,9 @@ free:     each voting ray saw through the voxels in front of its depth: it adds 
 slants:   the hull's normal where each voting ray enters it, as the patch plane's depth slope:
           the occupancy smoothed by a Gaussian (three separable passes), its central-difference
           gradient read trilinearly at the entry point.
+pool:     the votes and free space read on a coarser grid of the same box: per coarse voxel
+          the sum (votes, times the area ratio) and the mean (free space) of the fine voxels
+          whose centres it holds, a run along each axis.
 skin:     the squared distance from each voxel to the nearest voxel off the hull, up to a reach
           (three separable passes of a lower envelope over 2 reach + 1 voxels): what tells the
           free space in the hull's skin from the deeper one.
@@ -1006,3 +1009,36 @@ def skin_beyond(i_begin: int, dist2: wp.array3d(dtype=wp.int32), limit: int, out
     i += i_begin
     out[i, j, k] = wp.uint8(wp.where(dist2[i, j, k] > limit, 1, 0))
 
+
+
+# ---------------------------------------------------------------- pool
+
+
+@wp.kernel
+def pool_to_coarse(i_begin: int, votes: wp.array3d(dtype=wp.float32), free: wp.array3d(dtype=wp.float32),
+                   first_x: wp.array(dtype=wp.int32), count_x: wp.array(dtype=wp.int32),
+                   first_y: wp.array(dtype=wp.int32), count_y: wp.array(dtype=wp.int32),
+                   first_z: wp.array(dtype=wp.int32), count_z: wp.array(dtype=wp.int32), area: float,
+                   pooled_votes: wp.array3d(dtype=wp.float32), pooled_free: wp.array3d(dtype=wp.float32)):
+    """Per coarse voxel (i, j, k): the fine voxels of its runs, summed along x, then y, then z
+    (photo.pooled_photo's order); free space averaged, 0 where it holds no fine centre."""
+    i, j, k = wp.tid()
+    i += i_begin
+    vote_sum = float(0.0)
+    free_sum = float(0.0)
+    for c in range(first_z[k], first_z[k] + count_z[k]):
+        vote_y = float(0.0)
+        free_y = float(0.0)
+        for b in range(first_y[j], first_y[j] + count_y[j]):
+            vote_x = float(0.0)
+            free_x = float(0.0)
+            for a in range(first_x[i], first_x[i] + count_x[i]):
+                vote_x += votes[a, b, c]
+                free_x += free[a, b, c]
+            vote_y += vote_x
+            free_y += free_x
+        vote_sum += vote_y
+        free_sum += free_y
+    n = count_x[i] * count_y[j] * count_z[k]
+    pooled_votes[i, j, k] = vote_sum * area
+    pooled_free[i, j, k] = wp.where(n > 0, free_sum / float(wp.max(n, 1)), 0.0)

@@ -115,7 +115,7 @@ def _coarse_start(views, grid, dev, clock, options, votes, free):
     coarse_hull = visual_hull.visual_hull(views, coarse_grid, dev, inner)
     sol, report = _fuse(views, coarse_grid, dev, inner, coarse_hull,
                         replace(options, coarse_levels=options.coarse_levels - 1),
-                        photo=pooled_photo(votes, free, grid, coarse_grid))
+                        photo=pooled_photo(votes, free, grid, coarse_grid, device=dev))
     energy = report["energy"]
     summary = {"grid": list(coarse_grid.shape), "iterations": energy["iterations"], "gap": energy["gap"],
                "coarse": energy["coarse"]}
