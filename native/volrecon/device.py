@@ -281,24 +281,35 @@ class Replay:
 
 def _launch_rows(kernel, shape, device: Device, inputs_for, cost_per_item: int) -> None:
     wp = warp()
-    nx = shape[0]
-    # A thread pool costs more than it saves on little work.
-    small = math.prod(int(n) for n in shape) * int(cost_per_item) < SLAB_MIN_WORK
-    workers = 1 if device.is_cuda or small else max(1, min(cpu_cores(), nx))
-    if workers == 1:
+    bounds = _slab_bounds(shape, device, cost_per_item)
+    if bounds is None:
         wp.launch(kernel, dim=tuple(shape), device=device.name, inputs=inputs_for(0))
         return
     _load_once(wp, kernel, device)
-    # Integer bounds (np.linspace cost 80 us a launch): the slabs' sizes differ by one at most.
-    bounds = [nx * b // workers for b in range(workers + 1)]
 
     def run(b):
         lo, hi = bounds[b], bounds[b + 1]
         if hi > lo:
             wp.launch(kernel, dim=(int(hi - lo),) + tuple(shape[1:]), device=device.name, inputs=inputs_for(int(lo)))
 
-    # The calling thread runs the first slab: waking one thread fewer saves about a tenth of a
-    # millisecond a launch, which hundreds of small launches a sweep add up.
+    _run_slabs(run, len(bounds) - 1)
+
+
+def _slab_bounds(shape, device: Device, cost_per_item: int) -> list[int] | None:
+    """The first rows of the slabs a launch of ``shape`` splits into (and the end), one per core;
+    None where it is one launch (a GPU, or too little work for a thread pool to pay)."""
+    nx = int(shape[0])
+    small = math.prod(int(n) for n in shape) * int(cost_per_item) < SLAB_MIN_WORK
+    workers = 1 if device.is_cuda or small else max(1, min(cpu_cores(), nx))
+    if workers == 1:
+        return None
+    # Integer bounds (np.linspace cost 80 us a launch): the slabs' sizes differ by one at most.
+    return [nx * b // workers for b in range(workers + 1)]
+
+
+def _run_slabs(run, workers: int) -> None:
+    """``run(b)`` for every slab b, the first on the calling thread (waking one thread fewer saves
+    about a tenth of a millisecond a launch, which hundreds of small launches a sweep add up)."""
     done = queue.SimpleQueue()
     helpers = _slab_helpers(workers - 1)
     for b in range(1, workers):
@@ -313,6 +324,54 @@ def _launch_rows(kernel, shape, device: Device, inputs_for, cost_per_item: int) 
         error = error if error is not None else failed
     if error is not None:
         raise error
+
+
+class RecordedSlabs:
+    """:func:`launch_slabs` for a kernel launched again and again over one shape with only some
+    inputs changed (a sweep's planes): on the CPU each slab's launch is recorded once (Warp's
+    ``record_cmd``) and a launch sets just the changed inputs. Packing test_plane's 21 inputs took
+    about 50 us a launch on two cores, setting two 12 us; Space Carving launches 20,000 times.
+    On a GPU every call is a plain launch, so a CUDA graph being captured records each one.
+
+    ``inputs``: the kernel's inputs after its first (the slab's first row).
+    """
+
+    def __init__(self, kernel, shape, device: Device, inputs: list, *, cost_per_item: int = 1):
+        wp = warp()
+        self.kernel, self.shape, self.device = kernel, tuple(int(n) for n in shape), device
+        self.inputs = list(inputs)
+        bounds = None if device.is_cuda else _slab_bounds(self.shape, device, cost_per_item)
+        self.bounds = bounds if bounds is not None else [0, self.shape[0]]
+        self.commands = None
+        if not device.is_cuda:
+            _load_once(wp, kernel, device)
+            self.commands = [wp.launch(kernel, dim=(hi - lo,) + self.shape[1:], inputs=[lo] + self.inputs,
+                                       device=device.name, record_cmd=True) if hi > lo else None
+                             for lo, hi in zip(self.bounds[:-1], self.bounds[1:])]
+
+    def __call__(self, changes: dict[int, object] | None = None) -> None:
+        """Launch with the inputs at these positions (counted as the kernel's, its first row 0)
+        changed, for this launch and the next ones."""
+        changes = changes or {}
+        for index, value in changes.items():
+            self.inputs[index - 1] = value
+        if self.commands is None:
+            warp().launch(self.kernel, dim=self.shape, device=self.device.name, inputs=[0] + self.inputs)
+            return
+        for command in self.commands:
+            if command is not None:
+                for index, value in changes.items():
+                    command.set_param_at_index(index, value)
+        if len(self.commands) == 1:
+            if self.commands[0] is not None:
+                self.commands[0].launch()
+            return
+
+        def run(b):
+            if self.commands[b] is not None:
+                self.commands[b].launch()
+
+        _run_slabs(run, len(self.commands))
 
 
 _HELPERS: dict[int, queue.SimpleQueue] = {}

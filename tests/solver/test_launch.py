@@ -151,3 +151,24 @@ def test_the_helper_threads_keep_nothing_of_a_launch(counters, monkeypatch):
     del held
     gc.collect()
     assert alive() is None
+
+
+def test_recorded_slabs_run_every_item_once_with_the_inputs_changed(counters, monkeypatch):
+    """A recorded slab launch relaunched with one input changed: every item runs once per launch,
+    with the new value, split over the cores as launch_slabs splits it (the work made large
+    enough to split)."""
+    from volrecon import device as device_module
+
+    dev, visits, stamps = counters
+    monkeypatch.setattr(device_module, "SLAB_MIN_WORK", 1)
+    launch = device_module.RecordedSlabs(_count_visits, (NUM_ITEMS,), dev, [3, visits, stamps])
+    if not dev.is_cuda:
+        assert len(launch.commands) == min(device_module.cpu_cores(), NUM_ITEMS)
+    launch()
+    np.testing.assert_array_equal(stamps.numpy(), np.full(NUM_ITEMS, 3))
+    for stamp in (5, 9):
+        launch({1: stamp})
+        np.testing.assert_array_equal(stamps.numpy(), np.full(NUM_ITEMS, stamp))
+    launch()  # the last change holds
+    np.testing.assert_array_equal(visits.numpy(), np.full(NUM_ITEMS, 4))
+    np.testing.assert_array_equal(stamps.numpy(), np.full(NUM_ITEMS, 9))

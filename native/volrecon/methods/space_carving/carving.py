@@ -17,7 +17,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ...device import Device, graphs_on, host_array_on, launch_slabs, warp, warp_mat44
+from ...device import Device, RecordedSlabs, graphs_on, host_array_on, launch_slabs, warp, warp_mat44
 from ...errors import InputError
 from ...grid import Grid
 from ...mesh import surface_voxels  # noqa: F401 (the sweeps' surface, as the tests read it)
@@ -265,29 +265,32 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
         marks.zero_()
         nb = shape[(axis + 1) % 3]
         n_cells = nb * shape[(axis + 2) % 3]
-        counter = carved[s:s + 1]
-        lone_counter = kept_lone[s:s + 1]
+        plane = k.SweepPlane()
+        plane.axis, plane.sign, plane.index, plane.nb = axis, sign, 0, nb
+        # Every plane's launches differ only in the plane (the kernels' second input).
+        test = RecordedSlabs(k.test_plane, (n_cells,), device, [
+            plane, cams, occupancy, sv.dv.masks, sv.use_masks, sv.images, marks, mode, options.test_scale,
+            float(options.texture_factor), options.min_cos, int(options.min_cameras), limits, colour_sum, colour_sq,
+            colour_texture, colour_n, seen_d, float(options.free_space_factor), cells], cost_per_item=len(views))
+        cover_cells = RecordedSlabs(k.cover_object_pixels, (n_cells,), device, [
+            plane, cams, occupancy, sv.dv.masks, cells, COVER_SHORTCUT], cost_per_item=len(views))
+        apply = RecordedSlabs(k.apply_plane, (n_cells,), device, [
+            plane, cams, marking[s], cells, occupancy, marks, carved[s:s + 1], kept_lone[s:s + 1], skip_hidden],
+            cost_per_item=len(views))
         planes = range(lo[axis], hi[axis]) if sign > 0 else range(hi[axis] - 1, lo[axis] - 1, -1)
         for index in planes:
             plane = k.SweepPlane()
             plane.axis, plane.sign, plane.index, plane.nb = axis, sign, index, nb
-            launch_slabs(k.test_plane, (n_cells,), device, lambda t0: [
-                t0, plane, cams, occupancy, sv.dv.masks, sv.use_masks, sv.images, marks, mode,
-                options.test_scale, float(options.texture_factor), options.min_cos, int(options.min_cameras), limits,
-                colour_sum,
-                colour_sq, colour_texture, colour_n, seen_d, float(options.free_space_factor), cells],
-                cost_per_item=len(views))
+            this_plane = {1: plane}
+            test(this_plane)
             if cover and cover_by_view(device):
                 wp.launch(k.cover_object_pixels_by_view, dim=(n_cells, len(views)), device=dev,
                           inputs=[0, plane, cams, occupancy, sv.dv.masks, cells])
             elif cover and (cells_host is None or np.any(cells_host[:n_cells] == CELL_CARVE)):
                 # (On the CPU a plane without an inconsistent voxel skips the launch: in the late
                 # rounds most planes, and a launch on two threads costs 0.3 ms before any work.)
-                launch_slabs(k.cover_object_pixels, (n_cells,), device, lambda t0: [
-                    t0, plane, cams, occupancy, sv.dv.masks, cells, COVER_SHORTCUT], cost_per_item=len(views))
-            launch_slabs(k.apply_plane, (n_cells,), device, lambda t0: [
-                t0, plane, cams, marking[s], cells, occupancy, marks, counter, lone_counter, skip_hidden],
-                cost_per_item=len(views))
+                cover_cells(this_plane)
+            apply(this_plane)
             if cells_host is not None:
                 host_carved[s] += np.count_nonzero(cells_host[:n_cells] == CELL_CARVE)
                 host_lone[s] += np.count_nonzero(cells_host[:n_cells] == CELL_LONE)
