@@ -159,18 +159,8 @@ def test_hidden_voxels_mark_nothing(device, small_sphere, axis, sign):
     def reference_marks(hidden_ones_mark: bool) -> np.ndarray:
         marks_h = [np.zeros((h, w), np.uint8) for w, h in views.image_sizes]
         for v in on_plane:
-            if not hidden_ones_mark and carving._reference_hidden(hull_occ, v, axis, sign):
-                continue
-            pg = v.astype(np.float32) + np.float32(0.5)
-            pw = g2w[:3, :3] @ pg + g2w[:3, 3]
-            for cam in range(len(views)):
-                if (cam_grid[cam][axis] - pg[axis]) * sign >= 0:
-                    continue
-                hit = carving._reference_pixel(P[cam], pw, views.image_sizes[cam])
-                if hit is not None:
-                    x0, x1, y0, y1 = carving._reference_footprint(hit, 0.5 * focal[cam] * grid.voxel_size / hit[2],
-                                                                  views.image_sizes[cam])
-                    marks_h[cam][y0:y1 + 1, x0:x1 + 1] = 1
+            if hidden_ones_mark or not carving._reference_hidden(hull_occ, v, axis, sign):
+                carving._reference_mark(marks_h, v, axis, sign, views, grid, P, g2w, cam_grid, focal)
         return np.concatenate([m.ravel() for m in marks_h])
 
     hidden = sum(carving._reference_hidden(hull_occ, v, axis, sign) for v in on_plane)

@@ -582,19 +582,8 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
                         occ[tuple(v)] = False
                         carved += 1
                         continue
-                    if skip_hidden and _reference_hidden(stays, v, axis, sign):
-                        continue
-                    pg = v.astype(np.float32) + np.float32(0.5)
-                    pw = g2w[:3, :3] @ pg + g2w[:3, 3]
-                    for cam in range(len(views)):
-                        if (cams[cam][axis] - pg[axis]) * sign >= 0:
-                            continue
-                        hit = _reference_pixel(P[cam], pw, views.image_sizes[cam])
-                        if hit is None:
-                            continue
-                        x0, x1, y0, y1 = _reference_footprint(hit, 0.5 * focal[cam] * grid.voxel_size / hit[2],
-                                                              views.image_sizes[cam])
-                        marks[cam][y0:y1 + 1, x0:x1 + 1] = True
+                    if not (skip_hidden and _reference_hidden(stays, v, axis, sign)):
+                        _reference_mark(marks, v, axis, sign, views, grid, P, g2w, cams, focal)
             counts.append(carved)
         per_round.append(counts)
         if sum(counts) == 0:
@@ -604,6 +593,22 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
               "kept_voxels": int(occ.sum()), "kept_covering": kept_lone}
     return CarvedVoxels(occupancy=occ, colour_sum=s_sum.astype(np.float32), colour_sq=s_sq.astype(np.float32),
                         colour_n=s_n, report=report)
+
+
+def _reference_mark(marks: list[np.ndarray], v, axis: int, sign: int, views: ViewSet, grid: Grid, P, g2w, cams,
+                    focal) -> None:
+    """The apply kernel's marks of kept voxel ``v``: its footprint in every view on the swept side
+    (``marks``: per view an (H, W) array, set in place)."""
+    pg = np.asarray(v).astype(np.float32) + np.float32(0.5)
+    pw = g2w[:3, :3] @ pg + g2w[:3, 3]
+    for cam in range(len(views)):
+        if (cams[cam][axis] - pg[axis]) * sign >= 0:
+            continue
+        hit = _reference_pixel(P[cam], pw, views.image_sizes[cam])
+        if hit is None:
+            continue
+        x0, x1, y0, y1 = _reference_footprint(hit, 0.5 * focal[cam] * grid.voxel_size / hit[2], views.image_sizes[cam])
+        marks[cam][y0:y1 + 1, x0:x1 + 1] = True
 
 
 def _reference_hidden(stays: np.ndarray, v, axis: int, sign: int, reach: int = HIDDEN_REACH) -> bool:
