@@ -340,14 +340,13 @@ class RecordedSlabs:
         wp = warp()
         self.kernel, self.shape, self.device = kernel, tuple(int(n) for n in shape), device
         self.inputs = list(inputs)
-        bounds = None if device.is_cuda else _slab_bounds(self.shape, device, cost_per_item)
-        self.bounds = bounds if bounds is not None else [0, self.shape[0]]
         self.commands = None
         if not device.is_cuda:
+            bounds = _slab_bounds(self.shape, device, cost_per_item) or [0, self.shape[0]]
             _load_once(wp, kernel, device)
             self.commands = [wp.launch(kernel, dim=(hi - lo,) + self.shape[1:], inputs=[lo] + self.inputs,
                                        device=device.name, record_cmd=True) if hi > lo else None
-                             for lo, hi in zip(self.bounds[:-1], self.bounds[1:])]
+                             for lo, hi in zip(bounds[:-1], bounds[1:])]
 
     def __call__(self, changes: dict[int, object] | None = None) -> None:
         """Launch with the inputs at these positions (counted as the kernel's, its first row 0)
@@ -362,10 +361,6 @@ class RecordedSlabs:
             if command is not None:
                 for index, value in changes.items():
                     command.set_param_at_index(index, value)
-        if len(self.commands) == 1:
-            if self.commands[0] is not None:
-                self.commands[0].launch()
-            return
 
         def run(b):
             if self.commands[b] is not None:
