@@ -21,7 +21,7 @@ other part of the hull).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
@@ -175,6 +175,16 @@ class RayPlan:
     vote_view: np.ndarray  # (R,) rays that vote: their view
     vote_index: np.ndarray  # (R,) and block index in that view
     grey: list[np.ndarray]
+    _voting_geometry: dict = field(default_factory=dict, repr=False)
+
+    def voting_geometry(self, grid: Grid):
+        """:func:`_ray_geometry` of the voting rays, made once per grid (a sweep's planes and the
+        tilted search's ends ask for it: 0.09 s each for the 440 K rays of a 128^3 run)."""
+        key = (tuple(grid.shape), grid.grid_to_world.tobytes())
+        if key not in self._voting_geometry:
+            self._voting_geometry[key] = _ray_geometry(self, grid)(self.vote_view.astype(np.int64),
+                                                                   self.vote_index.astype(np.int64))
+        return self._voting_geometry[key]
 
 
 @dataclass
@@ -425,7 +435,7 @@ def sweep_planes(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray
     ``depth_end`` (per voting ray, optional): no plane deeper than it (:func:`tilted_depth_end`)."""
     c = plan.cams
     rv, ri = plan.vote_view.astype(np.int64), plan.vote_index.astype(np.int64)
-    px, py, d, _, _, _ = _ray_geometry(plan, grid)(rv, ri)
+    px, py, d, _, _, _ = plan.voting_geometry(grid)
     uv1 = np.stack([px + 0.5, py + 0.5, np.ones(len(rv))], axis=1)
     family = np.zeros(len(rv), np.int64)
     m = np.zeros((len(rv), 3))
@@ -474,8 +484,7 @@ def tilted_depth_end(plan: RayPlan, grid: Grid, fronto_depth: np.ndarray, option
     where it did not vote); None for the whole segment."""
     if options.tilted_window_voxels <= 0:
         return None
-    rv, ri = plan.vote_view.astype(np.int64), plan.vote_index.astype(np.int64)
-    step_z = _ray_geometry(plan, grid)(rv, ri)[5]
+    step_z = plan.voting_geometry(grid)[5]
     fronto_depth = np.asarray(fronto_depth, np.float64)
     return np.where(fronto_depth > 0, fronto_depth + float(options.tilted_window_voxels) * step_z, np.inf)
 

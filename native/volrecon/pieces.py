@@ -11,7 +11,7 @@ than half its views).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -30,30 +30,51 @@ class Pieces:
     seen_by: np.ndarray | None  # (count,) views that see each piece; None for one piece (none to tell apart)
     voxels: np.ndarray  # (count,) voxels in each piece
     extent: np.ndarray | None = None  # (count, 3) each piece's bounding box, in voxels
+    # The labels where the kernels left them (None: on the host only), for the views' question.
+    device_labels: object | None = field(default=None, repr=False, compare=False)
 
 
 def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths, *, tolerance: float,
                 device: Device | None = None) -> Pieces:
     """The 26-connected pieces of ``occupancy`` and, per piece, the views whose depth buffer
-    (``depths``, of the result's own mesh) shows one of its surface voxels within ``tolerance``.
+    (``depths``, of the result's own mesh) shows one of its surface voxels within ``tolerance``:
+    :func:`label_pieces`, then :func:`views_seeing`.
 
     ``device``: where the kernels label the pieces and ask the views, ``depths`` then being the
     flat device depth of :func:`volrecon.mesh.depth_buffers`; None: scipy's label and numpy on
     the host, from the per-view (H, W) buffers (the plain reference, and the CPU's path: 3 s of a
     Space Carving run's host time at 368^3, where the kernels take milliseconds on a GPU)."""
+    found = label_pieces(occupancy, device=device)
+    return views_seeing(found, grid, views, depths, tolerance=tolerance, device=device)
+
+
+def label_pieces(occupancy: np.ndarray, *, device: Device | None = None) -> Pieces:
+    """The 26-connected pieces of ``occupancy``, their sizes and boxes; the views not asked yet
+    (``seen_by`` None). ``device``: where the kernels label them (None: scipy's label)."""
     occ = np.asarray(occupancy, bool)
     if device is not None:
-        return _find_pieces_on(occ, grid, views, depths, float(tolerance), device)
+        return _label_pieces_on(occ, device)
     from scipy.ndimage import find_objects, label
 
     labels, count = label(occ, structure=np.ones((3, 3, 3), bool))
     labels = labels.astype(np.int32, copy=False)  # label gives int32 already: no second 4 GB at 1024^3
     voxels = _label_counts(labels, count)
     extent = np.array([[s.stop - s.start for s in box] for box in find_objects(labels)], np.int64).reshape(-1, 3)
-    if count <= 1:  # the main piece is never dropped: the views need not be asked
-        return Pieces(labels=labels, count=int(count), seen_by=None, voxels=voxels, extent=extent)
+    return Pieces(labels=labels, count=int(count), seen_by=None, voxels=voxels, extent=extent)
+
+
+def views_seeing(found: Pieces, grid: Grid, views: ViewSet, depths, *, tolerance: float,
+                 device: Device | None = None) -> Pieces:
+    """``found`` with ``seen_by``: per piece, the views whose depth buffer shows one of its
+    surface voxels within ``tolerance`` (None for one piece or none: the main piece is never
+    dropped, so the views need not be asked). ``device`` and ``depths`` as :func:`find_pieces`'s."""
+    if found.count <= 1:
+        return found
+    if device is not None:
+        return replace(found, seen_by=_seen_by_on(found, grid, views, depths, float(tolerance), device))
+    labels, count = found.labels, found.count
     seen_by = np.zeros(count, np.int64)
-    idx = surface_voxels(occ)
+    idx = surface_voxels(labels > 0)
     piece = labels[tuple(idx.T)]
     centres = grid.voxel_centers(idx)
     for v, P in enumerate(views.projection_matrices()):
@@ -65,10 +86,22 @@ def find_pieces(occupancy: np.ndarray, grid: Grid, views: ViewSet, depths, *, to
         seen = np.zeros(count + 1, bool)
         seen[piece[inside][nearest]] = True
         seen_by += seen[1:]
-    return Pieces(labels=labels, count=int(count), seen_by=seen_by, voxels=voxels, extent=extent)
+    return replace(found, seen_by=seen_by)
 
 
-def _find_pieces_on(occ: np.ndarray, grid: Grid, views: ViewSet, depth, tolerance: float, device: Device) -> Pieces:
+def without_pieces(found: Pieces, drop: np.ndarray) -> Pieces:
+    """``found`` less the pieces labelled ``drop``, the others numbered 1.. in their order; the
+    views not asked (``seen_by`` None)."""
+    keep = np.ones(found.count + 1, bool)
+    keep[0] = False
+    keep[np.asarray(drop, np.int64)] = False
+    number = np.zeros(found.count + 1, np.int32)
+    number[keep] = np.arange(1, int(keep.sum()) + 1, dtype=np.int32)
+    return Pieces(labels=number[found.labels], count=int(keep.sum()), seen_by=None, voxels=found.voxels[keep[1:]],
+                  extent=None if found.extent is None else found.extent[keep[1:]])
+
+
+def _label_pieces_on(occ: np.ndarray, device: Device) -> Pieces:
     wp = warp()
     from .kernels import pieces as k
 
@@ -92,15 +125,23 @@ def _find_pieces_on(occ: np.ndarray, grid: Grid, views: ViewSet, depth, toleranc
     hi = wp.full((max(count, 1), 3), -1, dtype=wp.int32, device=dev)
     wp.launch(k.pieces_tally, dim=shape, inputs=[labels, voxels, lo, hi], device=dev)
     extent = (hi.numpy() - lo.numpy() + 1).astype(np.int64)[:count]
-    voxels_h = voxels.numpy()[:count]
-    if count <= 1:
-        return Pieces(labels=labels.numpy(), count=count, seen_by=None, voxels=voxels_h, extent=extent)
-    seen = wp.zeros((count, len(views)), dtype=wp.int32, device=dev)
-    wp.launch(k.pieces_seen, dim=shape, device=dev,
+    return Pieces(labels=labels.numpy(), count=count, seen_by=None, voxels=voxels.numpy()[:count], extent=extent,
+                  device_labels=labels)
+
+
+def _seen_by_on(found: Pieces, grid: Grid, views: ViewSet, depth, tolerance: float, device: Device) -> np.ndarray:
+    wp = warp()
+    from .kernels import pieces as k
+
+    dev = device.name
+    labels = found.device_labels
+    if labels is None:  # numbered again on the host (:func:`without_pieces`)
+        labels = wp.array(found.labels, dtype=wp.int32, device=dev)
+    seen = wp.zeros((found.count, len(views)), dtype=wp.int32, device=dev)
+    wp.launch(k.pieces_seen, dim=found.labels.shape, device=dev,
               inputs=[labels, upload_views(views, device).cameras, len(views), warp_mat44(grid.grid_to_world), depth,
                       tolerance, seen])
-    return Pieces(labels=labels.numpy(), count=count, seen_by=seen.numpy().sum(axis=1).astype(np.int64),
-                  voxels=voxels_h, extent=extent)
+    return seen.numpy().sum(axis=1).astype(np.int64)
 
 
 # Voxels counted per slab of labels: bincount casts its input to int64, a second copy of the
@@ -125,10 +166,15 @@ def stray_pieces(pieces: Pieces, num_views: int) -> np.ndarray:
 
 
 def speck_pieces(pieces: Pieces) -> np.ndarray:
-    """Labels of the pieces that fit in 2x2x2 voxels; the most-seen piece is never one."""
+    """Labels of the pieces that fit in 2x2x2 voxels; the most-seen piece is never one. Before
+    the views are asked (``seen_by`` None), none where every piece is a speck: the views choose
+    the one kept."""
     if pieces.extent is None or pieces.count == 0:
         return np.zeros(0, np.int64)
-    return _never_the_main_piece(pieces, np.flatnonzero((pieces.extent <= 2).all(axis=1)) + 1)
+    specks = np.flatnonzero((pieces.extent <= 2).all(axis=1)) + 1
+    if pieces.seen_by is None and len(specks) == pieces.count:
+        return np.zeros(0, np.int64)
+    return _never_the_main_piece(pieces, specks)
 
 
 def pieces_to_drop(pieces: Pieces, num_views: int) -> np.ndarray:

@@ -267,10 +267,8 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
         if result.surface is not None:  # an open surface, as the height-field passes make
             vertices, faces = result.surface
         else:
-            vertices, faces = mesh.extract_surface(field, grid, device=dev)
-            if len(faces):
-                occupancy, field, vertices, faces, depths, piece_report = _drop_stray_pieces(
-                    views, grid, dev, occupancy, field, vertices, faces, keep=keep_pieces, clock=clock)
+            occupancy, field, vertices, faces, depths, piece_report = _mesh_without_stray_pieces(
+                views, grid, dev, occupancy, field, keep=keep_pieces, clock=clock)
     if len(faces) == 0:
         if not hull_occupied or m.name == "visual_hull":
             raise EmptyResult(f"the visual hull is empty: no voxel lies inside every view's silhouette; "
@@ -365,31 +363,51 @@ def _reconstruct_on(dev, *, views, plan: Plan, progress, cancel, colors, metrics
                   voxel_colors=voxel_colors, uvs=uvs, texture=texture_image)
 
 
-def _drop_stray_pieces(views, grid, dev, occupancy, field, vertices, faces, *, keep: bool, clock):
-    """The result without the pieces fewer than half the views see and the specks (unless
-    ``keep``), its mesh again when one was dropped, the depth buffers of the mesh kept, and the
-    pieces' report. A cancel is looked for between the steps (each a fraction of the stage)."""
+def _mesh_without_stray_pieces(views, grid, dev, occupancy, field, *, keep: bool, clock):
+    """The result's mesh without the pieces fewer than half the views see and the specks (unless
+    ``keep``): the occupancy, field, vertices and faces, the mesh's depth buffers (None without
+    faces) and the pieces' report (None without faces).
+
+    The specks go before the mesh is made: the views do not decide them, and dropping them from a
+    finished mesh made it and drew it into every view twice (0.4 s of graph cut's 128^3 run on
+    two CPU cores, sample:cup from 36 views of 1024x768, where 13 specks went). A cancel is
+    looked for between the steps (each a fraction of the stage)."""
+    on_device = dev if dev.is_cuda else None  # on the CPU scipy's label took half the kernels' time
+    found = pieces.label_pieces(occupancy, device=on_device)
+    specks = np.zeros(0, np.int64) if keep else pieces.speck_pieces(found)
+    count, speck_voxels = found.count, 0
+    if len(specks):
+        occupancy, field, speck_voxels = _without(found, specks, occupancy, field)
+        found = pieces.without_pieces(found, specks)
     clock.check_cancel()
+    vertices, faces = mesh.extract_surface(field, grid, device=dev)
+    if len(faces) == 0:
+        return occupancy, field, vertices, faces, None, None
     depths = mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True, closed=True)
     clock.check_cancel()
-    # The kernels on a GPU; on the CPU scipy's label took half the time of the kernels' one thread.
-    found = pieces.find_pieces(occupancy, grid, views, depths[1] if dev.is_cuda else depths[0],
-                               tolerance=1.5 * grid.voxel_size, device=dev if dev.is_cuda else None)
+    found = pieces.views_seeing(found, grid, views, depths[1] if dev.is_cuda else depths[0],
+                                tolerance=1.5 * grid.voxel_size, device=on_device)
     clock.check_cancel()
+    # Specks left now only where every piece was one: the views chose the one kept.
     stray = pieces.pieces_to_drop(found, len(views))
-    report = {"count": found.count, "seen_by_fewer_than_half": int(len(pieces.stray_pieces(found, len(views)))),
-              "specks": int(len(pieces.speck_pieces(found))),
-              "kept_all": keep, "dropped": 0, "dropped_voxels": 0}
+    report = {"count": count, "seen_by_fewer_than_half": int(len(pieces.stray_pieces(found, len(views)))),
+              "specks": int(len(specks) + len(pieces.speck_pieces(found))),
+              "kept_all": keep, "dropped": int(len(specks)), "dropped_voxels": speck_voxels}
     if keep or len(stray) == 0:
         return occupancy, field, vertices, faces, depths, report
+    occupancy, field, gone = _without(found, stray, occupancy, field)
+    vertices, faces = mesh.extract_surface(field, grid, device=dev)
+    report.update(dropped=report["dropped"] + int(len(stray)), dropped_voxels=speck_voxels + gone)
+    return occupancy, field, vertices, faces, mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True,
+                                                                 closed=True, reuse=depths[1]), report
+
+
+def _without(found, drop, occupancy, field):
+    """The occupancy and field without the pieces labelled ``drop``, and the voxels dropped."""
     # A table read per voxel: np.isin passes over the labels once per dropped piece (0.2 s at
     # 256^3 for ten pieces, against 0.04 s).
     drop_table = np.zeros(found.count + 1, bool)
-    drop_table[stray] = True
+    drop_table[drop] = True
     gone = drop_table[found.labels]
-    occupancy = occupancy & ~gone
     field = np.where(gone, np.maximum(field, np.float32(0.5)), field).astype(np.float32)
-    vertices, faces = mesh.extract_surface(field, grid, device=dev)
-    report.update(dropped=int(len(stray)), dropped_voxels=int(gone.sum()))
-    return occupancy, field, vertices, faces, mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True,
-                                                                 closed=True, reuse=depths[1]), report
+    return occupancy & ~gone, field, int(gone.sum())

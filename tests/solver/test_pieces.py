@@ -130,3 +130,40 @@ def test_the_kernels_label_and_ask_the_views_as_scipy_and_numpy_do(device):
     np.testing.assert_array_equal(got.seen_by, want.seen_by)
     one, _ = _both_ways(views, small_grid, body, dev)
     assert one.count == 1 and one.seen_by is None and one.voxels[0] == body.sum()
+
+
+def test_specks_go_before_the_mesh_is_made_and_stray_pieces_after(device):
+    """The run's mesh stage drops a speck before it makes the mesh and a stray piece (a 3^3 block
+    in a hollow, no speck) after the views are asked: the mesh, depth buffers and report are
+    those of the field without both, on every device."""
+    from volrecon.reconstruct import _mesh_without_stray_pieces
+
+    dev = resolve_device(device)
+    views, grid, body = _sphere_body()
+    shell = body & ~binary_erosion(body, iterations=4)
+    centre = tuple(np.argwhere(body).mean(axis=0).astype(int))
+    occupancy = shell.copy()
+    inner = tuple(slice(c - 1, c + 2) for c in centre)
+    occupancy[inner] = True
+    top = np.argwhere(body)[np.argmax(np.argwhere(body)[:, 2])]
+    speck = (top[0], top[1], top[2] + 2)
+    occupancy[speck] = True
+    field = mesh.surface_field(occupancy, None)
+    occ, out_field, vertices, faces, depths, report = _mesh_without_stray_pieces(
+        views, grid, dev, occupancy, field, keep=False, clock=StageClock())
+    np.testing.assert_array_equal(occ, shell)
+    gone = occupancy & ~shell
+    want_field = np.where(gone, np.maximum(field, np.float32(0.5)), field)
+    np.testing.assert_array_equal(out_field, want_field)
+    want_vertices, want_faces = mesh.extract_surface(want_field, grid, device=dev)
+    np.testing.assert_array_equal(vertices, want_vertices)
+    np.testing.assert_array_equal(faces, want_faces)
+    want_maps = mesh.depth_buffers(views, want_vertices, want_faces, dev, closed=True)
+    for got_map, want_map in zip(depths[0], want_maps):
+        np.testing.assert_array_equal(got_map, want_map)
+    assert report == {"count": 3, "seen_by_fewer_than_half": 1, "specks": 1, "kept_all": False, "dropped": 2,
+                      "dropped_voxels": 28}
+    kept = _mesh_without_stray_pieces(views, grid, dev, occupancy, field, keep=True, clock=StageClock())
+    np.testing.assert_array_equal(kept[0], occupancy)
+    assert kept[5] == {"count": 3, "seen_by_fewer_than_half": 1, "specks": 1, "kept_all": True, "dropped": 0,
+                       "dropped_voxels": 0}
