@@ -24,6 +24,20 @@ import numpy as np
 
 POLL_SECONDS = 0.02
 ANSWER = "volrecon-worker-answer "
+# The child's start: the module's packages stand in sys.modules as bare packages over their
+# folders, so their __init__ files do not run (volrecon's imports every method: 0.37-0.47 s of
+# a child's start to graph cut's BK, 0.15-0.21 s without), and the module imports only what it
+# names itself. Arguments: the folder above the top package, the module.
+CHILD_START = """\
+import importlib, os, sys, types
+root, module = sys.argv[1], sys.argv[2]
+parts = module.split(".")
+for depth in range(1, len(parts)):
+    package = types.ModuleType(".".join(parts[:depth]))
+    package.__path__ = [os.path.join(root, *parts[:depth])]
+    sys.modules[package.__name__] = package
+importlib.import_module(module)._child_main()
+"""
 
 
 def run_in_child(module: str, arrays: dict, meta: dict, result_shape, result_dtype, check_cancel):
@@ -41,7 +55,7 @@ def run_in_child(module: str, arrays: dict, meta: dict, result_shape, result_dty
         result = _share(np.zeros(result_shape, result_dtype), blocks)
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
         with tempfile.TemporaryFile() as output:  # not a pipe: a child that prints much would block on it
-            child = subprocess.Popen([sys.executable, "-c", f"import importlib; importlib.import_module({module!r})._child_main()"],
+            child = subprocess.Popen([sys.executable, "-c", CHILD_START, _packages_root(module), module],
                                      stdin=subprocess.PIPE, stdout=output, env=env)
             try:
                 child.stdin.write(pickle.dumps((specs, meta, result)))
@@ -61,6 +75,14 @@ def run_in_child(module: str, arrays: dict, meta: dict, result_shape, result_dty
             b.close()
             b.unlink()
     return answer, out
+
+
+def _packages_root(module: str) -> str:
+    """The folder that holds ``module``'s top package (the module imported here already)."""
+    root = os.path.dirname(os.path.abspath(sys.modules[module].__file__))
+    for _ in range(module.count(".")):
+        root = os.path.dirname(root)
+    return root
 
 
 def child_inputs():

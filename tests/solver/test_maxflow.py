@@ -1,5 +1,7 @@
 """The max-flow engines against SciPy's maximum_flow on random grid graphs, and their cuts priced."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -147,3 +149,27 @@ def test_a_cancel_ends_a_long_bk_cut_at_once():
     with pytest.raises(Cancelled):
         maxflow.min_cut(graph, engine="bk", check_cancel=cancel)
     assert time.perf_counter() - pressed[0] < 0.3
+
+
+def test_the_child_imports_its_module_without_the_packages_init_files(tmp_path):
+    """A child starts from its module's folder alone: package __init__ files that would fail (or,
+    as volrecon's, import every method) do not run, and the module's own imports still resolve."""
+    import subprocess
+    import sys
+
+    from volrecon import worker
+
+    leaf = tmp_path / "outer" / "inner"
+    leaf.mkdir(parents=True)
+    for folder in (tmp_path / "outer", leaf):
+        (folder / "__init__.py").write_text("raise RuntimeError('a package __init__ ran')\n")
+    (tmp_path / "outer" / "helper.py").write_text("WORD = 'helped'\n")
+    (leaf / "work.py").write_text("from ..helper import WORD\n\ndef _child_main():\n    print('child', WORD)\n")
+    done = subprocess.run([sys.executable, "-c", worker.CHILD_START, str(tmp_path), "outer.inner.work"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "child helped"
+    from volrecon.methods.graph_cut import maxflow
+
+    assert worker._packages_root(maxflow.__name__) == os.path.dirname(os.path.dirname(os.path.dirname(
+        os.path.dirname(maxflow.__file__))))
