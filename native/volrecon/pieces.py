@@ -30,6 +30,7 @@ class Pieces:
     seen_by: np.ndarray | None  # (count,) views that see each piece; None for one piece (none to tell apart)
     voxels: np.ndarray  # (count,) voxels in each piece
     extent: np.ndarray | None = None  # (count, 3) each piece's bounding box, in voxels
+    corner: np.ndarray | None = None  # (count, 3) the box's lowest voxel
     # The labels where the kernels left them (None: on the host only), for the views' question.
     device_labels: object | None = field(default=None, repr=False, compare=False)
 
@@ -59,8 +60,10 @@ def label_pieces(occupancy: np.ndarray, *, device: Device | None = None) -> Piec
     labels, count = label(occ, structure=np.ones((3, 3, 3), bool))
     labels = labels.astype(np.int32, copy=False)  # label gives int32 already: no second 4 GB at 1024^3
     voxels = _label_counts(labels, count)
-    extent = np.array([[s.stop - s.start for s in box] for box in find_objects(labels)], np.int64).reshape(-1, 3)
-    return Pieces(labels=labels, count=int(count), seen_by=None, voxels=voxels, extent=extent)
+    boxes = find_objects(labels)
+    extent = np.array([[s.stop - s.start for s in box] for box in boxes], np.int64).reshape(-1, 3)
+    corner = np.array([[s.start for s in box] for box in boxes], np.int64).reshape(-1, 3)
+    return Pieces(labels=labels, count=int(count), seen_by=None, voxels=voxels, extent=extent, corner=corner)
 
 
 def views_seeing(found: Pieces, grid: Grid, views: ViewSet, depths, *, tolerance: float,
@@ -89,18 +92,6 @@ def views_seeing(found: Pieces, grid: Grid, views: ViewSet, depths, *, tolerance
     return replace(found, seen_by=seen_by)
 
 
-def without_pieces(found: Pieces, drop: np.ndarray) -> Pieces:
-    """``found`` less the pieces labelled ``drop``, the others numbered 1.. in their order; the
-    views not asked (``seen_by`` None)."""
-    keep = np.ones(found.count + 1, bool)
-    keep[0] = False
-    keep[np.asarray(drop, np.int64)] = False
-    number = np.zeros(found.count + 1, np.int32)
-    number[keep] = np.arange(1, int(keep.sum()) + 1, dtype=np.int32)
-    return Pieces(labels=number[found.labels], count=int(keep.sum()), seen_by=None, voxels=found.voxels[keep[1:]],
-                  extent=None if found.extent is None else found.extent[keep[1:]])
-
-
 def _label_pieces_on(occ: np.ndarray, device: Device) -> Pieces:
     wp = warp()
     from .kernels import pieces as k
@@ -124,9 +115,10 @@ def _label_pieces_on(occ: np.ndarray, device: Device) -> Pieces:
     lo = wp.full((max(count, 1), 3), np.iinfo(np.int32).max, dtype=wp.int32, device=dev)
     hi = wp.full((max(count, 1), 3), -1, dtype=wp.int32, device=dev)
     wp.launch(k.pieces_tally, dim=shape, inputs=[labels, voxels, lo, hi], device=dev)
-    extent = (hi.numpy() - lo.numpy() + 1).astype(np.int64)[:count]
+    corner = lo.numpy().astype(np.int64)[:count]
+    extent = hi.numpy().astype(np.int64)[:count] - corner + 1
     return Pieces(labels=labels.numpy(), count=count, seen_by=None, voxels=voxels.numpy()[:count], extent=extent,
-                  device_labels=labels)
+                  corner=corner, device_labels=labels)
 
 
 def _seen_by_on(found: Pieces, grid: Grid, views: ViewSet, depth, tolerance: float, device: Device) -> np.ndarray:
@@ -135,7 +127,7 @@ def _seen_by_on(found: Pieces, grid: Grid, views: ViewSet, depth, tolerance: flo
 
     dev = device.name
     labels = found.device_labels
-    if labels is None:  # numbered again on the host (:func:`without_pieces`)
+    if labels is None:
         labels = wp.array(found.labels, dtype=wp.int32, device=dev)
     seen = wp.zeros((found.count, len(views)), dtype=wp.int32, device=dev)
     wp.launch(k.pieces_seen, dim=found.labels.shape, device=dev,
@@ -158,28 +150,50 @@ def _label_counts(labels: np.ndarray, count: int) -> np.ndarray:
     return counts[1:]
 
 
-def stray_pieces(pieces: Pieces, num_views: int) -> np.ndarray:
-    """Labels of the pieces fewer than half the views see; the most-seen piece is never one."""
+def stray_pieces(pieces: Pieces, num_views: int, *, dropped=()) -> np.ndarray:
+    """Labels of the pieces fewer than half the views see; the most-seen piece is never one.
+    ``dropped``: pieces gone already (the specks, before the mesh was drawn), left out: they are
+    neither asked about nor the most seen."""
     if pieces.seen_by is None:
         return np.zeros(0, np.int64)
-    return _never_the_main_piece(pieces, np.flatnonzero(2 * pieces.seen_by < num_views) + 1)
+    pieces = _asked(pieces, dropped)
+    return np.setdiff1d(_never_the_main_piece(pieces, np.flatnonzero(2 * pieces.seen_by < num_views) + 1), dropped)
 
 
-def speck_pieces(pieces: Pieces) -> np.ndarray:
+def speck_pieces(pieces: Pieces, *, dropped=()) -> np.ndarray:
     """Labels of the pieces that fit in 2x2x2 voxels; the most-seen piece is never one. Before
     the views are asked (``seen_by`` None), none where every piece is a speck: the views choose
-    the one kept."""
+    the one kept. ``dropped`` as :func:`stray_pieces`'s."""
     if pieces.extent is None or pieces.count == 0:
         return np.zeros(0, np.int64)
     specks = np.flatnonzero((pieces.extent <= 2).all(axis=1)) + 1
     if pieces.seen_by is None and len(specks) == pieces.count:
         return np.zeros(0, np.int64)
-    return _never_the_main_piece(pieces, specks)
+    return np.setdiff1d(_never_the_main_piece(_asked(pieces, dropped), specks), dropped)
 
 
-def pieces_to_drop(pieces: Pieces, num_views: int) -> np.ndarray:
-    """Labels of the stray pieces and the specks; the most-seen piece is never one."""
-    return _never_the_main_piece(pieces, np.union1d(stray_pieces(pieces, num_views), speck_pieces(pieces)))
+def pieces_to_drop(pieces: Pieces, num_views: int, *, dropped=()) -> np.ndarray:
+    """Labels of the stray pieces and the specks; the most-seen piece is never one. ``dropped``
+    as :func:`stray_pieces`'s."""
+    pieces = _asked(pieces, dropped)
+    flagged = np.union1d(np.union1d(stray_pieces(pieces, num_views), speck_pieces(pieces)), dropped)
+    return np.setdiff1d(_never_the_main_piece(pieces, flagged), dropped)
+
+
+def _asked(pieces: Pieces, dropped) -> Pieces:
+    """``pieces`` with the ``dropped`` ones seen by -1 views: below any piece the views were asked about."""
+    dropped = np.asarray(dropped, np.int64)
+    if len(dropped) == 0 or pieces.seen_by is None:
+        return pieces
+    seen_by = pieces.seen_by.copy()
+    seen_by[dropped - 1] = -1
+    return replace(pieces, seen_by=seen_by)
+
+
+def box_of(found: Pieces, label: int) -> tuple[slice, slice, slice]:
+    """The slices of piece ``label``'s bounding box."""
+    lo, size = found.corner[label - 1], found.extent[label - 1]
+    return tuple(slice(int(a), int(a + n)) for a, n in zip(lo, size))
 
 
 def _never_the_main_piece(pieces: Pieces, labels: np.ndarray) -> np.ndarray:

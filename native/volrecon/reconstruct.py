@@ -370,15 +370,16 @@ def _mesh_without_stray_pieces(views, grid, dev, occupancy, field, *, keep: bool
 
     The specks go before the mesh is made: the views do not decide them, and dropping them from a
     finished mesh made it and drew it into every view twice (0.4 s of graph cut's 128^3 run on
-    two CPU cores, sample:cup from 36 views of 1024x768, where 13 specks went). A cancel is
-    looked for between the steps (each a fraction of the stage)."""
+    two CPU cores, sample:cup from 36 views of 1024x768, where 13 specks went). A speck touches
+    no other piece, so the others' surfaces, and what the views see of them, are the same with
+    its voxels still labelled. A cancel is looked for between the steps (each a fraction of the
+    stage)."""
     on_device = dev if dev.is_cuda else None  # on the CPU scipy's label took half the kernels' time
     found = pieces.label_pieces(occupancy, device=on_device)
     specks = np.zeros(0, np.int64) if keep else pieces.speck_pieces(found)
-    count, speck_voxels = found.count, 0
+    speck_voxels = 0
     if len(specks):
         occupancy, field, speck_voxels = _without(found, specks, occupancy, field)
-        found = pieces.without_pieces(found, specks)
     clock.check_cancel()
     vertices, faces = mesh.extract_surface(field, grid, device=dev)
     if len(faces) == 0:
@@ -389,9 +390,10 @@ def _mesh_without_stray_pieces(views, grid, dev, occupancy, field, *, keep: bool
                                 tolerance=1.5 * grid.voxel_size, device=on_device)
     clock.check_cancel()
     # Specks left now only where every piece was one: the views chose the one kept.
-    stray = pieces.pieces_to_drop(found, len(views))
-    report = {"count": count, "seen_by_fewer_than_half": int(len(pieces.stray_pieces(found, len(views)))),
-              "specks": int(len(specks) + len(pieces.speck_pieces(found))),
+    stray = pieces.pieces_to_drop(found, len(views), dropped=specks)
+    report = {"count": found.count,
+              "seen_by_fewer_than_half": int(len(pieces.stray_pieces(found, len(views), dropped=specks))),
+              "specks": int(len(specks) + len(pieces.speck_pieces(found, dropped=specks))),
               "kept_all": keep, "dropped": int(len(specks)), "dropped_voxels": speck_voxels}
     if keep or len(stray) == 0:
         return occupancy, field, vertices, faces, depths, report
@@ -402,12 +404,27 @@ def _mesh_without_stray_pieces(views, grid, dev, occupancy, field, *, keep: bool
                                                                  closed=True, reuse=depths[1]), report
 
 
+# Dropped pieces whose boxes hold at most this share of the grid are cleared box by box; more,
+# by one table read per voxel (np.isin passes over the labels once per dropped piece: 0.2 s at
+# 256^3 for ten pieces, against 0.04 s).
+BOXED_SHARE = 1 / 8
+
+
 def _without(found, drop, occupancy, field):
-    """The occupancy and field without the pieces labelled ``drop``, and the voxels dropped."""
-    # A table read per voxel: np.isin passes over the labels once per dropped piece (0.2 s at
-    # 256^3 for ten pieces, against 0.04 s).
-    drop_table = np.zeros(found.count + 1, bool)
-    drop_table[drop] = True
-    gone = drop_table[found.labels]
-    field = np.where(gone, np.maximum(field, np.float32(0.5)), field).astype(np.float32)
-    return occupancy & ~gone, field, int(gone.sum())
+    """Copies of the occupancy and field without the pieces labelled ``drop`` (their field
+    outside), and the voxels dropped. Pieces are cleared within their boxes where those are small:
+    the passes over every voxel of a 368^3 grid took 0.4 s of a GPU run's host time."""
+    occupancy, field = np.array(occupancy, bool), np.array(field, np.float32)
+    boxes = [pieces.box_of(found, int(label)) for label in drop]
+    if sum(np.prod([s.stop - s.start for s in box]) for box in boxes) <= BOXED_SHARE * occupancy.size:
+        parts = [(box, found.labels[box] == label) for box, label in zip(boxes, drop)]
+    else:
+        table = np.zeros(found.count + 1, bool)
+        table[drop] = True
+        parts = [((slice(None),) * 3, table[found.labels])]
+    dropped = 0
+    for box, gone in parts:
+        occupancy[box] &= ~gone
+        field[box] = np.where(gone, np.maximum(field[box], np.float32(0.5)), field[box])
+        dropped += int(np.count_nonzero(gone))
+    return occupancy, field, dropped

@@ -1,6 +1,7 @@
 """A result's pieces and the views that see them: hidden pieces are stray, the main body is not."""
 
 import numpy as np
+import pytest
 from scipy.ndimage import binary_erosion
 
 import volrecon as vr
@@ -70,6 +71,16 @@ def test_the_most_seen_piece_is_never_stray():
     np.testing.assert_array_equal(pieces.stray_pieces(found, 10), [1, 2])  # piece 3: most seen, then largest
 
 
+def test_pieces_dropped_already_are_neither_asked_about_nor_the_most_seen():
+    # Piece 1, a speck gone before the mesh was drawn, "seen" by most views; 2 and 3 seen by few.
+    found = pieces.Pieces(labels=np.zeros((4, 4, 4), np.int32), count=3, seen_by=np.array([9, 1, 2]),
+                          voxels=np.array([8, 30, 20]), extent=np.array([[2, 2, 2], [5, 5, 5], [4, 4, 4]]))
+    np.testing.assert_array_equal(pieces.pieces_to_drop(found, 10), [2, 3])  # piece 1 the most seen
+    np.testing.assert_array_equal(pieces.pieces_to_drop(found, 10, dropped=[1]), [2])  # 3: most seen left
+    np.testing.assert_array_equal(pieces.stray_pieces(found, 10, dropped=[1]), [2])
+    assert len(pieces.speck_pieces(found, dropped=[1])) == 0
+
+
 def test_reconstruct_reports_pieces_and_keeps_them_when_asked():
     views = make_scene("torus", views=12, size=(96, 72), device=HOST)
     run = vr.reconstruct(views, resolution=24, device=HOST, colors=False)
@@ -132,12 +143,17 @@ def test_the_kernels_label_and_ask_the_views_as_scipy_and_numpy_do(device):
     assert one.count == 1 and one.seen_by is None and one.voxels[0] == body.sum()
 
 
-def test_specks_go_before_the_mesh_is_made_and_stray_pieces_after(device):
+@pytest.mark.parametrize("boxed_share", [1 / 8, 0.0])
+def test_specks_go_before_the_mesh_is_made_and_stray_pieces_after(device, boxed_share, monkeypatch):
     """The run's mesh stage drops a speck before it makes the mesh and a stray piece (a 3^3 block
     in a hollow, no speck) after the views are asked: the mesh, depth buffers and report are
-    those of the field without both, on every device."""
+    those of the field without both, on every device, the pieces cleared box by box or by one
+    pass over the grid."""
+    import sys
+
     from volrecon.reconstruct import _mesh_without_stray_pieces
 
+    monkeypatch.setattr(sys.modules["volrecon.reconstruct"], "BOXED_SHARE", boxed_share)
     dev = resolve_device(device)
     views, grid, body = _sphere_body()
     shell = body & ~binary_erosion(body, iterations=4)
