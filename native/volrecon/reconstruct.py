@@ -413,7 +413,8 @@ BOXED_SHARE = 1 / 8
 def _without(found, drop, occupancy, field):
     """Copies of the occupancy and field without the pieces labelled ``drop`` (their field
     outside), and the voxels dropped. Pieces are cleared within their boxes where those are small:
-    the passes over every voxel of a 368^3 grid took 0.4 s of a GPU run's host time."""
+    passes over every voxel (a table read, the labels numbered again) added 0.44 s to the mesh
+    stage of Space Carving at 368^3 on an H200."""
     occupancy, field = np.array(occupancy, bool), np.array(field, np.float32)
     boxes = [pieces.box_of(found, int(label)) for label in drop]
     if sum(np.prod([s.stop - s.start for s in box]) for box in boxes) <= BOXED_SHARE * occupancy.size:
