@@ -397,7 +397,8 @@ def _mesh_without_stray_pieces(views, grid, dev, occupancy, field, *, keep: bool
               "kept_all": keep, "dropped": int(len(specks)), "dropped_voxels": speck_voxels}
     if keep or len(stray) == 0:
         return occupancy, field, vertices, faces, depths, report
-    occupancy, field, gone = _without(found, stray, occupancy, field)
+    # After the specks, the arrays are this stage's own copies already.
+    occupancy, field, gone = _without(found, stray, occupancy, field, in_place=bool(len(specks)))
     vertices, faces = mesh.extract_surface(field, grid, device=dev)
     report.update(dropped=report["dropped"] + int(len(stray)), dropped_voxels=speck_voxels + gone)
     return occupancy, field, vertices, faces, mesh.depth_buffers(views, vertices, faces, dev, keep_on_device=True,
@@ -410,12 +411,14 @@ def _mesh_without_stray_pieces(views, grid, dev, occupancy, field, *, keep: bool
 BOXED_SHARE = 1 / 8
 
 
-def _without(found, drop, occupancy, field):
-    """Copies of the occupancy and field without the pieces labelled ``drop`` (their field
-    outside), and the voxels dropped. Pieces are cleared within their boxes where those are small:
-    passes over every voxel (a table read, the labels numbered again) added 0.44 s to the mesh
-    stage of Space Carving at 368^3 on an H200."""
-    occupancy, field = np.array(occupancy, bool), np.array(field, np.float32)
+def _without(found, drop, occupancy, field, *, in_place: bool = False):
+    """The occupancy and field without the pieces labelled ``drop`` (their field outside), and
+    the voxels dropped: copies, or with ``in_place`` the arrays given (copies made here before).
+    Pieces are cleared within their boxes where those are small: passes over every voxel (a
+    table read, the labels numbered again) added 0.44 s to the mesh stage of Space Carving at
+    368^3 on an H200."""
+    if not in_place:
+        occupancy, field = np.array(occupancy, bool), np.array(field, np.float32)
     boxes = [pieces.box_of(found, int(label)) for label in drop]
     if sum(np.prod([s.stop - s.start for s in box]) for box in boxes) <= BOXED_SHARE * occupancy.size:
         parts = [(box, found.labels[box] == label) for box, label in zip(boxes, drop)]

@@ -165,8 +165,11 @@ def test_specks_go_before_the_mesh_is_made_and_stray_pieces_after(device, boxed_
     speck = (top[0], top[1], top[2] + 2)
     occupancy[speck] = True
     field = mesh.surface_field(occupancy, None)
+    given = occupancy.copy(), field.copy()
     occ, out_field, vertices, faces, depths, report = _mesh_without_stray_pieces(
         views, grid, dev, occupancy, field, keep=False, clock=StageClock())
+    np.testing.assert_array_equal(occupancy, given[0])  # the inputs are not changed
+    np.testing.assert_array_equal(field, given[1])
     np.testing.assert_array_equal(occ, shell)
     gone = occupancy & ~shell
     want_field = np.where(gone, np.maximum(field, np.float32(0.5)), field)
