@@ -27,15 +27,19 @@ ANSWER = "volrecon-worker-answer "
 # The child's start: the module's packages stand in sys.modules as bare packages over their
 # folders, so their __init__ files do not run (volrecon's imports every method: 0.37-0.47 s of
 # a child's start to graph cut's BK, 0.15-0.21 s without), and the module imports only what it
-# names itself. Arguments: the folder above the top package, the module.
+# names itself. Where a package is no plain folder of that root (a namespace or a host's virtual
+# package), every package is imported as usual. Arguments: the folder above the top package,
+# the module.
 CHILD_START = """\
 import importlib, os, sys, types
 root, module = sys.argv[1], sys.argv[2]
 parts = module.split(".")
-for depth in range(1, len(parts)):
-    package = types.ModuleType(".".join(parts[:depth]))
-    package.__path__ = [os.path.join(root, *parts[:depth])]
-    sys.modules[package.__name__] = package
+folders = [os.path.join(root, *parts[:depth]) for depth in range(1, len(parts))]
+if all(os.path.isfile(os.path.join(folder, "__init__.py")) for folder in folders):
+    for depth, folder in enumerate(folders, start=1):
+        package = types.ModuleType(".".join(parts[:depth]))
+        package.__path__ = [folder]
+        sys.modules[package.__name__] = package
 importlib.import_module(module)._child_main()
 """
 

@@ -169,6 +169,13 @@ def test_the_child_imports_its_module_without_the_packages_init_files(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "child helped"
+    # Packages that are no folders of the root given: imported as usual, from the path.
+    for folder in (tmp_path / "outer", leaf):
+        (folder / "__init__.py").write_text("")
+    done = subprocess.run([sys.executable, "-c", worker.CHILD_START, str(tmp_path / "elsewhere"), "outer.inner.work"],
+                          capture_output=True, text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(tmp_path)})
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "child helped"
     from volrecon.methods.graph_cut import maxflow
 
     assert worker._packages_root(maxflow.__name__) == os.path.dirname(os.path.dirname(os.path.dirname(
