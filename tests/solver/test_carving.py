@@ -103,8 +103,7 @@ def test_staying_slabs_shortcut_gives_the_walks_answer(device, small_sphere, axi
     occ = np.ascontiguousarray(hull_occ, np.uint8)
     sv = carving._SweepViews(views, grid, dev, use_masks=True)
     cams = sv.sweep_cameras(grid, *carving._occupied_range(wp.array(occ, dtype=wp.uint8, device=dev.name)))
-    plane = sc_kernels.SweepPlane()
-    plane.axis, plane.sign, plane.index, plane.nb = axis, 1, shape[axis] // 2, shape[(axis + 1) % 3]
+    plane = carving.sweep_plane(axis, 1, shape[axis] // 2, shape[(axis + 1) % 3])
     # The plane's surface voxels judged inconsistent, its inner ones consistent, as cells
     # t = b + nb c (b along axis + 1, c along axis + 2: plane_voxel's order).
     in_plane_order = lambda a: np.moveaxis(a, axis, 0)[plane.index].T if axis == 1 else np.moveaxis(a, axis, 0)[plane.index]
@@ -134,8 +133,7 @@ def test_hidden_voxels_mark_nothing(device, small_sphere, axis, sign):
     sv = carving._SweepViews(views, grid, dev, use_masks=True)
     occ_d = wp.array(np.ascontiguousarray(hull_occ, np.uint8), dtype=wp.uint8, device=dev.name)
     cams = sv.sweep_cameras(grid, *carving._occupied_range(occ_d))
-    plane = sc_kernels.SweepPlane()
-    plane.axis, plane.sign, plane.index, plane.nb = axis, sign, shape[axis] // 2, shape[(axis + 1) % 3]
+    plane = carving.sweep_plane(axis, sign, shape[axis] // 2, shape[(axis + 1) % 3])
     on_plane = [v for v in np.argwhere(hull_occ) if v[axis] == plane.index]
     cells_h = np.zeros(shape[(axis + 1) % 3] * shape[(axis + 2) % 3], np.uint8)
     for v in on_plane:

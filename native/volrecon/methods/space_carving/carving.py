@@ -265,8 +265,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
         marks.zero_()
         nb = shape[(axis + 1) % 3]
         n_cells = nb * shape[(axis + 2) % 3]
-        plane = k.SweepPlane()
-        plane.axis, plane.sign, plane.index, plane.nb = axis, sign, 0, nb
+        plane = sweep_plane(axis, sign, 0, nb)
         # Every plane's launches differ only in the plane (the kernels' second input).
         test = RecordedSlabs(k.test_plane, (n_cells,), device, [
             plane, cams, occupancy, sv.dv.masks, sv.use_masks, sv.images, marks, mode, options.test_scale,
@@ -279,8 +278,7 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
             cost_per_item=len(views))
         planes = range(lo[axis], hi[axis]) if sign > 0 else range(hi[axis] - 1, lo[axis] - 1, -1)
         for index in planes:
-            plane = k.SweepPlane()
-            plane.axis, plane.sign, plane.index, plane.nb = axis, sign, index, nb
+            plane = sweep_plane(axis, sign, index, nb)
             this_plane = {1: plane}
             test(this_plane)
             if cover and cover_by_view(device):
@@ -362,6 +360,16 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     }
     return CarvedVoxels(occupancy=occ, colour_sum=colour_sum.numpy(), colour_sq=colour_sq.numpy(), colour_n=n,
                         report=report)
+
+
+def sweep_plane(axis: int, sign: int, index: int, nb: int):
+    """The kernels' SweepPlane: plane ``index`` across ``axis``, swept towards ``sign``, ``nb``
+    cells along its first in-plane axis."""
+    from . import kernels as k
+
+    plane = k.SweepPlane()
+    plane.axis, plane.sign, plane.index, plane.nb = axis, sign, index, nb
+    return plane
 
 
 def skips_hidden_marks(device: Device) -> bool:
