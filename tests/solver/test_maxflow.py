@@ -46,6 +46,32 @@ def test_engines_match_scipy(device, seed):
         assert cut_capacity(g, cut.source_side) == pytest.approx(want, rel=1e-9), engine
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_bk_joins_the_nodes_tied_to_the_sink_to_it(seed):
+    """Nodes tied to the sink by an infinite capacity (the volumetric graph's voxels off the
+    hull) join the sink before BK cuts: the flow is SciPy's on the same graph with a finite
+    stand-in for infinity that no minimum cut crosses, and those nodes lie on the sink's side."""
+    g = random_graph(seed)
+    tied = np.random.default_rng(100 + seed).random(g.sink.shape) < 0.3
+    g.sink = np.where(tied, np.inf, g.sink)
+    # Every node on the sink's side costs the source capacities alone: less than the stand-in.
+    stand_in = float(g.source.sum() + g.sink[~tied].sum() + sum(e.capacity.sum() + e.reverse.sum() for e in g.edges) + 1)
+    want = reference_max_flow(GridGraph(g.grid_shape, g.channels, g.source, np.where(tied, stand_in, g.sink), g.edges))
+    cut = min_cut(g, engine="bk")
+    assert cut.report["nodes"] == g.num_nodes - int(tied.sum())
+    assert cut.flow == pytest.approx(want, rel=1e-9)
+    assert not cut.source_side[tied].any()
+    assert cut_capacity(g, cut.source_side) == pytest.approx(want, rel=1e-9)
+
+
+def test_bk_with_every_node_tied_to_the_sink():
+    src = np.arange(8, dtype=float).reshape(1, 2, 2, 2)
+    g = GridGraph((2, 2, 2), 1, src, np.full((1, 2, 2, 2), np.inf))
+    g.add_edges(0, 0, (0, 0, 1), 5.0)
+    cut = min_cut(g, engine="bk")
+    assert cut.flow == pytest.approx(src.sum()) and not cut.source_side.any()
+
+
 def test_fractional_and_infinite_capacities(device):
     """Float capacities, infinite terminal links and one-way (constraint) edges: both engines
     give the same flow, within the push-relabel quantisation, and finite cuts of that capacity."""

@@ -238,36 +238,57 @@ def _finite_total(graph: GridGraph) -> float:
 
 
 def _bk(graph: GridGraph) -> MinCut:
+    """BK on the nodes that can fall on either side: a node tied to the sink by an infinite
+    capacity (and to the source by a finite one) lies on the sink's side of every finite cut, so
+    it joins the sink, its edges from the other nodes become their sink capacities, and its
+    source capacity is cut always. The volumetric graph ties every voxel outside the visual hull
+    so: at 128^3 on sample:cup, 0.75 M of the grid's 2.1 M nodes are left, and PyMaxflow's graph,
+    its build and its cut shrink with them. The cut is the same: the nodes reachable from the
+    source in the residual graph, which BK's source tree holds at the end."""
     import maxflow as pymaxflow
 
     t0 = time.perf_counter()
     infinite = _finite_total(graph) * 2 + 1  # larger than any finite cut
-    n = graph.num_nodes
-    ids = np.arange(n, dtype=np.int64).reshape((graph.channels,) + tuple(graph.grid_shape))
-    g = pymaxflow.Graph[float](n, sum(int(np.prod(graph.grid_shape)) for _ in graph.edges))
+    nodes_shape = (graph.channels,) + tuple(graph.grid_shape)
+    source, sink = np.asarray(graph.source, np.float64), np.asarray(graph.sink, np.float64)
+    joins_sink = np.isinf(sink) & np.isfinite(source)
+    free = ~joins_sink
+    n = int(np.count_nonzero(free))
+    ids = np.full(nodes_shape, -1, np.int64)
+    ids[free] = np.arange(n, dtype=np.int64)
+    always_cut = float(source[joins_sink].sum())
+    to_sink = sink[free].copy()
+    g = pymaxflow.Graph[float](max(n, 1), sum(int(np.prod(graph.grid_shape)) for _ in graph.edges))
     nodes = g.add_nodes(n)
     arcs = 0
     # One edge set at a time, zero pairs left out: the arrays of all of them at once would
     # outweigh the graph itself.
     for e in graph.edges:
         tail_sl, head_sl = _overlap(e.offset, graph.grid_shape)
+        tails, heads = ids[e.tail][tail_sl].ravel(), ids[e.head][head_sl].ravel()
         cap, rev = e.capacity[tail_sl].ravel(), e.reverse[tail_sl].ravel()
-        keep = (cap > 0) | (rev > 0)
+        # An edge into the sink's side is cut where its tail stays on the source's.
+        into_sink = (tails >= 0) & (heads < 0)
+        to_sink += np.bincount(tails[into_sink], weights=cap[into_sink], minlength=n)
+        out_of_sink = (heads >= 0) & (tails < 0)
+        to_sink += np.bincount(heads[out_of_sink], weights=rev[out_of_sink], minlength=n)
+        keep = (tails >= 0) & (heads >= 0) & ((cap > 0) | (rev > 0))
         if not keep.any():
             continue
-        g.add_edges(ids[e.tail][tail_sl].ravel()[keep], ids[e.head][head_sl].ravel()[keep],
-                    np.where(np.isfinite(cap[keep]), cap[keep], infinite), np.where(np.isfinite(rev[keep]), rev[keep], infinite))
+        g.add_edges(tails[keep], heads[keep], np.where(np.isfinite(cap[keep]), cap[keep], infinite),
+                    np.where(np.isfinite(rev[keep]), rev[keep], infinite))
         arcs += 2 * int(keep.sum())
-    src = np.where(np.isfinite(graph.source), graph.source, infinite).ravel()
-    snk = np.where(np.isfinite(graph.sink), graph.sink, infinite).ravel()
-    g.add_grid_tedges(nodes, src, snk)
+    if n:
+        g.add_grid_tedges(nodes, np.where(np.isfinite(source[free]), source[free], infinite),
+                          np.where(np.isfinite(to_sink), to_sink, infinite))
     t1 = time.perf_counter()
-    flow = float(g.maxflow())
+    flow = (float(g.maxflow()) if n else 0.0) + always_cut
     t2 = time.perf_counter()
-    sink_side = g.get_grid_segments(nodes)
-    source_side = ~np.asarray(sink_side, dtype=bool).reshape((graph.channels,) + tuple(graph.grid_shape))
+    source_side = np.zeros(nodes_shape, bool)
+    if n:
+        source_side[free] = ~np.asarray(g.get_grid_segments(nodes), dtype=bool)
     return MinCut(flow=flow, source_side=source_side, engine="bk",
-                  seconds={"build": t1 - t0, "cut": t2 - t1}, report={"arcs": arcs})
+                  seconds={"build": t1 - t0, "cut": t2 - t1}, report={"arcs": arcs, "nodes": n})
 
 
 # Graphs with fewer nodes are cut in this process: BK finishes them within a cancel's allowance,
