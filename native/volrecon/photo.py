@@ -626,7 +626,9 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
     check()
     segments = ray_segments(plan, grid, occ_d, cams, rays, device)
     check()
-    grey_d = wp.array(np.concatenate([g.ravel() for g in plan.grey]), dtype=wp.float32, device=dev)
+    # On the CPU the kernels read the joined photos where numpy put them (a second copy of 108 MB
+    # took 0.07 s for 36 views of 1024x768).
+    grey_d = host_array_on(np.concatenate([g.ravel() for g in plan.grey]), device, wp.float32)
     num_rays = len(plan.vote_view)
     # The segments come back to the host for the sweep's planes and for tilted patches' entries.
     segments_h = segments.numpy() if options.patch_plane != "fronto" or search == "sweep" else None
