@@ -52,9 +52,11 @@ CPU = {
         "photo": {"N": 77.08, "P": 10.606},
         "sweeps": {"N": 89.462, "P": 0.139},
     },
+    # Refitted after BK came to cut the hull's nodes alone (f7805ee) and the photo stage to read
+    # its photos in place (ee99cf6): bench/results/memory_fit_graph_cut-cpu-ee99cf6.json.
     "graph_cut_volumetric": {
-        "cut": {"N": 392.028, "D": 23.915, "MB": 0.631},
-        "photo": {"N": 72.638, "D": 4.727, "P": 8.101},
+        "cut": {"N": 76.924, "D": 415.552, "P": 3.395},
+        "photo": {"D": 164.397, "P": 13.588, "MB": 1.608},
     },
     # The cut stage holds each pass's consistency, its graph and the Boykov-Kolmogorov engine.
     "graph_cut_height_field": {
