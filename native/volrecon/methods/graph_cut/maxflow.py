@@ -249,6 +249,7 @@ def _bk(graph: GridGraph) -> MinCut:
 
     t0 = time.perf_counter()
     infinite = _finite_total(graph) * 2 + 1  # larger than any finite cut
+    capped = lambda a: np.where(np.isfinite(a), a, infinite)
     nodes_shape = (graph.channels,) + tuple(graph.grid_shape)
     source, sink = np.asarray(graph.source, np.float64), np.asarray(graph.sink, np.float64)
     joins_sink = np.isinf(sink) & np.isfinite(source)
@@ -258,7 +259,8 @@ def _bk(graph: GridGraph) -> MinCut:
     ids[free] = np.arange(n, dtype=np.int64)
     always_cut = float(source[joins_sink].sum())
     to_sink = sink[free].copy()
-    g = pymaxflow.Graph[float](max(n, 1), sum(int(np.prod(graph.grid_shape)) for _ in graph.edges))
+    # An edge set joins each of the n nodes left to one other at most.
+    g = pymaxflow.Graph[float](max(n, 1), max(n, 1) * len(graph.edges))
     nodes = g.add_nodes(n)
     arcs = 0
     # One edge set at a time, zero pairs left out: the arrays of all of them at once would
@@ -267,20 +269,19 @@ def _bk(graph: GridGraph) -> MinCut:
         tail_sl, head_sl = _overlap(e.offset, graph.grid_shape)
         tails, heads = ids[e.tail][tail_sl].ravel(), ids[e.head][head_sl].ravel()
         cap, rev = e.capacity[tail_sl].ravel(), e.reverse[tail_sl].ravel()
+        tail_left, head_left = tails >= 0, heads >= 0
         # An edge into the sink's side is cut where its tail stays on the source's.
-        into_sink = (tails >= 0) & (heads < 0)
+        into_sink = tail_left & ~head_left
         to_sink += np.bincount(tails[into_sink], weights=cap[into_sink], minlength=n)
-        out_of_sink = (heads >= 0) & (tails < 0)
+        out_of_sink = head_left & ~tail_left
         to_sink += np.bincount(heads[out_of_sink], weights=rev[out_of_sink], minlength=n)
-        keep = (tails >= 0) & (heads >= 0) & ((cap > 0) | (rev > 0))
+        keep = tail_left & head_left & ((cap > 0) | (rev > 0))
         if not keep.any():
             continue
-        g.add_edges(tails[keep], heads[keep], np.where(np.isfinite(cap[keep]), cap[keep], infinite),
-                    np.where(np.isfinite(rev[keep]), rev[keep], infinite))
+        g.add_edges(tails[keep], heads[keep], capped(cap[keep]), capped(rev[keep]))
         arcs += 2 * int(keep.sum())
     if n:
-        g.add_grid_tedges(nodes, np.where(np.isfinite(source[free]), source[free], infinite),
-                          np.where(np.isfinite(to_sink), to_sink, infinite))
+        g.add_grid_tedges(nodes, capped(source[free]), capped(to_sink))
     t1 = time.perf_counter()
     flow = (float(g.maxflow()) if n else 0.0) + always_cut
     t2 = time.perf_counter()
