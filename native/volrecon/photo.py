@@ -148,9 +148,33 @@ class PhotoOptions(MethodOptions):
     # per tile: fronto-parallel, or the hull's normal binned), so a sample serves every patch that
     # holds it. Its hull-tilted patches take the binned normal (bins of 1 / patch_voxels in the
     # normal's tangent: a quarter voxel at the patch's edge at most).
+    # The fronto-parallel sweep in two passes: every k-th depth step first (as many whole steps
+    # as fit in coarse_step_voxels; its maxima refined by their parabolas, as every search's),
+    # then every depth step within refine_window_voxels of the best coarse depth; where that
+    # window holds no maximum above the threshold, the coarse vote stands. Views whose patch
+    # samples lie under COARSE_MIN_PATCH_STEP pixels apart, and rays whose search spans under
+    # COARSE_MIN_STEPS coarse steps, take one pass. On sample:cup at 128^3 (36 views of
+    # 1024x768, two CPU cores) that pass searched 6.9 M + 1.6 M ray-planes instead of 19.9 M.
+    # Graph cut at 128^3, against one pass: cup IoU 0.9331 / 0.9318, carved_box 0.9643 /
+    # 0.9641, bowl 0.8853 / 0.8853 and, not tuned on, torus 0.9822 / 0.9821, vase 0.3281 /
+    # 0.3283, eyes 0.9671 / 0.9669; convex cup 0.9299 / 0.9286, carved_box 0.9625 / 0.9606,
+    # torus 0.9823 / 0.9819 (measured before the two guards). One pass at the coarse step
+    # (4.5 voxels) lost 0.002-0.004 on the cup and carved_box. The per-ray search (a GPU's)
+    # searches every depth step.
+    coarse_step_voxels: float = option(4.5, low=0.0,
+                                       help="sweep: a first pass at the whole depth steps that fit in this many "
+                                            "voxels, then every step near its best depth (below two steps: one pass)")
+    refine_window_voxels: float = option(3.0, low=0.0, low_open=True,
+                                         help="sweep: the second pass searches this many voxels either side of "
+                                              "the first pass's depth")
     search: str = option("auto", choices=SEARCHES,
                          help="the depth search: each ray warps its own patches (rays), tiles of rays share "
                               "their samples on depth planes (sweep), or sweep on the CPU and rays on a GPU (auto)")
+
+    @property
+    def coarse_steps(self) -> int:
+        """The sweep's first pass steps this many depth steps at a time (1: a single pass)."""
+        return max(1, int(np.floor(self.coarse_step_voxels / self.depth_step_voxels + 1e-9)))
 
     def _check(self) -> None:
         if self.search == "sweep" and self.ray_stride is not None:
@@ -423,16 +447,10 @@ class SweepPlanes:
         return self.first * dz, dz, self.count, self.m[:, :2] / self.mu[:, None]
 
 
-def sweep_planes(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray, slants: np.ndarray,
-                 options: PhotoOptions, *, tilted: bool, depth_end: np.ndarray | None = None) -> SweepPlanes:
-    """The sweep's planes for every voting ray of a plan made with ``search="sweep"``.
-
-    Fronto-parallel (``tilted=False``): m = (0, 0, 1), planes of constant depth. Tilted: the
-    patch plane of ``slants`` (``patch_slants``), its normal in the camera's frame binned by its
-    tangent (bins of 1 / patch_voxels: the depth at a patch's edge within a quarter voxel of the
-    ray's own plane). The spacing dc of a tile's planes steps no ray of it more than
-    ``depth_step_voxels`` voxels.
-    ``depth_end`` (per voting ray, optional): no plane deeper than it (:func:`tilted_depth_end`)."""
+def _plane_families(plan: RayPlan, grid: Grid, views: ViewSet, slants: np.ndarray, options: PhotoOptions, *,
+                    tilted: bool):
+    """(family, m, mu, task, |d|) per voting ray: :func:`sweep_planes`'s plane families and tile
+    tasks, which its passes over one patch plane share."""
     c = plan.cams
     rv, ri = plan.vote_view.astype(np.int64), plan.vote_index.astype(np.int64)
     px, py, d, _, _, _ = plan.voting_geometry(grid)
@@ -466,16 +484,136 @@ def sweep_planes(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray
         task_key = task_key * (int(digit.max(initial=0)) + 1) + digit
     _, task = np.unique(task_key, return_inverse=True)
     task = task.ravel()
-    limit = float(options.depth_step_voxels) * grid.voxel_size * mu / np.linalg.norm(d, axis=1)
+    return family, m, mu, task, np.linalg.norm(d, axis=1)
+
+
+def sweep_planes(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray, slants: np.ndarray,
+                 options: PhotoOptions, *, tilted: bool, depth_end: np.ndarray | None = None,
+                 depth_begin: np.ndarray | None = None, step_factor: int = 1, split_planes: int = 0,
+                 families: dict | None = None) -> SweepPlanes:
+    """The sweep's planes for every voting ray of a plan made with ``search="sweep"``.
+
+    Fronto-parallel (``tilted=False``): m = (0, 0, 1), planes of constant depth. Tilted: the
+    patch plane of ``slants`` (``patch_slants``), its normal in the camera's frame binned by its
+    tangent (bins of 1 / patch_voxels: the depth at a patch's edge within a quarter voxel of the
+    ray's own plane). The spacing dc of a tile's planes steps no ray of it more than
+    ``depth_step_voxels`` voxels.
+    ``depth_end`` (per voting ray, optional): no plane deeper than it (:func:`tilted_depth_end`);
+    ``depth_begin``: none shallower. ``step_factor``: planes that many depth steps apart (the
+    coarse pass of ``coarse_steps``). ``split_planes`` > 0: a tile's rays whose first planes lie
+    that many planes apart or more go to tasks of their own (short searches at scattered depths
+    then share a task's samples with the rays at their depth); their planes stay the tile's.
+    ``families``: a dict the first call fills with the plane families and later calls over the
+    same patch plane read (0.2-0.3 s a call for the 440 K rays of a 128^3 run)."""
+    families = {} if families is None else families
+    if not families:
+        families["planes"] = _plane_families(plan, grid, views, slants, options, tilted=tilted)
+    family, m, mu, task, ray_length = families["planes"]
+    rv, ri = plan.vote_view.astype(np.int64), plan.vote_index.astype(np.int64)
+    step_factor = np.broadcast_to(np.asarray(step_factor, np.int64), (len(rv),))
+    limit = float(options.depth_step_voxels) * step_factor * grid.voxel_size * mu / ray_length
     dc = np.full(task.max(initial=-1) + 1, np.inf)
     np.minimum.at(dc, task, limit)
     dc = dc[task]
     seg = segments[plan.segment_offset[rv] + ri]
     end = seg[:, 1] if depth_end is None else np.minimum(seg[:, 1], depth_end)
-    hit = seg[:, 0] < end
-    first = np.floor(seg[:, 0] * mu / dc).astype(np.int64)
-    count = np.where(hit, np.ceil(end * mu / dc).astype(np.int64) - first, 0)
+    begin = seg[:, 0] if depth_begin is None else np.maximum(seg[:, 0], depth_begin)
+    # A coarse pass starts a plane before the hull's entry, so that a maximum at the entry (where
+    # the hull touches the object) is one: it needs a lower score on the plane before it.
+    begin = np.where((step_factor > 1) & np.isfinite(begin), begin - dc / mu, begin)
+    hit = begin < end
+    first = np.floor(np.where(hit, begin, 0.0) * mu / dc).astype(np.int64)
+    count = np.where(hit, np.ceil(np.where(hit, end, 0.0) * mu / dc).astype(np.int64) - first, 0)
+    if split_planes > 0 and len(rv):
+        part = np.where(hit, first // int(split_planes), 0)
+        part -= part.min()
+        _, task = np.unique(task * (int(part.max()) + 1) + part, return_inverse=True)
+        task = task.ravel()
     return SweepPlanes(family=family, m=m, mu=mu, dc=dc, first=first, count=np.maximum(count, 0), task=task)
+
+
+# The refining pass's tasks: a tile's rays whose windows start this many planes apart or more
+# split (sample:cup at 128^3: that pass took 1.5-1.6 s unsplit, 0.9-1.0 s split so).
+REFINE_SPLIT_PLANES = 8
+
+
+# Views whose patch samples lie closer than this many pixels are searched in one pass: their
+# photos are blurred less (to half the spacing), and their NCC peaks along the depth narrower than
+# a coarse step. On sample:cup at 24^3 from 80x60 (samples 1-2 pixels apart) a coarse pass of 4
+# to 6 voxels lost 5-20 % of the votes; at 128^3 from 1024x768 (3 pixels) 0.3 %.
+COARSE_MIN_PATCH_STEP = 3
+
+
+def coarse_factors(plan: RayPlan, options: PhotoOptions, *, tilted: bool = False) -> np.ndarray:
+    """Per voting ray, the depth steps its sweep's first pass takes at a time (1: one pass).
+    The hull-tilted pass of "best" is one pass: its searches end a window past the
+    fronto-parallel vote, most shorter than COARSE_MIN_STEPS coarse steps, and on sample:cup at
+    128^3 two passes over it took as long as one."""
+    steps = np.asarray(plan.cams["patch_step"])[plan.vote_view.astype(np.int64)]
+    factor = 1 if tilted else int(options.coarse_steps)
+    return np.where(steps >= COARSE_MIN_PATCH_STEP, factor, 1).astype(np.int64)
+
+
+# A ray whose search spans fewer coarse steps than this is searched at every depth step alone
+# (a coarse maximum needs a plane either side; near the silhouettes the hull's chords are short).
+# On sample:cup at 40^3 from 200x150 (5-voxel patches, depth steps of a voxel, coarse steps of
+# four) the two passes' rays that voted were 95.9 / 97.2 / 98.8 % of one pass's with 4 / 6 / 8,
+# and 93.7 / 96.5 / 99.2 % of those voted within a voxel of one pass's depth.
+COARSE_MIN_STEPS = 8
+
+
+def short_searches(plan: RayPlan, grid: Grid, segments: np.ndarray, options: PhotoOptions, factor: np.ndarray,
+                   depth_end: np.ndarray | None) -> np.ndarray:
+    """Per voting ray, whether its search is too short for a coarse pass (COARSE_MIN_STEPS)."""
+    rv, ri = plan.vote_view.astype(np.int64), plan.vote_index.astype(np.int64)
+    seg = segments[plan.segment_offset[rv] + ri]
+    end = seg[:, 1] if depth_end is None else np.minimum(seg[:, 1], depth_end)
+    coarse_depth = factor * float(options.depth_step_voxels) * plan.voting_geometry(grid)[5]
+    return (factor > 1) & (end - seg[:, 0] < COARSE_MIN_STEPS * coarse_depth)
+
+
+def refine_window(plan: RayPlan, grid: Grid, coarse_depth: np.ndarray, options: PhotoOptions):
+    """(begin, end) per voting ray: ``refine_window_voxels`` voxels along the ray either side of
+    the coarse pass's depth ``coarse_depth`` (0 where it did not vote: an empty window)."""
+    step_z = plan.voting_geometry(grid)[5]
+    coarse_depth = np.asarray(coarse_depth, np.float64)
+    half = float(options.refine_window_voxels) * step_z
+    voted = coarse_depth > 0
+    return np.where(voted, coarse_depth - half, np.inf), np.where(voted, coarse_depth + half, -np.inf)
+
+
+def sweep_search(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray, slants: np.ndarray,
+                 options: PhotoOptions, device: Device, kernel_args: dict, outs, *, tilted: bool,
+                 depth_end: np.ndarray | None = None, check_cancel=None) -> None:
+    """One patch plane's sweep of every voting ray into ``outs``, in one pass or (``coarse_steps``
+    > 1) a coarse pass and a refining one."""
+    factor = coarse_factors(plan, options, tilted=tilted)
+    if factor.max(initial=1) <= 1:
+        planes = sweep_planes(plan, grid, views, segments, slants, options, tilted=tilted, depth_end=depth_end)
+        sweep_votes(plan, planes, device, kernel_args, outs, check_cancel=check_cancel)
+        return
+    families = {}
+    short = short_searches(plan, grid, segments, options, factor, depth_end)
+    coarse = sweep_planes(plan, grid, views, segments, slants, options, tilted=tilted,
+                          depth_end=np.where(short, -np.inf, np.inf if depth_end is None else depth_end),
+                          step_factor=factor, families=families)
+    sweep_votes(plan, coarse, device, kernel_args, outs, check_cancel=check_cancel)
+    coarse_votes = [a.numpy().copy() for a in outs]
+    begin, end = refine_window(plan, grid, np.where(factor > 1, coarse_votes[0], 0.0), options)
+    begin, end = np.where(short, -np.inf, begin), np.where(short, np.inf, end)  # their whole search
+    fine = sweep_planes(plan, grid, views, segments, slants, options, tilted=tilted,
+                        depth_end=end if depth_end is None else np.minimum(depth_end, end), depth_begin=begin,
+                        split_planes=REFINE_SPLIT_PLANES, families=families)
+    sweep_votes(plan, fine, device, kernel_args, outs, check_cancel=check_cancel)
+    # The rays searched in one pass keep its votes; where a window's maximum sits on its edge (none
+    # above the threshold inside), the coarse vote stands.
+    kept = (factor <= 1) | ((outs[3].numpy() <= 0) & (coarse_votes[3] > 0))
+    if np.any(kept):
+        for out, earlier in zip(outs, coarse_votes):
+            values = out.numpy()  # on the CPU the array itself, on a GPU a copy
+            values[kept] = earlier[kept]
+            if device.is_cuda:
+                out.assign(values)
 
 
 def tilted_depth_end(plan: RayPlan, grid: Grid, fronto_depth: np.ndarray, options: PhotoOptions) -> np.ndarray | None:
@@ -657,9 +795,8 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
             window = float(options.tilted_window_voxels) if prior is not None else 0.0
             if search == "sweep":
                 depth_end = tilted_depth_end(plan, grid, prior.numpy(), options) if window > 0 else None
-                planes_of_rays = sweep_planes(plan, grid, views, segments_h, slants, options, tilted=tilted,
-                                              depth_end=depth_end)
-                sweep_votes(plan, planes_of_rays, device, sweep_args, into, check_cancel=check_cancel)
+                sweep_search(plan, grid, views, segments_h, slants, options, device, sweep_args, into, tilted=tilted,
+                             depth_end=depth_end, check_cancel=check_cancel)
                 return
             slants_d = wp.array(slants.astype(np.float32), dtype=wp.vec2, device=dev)
             prior_d = prior if window > 0 else wp.zeros(1, dtype=wp.float32, device=dev)
@@ -695,6 +832,7 @@ def photo_consistency(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, de
         "rays_voted": int(voted),
         "ray_strides": plan.strides.tolist(),
         "search": search,
+        "coarse_steps": options.coarse_steps if search == "sweep" else 1,
         "neighbours_mean": float((plan.neighbours >= 0).sum(axis=1).mean()),
         "voxels_voted": int(np.count_nonzero(votes_h)),
         "rho_min": float(rho.min()),
@@ -974,11 +1112,29 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
         """(score, sample, refined sample, first depth, depth step) per ray under one patch
         plane, searched no deeper than ``depth_end`` per ray (optional)."""
         if search == "sweep":
-            planes = sweep_planes(plan, grid, views, np.stack([seg_in, seg_out], axis=1), slants, options,
-                                  tilted=tilted, depth_end=depth_end)
-            z0, dz, steps, slant = planes.depths()
-            return _reference_best_samples(plan, grid, seg_in, seg_out, slant, options, depths=(z0, dz, steps)) + (
-                z0, dz)
+            def swept(**window):
+                planes = sweep_planes(plan, grid, views, np.stack([seg_in, seg_out], axis=1), slants, options,
+                                      tilted=tilted, **window)
+                z0, dz, steps, slant = planes.depths()
+                return _reference_best_samples(plan, grid, seg_in, seg_out, slant, options,
+                                               depths=(z0, dz, steps)) + (z0, dz)
+
+            factor = coarse_factors(plan, options, tilted=tilted)
+            if factor.max(initial=1) <= 1:
+                return swept(depth_end=depth_end)
+            # As sweep_search: a coarse pass, a refining one near its depths, the coarse vote
+            # where the refining one found none.
+            segs = np.stack([seg_in, seg_out], axis=1)
+            short = short_searches(plan, grid, segs, options, factor, depth_end)
+            coarse = swept(depth_end=np.where(short, -np.inf, np.inf if depth_end is None else depth_end),
+                           step_factor=factor)
+            voted = coarse[1] >= 0
+            begin, end = refine_window(plan, grid, np.where(voted & (factor > 1), coarse[3] + coarse[2] * coarse[4],
+                                                            0.0), options)
+            begin, end = np.where(short, -np.inf, begin), np.where(short, np.inf, end)
+            fine = swept(depth_end=end if depth_end is None else np.minimum(depth_end, end), depth_begin=begin)
+            kept = (factor <= 1) | ((fine[1] < 0) & voted)
+            return tuple(np.where(kept, c, f) for c, f in zip(coarse, fine))
         z_in = seg_in[plan.segment_offset[rv] + ri]
         return _reference_best_samples(plan, grid, seg_in, seg_out, slants, options, depth_end=depth_end) + (
             z_in, step_z)

@@ -1,5 +1,7 @@
 """The photo-consistency kernels against their numpy twins, on every device present."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -82,6 +84,28 @@ def test_votes_match_numpy(device, cup_small, patch_voxels, patch_plane, depth_s
     assert np.mean(np.abs(pm.best_score[same] - score[same]) < 1e-3) > 0.97
     assert abs(pm.votes.sum() - votes.sum()) < 0.03 * votes.sum()
     np.testing.assert_allclose(pm.rho, photo.rho_from_votes(pm.votes, mu=options.photo_mu, spread_voxels=0))
+
+
+def test_the_coarse_pass_and_its_windows_match_numpy_and_keep_one_pass_votes(device, cup_medium):
+    """Patch samples three or more pixels apart: the fronto-parallel sweep steps four depth steps
+    at a time first, then every step near the coarse depth (a ray with a short search, every
+    step at once). The kernels do as their numpy twin, and the votes stay one pass's."""
+    views, grid, occupancy, near = cup_medium
+    dev = resolve_device(device)
+    two = photo.PhotoOptions(search="sweep", patch_plane="fronto", depth_step_voxels=1.0)
+    one = replace(two, coarse_step_voxels=0.0)
+    plan = photo.plan_rays(views, grid, near, two, search="sweep")
+    assert two.coarse_steps == 4 and one.coarse_steps == 1
+    assert (photo.coarse_factors(plan, two) == 4).all() and (photo.coarse_factors(plan, two, tilted=True) == 1).all()
+    pm = photo.photo_consistency(views, grid, occupancy, dev, near, options=two)
+    assert pm.stats["coarse_steps"] == 4
+    depth, _, _ = photo.reference_votes(views, grid, occupancy, near, options=two, search="sweep")
+    step = photo._ray_geometry(plan, grid)(plan.vote_view.astype(int), plan.vote_index.astype(int))[5]
+    assert np.mean(np.abs(pm.best_depth - depth) / step < 0.5) > 0.97
+    single = photo.photo_consistency(views, grid, occupancy, dev, near, options=one)
+    voted, both = single.best_depth > 0, (single.best_depth > 0) & (pm.best_depth > 0)
+    assert np.count_nonzero(pm.best_depth > 0) > 0.97 * np.count_nonzero(voted)
+    assert np.mean(np.abs(pm.best_depth - single.best_depth)[both] / step[both] < 1.0) > 0.95
 
 
 @pytest.mark.parametrize("plane_batch", [1, 3])
