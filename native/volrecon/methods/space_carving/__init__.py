@@ -13,8 +13,9 @@ from .carving import CarvingOptions, carve, colour_lookup, seen_through_classes
 
 # The stereo's free space searched a voxel deep at a time: at the photo stage's 1.5 voxels (the
 # other methods' default) Space Carving's IoU on sample:cup at 128^3 (36 views of 1024x768) fell
-# from 0.828 to 0.824, for 7 s of a 62 s CPU run.
-FREE_SPACE_PHOTO = PhotoOptions(depth_step_voxels=1.0)
+# from 0.828 to 0.824, for 7 s of a 62 s CPU run. In one pass: with the sweep's coarse pass
+# (four voxels, then every voxel near its depth) it fell from 0.8278 to 0.8142.
+FREE_SPACE_PHOTO = PhotoOptions(depth_step_voxels=1.0, coarse_step_voxels=0.0)
 
 
 class SpaceCarving(Method):
