@@ -158,9 +158,9 @@ class PhotoOptions(MethodOptions):
     # Graph cut at 128^3, against one pass: cup IoU 0.9331 / 0.9318, carved_box 0.9643 /
     # 0.9641, bowl 0.8853 / 0.8853 and, not tuned on, torus 0.9822 / 0.9821, vase 0.3281 /
     # 0.3283, eyes 0.9671 / 0.9669; convex cup 0.9299 / 0.9286, carved_box 0.9625 / 0.9606,
-    # torus 0.9823 / 0.9819 (measured before the two guards). One pass at the coarse step
-    # (4.5 voxels) lost 0.002-0.004 on the cup and carved_box. The per-ray search (a GPU's)
-    # searches every depth step.
+    # torus 0.9823 / 0.9819 (measured before the two guards; with them graph cut's cup 0.9327,
+    # convex's 0.9281 / 0.9286). One pass at the coarse step (4.5 voxels) lost 0.002-0.004 on
+    # the cup and carved_box. The per-ray search (a GPU's) searches every depth step.
     coarse_step_voxels: float = option(4.5, low=0.0,
                                        help="sweep: a first pass at the whole depth steps that fit in this many "
                                             "voxels, then every step near its best depth (below two steps: one pass)")
