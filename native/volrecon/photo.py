@@ -490,7 +490,7 @@ def _plane_families(plan: RayPlan, grid: Grid, views: ViewSet, slants: np.ndarra
 def sweep_planes(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray, slants: np.ndarray,
                  options: PhotoOptions, *, tilted: bool, depth_end: np.ndarray | None = None,
                  depth_begin: np.ndarray | None = None, step_factor: int = 1, split_planes: int = 0,
-                 families: dict | None = None) -> SweepPlanes:
+                 families: tuple | None = None) -> SweepPlanes:
     """The sweep's planes for every voting ray of a plan made with ``search="sweep"``.
 
     Fronto-parallel (``tilted=False``): m = (0, 0, 1), planes of constant depth. Tilted: the
@@ -503,12 +503,11 @@ def sweep_planes(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray
     coarse pass of ``coarse_steps``). ``split_planes`` > 0: a tile's rays whose first planes lie
     that many planes apart or more go to tasks of their own (short searches at scattered depths
     then share a task's samples with the rays at their depth); their planes stay the tile's.
-    ``families``: a dict the first call fills with the plane families and later calls over the
-    same patch plane read (0.2-0.3 s a call for the 440 K rays of a 128^3 run)."""
-    families = {} if families is None else families
-    if not families:
-        families["planes"] = _plane_families(plan, grid, views, slants, options, tilted=tilted)
-    family, m, mu, task, ray_length = families["planes"]
+    ``families``: :func:`_plane_families` of this patch plane, made once for the passes over it
+    (0.2-0.3 s for the 440 K rays of a 128^3 run); None makes them."""
+    if families is None:
+        families = _plane_families(plan, grid, views, slants, options, tilted=tilted)
+    family, m, mu, task, ray_length = families
     rv, ri = plan.vote_view.astype(np.int64), plan.vote_index.astype(np.int64)
     step_factor = np.broadcast_to(np.asarray(step_factor, np.int64), (len(rv),))
     limit = float(options.depth_step_voxels) * step_factor * grid.voxel_size * mu / ray_length
@@ -592,7 +591,7 @@ def sweep_search(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray
         planes = sweep_planes(plan, grid, views, segments, slants, options, tilted=tilted, depth_end=depth_end)
         sweep_votes(plan, planes, device, kernel_args, outs, check_cancel=check_cancel)
         return
-    families = {}
+    families = _plane_families(plan, grid, views, slants, options, tilted=tilted)
     short = short_searches(plan, grid, segments, options, factor, depth_end)
     coarse = sweep_planes(plan, grid, views, segments, slants, options, tilted=tilted,
                           depth_end=np.where(short, -np.inf, np.inf if depth_end is None else depth_end),
