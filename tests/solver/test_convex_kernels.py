@@ -104,6 +104,61 @@ def test_dykstra_stops_at_the_first_cycle_that_moves_nothing(device, sphere_cons
     assert project.cycles_run >= 2
 
 
+def test_dykstra_skips_rays_sure_to_be_met_and_lands_on_the_same_u(device, sphere_constraints_setup):
+    """The CPU's Dykstra skips the steps of rays whose slack outlasts their blocks' moves
+    (MetRays): over projections with moves between them (small ones, and drops that break rays)
+    u is the same to the bit as with every ray stepped, and some steps were skipped."""
+    wp = warp()
+    views, grid, occ, near = sphere_constraints_setup
+    dev = resolve_device(device)
+    cons = convex.build_constraints(views, grid, occ, dev, near, options=convex.ConvexOptions())
+    skipping = convex.Projector(cons, "euclidean", cycles=3)
+    if dev.is_cuda:
+        assert skipping.met is None  # a GPU steps every ray
+        return
+    every = convex.Projector(cons, "euclidean", cycles=3)
+    every.met = None
+    rng = np.random.default_rng(3)
+    u = np.where(cons.domain, rng.random(grid.shape) * 0.4 + 0.3, 0.0).astype(np.float32)
+    a = wp.array(u.ravel(), dtype=wp.float32, device=dev.name)
+    b = wp.array(u.ravel(), dtype=wp.float32, device=dev.name)
+    for call in range(12):
+        skipping(a)
+        every(b)
+        np.testing.assert_array_equal(a.numpy(), b.numpy())
+        move = (rng.random(grid.shape) < 0.05) * rng.normal(0.0, 0.05, grid.shape)
+        if call % 4 == 2:
+            move -= (rng.random(grid.shape) < 0.02) * 0.8
+        u = np.where(cons.domain, a.numpy().reshape(grid.shape) + move, 0.0).astype(np.float32)
+        a.assign(u.ravel())
+        b.assign(u.ravel())
+    met = skipping.met
+    assert 0 < met.steps < 0.8 * met.ray_passes
+    assert skipping.cycles_run == every.cycles_run
+    # The runs name each ray's voxels' blocks.
+    from volrecon.methods.convex import kernels as k
+
+    edge = int(k.BLOCK_EDGE)
+    blocks = -(-np.array(grid.shape) // edge)
+    rays, start, members = cons.rays.numpy(), cons.ray_start.numpy(), cons.members.numpy()
+    runs, run_start = met.runs.numpy(), met.run_start.numpy()
+    for p in rng.choice(len(rays), 50, replace=False):
+        i, j, kk = np.unravel_index(members[start[rays[p]]:start[rays[p] + 1]], grid.shape)
+        want = np.bincount(((i // edge) * blocks[1] + j // edge) * blocks[2] + kk // edge, minlength=blocks.prod())
+        got = np.bincount(runs[run_start[p]:run_start[p + 1]] >> 8, weights=runs[run_start[p]:run_start[p + 1]] & 255,
+                          minlength=blocks.prod())
+        np.testing.assert_array_equal(got, want)
+    # The slack decides: a step claimed met is skipped even where u falls short, taken once it is not.
+    low = wp.zeros(grid.num_voxels, dtype=wp.float32, device=dev.name)  # every object ray short of 1
+    kept = wp.zeros(len(cons.status), dtype=wp.float32, device=dev.name)
+    for slack, want in ((1.0e30, k.RAY_SKIPPED), (-1.0e30, k.RAY_MOVES)):
+        met.slack.fill_(slack)
+        wp.launch(k.step_rays_unless_met, dim=met.num_rays, device=dev.name,
+                  inputs=[0, cons.rays, met.ray_view, low, cons.members, cons.ray_start, kept, 1.0, met.run_start,
+                          met.runs, met.block_moves, met.slack, met.moves_then, met.moving, met.view_moving])
+        assert np.all(met.moving.numpy()[:met.num_rays] == want)
+
+
 def test_resample_matches_numpy(device):
     """A coarse solution read at a finer grid's voxel centres, the start of a coarse-to-fine run."""
     dev = resolve_device(device)

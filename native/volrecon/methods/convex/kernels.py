@@ -296,6 +296,165 @@ def project_rays(t_begin: int, rays: wp.array(dtype=wp.int32), u: wp.array(dtype
         add_to_members(u, members, first, end, 0, 1, a - q)
 
 
+# A met ray's projection is skipped (the CPU's) while its slack, less what the blocks of voxels it
+# crosses may have moved since, stays above this: far above the rounding of the sums it compares.
+SKIP_MARGIN = wp.constant(1.0e-3)
+BLOCK_EDGE = wp.constant(8)  # voxels per edge of a block whose moves are bounded together
+RUN_MOST = wp.constant(255)  # voxels of one run at most (a run is packed as block * 256 + count)
+RAY_SKIPPED = wp.constant(0)
+RAY_STEPPED = wp.constant(1)
+RAY_MOVES = wp.constant(2)
+
+
+@wp.kernel
+def voxel_blocks(n_begin: int, dims: wp.vec3i, blocks: wp.vec3i, out: wp.array(dtype=wp.int32)):
+    """Each voxel's block of BLOCK_EDGE^3 voxels (flat over the grid of blocks)."""
+    n = wp.tid() + n_begin
+    ijk = voxel_ijk(n, dims)
+    out[n] = ((ijk[0] / BLOCK_EDGE) * blocks[1] + ijk[1] / BLOCK_EDGE) * blocks[2] + ijk[2] / BLOCK_EDGE
+
+
+@wp.kernel
+def list_block_runs(p_begin: int, rays: wp.array(dtype=wp.int32), members: wp.array(dtype=wp.int32),
+                    ray_start: wp.array(dtype=wp.int32), block_of: wp.array(dtype=wp.int32),
+                    run_start: wp.array(dtype=wp.int32), runs: wp.array(dtype=wp.int32),
+                    run_count: wp.array(dtype=wp.int32)):
+    """The blocks a ray's voxels lie in, as runs of consecutive voxels in one block (block * 256
+    + count), from ``run_start[p]`` on; with ``runs`` empty, only each ray's count of runs into
+    ``run_count[p]``. The members run in grid order, so a ray meets most of its blocks once."""
+    p = wp.tid() + p_begin
+    r = rays[p]
+    out = int(0)
+    last = int(-1)
+    count = int(0)
+    for i in range(ray_start[r], ray_start[r + 1]):
+        b = block_of[members[i]]
+        if b != last or count == RUN_MOST:
+            if count > 0 and runs.shape[0] > 0:
+                runs[run_start[p] + out - 1] = (last << 8) + count
+            last = b
+            count = 0
+            out += 1
+        count += 1
+    if count > 0 and runs.shape[0] > 0:
+        runs[run_start[p] + out - 1] = (last << 8) + count
+    run_count[p] = out
+
+
+@wp.func
+def moves_bound(runs: wp.array(dtype=wp.int32), first: int, end: int, block_moves: wp.array(dtype=wp.float64)):
+    """Sum over a ray's runs of its voxels times their block's bound on the moves of any voxel.
+    Four partial sums: one chain of float64 additions held the check at its latency."""
+    s0 = wp.float64(0.0)
+    s1 = wp.float64(0.0)
+    s2 = wp.float64(0.0)
+    s3 = wp.float64(0.0)
+    i = first
+    while i + 3 < end:
+        e0 = runs[i]
+        e1 = runs[i + 1]
+        e2 = runs[i + 2]
+        e3 = runs[i + 3]
+        s0 += wp.float64(e0 & 255) * block_moves[e0 >> 8]
+        s1 += wp.float64(e1 & 255) * block_moves[e1 >> 8]
+        s2 += wp.float64(e2 & 255) * block_moves[e2 >> 8]
+        s3 += wp.float64(e3 & 255) * block_moves[e3 >> 8]
+        i += 4
+    while i < end:
+        e = runs[i]
+        s0 += wp.float64(e & 255) * block_moves[e >> 8]
+        i += 1
+    return (s0 + s1) + (s2 + s3)
+
+
+@wp.kernel
+def step_rays_unless_met(p_begin: int, rays: wp.array(dtype=wp.int32), ray_view: wp.array(dtype=wp.int32),
+                         u: wp.array(dtype=wp.float32), members: wp.array(dtype=wp.int32),
+                         ray_start: wp.array(dtype=wp.int32), kept: wp.array(dtype=wp.float32), thickness: float,
+                         run_start: wp.array(dtype=wp.int32), runs: wp.array(dtype=wp.int32),
+                         block_moves: wp.array(dtype=wp.float64), slack: wp.array(dtype=wp.float32),
+                         moves_then: wp.array(dtype=wp.float64), moving: wp.array(dtype=wp.int32),
+                         view_moving: wp.array(dtype=wp.int32)):
+    """Dykstra's step (:func:`project_rays`) of the rays at positions p of ``rays``, several
+    views' at once, as far as it moves nothing: a ray whose step would move u is only noted
+    (``moving[p]`` RAY_MOVES, and its view in ``view_moving``), for :func:`move_rays`; one
+    stepped without a move is RAY_STEPPED, one skipped RAY_SKIPPED. Up to the first view with a
+    moving ray, the steps are those of the views in turn; the later views' are taken again once
+    it has moved.
+
+    A ray sure to be met is skipped: its step moves nothing when it keeps no increment and its
+    voxels sum to the thickness or more; the sum stood ``slack[p]`` above it at its last step,
+    and has fallen since by at most the moves of its voxels, which ``block_moves`` bounds per
+    block (``moves_then[p]``: that bound's sum over the ray then)."""
+    p = wp.tid() + p_begin
+    moving[p] = RAY_SKIPPED
+    r = rays[p]
+    q = kept[r]
+    bound = moves_bound(runs, run_start[p], run_start[p + 1], block_moves)
+    if q == 0.0 and wp.float64(slack[p]) - (bound - moves_then[p]) > wp.float64(SKIP_MARGIN):
+        return
+    moving[p] = RAY_STEPPED
+    first = ray_start[r]
+    end = ray_start[r + 1]
+    total = members_fixed_sum(u, members, first, end, 0, 1)
+    n = float(end - first)
+    a = ray_increment(total, n, q, thickness)
+    if a != q:
+        moving[p] = RAY_MOVES
+        view_moving[ray_view[p]] = 1
+        return
+    slack[p] = wp.float32(wp.float64(total) / wp.float64(FIXED_ONE)) - thickness
+    moves_then[p] = bound
+
+
+@wp.kernel
+def move_rays(p_begin: int, rays: wp.array(dtype=wp.int32), u: wp.array(dtype=wp.float32),
+              members: wp.array(dtype=wp.int32), ray_start: wp.array(dtype=wp.int32), kept: wp.array(dtype=wp.float32),
+              thickness: float, changed: wp.array(dtype=wp.int32), run_start: wp.array(dtype=wp.int32),
+              runs: wp.array(dtype=wp.int32), block_moves: wp.array(dtype=wp.float64),
+              slack: wp.array(dtype=wp.float32), moves_then: wp.array(dtype=wp.float64),
+              moving: wp.array(dtype=wp.int32)):
+    """The steps of one view's rays that :func:`step_rays_unless_met` found moving, taken; each
+    move added to its blocks' bounds. One thread: the view's rays share blocks."""
+    p = wp.tid() + p_begin
+    if moving[p] != RAY_MOVES:
+        return
+    moving[p] = RAY_STEPPED
+    r = rays[p]
+    q = kept[r]
+    first = ray_start[r]
+    end = ray_start[r + 1]
+    total = members_fixed_sum(u, members, first, end, 0, 1)
+    n = float(end - first)
+    a = ray_increment(total, n, q, thickness)
+    kept[r] = a
+    slack[p] = wp.float32(wp.float64(total) / wp.float64(FIXED_ONE)) + n * (a - q) - thickness
+    moves_then[p] = moves_bound(runs, run_start[p], run_start[p + 1], block_moves)
+    if a != q:
+        changed[0] = 1
+        add_to_members(u, members, first, end, 0, 1, a - q)
+        for i in range(run_start[p], run_start[p + 1]):
+            b = runs[i] >> 8
+            block_moves[b] = block_moves[b] + wp.float64(wp.abs(a - q))
+
+
+@wp.kernel
+def add_block_moves(t_begin: int, active: wp.array(dtype=wp.int32), block_dom_start: wp.array(dtype=wp.int32),
+                    dom_by_block: wp.array(dtype=wp.int32), u: wp.array(dtype=wp.float32),
+                    u_then: wp.array(dtype=wp.float32), block_moves: wp.array(dtype=wp.float64)):
+    """Per block holding domain voxels: the most any of them moved since ``u_then`` (their u
+    then, in ``dom_by_block`` order) added to its bound, and ``u_then`` set to u now."""
+    t = wp.tid() + t_begin
+    most = float(0.0)
+    for i in range(block_dom_start[t], block_dom_start[t + 1]):
+        x = u[dom_by_block[i]]
+        most = wp.max(most, wp.abs(x - u_then[i]))
+        u_then[i] = x
+    if most > 0.0:
+        b = active[t]
+        block_moves[b] = block_moves[b] + wp.float64(most)
+
+
 @wp.kernel
 def project_rays_lanes(t_begin: int, rays: wp.array(dtype=wp.int32), u: wp.array(dtype=wp.float32),
                        members: wp.array(dtype=wp.int32), ray_start: wp.array(dtype=wp.int32),

@@ -317,12 +317,18 @@ class Projector:
         self.changed = wp.zeros(1, dtype=wp.int32, device=dev)  # set by a Dykstra step that moved anything
         self.cycles_run = 0  # Dykstra cycles run, over every call
         self._replays = {}  # per (u, Dykstra or not): a pass's launches as one CUDA graph
+        # On the CPU, Dykstra's steps of rays sure to be met are skipped (a GPU's lanes read a
+        # ray faster than the bound's bookkeeping would cost there).
+        self.met = MetRays(cons) if projection == "euclidean" and MetRays.serves(cons) else None
 
     def _views(self, u, dykstra: int, check_cancel) -> None:
         wp = warp()
         from . import kernels as k
 
         c = self.cons
+        if dykstra and self.met is not None:
+            self.met.project_views(u, self.ray_kept, self.thickness, self.changed, check_cancel)
+            return
         for v in range(c.num_views):
             if check_cancel is not None:
                 check_cancel()
@@ -349,6 +355,8 @@ class Projector:
         if dykstra:
             self.changed.zero_()
             self._box(u, 1)
+            if self.met is not None:
+                self.met.note_moves(u)
             self._views(u, 1, check_cancel)
         else:
             self._views(u, 0, check_cancel)
@@ -383,6 +391,122 @@ class Projector:
             # leaves every later cycle nothing to do, so stopping gives the same u to the bit.
             if not self.changed.numpy()[0]:
                 break
+
+
+class MetRays:
+    """The CPU's skip of Dykstra steps that would move nothing (the same u to the bit).
+
+    In a solve nearly every object ray is met by a wide margin and keeps no increment, so its
+    step only reads its voxels: on sample:cup at 128^3 (36 views) 99.9 % of the rays in every
+    projection, their sums 1 or more above the thickness, while u moved by 3e-7 a voxel on
+    average. Per ray, the slack (its sum less the thickness) after its last step is kept; per
+    block of BLOCK_EDGE^3 voxels, a running bound on how far any of its voxels has moved since
+    the solve began (the SOR sweeps' and the box's moves, measured before each pass's views;
+    the rays' own steps, added as they move). A ray whose slack exceeds the moves of its
+    voxels since its last step, as its blocks bound them, is still met: its step is skipped.
+    A bound per block, not per voxel: a ray reads a fifth as many runs of voxels in one block
+    as voxels, and the blocks' bounds stay in the core's first cache. On that run 7 % of the
+    fine level's steps and 11 % of the coarse level's ran."""
+
+    def __init__(self, cons: Constraints):
+        wp = warp()
+        from . import kernels as k
+
+        self.cons = cons
+        dev, device = cons.device.name, cons.device
+        edge = int(k.BLOCK_EDGE)
+        dims = np.asarray(cons.grid.shape, np.int64)
+        blocks = -(-dims // edge)
+        self.num_rays = int(cons.rays_offset[-1])
+        dims_w, blocks_w = wp.vec3i(*dims.tolist()), wp.vec3i(*blocks.tolist())
+        block_of = wp.empty(cons.grid.num_voxels, dtype=wp.int32, device=dev)
+        launch_slabs(k.voxel_blocks, (cons.grid.num_voxels,), device, lambda n0: [n0, dims_w, blocks_w, block_of])
+        run_count = wp.zeros(max(self.num_rays, 1), dtype=wp.int32, device=dev)
+        none = wp.zeros(0, dtype=wp.int32, device=dev)
+        inputs = lambda p0, start, runs: [p0, cons.rays, cons.members, cons.ray_start, block_of, start, runs,
+                                          run_count]
+        launch_slabs(k.list_block_runs, (self.num_rays,), device, lambda p0: inputs(p0, run_count, none),
+                     cost_per_item=64)
+        start_h = np.zeros(self.num_rays + 1, np.int64)
+        np.cumsum(run_count.numpy()[:self.num_rays], out=start_h[1:])
+        self.run_start = wp.array(start_h.astype(np.int32), dtype=wp.int32, device=dev)
+        self.runs = wp.empty(max(int(start_h[-1]), 1), dtype=wp.int32, device=dev)
+        launch_slabs(k.list_block_runs, (self.num_rays,), device, lambda p0: inputs(p0, self.run_start, self.runs),
+                     cost_per_item=64)
+        # The domain voxels block by block, for the moves between two passes.
+        dom = cons.dom.numpy().astype(np.int64)
+        i, j, kk = np.unravel_index(dom, tuple(dims))
+        block_of_dom = ((i // edge) * blocks[1] + j // edge) * blocks[2] + kk // edge
+        order = np.argsort(block_of_dom, kind="stable")
+        active, first = np.unique(block_of_dom[order], return_index=True)
+        as_i32 = lambda a: wp.array(np.ascontiguousarray(a, np.int32), dtype=wp.int32, device=dev)
+        self.active = as_i32(active)
+        self.block_dom_start = as_i32(np.append(first, len(dom)))
+        self.dom_by_block = as_i32(dom[order])
+        # The domain's u at the last pass, in dom_by_block order (the first pass steps every ray,
+        # whatever the moves from these zeros).
+        self.u_then = wp.zeros(len(dom), dtype=wp.float32, device=dev)
+        self.block_moves = wp.zeros(int(blocks.prod()), dtype=wp.float64, device=dev)
+        self.slack = wp.full(max(self.num_rays, 1), -1.0e30, dtype=wp.float32, device=dev)  # none met yet
+        self.moves_then = wp.zeros(max(self.num_rays, 1), dtype=wp.float64, device=dev)
+        self.moving = wp.zeros(max(self.num_rays, 1), dtype=wp.int32, device=dev)  # a step to take
+        self.view_moving = wp.zeros(cons.num_views, dtype=wp.int32, device=dev)
+        self.ray_view = as_i32(np.repeat(np.arange(cons.num_views), np.diff(cons.rays_offset)))
+        self.steps = 0  # rays stepped, over every pass
+        self.ray_passes = 0  # rays stepped or skipped
+
+    @staticmethod
+    def serves(cons: Constraints) -> bool:
+        """On the CPU, a grid whose blocks a packed run can name (block * 256 + count < 2^31)."""
+        from . import kernels as k
+
+        blocks = -(-np.asarray(cons.grid.shape, np.int64) // int(k.BLOCK_EDGE))
+        return not cons.device.is_cuda and int(blocks.prod()) < 2 ** 23
+
+    def note_moves(self, u) -> None:
+        """Before a pass's views: the moves of every domain voxel since the last pass into its
+        block's bound."""
+        from . import kernels as k
+
+        launch_slabs(k.add_block_moves, (self.active.shape[0],), self.cons.device,
+                     lambda t0: [t0, self.active, self.block_dom_start, self.dom_by_block, u, self.u_then,
+                                 self.block_moves], cost_per_item=64)
+
+    def project_views(self, u, kept, thickness: float, changed, check_cancel) -> None:
+        """Dykstra's step of every view's rays in turn, those sure to be met skipped. The views
+        up to the first whose step moves u go in one launch; that view's moves are made, and the
+        views after it go again (in a solve's late passes a ray or two moves: a few launches a
+        pass, not one a view, each of which cost about 0.3 ms on two cores before any work)."""
+        wp = warp()
+        from . import kernels as k
+
+        c = self.cons
+        dev = c.device.name
+        offsets = c.rays_offset
+        view_moving = self.view_moving.numpy()  # on the CPU the array itself
+        first_view = 0
+        while first_view < c.num_views:
+            if check_cancel is not None:
+                check_cancel()
+            p0, p1 = int(offsets[first_view]), int(offsets[-1])
+            if p1 <= p0:
+                return
+            view_moving[:] = 0
+            launch_slabs(k.step_rays_unless_met, (p1 - p0,), c.device,
+                         lambda i0: [p0 + i0, c.rays, self.ray_view, u, c.members, c.ray_start, kept, thickness,
+                                     self.run_start, self.runs, self.block_moves, self.slack, self.moves_then,
+                                     self.moving, self.view_moving], cost_per_item=16)
+            later = np.flatnonzero(view_moving[first_view:])
+            v = first_view + int(later[0]) if len(later) else c.num_views - 1
+            self.steps += int(np.count_nonzero(self.moving.numpy()[p0:int(offsets[v + 1])]))
+            self.ray_passes += int(offsets[v + 1]) - p0
+            if len(later) == 0:
+                return
+            t0, nr = c.view_rays(v)
+            wp.launch(k.move_rays, dim=nr, device=dev,
+                      inputs=[t0, c.rays, u, c.members, c.ray_start, kept, thickness, changed, self.run_start, self.runs,
+                              self.block_moves, self.slack, self.moves_then, self.moving])
+            first_view = v + 1
 
 
 def _regional_args(regional, device: Device) -> list:
@@ -623,6 +747,9 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
     report = {
         "projection": options.projection,
         "dykstra_cycles_run": project.cycles_run,
+        # The CPU's Dykstra: the share of the rays' steps skipped as sure to be met (MetRays).
+        "ray_steps_skipped": (1.0 - project.met.steps / project.met.ray_passes
+                              if project.met is not None and project.met.ray_passes else None),
         "trace": trace,
         "iterations": len(trace) - 1,
         "converged": converged,
