@@ -43,6 +43,23 @@ def test_diffusivity_sor_and_energy_match_numpy(device, with_regional):
     g_fused = wp.zeros(u.size, dtype=wp.float32, device=dev.name)
     assert convex.energy(u_d, rho_d, grid, dev, f_d, diffusivity_into=g_fused, epsilon=1e-3) == e
     np.testing.assert_array_equal(g_fused.numpy(), g_d.numpy())
+    # Over a domain's voxels and their neighbours only (u 0 elsewhere): the same energy to the
+    # bit, the same diffusivity wherever an SOR update reads it.
+    part = domain.copy()
+    part[6:] = False
+    part[:, :, 7:] = False
+    part_d = wp.array(np.where(part, u, 0.0).ravel(), dtype=wp.float32, device=dev.name)
+    g_all = wp.zeros(u.size, dtype=wp.float32, device=dev.name)
+    g_near = wp.zeros(u.size, dtype=wp.float32, device=dev.name)
+    support = convex.support_columns(grid, dev, part)
+    assert support.shape[0] < shape[0] * shape[1]
+    assert (convex.energy(part_d, rho_d, grid, dev, f_d, diffusivity_into=g_near, epsilon=1e-3, support=support)
+            == convex.energy(part_d, rho_d, grid, dev, f_d, diffusivity_into=g_all, epsilon=1e-3))
+    near = np.pad(part, 1)
+    near = near | np.roll(near, 1, 0) | np.roll(near, -1, 0) | np.roll(near, 1, 1) | np.roll(near, -1, 1) \
+        | np.roll(near, 1, 2) | np.roll(near, -1, 2)
+    near = near[1:-1, 1:-1, 1:-1]
+    np.testing.assert_array_equal(g_near.numpy().reshape(shape)[near], g_all.numpy().reshape(shape)[near])
     convex.sor_sweeps(u_d, g_d, convex.colour_classes(domain, dev), grid, dev, omega=1.3, sweeps=1, regional=f_d)
     ref = convex.reference_sor_half_sweep(u, g_ref, domain, 0, 1.3, regional)
     ref = convex.reference_sor_half_sweep(ref, g_ref, domain, 1, 1.3, regional)

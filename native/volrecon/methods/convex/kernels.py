@@ -518,18 +518,21 @@ def box_project(n_begin: int, u: wp.array(dtype=wp.float32), dom: wp.array(dtype
 
 
 @wp.kernel
-def energy_columns(i_begin: int, u: wp.array(dtype=wp.float32), rho: wp.array(dtype=wp.float32), dims: wp.vec3i,
-                   regional: wp.array(dtype=wp.float32), has_regional: int, eps: float, g: wp.array(dtype=wp.float32),
-                   out: wp.array2d(dtype=wp.float64)):
+def energy_columns(t_begin: int, columns: wp.array(dtype=wp.vec3i), u: wp.array(dtype=wp.float32),
+                   rho: wp.array(dtype=wp.float32), dims: wp.vec3i, regional: wp.array(dtype=wp.float32),
+                   has_regional: int, eps: float, g: wp.array(dtype=wp.float32), out: wp.array2d(dtype=wp.float64)):
     """Column sums of rho |grad u|, the mean of the forward- and backward-difference norms: a
     jump between two voxels costs the mean of their rho, whichever side holds the low value;
     plus f u with a regional term f. With ``g`` not empty, each voxel's diffusivity
     rho / |central-difference gradient|_eps too, from the same reads: the solver's energy after
-    an iteration and the next iteration's diffusivity read the same u."""
-    i, j = wp.tid()
-    i += i_begin
+    an iteration and the next iteration's diffusivity read the same u. ``columns`` holds
+    (i * ny + j, first k, last k + 1) of the voxels to visit, a thread per column: outside them u
+    and its neighbours are 0, so their terms are 0, and no one reads their g."""
+    col = columns[t_begin + wp.tid()]
+    i = col[0] / dims[1]
+    j = col[0] % dims[1]
     acc = wp.float64(0.0)
-    for k in range(dims[2]):
+    for k in range(col[1], col[2]):
         n = (i * dims[1] + j) * dims[2] + k
         c = u[n]
         xp = value_at(u, dims, i + 1, j, k)

@@ -516,26 +516,57 @@ def _regional_args(regional, device: Device) -> list:
     return [regional, 1]
 
 
-def energy(u, rho, grid: Grid, device: Device, regional=None, *, diffusivity_into=None, epsilon: float = 0.0) -> float:
+def energy(u, rho, grid: Grid, device: Device, regional=None, *, diffusivity_into=None, epsilon: float = 0.0,
+           support=None) -> float:
     """sum rho |grad u| (mean of forward and backward differences, zero beyond the grid) of flat
     device fields, plus sum f u with a regional term ``regional`` (f). With ``diffusivity_into``
     (a flat device field) u's diffusivity for ``epsilon`` is written there in the same pass, as
-    :func:`update_diffusivity` writes it."""
-    return float(_energy_columns(u, rho, grid, device, regional, diffusivity_into, epsilon).numpy().sum())
+    :func:`update_diffusivity` writes it. ``support`` (:func:`support_columns`): the voxels
+    outside which u and its neighbours are 0 (None: every voxel); the diffusivity is written
+    only inside."""
+    return float(_energy_columns(u, rho, grid, device, regional, diffusivity_into, epsilon, support).numpy().sum())
 
 
-def _energy_columns(u, rho, grid: Grid, device: Device, regional, g, epsilon: float):
+def support_columns(grid: Grid, device: Device, domain: np.ndarray | None = None):
+    """The (i * ny + j, first k, last k + 1) columns the energy visits, as a device vec3i array:
+    the domain's voxels and their six neighbours (u is 0 off the domain, so elsewhere every
+    term is 0 and no SOR update reads the diffusivity), or every voxel without ``domain``. On
+    sample:cup at 128^3 the domain's neighbourhood held a fifth of the grid's voxels."""
+    wp = warp()
+    nx, ny, nz = (int(n) for n in grid.shape)
+    if domain is None:
+        columns = np.stack([np.arange(nx * ny), np.zeros(nx * ny, np.int64), np.full(nx * ny, nz)], axis=1)
+    else:
+        near = np.array(domain, bool)
+        near[1:] |= domain[:-1]
+        near[:-1] |= domain[1:]
+        near[:, 1:] |= domain[:, :-1]
+        near[:, :-1] |= domain[:, 1:]
+        near[:, :, 1:] |= domain[:, :, :-1]
+        near[:, :, :-1] |= domain[:, :, 1:]
+        by_column = near.reshape(nx * ny, nz)
+        filled = np.flatnonzero(by_column.any(axis=1))
+        first = np.argmax(by_column[filled], axis=1)
+        end = nz - np.argmax(by_column[filled, ::-1], axis=1)
+        columns = np.stack([filled, first, end], axis=1)
+    return wp.array(np.ascontiguousarray(columns, np.int32).reshape(-1, 3), dtype=wp.vec3i, device=device.name)
+
+
+def _energy_columns(u, rho, grid: Grid, device: Device, regional, g, epsilon: float, support=None):
     """The energy's column sums on the device (not read back), and u's diffusivity into ``g``
     where it is given: one kernel holds both formulas."""
     wp = warp()
     from . import kernels as k
 
-    out = wp.empty(grid.shape[:2], dtype=wp.float64, device=device.name)
+    columns = support if support is not None else support_columns(grid, device)
+    out = wp.zeros(grid.shape[:2], dtype=wp.float64, device=device.name)
     dims = wp.vec3i(*grid.shape)
     extra = _regional_args(regional, device)
     g = g if g is not None else wp.empty(0, dtype=wp.float32, device=device.name)
-    launch_slabs(k.energy_columns, grid.shape[:2], device,
-                 lambda i0: [i0, u, rho, dims] + extra + [float(epsilon), g, out])
+    if columns.shape[0]:
+        launch_slabs(k.energy_columns, (columns.shape[0],), device,
+                     lambda t0: [t0, columns, u, rho, dims] + extra + [float(epsilon), g, out],
+                     cost_per_item=int(grid.shape[2]))
     return out
 
 
@@ -613,9 +644,10 @@ def sor_sweeps(u, g, order: RedBlack, grid: Grid, device: Device, *, omega: floa
                              lambda t0, voxels=voxels: [t0, voxels, u, g, dims, float(omega)] + extra)
 
 
-def update_diffusivity(u, rho, g, grid: Grid, device: Device, *, epsilon: float) -> None:
-    """u's diffusivity rho / |grad u|_epsilon into ``g`` (the energy's pass, its sums unread)."""
-    _energy_columns(u, rho, grid, device, None, g, epsilon)
+def update_diffusivity(u, rho, g, grid: Grid, device: Device, *, epsilon: float, support=None) -> None:
+    """u's diffusivity rho / |grad u|_epsilon into ``g`` (the energy's pass, its sums unread),
+    inside ``support`` (as :func:`energy` takes it)."""
+    _energy_columns(u, rho, grid, device, None, g, epsilon, support)
 
 
 def ray_maxima(cons: Constraints, u) -> np.ndarray:
@@ -680,7 +712,8 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
                         thickness=float(options.thickness_voxels))
     eps = float(options.epsilon_start or options.epsilon)
     # g holds the diffusivity of u for eps (the energy's pass writes it; an eps step rewrites it).
-    trace = [energy(u, rho_d, grid, device, regional_d, diffusivity_into=g, epsilon=eps) + offset]
+    support = support_columns(grid, device, cons.domain)
+    trace = [energy(u, rho_d, grid, device, regional_d, diffusivity_into=g, epsilon=eps, support=support) + offset]
     converged = False
     best = (trace[0], -1)  # the lowest energy since epsilon last changed, and its iteration
     stalls = 0  # epsilon steps that ended by STALL_ITERATIONS
@@ -703,7 +736,8 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
             sor_sweeps(u, g, colours, grid, device, omega=options.omega, sweeps=int(options.sweeps_per_update),
                        regional=regional_d, check_cancel=check)
         project(u, check_cancel=check)
-        trace.append(energy(u, rho_d, grid, device, regional_d, diffusivity_into=g, epsilon=eps) + offset)
+        trace.append(energy(u, rho_d, grid, device, regional_d, diffusivity_into=g, epsilon=eps, support=support)
+                     + offset)
         if trace[-1] < best[0]:
             best = (trace[-1], it)
         # The decay stops: one step changes the energy by less than the tolerance, or (where the
@@ -719,7 +753,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
             eps = max(float(options.epsilon), eps * 0.1)
             if eps < options.epsilon * 1.001:  # a tenth at a time lands a rounding error off
                 eps = float(options.epsilon)
-            update_diffusivity(u, rho_d, g, grid, device, epsilon=eps)
+            update_diffusivity(u, rho_d, g, grid, device, epsilon=eps, support=support)
             best = (trace[-1], it)
     if clock is not None:
         clock.check_cancel()
@@ -731,7 +765,7 @@ def solve(cons: Constraints, rho: np.ndarray, *, options: ConvexOptions, start: 
     def binary_energy(level):
         occ = cons.domain & (u_h >= level)
         return occ, energy(wp.array(occ.ravel().astype(np.float32), dtype=wp.float32, device=dev), rho_d, grid, device,
-                           regional_d) + offset
+                           regional_d, support=support) + offset
 
     occupancy, e_after = binary_energy(mu)
     closest = {"mu": mu, "after_threshold": e_after}
