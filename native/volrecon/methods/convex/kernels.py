@@ -314,30 +314,65 @@ def voxel_blocks(n_begin: int, dims: wp.vec3i, blocks: wp.vec3i, out: wp.array(d
     out[n] = ((ijk[0] / BLOCK_EDGE) * blocks[1] + ijk[1] / BLOCK_EDGE) * blocks[2] + ijk[2] / BLOCK_EDGE
 
 
+RUNS_HELD = 8  # blocks of one slab of blocks a ray's listing holds at once
+vec_runs = wp.types.vector(length=RUNS_HELD, dtype=wp.int32)
+
+
+@wp.func
+def put_run(runs: wp.array(dtype=wp.int32), at: int, block: int, count: int):
+    if runs.shape[0] > 0:
+        runs[at] = (block << 8) + count
+
+
 @wp.kernel
 def list_block_runs(p_begin: int, rays: wp.array(dtype=wp.int32), members: wp.array(dtype=wp.int32),
-                    ray_start: wp.array(dtype=wp.int32), block_of: wp.array(dtype=wp.int32),
+                    ray_start: wp.array(dtype=wp.int32), block_of: wp.array(dtype=wp.int32), slab_blocks: int,
                     run_start: wp.array(dtype=wp.int32), runs: wp.array(dtype=wp.int32),
                     run_count: wp.array(dtype=wp.int32)):
-    """The blocks a ray's voxels lie in, as runs of consecutive voxels in one block (block * 256
-    + count), from ``run_start[p]`` on; with ``runs`` empty, only each ray's count of runs into
-    ``run_count[p]``. The members run in grid order, so a ray meets most of its blocks once."""
+    """The blocks a ray's voxels lie in, each with its count of them (block * 256 + count, a
+    block of more than RUN_MOST voxels in several), from ``run_start[p]`` on; with ``runs``
+    empty, only each ray's count of them into ``run_count[p]``. The members run in grid order,
+    so the blocks of one slab across the first axis (``slab_blocks`` of them) come together:
+    they are counted in a few slots (RUNS_HELD), written out when the slab ends or the slots
+    are full. On sample:cup at 128^3 a ray's voxels lay in 14 blocks; runs of consecutive
+    voxels in one block were 23."""
     p = wp.tid() + p_begin
     r = rays[p]
     out = int(0)
-    last = int(-1)
-    count = int(0)
+    held_block = vec_runs()
+    held_count = vec_runs()
+    held = int(0)
+    slab_end = int(-1)  # the first block past the slab held
     for i in range(ray_start[r], ray_start[r + 1]):
         b = block_of[members[i]]
-        if b != last or count == RUN_MOST:
-            if count > 0 and runs.shape[0] > 0:
-                runs[run_start[p] + out - 1] = (last << 8) + count
-            last = b
-            count = 0
+        if b >= slab_end:
+            for h in range(held):
+                put_run(runs, run_start[p] + out, held_block[h], held_count[h])
+                out += 1
+            held = 0
+            slab_end = (b / slab_blocks + 1) * slab_blocks
+        found = int(-1)
+        for h in range(held):
+            if held_block[h] == b:
+                found = h
+        if found >= 0 and held_count[found] == RUN_MOST:
+            put_run(runs, run_start[p] + out, b, RUN_MOST)
             out += 1
-        count += 1
-    if count > 0 and runs.shape[0] > 0:
-        runs[run_start[p] + out - 1] = (last << 8) + count
+            held_count[found] = 0
+        if found < 0:
+            if held == RUNS_HELD:
+                for h in range(held):
+                    put_run(runs, run_start[p] + out, held_block[h], held_count[h])
+                    out += 1
+                held = 0
+            found = held
+            held_block[found] = b
+            held_count[found] = 0
+            held += 1
+        held_count[found] = held_count[found] + 1
+    for h in range(held):
+        put_run(runs, run_start[p] + out, held_block[h], held_count[h])
+        out += 1
     run_count[p] = out
 
 

@@ -423,8 +423,9 @@ class MetRays:
         launch_slabs(k.voxel_blocks, (cons.grid.num_voxels,), device, lambda n0: [n0, dims_w, blocks_w, block_of])
         run_count = wp.zeros(max(self.num_rays, 1), dtype=wp.int32, device=dev)
         none = wp.zeros(0, dtype=wp.int32, device=dev)
-        inputs = lambda p0, start, runs: [p0, cons.rays, cons.members, cons.ray_start, block_of, start, runs,
-                                          run_count]
+        slab_blocks = int(blocks[1] * blocks[2])
+        inputs = lambda p0, start, runs: [p0, cons.rays, cons.members, cons.ray_start, block_of, slab_blocks, start,
+                                          runs, run_count]
         launch_slabs(k.list_block_runs, (self.num_rays,), device, lambda p0: inputs(p0, run_count, none),
                      cost_per_item=64)
         start_h = np.zeros(self.num_rays + 1, np.int64)
