@@ -317,8 +317,8 @@ class Projector:
         self.changed = wp.zeros(1, dtype=wp.int32, device=dev)  # set by a Dykstra step that moved anything
         self.cycles_run = 0  # Dykstra cycles run, over every call
         self._replays = {}  # per (u, Dykstra or not): a pass's launches as one CUDA graph
-        # On the CPU, Dykstra's steps of rays sure to be met are skipped (a GPU's lanes read a
-        # ray faster than the bound's bookkeeping would cost there).
+        # On the CPU, Dykstra's steps of rays sure to be met are skipped. A GPU steps every ray
+        # (its pass replays as one graph of a launch per view; a skip there is untried).
         self.met = MetRays(cons) if projection == "euclidean" and MetRays.serves(cons) else None
 
     def _views(self, u, dykstra: int, check_cancel) -> None:
