@@ -77,6 +77,21 @@ def test_sweeps_match_reference(device, small_cup, options):
     assert hull_occ.sum() > got.occupancy.sum()  # something was carved: the comparison is not vacuous
 
 
+def test_marks_only_where_a_later_voxel_reads_them_carve_the_same(small_cup):
+    """Kept voxels mark only the views whose marks a voxel of a later plane may read (in its
+    beam, its footprint meeting theirs): the same carving and colours as marking every view on
+    the swept side, with fewer marks."""
+    views, grid, hull_occ, _ = small_cup
+    opts = carving.CarvingOptions(consistency="std", threshold=0.2)
+    fewer = carving.reference_carve(views, grid, hull_occ, opts)
+    every = carving.reference_carve(views, grid, hull_occ, opts, every_mark=True)
+    assert fewer.report["per_sweep"] == every.report["per_sweep"]
+    np.testing.assert_array_equal(fewer.occupancy, every.occupancy)
+    np.testing.assert_array_equal(fewer.colour_n, every.colour_n)
+    np.testing.assert_array_equal(fewer.colour_sum, every.colour_sum)
+    assert hull_occ.sum() > fewer.occupancy.sum()
+
+
 @pytest.mark.parametrize("by_view", [True, False], ids=["thread-per-view", "thread-per-cell"])
 def test_both_cover_kernels_match_reference(device, small_cup, monkeypatch, by_view):
     """The cover test's two kernels (a GPU's thread per cell and view, the CPU's per cell with
@@ -122,11 +137,12 @@ def test_staying_slabs_shortcut_gives_the_walks_answer(device, small_sphere, axi
     assert not walked[skipped == 1].any()
 
 
-@pytest.mark.parametrize("axis, sign", [(0, 1), (1, -1), (2, 1)])
+@pytest.mark.parametrize("axis, sign", [(0, 1), (1, -1), (0, -1)])
 def test_hidden_voxels_mark_nothing(device, small_sphere, axis, sign):
     """One plane applied on fresh marks: the kept voxels mark their footprints in the views on
-    the swept side; with skip_hidden, except those whose near block on the plane and the planes
-    before it all stays (the reference's test). Those hidden voxels had pixels of their own."""
+    the swept side that a later voxel may read; with skip_hidden, except those whose near block
+    on the plane and the planes before it all stays (the reference's test). Those hidden voxels
+    had pixels of their own. (The ring's cameras lie in no z sweep's beam: those mark nothing.)"""
     views, grid, hull_occ, _ = small_sphere
     dev = resolve_device(device)
     shape = tuple(int(n) for n in grid.shape)
@@ -154,11 +170,11 @@ def test_hidden_voxels_mark_nothing(device, small_sphere, axis, sign):
     cam_grid = grid.to_grid(views.camera_centers()).astype(np.float32)
     g2w = grid.grid_to_world.astype(np.float32)
 
-    def reference_marks(hidden_ones_mark: bool) -> np.ndarray:
+    def reference_marks(hidden_ones_mark: bool, every_mark: bool = False) -> np.ndarray:
         marks_h = [np.zeros((h, w), np.uint8) for w, h in views.image_sizes]
         for v in on_plane:
             if hidden_ones_mark or not carving._reference_hidden(hull_occ, v, axis, sign):
-                carving._reference_mark(marks_h, v, axis, sign, views, grid, P, g2w, cam_grid, focal)
+                carving._reference_mark(marks_h, v, axis, sign, views, grid, P, g2w, cam_grid, focal, every_mark)
         return np.concatenate([m.ravel() for m in marks_h])
 
     hidden = sum(carving._reference_hidden(hull_occ, v, axis, sign) for v in on_plane)
@@ -167,6 +183,7 @@ def test_hidden_voxels_mark_nothing(device, small_sphere, axis, sign):
     np.testing.assert_array_equal(kernel_marks(1), want_skipped)
     np.testing.assert_array_equal(kernel_marks(0), want_all)
     assert want_skipped.sum() < want_all.sum()  # the hidden voxels had pixels of their own
+    assert want_all.sum() < reference_marks(True, every_mark=True).sum()  # views no later voxel reads
 
 
 def _inner_voxels(occ: np.ndarray) -> np.ndarray:

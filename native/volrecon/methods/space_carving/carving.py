@@ -515,9 +515,12 @@ def _trilinear_seen(points: np.ndarray, grid: Grid, voxels: CarvedVoxels, min_ca
 
 
 def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: CarvingOptions,
-                    seen_through: np.ndarray | None = None, *, skip_hidden: bool = True) -> CarvedVoxels:
+                    seen_through: np.ndarray | None = None, *, skip_hidden: bool = True,
+                    every_mark: bool = False) -> CarvedVoxels:
     """Voxel by voxel, in numpy: the same multi-sweep algorithm, for tests on small grids.
-    ``skip_hidden``: as :func:`skips_hidden_marks` answers for the device compared with."""
+    ``skip_hidden``: as :func:`skips_hidden_marks` answers for the device compared with.
+    ``every_mark``: kept voxels mark every view on the swept side, not only those whose marks a
+    later voxel may read (the kernels' ``read_in_beam``): the same carving, more marks."""
     occ = np.array(start, dtype=bool)
     seen = _seen_through_grid(seen_through, grid)
     shape = occ.shape
@@ -591,7 +594,7 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
                         carved += 1
                         continue
                     if not (skip_hidden and _reference_hidden(stays, v, axis, sign)):
-                        _reference_mark(marks, v, axis, sign, views, grid, P, g2w, cams, focal)
+                        _reference_mark(marks, v, axis, sign, views, grid, P, g2w, cams, focal, every_mark)
             counts.append(carved)
         per_round.append(counts)
         if sum(counts) == 0:
@@ -604,9 +607,10 @@ def reference_carve(views: ViewSet, grid: Grid, start: np.ndarray, options: Carv
 
 
 def _reference_mark(marks: list[np.ndarray], v, axis: int, sign: int, views: ViewSet, grid: Grid, P, g2w, cams,
-                    focal) -> None:
+                    focal, every_mark: bool = False) -> None:
     """The apply kernel's marks of kept voxel ``v``: its footprint in every view on the swept side
-    (``marks``: per view an (H, W) array, set in place)."""
+    whose marks a later voxel may read (``kernels.read_in_beam``; ``marks``: per view an (H, W)
+    array, set in place)."""
     pg = np.asarray(v).astype(np.float32) + np.float32(0.5)
     pw = g2w[:3, :3] @ pg + g2w[:3, 3]
     for cam in range(len(views)):
@@ -615,7 +619,11 @@ def _reference_mark(marks: list[np.ndarray], v, axis: int, sign: int, views: Vie
         hit = _reference_pixel(P[cam], pw, views.image_sizes[cam])
         if hit is None:
             continue
-        x0, x1, y0, y1 = _reference_footprint(hit, 0.5 * focal[cam] * grid.voxel_size / hit[2], views.image_sizes[cam])
+        radius = 0.5 * focal[cam] * grid.voxel_size / hit[2]
+        d = np.abs(cams[cam] - pg)
+        if not every_mark and d[axis] - max(d[(axis + 1) % 3], d[(axis + 2) % 3]) < -(2.5 + 1.0 / max(radius, 1e-6)):
+            continue
+        x0, x1, y0, y1 = _reference_footprint(hit, radius, views.image_sizes[cam])
         marks[cam][y0:y1 + 1, x0:x1 + 1] = True
 
 

@@ -682,6 +682,21 @@ def hidden_behind_kept_voxels(occupancy: wp.array3d(dtype=wp.uint8), cells: wp.a
     return True
 
 
+@wp.func
+def read_in_beam(d: wp.vec3, axis: int, radius: float):
+    """Whether a voxel of a later plane may read the marks a kept voxel puts in a view, ``d`` its
+    direction to the camera (grid units) and ``radius`` its footprint's (pixels): the reader's
+    footprint meets this one, so its line to the camera passes within L voxels of this voxel,
+    L = sqrt(2) (max(r, 1/2) + max(r_w, 1/2)) / (2 r) with the reader's r_w at most 1.1 r (it
+    lies further along the line); and the view is in its beam (its direction's largest part
+    along the sweep's axis), which moves each part by at most L. Hence the marks can be read
+    only where |d_axis| - |d_other| >= -sqrt(2) L, -2.1 - 1 / r at the least; 2.5 + 1 / r is
+    kept. On the CPU the marks were most of a sweep's time."""
+    along = wp.abs(d[axis])
+    across = wp.max(wp.abs(d[(axis + 1) % 3]), wp.abs(d[(axis + 2) % 3]))
+    return along - across >= -(2.5 + 1.0 / wp.max(radius, 1.0e-6))
+
+
 @wp.kernel
 def apply_plane(
     t0: int,
@@ -723,8 +738,11 @@ def apply_plane(
         x = pixel_in_view(cam, pw)
         if x[2] <= 0.0:
             continue
+        radius = 0.5 * cam.focal * cams.voxel_size / x[2]
+        if not read_in_beam(d, plane.axis, radius):
+            continue
         w = cam.width
-        fp = footprint(x[0], x[1], 0.5 * cam.focal * cams.voxel_size / x[2], w, cam.height)
+        fp = footprint(x[0], x[1], radius, w, cam.height)
         base = cam.pixel_offset
         for py in range(fp[2], fp[3] + 1):
             for px in range(fp[0], fp[1] + 1):
