@@ -404,9 +404,9 @@ class MetRays:
     the solve began (the SOR sweeps' and the box's moves, measured before each pass's views;
     the rays' own steps, added as they move). A ray whose slack exceeds the moves of its
     voxels since its last step, as its blocks bound them, is still met: its step is skipped.
-    A bound per block, not per voxel: a ray reads a fifth as many runs of voxels in one block
-    as voxels, and the blocks' bounds stay in the core's first cache. On that run 7 % of the
-    fine level's steps and 11 % of the coarse level's ran."""
+    A bound per block, not per voxel: a ray meets about an eighth as many blocks as voxels (14
+    against 107 on that run), and the blocks' bounds stay in the core's first cache. On that
+    run 1.3 % of the fine level's steps ran (the report's ``ray_steps_skipped``: 0.987)."""
 
     def __init__(self, cons: Constraints):
         wp = warp()
@@ -532,7 +532,7 @@ def support_columns(grid: Grid, device: Device, domain: np.ndarray | None = None
     """The (i * ny + j, first k, last k + 1) columns the energy visits, as a device vec3i array:
     the domain's voxels and their six neighbours (u is 0 off the domain, so elsewhere every
     term is 0 and no SOR update reads the diffusivity), or every voxel without ``domain``. On
-    sample:cup at 128^3 the domain's neighbourhood held a fifth of the grid's voxels."""
+    sample:cup at 128^3 the columns hold 0.79 M of the grid's 1.72 M voxels."""
     wp = warp()
     nx, ny, nz = (int(n) for n in grid.shape)
     if domain is None:
