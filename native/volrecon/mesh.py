@@ -32,8 +32,8 @@ def surface_field(occupancy: np.ndarray, hull_field: np.ndarray | None, *, devic
     if device is not None and device.is_cuda:
         return surface_field_on(occupancy, hull_field, device)
     inside_hull = hull_field < 0
-    outer_layer = inside_hull & _touches(~inside_hull)
-    shown = occupancy | (outer_layer & _touches(occupancy))
+    outer_layer = inside_hull & touches(~inside_hull)
+    shown = occupancy | (outer_layer & touches(occupancy))
     # Outside the hull its field, inside +0.5; where shown, the hull's field up to -0.5.
     hull_field = np.asarray(hull_field, np.float32)
     field = np.where(inside_hull, np.float32(0.5), hull_field)
@@ -41,7 +41,7 @@ def surface_field(occupancy: np.ndarray, hull_field: np.ndarray | None, *, devic
     return field
 
 
-def _touches(mask: np.ndarray, *, outside: bool = False) -> np.ndarray:
+def touches(mask: np.ndarray, *, outside: bool = False) -> np.ndarray:
     """Voxels with a 6-neighbour in ``mask``; beyond the grid counts as ``outside``."""
     # Shifted slices in place: np.roll of a padded copy took 0.86 s in four calls at 368^3.
     mask = np.asarray(mask, bool)
@@ -67,7 +67,7 @@ def surface_voxels(occupancy: np.ndarray, *, device: Device | None = None) -> np
     occ = np.asarray(occupancy, bool)
     if device is not None and device.is_cuda:
         return surface_voxels_on(occ, device)
-    return np.argwhere(occ & _touches(~occ, outside=True))
+    return np.argwhere(occ & touches(~occ, outside=True))
 
 
 def surface_field_on(occupancy: np.ndarray, hull_field: np.ndarray, device: Device) -> np.ndarray:

@@ -571,14 +571,24 @@ def short_searches(plan: RayPlan, grid: Grid, segments: np.ndarray, options: Pho
     return (factor > 1) & (end - seg[:, 0] < COARSE_MIN_STEPS * coarse_depth)
 
 
-def refine_window(plan: RayPlan, grid: Grid, coarse_depth: np.ndarray, options: PhotoOptions):
-    """(begin, end) per voting ray: ``refine_window_voxels`` voxels along the ray either side of
-    the coarse pass's depth ``coarse_depth`` (0 where it did not vote: an empty window)."""
+def coarse_pass_end(short: np.ndarray, depth_end: np.ndarray | None) -> np.ndarray:
+    """Per voting ray, where the coarse pass ends: ``depth_end`` (or the segment's end), and
+    before it starts (no coarse search) for the ``short`` ones."""
+    return np.where(short, -np.inf, np.inf if depth_end is None else depth_end)
+
+
+def refining_pass_bounds(plan: RayPlan, grid: Grid, coarse_depth: np.ndarray, short: np.ndarray,
+                         depth_end: np.ndarray | None, options: PhotoOptions):
+    """(begin, end) per voting ray of the refining pass: ``refine_window_voxels`` voxels along
+    the ray either side of the coarse pass's depth ``coarse_depth`` (0 where it did not vote:
+    an empty window), no deeper than ``depth_end``; the ``short`` rays' whole search."""
     step_z = plan.voting_geometry(grid)[5]
     coarse_depth = np.asarray(coarse_depth, np.float64)
     half = float(options.refine_window_voxels) * step_z
     voted = coarse_depth > 0
-    return np.where(voted, coarse_depth - half, np.inf), np.where(voted, coarse_depth + half, -np.inf)
+    begin = np.where(short, -np.inf, np.where(voted, coarse_depth - half, np.inf))
+    end = np.where(short, np.inf, np.where(voted, coarse_depth + half, -np.inf))
+    return begin, end if depth_end is None else np.minimum(depth_end, end)
 
 
 def sweep_search(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray, slants: np.ndarray,
@@ -594,15 +604,13 @@ def sweep_search(plan: RayPlan, grid: Grid, views: ViewSet, segments: np.ndarray
     families = _plane_families(plan, grid, views, slants, options, tilted=tilted)
     short = short_searches(plan, grid, segments, options, factor, depth_end)
     coarse = sweep_planes(plan, grid, views, segments, slants, options, tilted=tilted,
-                          depth_end=np.where(short, -np.inf, np.inf if depth_end is None else depth_end),
-                          step_factor=factor, families=families)
+                          depth_end=coarse_pass_end(short, depth_end), step_factor=factor, families=families)
     sweep_votes(plan, coarse, device, kernel_args, outs, check_cancel=check_cancel)
     coarse_votes = [a.numpy().copy() for a in outs]
-    begin, end = refine_window(plan, grid, np.where(factor > 1, coarse_votes[0], 0.0), options)
-    begin, end = np.where(short, -np.inf, begin), np.where(short, np.inf, end)  # their whole search
-    fine = sweep_planes(plan, grid, views, segments, slants, options, tilted=tilted,
-                        depth_end=end if depth_end is None else np.minimum(depth_end, end), depth_begin=begin,
-                        split_planes=REFINE_SPLIT_PLANES, families=families)
+    begin, end = refining_pass_bounds(plan, grid, np.where(factor > 1, coarse_votes[0], 0.0), short, depth_end,
+                                      options)
+    fine = sweep_planes(plan, grid, views, segments, slants, options, tilted=tilted, depth_end=end,
+                        depth_begin=begin, split_planes=REFINE_SPLIT_PLANES, families=families)
     sweep_votes(plan, fine, device, kernel_args, outs, check_cancel=check_cancel)
     # The rays searched in one pass keep its votes; where a window's maximum sits on its edge (none
     # above the threshold inside), the coarse vote stands.
@@ -1125,13 +1133,12 @@ def reference_votes(views: ViewSet, grid: Grid, hull_occupancy: np.ndarray, near
             # where the refining one found none.
             segs = np.stack([seg_in, seg_out], axis=1)
             short = short_searches(plan, grid, segs, options, factor, depth_end)
-            coarse = swept(depth_end=np.where(short, -np.inf, np.inf if depth_end is None else depth_end),
-                           step_factor=factor)
+            coarse = swept(depth_end=coarse_pass_end(short, depth_end), step_factor=factor)
             voted = coarse[1] >= 0
-            begin, end = refine_window(plan, grid, np.where(voted & (factor > 1), coarse[3] + coarse[2] * coarse[4],
-                                                            0.0), options)
-            begin, end = np.where(short, -np.inf, begin), np.where(short, np.inf, end)
-            fine = swept(depth_end=end if depth_end is None else np.minimum(depth_end, end), depth_begin=begin)
+            begin, end = refining_pass_bounds(plan, grid, np.where(voted & (factor > 1),
+                                                                   coarse[3] + coarse[2] * coarse[4], 0.0),
+                                              short, depth_end, options)
+            fine = swept(depth_end=end, depth_begin=begin)
             kept = (factor <= 1) | ((fine[1] < 0) & voted)
             return tuple(np.where(kept, c, f) for c, f in zip(coarse, fine))
         z_in = seg_in[plan.segment_offset[rv] + ri]

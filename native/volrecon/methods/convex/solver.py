@@ -26,6 +26,7 @@ from ...device import Device, Replay, launch_slabs, warp, warp_mat44
 from ...errors import InputError
 from ...grid import Grid
 from ...hull import pixels_per_voxel
+from ...mesh import touches
 from ...resident import upload_views
 from ...options import MethodOptions, option
 from ...viewset import BACKGROUND, OBJECT, ViewSet
@@ -436,8 +437,7 @@ class MetRays:
                      cost_per_item=64)
         # The domain voxels block by block, for the moves between two passes.
         dom = cons.dom.numpy().astype(np.int64)
-        i, j, kk = np.unravel_index(dom, tuple(dims))
-        block_of_dom = ((i // edge) * blocks[1] + j // edge) * blocks[2] + kk // edge
+        block_of_dom = block_of.numpy()[dom]  # on the CPU the array itself
         order = np.argsort(block_of_dom, kind="stable")
         active, first = np.unique(block_of_dom[order], return_index=True)
         as_i32 = lambda a: wp.array(np.ascontiguousarray(a, np.int32), dtype=wp.int32, device=dev)
@@ -528,29 +528,28 @@ def energy(u, rho, grid: Grid, device: Device, regional=None, *, diffusivity_int
     return float(_energy_columns(u, rho, grid, device, regional, diffusivity_into, epsilon, support).numpy().sum())
 
 
-def support_columns(grid: Grid, device: Device, domain: np.ndarray | None = None):
-    """The (i * ny + j, first k, last k + 1) columns the energy visits, as a device vec3i array:
-    the domain's voxels and their six neighbours (u is 0 off the domain, so elsewhere every
-    term is 0 and no SOR update reads the diffusivity), or every voxel without ``domain``. On
-    sample:cup at 128^3 the columns hold 0.79 M of the grid's 1.72 M voxels."""
+def column_ranges(mask: np.ndarray, device: Device):
+    """The (i, j) columns that hold voxels of ``mask``, each as (i * ny + j, first k, last k + 1)
+    of them, as a device vec3i array."""
     wp = warp()
-    nx, ny, nz = (int(n) for n in grid.shape)
+    nx, ny, nz = mask.shape
+    by_column = np.asarray(mask, bool).reshape(nx * ny, nz)
+    filled = np.flatnonzero(by_column.any(axis=1))
+    first = np.argmax(by_column[filled], axis=1)
+    end = nz - np.argmax(by_column[filled, ::-1], axis=1)
+    columns = np.stack([filled, first, end], axis=1).astype(np.int32)
+    return wp.array(columns.reshape(-1, 3), dtype=wp.vec3i, device=device.name)
+
+
+def support_columns(grid: Grid, device: Device, domain: np.ndarray | None = None):
+    """The columns the energy visits (:func:`column_ranges`): the domain's voxels and their six
+    neighbours (u is 0 off the domain, so elsewhere every term is 0 and no SOR update reads the
+    diffusivity), or every voxel without ``domain``. On sample:cup at 128^3 the columns hold
+    0.79 M of the grid's 1.72 M voxels."""
     if domain is None:
-        columns = np.stack([np.arange(nx * ny), np.zeros(nx * ny, np.int64), np.full(nx * ny, nz)], axis=1)
-    else:
-        near = np.array(domain, bool)
-        near[1:] |= domain[:-1]
-        near[:-1] |= domain[1:]
-        near[:, 1:] |= domain[:, :-1]
-        near[:, :-1] |= domain[:, 1:]
-        near[:, :, 1:] |= domain[:, :, :-1]
-        near[:, :, :-1] |= domain[:, :, 1:]
-        by_column = near.reshape(nx * ny, nz)
-        filled = np.flatnonzero(by_column.any(axis=1))
-        first = np.argmax(by_column[filled], axis=1)
-        end = nz - np.argmax(by_column[filled, ::-1], axis=1)
-        columns = np.stack([filled, first, end], axis=1)
-    return wp.array(np.ascontiguousarray(columns, np.int32).reshape(-1, 3), dtype=wp.vec3i, device=device.name)
+        return column_ranges(np.ones(tuple(int(n) for n in grid.shape), bool), device)
+    domain = np.asarray(domain, bool)
+    return column_ranges(domain | touches(domain), device)
 
 
 def _energy_columns(u, rho, grid: Grid, device: Device, regional, g, epsilon: float, support=None):
@@ -603,12 +602,7 @@ def colour_classes(domain: np.ndarray, device: Device) -> RedBlack:
     domain = np.asarray(domain, bool)
     nx, ny, nz = domain.shape
     if not device.is_cuda:
-        by_column = domain.reshape(nx * ny, nz)
-        filled = by_column.any(axis=1)
-        first = np.argmax(by_column, axis=1)
-        end = nz - np.argmax(by_column[:, ::-1], axis=1)
-        columns = np.stack([np.flatnonzero(filled), first[filled], end[filled]], axis=1).astype(np.int32)
-        return RedBlack(colours=None, columns=wp.array(columns.reshape(-1, 3), dtype=wp.vec3i, device=device.name),
+        return RedBlack(colours=None, columns=column_ranges(domain, device),
                         domain=wp.array(domain.ravel().view(np.uint8), dtype=wp.uint8, device=device.name))
     # The parity as a byte grid (broadcast sums): dividing every domain voxel's flat index back
     # into (i, j, k) took 0.3 s at 256^3.
