@@ -339,6 +339,8 @@ class RecordedSlabs:
     def __init__(self, kernel, shape, device: Device, inputs: list, *, cost_per_item: int = 1):
         wp = warp()
         self.kernel, self.shape, self.device = kernel, tuple(int(n) for n in shape), device
+        self.cost_per_item = int(cost_per_item)
+        self._rows = None  # the rows the recorded slabs were last split over (None: the whole shape, as recorded)
         self.inputs = list(inputs)
         self.commands = None
         if not device.is_cuda:
@@ -348,25 +350,46 @@ class RecordedSlabs:
                                        device=device.name, record_cmd=True) if hi > lo else None
                              for lo, hi in zip(bounds[:-1], bounds[1:])]
 
-    def __call__(self, changes: dict[int, object] | None = None) -> None:
+    def __call__(self, changes: dict[int, object] | None = None, *, rows: int | None = None) -> None:
         """Launch with the inputs at these positions (counted as the kernel's, its first row 0)
-        changed, for this launch and the next ones."""
+        changed, for this launch and the next ones. ``rows``: over the first ``rows`` rows of the
+        shape alone (at most its own), split into slabs afresh; one slab where they are too few
+        for a thread to pay."""
         changes = changes or {}
         for index, value in changes.items():
             self.inputs[index - 1] = value
+        if rows is not None and rows <= 0:
+            return
         if self.commands is None:
-            warp().launch(self.kernel, dim=self.shape, device=self.device.name, inputs=[0] + self.inputs)
+            shape = self.shape if rows is None else (int(rows),) + self.shape[1:]
+            warp().launch(self.kernel, dim=shape, device=self.device.name, inputs=[0] + self.inputs)
             return
         for command in self.commands:
             if command is not None:
                 for index, value in changes.items():
                     command.set_param_at_index(index, value)
+        if rows is not None or self._rows is not None:
+            live = self._split(self.shape[0] if rows is None else min(int(rows), self.shape[0]))
+        else:
+            live = [b for b, command in enumerate(self.commands) if command is not None]
+        _run_slabs(lambda b: self.commands[live[b]].launch(), len(live))
 
-        def run(b):
-            if self.commands[b] is not None:
-                self.commands[b].launch()
-
-        _run_slabs(run, len(self.commands))
+    def _split(self, rows: int) -> list[int]:
+        """The recorded slabs set to cover rows [0, rows), each its share (the first all of them
+        where they are too few for a second thread to pay); the slabs that run."""
+        rest = self.shape[1:]
+        workers = len(self.commands)
+        if math.prod(rest) * rows * self.cost_per_item < SLAB_MIN_WORK:
+            workers = 1
+        live = []
+        for b in range(workers):
+            lo, hi = rows * b // workers, rows * (b + 1) // workers
+            if hi > lo:
+                self.commands[b].set_dim((hi - lo,) + rest)
+                self.commands[b].set_param_at_index(0, lo)
+                live.append(b)
+        self._rows = rows
+        return live
 
 
 _HELPERS: dict[int, queue.SimpleQueue] = {}

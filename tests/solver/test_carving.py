@@ -162,7 +162,8 @@ def test_hidden_voxels_mark_nothing(device, small_sphere, axis, sign):
         marks = wp.zeros(sv.num_pixels, dtype=wp.uint8, device=dev.name)
         counters = [wp.zeros(1, dtype=wp.int32, device=dev.name) for _ in range(2)]
         wp.launch(sc_kernels.apply_plane, dim=len(cells_h), device=dev.name,
-                  inputs=[0, plane, cams, every_view, cells_d, occ_d, marks] + counters + [skip_hidden])
+                  inputs=[0, plane, cams, every_view, cells_d, occ_d, marks] + counters
+                  + [skip_hidden, wp.zeros(1, dtype=wp.int32, device=dev.name), -1])
         return marks.numpy()
 
     P = views.projection_matrices().astype(np.float32)  # as reference_carve takes them

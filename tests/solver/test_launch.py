@@ -172,3 +172,21 @@ def test_recorded_slabs_run_every_item_once_with_the_inputs_changed(counters, mo
     launch()  # the last change holds
     np.testing.assert_array_equal(visits.numpy(), np.full(NUM_ITEMS, 4))
     np.testing.assert_array_equal(stamps.numpy(), np.full(NUM_ITEMS, 9))
+
+
+@pytest.mark.parametrize("rows", [0, 1, NUM_ITEMS // 3, NUM_ITEMS])
+def test_recorded_slabs_over_fewer_rows_run_those_once(counters, monkeypatch, rows):
+    """A recorded slab launch over its first ``rows`` rows (Space Carving's occupied cells of a
+    plane): those rows run once each, the others not at all, on every core where the rows are
+    enough; a later launch over the whole shape runs every row again."""
+    from volrecon import device as device_module
+
+    dev, visits, stamps = counters
+    monkeypatch.setattr(device_module, "SLAB_MIN_WORK", 1)
+    launch = device_module.RecordedSlabs(_count_visits, (NUM_ITEMS,), dev, [2, visits, stamps])
+    launch(rows=rows)
+    want = (np.arange(NUM_ITEMS) < rows).astype(np.int32)
+    np.testing.assert_array_equal(visits.numpy(), want)
+    np.testing.assert_array_equal(stamps.numpy(), 2 * want)
+    launch()
+    np.testing.assert_array_equal(visits.numpy(), want + 1)

@@ -267,18 +267,37 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
         n_cells = nb * shape[(axis + 2) % 3]
         plane = sweep_plane(axis, sign, 0, nb)
         # Every plane's launches differ only in the plane (the kernels' second input).
+        listed = occupied_cells[axis] if occupied_cells is not None else None
+        cell_list = listed.cells if listed is not None else no_list
+        cost = len(views) * (OCCUPIED_CELL_COST if listed is not None else 1)
         test = RecordedSlabs(k.test_plane, (n_cells,), device, [
             plane, cams, occupancy, sv.dv.masks, sv.use_masks, sv.images, marks, mode, options.test_scale,
             float(options.texture_factor), options.min_cos, int(options.min_cameras), limits, colour_sum, colour_sq,
-            colour_texture, colour_n, seen_d, float(options.free_space_factor), cells], cost_per_item=len(views))
+            colour_texture, colour_n, seen_d, float(options.free_space_factor), cells, cell_list, -1],
+            cost_per_item=cost)
         cover_cells = RecordedSlabs(k.cover_object_pixels, (n_cells,), device, [
-            plane, cams, occupancy, sv.dv.masks, cells, COVER_SHORTCUT], cost_per_item=len(views))
+            plane, cams, occupancy, sv.dv.masks, cells, COVER_SHORTCUT, cell_list, -1], cost_per_item=cost)
         apply = RecordedSlabs(k.apply_plane, (n_cells,), device, [
-            plane, cams, marking[s], cells, occupancy, marks, carved[s:s + 1], kept_lone[s:s + 1], skip_hidden],
-            cost_per_item=len(views))
+            plane, cams, marking[s], cells, occupancy, marks, carved[s:s + 1], kept_lone[s:s + 1], skip_hidden,
+            cell_list, -1], cost_per_item=cost)
+        # The position of list_first among each kernel's inputs (its first row counted 0).
+        test_first, cover_first, apply_first = len(test.inputs), len(cover_cells.inputs), len(apply.inputs)
         planes = range(lo[axis], hi[axis]) if sign > 0 else range(hi[axis] - 1, lo[axis] - 1, -1)
         for index in planes:
             plane = sweep_plane(axis, sign, index, nb)
+            if listed is not None:
+                # Only the plane's occupied cells launch: the others stay CELL_EMPTY.
+                first, rows = int(listed.starts[index]), int(listed.starts[index + 1] - listed.starts[index])
+                if rows == 0:
+                    continue
+                cells_host[:n_cells] = CELL_EMPTY
+                test({1: plane, test_first: first}, rows=rows)
+                if cover and np.any(cells_host[:n_cells] == CELL_CARVE):
+                    cover_cells({1: plane, cover_first: first}, rows=rows)
+                apply({1: plane, apply_first: first}, rows=rows)
+                host_carved[s] += np.count_nonzero(cells_host[:n_cells] == CELL_CARVE)
+                host_lone[s] += np.count_nonzero(cells_host[:n_cells] == CELL_LONE)
+                continue
             this_plane = {1: plane}
             test(this_plane)
             if cover and cover_by_view(device):
@@ -305,6 +324,9 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
                 sweep(s, axis, sign, lo, hi)
             graphs.append(capture.graph)
 
+    no_list = wp.zeros(1, dtype=wp.int32, device=dev)
+    occupied_cells = None  # per axis, the occupied voxels' cells plane by plane (CPU)
+    listed_voxels = 0
     per_round, lone_per_round = [], []
     converged = False
     start_count = int(np.count_nonzero(start))
@@ -318,6 +340,13 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
         host_carved[:], host_lone[:] = 0, 0
         if graphs is None:
             lo, hi = _occupied_range(occupancy)
+        if lists_cells(device):
+            occ_now = occupancy.numpy().view(bool).reshape(shape)
+            occupied = int(np.count_nonzero(occ_now))
+            # Carving only empties cells: the lists stay whole until enough of them are empty.
+            if occupied_cells is None or occupied < RELIST_SHARE * listed_voxels:
+                occupied_cells = [_PlaneCells.of(occ_now, axis, device) for axis in range(3)]
+                listed_voxels = occupied
         for s, (axis, sign) in enumerate(SWEEPS):
             if clock is not None:
                 clock.check_cancel()
@@ -372,6 +401,39 @@ def sweep_plane(axis: int, sign: int, index: int, nb: int):
     return plane
 
 
+def lists_cells(device: Device) -> bool:
+    """Whether a plane's launches run over its occupied cells alone (the CPU's): in the late
+    rounds of sample:cup at 128^3 a sixth of the cells, and the scan of the others (empty
+    voxels read a plane at a time across the grid's rows) was most of a round."""
+    return not device.is_cuda
+
+
+# The occupied cells are listed again once fewer than this share of the listed ones stay.
+RELIST_SHARE = 0.9
+# An occupied cell's work in a plane's launches, in cells of a plane's full scan (most of which
+# read one empty voxel): a listed plane of sample:cup at 128^3 holds about 2,600 cells, and on
+# one thread its launches took 1.7x as long as on two.
+OCCUPIED_CELL_COST = 16
+
+
+@dataclass
+class _PlaneCells:
+    """The occupied voxels of a grid as the planes across one axis hold them: their plane cells
+    (as kernels.plane_cell numbers them, ascending) plane by plane, plane p's from starts[p]."""
+
+    cells: object  # device int32
+    starts: np.ndarray  # (planes + 1,) int64
+
+    @staticmethod
+    def of(occupancy: np.ndarray, axis: int, device: Device) -> "_PlaneCells":
+        b, c = (axis + 1) % 3, (axis + 2) % 3
+        p, vc, vb = np.nonzero(occupancy.transpose(axis, c, b))  # by plane, then cell
+        cells = (vc.astype(np.int64) * occupancy.shape[b] + vb).astype(np.int32)
+        starts = np.searchsorted(p, np.arange(occupancy.shape[axis] + 1))
+        return _PlaneCells(cells=warp().array(cells if len(cells) else np.zeros(1, np.int32), dtype=warp().int32,
+                                              device=device.name), starts=starts)
+
+
 def skips_hidden_marks(device: Device) -> bool:
     """Whether kept voxels hidden behind others skip marking their footprints
     (``kernels.hidden_behind_kept_voxels``): on the CPU, where marking the whole shape's footprints
@@ -390,7 +452,7 @@ SEEN_NONE, SEEN_SKIN, SEEN_DEEP = 0, 1, 2  # as kernels.carving's
 # The CPU's cover test skips the walks of a view whose footprint's rays all meet voxels that
 # stay beside the voxel (the same answer: tests.solver.test_carving).
 COVER_SHORTCUT = 1
-CELL_CARVE, CELL_LONE = 2, 3  # as kernels.carving's
+CELL_EMPTY, CELL_CARVE, CELL_LONE = 0, 2, 3  # as kernels.carving's
 HIDDEN_REACH = 2  # as kernels.carving's
 
 

@@ -91,6 +91,15 @@ def plane_voxel(axis: int, index: int, t: int, nb: int):
 
 
 @wp.func
+def listed_cell(row: int, cell_list: wp.array(dtype=wp.int32), list_first: int):
+    """The plane cell of launch row ``row``: the row itself, or (``list_first`` >= 0) the
+    entry of ``cell_list`` it points to (the CPU launches over the plane's occupied cells alone)."""
+    if list_first < 0:
+        return row
+    return cell_list[list_first + row]
+
+
+@wp.func
 def is_occupied(occupancy: wp.array3d(dtype=wp.uint8), i: int, j: int, k: int):
     if i < 0 or j < 0 or k < 0:
         return False
@@ -403,8 +412,10 @@ def test_plane(
     seen_through: wp.array3d(dtype=wp.uint8),
     seen_factor: float,
     cells: wp.array(dtype=wp.uint8),
+    cell_list: wp.array(dtype=wp.int32),
+    list_first: int,
 ):
-    t = t0 + wp.tid()
+    t = listed_cell(t0 + wp.tid(), cell_list, list_first)
     v = plane_voxel(plane.axis, plane.index, t, plane.nb)
     if occupancy[v[0], v[1], v[2]] == wp.uint8(0):
         cells[t] = wp.uint8(CELL_EMPTY)
@@ -615,11 +626,13 @@ def cover_object_pixels(
     masks: wp.array(dtype=wp.uint8),
     cells: wp.array(dtype=wp.uint8),
     shortcut: int,
+    cell_list: wp.array(dtype=wp.int32),
+    list_first: int,
 ):
     """An inconsistent voxel is kept (CELL_LONE) when, in some view, it would leave an object
     pixel of its footprint bare: a thread per cell, its views in turn until one is (the CPU's).
     ``shortcut`` as :func:`leaves_pixel_bare` takes it."""
-    t = t0 + wp.tid()
+    t = listed_cell(t0 + wp.tid(), cell_list, list_first)
     if int(cells[t]) != CELL_CARVE:
         return
     for i in range(cams.num_views):
@@ -709,11 +722,13 @@ def apply_plane(
     carved: wp.array(dtype=wp.int32),
     kept_lone: wp.array(dtype=wp.int32),
     skip_hidden: int,
+    cell_list: wp.array(dtype=wp.int32),
+    list_first: int,
 ):
     """Carves the plane's inconsistent voxels; the kept ones mark their footprints in the views
     on the swept side, those :func:`hidden_behind_kept_voxels` finds hidden excepted when
     ``skip_hidden`` is 1."""
-    t = t0 + wp.tid()
+    t = listed_cell(t0 + wp.tid(), cell_list, list_first)
     cell = int(cells[t])
     if cell == CELL_EMPTY:
         return
