@@ -508,3 +508,28 @@ def test_beam_views_are_the_views_some_voxel_puts_in_each_sweeps_beam():
     got = carving.beam_views(cams, lo, hi)
     np.testing.assert_array_equal(got, expected)
     assert expected.sum() > 0 and (expected == 0).sum() > 0
+
+
+def test_mean_colours_and_seen_count_kernels_match_numpy(device):
+    """The kept voxels' mean colours gathered by a kernel where the grids are, and the report's
+    count of voxels seen by enough cameras, against numpy over the same grids."""
+    dev = resolve_device(device)
+    rng = np.random.default_rng(3)
+    shape = (6, 5, 4)
+    occ = rng.random(shape) < 0.6
+    n = rng.integers(0, 4, shape).astype(np.int32)
+    colour_sum = (rng.random(shape + (3,)) * n[..., None]).astype(np.float32)
+    on_device = carving.CarvedVoxels(
+        occupancy=occ, report={}, colour_sq=colour_sum ** 2,
+        colour_sum=wp.array(colour_sum, dtype=wp.vec3, device=dev.name),
+        colour_n=wp.array(n, dtype=wp.int32, device=dev.name))
+    on_host = carving.CarvedVoxels(occupancy=occ, colour_sum=colour_sum, colour_sq=colour_sum ** 2, colour_n=n,
+                                   report={})
+    indices = np.argwhere(occ)
+    assert (n[occ] == 0).any() and (n[occ] > 0).any()  # unseen voxels and seen ones both
+    np.testing.assert_array_equal(on_device.mean_colours(indices, device=dev), on_host.mean_colours(indices))
+    np.testing.assert_array_equal(on_device.colour_n, n)  # brought to the host when read
+    occ_d = wp.array(occ.astype(np.uint8), dtype=wp.uint8, device=dev.name)
+    for min_cameras in (1, 2, 3):
+        got = carving._seen_voxels(occ_d, wp.array(n, dtype=wp.int32, device=dev.name), min_cameras, dev)
+        assert got == np.count_nonzero(occ & (n >= min_cameras)) > 0

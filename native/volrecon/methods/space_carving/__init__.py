@@ -56,7 +56,7 @@ class SpaceCarving(Method):
         report["carved"] = voxels.report
         field = surface_field(voxels.occupancy, hull.field if options.start == "hull" else None, device=ctx.device)
         indices = surface_voxels(voxels.occupancy, device=ctx.device).astype(np.int32)
-        surface = SurfaceVoxels(indices=indices, colors=voxels.mean_colours(indices))
+        surface = SurfaceVoxels(indices=indices, colors=voxels.mean_colours(indices, device=ctx.device))
         colour_at = colour_lookup(grid, voxels, device=ctx.device)
 
         def measure(vertices, faces, depths):

@@ -149,26 +149,72 @@ def chi2_limits(num_views: int, confidence: float) -> np.ndarray:
     return limits
 
 
-@dataclass
 class CarvedVoxels:
-    """The photo hull on the grid: occupancy and each kept voxel's colour statistics."""
+    """The photo hull on the grid: occupancy and each kept voxel's colour statistics.
 
-    occupancy: np.ndarray  # (nx, ny, nz) bool
-    colour_sum: np.ndarray  # (nx, ny, nz, 3) float32, of the last round
-    colour_sq: np.ndarray
-    colour_n: np.ndarray  # (nx, ny, nz) int32: cameras that saw the voxel in the last round
-    report: dict
+    The colour grids (``colour_sum``, ``colour_sq``: (nx, ny, nz, 3) float32 of the last round;
+    ``colour_n``: (nx, ny, nz) int32, the cameras that saw each voxel in it) may be given as
+    numpy arrays or as Warp arrays where the sweeps left them: on a GPU they stay there (at 368^3
+    the three are 1.4 GB, and copying them to the host and back for the colours took most of
+    a second), and each property brings its grid to the host the first time it is read."""
 
-    def mean_colours(self, indices: np.ndarray) -> np.ndarray:
+    def __init__(self, *, occupancy: np.ndarray, colour_sum, colour_sq, colour_n, report: dict):
+        self.occupancy, self.report = occupancy, report
+        self._grids = {"colour_sum": colour_sum, "colour_sq": colour_sq, "colour_n": colour_n}
+
+    def _host(self, name: str) -> np.ndarray:
+        grid = self._grids[name]
+        if not isinstance(grid, np.ndarray):
+            grid = self._grids[name] = grid.numpy()
+        return grid
+
+    @property
+    def colour_sum(self) -> np.ndarray:
+        return self._host("colour_sum")
+
+    @property
+    def colour_sq(self) -> np.ndarray:
+        return self._host("colour_sq")
+
+    @property
+    def colour_n(self) -> np.ndarray:
+        return self._host("colour_n")
+
+    def on_device(self, name: str, device: Device, dtype):
+        """Grid ``name`` as a Warp array on ``device``: the one the sweeps left there, or the
+        host's (the CPU reads it in place; a GPU gets a copy)."""
+        grid = self._grids[name]
+        if not isinstance(grid, np.ndarray) and str(grid.device) == device.name:
+            return grid
+        return host_array_on(np.ascontiguousarray(self._host(name)), device, dtype)
+
+    def mean_colours(self, indices: np.ndarray, *, device: Device | None = None) -> np.ndarray:
         """(n, 3) mean colour of the voxels at ``indices`` (n, 3), grey where no camera saw one.
-        Only there: at 368^3 a grid of every voxel's mean is 0.6 GB, and filling it took 1.8 s."""
-        idx = tuple(np.asarray(indices, np.int64).reshape(-1, 3).T)
+        Only there: at 368^3 a grid of every voxel's mean is 0.6 GB, and filling it took 1.8 s.
+        With ``device`` a kernel gathers them there; else numpy, the plain reference."""
+        indices = np.asarray(indices, np.int64).reshape(-1, 3)
+        if device is not None:
+            return _mean_colours_on(self, indices, device)
+        idx = tuple(indices.T)
         counts = self.colour_n[idx]
         means = np.empty((len(counts), 3), np.float32)
         means[...] = np.asarray(UNSEEN_COLOUR, np.float32)
         seen = counts > 0
         means[seen] = self.colour_sum[idx][seen] / counts[seen, None].astype(np.float32)
         return means
+
+
+def _mean_colours_on(voxels: CarvedVoxels, indices: np.ndarray, device: Device) -> np.ndarray:
+    from . import kernels as k
+
+    wp = warp()
+    out = wp.empty(len(indices), dtype=wp.vec3, device=device.name)
+    if len(indices):
+        idx_d = wp.array(indices.astype(np.int32), dtype=wp.vec3i, device=device.name)
+        grids = [voxels.on_device("colour_n", device, wp.int32), voxels.on_device("colour_sum", device, wp.vec3)]
+        launch_slabs(k.voxel_mean_colours, (len(indices),), device,
+                     lambda i0: [i0, idx_d] + grids + [wp.vec3(*UNSEEN_COLOUR), out])
+    return out.numpy()
 
 
 class _SweepViews:
@@ -261,6 +307,10 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
     cells_host = None if device.is_cuda else cells.numpy()
     host_carved, host_lone = np.zeros(len(SWEEPS), np.int64), np.zeros(len(SWEEPS), np.int64)
 
+    no_list = wp.zeros(1, dtype=wp.int32, device=dev)
+    occupied_cells = None  # per axis, the occupied voxels' cells plane by plane (CPU)
+    listed_voxels = 0
+
     def sweep(s: int, axis: int, sign: int, lo, hi) -> None:
         marks.zero_()
         nb = shape[(axis + 1) % 3]
@@ -324,9 +374,6 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
                 sweep(s, axis, sign, lo, hi)
             graphs.append(capture.graph)
 
-    no_list = wp.zeros(1, dtype=wp.int32, device=dev)
-    occupied_cells = None  # per axis, the occupied voxels' cells plane by plane (CPU)
-    listed_voxels = 0
     per_round, lone_per_round = [], []
     converged = False
     start_count = int(np.count_nonzero(start))
@@ -363,7 +410,6 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
             converged = True
             break
     occ = occupancy.numpy().view(bool).reshape(shape)
-    n = colour_n.numpy()
     report = {
         "start": options.start,
         "consistency": options.consistency,
@@ -385,10 +431,23 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
         "sweep_order": ["+x", "-x", "+y", "-y", "+z", "-z"],
         "rounds": len(per_round),
         "converged": converged,
-        "seen_voxels": int(np.count_nonzero(occ & (n >= options.min_cameras))),
+        "seen_voxels": _seen_voxels(occupancy, colour_n, int(options.min_cameras), device),
     }
-    return CarvedVoxels(occupancy=occ, colour_sum=colour_sum.numpy(), colour_sq=colour_sq.numpy(), colour_n=n,
-                        report=report)
+    if not device.is_cuda:  # the CPU's arrays are the host's: views, no copies
+        colour_sum, colour_sq, colour_n = colour_sum.numpy(), colour_sq.numpy(), colour_n.numpy()
+    return CarvedVoxels(occupancy=occ, colour_sum=colour_sum, colour_sq=colour_sq, colour_n=colour_n, report=report)
+
+
+def _seen_voxels(occupancy, colour_n, min_cameras: int, device: Device) -> int:
+    """Kept voxels seen by at least ``min_cameras`` cameras, counted where the grids are (one
+    launch: on the CPU its atomics run on one thread)."""
+    from . import kernels as k
+
+    wp = warp()
+    total = wp.zeros(1, dtype=wp.int32, device=device.name)
+    wp.launch(k.count_seen_voxels, dim=tuple(occupancy.shape), device=device.name,
+              inputs=[occupancy, colour_n, min_cameras, total])
+    return int(total.numpy()[0])
 
 
 def sweep_plane(axis: int, sign: int, index: int, nb: int):
@@ -534,8 +593,7 @@ def colour_lookup(grid: Grid, voxels: CarvedVoxels, min_cameras: int = 1, *, dev
 
     dev = device.name
     grids = [host_array_on(np.ascontiguousarray(voxels.occupancy, bool).view(np.uint8), device, wp.uint8),
-             host_array_on(np.ascontiguousarray(voxels.colour_n, np.int32), device, wp.int32),
-             host_array_on(np.ascontiguousarray(voxels.colour_sum, np.float32), device, wp.vec3)]
+             voxels.on_device("colour_n", device, wp.int32), voxels.on_device("colour_sum", device, wp.vec3)]
     w2g = warp_mat44(np.linalg.inv(grid.grid_to_world))
 
     def lookup(points: np.ndarray) -> np.ndarray:

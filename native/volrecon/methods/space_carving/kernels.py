@@ -811,3 +811,31 @@ def trilinear_seen_colours(
     if weight > 0.0:
         out = total / wp.max(weight, 1.0e-12)
     colours[t] = wp.vec3(wp.clamp(out[0], 0.0, 1.0), wp.clamp(out[1], 0.0, 1.0), wp.clamp(out[2], 0.0, 1.0))
+
+
+@wp.kernel
+def voxel_mean_colours(
+    i_begin: int,
+    indices: wp.array(dtype=wp.vec3i),
+    colour_n: wp.array3d(dtype=wp.int32),
+    colour_sum: wp.array3d(dtype=wp.vec3),
+    unseen: wp.vec3,
+    means: wp.array(dtype=wp.vec3),
+):
+    """As carving.CarvedVoxels.mean_colours: each voxel's mean colour, ``unseen`` where no camera saw it."""
+    t = wp.tid() + i_begin
+    v = indices[t]
+    count = colour_n[v[0], v[1], v[2]]
+    mean = unseen
+    if count > 0:
+        mean = colour_sum[v[0], v[1], v[2]] / float(count)
+    means[t] = mean
+
+
+@wp.kernel
+def count_seen_voxels(occupancy: wp.array3d(dtype=wp.uint8), colour_n: wp.array3d(dtype=wp.int32), min_cameras: int,
+                      total: wp.array(dtype=wp.int32)):
+    """The kept voxels seen by at least ``min_cameras`` cameras, added into ``total`` (atomics: a GPU's)."""
+    i, j, k = wp.tid()
+    if occupancy[i, j, k] != wp.uint8(0) and colour_n[i, j, k] >= min_cameras:
+        wp.atomic_add(total, 0, 1)
