@@ -461,17 +461,20 @@ def sweep_plane(axis: int, sign: int, index: int, nb: int):
 
 
 def lists_cells(device: Device) -> bool:
-    """Whether a plane's launches run over its occupied cells alone (the CPU's): in the late
-    rounds of sample:cup at 128^3 a sixth of the cells, and the scan of the others (empty
-    voxels read a plane at a time across the grid's rows) was most of a round."""
+    """Whether a plane's launches run over its occupied cells alone (the CPU's): after the first
+    rounds of sample:cup at 128^3 a sixth of the cells, the others empty voxels read across the
+    grid's rows. The sweeps alone from the same start took 8.8-10.6 s against 9.9-11.3 s (three
+    runs in turn, bench/results/space_carving_sweeps_listed_128-cpu-9345625-e7d0c70.jsonl). A GPU
+    keeps its graphs of whole planes."""
     return not device.is_cuda
 
 
 # The occupied cells are listed again once fewer than this share of the listed ones stay.
 RELIST_SHARE = 0.9
 # An occupied cell's work in a plane's launches, in cells of a plane's full scan (most of which
-# read one empty voxel): a listed plane of sample:cup at 128^3 holds about 2,600 cells, and on
-# one thread its launches took 1.7x as long as on two.
+# read one empty voxel), for the choice of one thread or several: a listed plane of sample:cup at
+# 128^3 holds about 2,600 cells, and on one thread a late round's apply launches took 0.56 s
+# against 0.33 s on two.
 OCCUPIED_CELL_COST = 16
 
 

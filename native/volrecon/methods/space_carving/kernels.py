@@ -767,6 +767,16 @@ def apply_plane(
 # ---------------------------------------------------------------- colour
 
 
+@wp.func
+def voxel_mean(colour_n: wp.array3d(dtype=wp.int32), colour_sum: wp.array3d(dtype=wp.vec3), i: int, j: int, k: int,
+               unseen: wp.vec3):
+    """Voxel (i, j, k)'s mean colour over the cameras that saw it, ``unseen`` where none did."""
+    count = colour_n[i, j, k]
+    if count > 0:
+        return colour_sum[i, j, k] / float(count)
+    return unseen
+
+
 @wp.kernel
 def trilinear_seen_colours(
     p_begin: int,
@@ -800,9 +810,7 @@ def trilinear_seen_colours(
         if inside and i < occupancy.shape[0] and j < occupancy.shape[1] and k < occupancy.shape[2]:
             count = colour_n[i, j, k]
             if occupancy[i, j, k] != wp.uint8(0) and count >= min_cameras:
-                mean = unseen
-                if count > 0:
-                    mean = colour_sum[i, j, k] / float(count)
+                mean = voxel_mean(colour_n, colour_sum, i, j, k, unseen)
                 w = (wp.where(ox == 1, frac[0], 1.0 - frac[0]) * wp.where(oy == 1, frac[1], 1.0 - frac[1])
                      * wp.where(oz == 1, frac[2], 1.0 - frac[2])) + 1.0e-6
                 total = total + mean * w
@@ -825,11 +833,7 @@ def voxel_mean_colours(
     """As carving.CarvedVoxels.mean_colours: each voxel's mean colour, ``unseen`` where no camera saw it."""
     t = wp.tid() + i_begin
     v = indices[t]
-    count = colour_n[v[0], v[1], v[2]]
-    mean = unseen
-    if count > 0:
-        mean = colour_sum[v[0], v[1], v[2]] / float(count)
-    means[t] = mean
+    means[t] = voxel_mean(colour_n, colour_sum, v[0], v[1], v[2], unseen)
 
 
 @wp.kernel
