@@ -178,10 +178,11 @@ def depth_buffers(views: ViewSet, vertices: np.ndarray, faces: np.ndarray, devic
     if reuse is not None and reuse.shape[0] == dv.num_pixels:
         depth = reuse
         depth.fill_(np.inf)
-    elif device.is_cuda:
+    else:
+        # Warp's own buffer on the CPU too: numpy asks for huge pages for so large an array, and
+        # after a run's photo stage the kernel took 0.22-0.36 s to fault in the 113 MB of 36 views
+        # of 1024x768 (convex and Space Carving at 128^3; 7 ms in a fresh process), Warp's 0.04 s.
         depth = wp.full(dv.num_pixels, np.inf, dtype=wp.float32, device=device.name)
-    else:  # numpy fills in half of Warp's time, and the CPU kernel draws into that buffer itself
-        depth = wp.array(np.full(dv.num_pixels, np.inf, np.float32), dtype=wp.float32, device=device.name, copy=False)
     if len(faces):
         verts_d = wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=device.name)
         faces_d = wp.array(np.asarray(faces, np.int32), dtype=wp.int32, device=device.name)
