@@ -38,8 +38,16 @@ class Band:
     band_cells: object  # wp.array int32: the undecided cells, in order
     values: object  # wp.array float32, 64 per undecided cell
     count: int  # undecided cells
-    stats: dict
     edge_views: object = None  # wp.array2d uint32: per finest cell, the views it still projects into
+    _counted: tuple | None = None  # (grid, levels, the edge views' sum on the device) for the stats
+
+    @property
+    def stats(self) -> dict:
+        """How much the coarse passes decided (:func:`hull.counted_hull_stats`). The sum they need
+        is read from the device here, when asked, so that the hull's kernels and the mesh's run on
+        without the host waiting for it between them."""
+        grid, levels, total = self._counted
+        return hull.counted_hull_stats(grid, self.count, int(total.numpy()[0]), levels)
 
 
 def hull_band(views: ViewSet, grid: Grid, device: Device, clock: StageClock | None = None) -> Band:
@@ -63,7 +71,7 @@ def hull_band(views: ViewSet, grid: Grid, device: Device, clock: StageClock | No
             with clock.stage("carve"):
                 band = _carve_band(dv, pyr, grid)
     # Once, for the band kept: a recarve's first band needs none.
-    band.stats = hull.counted_hull_stats(grid, band.count, _edge_views_sum(band, device), levels)
+    band._counted = (grid, levels, _edge_views_sum(band, device))
     return band
 
 
@@ -91,17 +99,18 @@ def _carve_band(dv, pyr, grid: Grid) -> Band:
                                  pyr.covers, pyr.coverage, edge_views, values],
                      cost_per_item=dv.num_views)
     return Band(status=status, finest_offset=finest_offset, cells_shape=cells_shape, band_slot=band_slot,
-                band_cells=band_cells, values=values, count=count, stats={}, edge_views=edge_views)
+                band_cells=band_cells, values=values, count=count, edge_views=edge_views)
 
 
-def _edge_views_sum(band: Band, device: Device) -> int:
+def _edge_views_sum(band: Band, device: Device):
+    """The views the undecided cells still project into, summed over them (a device array of one)."""
     wp = warp()
     from .kernels import band as k
 
     total = wp.zeros(1, dtype=wp.int64, device=device.name)
     # One launch even on the CPU: its atomics are safe only so (a few ms over the band's cells).
     wp.launch(k.edge_views_sum, dim=band.count, device=device.name, inputs=[band.band_cells, band.edge_views, total])
-    return int(total.numpy()[0])
+    return total
 
 
 def _occupied_cells(band: Band, device: Device) -> np.ndarray:
@@ -152,22 +161,27 @@ def _marching_cubes(grid: Grid, device: Device, cells_shape, status, finest_offs
     ends = wp.empty(owners, dtype=wp.int32, device=dev)
     counts = wp.empty(owners, dtype=wp.int32, device=dev)
     tables = _marching_cubes_tables(dev)
-    none_i32 = wp.empty(0, dtype=wp.int32, device=dev)
-    no_cubes, no_values = wp.empty(0, dtype=wp.vec3i, device=dev), wp.empty(0, dtype=wp.float32, device=dev)
-    launch_slabs(k.owned_cubes, owners, device,
-                 lambda o0: [o0, 0] + args + [crossing, counts, ends, no_cubes, no_values, none_i32, none_i32, none_i32],
-                 cost_per_item=8)
-    total = _inclusive_scan_total(counts.flatten(), ends.flatten())
+    # A GPU counts and lists the owners with crossing cubes by atomics; the CPU's slabs share no
+    # atomics, and numpy lists them from the host's array.
+    tally = wp.zeros(2 if device.is_cuda else 0, dtype=wp.int32, device=dev)
+    launch_slabs(k.owned_cubes, owners, device, lambda o0: [o0] + args + [crossing, counts, tally], cost_per_item=8)
+    wp.utils.array_scan(counts.flatten(), ends.flatten(), inclusive=True)
     del counts
+    total, n_listed = _last_and_tally(ends, tally)
     if total == 0:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
+    if device.is_cuda:
+        listed = wp.empty(n_listed, dtype=wp.int32, device=dev)
+        wp.launch(k.list_owners, dim=int(np.prod(owners)), device=dev, inputs=[crossing.flatten(), tally, listed])
+    else:
+        listed = wp.array(np.flatnonzero(crossing.numpy()).astype(np.int32), dtype=wp.int32, device=dev)
     cubes = wp.empty(total, dtype=wp.vec3i, device=dev)
     corner_values = wp.empty(8 * total, dtype=wp.float32, device=dev)
     own_vertices = wp.empty(total, dtype=wp.int32, device=dev)
     triangles = wp.empty(total, dtype=wp.int32, device=dev)
-    launch_slabs(k.owned_cubes, owners, device,
-                 lambda o0: [o0, 1] + args + [crossing, ends, ends, cubes, corner_values, tables["case_tri_range"],
-                                              own_vertices, triangles],
+    launch_slabs(k.listed_owner_cubes, (len(listed), 64), device,
+                 lambda l0: [l0, listed] + args + [crossing, ends, cubes, corner_values, tables["case_tri_range"],
+                                                   own_vertices, triangles],
                  cost_per_item=8)
     vertex_ends = wp.empty(total, dtype=wp.int32, device=dev)
     triangle_ends = wp.empty(total, dtype=wp.int32, device=dev)
@@ -189,6 +203,19 @@ def _marching_cubes(grid: Grid, device: Device, cells_shape, status, finest_offs
     if keep_on_device:
         return vertices, faces
     return vertices.numpy().astype(np.float32), np.ascontiguousarray(faces.numpy(), dtype=np.int32)
+
+
+def _last_and_tally(ends, tally) -> tuple[int, int]:
+    """The last of ``ends`` (a device array's total) and ``tally``'s first entry (0 where it is
+    empty), read back in one copy."""
+    wp = warp()
+    both = wp.empty(2, dtype=wp.int32, device=ends.device)
+    wp.copy(both, ends.flatten(), 0, ends.size - 1, 1)
+    if tally.shape[0] == 0:
+        return int(both.numpy()[0]), 0
+    wp.copy(both, tally, 1, 0, 1)
+    total, n_listed = (int(x) for x in both.numpy())
+    return total, n_listed
 
 
 def _inclusive_scan_total(counts, ends) -> int:

@@ -149,12 +149,29 @@ def cell_kind(cx: int, cy: int, cz: int, cells_shape: wp.vec3i, status: wp.array
 
 
 owner_rows = wp.types.vector(length=25, dtype=wp.int32)  # an owner's corner signs: a 5-bit z row per (x, y)
+owner_cells = wp.types.vector(length=8, dtype=wp.int64)  # an owner's eight cells: cell_value_base of each
+INSIDE_BASE = wp.constant(wp.int64(-1))
+OUTSIDE_BASE = wp.constant(wp.int64(-2))
+
+
+@wp.func
+def cell_value_base(cx: int, cy: int, cz: int, cells_shape: wp.vec3i, status: wp.array(dtype=wp.uint8),
+                    finest_offset: int, band_slot: wp.array(dtype=wp.int32), dense: wp.array3d(dtype=wp.float32)):
+    """Where a finest cell's voxels' values start in the band's values, or INSIDE_BASE /
+    OUTSIDE_BASE for a decided cell (and past the grid's cells); unused with a dense field."""
+    if dense.shape[0] > 0:
+        return OUTSIDE_BASE
+    kind = cell_kind(cx, cy, cz, cells_shape, status, finest_offset)
+    if kind == 1:
+        return INSIDE_BASE
+    if kind == 2:
+        return OUTSIDE_BASE
+    return wp.int64(band_slot[(cx * cells_shape[1] + cy) * cells_shape[2] + cz]) * wp.int64(CELL_VOXELS)
 
 
 @wp.kernel
 def owned_cubes(
     o_begin: int,
-    write: int,
     grid_shape: wp.vec3i,
     cells_shape: wp.vec3i,
     status: wp.array(dtype=wp.uint8),
@@ -164,6 +181,93 @@ def owned_cubes(
     dense: wp.array3d(dtype=wp.float32),
     crossing: wp.array3d(dtype=wp.uint64),
     counts: wp.array3d(dtype=wp.int32),
+    tally: wp.array(dtype=wp.int32),
+):
+    """Per owner (a cell's worth of cubes whose first corner is voxel 4o - 1 to 4o + 2 on each
+    axis, so that the cubes reaching past the grid's start are owned too), the cubes whose corners
+    differ in sign: marked in ``crossing`` (bit (x * 4 + y) * 4 + z of the owner) and counted. An
+    owner whose eight cells are all decided alike has none. With a ``tally`` (a GPU's), the owners
+    that have some are counted in its first entry."""
+    ox, oy, oz = wp.tid()
+    ox = ox + o_begin
+    mix = int(0)
+    for dx in range(2):
+        for dy in range(2):
+            for dz in range(2):
+                mix = mix | cell_kind(ox - 1 + dx, oy - 1 + dy, oz - 1 + dz, cells_shape, status, finest_offset)
+    if mix == 1 or mix == 2:
+        crossing[ox, oy, oz] = wp.uint64(0)
+        counts[ox, oy, oz] = 0
+        return
+    # The owner's 5^3 corners read once (a z row of five signs per (x, y)), where each of
+    # its 64 cubes reading its own eight read most corners eight times; its eight cells' statuses
+    # and slots first, so that the corners' reads do not each wait on their cell's.
+    cell_base = owner_cells()
+    for d in range(8):
+        cell_base[d] = cell_value_base(ox - 1 + d / 4, oy - 1 + (d / 2) % 2, oz - 1 + d % 2, cells_shape, status,
+                                       finest_offset, band_slot, dense)
+    rows = owner_rows()
+    for a in range(5):
+        for b in range(5):
+            row = int(0)
+            for c in range(5):
+                i = ox * CELL - 1 + a
+                j = oy * CELL - 1 + b
+                k = oz * CELL - 1 + c
+                v = OUTSIDE_VALUE
+                if dense.shape[0] > 0:
+                    v = value_at(i, j, k, grid_shape, cells_shape, status, finest_offset, band_slot, values, dense)
+                elif i >= 0 and j >= 0 and k >= 0 and i < grid_shape[0] and j < grid_shape[1] and k < grid_shape[2]:
+                    # Corner 0 on an axis lies in the owner's lower cell, corners 1-4 in its upper one.
+                    at = cell_base[wp.where(a > 0, 4, 0) + wp.where(b > 0, 2, 0) + wp.where(c > 0, 1, 0)]
+                    if at < wp.int64(0):
+                        v = wp.where(at == INSIDE_BASE, -1.0, 1.0)
+                    else:
+                        v = values[at + wp.int64(((i % CELL) * CELL + j % CELL) * CELL + k % CELL)]
+                if v < 0.0:
+                    row = row | (int(1) << c)
+            rows[a * 5 + b] = row
+    mask = wp.uint64(0)
+    for q in range(64):
+        x = q / 16
+        y = (q / 4) % 4
+        z = q % 4
+        if ox * CELL - 1 + x < grid_shape[0] and oy * CELL - 1 + y < grid_shape[1] \
+                and oz * CELL - 1 + z < grid_shape[2]:
+            # The cube's eight signs: two z neighbours from each of its four rows.
+            below = ((rows[x * 5 + y] >> z) & 3) | (((rows[x * 5 + y + 1] >> z) & 3) << 2)
+            below = below | (((rows[(x + 1) * 5 + y] >> z) & 3) << 4)
+            below = below | (((rows[(x + 1) * 5 + y + 1] >> z) & 3) << 6)
+            if below != 0 and below != 255:
+                mask = mask | (wp.uint64(1) << wp.uint64(q))
+    crossing[ox, oy, oz] = mask
+    counts[ox, oy, oz] = wp.bit_count(mask)
+    if mask != wp.uint64(0) and tally.shape[0] > 0:
+        wp.atomic_add(tally, 0, 1)
+
+
+@wp.kernel
+def list_owners(crossing: wp.array(dtype=wp.uint64), tally: wp.array(dtype=wp.int32),
+                listed: wp.array(dtype=wp.int32)):
+    """The owners with crossing cubes (flat indices; in any order, as a GPU's atomics leave them:
+    each cube's place in the list comes from its owner's end, not from here)."""
+    o = wp.tid()
+    if crossing[o] != wp.uint64(0):
+        listed[wp.atomic_add(tally, 1, 1)] = o
+
+
+@wp.kernel
+def listed_owner_cubes(
+    l_begin: int,
+    listed: wp.array(dtype=wp.int32),
+    grid_shape: wp.vec3i,
+    cells_shape: wp.vec3i,
+    status: wp.array(dtype=wp.uint8),
+    finest_offset: int,
+    band_slot: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=wp.float32),
+    dense: wp.array3d(dtype=wp.float32),
+    crossing: wp.array3d(dtype=wp.uint64),
     ends: wp.array3d(dtype=wp.int32),
     cubes: wp.array(dtype=wp.vec3i),
     corner_values: wp.array(dtype=wp.float32),
@@ -171,79 +275,39 @@ def owned_cubes(
     own_vertices: wp.array(dtype=wp.int32),
     triangles: wp.array(dtype=wp.int32),
 ):
-    """Per owner (a cell's worth of cubes whose first corner is voxel 4o - 1 to 4o + 2 on each
-    axis, so that the cubes reaching past the grid's start are owned too), the cubes whose corners
-    differ in sign: marked in ``crossing`` (bit (x * 4 + y) * 4 + z of the owner) and counted
-    (``write`` 0), then each one's first corner and its eight values written in that order up to
-    the owner's ``ends`` (the counts' inclusive scan; ``write`` 1), in Warp's marching-cubes corner
-    order, with the vertices each one makes (its own crossing edges) and its triangles. An owner
-    whose eight cells are all decided alike has none."""
-    ox, oy, oz = wp.tid()
-    ox = ox + o_begin
-    mask = wp.uint64(0)
-    if write != 0:
-        mask = crossing[ox, oy, oz]
-        if mask == wp.uint64(0):
-            return
-    else:
-        mix = int(0)
-        for dx in range(2):
-            for dy in range(2):
-                for dz in range(2):
-                    mix = mix | cell_kind(ox - 1 + dx, oy - 1 + dy, oz - 1 + dz, cells_shape, status, finest_offset)
-        if mix == 1 or mix == 2:
-            crossing[ox, oy, oz] = wp.uint64(0)
-            counts[ox, oy, oz] = 0
-            return
-        # The owner's 5^3 corners read once (a z row of five signs per (x, y)), where each of
-        # its 64 cubes reading its own eight read most corners eight times.
-        rows = owner_rows()
-        for a in range(5):
-            for b in range(5):
-                row = int(0)
-                for c in range(5):
-                    if value_at(ox * CELL - 1 + a, oy * CELL - 1 + b, oz * CELL - 1 + c, grid_shape, cells_shape,
-                                status, finest_offset, band_slot, values, dense) < 0.0:
-                        row = row | (int(1) << c)
-                rows[a * 5 + b] = row
-        for q in range(64):
-            x = q / 16
-            y = (q / 4) % 4
-            z = q % 4
-            if ox * CELL - 1 + x < grid_shape[0] and oy * CELL - 1 + y < grid_shape[1] \
-                    and oz * CELL - 1 + z < grid_shape[2]:
-                # The cube's eight signs: two z neighbours from each of its four rows.
-                below = ((rows[x * 5 + y] >> z) & 3) | (((rows[x * 5 + y + 1] >> z) & 3) << 2)
-                below = below | (((rows[(x + 1) * 5 + y] >> z) & 3) << 4)
-                below = below | (((rows[(x + 1) * 5 + y + 1] >> z) & 3) << 6)
-                if below != 0 and below != 255:
-                    mask = mask | (wp.uint64(1) << wp.uint64(q))
-        crossing[ox, oy, oz] = mask
-        counts[ox, oy, oz] = wp.bit_count(mask)
+    """Per listed owner and each of its 64 cubes that crosses, the cube's first corner and its
+    eight values at its place in the owners' order (its owner's end, ``ends``, less the owner's
+    crossing cubes from it on), in Warp's marching-cubes corner order, with the vertices it makes
+    (its own crossing edges) and its triangles. A thread per cube: an owner's cubes one after
+    another on one thread waited out 8 dependent reads per cube."""
+    l, q = wp.tid()
+    o = listed[l + l_begin]
+    oz = o % crossing.shape[2]
+    oy = (o / crossing.shape[2]) % crossing.shape[1]
+    ox = o / (crossing.shape[2] * crossing.shape[1])
+    mask = crossing[ox, oy, oz]
+    if (mask >> wp.uint64(q)) & wp.uint64(1) == wp.uint64(0):
         return
-    out = ends[ox, oy, oz] - wp.bit_count(mask)
-    for q in range(64):
-        if (mask >> wp.uint64(q)) & wp.uint64(1) != wp.uint64(0):
-            i = ox * CELL - 1 + q / 16
-            j = oy * CELL - 1 + (q / 4) % 4
-            k = oz * CELL - 1 + q % 4
-            cubes[out] = wp.vec3i(i, j, k)
-            base = wp.int64(8) * wp.int64(out)
-            # Warp's corner order: (0,0,0) (1,0,0) (1,1,0) (0,1,0), then the same at z + 1.
-            for dz in range(2):
-                at = base + wp.int64(4 * dz)
-                corner_values[at] = value_at(i, j, k + dz, grid_shape, cells_shape, status, finest_offset,
-                                             band_slot, values, dense)
-                corner_values[at + wp.int64(1)] = value_at(i + 1, j, k + dz, grid_shape, cells_shape, status,
-                                                           finest_offset, band_slot, values, dense)
-                corner_values[at + wp.int64(2)] = value_at(i + 1, j + 1, k + dz, grid_shape, cells_shape,
-                                                           status, finest_offset, band_slot, values, dense)
-                corner_values[at + wp.int64(3)] = value_at(i, j + 1, k + dz, grid_shape, cells_shape,
-                                                           status, finest_offset, band_slot, values, dense)
-            code = cube_case(corner_values, base)
-            triangles[out] = (case_tri_range[code + 1] - case_tri_range[code]) / 3
-            own_vertices[out] = own_edges_before(corner_values, base, 3)
-            out += 1
+    out = ends[ox, oy, oz] - wp.bit_count(mask >> wp.uint64(q))
+    i = ox * CELL - 1 + q / 16
+    j = oy * CELL - 1 + (q / 4) % 4
+    k = oz * CELL - 1 + q % 4
+    cubes[out] = wp.vec3i(i, j, k)
+    base = wp.int64(8) * wp.int64(out)
+    # Warp's corner order: (0,0,0) (1,0,0) (1,1,0) (0,1,0), then the same at z + 1.
+    for dz in range(2):
+        at = base + wp.int64(4 * dz)
+        corner_values[at] = value_at(i, j, k + dz, grid_shape, cells_shape, status, finest_offset, band_slot, values,
+                                     dense)
+        corner_values[at + wp.int64(1)] = value_at(i + 1, j, k + dz, grid_shape, cells_shape, status, finest_offset,
+                                                   band_slot, values, dense)
+        corner_values[at + wp.int64(2)] = value_at(i + 1, j + 1, k + dz, grid_shape, cells_shape, status,
+                                                   finest_offset, band_slot, values, dense)
+        corner_values[at + wp.int64(3)] = value_at(i, j + 1, k + dz, grid_shape, cells_shape, status, finest_offset,
+                                                   band_slot, values, dense)
+    code = cube_case(corner_values, base)
+    triangles[out] = (case_tri_range[code + 1] - case_tri_range[code]) / 3
+    own_vertices[out] = own_edges_before(corner_values, base, 3)
 
 
 # ---------------------------------------------------------------- marching cubes on the listed cubes
