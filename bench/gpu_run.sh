@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# On the GPU machine (no Blender, Python 3.12, numpy 2). Results land in $OUT.
+# On the GPU machine (Python 3.12, numpy 2; Blender only as bench/stage_blender_device.sh stages it). Results land in $OUT.
 #   bash bench/gpu_run.sh bench   visual-hull bench, then the convex bench at 256^3
 #   bash bench/gpu_run.sh tests   solver tests with the GPU as their only device, then Fig. 10
 #   bash bench/gpu_run.sh issue17   the band hull's tests, profile and torchhull beside it (one call;
@@ -10,6 +10,8 @@
 #   bash bench/gpu_run.sh kernels   GPU time per kernel inside the whole runs and the band hull
 #   bash bench/gpu_run.sh sequence  issue 18's frames per second on one GPU worker (.device/dask carried)
 #   bash bench/gpu_run.sh texture   issue 19's texture tests on CUDA and the 4k bake (.device/tex, .device/lego)
+#   bash bench/gpu_run.sh blender   issue 17's Blender cancel tests on the GPU (Python 3.11 and bpy from
+#     bench/stage_blender_device.sh, /tmp/blender-stage/install.sh sourced)
 set -uo pipefail
 export PYTHONPATH="native${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 export VOLRECON_KERNEL_CACHE=/tmp/volrecon-kernels VOLRECON_DINO="$PWD/.device/dino"
@@ -113,6 +115,13 @@ elif [ "${1:-bench}" = photo_search ]; then
           --json "$OUT/whole_${method}_${search}.json" 2>&1 | quiet
     done
   done
+elif [ "${1:-bench}" = blender ]; then
+  # Issue 17: the Blender tier's cancel tests on the GPU (a run's device is "auto": CUDA here), in
+  # Python 3.11 with pip's bpy (bench/stage_blender_device.sh; source /tmp/blender-stage/install.sh first).
+  [ -n "${PY311:-}" ] || { echo "source /tmp/blender-stage/install.sh first"; exit 2; }
+  PYTHONPATH="$PY311_PATH:$PYTHONPATH:." timeout "${TEST_SECONDS:-500}" "$PY311" -m pytest tests/blender/test_responsive.py \
+      -k "${BLENDER_TESTS:-cancel}" -q -s -p no:cacheprovider > "$OUT/tests_blender_gpu.log" 2>&1
+  grep -E "cancel latency|FAILED|ERROR|passed|failed" "$OUT/tests_blender_gpu.log" | tail -20
 elif [ "${1:-bench}" = gputests ]; then
   # Issue 17's kernels against their references on CUDA.
   timeout "${TEST_SECONDS:-200}" python3 -m pytest tests/solver/test_band.py tests/solver/test_raster.py \
