@@ -1,4 +1,5 @@
-"""Temporary: where the band hull's time goes on a GPU (issue 17)."""
+"""Where the band hull's time goes on a device, step by step and by function (issue 17):
+`python3 bench/profile_band.py cuda:0 256,512,1024` on the GPU machine."""
 import cProfile, os, pstats, sys, time, io
 import numpy as np
 from volrecon import band, hull
