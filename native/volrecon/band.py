@@ -87,7 +87,8 @@ def _carve_band(dv, pyr, grid: Grid) -> Band:
     flags = wp.empty(n_cells, dtype=wp.int32, device=dev)
     wp.launch(k.flag_band, dim=n_cells, device=dev, inputs=[status, finest_offset, flags])
     ends = wp.empty(n_cells, dtype=wp.int32, device=dev)
-    count = _inclusive_scan_total(flags, ends)
+    wp.utils.array_scan(flags, ends, inclusive=True)
+    (count,) = _read_entries((ends, n_cells - 1))
     band_cells = wp.empty(max(count, 1), dtype=wp.int32, device=dev)
     band_slot = wp.empty(n_cells, dtype=wp.int32, device=dev)
     wp.launch(k.list_band, dim=n_cells, device=dev, inputs=[flags, ends, band_cells, band_slot])
@@ -167,11 +168,12 @@ def _marching_cubes(grid: Grid, device: Device, cells_shape, status, finest_offs
     launch_slabs(k.owned_cubes, owners, device, lambda o0: [o0] + args + [crossing, counts, tally], cost_per_item=8)
     wp.utils.array_scan(counts.flatten(), ends.flatten(), inclusive=True)
     del counts
-    total, n_listed = _last_and_tally(ends, tally)
+    # The cubes' total and (on a GPU) the owners that hold any, in one read.
+    total, *n_listed = _read_entries((ends.flatten(), ends.size - 1), *([(tally, 0)] if device.is_cuda else []))
     if total == 0:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
     if device.is_cuda:
-        listed = wp.empty(n_listed, dtype=wp.int32, device=dev)
+        listed = wp.empty(n_listed[0], dtype=wp.int32, device=dev)
         wp.launch(k.list_owners, dim=int(np.prod(owners)), device=dev, inputs=[crossing.flatten(), tally, listed])
     else:
         listed = wp.array(np.flatnonzero(crossing.numpy()).astype(np.int32), dtype=wp.int32, device=dev)
@@ -188,10 +190,7 @@ def _marching_cubes(grid: Grid, device: Device, cells_shape, status, finest_offs
     wp.utils.array_scan(own_vertices, vertex_ends, inclusive=True)
     wp.utils.array_scan(triangles, triangle_ends, inclusive=True)
     del own_vertices, triangles
-    last = wp.empty(2, dtype=wp.int32, device=dev)
-    wp.copy(last, vertex_ends, 0, total - 1, 1)
-    wp.copy(last, triangle_ends, 1, total - 1, 1)
-    n_vertices, n_triangles = (int(x) for x in last.numpy())
+    n_vertices, n_triangles = _read_entries((vertex_ends, total - 1), (triangle_ends, total - 1))
     vertices = wp.empty(n_vertices, dtype=wp.vec3, device=dev)
     indices = wp.empty(3 * n_triangles, dtype=wp.int32, device=dev)
     launch_slabs(k.emit_mesh, (total,), device,
@@ -205,24 +204,14 @@ def _marching_cubes(grid: Grid, device: Device, cells_shape, status, finest_offs
     return vertices.numpy().astype(np.float32), np.ascontiguousarray(faces.numpy(), dtype=np.int32)
 
 
-def _last_and_tally(ends, tally) -> tuple[int, int]:
-    """The last of ``ends`` (a device array's total) and ``tally``'s first entry (0 where it is
-    empty), read back in one copy."""
+def _read_entries(*entries) -> list[int]:
+    """The int32 entries ``(array, index)`` of 1-D device arrays, read back in one copy: each read
+    waits for the device, so the counts a step needs come back together."""
     wp = warp()
-    both = wp.empty(2, dtype=wp.int32, device=ends.device)
-    wp.copy(both, ends.flatten(), 0, ends.size - 1, 1)
-    if tally.shape[0] == 0:
-        return int(both.numpy()[0]), 0
-    wp.copy(both, tally, 1, 0, 1)
-    total, n_listed = (int(x) for x in both.numpy())
-    return total, n_listed
-
-
-def _inclusive_scan_total(counts, ends) -> int:
-    """``ends`` the inclusive scan of ``counts`` (1-D device arrays); their sum."""
-    wp = warp()
-    wp.utils.array_scan(counts, ends, inclusive=True)
-    return int(ends[-1:].numpy()[0])
+    out = wp.empty(len(entries), dtype=wp.int32, device=entries[0][0].device)
+    for slot, (array, index) in enumerate(entries):
+        wp.copy(out, array, slot, int(index), 1)
+    return [int(x) for x in out.numpy()]
 
 
 _MC_TABLES: dict = {}

@@ -345,19 +345,17 @@ def carve(views: ViewSet, grid: Grid, start: np.ndarray, device: Device, *, opti
                 if cover and np.any(cells_host[:n_cells] == CELL_CARVE):
                     cover_cells({1: plane, cover_first: first}, rows=rows)
                 apply({1: plane, apply_first: first}, rows=rows)
-                host_carved[s] += np.count_nonzero(cells_host[:n_cells] == CELL_CARVE)
-                host_lone[s] += np.count_nonzero(cells_host[:n_cells] == CELL_LONE)
-                continue
-            this_plane = {1: plane}
-            test(this_plane)
-            if cover and cover_by_view(device):
-                wp.launch(k.cover_object_pixels_by_view, dim=(n_cells, len(views)), device=dev,
-                          inputs=[0, plane, cams, occupancy, sv.dv.masks, cells])
-            elif cover and (cells_host is None or np.any(cells_host[:n_cells] == CELL_CARVE)):
-                # (On the CPU a plane without an inconsistent voxel skips the launch: in the late
-                # rounds most planes, and a launch on two threads costs 0.3 ms before any work.)
-                cover_cells(this_plane)
-            apply(this_plane)
+            else:
+                this_plane = {1: plane}
+                test(this_plane)
+                if cover and cover_by_view(device):
+                    wp.launch(k.cover_object_pixels_by_view, dim=(n_cells, len(views)), device=dev,
+                              inputs=[0, plane, cams, occupancy, sv.dv.masks, cells])
+                elif cover and (cells_host is None or np.any(cells_host[:n_cells] == CELL_CARVE)):
+                    # (On the CPU a plane without an inconsistent voxel skips the launch: in the late
+                    # rounds most planes, and a launch on two threads costs 0.3 ms before any work.)
+                    cover_cells(this_plane)
+                apply(this_plane)
             if cells_host is not None:
                 host_carved[s] += np.count_nonzero(cells_host[:n_cells] == CELL_CARVE)
                 host_lone[s] += np.count_nonzero(cells_host[:n_cells] == CELL_LONE)
