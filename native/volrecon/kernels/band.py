@@ -149,24 +149,6 @@ def cell_kind(cx: int, cy: int, cz: int, cells_shape: wp.vec3i, status: wp.array
 
 
 owner_rows = wp.types.vector(length=25, dtype=wp.int32)  # an owner's corner signs: a 5-bit z row per (x, y)
-owner_cells = wp.types.vector(length=8, dtype=wp.int64)  # an owner's eight cells: cell_value_base of each
-INSIDE_BASE = wp.constant(wp.int64(-1))
-OUTSIDE_BASE = wp.constant(wp.int64(-2))
-
-
-@wp.func
-def cell_value_base(cx: int, cy: int, cz: int, cells_shape: wp.vec3i, status: wp.array(dtype=wp.uint8),
-                    finest_offset: int, band_slot: wp.array(dtype=wp.int32), dense: wp.array3d(dtype=wp.float32)):
-    """Where a finest cell's voxels' values start in the band's values, or INSIDE_BASE /
-    OUTSIDE_BASE for a decided cell (and past the grid's cells); unused with a dense field."""
-    if dense.shape[0] > 0:
-        return OUTSIDE_BASE
-    kind = cell_kind(cx, cy, cz, cells_shape, status, finest_offset)
-    if kind == 1:
-        return INSIDE_BASE
-    if kind == 2:
-        return OUTSIDE_BASE
-    return wp.int64(band_slot[(cx * cells_shape[1] + cy) * cells_shape[2] + cz]) * wp.int64(CELL_VOXELS)
 
 
 @wp.kernel
@@ -200,31 +182,17 @@ def owned_cubes(
         counts[ox, oy, oz] = 0
         return
     # The owner's 5^3 corners read once (a z row of five signs per (x, y)), where each of
-    # its 64 cubes reading its own eight read most corners eight times; its eight cells' statuses
-    # and slots first, so that the corners' reads do not each wait on their cell's.
-    cell_base = owner_cells()
-    for d in range(8):
-        cell_base[d] = cell_value_base(ox - 1 + d / 4, oy - 1 + (d / 2) % 2, oz - 1 + d % 2, cells_shape, status,
-                                       finest_offset, band_slot, dense)
+    # its 64 cubes reading its own eight read most corners eight times. Each corner finds its own
+    # cell: with the eight cells' value offsets read first into a local vector (indexed per
+    # corner, so kept in local memory), this pass took 2.8 ms at 512^3 on an H200 where the count
+    # and write passes before took 2.0 together.
     rows = owner_rows()
     for a in range(5):
         for b in range(5):
             row = int(0)
             for c in range(5):
-                i = ox * CELL - 1 + a
-                j = oy * CELL - 1 + b
-                k = oz * CELL - 1 + c
-                v = OUTSIDE_VALUE
-                if dense.shape[0] > 0:
-                    v = value_at(i, j, k, grid_shape, cells_shape, status, finest_offset, band_slot, values, dense)
-                elif i >= 0 and j >= 0 and k >= 0 and i < grid_shape[0] and j < grid_shape[1] and k < grid_shape[2]:
-                    # Corner 0 on an axis lies in the owner's lower cell, corners 1-4 in its upper one.
-                    at = cell_base[wp.where(a > 0, 4, 0) + wp.where(b > 0, 2, 0) + wp.where(c > 0, 1, 0)]
-                    if at < wp.int64(0):
-                        v = wp.where(at == INSIDE_BASE, -1.0, 1.0)
-                    else:
-                        v = values[at + wp.int64(((i % CELL) * CELL + j % CELL) * CELL + k % CELL)]
-                if v < 0.0:
+                if value_at(ox * CELL - 1 + a, oy * CELL - 1 + b, oz * CELL - 1 + c, grid_shape, cells_shape,
+                            status, finest_offset, band_slot, values, dense) < 0.0:
                     row = row | (int(1) << c)
             rows[a * 5 + b] = row
     mask = wp.uint64(0)
