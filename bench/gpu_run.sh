@@ -11,7 +11,7 @@
 #   bash bench/gpu_run.sh sequence  issue 18's frames per second on one GPU worker (.device/dask carried)
 #   bash bench/gpu_run.sh texture   issue 19's texture tests on CUDA and the 4k bake (.device/tex, .device/lego)
 #   BASE_TREE=/tmp/ab/base bash bench/gpu_run.sh band_ab   the band hull beside an older tree's, and
-#     each beside torchhull
+#     each beside torchhull (BAND_ROUNDS=1 PEER_BASE=0: one round in turn, this tree alone beside it)
 #   bash bench/gpu_run.sh blender   issue 17's Blender cancel tests on the GPU (Python 3.11 and bpy from
 #     bench/stage_blender_device.sh, /tmp/blender-stage/install.sh sourced)
 set -uo pipefail
@@ -122,16 +122,16 @@ elif [ "${1:-bench}" = band_ab ]; then
   # `git archive f49047a native | tar -x -C .device/ab/base`, carried and copied to /tmp first):
   # wall and GPU time per kernel in turn, then each beside torchhull (its compile started earlier).
   [ -d "${BASE_TREE:-}/native" ] || { echo "BASE_TREE must hold the older tree's native/"; exit 2; }
-  for round in 1 2; do
+  for round in $(seq "${BAND_ROUNDS:-2}"); do
     for tree in "$BASE_TREE/native" native; do
-      echo "== $tree, round $round"
+      echo "== $tree, round $round" | tee -a "$OUT/band_ab_kernel_times.txt"
       PYTHONPATH="$tree:/tmp/warp-site:." timeout 100 python3 bench/band_kernel_times.py "${BAND_SCENES:-sphere,cup}" \
           "${BAND_SIZES:-256,512,1024}" 2>&1 | quiet | tee -a "$OUT/band_ab_kernel_times.txt"
     done
   done
   export PYTHONPATH="/tmp/torchhull-site:$PYTHONPATH"
   timeout "${COMPILE_SECONDS:-60}" python3 -c "import torchhull; print('torchhull ready')" 2>&1 | tail -1
-  for tree in native "$BASE_TREE/native"; do
+  for tree in native $([ "${PEER_BASE:-1}" = 1 ] && echo "$BASE_TREE/native"); do
     name=$([ "$tree" = native ] && echo new || echo base)
     PYTHONPATH="/tmp/torchhull-site:$tree:/tmp/warp-site:." timeout "${PEER_SECONDS:-200}" python3 -m bench --peer torchhull \
         --device cuda:0 --scene "${PEER_SCENES:-cup,sphere}" --levels "${PEER_LEVELS:-8,9,10}" --repeats "${PEER_REPEATS:-25}" \

@@ -5,7 +5,7 @@
 #   - Python 3.11: this machine's python3.11, without its own tests and site-packages;
 #   - the cp311 wheels the Blender tier needs, unpacked: bpy, scikit-image and what it needs,
 #     PyMaxflow, pytest (the versions requirements.txt pins);
-#   - the X client libraries bpy links against (a GPU server need not have them).
+#   - the system libraries bpy and Python link against (a GPU server need not have them).
 # Warp comes from ../shared/tools/warp-device-stage: its Python part serves every Python version.
 #
 # On the GPU machine, one call per part, back to back (each within 30 s of the one before):
@@ -35,14 +35,21 @@ rm -rf "$stdlib/test" "$stdlib/site-packages" "$stdlib/idlelib" "$stdlib/tkinter
 find "$work/root" -name __pycache__ -prune -exec rm -rf {} +
 mkdir -p "$stdlib/site-packages"
 
-# bpy's own lib/ holds the rest; these come from the system (ldd of bpy/__init__.so).
-for lib in libX11.so.6 libX11-xcb.so.1 libXrender.so.1 libXfixes.so.3 libXi.so.6 libXext.so.6 libxkbcommon.so.0 \
-           libxcb.so.1 libXau.so.6 libXdmcp.so.6 libbsd.so.0 libmd.so.0; do
-  for dir in /lib/x86_64-linux-gnu /usr/lib/x86_64-linux-gnu /usr/lib64 /usr/lib; do
-    if [ -e "$dir/$lib" ]; then cp -L "$dir/$lib" "$work/root/syslibs/"; break; fi
-  done
+# bpy's own lib/ holds the rest; what it and Python's extension modules take from the system
+# (ldd) goes in syslibs/, but for glibc's own libraries (they must match the C library loaded)
+# and the C++ runtime. A list written by hand missed libSM, libICE, libuuid and libGL's, and bpy
+# failed to import on the GPU machine.
+base_libs='^(libc|libm|libdl|libpthread|librt|libutil|libresolv|libanl|libnss_[a-z]+|libgcc_s|libstdc\+\+|ld-linux-x86-64)\.so'
+for binary in "$work"/root/site/bpy/__init__.so $(find "$work/root/site/bpy/lib" -name '*.so*' -type f) \
+              "$work"/root/python/bin/python3.11 "$stdlib"/lib-dynload/*.so; do
+  ldd "$binary" 2>/dev/null | awk '$3 ~ /^\/(usr\/)?lib/ {print $1, $3}'
+done | sort -u | while read -r lib path; do
+  [[ "$lib" =~ $base_libs ]] || cp -L "$path" "$work/root/syslibs/$lib"
+done
+for lib in libX11.so.6 libSM.so.6 libGL.so.1; do  # those the import needs first: a sign that ldd ran
   [ -e "$work/root/syslibs/$lib" ] || { echo "$lib is not on this machine: install it first" >&2; exit 1; }
 done
+ls "$work/root/syslibs"
 
 tar -C "$work/root" -cf - . | xz -6 -T0 > "$work/blender.tar.xz"
 rm -rf .device/blender
