@@ -183,9 +183,9 @@ def owned_cubes(
         return
     # The owner's 5^3 corners read once (a z row of five signs per (x, y)), where each of
     # its 64 cubes reading its own eight read most corners eight times. Each corner finds its own
-    # cell: with the eight cells' value offsets read first into a local vector (indexed per
-    # corner, so kept in local memory), this pass took 2.8 ms at 512^3 on an H200 where the count
-    # and write passes before took 2.0 together.
+    # cell: with the eight cells' value offsets read first into a local vector and indexed per
+    # corner (21db98e), this pass took 2.8 ms at 512^3 on an H200, where the count and write
+    # passes before it took 2.0 together, and this way 0.8 ms (why, not profiled).
     rows = owner_rows()
     for a in range(5):
         for b in range(5):
