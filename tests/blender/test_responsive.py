@@ -97,6 +97,7 @@ def test_cancel_at_every_stage(tmp_path, empty_scene, method):
     job = _WatchedJob(scene, opts)
     assert _drive(job)[0] == FINISHED
     stages = [s for s in job.seen if s != "done"]
+    device = json.loads(scene.volrecon.result[scene_io.REPORT_KEY])["device"]  # where "auto" ran it
     bpy.data.objects.remove(scene.volrecon.result)
     assert len(stages) >= 6, stages
     before = snapshot(scene)
@@ -109,7 +110,7 @@ def test_cancel_at_every_stage(tmp_path, empty_scene, method):
         assert _drive(job)[0] == CANCELLED, stage
         latencies[stage] = time.perf_counter() - job.cancelled_at
         assert snapshot(scene) == before and not scene.volrecon.result
-    print(f"{method}: cancel latency per stage (ms): " + ", ".join(f"{s} {1000 * t:.0f}" for s, t in latencies.items()))
+    print(f"{method} on {device}: cancel latency per stage (ms): " + ", ".join(f"{s} {1000 * t:.0f}" for s, t in latencies.items()))
     assert max(latencies.values()) < CANCEL_WITHIN, latencies
 
 
@@ -125,7 +126,8 @@ def test_cancel_midway_through_long_stages(tmp_path, empty_scene, method):
                             box="Reconstruction Box", method_options={"projection": "iterative"} if method == "convex" else {})
     job = _WatchedJob(scene, opts)
     assert _drive(job)[0] == FINISHED
-    seconds = json.loads(scene.volrecon.result[scene_io.REPORT_KEY])["seconds"]
+    report = json.loads(scene.volrecon.result[scene_io.REPORT_KEY])
+    seconds, device = report["seconds"], report["device"]
     bpy.data.objects.remove(scene.volrecon.result)
     long_stages = {s: t for s, t in seconds.items() if s not in ("total", "ground_truth") and t > CANCEL_WITHIN}
     before = snapshot(scene)
@@ -135,7 +137,7 @@ def test_cancel_midway_through_long_stages(tmp_path, empty_scene, method):
         assert _drive(job)[0] == CANCELLED, stage
         latencies[stage] = time.perf_counter() - job.cancelled_at
         assert snapshot(scene) == before and not scene.volrecon.result
-    print(f"{method} at 96^3: stages over {CANCEL_WITHIN} s: " + ", ".join(f"{s} {t:.2f} s" for s, t in long_stages.items())
+    print(f"{method} at 96^3 on {device}: stages over {CANCEL_WITHIN} s: " + ", ".join(f"{s} {t:.2f} s" for s, t in long_stages.items())
           + "; cancel latency halfway through each (ms): " + ", ".join(f"{s} {1000 * t:.0f}" for s, t in latencies.items()))
     assert max(latencies.values(), default=0.0) < CANCEL_WITHIN, latencies
 
